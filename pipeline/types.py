@@ -1,0 +1,268 @@
+"""The small typed data that passes between the stages.
+
+Each stage takes some of these and returns others; only ``project.py`` turns them
+into files and back. Arrays inside are numpy; units are in the field names
+(``_px`` scan pixels, ``_mm`` photo millimetres, ``_um`` micrometres, ``_rad``
+radians, ``_m`` ground metres). Covariances are full 2 x 2 (or n x n) matrices in
+the squared unit of the quantity.
+
+Point ids are strings. Besides tie points and control/check ids from the input,
+two families of synthetic ids are reserved:
+
+* ``pp:<image>``: the principal point of ``<image>``, observed in that image at the
+  principal point and transferred into its neighbours by the tie-point stage;
+* ``nadir:<image>``: the nadir point of ``<image>`` (after the tilts are known),
+  observed in that image at the origin of its vertical-photo coordinates and in its
+  neighbours where the tilt stage places it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.geometry import apply_homogeneous
+
+__all__ = [
+    "FiducialMark",
+    "InteriorOrientation",
+    "Observations",
+    "PairTiePointStats",
+    "TiePoints",
+    "RelativeOrientation",
+    "PhotoOrientation",
+    "VerticalPhotoCoordinates",
+    "ControlPoint",
+]
+
+
+# ---------------------------------------------------------------- stage 1
+@dataclass(frozen=True)
+class FiducialMark:
+    """One fiducial mark as found (or not found) in one scan.
+
+    ``status`` is ``'ok'`` (used in the fit), ``'rejected'`` (found but excluded,
+    see ``reason``) or ``'missing'`` (not found; ``col``/``row`` are NaN).
+    """
+
+    id: str
+    col_px: float
+    row_px: float
+    status: str
+    score: float = float("nan")          # template correlation, -1..1
+    contrast: float = float("nan")       # mark minus background, in DN
+    sigma_px: float = float("nan")       # precision of the centre, px
+    residual_um: tuple[float, float] = (float("nan"), float("nan"))  # fit residual (x, y)
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class InteriorOrientation:
+    """Scan pixels to photo millimetres (the certificate's fiducial frame).
+
+    ``pixel_to_mm`` is a 3 x 3 homogeneous matrix on ``(col, row, 1)``; for the
+    similarity and affine models its last row is ``(0, 0, 1)``.
+    """
+
+    image: str
+    model: str                       # 'similarity' | 'affine' | 'projective'
+    pixel_to_mm: np.ndarray          # (3, 3)
+    marks: tuple[FiducialMark, ...]
+    rms_um: float                    # RMS of the residuals at the marks used
+    sigma0_um: float                 # a-posteriori standard error of unit weight
+    pixel_size_um: tuple[float, float]  # along col and along row
+    rotation_deg: float = 0.0        # scan's rotation against the nominal frame
+    warnings: tuple[str, ...] = ()
+
+    def px_to_mm(self, px: np.ndarray) -> np.ndarray:
+        """Scan pixels ``(N, 2)`` as ``(col, row)`` to photo mm ``(N, 2)`` as ``(x, y)``."""
+        return apply_homogeneous(self.pixel_to_mm, px)
+
+    def mm_to_px(self, xy_mm: np.ndarray) -> np.ndarray:
+        """Photo mm ``(N, 2)`` to scan pixels ``(N, 2)``."""
+        return apply_homogeneous(np.linalg.inv(self.pixel_to_mm), xy_mm)
+
+    def jacobian_mm_per_px(self, px: np.ndarray) -> np.ndarray:
+        """d(x, y)/d(col, row) at each pixel, shape ``(N, 2, 2)`` (to propagate covariances)."""
+        px = np.atleast_2d(np.asarray(px, dtype=float))
+        H = self.pixel_to_mm
+        uvw = px @ H[:, :2].T + H[:, 2]
+        w = uvw[:, 2]
+        xy = uvw[:, :2] / w[:, None]
+        # d(u/w)/dp = (H[:2,:2] - xy * H[2,:2]) / w
+        J = (H[None, :2, :2] - xy[:, :, None] * H[None, 2:3, :2]) / w[:, None, None]
+        return J
+
+
+# ---------------------------------------------------------------- stage 2
+@dataclass(frozen=True)
+class Observations:
+    """Image measurements of points: one row per (point, image).
+
+    The common currency of the stages after the interior orientation: the tie-point
+    matcher returns its measurements in this form, ``measurements.csv`` is read
+    into it, and the tilt stage returns photo coordinates in the same layout
+    (see :class:`VerticalPhotoCoordinates`).
+    """
+
+    images: tuple[str, ...]          # strip order; ``image_index`` refers to it
+    point_id: np.ndarray             # (M,) str
+    image_index: np.ndarray          # (M,) int
+    px: np.ndarray                   # (M, 2) col, row as measured (before any correction)
+    cov_px: np.ndarray               # (M, 2, 2) px^2
+
+    def __len__(self) -> int:
+        return len(self.point_id)
+
+    def select(self, mask: np.ndarray) -> "Observations":
+        """The rows where ``mask`` is true."""
+        return Observations(self.images, self.point_id[mask], self.image_index[mask],
+                            self.px[mask], self.cov_px[mask])
+
+    def in_image(self, index: int) -> "Observations":
+        return self.select(self.image_index == index)
+
+    @staticmethod
+    def concatenate(parts: list["Observations"]) -> "Observations":
+        images = parts[0].images
+        if any(p.images != images for p in parts):
+            raise ValueError("observations of different strips cannot be joined")
+        return Observations(images,
+                            np.concatenate([p.point_id for p in parts]),
+                            np.concatenate([p.image_index for p in parts]),
+                            np.concatenate([p.px for p in parts]),
+                            np.concatenate([p.cov_px for p in parts]))
+
+
+@dataclass(frozen=True)
+class PairTiePointStats:
+    """Figures of the matching of one overlapping pair."""
+
+    left: str
+    right: str
+    n_candidates: int
+    n_tiepoints: int
+    median_sigma_px: float
+    cells_covered: int               # of the 3 x 3 division of the overlap
+    n_rejected: dict = field(default_factory=dict)  # reason -> count
+    principal_point_transfer_px: dict = field(default_factory=dict)  # "pp:<img> -> <img>": [col,row]
+
+
+@dataclass(frozen=True)
+class TiePoints:
+    """Output of the tie-point stage."""
+
+    observations: Observations
+    pairs: tuple[PairTiePointStats, ...]
+    correlation: np.ndarray          # (M,) per observation row (1 for the reference row)
+
+
+# ---------------------------------------------------------------- stage 3
+@dataclass(frozen=True)
+class RelativeOrientation:
+    """Dependent relative orientation of ``right`` to ``left`` from y-parallaxes.
+
+    ``rotation`` takes the right photo's camera-frame vectors into the left
+    photo's camera frame; ``base_unit`` is the direction from the left to the
+    right projection centre in the left camera frame.
+    """
+
+    left: str
+    right: str
+    rotation: np.ndarray             # (3, 3)
+    base_unit: np.ndarray            # (3,)
+    parameters: tuple[str, ...]      # names of the estimated parameters
+    values: np.ndarray               # (P,)
+    covariance: np.ndarray           # (P, P)
+    sigma0: float
+    point_id: np.ndarray             # (N,) str, the tie points used or rejected
+    y_parallax_before_um: np.ndarray  # (N,) before orientation (photos as vertical)
+    y_parallax_after_um: np.ndarray  # (N,) residual after orientation
+    inlier: np.ndarray               # (N,) bool
+    y_parallax_rms_um: float         # RMS after, inliers only
+    iterations: int = 0
+    von_gruber: dict = field(default_factory=dict)  # the six-point cross-check
+
+
+@dataclass(frozen=True)
+class PhotoOrientation:
+    """Absolute tilts of one photo in the contract's convention, with standard errors."""
+
+    image: str
+    omega_rad: float
+    phi_rad: float
+    kappa_rad: float
+    sigma_omega_rad: float
+    sigma_phi_rad: float
+    sigma_kappa_rad: float
+    levelling: str                   # 'control' (3D similarity to height control) | 'terrain-plane'
+
+    def rotation(self) -> np.ndarray:
+        from pipeline.geometry import rotation_matrix
+        return rotation_matrix(self.omega_rad, self.phi_rad, self.kappa_rad)
+
+
+# ---------------------------------------------------------------- stage 4
+@dataclass(frozen=True)
+class VerticalPhotoCoordinates:
+    """Image coordinates on the equivalent vertical photos (stage 4 output).
+
+    For each observation row: ``xy_mm`` in the equivalent truly vertical photo of
+    the same projection centre and focal length, with the nadir point as origin,
+    axes ``x``, ``y`` those of the photo turned about the vertical only (so they
+    keep the photo's kappa), and their 2 x 2 covariance in mm^2. Rows with ids
+    ``nadir:<image>`` carry the nadir points (see the module docstring).
+    """
+
+    images: tuple[str, ...]
+    point_id: np.ndarray             # (M,) str
+    image_index: np.ndarray          # (M,) int
+    xy_mm: np.ndarray                # (M, 2)
+    cov_mm2: np.ndarray              # (M, 2, 2)
+    focal_mm: float
+    nadir_px: np.ndarray             # (n_images, 2) the nadir point in each scan, px
+
+    def in_image(self, index: int) -> "VerticalPhotoCoordinates":
+        m = self.image_index == index
+        return VerticalPhotoCoordinates(self.images, self.point_id[m], self.image_index[m],
+                                        self.xy_mm[m], self.cov_mm2[m], self.focal_mm,
+                                        self.nadir_px)
+
+
+# ---------------------------------------------------------------- stage 5 input
+@dataclass(frozen=True)
+class ControlPoint:
+    """A ground control or check point from ``control.csv``."""
+
+    id: str
+    X_m: float
+    Y_m: float
+    Z_m: float | None
+    role: str                        # 'control' | 'check'
+
+
+# ---------------------------------------------------------------- stage 5 output
+@dataclass(frozen=True)
+class Adjustment:
+    """Ground coordinates of every triangulated point with their covariances.
+
+    Residual conventions: a control residual is ``adjusted minus given``; a check
+    point difference is ``triangulated minus given``, both ground metres.
+    """
+
+    method: str                      # 'network' (simultaneous) | 'sequential' (pairs, strip, transform)
+    point_id: np.ndarray             # (P,) str
+    kind: np.ndarray                 # (P,) 'tie' | 'control' | 'check'
+    XY_m: np.ndarray                 # (P, 2)
+    cov_XY_m2: np.ndarray            # (P, 2, 2)
+    n_photos: np.ndarray             # (P,) int
+    sigma0: float
+    redundancy: int
+    control_id: np.ndarray           # (C,) str
+    control_residual_m: np.ndarray   # (C, 2)
+    check_id: np.ndarray             # (K,) str
+    check_difference_m: np.ndarray   # (K, 2)
+    stations_XY_m: np.ndarray        # (n_images, 2) the nadir points on the ground
+    notes: tuple[str, ...] = ()
+    extra: dict = field(default_factory=dict)   # method-specific figures for the report

@@ -1,0 +1,68 @@
+"""Shared fixtures: rendered strips with known truth, rendered once and cached.
+
+``render(name, seed=0, **overrides)`` returns the folder of a rendered case
+(``<dir>/scans`` per the contract, ``<dir>/truth.json`` beside it). Cases are
+cached under ``.radtri-cache/`` (or ``$RADTRI_TEST_CACHE``) keyed by the case,
+its overrides and the renderer's source, so the suite renders each case once
+and a change to the renderer invalidates the cache.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+CACHE = Path(os.environ.get("RADTRI_TEST_CACHE", ROOT / ".radtri-cache"))
+REALDATA = ROOT.parent / "shared" / "realdata"
+
+
+def _renderer_digest() -> str:
+    h = hashlib.sha256()
+    for p in sorted((ROOT / "pipeline" / "synth").glob("*.py")):
+        h.update(p.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def render_cached(name: str, seed: int = 0, **overrides) -> Path:
+    """Render a named case once per renderer version; return its folder."""
+    from pipeline.synth import render_case
+
+    key = json.dumps({"name": name, "seed": seed, "overrides": overrides,
+                      "renderer": _renderer_digest()}, sort_keys=True, default=str)
+    digest = hashlib.sha256(key.encode()).hexdigest()[:16]
+    final = CACHE / f"{name}-{digest}"
+    if (final / "truth.json").is_file():
+        return final
+    CACHE.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{name}-", dir=CACHE))
+    try:
+        render_case(name, tmp, seed=seed, **overrides)
+        try:
+            tmp.rename(final)
+        except OSError:  # another process rendered it first
+            shutil.rmtree(tmp, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return final
+
+
+@pytest.fixture(scope="session")
+def render():
+    """The :func:`render_cached` function, for tests that need rendered strips."""
+    return render_cached
+
+
+@pytest.fixture(scope="session")
+def realdata() -> Path:
+    """``../shared/realdata``; tests that use it are skipped when it is absent."""
+    if not REALDATA.is_dir():
+        pytest.skip("../shared/realdata is absent")
+    return REALDATA
