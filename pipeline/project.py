@@ -1,0 +1,524 @@
+"""The scan folder and the results folder (OpenSfM's ``DataSet``).
+
+Everything that touches a path goes through this module: reading and validating
+the inputs of a project folder (``camera.json``, the scans, ``control.csv``,
+``measurements.csv``, an ``--order`` file), atomic writes into the results folder,
+and the per-stage cache that makes a rerun do only what changed.
+
+Input is untrusted. Only plain files directly inside the scan folder are read: a
+scan name in ``measurements.csv`` or in an order file that points anywhere else
+(``../x.tif``, an absolute path, a symbolic link leading out of the folder) is
+refused with a message naming the file and the line. Problems that concern one
+row or one scan are collected as :class:`Problem` items, so the batch goes on with
+the rest; problems that leave nothing to do (no readable certificate, no scans)
+raise :class:`ProjectError`.
+
+Hand measurements
+-----------------
+A row of ``measurements.csv`` without ``sigma_px`` gets
+:data:`DEFAULT_MEASUREMENT_SIGMA_PX` = 0.5 px. Why: a target pointed with the mouse
+at 1:1 zoom is quantised to whole pixels, a uniform error of 1/sqrt(12) = 0.29 px
+per coordinate, and identifying the centre of a target or a natural point on film
+adds about as much again; 0.5 px is the usual allowance for careful on-screen
+pointing. Sub-pixel measurements from a tool (a centroid, a least-squares match)
+are better and should carry their own ``sigma_px``.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import math
+import os
+import pickle
+import re
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from pipeline.camera import Camera, CameraError, load_camera
+from pipeline.scan import SCAN_SUFFIXES
+from pipeline.types import ControlPoint, Observations
+
+__all__ = [
+    "DEFAULT_MEASUREMENT_SIGMA_PX",
+    "RESERVED_ID_PREFIXES",
+    "Problem",
+    "ProjectError",
+    "Measurement",
+    "Project",
+    "load_project",
+    "natural_key",
+    "list_scans",
+    "read_order",
+    "read_control",
+    "read_measurements",
+    "measurements_to_observations",
+    "is_project_folder",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "atomic_write_json",
+    "Cache",
+    "scan_fingerprint",
+    "code_version",
+    "digest",
+]
+
+DEFAULT_MEASUREMENT_SIGMA_PX = 0.5
+"""Standard error (px) of a hand measurement without ``sigma_px``; see the module notes."""
+
+RESERVED_ID_PREFIXES = ("pp:", "nadir:")
+"""Point ids the pipeline makes itself (see :mod:`pipeline.types`); refused in the input."""
+
+
+class ProjectError(ValueError):
+    """A project folder that cannot be processed at all; the message names the file."""
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One problem of the input or of one unit of work, for the report.
+
+    ``stage`` is ``'input'`` or a stage name; ``item`` names the file and line, the
+    scan or the pair (``'measurements.csv:7'``, ``'003.tif'``, ``'002.tif-003.tif'``).
+    """
+
+    stage: str
+    item: str
+    reason: str
+
+    def to_dict(self) -> dict:
+        return {"stage": self.stage, "item": self.item, "reason": self.reason}
+
+    def __str__(self) -> str:
+        return f"{self.stage}: {self.item}: {self.reason}"
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One row of ``measurements.csv``."""
+
+    image: str
+    id: str
+    col_px: float
+    row_px: float
+    sigma_px: float
+    line: int
+
+
+@dataclass
+class Project:
+    """A validated scan folder: the certificate, the strip, control and measurements.
+
+    ``problems`` holds every row or file that was refused (each with file and
+    line); the rest of the project is usable.
+    """
+
+    scans_dir: Path
+    camera: Camera
+    images: tuple[str, ...]
+    control: tuple[ControlPoint, ...] = ()
+    measurements: tuple[Measurement, ...] = ()
+    problems: list[Problem] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+    def scan_path(self, name: str) -> Path:
+        """Path of scan ``name``; only names of the validated strip are accepted."""
+        if name not in self.images:
+            raise ProjectError(f"{name!r}: not a scan of {self.scans_dir}")
+        return self.scans_dir / name
+
+    def control_by_id(self) -> dict[str, ControlPoint]:
+        return {c.id: c for c in self.control}
+
+
+# ------------------------------------------------------------------ names and paths
+def natural_key(name: str) -> list:
+    """Sort key that orders ``2.tif`` before ``10.tif`` (digits compare as numbers)."""
+    return [(0, int(t), t) if t.isdigit() else (1, 0, t.lower())
+            for t in re.split(r"(\d+)", name) if t]
+
+
+def _inside(folder: Path, name: str) -> str | None:
+    """Why ``name`` is not a plain file name inside ``folder``, or None when it is."""
+    if not name or name in (".", ".."):
+        return "empty name"
+    if "/" in name or "\\" in name or name.startswith("~") or "\x00" in name:
+        return "refused: a path, not a file name inside the scan folder"
+    target = (folder / name).resolve()
+    if target.parent != folder.resolve():
+        return "refused: points outside the scan folder"
+    return None
+
+
+def list_scans(scans_dir: Path) -> tuple[list[str], list[Problem]]:
+    """Scan files of the folder in natural order; links leading out are refused."""
+    names, problems = [], []
+    for p in scans_dir.iterdir():
+        if p.suffix.lower() not in SCAN_SUFFIXES or p.name.startswith("."):
+            continue
+        why = _inside(scans_dir, p.name)
+        if why is None and not p.is_file():
+            why = "not a regular file"
+        if why:
+            problems.append(Problem("input", p.name, why))
+        else:
+            names.append(p.name)
+    return sorted(names, key=natural_key), problems
+
+
+def read_order(path: Path, scans_dir: Path, available: Iterable[str]) -> tuple[list[str], list[Problem]]:
+    """Strip order from an order file: one scan name a line, ``#`` comments allowed.
+
+    Names must be scans of the folder; others are refused with file and line.
+    """
+    available = set(available)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ProjectError(f"{path}: cannot be read ({exc})") from None
+    order, problems, seen = [], [], set()
+    for n, raw in enumerate(text.splitlines(), start=1):
+        name = raw.split("#", 1)[0].strip()
+        if not name:
+            continue
+        where = f"{Path(path).name}:{n}"
+        why = _inside(scans_dir, name)
+        if why is None and name not in available:
+            why = f"is no scan in {scans_dir.name}/"
+        elif why is None and name in seen:
+            why = "is listed twice"
+        if why:
+            problems.append(Problem("input", where, f"{name!r} {why}"))
+            continue
+        seen.add(name)
+        order.append(name)
+    return order, problems
+
+
+def _float(text: str, what: str, where: str, problems: list[Problem], allow_empty=False):
+    s = (text or "").strip()
+    if not s:
+        if allow_empty:
+            return None
+        problems.append(Problem("input", where, f"{what} is empty"))
+        return math.nan
+    try:
+        v = float(s)
+    except ValueError:
+        problems.append(Problem("input", where, f"{what} is not a number: {s!r}"))
+        return math.nan
+    if not math.isfinite(v):
+        problems.append(Problem("input", where, f"{what} is not a finite number: {s!r}"))
+        return math.nan
+    return v
+
+
+def _csv_rows(path: Path, want: list[str], optional: list[str] = ()):
+    """Rows of a CSV file as (line number, dict); checks the header."""
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ProjectError(f"{path}: cannot be read ({exc})") from None
+    reader = csv.reader(io.StringIO(text))
+    try:
+        header = [h.strip() for h in next(reader)]
+    except StopIteration:
+        raise ProjectError(f"{path}: empty (the header {','.join(want)} is required)") from None
+    if header[:len(want)] != want:
+        raise ProjectError(f"{path}:1: header {','.join(header)!r} must start with {','.join(want)}")
+    rows = []
+    for row in reader:
+        if not any(c.strip() for c in row):
+            continue
+        rows.append((reader.line_num, dict(zip(header, row)), len(row) - len(header)))
+    return rows
+
+
+def read_control(path: Path) -> tuple[list[ControlPoint], list[Problem]]:
+    """Read ``control.csv`` (``id,X,Y,Z,role``; ``Z`` may be empty).
+
+    A row with a bad number or role is refused with file and line; an id given
+    twice is refused in every row that gives it (which of them is right cannot be
+    known), and the rest is used.
+    """
+    points, lines, problems = [], {}, []
+    for line, row, extra in _csv_rows(path, ["id", "X", "Y", "Z", "role"]):
+        where = f"{path.name}:{line}"
+        before = len(problems)
+        pid = (row.get("id") or "").strip()
+        if not pid:
+            problems.append(Problem("input", where, "id is empty"))
+        elif pid.startswith(RESERVED_ID_PREFIXES):
+            problems.append(Problem("input", where, f"id {pid!r} uses a reserved prefix "
+                                                    f"({', '.join(RESERVED_ID_PREFIXES)})"))
+        X = _float(row.get("X"), "X", where, problems)
+        Y = _float(row.get("Y"), "Y", where, problems)
+        Z = _float(row.get("Z"), "Z", where, problems, allow_empty=True)
+        role = (row.get("role") or "").strip().lower()
+        if role not in ("control", "check"):
+            problems.append(Problem("input", where, f"role must be 'control' or 'check', got {role!r}"))
+        if len(problems) > before:
+            continue
+        lines.setdefault(pid, []).append(line)
+        points.append(ControlPoint(pid, X, Y, Z, role))
+    dup = {pid for pid, ls in lines.items() if len(ls) > 1}
+    for pid in sorted(dup):
+        problems.append(Problem("input", f"{path.name}:{','.join(map(str, lines[pid]))}",
+                                f"id {pid!r} given {len(lines[pid])} times; all its rows refused"))
+    return [p for p in points if p.id not in dup], problems
+
+
+def read_measurements(path: Path, scans_dir: Path, images: Iterable[str]) -> tuple[list[Measurement], list[Problem]]:
+    """Read ``measurements.csv`` (``image,id,col,row[,sigma_px]``).
+
+    ``image`` must name a scan of the folder (a path such as ``../x.tif`` is
+    refused); the same point measured twice in one scan is refused in both rows.
+    A row without ``sigma_px`` gets :data:`DEFAULT_MEASUREMENT_SIGMA_PX`.
+    """
+    images = set(images)
+    out, problems, lines = [], [], {}
+    for line, row, extra in _csv_rows(path, ["image", "id", "col", "row"]):
+        where = f"{path.name}:{line}"
+        before = len(problems)
+        image = (row.get("image") or "").strip()
+        why = _inside(scans_dir, image)
+        if why is None and image not in images:
+            why = "is no scan of the folder"
+        if why:
+            problems.append(Problem("input", where, f"image {image!r} {why}"))
+        pid = (row.get("id") or "").strip()
+        if not pid:
+            problems.append(Problem("input", where, "id is empty"))
+        elif pid.startswith(RESERVED_ID_PREFIXES):
+            problems.append(Problem("input", where, f"id {pid!r} uses a reserved prefix"))
+        col = _float(row.get("col"), "col", where, problems)
+        rw = _float(row.get("row"), "row", where, problems)
+        sigma = _float(row.get("sigma_px"), "sigma_px", where, problems, allow_empty=True)
+        if sigma is None:
+            sigma = DEFAULT_MEASUREMENT_SIGMA_PX
+        elif math.isfinite(sigma) and sigma <= 0:
+            problems.append(Problem("input", where, f"sigma_px must be positive, got {sigma}"))
+        if len(problems) > before:
+            continue
+        lines.setdefault((image, pid), []).append(line)
+        out.append(Measurement(image, pid, col, rw, sigma, line))
+    dup = {k for k, ls in lines.items() if len(ls) > 1}
+    for k in sorted(dup):
+        problems.append(Problem("input", f"{path.name}:{','.join(map(str, lines[k]))}",
+                                f"point {k[1]!r} measured {len(lines[k])} times in {k[0]!r}; "
+                                "all these rows refused"))
+    return [m for m in out if (m.image, m.id) not in dup], problems
+
+
+def measurements_to_observations(measurements: Iterable[Measurement],
+                                 images: tuple[str, ...]) -> Observations:
+    """The measurements in the scans of ``images`` as :class:`Observations`."""
+    index = {n: i for i, n in enumerate(images)}
+    ms = [m for m in measurements if m.image in index]
+    sig2 = np.array([m.sigma_px ** 2 for m in ms], dtype=float)
+    cov = np.zeros((len(ms), 2, 2))
+    cov[:, 0, 0] = sig2
+    cov[:, 1, 1] = sig2
+    return Observations(
+        images=tuple(images),
+        point_id=np.array([m.id for m in ms], dtype=object).astype(str) if ms else np.zeros(0, dtype="<U1"),
+        image_index=np.array([index[m.image] for m in ms], dtype=int),
+        px=np.array([[m.col_px, m.row_px] for m in ms], dtype=float).reshape(-1, 2),
+        cov_px=cov)
+
+
+def is_project_folder(path: Path) -> bool:
+    return (Path(path) / "camera.json").is_file()
+
+
+def load_project(scans_dir: str | Path, order_file: str | Path | None = None) -> Project:
+    """Read and validate a scan folder.
+
+    Raises
+    ------
+    ProjectError
+        When the folder, its certificate or its scans leave nothing to process.
+        (A :class:`~pipeline.camera.CameraError` is turned into a ProjectError
+        carrying its message, which names every wrong field.)
+    """
+    scans_dir = Path(scans_dir)
+    if not scans_dir.is_dir():
+        raise ProjectError(f"{scans_dir}: no such folder")
+    try:
+        camera = load_camera(scans_dir / "camera.json")
+    except CameraError as exc:
+        raise ProjectError(str(exc)) from None
+    names, problems = list_scans(scans_dir)
+    if order_file is not None:
+        names, more = read_order(Path(order_file), scans_dir, names)
+        problems += more
+    if len(names) < 2:
+        raise ProjectError(f"{scans_dir}: {len(names)} scan(s) to process; a strip needs at least two "
+                           f"({', '.join(SCAN_SUFFIXES)} files)")
+    project = Project(scans_dir, camera, tuple(names), problems=problems)
+    cpath, mpath = scans_dir / "control.csv", scans_dir / "measurements.csv"
+    if cpath.is_file():
+        control, more = read_control(cpath)
+        project.control = tuple(control)
+        project.problems += more
+    if mpath.is_file():
+        ms, more = read_measurements(mpath, scans_dir, names)
+        project.problems += more
+        known = {c.id for c in project.control}
+        strays = sorted({m.id for m in ms} - known)
+        if strays and project.control:
+            project.warnings.append(f"measurements.csv: ids not in control.csv, used as tie points: "
+                                    f"{', '.join(strays[:10])}{' ...' if len(strays) > 10 else ''}")
+        project.measurements = tuple(ms)
+    return project
+
+
+# ------------------------------------------------------------------ atomic writes
+def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` so that readers see the old file or the whole new one.
+
+    Written to a temporary file in the same folder, flushed to disk, then
+    renamed over the target (``os.replace`` is atomic within one file system).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    return path
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def jsonable(obj: Any) -> Any:
+    """Turn numpy values, tuples, paths and dataclass-like dicts into JSON values.
+
+    Non-finite floats become ``None`` (JSON has no NaN; a missing figure is null).
+    """
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return jsonable(obj.tolist())
+    if isinstance(obj, (np.bool_, bool)):
+        return bool(obj)
+    if isinstance(obj, (np.integer, int)):
+        return int(obj)
+    if isinstance(obj, (np.floating, float)):
+        v = float(obj)
+        return v if math.isfinite(v) else None
+    if isinstance(obj, (str, type(None))):
+        return obj
+    if isinstance(obj, Path):
+        return str(obj)
+    return str(obj)
+
+
+def atomic_write_json(path: str | Path, obj: Any) -> Path:
+    text = json.dumps(jsonable(obj), indent=1, allow_nan=False, ensure_ascii=False)
+    return atomic_write_text(path, text + "\n")
+
+
+# ------------------------------------------------------------------ the cache
+def digest(obj: Any) -> str:
+    """A stable hex digest of a JSON-able object (dict order does not matter)."""
+    text = json.dumps(jsonable(obj), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:24]
+
+
+def scan_fingerprint(path: Path) -> dict:
+    """What identifies a scan's content cheaply: name, size and modification time.
+
+    A scan replaced or edited gets a new size or mtime; reading a 450 MB scan
+    to hash it on every run would cost more than most stages.
+    """
+    st = os.stat(path)
+    return {"name": path.name, "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+
+
+def code_version(*modules: str) -> str:
+    """Digest of the source of the named modules (a change of a stage's code
+    invalidates its cached results). Modules that cannot be found count as absent."""
+    import importlib.util
+
+    h = hashlib.sha256()
+    for name in modules:
+        try:
+            spec = importlib.util.find_spec(name)
+        except (ImportError, ValueError):
+            spec = None
+        if spec is None or not spec.origin or not os.path.isfile(spec.origin):
+            h.update(f"{name}:absent".encode())
+            continue
+        h.update(name.encode())
+        h.update(Path(spec.origin).read_bytes())
+    return h.hexdigest()[:16]
+
+
+class Cache:
+    """Per-stage results of units of work (a scan, a pair, a global step) in
+    ``OUT_DIR/cache/<stage>/<key>.pkl``.
+
+    The key is the digest of everything a result depends on (the caller builds
+    it: scan fingerprints, the certificate, parameters, code version). Entries
+    are written atomically. The cache lives in the results folder, which belongs
+    to the user who runs the command (entries are pickles: do not copy a cache
+    from someone you do not trust).
+
+    ``counts[stage]`` counts ``'computed'`` and ``'cached'`` units for the report.
+    """
+
+    def __init__(self, root: Path, enabled: bool = True):
+        self.root = Path(root)
+        self.enabled = enabled
+        self.counts: dict[str, dict[str, int]] = {}
+
+    def _path(self, stage: str, key: str) -> Path:
+        return self.root / stage / f"{key}.pkl"
+
+    def get(self, stage: str, key: str, need_debug: bool = False):
+        """The cached value, or None. With ``need_debug`` an entry made without
+        debug images does not count (it is recomputed so the images get drawn)."""
+        if not self.enabled:
+            return None
+        p = self._path(stage, key)
+        try:
+            with open(p, "rb") as fh:
+                entry = pickle.load(fh)
+        except FileNotFoundError:
+            return None
+        except Exception:  # a damaged entry is recomputed, never trusted
+            return None
+        if need_debug and not entry.get("debug"):
+            return None
+        return entry
+
+    def put(self, stage: str, key: str, value: Any, debug: bool = False, **meta) -> None:
+        if not self.enabled:
+            return
+        atomic_write_bytes(self._path(stage, key),
+                           pickle.dumps({"value": value, "debug": debug, **meta},
+                                        protocol=pickle.HIGHEST_PROTOCOL))
+
+    def count(self, stage: str, what: str) -> None:
+        c = self.counts.setdefault(stage, {"computed": 0, "cached": 0, "failed": 0})
+        c[what] = c.get(what, 0) + 1
