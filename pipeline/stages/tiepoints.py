@@ -1,0 +1,767 @@
+"""Sub-pixel tie points between overlapping scans: coarse to fine, one pair at a time.
+
+The unit of work is one overlapping pair (:func:`match_pair`); :func:`merge_pairs`
+joins the pairs of a strip into :class:`pipeline.types.TiePoints`, tracks through
+the triple overlap included.
+
+How a pair is matched
+---------------------
+1. **Reference points** (:func:`reference_grid`): each photo is divided into a
+   regular grid of cells (``grid_cells`` along its longer side); in each cell the
+   pixel of strongest texture (Shi-Tomasi minimum eigenvalue on a reduced overview,
+   at the scale of the matching window) is that cell's reference point, id
+   ``"<image>:r<row>c<col>"``. It is a function of the one photo alone, so the two
+   pairs a photo belongs to measure the same points, and the triple overlap gives
+   three-photo tracks. ``pp:<image>`` (the principal point, when the interior
+   orientation and camera are given) is added as a reference point too.
+2. **Coarse**: SIFT on an overview of each scan (longer side at most
+   ``overview_max_px``), ratio test, MAGSAC fundamental matrix (fixed seed), and a
+   homography over its inliers; a reference point is predicted through the
+   homography plus the mean residual of its nearest SIFT matches (relief), then
+   placed by normalised cross-correlation on the overview.
+3. **Fine**: at full resolution (windows only) a second NCC search in a window
+   warped by the local affine of the prediction, then least-squares matching
+   (:mod:`pipeline.stages.lsm`) batched over all points.
+4. **Checks**: not converged, low correlation, a residual far above the pair's
+   median (dust, occlusion), a two-way check (the matched point matched back must
+   land within ``max_forward_backward_px`` of the reference) and the epipolar
+   consensus (Sampson distance to a MAGSAC fundamental matrix of all refined
+   points below ``max_epipolar_px``).
+
+Each photo's reference points are matched into the other photo, in both directions.
+
+Covariances of the observations
+-------------------------------
+A reference observation defines its point (the point *is* that pixel of that
+photo), so its own error is zero by definition; it is given the floor covariance
+``(reference_sigma_px)^2 I`` with ``reference_sigma_px = 0.02`` px only to keep
+weight matrices finite. The matched observation carries the whole measurement
+error of the pair (grain of both scans, relief inside the window) as the LSM
+covariance, with the correlated-grain correction of :mod:`pipeline.stages.lsm`,
+plus ``(model_sigma_px)^2 I`` (0.01 px): the error that remains on grain-free
+rendered strips (resampling, 8-bit quantisation, relief that is not affine over
+the window), which no residual-based figure sees.
+Note that a photo's reference point matched into both neighbours gives two matched
+observations whose errors are slightly correlated (both contain the reference
+photo's grain); that correlation is not represented.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from pipeline.camera import Camera
+from pipeline.scan import Scan, to_uint8
+from pipeline.stages import lsm
+from pipeline.types import InteriorOrientation, Observations, PairTiePointStats, TiePoints
+
+__all__ = ["TiePointParams", "PairMatches", "MatchError", "match_pair", "merge_pairs",
+           "reference_grid", "sampson_distance_px"]
+
+
+class MatchError(RuntimeError):
+    """A pair that cannot be matched; the message names both scans and the reason."""
+
+
+@dataclass(frozen=True)
+class TiePointParams:
+    """Options of :func:`match_pair` (defaults are those the tests prove)."""
+
+    grid_cells: int = 48                 # reference cells along a photo's longer side
+    template_px: int = 25                # LSM window side (odd), full resolution
+    taper_px: float = 4.0                # cosine taper of the window weights at the rim
+    overview_max_px: int = 1600          # coarse level: longer side at most this
+    sift_features: int = 5000
+    sift_ratio: float = 0.8
+    coarse_ransac_px: float = 1.5        # MAGSAC threshold on the overview, overview px
+    coarse_template_px: int = 15         # NCC template on the overview
+    coarse_radius_px: int = 6            # NCC search radius on the overview
+    fine_radius_px: int = 1              # NCC search radius at full res (+ 2**level)
+    min_coarse_ncc: float = 0.5
+    max_iterations: int = 15             # slower convergence = an ill-posed valley: rejected
+    max_shift_inflation: float = 3.0     # see lsm.LSMResult.shift_inflation
+    tol_px: float = 0.002
+    min_correlation: float = 0.7
+    max_sigma_px: float = 0.3            # predicted standard error, larger axis
+    residual_factor: float = 3.0         # sigma0 above this times the median: rejected
+    max_forward_backward_px: float = 0.25
+    max_epipolar_px: float = 0.75        # Sampson distance
+    min_interest_frac: float = 0.02      # cells with texture below this x median: none
+    border_mm: float = 3.0               # keep reference points this far inside the format
+    reference_sigma_px: float = 0.02     # floor std of a reference observation
+    model_sigma_px: float = 0.01         # unmodelled error (interpolation, relief), added
+    tile_px: int = 1024                  # window reading: points grouped by tiles
+    chunk_points: int = 2048             # LSM batch size (memory)
+
+
+@dataclass(frozen=True)
+class PairMatches:
+    """The accepted matches of one pair (all arrays of length M, row-aligned).
+
+    ``reference`` says which scan defines each point (0 left, 1 right); the
+    observation in that scan has the floor covariance, the other the LSM one.
+    ``fundamental`` is the epipolar geometry fitted to the accepted points,
+    ``x_right^T F x_left = 0`` in scan pixels ``(col, row, 1)``.
+    """
+
+    left: str
+    right: str
+    point_id: np.ndarray                 # (M,) str
+    reference: np.ndarray                # (M,) int, 0 = left defines the point, 1 = right
+    px_left: np.ndarray                  # (M, 2) col, row as measured
+    px_right: np.ndarray                 # (M, 2)
+    cov_left_px: np.ndarray              # (M, 2, 2) px^2
+    cov_right_px: np.ndarray             # (M, 2, 2)
+    correlation: np.ndarray              # (M,) LSM weighted correlation
+    sigma0: np.ndarray                   # (M,) residual RMS / template grey std
+    iterations: np.ndarray               # (M,) Gauss-Newton iterations
+    shift_inflation: np.ndarray          # (M,) see LSMResult.shift_inflation
+    forward_backward_px: np.ndarray      # (M,) two-way check discrepancy
+    sampson_px: np.ndarray               # (M,) distance to the epipolar geometry
+    fundamental: np.ndarray              # (3, 3)
+    acf_kernel: np.ndarray               # (7, 7) pooled residual autocorrelation
+    stats: PairTiePointStats
+    gruber_counts: tuple[int, ...] = ()  # points in the six von Gruber regions
+    cell_counts: tuple[int, ...] = ()    # points in the 3 x 3 cells of the overlap (row-major)
+
+    def __len__(self) -> int:
+        return len(self.point_id)
+
+    @property
+    def sigma_px(self) -> np.ndarray:
+        """Standard error of the matched observation, larger axis, px (M,)."""
+        cov = np.where(self.reference[:, None, None] == 0, self.cov_right_px, self.cov_left_px)
+        return np.sqrt(np.linalg.eigvalsh(cov)[:, -1])
+
+
+# ======================================================================= public API
+def match_pair(scan_left: Scan, scan_right: Scan, io_left: InteriorOrientation | None,
+               io_right: InteriorOrientation | None, camera: Camera | None, *,
+               params: TiePointParams = TiePointParams(), device: str = "cpu",
+               seed: int = 0, debug_dir: Path | None = None) -> PairMatches:
+    """Match the reference points of two overlapping scans into each other.
+
+    Parameters
+    ----------
+    scan_left, scan_right : Scan
+        The pair, in strip order.
+    io_left, io_right : InteriorOrientation or None
+        Pixel to photo-mm of each scan. With ``camera`` they restrict reference
+        points to the photo format (away from fiducial marks) and give the
+        principal points to transfer; without them the work is in pixels only.
+    camera : Camera or None
+    params : TiePointParams
+    device : str
+        Torch device of the least-squares matching (``"cpu"``, ``"cuda"``).
+    seed : int
+        Seed of the robust estimators (``cv2.setRNGSeed``).
+    debug_dir : Path or None
+        When given, the matches coloured by precision, the grid coverage and the
+        histogram of precisions are written there as PNG.
+
+    Returns
+    -------
+    PairMatches
+
+    Raises
+    ------
+    MatchError
+        When the scans do not overlap or the coarse matching finds no consistent
+        geometry (the message names both scans).
+    """
+    pair = f"{scan_left.name} / {scan_right.name}"
+    cv2.setRNGSeed(int(seed))
+    use_io = camera is not None and io_left is not None and io_right is not None
+    lvl_l, lvl_r = scan_left.level_for(params.overview_max_px), scan_right.level_for(params.overview_max_px)
+    ov_l, ov_r = scan_left.overview(lvl_l), scan_right.overview(lvl_r)
+    pl, pr = _sift_matches(ov_l, ov_r, lvl_l, lvl_r, params)
+    if len(pl) < 12:
+        raise MatchError(f"{pair}: only {len(pl)} coarse SIFT matches; do the scans overlap?")
+    H, inl = _coarse_consensus(pl, pr, lvl_l, lvl_r, params, pair)
+    pl, pr = pl[inl], pr[inl]
+    fwd = _Predictor(pl, pr, H)
+    bwd = _Predictor(pr, pl, np.linalg.inv(H))
+
+    ids_l, ref_l = reference_grid(scan_left, ov_l, lvl_l, io_left if use_io else None, camera, params)
+    ids_r, ref_r = reference_grid(scan_right, ov_r, lvl_r, io_right if use_io else None, camera, params)
+    if use_io:
+        ids_l = np.append(ids_l, f"pp:{scan_left.name}")
+        ref_l = np.vstack([ref_l, io_left.mm_to_px(camera.principal_point_mm[None])])
+        ids_r = np.append(ids_r, f"pp:{scan_right.name}")
+        ref_r = np.vstack([ref_r, io_right.mm_to_px(camera.principal_point_mm[None])])
+
+    ctx_l = _Side(scan_left, ov_l, lvl_l, io_left if use_io else None, camera)
+    ctx_r = _Side(scan_right, ov_r, lvl_r, io_right if use_io else None, camera)
+    a = _match_direction(ctx_l, ctx_r, ids_l, ref_l, fwd, params, device)
+    b = _match_direction(ctx_r, ctx_l, ids_r, ref_r, bwd, params, device)
+
+    # Pair geometry in (left, right) order for both directions.
+    px_left = np.vstack([a["p"], b["q"]])
+    px_right = np.vstack([a["q"], b["p"]])
+    reason = np.concatenate([a["reason"], b["reason"]])
+    ok = reason == ""
+    F, sampson = _epipolar(px_left, px_right, ok, params, pair)
+    reason = np.where(ok & (sampson > params.max_epipolar_px), "epipolar", reason)
+    ok = reason == ""
+    F, sampson = _refit_fundamental(px_left, px_right, ok, F)
+
+    floor = params.reference_sigma_px ** 2 * np.eye(2)
+    cov_m = np.concatenate([a["cov"], b["cov"]]) + params.model_sigma_px ** 2 * np.eye(2)
+    ref_side = np.concatenate([np.zeros(len(a["p"]), int), np.ones(len(b["p"]), int)])
+    cov_left = np.where(ref_side[:, None, None] == 0, floor, cov_m)
+    cov_right = np.where(ref_side[:, None, None] == 1, floor, cov_m)
+    cat = lambda key: np.concatenate([a[key], b[key]])  # noqa: E731
+    ids = np.concatenate([a["id"], b["id"]])
+
+    counts = {}
+    for r in reason[~ok]:
+        counts[str(r)] = counts.get(str(r), 0) + 1
+    sel = np.nonzero(ok)[0]
+    sig = np.sqrt(np.linalg.eigvalsh(cov_m[sel])[:, -1]) if sel.size else np.array([np.nan])
+    cells, gruber = _distribution(px_left[sel], ctx_l, ctx_r, H, camera if use_io else None)
+    pp_transfer = {}
+    for i in sel:
+        if str(ids[i]).startswith("pp:"):
+            other = scan_right.name if ref_side[i] == 0 else scan_left.name
+            q = px_right[i] if ref_side[i] == 0 else px_left[i]
+            pp_transfer[f"{ids[i]} -> {other}"] = [float(q[0]), float(q[1])]
+    for i in np.nonzero(~ok)[0]:
+        if str(ids[i]).startswith("pp:"):
+            other = scan_right.name if ref_side[i] == 0 else scan_left.name
+            counts.setdefault(f"pp not transferred into {other}", 0)
+            counts[f"pp not transferred into {other}"] += 1
+    stats = PairTiePointStats(
+        left=scan_left.name, right=scan_right.name,
+        n_candidates=int(len(ids)), n_tiepoints=int(sel.size),
+        median_sigma_px=float(np.median(sig)), cells_covered=int(np.count_nonzero(cells)),
+        n_rejected=counts, principal_point_transfer_px=pp_transfer)
+    pm = PairMatches(
+        left=scan_left.name, right=scan_right.name, point_id=ids[sel].astype(str),
+        reference=ref_side[sel], px_left=px_left[sel], px_right=px_right[sel],
+        cov_left_px=cov_left[sel], cov_right_px=cov_right[sel],
+        correlation=cat("corr")[sel], sigma0=cat("sigma0")[sel],
+        iterations=cat("iterations")[sel], shift_inflation=cat("vif")[sel], forward_backward_px=cat("fb")[sel],
+        sampson_px=sampson[sel], fundamental=F, acf_kernel=a["kernel"], stats=stats,
+        gruber_counts=tuple(int(c) for c in gruber), cell_counts=tuple(int(c) for c in cells))
+    if debug_dir is not None:
+        _write_debug(Path(debug_dir), pm, ov_l, ov_r, lvl_l, lvl_r, ids_l, ref_l, ids_r, ref_r)
+    return pm
+
+
+def merge_pairs(images: tuple[str, ...], pairs: list[PairMatches]) -> TiePoints:
+    """Join the pairs of a strip into tie points with multi-photo tracks.
+
+    A point id names one reference pixel of one photo, so the two pairs of a photo
+    measure its reference points under the same id: they become one track. The
+    reference observation, identical in both pairs, is kept once; should two pairs
+    measure the same point in the same photo, the more precise one is kept.
+
+    Parameters
+    ----------
+    images : tuple of str
+        The strip's images in strip order (``Observations.image_index`` refers to it).
+    pairs : list of PairMatches
+
+    Returns
+    -------
+    TiePoints
+        ``correlation`` is 1 for reference rows.
+    """
+    index = {name: i for i, name in enumerate(images)}
+    rows: dict[tuple[str, int], tuple] = {}
+    for pm in pairs:
+        for name in (pm.left, pm.right):
+            if name not in index:
+                raise ValueError(f"pair {pm.left} / {pm.right}: image {name} is not in the strip")
+        il, ir = index[pm.left], index[pm.right]
+        for k in range(len(pm)):
+            pid = str(pm.point_id[k])
+            ref_left = pm.reference[k] == 0
+            for img, px, cov, corr in (
+                    (il, pm.px_left[k], pm.cov_left_px[k], 1.0 if ref_left else pm.correlation[k]),
+                    (ir, pm.px_right[k], pm.cov_right_px[k], pm.correlation[k] if ref_left else 1.0)):
+                key = (pid, img)
+                old = rows.get(key)
+                if old is None or np.trace(cov) < np.trace(old[1]):
+                    rows[key] = (px, cov, corr)
+    keys = sorted(rows, key=lambda k: (k[0], k[1]))
+    if not keys:
+        obs = Observations(tuple(images), np.array([], dtype=str), np.zeros(0, int),
+                           np.zeros((0, 2)), np.zeros((0, 2, 2)))
+        return TiePoints(obs, tuple(pm.stats for pm in pairs), np.zeros(0))
+    obs = Observations(
+        images=tuple(images),
+        point_id=np.array([k[0] for k in keys]),
+        image_index=np.array([k[1] for k in keys], dtype=int),
+        px=np.array([rows[k][0] for k in keys], dtype=float),
+        cov_px=np.array([rows[k][1] for k in keys], dtype=float))
+    corr = np.array([rows[k][2] for k in keys], dtype=float)
+    return TiePoints(observations=obs, pairs=tuple(pm.stats for pm in pairs), correlation=corr)
+
+
+def reference_grid(scan: Scan, overview: np.ndarray, level: int,
+                   io: InteriorOrientation | None, camera: Camera | None,
+                   params: TiePointParams = TiePointParams()) -> tuple[np.ndarray, np.ndarray]:
+    """The reference points of one photo: the best-textured pixel of each grid cell.
+
+    A deterministic function of the photo (its overview) alone.
+
+    Parameters
+    ----------
+    scan : Scan
+    overview : ndarray
+        ``scan.overview(level)``.
+    level : int
+    io, camera : optional
+        With both, points stay ``border_mm`` inside the format and away from the
+        fiducial marks; without, 2 % of the scan inside its edges.
+    params : TiePointParams
+
+    Returns
+    -------
+    ids : ndarray of str, shape (K,)
+        ``"<image>:r<row>c<col>"`` (grid row and column of the cell).
+    px : ndarray, shape (K, 2)
+        Full-resolution ``(col, row)``, integers (the centre of a scan pixel).
+    """
+    k = 2 ** level
+    rows, cols = scan.shape
+    cell_px = int(math.ceil(max(rows, cols) / params.grid_cells))
+    img = np.nan_to_num(overview, nan=float(np.nanmean(overview))).astype(np.float32)
+    block = max(3, int(round(params.template_px / k)) | 1)
+    interest = cv2.cornerMinEigenVal(img, blockSize=block, ksize=3)
+    ovr, ovc = np.mgrid[0:overview.shape[0], 0:overview.shape[1]]
+    full_c = np.rint((ovc + 0.5) * k - 0.5)
+    full_r = np.rint((ovr + 0.5) * k - 0.5)
+    margin = params.template_px + 8
+    valid = (full_c >= margin) & (full_c < cols - margin) & (full_r >= margin) & (full_r < rows - margin)
+    valid &= np.isfinite(overview)
+    if io is not None and camera is not None:
+        xy = io.px_to_mm(np.column_stack([full_c.ravel(), full_r.ravel()])).reshape(*full_c.shape, 2)
+        half = 0.5 * np.asarray(camera.format_mm, dtype=float) - params.border_mm
+        valid &= (np.abs(xy[..., 0]) < half[0]) & (np.abs(xy[..., 1]) < half[1])
+        keep_out = 2.0 * (camera.mark_size_mm or 3.0) + params.border_mm
+        for f in np.asarray(camera.fiducials_mm, dtype=float):
+            valid &= np.hypot(xy[..., 0] - f[0], xy[..., 1] - f[1]) > keep_out
+    else:
+        b = 0.02 * max(rows, cols)
+        valid &= (full_c >= b) & (full_c < cols - b) & (full_r >= b) & (full_r < rows - b)
+    n_cr, n_cc = -(-rows // cell_px), -(-cols // cell_px)
+    cell_r = np.clip(full_r // cell_px, 0, n_cr - 1).astype(int)
+    cell_c = np.clip(full_c // cell_px, 0, n_cc - 1).astype(int)
+    labels = np.where(valid, cell_r * n_cc + cell_c + 1, 0)
+    present = np.unique(labels[labels > 0])
+    if present.size == 0:
+        return np.array([], dtype=str), np.zeros((0, 2))
+    best = np.array(ndimage.maximum(interest, labels, present))
+    pos = np.array(ndimage.maximum_position(interest, labels, present))
+    keep = best >= params.min_interest_frac * np.median(best)
+    present, pos = present[keep], pos[keep]
+    cr, cc = (present - 1) // n_cc, (present - 1) % n_cc
+    px = np.column_stack([full_c[pos[:, 0], pos[:, 1]], full_r[pos[:, 0], pos[:, 1]]]).astype(float)
+    ids = np.array([f"{scan.name}:r{r:02d}c{c:02d}" for r, c in zip(cr, cc)])
+    return ids, px
+
+
+def sampson_distance_px(F: np.ndarray, px_left: np.ndarray, px_right: np.ndarray) -> np.ndarray:
+    """Sampson distance (px) of each match to the epipolar geometry ``x_r^T F x_l = 0``."""
+    xl = np.column_stack([px_left, np.ones(len(px_left))])
+    xr = np.column_stack([px_right, np.ones(len(px_right))])
+    Fx = xl @ F.T
+    Ftx = xr @ F
+    num = np.einsum("ij,ij->i", xr, Fx)
+    den = Fx[:, 0] ** 2 + Fx[:, 1] ** 2 + Ftx[:, 0] ** 2 + Ftx[:, 1] ** 2
+    return np.abs(num) / np.sqrt(np.maximum(den, 1e-300))
+
+
+# ======================================================================= coarse
+@dataclass
+class _Side:
+    scan: Scan
+    overview: np.ndarray
+    level: int
+    io: InteriorOrientation | None
+    camera: Camera | None
+
+
+def _to_full(xy_ov: np.ndarray, level: int) -> np.ndarray:
+    return (xy_ov + 0.5) * 2 ** level - 0.5
+
+
+def _to_overview(xy: np.ndarray, level: int) -> np.ndarray:
+    return (xy + 0.5) / 2 ** level - 0.5
+
+
+def _sift_matches(ov_l, ov_r, lvl_l, lvl_r, params):
+    """SIFT with the ratio test on the two overviews; matches in full-res pixels."""
+    sift = cv2.SIFT_create(nfeatures=params.sift_features)
+    kl, dl = sift.detectAndCompute(to_uint8(ov_l), None)
+    kr, dr = sift.detectAndCompute(to_uint8(ov_r), None)
+    if dl is None or dr is None or len(kl) < 2 or len(kr) < 2:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(dl, dr, k=2)
+    good = [m[0] for m in knn if len(m) == 2 and m[0].distance < params.sift_ratio * m[1].distance]
+    pl = np.array([kl[m.queryIdx].pt for m in good], dtype=float).reshape(-1, 2)
+    pr = np.array([kr[m.trainIdx].pt for m in good], dtype=float).reshape(-1, 2)
+    return _to_full(pl, lvl_l), _to_full(pr, lvl_r)
+
+
+def _coarse_consensus(pl, pr, lvl_l, lvl_r, params, pair):
+    """MAGSAC fundamental matrix on the SIFT matches, then a homography over its inliers."""
+    scale = 2.0 ** max(lvl_l, lvl_r)
+    F, mask = cv2.findFundamentalMat(pl, pr, cv2.USAC_MAGSAC, params.coarse_ransac_px * scale,
+                                     0.9999, 20000)
+    if F is None or mask is None or int(mask.sum()) < 12:
+        raise MatchError(f"{pair}: no consistent epipolar geometry among {len(pl)} SIFT matches")
+    inl = mask.ravel().astype(bool)
+    H, hmask = cv2.findHomography(pl[inl], pr[inl], cv2.USAC_MAGSAC, 8.0 * scale, maxIters=20000,
+                                  confidence=0.9999)
+    if H is None:
+        raise MatchError(f"{pair}: no homography among {int(inl.sum())} SIFT inliers")
+    return H, inl
+
+
+class _Predictor:
+    """Position of a source point in the destination: homography plus the mean
+    residual of the nearest SIFT matches (which carries the relief parallax)."""
+
+    def __init__(self, src, dst, H, k=8):
+        self.H = H
+        self.src = src
+        self.res = dst - _apply_h(H, src)
+        self.tree = cKDTree(src)
+        self.k = min(k, len(src))
+
+    def __call__(self, p):
+        q = _apply_h(self.H, p)
+        d, i = self.tree.query(p, k=self.k)
+        d, i = np.atleast_2d(d).reshape(len(p), -1), np.atleast_2d(i).reshape(len(p), -1)
+        w = 1.0 / (d + 10.0)
+        q = q + (w[..., None] * self.res[i]).sum(1) / w.sum(1)[:, None]
+        return q, _jacobian_h(self.H, p)
+
+
+def _apply_h(H, p):
+    uvw = p @ H[:, :2].T + H[:, 2]
+    return uvw[:, :2] / uvw[:, 2:3]
+
+
+def _jacobian_h(H, p):
+    uvw = p @ H[:, :2].T + H[:, 2]
+    w = uvw[:, 2]
+    xy = uvw[:, :2] / w[:, None]
+    return (H[None, :2, :2] - xy[:, :, None] * H[None, 2:3, :2]) / w[:, None, None]
+
+
+# ======================================================================= windows
+def _read_windows(scan: Scan, centres: np.ndarray, size: int, tile_px: int) -> np.ndarray:
+    """Windows ``(N, size, size)`` centred on integer pixels ``centres`` (N, 2) col,row.
+
+    Points are grouped by tiles of ``tile_px`` so that each part of the scan is read
+    (decoded) once per group, whatever the file's layout; NaN outside the scan.
+    """
+    n = len(centres)
+    out = np.full((n, size, size), np.nan, np.float32)
+    if n == 0:
+        return out
+    half = size // 2
+    c = centres.astype(np.int64)
+    tiles = (c[:, 1] // tile_px) * 1_000_000 + c[:, 0] // tile_px
+    for t in np.unique(tiles):
+        idx = np.nonzero(tiles == t)[0]
+        r0, c0 = c[idx, 1].min() - half, c[idx, 0].min() - half
+        r1, c1 = c[idx, 1].max() + half + 1, c[idx, 0].max() + half + 1
+        block = scan.read_window(int(r0), int(c0), int(r1 - r0), int(c1 - c0))
+        for i in idx:
+            rr, cc = c[i, 1] - half - r0, c[i, 0] - half - c0
+            out[i] = block[rr:rr + size, cc:cc + size]
+    return out
+
+
+def _windows_from_array(image: np.ndarray, centres: np.ndarray, size: int) -> np.ndarray:
+    """Like :func:`_read_windows` on an in-memory image (the overview)."""
+    half = size // 2
+    pad = np.pad(image, half + 1, constant_values=np.nan)
+    c = centres.astype(np.int64) + half + 1
+    out = np.full((len(c), size, size), np.nan, np.float32)
+    ok = (c[:, 0] >= half) & (c[:, 1] >= half) & (c[:, 0] < pad.shape[1] - half) & (c[:, 1] < pad.shape[0] - half)
+    for i in np.nonzero(ok)[0]:
+        out[i] = pad[c[i, 1] - half:c[i, 1] + half + 1, c[i, 0] - half:c[i, 0] + half + 1]
+    return out
+
+
+def _rectify(windows: torch.Tensor, centre_local: np.ndarray, A: np.ndarray, half: int) -> torch.Tensor:
+    """Resample each window at ``centre + A u`` for integer ``u`` in ``[-half, half]^2``.
+
+    Brings the search area into the template's geometry (rotation, scale, shear of
+    the prediction) for the NCC search; bilinear is enough there.
+    """
+    n, s, _ = windows.shape
+    u = torch.arange(-half, half + 1, dtype=torch.float32, device=windows.device)
+    uy, ux = torch.meshgrid(u, u, indexing="ij")
+    At = torch.as_tensor(A, dtype=torch.float32, device=windows.device)
+    cl = torch.as_tensor(centre_local, dtype=torch.float32, device=windows.device)
+    col = cl[:, 0, None, None] + At[:, 0, 0, None, None] * ux + At[:, 0, 1, None, None] * uy
+    row = cl[:, 1, None, None] + At[:, 1, 0, None, None] * ux + At[:, 1, 1, None, None] * uy
+    grid = torch.stack([2 * col / (s - 1) - 1, 2 * row / (s - 1) - 1], dim=-1)
+    return torch.nn.functional.grid_sample(windows[:, None], grid, mode="bilinear",
+                                           padding_mode="border", align_corners=True)[:, 0]
+
+
+# ======================================================================= one direction
+def _inside_area(side: _Side, px: np.ndarray, margin_px: float, params: TiePointParams) -> np.ndarray:
+    rows, cols = side.scan.shape
+    ok = (px[:, 0] >= margin_px) & (px[:, 0] < cols - 1 - margin_px) & \
+         (px[:, 1] >= margin_px) & (px[:, 1] < rows - 1 - margin_px)
+    if side.io is not None and side.camera is not None:
+        xy = side.io.px_to_mm(px)
+        half = 0.5 * np.asarray(side.camera.format_mm, dtype=float) - params.border_mm
+        ok &= (np.abs(xy[:, 0]) < half[0]) & (np.abs(xy[:, 1]) < half[1])
+    return ok
+
+
+def _match_direction(src: _Side, dst: _Side, ids, ref_px, predict, params, device):
+    """Match the reference points of ``src`` into ``dst``; one row per reference point."""
+    n = len(ids)
+    reason = np.full(n, "", dtype=object)
+    q0, A = predict(ref_px) if n else (np.zeros((0, 2)), np.zeros((0, 2, 2)))
+    margin = params.template_px * 2 + 2 ** dst.level * (params.coarse_radius_px + 2)
+    inside = _inside_area(dst, q0, margin, params) if n else np.zeros(0, bool)
+    reason[~inside] = "outside"
+    q = q0.copy()
+    out = {"id": np.asarray(ids, dtype=object), "p": ref_px, "q": q,
+           "cov": np.tile(np.eye(2), (n, 1, 1)), "corr": np.zeros(n), "sigma0": np.zeros(n),
+           "iterations": np.zeros(n, int), "vif": np.zeros(n), "fb": np.full(n, np.nan),
+           "kernel": np.zeros((7, 7))}
+    idx = np.nonzero(inside)[0]
+    # -- coarse: NCC on the overviews
+    if idx.size:
+        q[idx], peak = _coarse_ncc(src, dst, ref_px[idx], q0[idx], A[idx], params, device)
+        bad = peak < params.min_coarse_ncc
+        reason[idx[bad]] = "coarse"
+        idx = idx[~bad]
+    kernels = []
+    for chunk in np.array_split(idx, max(1, -(-idx.size // params.chunk_points))):
+        if chunk.size == 0:
+            continue
+        radius = params.fine_radius_px + 2 ** dst.level
+        fr = _refine(src.scan, dst.scan, ref_px[chunk], q[chunk], A[chunk], radius, params, device)
+        q[chunk] = fr["q"]
+        out["cov"][chunk] = fr["cov"]
+        out["corr"][chunk] = fr["res"].correlation
+        out["sigma0"][chunk] = fr["res"].sigma0
+        out["iterations"][chunk] = fr["res"].iterations
+        out["vif"][chunk] = fr["res"].shift_inflation
+        kernels.append(fr["res"].acf_kernel)
+        reason[chunk[~fr["valid"]]] = "border"
+        reason[chunk[fr["valid"] & ~fr["res"].converged]] = "not converged"
+        # Two-way check: the matched point, matched back from its own window.
+        A_back = np.linalg.inv(np.where(np.abs(np.linalg.det(fr["A"]))[:, None, None] > 1e-3,
+                                        fr["A"], np.eye(2)))
+        back = _refine(dst.scan, src.scan, fr["q"], ref_px[chunk], A_back, 0, params, device)
+        fb = np.linalg.norm(back["q"] - ref_px[chunk], axis=1)
+        fb[~(back["valid"] & back["res"].converged)] = np.inf
+        out["fb"][chunk] = fb
+    if kernels:
+        out["kernel"] = np.mean(kernels, axis=0)
+    todo = reason == ""
+    sig = np.sqrt(np.linalg.eigvalsh(out["cov"])[:, -1])
+    med_s0 = np.median(out["sigma0"][todo]) if todo.any() else 0.0
+    checks = [("correlation", out["corr"] < params.min_correlation),
+              ("sigma", ~(sig <= params.max_sigma_px)),
+              ("ill-conditioned", ~(out["vif"] <= params.max_shift_inflation)),
+              ("residual", out["sigma0"] > params.residual_factor * med_s0),
+              ("forward-backward", ~(out["fb"] <= params.max_forward_backward_px))]
+    for name, fail in checks:
+        reason[(reason == "") & fail] = name
+    out["q"] = q
+    out["reason"] = reason
+    return out
+
+
+def _coarse_ncc(src: _Side, dst: _Side, p, q_pred, A, params, device):
+    """Place each prediction by NCC on the overviews; returns full-res q and the peak."""
+    ks, kd = 2 ** src.level, 2 ** dst.level
+    A_ov = A * ks / kd
+    t = params.coarse_template_px
+    R = params.coarse_radius_px
+    p_ov = _to_overview(p, src.level)
+    c = np.rint(p_ov)
+    delta = p_ov - c
+    tmpl = _windows_from_array(src.overview, c, t)
+    q_ov = _to_overview(q_pred, dst.level)
+    qc = q_ov - np.einsum("nij,nj->ni", A_ov, delta)             # where the template centre lands
+    half_s = int(math.ceil(np.sqrt(2) * max(1.0, _max_sv(A_ov)) * (t // 2 + R))) + 3
+    wc = np.rint(qc)
+    win = _windows_from_array(dst.overview, wc, 2 * half_s + 1)
+    bad = ~np.isfinite(tmpl).all(axis=(1, 2)) | ~np.isfinite(win).all(axis=(1, 2))
+    win_t = lsm.to_tensor(np.nan_to_num(win), device)
+    rect = _rectify(win_t, qc - wc + half_s, A_ov, t // 2 + R)
+    shift, peak = lsm.ncc_search(lsm.to_tensor(np.nan_to_num(tmpl), device), rect)
+    shift = shift.cpu().numpy().astype(float)
+    peak = peak.cpu().numpy().astype(float)
+    peak[bad] = -1.0
+    q_new_ov = q_ov + np.einsum("nij,nj->ni", A_ov, shift)
+    return _to_full(q_new_ov, dst.level), peak
+
+
+def _max_sv(A):
+    return float(np.linalg.svd(A, compute_uv=False).max()) if len(A) else 1.0
+
+
+def _refine(src_scan: Scan, dst_scan: Scan, p, q_pred, A, radius, params, device):
+    """Full-resolution NCC (when ``radius`` > 0) and least-squares matching.
+
+    ``p`` (N, 2) are source positions (any sub-pixel value; the template is centred
+    on the nearest pixel and the result evaluated at the offset), ``q_pred`` their
+    predicted destination positions, ``A`` the local affines (N, 2, 2).
+    """
+    t = params.template_px
+    h = t // 2
+    # A local affine far from a similarity of scale ~1 is a failed fit upstream: it
+    # must not size the windows of the whole batch.
+    sv = np.linalg.svd(A, compute_uv=False) if len(A) else np.ones((0, 2))
+    sane = np.isfinite(sv).all(axis=1) & (sv.max(axis=1, initial=0) < 2.0) & (sv.min(axis=1, initial=9) > 0.5)
+    if len(A):
+        fallback = np.median(A[sane], axis=0) if sane.any() else np.eye(2)
+        A = np.where(sane[:, None, None], A, fallback)
+    c = np.rint(p)
+    delta = p - c
+    tmpl = _read_windows(src_scan, c, t, params.tile_px)
+    qc = q_pred - np.einsum("nij,nj->ni", A, delta)
+    half_s = int(math.ceil(np.sqrt(2) * max(1.0, _max_sv(A)) * (h + radius + 2))) + 4
+    wc = np.rint(qc)
+    win = _read_windows(dst_scan, wc, 2 * half_s + 1, params.tile_px)
+    valid = np.isfinite(tmpl).all(axis=(1, 2)) & np.isfinite(win).all(axis=(1, 2)) & sane
+    win_t = lsm.to_tensor(np.nan_to_num(win), device)
+    tmpl_t = lsm.to_tensor(np.nan_to_num(tmpl), device)
+    local = qc - wc + half_s                                      # template centre, window px
+    if radius > 0:
+        rect = _rectify(win_t, local, A, h + radius)
+        shift, _ = lsm.ncc_search(tmpl_t, rect)
+        local = local + np.einsum("nij,nj->ni", A, shift.cpu().numpy().astype(float))
+    affine0 = np.concatenate([local[:, :, None], A], axis=2)     # (N, 2, 3)
+    res = lsm.lsm_refine(tmpl_t, win_t, affine0, lsm.window_weights(t, params.taper_px),
+                         max_iterations=params.max_iterations, tol_px=params.tol_px)
+    q = lsm.matched_position(res.theta, delta) + wc - half_s
+    cov = lsm.position_covariance(res.cov_theta, delta)
+    A_est = res.theta[:, [1, 2, 4, 5]].reshape(-1, 2, 2)
+    return {"q": q, "cov": cov, "A": A_est, "res": res, "valid": valid}
+
+
+# ======================================================================= consensus
+def _epipolar(px_left, px_right, ok, params, pair):
+    """MAGSAC fundamental matrix of the refined points and everyone's Sampson distance."""
+    if ok.sum() < 15:
+        raise MatchError(f"{pair}: only {int(ok.sum())} points survived matching")
+    F, _ = cv2.findFundamentalMat(px_left[ok], px_right[ok], cv2.USAC_MAGSAC,
+                                  params.max_epipolar_px, 0.9999, 20000)
+    if F is None or F.shape != (3, 3):
+        raise MatchError(f"{pair}: no epipolar geometry fits the refined points")
+    return F, sampson_distance_px(F, px_left, px_right)
+
+
+def _refit_fundamental(px_left, px_right, ok, F0):
+    """Least-squares (normalised 8-point) F on the accepted points, for the report."""
+    if ok.sum() >= 8:
+        F, _ = cv2.findFundamentalMat(px_left[ok], px_right[ok], cv2.FM_8POINT)
+        if F is not None and F.shape == (3, 3):
+            return F, sampson_distance_px(F, px_left, px_right)
+    return F0, sampson_distance_px(F0, px_left, px_right)
+
+
+# ======================================================================= distribution
+def _principal_px(side: _Side, camera: Camera | None) -> np.ndarray:
+    if camera is not None and side.io is not None:
+        return side.io.mm_to_px(np.asarray(camera.principal_point_mm, dtype=float)[None])[0]
+    rows, cols = side.scan.shape
+    return np.array([(cols - 1) / 2.0, (rows - 1) / 2.0])
+
+
+def _overlap_polygon(left: _Side, right: _Side, H: np.ndarray) -> np.ndarray:
+    rl, cl = left.scan.shape
+    rr, cr = right.scan.shape
+    box_l = np.array([[0, 0], [cl - 1, 0], [cl - 1, rl - 1], [0, rl - 1]], np.float32)
+    box_r = _apply_h(np.linalg.inv(H), np.array([[0, 0], [cr - 1, 0], [cr - 1, rr - 1], [0, rr - 1]], float))
+    area, poly = cv2.intersectConvexConvex(box_l, box_r.astype(np.float32))
+    if poly is None or area <= 0:
+        return box_l.astype(float)
+    return poly.reshape(-1, 2).astype(float)
+
+
+def _distribution(px_left, left: _Side, right: _Side, H, camera):
+    """Counts in the 3 x 3 cells of the overlap's bounding box (left scan) and in the
+    six von Gruber regions (near both principal points and above and below them)."""
+    poly = _overlap_polygon(left, right, H)
+    lo, hi = poly.min(0), poly.max(0)
+    rel = (px_left - lo) / np.maximum(hi - lo, 1e-9)
+    ij = np.clip(np.floor(rel * 3), 0, 2).astype(int)
+    cells = np.zeros(9, int)
+    np.add.at(cells, ij[:, 1] * 3 + ij[:, 0], 1)
+    pp_l = _principal_px(left, camera)
+    pp_r = _apply_h(np.linalg.inv(H), _principal_px(right, camera)[None])[0]
+    base = pp_r - pp_l
+    base /= max(np.linalg.norm(base), 1e-9)
+    perp = np.array([-base[1], base[0]])
+    size = min(left.scan.shape)
+    d, radius = 0.3 * size, 0.12 * size
+    gruber = []
+    for centre in (pp_l, pp_r):
+        for k in (-1, 0, 1):
+            c = centre + k * d * perp
+            gruber.append(int(np.count_nonzero(np.linalg.norm(px_left - c, axis=1) < radius)))
+    return cells, gruber
+
+
+# ======================================================================= debug
+def _write_debug(folder: Path, pm: PairMatches, ov_l, ov_r, lvl_l, lvl_r, ids_l, ref_l, ids_r, ref_r):
+    from pipeline import debug
+
+    stem = f"{Path(pm.left).stem}-{Path(pm.right).stem}"
+    sig = pm.sigma_px
+    hi = float(np.percentile(sig, 98)) if len(sig) else 0.1
+    colours = debug.colour_map(sig, 0.0, hi)
+    for name, ov, lvl, px in (("left", ov_l, lvl_l, pm.px_left), ("right", ov_r, lvl_r, pm.px_right)):
+        img = debug.to_bgr(ov)
+        for xy, col in zip(_to_overview(px, lvl), colours):
+            debug.draw_marker(img, xy, "dot", 2.5, tuple(int(v) for v in col))
+        debug.draw_legend(img, [(f"{pm.left} / {pm.right}: {len(pm)} tie points, {name} scan", debug.COLOURS["text"]),
+                                (f"colour: matched sigma 0 (dark) .. {hi:.3f} px (yellow)", debug.COLOURS["text"])])
+        debug.save_png(folder / f"{stem}-matches-{name}.png", img)
+    # Grid coverage: reference cells of the left photo, accepted or not.
+    img = debug.to_bgr(ov_l)
+    accepted = set(pm.point_id.tolist())
+    for pid, xy in zip(ids_l, _to_overview(ref_l, lvl_l)):
+        ok = str(pid) in accepted
+        debug.draw_marker(img, xy, "square" if ok else "cross", 3,
+                          debug.COLOURS["ok"] if ok else debug.COLOURS["bad"])
+    debug.draw_legend(img, [(f"{pm.left}: reference grid, green accepted, red rejected", debug.COLOURS["text"]),
+                            (f"3x3 cells: {list(pm.cell_counts)}", debug.COLOURS["text"]),
+                            (f"von Gruber regions: {list(pm.gruber_counts)}", debug.COLOURS["text"])])
+    debug.save_png(folder / f"{stem}-coverage.png", img)
+    debug.save_png(folder / f"{stem}-sigma-histogram.png", _histogram(sig, hi))
+
+
+def _histogram(values: np.ndarray, hi: float, bins: int = 40) -> np.ndarray:
+    from pipeline import debug
+
+    h, w = 300, 520
+    img = np.full((h, w, 3), 255, np.uint8)
+    counts, edges = np.histogram(values, bins=bins, range=(0.0, max(hi, 1e-6)))
+    top = max(counts.max(), 1) if counts.size else 1
+    bw = (w - 40) / bins
+    for i, cnt in enumerate(counts):
+        x0 = int(20 + i * bw)
+        y0 = int(h - 30 - (h - 70) * cnt / top)
+        cv2.rectangle(img, (x0, y0), (int(x0 + bw - 1), h - 30), (160, 110, 40), -1)
+    debug.draw_text(img, (20, h - 10), f"0 px  ..  {hi:.3f} px  (matched sigma, larger axis)")
+    debug.draw_text(img, (20, 20), f"n = {len(values)}, median {np.median(values) if len(values) else float('nan'):.4f} px")
+    return img
