@@ -1,0 +1,570 @@
+"""Render a strip: fly the camera over the terrain, expose the film, scan it.
+
+For each scan pixel (in row blocks, so memory stays bounded): pixel -> film mm
+(the inverse of the true film/scanner affinity) -> ideal photo coordinates
+(inverse radial distortion) -> ray -> intersection with the height field
+(Newton, per pixel) -> ground reflectance (texture raster + analytic targets) ->
+lens blur, vignetting, format frame, fiducial marks, data strip -> scanner blur ->
+gamma, grain, dust, scratches -> quantised digital numbers.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pipeline.camera import Camera
+from pipeline.geometry import apply_homogeneous
+from pipeline.synth import marks as mk
+from pipeline.synth.cases import StripCase, make_case
+from pipeline.synth.model import (Photo, cast_rays, film_to_pixel_matrix, nominal_mark_positions,
+                                  photo_rays)
+from pipeline.synth.terrain import detail_tile, make_heights, make_texture
+from pipeline.synth.truth import Truth
+
+__all__ = ["render_case", "render_strip"]
+
+FRAME_T = 0.03      # transmission of the dark frame around the format and the mark pads
+MARK_T = 0.92       # transmission of a fiducial mark
+GLASS_T = 0.97      # scanner glass beyond the film edge
+TARGET_WHITE, TARGET_BLACK = 0.95, 0.03
+
+
+def _rng(seed: int, *keys) -> np.random.Generator:
+    return np.random.default_rng([int(seed)] + [int(k) for k in keys])
+
+
+# ---------------------------------------------------------------- set-up
+def _cameras(case: StripCase, rng) -> tuple[Camera, Camera]:
+    """(true certificate, certificate as written to camera.json)."""
+    nominal = nominal_mark_positions(case.mark_layout, case.corner_mark_mm, case.side_mark_mm)
+    ids = tuple(nominal)
+    nom = np.array([nominal[k] for k in ids])
+    if case.camera_fiducial_error_mm > 0:
+        true_xy = nom + rng.normal(0, case.camera_fiducial_error_mm, nom.shape)
+        written_xy = nom
+    else:
+        true_xy = np.round(nom + rng.normal(0, case.fiducial_scatter_mm, nom.shape), 4)
+        written_xy = true_xy
+    common = dict(name=case.camera_name, focal_mm=case.focal_mm,
+                  principal_point_mm=np.array(case.principal_point_mm, float),
+                  format_mm=np.array([case.format_mm, case.format_mm]), fiducial_ids=ids,
+                  mark_shape=case.mark_shape, mark_size_mm=case.mark_size_mm,
+                  distortion_r_mm=None if case.distortion_r_mm is None else np.array(case.distortion_r_mm, float),
+                  distortion_dr_um=None if case.distortion_dr_um is None else np.array(case.distortion_dr_um, float))
+    return Camera(fiducials_mm=true_xy, **common), Camera(fiducials_mm=written_xy, **common)
+
+
+def _photos(case: StripCase, rng) -> list[Photo]:
+    H = case.flying_height_m
+    base = (1 - case.forward_overlap) * case.format_mm / case.focal_mm * H
+    out, x = [], 0.0
+    for i in range(case.n_photos):
+        if i:
+            x += base * (1 + rng.uniform(-case.base_var, case.base_var))
+        C = np.array([x, rng.uniform(-1, 1) * case.lateral_var_m,
+                      case.terrain_base_m + H + rng.uniform(-1, 1) * case.flying_height_var_m])
+        out.append(Photo(float(rng.uniform(-1, 1) * case.omega_max_rad),
+                         float(rng.uniform(-1, 1) * case.phi_max_rad),
+                         float(rng.uniform(-1, 1) * case.kappa_max_rad), C))
+    return out
+
+
+def _scanner(case: StripCase, rng) -> np.ndarray:
+    n = case.scan_size_px
+    centre = ((n - 1) / 2 + rng.uniform(-1, 1) * case.scan_offset_px,
+              (n - 1) / 2 + rng.uniform(-1, 1) * case.scan_offset_px)
+    shrink = (case.film_shrink[0] + rng.uniform(-1, 1) * case.film_shrink_var,
+              case.film_shrink[1] + rng.uniform(-1, 1) * case.film_shrink_var)
+    return film_to_pixel_matrix(case.pixel_mm, np.deg2rad(rng.uniform(-1, 1) * case.scan_rotation_deg),
+                                centre, shrink, case.film_shear)
+
+
+def _footprint(camera, photo, z_m: float, half_mm: float) -> np.ndarray:
+    corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float) * half_mm
+    d = photo_rays(camera, photo, corners)
+    t = (z_m - photo.center_m[2]) / d[:, 2]
+    return photo.center_m[:2] + t[:, None] * d[:, :2]
+
+
+def _points(case: StripCase, photos, heights, foot_w: float, rng) -> dict:
+    xs = [p.center_m[0] for p in photos]
+    cand_c = [(x, s * 0.36 * foot_w) for x in xs for s in (-1, 1)]
+    idx = np.unique(np.round(np.linspace(0, len(cand_c) - 1, min(case.n_control, len(cand_c)))).astype(int))
+    mids = [(0.5 * (a + b), 0.0) for a, b in zip(xs[:-1], xs[1:])]
+    mids += [(0.5 * (a + b), s * 0.22 * foot_w) for a, b in zip(xs[:-1], xs[1:]) for s in (1, -1)]
+    pts = {}
+    for k, j in enumerate(idx):
+        x, y = cand_c[j]
+        pts[f"G{k + 1}"] = (x + rng.uniform(-30, 30), y + rng.uniform(-30, 30), "control")
+    for k, (x, y) in enumerate(mids[: case.n_check]):
+        pts[f"C{k + 1}"] = (x + rng.uniform(-30, 30), y + rng.uniform(-30, 30), "check")
+    return {pid: {"X": float(x), "Y": float(y), "Z": float(heights.height(x, y)), "role": role}
+            for pid, (x, y, role) in pts.items()}
+
+
+# ---------------------------------------------------------------- per scan
+class _ScanRenderer:
+    """Renders one scan block by block (all state needed by a block, nothing more)."""
+
+    def __init__(self, case, seed, index, camera, photo, H_f2p, heights, texture, tile,
+                 gsd_m, marks_px, points, target_side_m, z_mean):
+        self.case, self.seed, self.i = case, seed, index
+        self.camera, self.photo = camera, photo
+        self.H_f2p, self.H_p2f = H_f2p, np.linalg.inv(H_f2p)
+        self.heights, self.texture, self.tile = heights, texture, tile
+        self.gsd_m = gsd_m
+        self.marks_px = marks_px       # id -> (col, row, x_mm, y_mm)
+        self.points = points           # id -> (col, row, X, Y)
+        self.target_side_m = target_side_m
+        self.z_mean = z_mean
+        n = case.scan_size_px
+        self.n = n
+        self.maxdn = 255.0 if case.bit_depth == 8 else 65535.0
+        # inverse distortion as a dense radial table (exact to ~1e-12 mm)
+        r_rec = np.linspace(0, 0.75 * case.format_mm * 1.5, 40001)
+        pp = camera.principal_point_mm
+        ideal = camera.undistort_mm(np.column_stack([r_rec + pp[0], np.full_like(r_rec, pp[1])]))
+        self._r_rec, self._r_ideal = r_rec, ideal[:, 0] - pp[0]
+        self.strip = (mk.data_strip_raster(_rng(seed, index, 7), index + 1, case.format_mm,
+                                           0.8 * (case.film_width_mm - case.format_mm) / 2)
+                      if case.data_strip else None)
+        self.lens_r = int(np.ceil(4 * case.lens_blur_px)) + 1 if case.lens_blur_px > 0 else 0
+        self.scan_r = int(np.ceil(4 * case.scanner_blur_px)) + 1 if case.scanner_blur_px > 0 else 0
+        self.grain_r = int(np.ceil(4 * case.grain_blur_px)) + 1 if case.grain_blur_px > 0 else 0
+        self.halo = self.lens_r + self.scan_r + 2
+        self.defects = self._defects()
+        self._z_coarse = self._coarse_heights()
+
+    def _coarse_heights(self, step: int = 16) -> np.ndarray:
+        """Terrain height seen every ``step`` pixels: the start of the per-pixel Newton."""
+        k = np.arange(-step, self.n + 2 * step, step, dtype=float)
+        cc, rr = np.meshgrid(k, k)
+        film = apply_homogeneous(self.H_p2f, np.stack([cc, rr], -1).reshape(-1, 2))
+        lim = 0.5 * self.case.format_mm
+        film = np.clip(film, -lim, lim)
+        dirs = photo_rays(self.camera, self.photo, film)
+        Z = cast_rays(self.heights, self.photo.center_m, dirs, tol_m=1e-3)[:, 2]
+        self._zc_step = step
+        return Z.reshape(cc.shape).astype(np.float32)
+
+    def _z_start(self, col, row) -> np.ndarray:
+        s = self._zc_step
+        return _remap(self._z_coarse, col / s + 1.0, row / s + 1.0, cv2.BORDER_REPLICATE).astype(float)
+
+    # -- film coordinates and the ground ------------------------------------
+    def _undistort(self, xy):
+        pp = self.camera.principal_point_mm
+        d = xy - pp
+        r = np.hypot(d[..., 0], d[..., 1])
+        ri = np.interp(r, self._r_rec, self._r_ideal)
+        s = np.where(r > 0, ri / np.where(r > 0, r, 1), 1.0)
+        return d * s[..., None]
+
+    def _ground(self, film, inside, px):
+        """Ground reflectance for the pixels ``inside`` the format; returns (rho, X, Y)."""
+        ideal = self._undistort(film[inside])
+        pin = px[inside]
+        cam = np.column_stack([ideal, np.full(len(ideal), -self.camera.focal_mm)])
+        dirs = cam @ self.photo.R.T
+        XYZ = cast_rays(self.heights, self.photo.center_m, dirs,
+                        z_start=self._z_start(pin[:, 0], pin[:, 1]), tol_m=1e-4)
+        X, Y = XYZ[:, 0], XYZ[:, 1]
+        tc, tr = self.texture.texel(X, Y)
+        rho = _remap(self.texture.image, tc, tr, cv2.BORDER_REFLECT).astype(np.float64)
+        # detail below the raster (periodic tile, two scales so no period shows)
+        ds = 0.6 * self.gsd_m
+        t = self.tile.shape[0]
+        d1 = _remap(self.tile, np.mod(X / ds, t), np.mod(Y / ds, t), cv2.BORDER_WRAP)
+        d2 = _remap(self.tile, np.mod(Y / (2.3 * ds) + 17.0, t), np.mod(X / (2.3 * ds) + 5.0, t),
+                    cv2.BORDER_WRAP)
+        rho *= 1 + self.case.texture_contrast * (0.035 * d1 + 0.03 * d2)
+        return rho, X, Y
+
+    # -- one block -----------------------------------------------------------
+    def block(self, r0: int, r1: int) -> np.ndarray:
+        """Digital numbers (float64, unquantised) of rows ``[r0, r1)``."""
+        case, n = self.case, self.n
+        h = self.halo
+        rows = np.arange(r0 - h, r1 + h, dtype=float)
+        cols = np.arange(n, dtype=float)
+        cc, rr = np.meshgrid(cols, rows)
+        px = np.stack([cc, rr], -1)
+        film = apply_homogeneous(self.H_p2f, px)
+        x, y = film[..., 0], film[..., 1]
+        half = case.format_mm / 2
+        pix_mm = case.pixel_mm
+        sig_mm = 0.5 * pix_mm
+        inside = (np.abs(x) < half + 3 * pix_mm) & (np.abs(y) < half + 3 * pix_mm)
+        rho = np.zeros(x.shape)
+        Xg = np.full(x.shape, np.nan)
+        Yg = np.full(x.shape, np.nan)
+        if inside.any():
+            rho[inside], Xg[inside], Yg[inside] = self._ground(film, inside, px)
+        self._targets(rho, Xg, Yg, r0 - h)
+        if case.lens_blur_px > 0:
+            rho = cv2.GaussianBlur(rho, (2 * self.lens_r - 1, 2 * self.lens_r - 1), case.lens_blur_px,
+                                   borderType=cv2.BORDER_REFLECT)
+        T = rho
+        if case.vignetting > 0:
+            r2 = (x - self.camera.principal_point_mm[0]) ** 2 + (y - self.camera.principal_point_mm[1]) ** 2
+            cos4 = (case.focal_mm ** 2 / (case.focal_mm ** 2 + r2)) ** 2
+            T = T * (1 - case.vignetting + case.vignetting * cos4)
+        fmt = mk.edge_coverage(x, half, sig_mm) * mk.edge_coverage(y, half, sig_mm)
+        T = T * fmt + self._margin(x, y, sig_mm) * (1 - fmt)
+        self._marks(T, film, r0 - h)
+        self._apply_defects(T, r0 - h)
+        if case.scanner_blur_px > 0:
+            T = cv2.GaussianBlur(T, (2 * self.scan_r - 1, 2 * self.scan_r - 1), case.scanner_blur_px,
+                                 borderType=cv2.BORDER_REFLECT)
+        T = T[h:h + (r1 - r0)]
+        dn = self.maxdn * np.clip(T, 0, 1) ** (1.0 / case.gamma)
+        if case.grain_dn > 0:
+            dn += self._grain(r0, r1) * case.grain_dn * (self.maxdn / 255.0)
+        return dn
+
+    def _margin(self, x, y, sig_mm):
+        """Transmission outside the format: dark film base, data strip, scanner glass."""
+        case = self.case
+        fw = case.film_width_mm / 2
+        film_cov = mk.edge_coverage(x, fw, sig_mm) * mk.edge_coverage(y, fw, sig_mm)
+        T = FRAME_T * film_cov + GLASS_T * (1 - film_cov)
+        if self.strip is not None:
+            # the strip lies left of the format, text running along y
+            half = case.format_mm / 2
+            width = self.strip.shape[0] * 0.02
+            rr = ((-half - 0.1 * (fw - half) - x) / width) * (self.strip.shape[0] - 1)
+            rr = self.strip.shape[0] - 1 - rr
+            cc = (y + half) / 0.02
+            sel = (rr > -2) & (rr < self.strip.shape[0] + 1) & (cc > -2) & (cc < self.strip.shape[1] + 1)
+            if sel.any():
+                v = _remap(self.strip, cc[sel], rr[sel], cv2.BORDER_CONSTANT, 0.0)
+                T[sel] = np.maximum(T[sel], v * 0.9)
+        return T
+
+    def _marks(self, T, film, row0):
+        case = self.case
+        size, line = case.mark_size_mm, case.mark_line_mm
+        sig = 0.5 * case.pixel_mm
+        pad_r = 0.85 * size + 0.5
+        w = int(np.ceil(pad_r / case.pixel_mm / 0.99)) + 4
+        for mid, (c, r, mx, my) in self.marks_px.items():
+            ra, rb = int(np.floor(r)) - w - row0, int(np.ceil(r)) + w + 1 - row0
+            ca, cb = int(np.floor(c)) - w, int(np.ceil(c)) + w + 1
+            ra, rb = max(ra, 0), min(rb, T.shape[0])
+            ca, cb = max(ca, 0), min(cb, T.shape[1])
+            if ra >= rb or ca >= cb:
+                continue
+            u = film[ra:rb, ca:cb, 0] - mx
+            v = film[ra:rb, ca:cb, 1] - my
+            nrm = np.hypot(mx, my) or 1.0
+            pad = mk.ndtr((pad_r - np.hypot(u, v)) / sig)
+            cov = mk.mark_coverage(case.mark_shape, u, v, size, line, sig, (mx / nrm, my / nrm))
+            win = T[ra:rb, ca:cb]
+            win[:] = win * (1 - pad) + FRAME_T * pad
+            win[:] = win * (1 - cov) + MARK_T * cov
+
+    def _targets(self, rho, Xg, Yg, row0):
+        side = self.target_side_m
+        sig = 0.5 * self.gsd_m
+        w = int(np.ceil(1.3 * side / self.gsd_m * 1.5)) + 4
+        for pid, (c, r, X, Y) in self.points.items():
+            ra, rb = max(int(r) - w - row0, 0), min(int(r) + w + 1 - row0, rho.shape[0])
+            ca, cb = max(int(c) - w, 0), min(int(c) + w + 1, rho.shape[1])
+            if ra >= rb or ca >= cb:
+                continue
+            u = Xg[ra:rb, ca:cb] - X
+            v = Yg[ra:rb, ca:cb] - Y
+            ok = np.isfinite(u)
+            white, outer = mk.square_target(np.where(ok, u, 1e6), np.where(ok, v, 1e6), side, sig)
+            win = rho[ra:rb, ca:cb]
+            win[:] = win * (1 - outer) + TARGET_BLACK * (outer - white) + TARGET_WHITE * white
+
+    def _grain(self, r0, r1):
+        """Correlated grain for rows [r0, r1): white noise per row (seeded by row) blurred.
+
+        Seeding per row makes the grain independent of the block size."""
+        g = self.grain_r
+        n = self.n
+        rows = [ _rng(self.seed, self.i, 1000 + r).standard_normal(n) for r in range(r0 - g, r1 + g)]
+        w = np.array(rows)
+        s = self.case.grain_blur_px
+        if s > 0:
+            k = 2 * g - 1
+            w = cv2.GaussianBlur(w, (k, k), s, borderType=cv2.BORDER_REFLECT)
+            k1 = cv2.getGaussianKernel(k, s, cv2.CV_64F)[:, 0]
+            w /= float(np.sum(k1 ** 2))  # unit variance after blurring
+        return w[g:g + (r1 - r0)]
+
+    # -- dust and scratches ---------------------------------------------------
+    def _defects(self):
+        case = self.case
+        rng = _rng(self.seed, self.i, 99)
+        n = self.n
+        keep_out = [(c, r) for c, r, _, _ in self.marks_px.values()]
+        keep_out += [(c, r) for c, r, _, _ in self.points.values()]
+        ko_r = (case.mark_size_mm * 1.5) / case.pixel_mm + 10
+        specks, lines = [], []
+        while len(specks) < case.dust:
+            c, r = rng.uniform(0, n, 2)
+            if all(np.hypot(c - a, r - b) > ko_r for a, b in keep_out):
+                specks.append((c, r, rng.uniform(0.8, 4.0), rng.choice([0.0, 1.0])))
+        while len(lines) < case.scratches:
+            c, r = rng.uniform(0, n, 2)
+            ang = rng.uniform(0, np.pi)
+            L = rng.uniform(0.05, 0.3) * n
+            p0 = np.array([c, r])
+            p1 = p0 + L * np.array([np.cos(ang), np.sin(ang)])
+            if all(_seg_dist(np.array([a, b]), p0, p1) > ko_r for a, b in keep_out):
+                lines.append((p0, p1, rng.uniform(0.4, 0.9), rng.choice([0.0, 1.0])))
+        return specks, lines
+
+    def _apply_defects(self, T, row0):
+        specks, lines = self.defects
+        nr, nc = T.shape
+        for c, r, rad, val in specks:
+            w = int(rad) + 3
+            ra, rb = max(int(r) - w - row0, 0), min(int(r) + w + 1 - row0, nr)
+            ca, cb = max(int(c) - w, 0), min(int(c) + w + 1, nc)
+            if ra >= rb or ca >= cb:
+                continue
+            yy, xx = np.mgrid[ra:rb, ca:cb]
+            cov = mk.ndtr((rad - np.hypot(xx - c, yy + row0 - r)) / 0.5)
+            win = T[ra:rb, ca:cb]
+            win[:] = win * (1 - cov) + val * cov
+        for p0, p1, wid, val in lines:
+            lo, hi = min(p0[1], p1[1]), max(p0[1], p1[1])
+            ra, rb = max(int(lo) - 3 - row0, 0), min(int(hi) + 4 - row0, nr)
+            ca, cb = max(int(min(p0[0], p1[0])) - 3, 0), min(int(max(p0[0], p1[0])) + 4, nc)
+            if ra >= rb or ca >= cb:
+                continue
+            yy, xx = np.mgrid[ra:rb, ca:cb]
+            d = _seg_dist(np.stack([xx, yy + row0], -1).astype(float), p0, p1)
+            cov = 0.7 * mk.ndtr((wid / 2 - d) / 0.4)
+            win = T[ra:rb, ca:cb]
+            win[:] = win * (1 - cov) + val * cov
+
+
+def _remap(img, x, y, border, value=0.0):
+    """cv2.remap at scattered points (1-D float arrays), in rows of 4096 (remap's size limit)."""
+    n = len(x)
+    k = 4096
+    m = -(-n // k) * k
+    mx = np.zeros(m, np.float32)
+    my = np.zeros(m, np.float32)
+    mx[:n], my[:n] = x, y
+    out = cv2.remap(img, mx.reshape(-1, k), my.reshape(-1, k), cv2.INTER_LINEAR,
+                    borderMode=border, borderValue=value)
+    return out.reshape(-1)[:n]
+
+
+def _seg_dist(p, a, b):
+    ab = b - a
+    t = np.clip(((p - a) @ ab) / (ab @ ab), 0, 1)
+    return np.linalg.norm(p - (a + t[..., None] * ab), axis=-1)
+
+
+# ---------------------------------------------------------------- writing
+def _to_samples(dn: np.ndarray, case: StripCase) -> np.ndarray:
+    dt = np.uint8 if case.bit_depth == 8 else np.uint16
+    q = np.clip(np.rint(dn), 0, 255 if case.bit_depth == 8 else 65535).astype(dt)
+    if case.rgb:
+        tint = np.array([1.0, 0.96, 0.86])
+        q = np.clip(np.rint(dn[..., None] * tint), 0, np.iinfo(dt).max).astype(dt)
+    return q
+
+
+def _write_scan(path: Path, blocks, case: StripCase) -> None:
+    """Write the scan from an iterator of (r0, r1, samples) blocks."""
+    n = case.scan_size_px
+    if case.file_format == "tif" and case.tiff_tile_px > 0:
+        import tifffile
+        t = case.tiff_tile_px
+        spp = 3 if case.rgb else 1
+        dt = np.uint8 if case.bit_depth == 8 else np.uint16
+
+        def tiles():
+            for r0, r1, q in blocks:
+                for c0 in range(0, n, t):
+                    tile = np.zeros((t, t) + ((spp,) if spp > 1 else ()), dt)
+                    part = q[:, c0:c0 + t]
+                    tile[:part.shape[0], :part.shape[1]] = part
+                    yield tile
+
+        shape = (n, n, spp) if spp > 1 else (n, n)
+        tifffile.imwrite(path, tiles(), shape=shape, dtype=dt, tile=(t, t), bigtiff=case.bigtiff,
+                         photometric="rgb" if spp > 1 else "minisblack",
+                         compression=case.tiff_compression)
+        return
+    full = None
+    for r0, r1, q in blocks:
+        if full is None:
+            full = np.empty((n,) + q.shape[1:], q.dtype)
+        full[r0:r1] = q
+    if case.file_format == "tif":
+        import tifffile
+        tifffile.imwrite(path, full, bigtiff=case.bigtiff, compression=case.tiff_compression,
+                         photometric="rgb" if case.rgb else "minisblack")
+    else:
+        img = full[..., ::-1] if case.rgb else full
+        params = [cv2.IMWRITE_JPEG_QUALITY, case.jpeg_quality] if case.file_format == "jpg" else []
+        if not cv2.imwrite(str(path), np.ascontiguousarray(img), params):
+            raise OSError(f"{path}: cannot be written")
+
+
+# ---------------------------------------------------------------- the strip
+def render_strip(case: StripCase, out_dir: Path, seed: int = 0) -> Truth:
+    """Render every scan of ``case`` into ``out_dir`` (see :func:`render_case`)."""
+    out_dir = Path(out_dir)
+    scans = out_dir / "scans"
+    scans.mkdir(parents=True, exist_ok=True)
+    rng = _rng(seed, 0)
+    cv2.setRNGSeed(int(seed))
+    true_cam, written_cam = _cameras(case, rng)
+    photos = _photos(case, rng)
+    zmin = case.terrain_base_m - case.relief_m / 2 - 1.0
+    half = case.format_mm / 2
+    feet = [_footprint(true_cam, p, zmin, half * 1.08) for p in photos]
+    allf = np.concatenate(feet)
+    extent = (allf[:, 0].min(), allf[:, 0].max(), allf[:, 1].min(), allf[:, 1].max())
+    foot_w = float(np.ptp(feet[0][:, 1]))
+    heights = make_heights(_rng(seed, 1), extent, case.relief_m, case.terrain_base_m, foot_w)
+    gsd = float(np.mean([case.pixel_mm * (p.center_m[2] - case.terrain_base_m) / case.focal_mm
+                         for p in photos]))
+    area = (extent[1] - extent[0]) * (extent[3] - extent[2])
+    res = max(case.texture_res_gsd * gsd, np.sqrt(area / case.texture_max_px),
+              max(extent[1] - extent[0], extent[3] - extent[2]) / 30000.0)  # cv2.remap limit
+    texture = make_texture(_rng(seed, 2), extent, res, case.texture_contrast)
+    tile = detail_tile(_rng(seed, 3))
+    points = _points(case, photos, heights, foot_w, _rng(seed, 4))
+    target_side_m = case.target_size_px * gsd
+    truth = Truth(images=(), camera=true_cam, photos=photos, pixel_to_film=[], fiducials_px=[],
+                  points=points, gsd_m=gsd, case=case.to_dict(), heights=heights)
+    ext = {"tif": ".tif", "png": ".png", "jpg": ".jpg"}[case.file_format]
+    images, meas, meas_true = [], [], {}
+    XYZ = np.array([[p["X"], p["Y"], p["Z"]] for p in points.values()]).reshape(-1, 3)
+    pids = list(points)
+    noise_rng = _rng(seed, 5)
+    occluded = {(int(i), str(m)) for i, m in case.occluded_marks}
+    for i, photo in enumerate(photos):
+        name = f"{i + 1:03d}{ext}"
+        images.append(name)
+        H_f2p = _scanner(case, _rng(seed, 10 + i))
+        truth.pixel_to_film.append(np.linalg.inv(H_f2p))
+        truth.images = tuple(images)
+        fid_px = {}
+        marks_px = {}
+        for k, xy in zip(true_cam.fiducial_ids, true_cam.fiducials_mm):
+            c, r = apply_homogeneous(H_f2p, xy[None])[0]
+            if (i, k) in occluded:
+                continue
+            fid_px[k] = (float(c), float(r))
+            marks_px[k] = (c, r, xy[0], xy[1])
+        truth.fiducials_px.append(fid_px)
+        film_pts = truth.project_film(i, XYZ)
+        px = apply_homogeneous(H_f2p, film_pts)
+        vis = {}
+        for pid, f, p, xyz in zip(pids, film_pts, px, XYZ):
+            if not np.all(np.isfinite(f)):
+                continue
+            inner = half - 3.0
+            near_mark = any(np.hypot(*(f - m)) < case.mark_size_mm * 2 for m in true_cam.fiducials_mm)
+            if abs(f[0]) < inner and abs(f[1]) < inner and not near_mark:
+                vis[pid] = (float(p[0]), float(p[1]), xyz[0], xyz[1])
+                meas_true[(name, pid)] = (float(p[0]), float(p[1]))
+                noisy = p + noise_rng.normal(0, case.measurement_noise_px, 2)
+                meas.append((name, pid, float(noisy[0]), float(noisy[1])))
+        sr = _ScanRenderer(case, seed, i, true_cam, photo, H_f2p, heights, texture, tile, gsd,
+                           marks_px, vis, target_side_m, case.terrain_base_m)
+        step = case.block_rows
+        if case.tiff_tile_px > 0:
+            step = max(case.tiff_tile_px, (step // case.tiff_tile_px) * case.tiff_tile_px)
+        n = case.scan_size_px
+        blocks = ((r0, min(r0 + step, n), _to_samples(sr.block(r0, min(r0 + step, n)), case))
+                  for r0 in range(0, n, step))
+        _write_scan(scans / name, blocks, case)
+    truth.measurements_true_px = meas_true
+    (scans / "camera.json").write_text(json.dumps(written_cam.to_dict(), indent=1))
+    with open(scans / "control.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["id", "X", "Y", "Z", "role"])
+        for pid, p in points.items():
+            w.writerow([pid, f"{p['X']:.4f}", f"{p['Y']:.4f}", f"{p['Z']:.4f}", p["role"]])
+    sigma = case.measurement_noise_px if case.measurement_noise_px > 0 else 0.01
+    with open(scans / "measurements.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["image", "id", "col", "row", "sigma_px"])
+        for name, pid, c, r in meas:
+            w.writerow([name, pid, f"{c:.4f}", f"{r:.4f}", f"{sigma:g}"])
+    truth.save(out_dir)
+    _preview(out_dir / "preview.png", texture, truth, feet)
+    return truth
+
+
+def _preview(path: Path, texture, truth: Truth, feet) -> None:
+    """Photo footprints, centres and targets on the ground texture (north up)."""
+    img = texture.image
+    k = max(1, int(np.ceil(max(img.shape) / 1600)))
+    small = cv2.resize(img, (img.shape[1] // k, img.shape[0] // k), interpolation=cv2.INTER_AREA)
+    view = cv2.cvtColor(np.clip(small * 255, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR)
+    view = np.ascontiguousarray(view[::-1])  # row 0 = north
+    res = texture.res_m * k
+    hgt = view.shape[0]
+
+    def to_px(XY):
+        XY = np.atleast_2d(XY)
+        c = (XY[:, 0] - texture.x0_m) / res
+        r = hgt - 1 - (XY[:, 1] - texture.y0_m) / res
+        return np.round(np.column_stack([c, r])).astype(np.int32)
+
+    colours = [(0, 0, 255), (0, 200, 0), (255, 0, 0), (0, 200, 255), (255, 0, 255), (255, 255, 0)]
+    half = truth.camera.format_mm[0] / 2
+    sq = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float) * half
+    for i, photo in enumerate(truth.photos):
+        col = colours[i % len(colours)]
+        # footprint on the terrain: the format edge, ray cast at 40 points per side
+        t = np.linspace(0, 1, 40, endpoint=False)[:, None]
+        edge = np.concatenate([sq[j] + t * (sq[(j + 1) % 4] - sq[j]) for j in range(4)])
+        px = apply_homogeneous(np.linalg.inv(truth.pixel_to_film[i]), edge)
+        g = truth.pixel_to_ground(i, px)
+        cv2.polylines(view, [to_px(g[:, :2])], True, col, 2, cv2.LINE_AA)
+        cv2.circle(view, tuple(to_px(photo.center_m[:2])[0]), 5, col, -1)
+        cv2.putText(view, truth.images[i], tuple(to_px(photo.center_m[:2])[0] + 8), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.6, col, 2, cv2.LINE_AA)
+    for pid, p in truth.points.items():
+        c = tuple(to_px([p["X"], p["Y"]])[0])
+        colr = (0, 255, 255) if p["role"] == "control" else (255, 128, 0)
+        cv2.drawMarker(view, c, colr, cv2.MARKER_TRIANGLE_UP if p["role"] == "control" else cv2.MARKER_DIAMOND, 14, 2)
+        cv2.putText(view, pid, (c[0] + 6, c[1] - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colr, 1, cv2.LINE_AA)
+    cv2.imwrite(str(path), view)
+
+
+def render_case(name: str, out_dir, seed: int = 0, **overrides) -> Path:
+    """Render the named case (with some StripCase fields replaced) into ``out_dir``.
+
+    Parameters
+    ----------
+    name : str
+        A key of :data:`pipeline.synth.CASES` (``'nominal'``, ``'hard'``, ``'big'``, ...).
+    out_dir : path
+        Receives ``scans/`` (001.tif..., camera.json, control.csv,
+        measurements.csv, per the contract), ``truth.json``, ``truth_heights.npz``
+        and ``preview.png``.
+    seed : int
+        Seeds every random choice; the same seed gives the same bytes.
+    **overrides
+        StripCase fields; an unknown name raises TypeError.
+
+    Returns
+    -------
+    Path
+        ``out_dir``.
+    """
+    case = make_case(name, **overrides)
+    out_dir = Path(out_dir)
+    render_strip(case, out_dir, seed)
+    return out_dir

@@ -1,0 +1,219 @@
+"""Synthetic land: a height field and a ground texture with the structure of real land.
+
+The texture is a raster of reflectance (0..1, float32) finer than the scans' ground
+sampling distance: fields of several kinds (meadow, crop rows, stubble), hedges
+along field edges, forest, a lake and a river, roads, and villages of buildings
+with shadows. Everything is seeded.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.ndimage import gaussian_filter
+
+from pipeline.synth.model import HeightGrid
+
+__all__ = ["make_heights", "GroundTexture", "make_texture"]
+
+
+def _octave_noise(rng, shape, sigma_px: float) -> np.ndarray:
+    """Unit-variance Gaussian-blurred white noise (float64)."""
+    n = gaussian_filter(rng.standard_normal(shape), sigma_px, mode="reflect")
+    return (n - n.mean()) / (n.std() + 1e-12)
+
+
+def make_heights(rng, extent_m, relief_m: float, base_m: float, scale_m: float) -> HeightGrid:
+    """Fractal hills and valleys with a peak-to-peak range of ``relief_m``.
+
+    ``scale_m`` (about a photo's footprint) sets the wavelengths: the octaves run
+    from 1.5 down to 1/16 of it, amplitudes falling faster than the wavelength so
+    that slopes stay gentle enough for a unique ray intersection.
+    """
+    x0, x1, y0, y1 = extent_m
+    cell = max(4.0, scale_m / 200.0)
+    nx = int(np.ceil((x1 - x0) / cell)) + 2
+    ny = int(np.ceil((y1 - y0) / cell)) + 2
+    z = np.zeros((ny, nx))
+    for k, frac in enumerate((1.5, 0.75, 0.38, 0.19, 0.095, 0.05)):
+        lam = frac * scale_m
+        z += (frac ** 1.3) * _octave_noise(rng, (ny, nx), lam / cell / 4.0)
+    # A valley across the strip and a hill: land forms, not only noise.
+    X = x0 + cell * np.arange(nx)[None, :]
+    Y = y0 + cell * np.arange(ny)[:, None]
+    xv = rng.uniform(x0, x1)
+    z -= 0.8 * np.exp(-((X - xv + 0.2 * (Y - y0)) / (0.18 * scale_m)) ** 2)
+    xh, yh = rng.uniform(x0, x1), rng.uniform(y0, y1)
+    z += 0.6 * np.exp(-((X - xh) ** 2 + (Y - yh) ** 2) / (0.25 * scale_m) ** 2)
+    if relief_m > 0:
+        z = (z - z.min()) / (z.max() - z.min()) * relief_m
+        z = z - z.mean()
+    else:
+        z[:] = 0.0
+    return HeightGrid(x0, y0, cell, base_m + z)
+
+
+@dataclass(frozen=True)
+class GroundTexture:
+    """Reflectance raster: texel ``(r, c)`` is centred on ``X = x0 + c * res``, ``Y = y0 + r * res``."""
+
+    x0_m: float
+    y0_m: float
+    res_m: float
+    image: np.ndarray  # (rows, cols) float32, 0..1
+
+    def texel(self, X, Y):
+        """Ground X, Y to (col, row) texel coordinates (float)."""
+        return (np.asarray(X) - self.x0_m) / self.res_m, (np.asarray(Y) - self.y0_m) / self.res_m
+
+
+def _line_mask(shape, polylines, widths_px, shift=4):
+    """Anti-aliased thick polylines (lists of (N, 2) texel col/row arrays) as 0..1 float32."""
+    m = np.zeros(shape, np.uint8)
+    f = 1 << shift
+    for pts, w in zip(polylines, widths_px):
+        cv2.polylines(m, [np.round(pts * f).astype(np.int32)], False, 255,
+                      thickness=max(1, int(round(w))), lineType=cv2.LINE_AA, shift=shift)
+    return m.astype(np.float32) / 255.0
+
+
+def make_texture(rng, extent_m, res_m: float, contrast: float = 1.0) -> GroundTexture:
+    """Render the ground texture over ``extent_m = (x0, x1, y0, y1)`` at ``res_m`` spacing."""
+    x0, x1, y0, y1 = extent_m
+    nc = int(np.ceil((x1 - x0) / res_m)) + 1
+    nr = int(np.ceil((y1 - y0) / res_m)) + 1
+    shape = (nr, nc)
+    f32 = np.float32
+    cols = np.arange(nc, dtype=f32) * f32(res_m)
+    rows = np.arange(nr, dtype=f32) * f32(res_m)
+
+    def noise(sigma_m):
+        n = rng.standard_normal(shape).astype(f32)
+        s = max(sigma_m / res_m, 0.3)
+        n = cv2.GaussianBlur(n, (0, 0), s)
+        return n / (n.std() + 1e-6)
+
+    def lowfreq(sigma_m):
+        # Cheap smooth noise: a small grid upsampled (the sigma is hundreds of metres).
+        k = max(1, int(sigma_m / res_m / 4))
+        small = gaussian_filter(rng.standard_normal((nr // k + 3, nc // k + 3)), 2.0, mode="wrap")
+        small = (small - small.mean()) / small.std()
+        big = cv2.resize(small.astype(f32), (nc + 3 * k, nr + 3 * k), interpolation=cv2.INTER_CUBIC)
+        return big[:nr, :nc]
+
+    # --- fields: rows of parcels in a rotated frame ---------------------
+    a = rng.uniform(0, np.pi / 2)
+    ca, sa = f32(np.cos(a)), f32(np.sin(a))
+    u = cols[None, :] * ca + rows[:, None] * sa
+    v = rows[:, None] * ca - cols[None, :] * sa
+    vmin, vmax = float(v.min()), float(v.max())
+    heights = rng.uniform(60.0, 260.0, 400)
+    v_edges = vmin - 10.0 + np.cumsum(heights)
+    v_edges = v_edges[: np.searchsorted(v_edges, vmax) + 2].astype(f32)
+    row = np.searchsorted(v_edges, v).astype(np.int32)
+    n_rows = len(v_edges) + 1
+    width = rng.uniform(70.0, 320.0, n_rows).astype(f32)
+    shift = rng.uniform(0, 300.0, n_rows).astype(f32)
+    uu = (u + shift[row]) / width[row]
+    colid = np.floor(uu).astype(np.int32)
+    frac = uu - colid
+    pid = (row.astype(np.int64) * 7919 + colid.astype(np.int64) * 104729) % 65521
+    del uu
+    tab_b = rng.uniform(0.22, 0.72, 65521).astype(f32)
+    tab_t = rng.choice(4, 65521, p=[0.35, 0.35, 0.2, 0.1]).astype(np.int8)
+    tab_ang = rng.uniform(0, np.pi, 65521).astype(f32)
+    tab_per = rng.uniform(2.5, 9.0, 65521).astype(f32)
+    base = tab_b[pid]
+    kind = tab_t[pid]
+    # distance to the parcel edge, in metres
+    v_lo = np.concatenate([[vmin - 1e4], v_edges]).astype(f32)
+    v_hi = np.concatenate([v_edges, [vmax + 1e4]]).astype(f32)
+    edge = np.minimum(np.minimum(v - v_lo[row], v_hi[row] - v),
+                      np.minimum(frac, 1 - frac) * width[row])
+    del v_lo, v_hi, frac
+    fine, mid, crown = noise(0.6 * res_m), noise(2.5), noise(1.8)
+    img = base.copy()
+    img += np.where(kind == 0, 0.06 * mid + 0.03 * fine, 0)
+    ang = tab_ang[pid]
+    per = tab_per[pid]
+    stripes = np.sin(2 * np.pi * (u * np.cos(ang) + v * np.sin(ang)) / per)
+    img += np.where(kind == 1, 0.08 * stripes + 0.03 * fine, 0)
+    img += np.where(kind == 2, 0.10 * fine + 0.04 * mid, 0)
+    orchard = (np.sin(2 * np.pi * u / 8.0) * np.sin(2 * np.pi * v / 8.0)) > 0.55
+    img = np.where(kind == 3, np.where(orchard, 0.16 + 0.05 * crown, img + 0.03 * fine), img)
+    del stripes, ang, per, u, v, row, colid, pid, base, kind, orchard
+    # hedges on some field edges (dark, with crowns)
+    hedge = (edge < 2.0) & (lowfreq(150.0) > -0.3)
+    img = np.where(hedge, 0.14 + 0.06 * crown, img)
+    track = (edge < 0.8) & ~hedge
+    img = np.where(track, img * 0.7, img)
+    del edge, hedge, track
+    # --- forest and water from low-frequency noise ----------------------
+    lf = lowfreq(250.0)
+    forest = lf > 0.9
+    canopy = 0.12 + 0.07 * crown + 0.05 * (crown > 0.8) + 0.02 * mid
+    img = np.where(forest, canopy, img)
+    # soft forest edge: a band of scattered trees
+    img = np.where((lf > 0.75) & ~forest & (crown > 1.0), 0.11, img)
+    lake = lowfreq(300.0) > 1.7
+    img = np.where(lake, 0.07 + 0.01 * mid, img)
+    del lf, forest, canopy, lake
+    # --- river and roads -------------------------------------------------
+    def wiggle(n_pts, along, start, end, amp, lam):
+        t = np.linspace(0, 1, n_pts)
+        main = start + (end - start) * t[:, None]
+        perp = np.array([-(end - start)[1], (end - start)[0]]) / np.linalg.norm(end - start)
+        off = amp * np.sin(2 * np.pi * t * along / lam + rng.uniform(0, 6.3))
+        off += 0.4 * amp * np.sin(2 * np.pi * t * along / (0.37 * lam) + rng.uniform(0, 6.3))
+        return (main + off[:, None] * perp) / res_m
+
+    L = x1 - x0
+    Wd = y1 - y0
+    river = wiggle(400, L, np.array([0.0, rng.uniform(0.1, 0.9) * Wd]),
+                   np.array([L, rng.uniform(0.1, 0.9) * Wd]), 0.08 * Wd, 900.0)
+    rmask = _line_mask(shape, [river], [rng.uniform(14, 28) / res_m])
+    img = img * (1 - rmask) + (0.06 + 0.01 * mid) * rmask
+    roads = [wiggle(300, L, np.array([0.0, rng.uniform(0.3, 0.7) * Wd]),
+                    np.array([L, rng.uniform(0.3, 0.7) * Wd]), 0.05 * Wd, 1500.0)]
+    xs = np.sort(rng.uniform(0.05, 0.95, max(3, int(L / 1200)))) * L
+    for xr in xs:
+        roads.append(wiggle(120, Wd, np.array([xr, 0.0]),
+                            np.array([xr + rng.uniform(-0.3, 0.3) * Wd, Wd]), 0.03 * Wd, 1100.0))
+    widths = [9.0 / res_m] + [rng.uniform(4.0, 7.0) / res_m for _ in xs]
+    road = _line_mask(shape, roads, widths)
+    img = img * (1 - road) + (0.78 + 0.02 * fine) * road
+    del road, rmask
+    # --- villages: buildings with shadows along the roads ----------------
+    bmask = np.zeros(shape, np.float32)
+    for pts in roads:
+        for _ in range(max(1, int(len(pts) * res_m / 1500))):
+            k = rng.integers(0, len(pts))
+            centre = pts[k] * res_m
+            for _ in range(rng.integers(15, 40)):
+                c = centre + rng.normal(0, 70.0, 2)
+                w, h = rng.uniform(7, 22), rng.uniform(7, 16)
+                t = rng.uniform(0, np.pi)
+                corners = np.array([[-w, -h], [w, -h], [w, h], [-w, h]]) / 2
+                R = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+                poly = (corners @ R.T + c) / res_m
+                shadow = poly + np.array([3.0, -3.0]) / res_m
+                cv2.fillPoly(img, [np.round(shadow * 16).astype(np.int32)], 0.05,
+                             lineType=cv2.LINE_AA, shift=4)
+                roof = float(rng.choice([rng.uniform(0.55, 0.92), rng.uniform(0.25, 0.4)]))
+                cv2.fillPoly(img, [np.round(poly * 16).astype(np.int32)], roof,
+                             lineType=cv2.LINE_AA, shift=4)
+    del bmask
+    # --- broad illumination / soil moisture variation --------------------
+    img *= (1.0 + 0.12 * lowfreq(400.0)).astype(f32)
+    img = 0.45 + contrast * (img - 0.45)
+    img = cv2.GaussianBlur(img, (0, 0), 0.5)  # band-limit before sampling
+    np.clip(img, 0.02, 0.98, out=img)
+    return GroundTexture(float(x0), float(y0), float(res_m), img.astype(f32))
+
+
+def detail_tile(rng, size: int = 1021) -> np.ndarray:
+    """A periodic fine-noise tile (unit variance) for detail below the texture raster."""
+    n = gaussian_filter(rng.standard_normal((size, size)), 0.8, mode="wrap")
+    return ((n - n.mean()) / n.std()).astype(np.float32)
