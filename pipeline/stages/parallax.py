@@ -1,0 +1,804 @@
+"""Stage 3: y-parallaxes, relative orientation of each pair, and the tilts of the strip.
+
+The digital stand-in for the mirror stereoscope and the parallax bar.
+
+Conventions. Photo coordinates are ideal millimetres about the principal point
+(:func:`pipeline.stages.tilt.photo_coordinates`); the camera-frame ray of a point is
+``v = (x, y, -f)``. A photo rotation takes camera-frame vectors into the ground
+(or model) frame, ``R = Rx(omega) Ry(phi) Rz(kappa)`` (the contract's convention).
+
+Relative orientation (:func:`relative_orientation`) is *dependent*: the left photo
+stays fixed, the right photo gets a rotation ``R_rel`` (right camera frame into the
+left camera frame, ``R_rel = Rx(omega) Ry(phi) Rz(kappa)``) and a base direction
+``b = B0 (1, by, bz) / |.|`` in the left camera frame, with ``B0`` the horizontal
+frame of the approximate base (x along the flight in the left photo, z the left
+photo's z axis). The coplanarity condition ``b . (v' x R_rel v'') = 0`` is written as
+the y-parallax of the normal-case images: both rays are turned into the base frame
+``B = [b, e_y, e_z]`` (``e_z`` the left z axis made perpendicular to ``b``) and
+``p_y = y'_n - y''_n`` with ``y_n = -f q_y / q_z``, which is zero exactly when the
+rays are coplanar with the base. It is adjusted by weighted least squares (each
+point's weight from the propagated covariance of its four image coordinates),
+iterated from near-vertical starting values.
+
+Strip (:func:`orient_strip`): the relative orientations are chained, the scale
+carried through the triple overlaps, the points forward-intersected into a 3D strip
+model, the model levelled by a 3D similarity to height control (>= 3 points) or on
+the best-fitting plane of the terrain, and finally all rotations and centres are
+refined together in one bundle adjustment of the strip whose covariance gives the
+standard errors of every phi, omega and kappa.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.geometry import rot_x, rot_y, rot_z, rotation_angles, rotation_matrix
+from pipeline.stages.tilt import PhotoCoordinates
+from pipeline.types import ControlPoint, PhotoOrientation, RelativeOrientation
+
+__all__ = ["relative_orientation", "orient_strip", "StripOrientation", "y_parallax_mm",
+           "RO_PARAMETERS"]
+
+RO_PARAMETERS = ("by", "bz", "omega", "phi", "kappa")
+"""Parameters of the dependent relative orientation (see the module docstring)."""
+
+_REJECT_K = 4.0      # blunder threshold, in robust standard deviations of the normalised y-parallax
+_HUBER_K = 2.0       # Huber's constant for the robust iterations
+
+
+# ================================================================ one pair
+def _pair_rows(coords: PhotoCoordinates, left: int, right: int):
+    ml = np.flatnonzero(coords.image_index == left)
+    mr = np.flatnonzero(coords.image_index == right)
+    ids, il, ir = np.intersect1d(coords.point_id[ml], coords.point_id[mr], return_indices=True)
+    return ids, ml[il], mr[ir]
+
+
+def _base_frame(b: np.ndarray) -> np.ndarray:
+    """Columns ``[b, e_y, e_z]``: ``e_z`` the left z axis made perpendicular to ``b``."""
+    b = b / np.linalg.norm(b)
+    ez = np.array([0.0, 0.0, 1.0]) - b[2] * b
+    ez /= np.linalg.norm(ez)
+    return np.column_stack([b, np.cross(ez, b), ez])
+
+
+def _ro_model(params: np.ndarray, B0: np.ndarray):
+    by, bz, w, p, k = params
+    b = B0 @ np.array([1.0, by, bz])
+    b /= np.linalg.norm(b)
+    return rotation_matrix(w, p, k), b
+
+
+def y_parallax_mm(xl: np.ndarray, xr: np.ndarray, R_rel: np.ndarray, base: np.ndarray,
+                  f: float, grad: bool = False):
+    """Y-parallax of the normal-case images, ``p_y = y'_n - y''_n`` (mm).
+
+    Parameters
+    ----------
+    xl, xr : ndarray, shape (N, 2)
+        Ideal photo coordinates in the left and right photo (mm about the principal point).
+    R_rel : ndarray, shape (3, 3)
+        Right camera frame into the left camera frame.
+    base : ndarray, shape (3,)
+        Left-to-right base direction in the left camera frame.
+    f : float
+        Focal length, mm.
+    grad : bool
+        Also return ``d p_y / d(x', y', x'', y'')``, shape (N, 4).
+
+    Returns
+    -------
+    py : ndarray, shape (N,)
+    """
+    B = _base_frame(np.asarray(base, float))
+    vl = np.column_stack([xl, np.full(len(xl), -f)])
+    vr = np.column_stack([xr, np.full(len(xr), -f)])
+    Ml = B.T
+    Mr = B.T @ R_rel
+    u = vl @ Ml.T
+    w = vr @ Mr.T
+    py = f * (w[:, 1] / w[:, 2] - u[:, 1] / u[:, 2])
+    if not grad:
+        return py
+    # d(q_y/q_z)/dq = (0, 1/q_z, -q_y/q_z^2)
+    gu = np.column_stack([np.zeros(len(u)), 1.0 / u[:, 2], -u[:, 1] / u[:, 2] ** 2])
+    gw = np.column_stack([np.zeros(len(w)), 1.0 / w[:, 2], -w[:, 1] / w[:, 2] ** 2])
+    G = np.column_stack([-f * gu @ Ml[:, 0], -f * gu @ Ml[:, 1], f * gw @ Mr[:, 0], f * gw @ Mr[:, 1]])
+    return py, G
+
+
+def _py_variance(G: np.ndarray, cov_l: np.ndarray, cov_r: np.ndarray) -> np.ndarray:
+    gl, gr = G[:, :2], G[:, 2:]
+    return (np.einsum("ni,nij,nj->n", gl, cov_l, gl) + np.einsum("ni,nij,nj->n", gr, cov_r, gr))
+
+
+def _initial_values(xl: np.ndarray, xr: np.ndarray):
+    """Near-vertical start: both photos vertical, the relative kappa and base from a 2D similarity.
+
+    For vertical photos ``x'' ~ s Rz(-kappa_rel) x' + t`` and the base in the left frame
+    is along ``-Rz(kappa_rel) t``. Fitted twice, the second time without the points
+    that are far off the first fit (blunders, strong relief).
+    """
+    keep = np.ones(len(xl), bool)
+    for _ in range(2):
+        A = np.zeros((2 * keep.sum(), 4))
+        a, c = xl[keep], xr[keep]
+        A[0::2] = np.column_stack([a[:, 0], -a[:, 1], np.ones(len(a)), np.zeros(len(a))])
+        A[1::2] = np.column_stack([a[:, 1], a[:, 0], np.zeros(len(a)), np.ones(len(a))])
+        sol = np.linalg.lstsq(A, c.reshape(-1), rcond=None)[0]
+        res = np.hypot(*(xr - (np.column_stack([sol[0] * xl[:, 0] - sol[1] * xl[:, 1],
+                                                sol[1] * xl[:, 0] + sol[0] * xl[:, 1]])
+                               + sol[2:])).T)
+        mad = np.median(res[keep]) * 1.4826 + 1e-12
+        keep = res < 5 * mad
+        if keep.sum() < 6:
+            keep = np.ones(len(xl), bool)
+    kappa_rel = -float(np.arctan2(sol[1], sol[0]))
+    t = sol[2:]
+    bdir = -(rot_z(kappa_rel)[:2, :2] @ t)
+    az = float(np.arctan2(bdir[1], bdir[0]))
+    B0 = rot_z(az)
+    return np.array([0.0, 0.0, 0.0, 0.0, kappa_rel]), B0
+
+
+def _solve_ro(xl, xr, cl, cr, f, p0, B0, robust: bool, max_iter: int = 50):
+    """Gauss-Newton (optionally Huber-reweighted) on the y-parallaxes; returns params, N, stats."""
+    p = p0.copy()
+    n = len(xl)
+    it = 0
+    for it in range(1, max_iter + 1):
+        R, b = _ro_model(p, B0)
+        py, G = y_parallax_mm(xl, xr, R, b, f, grad=True)
+        var = _py_variance(G, cl, cr)
+        J = np.empty((n, 5))
+        for j in range(5):
+            h = 1e-6
+            dp = np.zeros(5)
+            dp[j] = h
+            Rp, bp = _ro_model(p + dp, B0)
+            Rm, bm = _ro_model(p - dp, B0)
+            J[:, j] = (y_parallax_mm(xl, xr, Rp, bp, f) - y_parallax_mm(xl, xr, Rm, bm, f)) / (2 * h)
+        wgt = 1.0 / var
+        if robust:
+            r = py / np.sqrt(var)
+            s = 1.4826 * np.median(np.abs(r)) + 1e-300
+            a = np.abs(r) / s
+            wgt = wgt * (_HUBER_K / np.maximum(a, _HUBER_K))
+        Nmat = J.T @ (wgt[:, None] * J)
+        step = -np.linalg.solve(Nmat, J.T @ (wgt * py))
+        p = p + step
+        if np.max(np.abs(step)) < 1e-12:
+            break
+    R, b = _ro_model(p, B0)
+    py, G = y_parallax_mm(xl, xr, R, b, f, grad=True)
+    var = _py_variance(G, cl, cr)
+    return p, Nmat, py, var, it
+
+
+def relative_orientation(coords: PhotoCoordinates, left: int, right: int, *,
+                         debug_dir: Path | None = None) -> RelativeOrientation:
+    """Dependent relative orientation of photo ``right`` to photo ``left`` from y-parallaxes.
+
+    Parameters
+    ----------
+    coords : PhotoCoordinates
+        Ideal photo coordinates of all observations of the strip.
+    left, right : int
+        Indices into ``coords.images``.
+    debug_dir : Path, optional
+        Where to draw the y-parallax fields before and after, and the residuals.
+
+    Returns
+    -------
+    RelativeOrientation
+        ``rotation`` (right camera frame to left), ``base_unit`` (left camera frame),
+        the parameters :data:`RO_PARAMETERS` with their covariance (``sigma0^2 N^-1``),
+        the y-parallax of every common point before (photos as vertical, each turned
+        so that x is along the base) and after (residual), the inlier flags of the
+        robust blunder removal, and in ``von_gruber`` the classical six-point
+        solution from the points nearest the standard positions.
+
+    Raises
+    ------
+    ValueError
+        With fewer than 12 common points, or when the adjustment does not converge.
+    """
+    f = coords.focal_mm
+    names = coords.images
+    ids, il, ir = _pair_rows(coords, left, right)
+    if len(ids) < 12:
+        raise ValueError(f"relative_orientation: {names[left]} / {names[right]} share only "
+                         f"{len(ids)} points (at least 12 are needed)")
+    xl, xr = coords.xy_mm[il], coords.xy_mm[ir]
+    cl, cr = coords.cov_mm2[il], coords.cov_mm2[ir]
+    det = np.minimum(np.linalg.det(cl), np.linalg.det(cr))
+    if np.any(~(det > 0)):
+        i = int(np.flatnonzero(~(det > 0))[0])
+        raise ValueError(f"relative_orientation: {names[left]} / {names[right]}: the covariance of "
+                         f"point {ids[i]!r} is not positive definite")
+    p0, B0 = _initial_values(xl, xr)
+    R0, b0 = _ro_model(p0, B0)
+    py_before = y_parallax_mm(xl, xr, R0, b0, f)
+
+    # robust start (Huber), then hard rejection and a plain weighted solution, until stable
+    p, _, py, var, it_total = _solve_ro(xl, xr, cl, cr, f, p0, B0, robust=True)
+    inl = np.ones(len(ids), bool)
+    for _ in range(6):
+        r = py / np.sqrt(var)
+        s = 1.4826 * np.median(np.abs(r[inl]))
+        new = np.abs(r) <= _REJECT_K * max(s, 1e-300)
+        if inl.sum() and np.array_equal(new, inl) and _ > 0:
+            break
+        inl = new
+        if inl.sum() < 12:
+            raise ValueError(f"relative_orientation: {names[left]} / {names[right]}: the robust "
+                             f"step left only {inl.sum()} points")
+        p, Nmat, py_i, var_i, it = _solve_ro(xl[inl], xr[inl], cl[inl], cr[inl], f, p, B0,
+                                             robust=False)
+        it_total += it
+        R, b = _ro_model(p, B0)
+        py, G = y_parallax_mm(xl, xr, R, b, f, grad=True)
+        var = _py_variance(G, cl, cr)
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"relative_orientation: {names[left]} / {names[right]} did not converge")
+    n_in = int(inl.sum())
+    vtpv = float(np.sum(py[inl] ** 2 / var[inl]))
+    sigma0 = float(np.sqrt(vtpv / (n_in - 5)))
+    cov = sigma0 ** 2 * np.linalg.inv(Nmat)
+    R, b = _ro_model(p, B0)
+    vg = _von_gruber(ids[inl], xl[inl], xr[inl], f, B0, p0, coords.format_mm, R)
+    ro = RelativeOrientation(
+        left=names[left], right=names[right], rotation=R, base_unit=b,
+        parameters=RO_PARAMETERS, values=p, covariance=cov, sigma0=sigma0,
+        point_id=ids, y_parallax_before_um=1e3 * py_before, y_parallax_after_um=1e3 * py,
+        inlier=inl, y_parallax_rms_um=float(1e3 * np.sqrt(np.mean(py[inl] ** 2))),
+        iterations=it_total, von_gruber=vg)
+    if debug_dir is not None:
+        _draw_pair(ro, xl, f, B0, vg, coords.format_mm, Path(debug_dir))
+    return ro
+
+
+def relative_rotation_sigma_rad(ro: RelativeOrientation) -> np.ndarray:
+    """Standard errors of the relative omega, phi, kappa (rad)."""
+    return np.sqrt(np.diag(ro.covariance)[2:5])
+
+
+# ---------------------------------------------------------------- von Gruber
+def _von_gruber(ids, xl, xr, f, B0, p0, format_mm, R_rig):
+    """The classical six-point solution, for the cross-check.
+
+    In the base frame of the near-vertical start the linearised y-parallax of the
+    dependent orientation (right photo: by, bz, omega, phi, kappa about the base
+    frame's axes) is ``p_y = by px + bz y px / f + omega (f + y^2 / f) - phi x'' y / f
+    + kappa x''`` (``px = x' - x''``). It is solved from the six points nearest the
+    standard positions (both principal points and +-d across the base from them),
+    and repeated with the y-parallaxes left over, as was done with the parallax bar.
+    """
+    u = np.column_stack([xl, np.full(len(xl), -f)]) @ B0          # base-frame rays, left
+    R0, _ = _ro_model(p0, B0)
+    bl = B0.T @ R0
+    u2 = np.column_stack([xr, np.full(len(xr), -f)]) @ bl.T
+    xb = -f * u[:, :2] / u[:, 2:3]
+    xb2 = -f * u2[:, :2] / u2[:, 2:3]
+    px_mm = xb[:, 0] - xb2[:, 0]
+    b_img = float(np.median(px_mm))
+    d = min(b_img, 0.4 * float(np.min(format_mm)))
+    std = np.array([[0, 0], [0, d], [0, -d], [b_img, 0], [b_img, d], [b_img, -d]])
+    sel, dist = [], []
+    for s in std:
+        dd = np.hypot(*(xb - s).T)
+        dd[sel] = np.inf
+        j = int(np.argmin(dd))
+        sel.append(j)
+        dist.append(float(dd[j]))
+    sel = np.array(sel)
+    dtheta = np.zeros(3)
+    dby = dbz = 0.0
+    for _ in range(30):
+        dR = rotation_matrix(*dtheta)
+        b = np.array([1.0, dby, dbz])
+        w = np.column_stack([xb2[sel], np.full(6, -f)]) @ dR.T
+        # y-parallax with the current solution, measured in the normal-case images
+        py = y_parallax_mm(xb[sel], (-f * w[:, :2] / w[:, 2:3]), np.eye(3), b, f)
+        x2, y, px = xb2[sel, 0], xb[sel, 1], px_mm[sel]
+        A = np.column_stack([px, y * px / f, f + y ** 2 / f, -x2 * y / f, x2])
+        sol = np.linalg.lstsq(A, py, rcond=None)[0]
+        dby, dbz = dby + sol[0], dbz + sol[1]
+        dtheta = dtheta + sol[2:]
+        if np.max(np.abs(sol)) < 1e-12:
+            break
+    R_vg = B0 @ rotation_matrix(*dtheta) @ B0.T @ R0
+    dR = R_vg.T @ R_rig
+    diff = float(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+    return {"point_id": [str(i) for i in ids[sel]],
+            "standard_positions_mm": std.tolist(),
+            "distance_to_standard_mm": dist,
+            "y_parallax_um": (1e3 * y_parallax_mm(xb[sel], xb2[sel], np.eye(3), np.array([1.0, 0, 0]), f)).tolist(),
+            "by": float(dby), "bz": float(dbz),
+            "omega_rad": float(dtheta[0]), "phi_rad": float(dtheta[1]), "kappa_rad": float(dtheta[2]),
+            "rotation": R_vg.tolist(),
+            "residual_um": float(1e3 * np.max(np.abs(py))),
+            "difference_to_least_squares_rad": diff}
+
+
+# ---------------------------------------------------------------- drawing
+def _draw_pair(ro, xl, f, B0, vg, format_mm, out_dir: Path) -> None:
+    import cv2
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    size, pad = 700, 30
+    half = 0.5 * float(np.max(format_mm))
+    scale = (size / 2 - pad) / half
+    stem = f"{Path(ro.left).stem}_{Path(ro.right).stem}"
+    panels = []
+    vmax = float(np.percentile(np.abs(ro.y_parallax_before_um), 98)) + 1e-9
+    rmax = float(np.percentile(np.abs(ro.y_parallax_after_um[ro.inlier]), 98)) + 1e-9
+    for title, vals, lim in (("y-parallax before (photos vertical)", ro.y_parallax_before_um, vmax),
+                             ("y-parallax after (same scale)", ro.y_parallax_after_um, vmax),
+                             ("residual y-parallax (own scale)", ro.y_parallax_after_um, rmax)):
+        img = np.full((size, size, 3), 255, np.uint8)
+        t = np.clip(vals / lim, -1, 1)
+        # diverging colours: blue negative, red positive; arrows along y in the left photo
+        for (x, y), tt, inl in zip(xl, t, ro.inlier):
+            c = (int(255 * (1 - max(tt, 0))), int(255 * (1 - abs(tt))), int(255 * (1 + min(tt, 0))))
+            p0 = (int(size / 2 + x * scale), int(size / 2 - y * scale))
+            p1 = (p0[0], int(p0[1] - 25 * tt))
+            if inl:
+                cv2.line(img, p0, p1, c, 1)
+                cv2.circle(img, p0, 1, (150, 150, 150), -1)
+            else:
+                cv2.drawMarker(img, p0, (0, 0, 0), cv2.MARKER_TILTED_CROSS, 7, 1)
+        for pid in vg.get("point_id", []):
+            j = int(np.flatnonzero(ro.point_id == pid)[0])
+            x, y = xl[j]
+            cv2.circle(img, (int(size / 2 + x * scale), int(size / 2 - y * scale)), 8, (0, 140, 0), 2)
+        cv2.putText(img, title, (10, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+        cv2.putText(img, f"{ro.left} / {ro.right}: colour/arrow full scale {lim:.1f} um",
+                    (10, 36), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+        if title.startswith("residual"):
+            cv2.putText(img, f"RMS {ro.y_parallax_rms_um:.2f} um, sigma0 {ro.sigma0:.2f}, "
+                        f"rejected {int((~ro.inlier).sum())}", (10, size - 12),
+                        cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+        panels.append(img)
+    cv2.imwrite(str(out_dir / f"parallax_{stem}.png"), np.hstack(panels))
+    # residual histogram, normalised
+    hist = np.full((300, 500, 3), 255, np.uint8)
+    r = ro.y_parallax_after_um[ro.inlier]
+    h, edges = np.histogram(r, bins=50)
+    for i, c in enumerate(h):
+        hh = int(270 * c / max(h.max(), 1))
+        cv2.rectangle(hist, (i * 10, 290 - hh), (i * 10 + 8, 290), (120, 80, 0), -1)
+    cv2.putText(hist, f"residual y-parallax {edges[0]:.1f} .. {edges[-1]:.1f} um", (10, 18),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+    cv2.imwrite(str(out_dir / f"residuals_{stem}.png"), hist)
+
+
+# ================================================================ the strip
+@dataclass(frozen=True)
+class StripOrientation:
+    """Absolute orientation of every photo of a strip (output of :func:`orient_strip`).
+
+    ``centers`` and ``points_XYZ`` are in the levelled frame: ground metres when
+    ``levelling == 'control'``; otherwise a frame whose Z is the normal of the
+    terrain's best-fitting plane, X along the first photo's x axis, and unit the
+    first base.
+    """
+
+    photos: tuple[PhotoOrientation, ...]
+    levelling: str                   # 'control' | 'terrain-plane'
+    notes: tuple[str, ...]
+    centers: np.ndarray              # (n_images, 3) projection centres
+    rotation_covariance: np.ndarray  # (n_images, 3, 3) of (omega, phi, kappa), rad^2
+    point_id: np.ndarray             # (P,) str, the points of the strip model
+    points_XYZ: np.ndarray           # (P, 3)
+    sigma0: float                    # of the final joint adjustment
+    scales: np.ndarray               # (n_images - 1,) the base lengths carried through the strip
+    extra: dict = field(default_factory=dict)
+
+
+def _intersect(centers: np.ndarray, dirs: np.ndarray, groups: np.ndarray, n_groups: int):
+    """Least-squares intersection of rays ``centers + s dirs`` grouped by point index."""
+    d = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
+    A = np.zeros((n_groups, 3, 3))
+    rhs = np.zeros((n_groups, 3))
+    np.add.at(A, groups, P)
+    np.add.at(rhs, groups, np.einsum("nij,nj->ni", P, centers))
+    return np.linalg.solve(A + 1e-12 * np.eye(3), rhs[:, :, None])[:, :, 0]
+
+
+def _rays(coords: PhotoCoordinates, rows: np.ndarray, R: np.ndarray) -> np.ndarray:
+    v = np.column_stack([coords.xy_mm[rows], np.full(len(rows), -coords.focal_mm)])
+    return v @ R.T
+
+
+def _similarity_3d(src: np.ndarray, dst: np.ndarray):
+    """Umeyama: ``dst ~ s R src + t``."""
+    ms, md = src.mean(0), dst.mean(0)
+    a, b = src - ms, dst - md
+    U, S, Vt = np.linalg.svd(b.T @ a / len(src))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    s = np.trace(np.diag(S) @ D) / np.mean(np.sum(a * a, 1))
+    return s, R, md - s * R @ ms
+
+
+def orient_strip(coords: PhotoCoordinates, ros: list[RelativeOrientation],
+                 control: list[ControlPoint], *, debug_dir: Path | None = None) -> StripOrientation:
+    """Absolute tilts of every photo of the strip.
+
+    Parameters
+    ----------
+    coords : PhotoCoordinates
+        Ideal photo coordinates of all observations (tie points and control/check points).
+    ros : list of RelativeOrientation
+        One per consecutive pair, in strip order (``images[k]`` / ``images[k+1]``).
+    control : list of ControlPoint
+        Control and check points; only ``role == 'control'`` points with a height
+        and measured in at least two photos level the strip.
+    debug_dir : Path, optional
+        Where to draw the strip model and the residuals of the final adjustment.
+
+    Returns
+    -------
+    StripOrientation
+        ``photos`` with omega, phi, kappa and their standard errors (from the
+        covariance of the final joint adjustment), ``levelling`` ('control' or
+        'terrain-plane') and ``notes`` saying what was done.
+
+    Raises
+    ------
+    ValueError
+        When the relative orientations do not match the strip, or a triple overlap
+        has too few points to carry the scale.
+    """
+    images = coords.images
+    n = len(images)
+    if len(ros) != n - 1:
+        raise ValueError(f"orient_strip: {n} images need {n - 1} relative orientations, got {len(ros)}")
+    for k, ro in enumerate(ros):
+        if (ro.left, ro.right) != (images[k], images[k + 1]):
+            raise ValueError(f"orient_strip: relative orientation {k} is {ro.left}/{ro.right}, "
+                             f"expected {images[k]}/{images[k + 1]}")
+    notes: list[str] = []
+    f = coords.focal_mm
+    # rows of blunders found in any pair are left out of the strip
+    rejected = set()
+    for ro in ros:
+        rejected.update(ro.point_id[~ro.inlier].tolist())
+    use = ~np.isin(coords.point_id, list(rejected)) if rejected else np.ones(len(coords), bool)
+    if rejected:
+        notes.append(f"{len(rejected)} points rejected as blunders in the relative orientations "
+                     "are left out of the strip")
+
+    # -- chain the relative orientations, scale through the triple overlaps
+    Rs = [np.eye(3)]
+    Cs = [np.zeros(3)]
+    scales = []
+    for k, ro in enumerate(ros):
+        b = Rs[k] @ ro.base_unit
+        if k == 0:
+            s = 1.0
+        else:
+            s = _triple_scale(coords, use, k, Rs, Cs, ro, images)
+        scales.append(s)
+        Rs.append(Rs[k] @ ro.rotation)
+        Cs.append(Cs[k] + s * b)
+    Rs, Cs = np.array(Rs), np.array(Cs)
+
+    # -- the strip model by forward intersection
+    pid, XYZ = _strip_points(coords, use, Rs, Cs)
+
+    # -- levelling
+    ctrl = {c.id: c for c in control if c.role == "control" and c.Z_m is not None}
+    have = [i for i, p in enumerate(pid) if p in ctrl]
+    if len(have) >= 3:
+        levelling = "control"
+        src = XYZ[have]
+        dst = np.array([[ctrl[pid[i]].X_m, ctrl[pid[i]].Y_m, ctrl[pid[i]].Z_m] for i in have])
+        s, Rsim, t = _similarity_3d(src, dst)
+        res = dst - (s * src @ Rsim.T + t)
+        notes.append(f"levelled by a 3D similarity to {len(have)} control points with heights "
+                     f"(RMS {np.sqrt(np.mean(np.sum(res ** 2, 1))):.3f} m); kappa is relative to ground X")
+        Rs = np.einsum("ij,njk->nik", Rsim, Rs)
+        Cs = s * Cs @ Rsim.T + t
+        XYZ = s * XYZ @ Rsim.T + t
+        fixed = {pid[i]: dst[j] for j, i in enumerate(have)}
+    else:
+        levelling = "terrain-plane"
+        notes.append(f"only {len(have)} control points with heights are measured in two photos: "
+                     "levelled on the best-fitting plane of the terrain (phi and omega are "
+                     "relative to that plane, kappa relative to the strip's first photo)")
+        Rlev = _plane_levelling(XYZ)
+        Rs = np.einsum("ij,njk->nik", Rlev, Rs)
+        Cs = Cs @ Rlev.T
+        XYZ = XYZ @ Rlev.T
+        fixed = {}
+
+    # -- final joint adjustment of all rotations and centres
+    ba = _bundle(coords, use, Rs, Cs, pid, XYZ, fixed, free_datum=(levelling != "control"))
+    notes.extend(ba["notes"])
+    Rs, Cs, XYZ = ba["R"], ba["C"], ba["XYZ"]
+    angle_cov = ba["angle_cov"]
+    extra = {"bundle_sigma0": ba["sigma0"], "bundle_iterations": ba["iterations"],
+             "bundle_rejected": ba["n_rejected"], "n_points": int(len(pid)),
+             "n_observations": ba["n_obs"]}
+    if levelling == "terrain-plane":
+        Rlev = _plane_levelling(XYZ)
+        Rs = np.einsum("ij,njk->nik", Rlev, Rs)
+        Cs = Cs @ Rlev.T
+        XYZ = XYZ @ Rlev.T
+        # the turn about the vertical that gives the first photo kappa = 0 (iterated:
+        # with tilts, turning about the vertical is not quite turning about the camera axis)
+        Raz = np.eye(3)
+        for _ in range(6):
+            Raz = rot_z(-rotation_angles(Raz @ Rs[0])[2]) @ Raz
+        Rs = np.einsum("ij,njk->nik", Raz, Rs)
+        Cs = Cs @ Raz.T
+        XYZ = XYZ @ Raz.T
+        # uncertainty of the plane's slopes, taking the terrain's departures from the
+        # plane as random: an honest lower bound only, the terrain is what it is
+        sx, sy, rms = _plane_slope_sigma(XYZ)
+        angle_cov = angle_cov.copy()
+        angle_cov[:, 1, 1] += sx ** 2
+        angle_cov[:, 0, 0] += sy ** 2
+        notes.append(f"terrain departs from its plane by {rms:.4f} (RMS, units of the first base); "
+                     f"plane slope standard errors {sx:.1e}, {sy:.1e} rad added to phi, omega; "
+                     "a terrain that is not flat biases phi and omega by its mean slope")
+        extra["terrain_plane_rms"] = rms
+    photos = []
+    for k in range(n):
+        w, p, kap = rotation_angles(Rs[k])
+        sd = np.sqrt(np.maximum(np.diag(angle_cov[k]), 0.0))
+        photos.append(PhotoOrientation(image=images[k], omega_rad=w, phi_rad=p, kappa_rad=kap,
+                                       sigma_omega_rad=float(sd[0]), sigma_phi_rad=float(sd[1]),
+                                       sigma_kappa_rad=float(sd[2]), levelling=levelling))
+    so = StripOrientation(photos=tuple(photos), levelling=levelling, notes=tuple(notes),
+                          centers=Cs, rotation_covariance=angle_cov, point_id=pid,
+                          points_XYZ=XYZ, sigma0=ba["sigma0"], scales=np.array(scales), extra=extra)
+    if debug_dir is not None:
+        _draw_strip(so, Path(debug_dir))
+    return so
+
+
+def _triple_scale(coords, use, k, Rs, Cs, ro, images) -> float:
+    """Length of base k (from photo k to k+1) in the units of the strip so far.
+
+    The points seen in photos k-1, k and k+1 are intersected twice: in the strip
+    (photos k-1, k) and in the new pair with a unit base; the median ratio of their
+    distances from the centre of photo k is the scale.
+    """
+    ids = [set(coords.point_id[(coords.image_index == j) & use].tolist()) for j in (k - 1, k, k + 1)]
+    triple = np.array(sorted(ids[0] & ids[1] & ids[2]))
+    if len(triple) < 3:
+        raise ValueError(f"orient_strip: only {len(triple)} points in the triple overlap of "
+                         f"{images[k - 1]}, {images[k]}, {images[k + 1]}; the scale cannot be carried")
+    def rows(j):
+        m = np.flatnonzero((coords.image_index == j) & use)
+        order = np.argsort(coords.point_id[m])
+        srt = coords.point_id[m][order]
+        return m[order[np.searchsorted(srt, triple)]]
+    r0, r1, r2 = rows(k - 1), rows(k), rows(k + 1)
+    grp = np.r_[np.arange(len(triple)), np.arange(len(triple))]
+    Xa = _intersect(np.r_[np.repeat(Cs[k - 1][None], len(triple), 0), np.repeat(Cs[k][None], len(triple), 0)],
+                    np.r_[_rays(coords, r0, Rs[k - 1]), _rays(coords, r1, Rs[k])], grp, len(triple))
+    Rn = Rs[k] @ ro.rotation
+    bn = Rs[k] @ ro.base_unit
+    Xb = _intersect(np.r_[np.repeat(Cs[k][None], len(triple), 0), np.repeat((Cs[k] + bn)[None], len(triple), 0)],
+                    np.r_[_rays(coords, r1, Rs[k]), _rays(coords, r2, Rn)], grp, len(triple))
+    ratio = np.linalg.norm(Xa - Cs[k], axis=1) / np.linalg.norm(Xb - Cs[k], axis=1)
+    return float(np.median(ratio))
+
+
+def _strip_points(coords, use, Rs, Cs):
+    rows = np.flatnonzero(use)
+    pid_all = coords.point_id[rows]
+    uniq, inv, counts = np.unique(pid_all, return_inverse=True, return_counts=True)
+    keep = counts[inv] >= 2
+    rows, inv = rows[keep], inv[keep]
+    uniq2, inv2 = np.unique(uniq[inv], return_inverse=True)
+    dirs = np.empty((len(rows), 3))
+    cen = np.empty((len(rows), 3))
+    for k in range(len(Rs)):
+        m = coords.image_index[rows] == k
+        dirs[m] = _rays(coords, rows[m], Rs[k])
+        cen[m] = Cs[k]
+    return uniq2, _intersect(cen, dirs, inv2, len(uniq2))
+
+
+def _plane_levelling(XYZ: np.ndarray) -> np.ndarray:
+    """The smallest rotation that makes the best-fitting plane of ``XYZ`` horizontal."""
+    c = XYZ - XYZ.mean(0)
+    nrm = np.linalg.svd(c, full_matrices=False)[2][2]
+    if nrm[2] < 0:
+        nrm = -nrm
+    z = np.array([0.0, 0.0, 1.0])
+    ax = np.cross(nrm, z)
+    s = np.linalg.norm(ax)
+    if s < 1e-15:
+        return np.eye(3)
+    ax /= s
+    ang = np.arctan2(s, nrm @ z)
+    K = np.array([[0, -ax[2], ax[1]], [ax[2], 0, -ax[0]], [-ax[1], ax[0], 0]])
+    return np.eye(3) + np.sin(ang) * K + (1 - np.cos(ang)) * K @ K
+
+
+def _plane_slope_sigma(XYZ: np.ndarray):
+    A = np.column_stack([np.ones(len(XYZ)), XYZ[:, 0] - XYZ[:, 0].mean(), XYZ[:, 1] - XYZ[:, 1].mean()])
+    sol, *_ = np.linalg.lstsq(A, XYZ[:, 2], rcond=None)
+    res = XYZ[:, 2] - A @ sol
+    s2 = float(res @ res / max(len(XYZ) - 3, 1))
+    Q = np.linalg.inv(A.T @ A)
+    return float(np.sqrt(s2 * Q[1, 1])), float(np.sqrt(s2 * Q[2, 2])), float(np.sqrt(s2))
+
+
+# ---------------------------------------------------------------- bundle adjustment
+def _dR(w, p, k):
+    """Derivatives of ``Rx(w) Ry(p) Rz(k)`` by w, p, k."""
+    def d(a, axis):
+        c, s = np.cos(a), np.sin(a)
+        if axis == 0:
+            return np.array([[0.0, 0, 0], [0, -s, -c], [0, c, -s]])
+        if axis == 1:
+            return np.array([[-s, 0, c], [0, 0, 0], [-c, 0, -s]])
+        return np.array([[-s, -c, 0], [c, -s, 0], [0, 0, 0.0]])
+    return (d(w, 0) @ rot_y(p) @ rot_z(k), rot_x(w) @ d(p, 1) @ rot_z(k), rot_x(w) @ rot_y(p) @ d(k, 2))
+
+
+def _bundle(coords, use, Rs, Cs, pid, XYZ, fixed: dict, free_datum: bool, max_iter: int = 15):
+    """Bundle adjustment of the strip with the Schur complement (points eliminated).
+
+    Unknowns: omega, phi, kappa, X, Y, Z per photo and the coordinates of every
+    point not in ``fixed`` (control points with heights, held at their ground
+    coordinates). With ``free_datum`` the first photo's six elements and the
+    largest component of the second centre are held (the strip model's datum).
+    Observations: the ideal photo coordinates with their 2 x 2 covariances.
+    Returns the refined R, C, points, and the covariance of each photo's
+    (omega, phi, kappa) as ``sigma0^2`` times the inverse of the reduced normals.
+    """
+    f = coords.focal_mm
+    n_cam = len(Rs)
+    idx = {p: i for i, p in enumerate(pid)}
+    rows = np.flatnonzero(use & np.isin(coords.point_id, pid))
+    pt = np.array([idx[p] for p in coords.point_id[rows]])
+    cam = coords.image_index[rows]
+    obs = coords.xy_mm[rows]
+    Wt = np.linalg.inv(coords.cov_mm2[rows])
+    is_fixed = np.zeros(len(pid), bool)
+    X = XYZ.copy()
+    for p, xyz in fixed.items():
+        is_fixed[idx[p]] = True
+        X[idx[p]] = xyz
+    ang = np.array([rotation_angles(R) for R in Rs])
+    C = Cs.copy()
+    held = np.zeros(6 * n_cam, bool)
+    if free_datum:
+        held[:6] = True
+        held[6 + 3 + int(np.argmax(np.abs(C[1] - C[0])))] = True
+    active = np.ones(len(rows), bool)
+    notes = []
+    n_rej = 0
+
+    def residuals():
+        R = np.array([rotation_matrix(*a) for a in ang])
+        d = X[pt] - C[cam]
+        q = np.einsum("nji,nj->ni", R[cam], d)          # R^T d
+        pred = -f * q[:, :2] / q[:, 2:3]
+        return R, d, q, obs - pred
+
+    it = 0
+    for rnd in range(2):
+        for it in range(1, max_iter + 1):
+            R, d, q, r = residuals()
+            a = active
+            dR = [np.array([_dR(*ang[c])[j] for c in range(n_cam)]) for j in range(3)]
+            qz = q[:, 2]
+            Jq = np.zeros((len(q), 2, 3))                   # d pred / d q
+            Jq[:, 0, 0] = -f / qz
+            Jq[:, 1, 1] = -f / qz
+            Jq[:, :, 2] = f * q[:, :2] / qz[:, None] ** 2
+            Rt = np.swapaxes(R[cam], 1, 2)
+            Jp = Jq @ Rt                                    # d pred / d X
+            Jc = np.empty((len(q), 2, 6))
+            for j in range(3):
+                dq = np.einsum("nji,nj->ni", dR[j][cam], d)
+                Jc[:, :, j] = np.einsum("nij,nj->ni", Jq, dq)
+            Jc[:, :, 3:] = -Jp
+            Jc[~a] = 0.0
+            Jp = np.where(a[:, None, None], Jp, 0.0)
+            Jp[is_fixed[pt]] = 0.0
+            WJc = Wt @ Jc
+            WJp = Wt @ Jp
+            U = np.zeros((n_cam, 6, 6))
+            np.add.at(U, cam, np.swapaxes(Jc, 1, 2) @ WJc)
+            V = np.zeros((len(pid), 3, 3))
+            np.add.at(V, pt, np.swapaxes(Jp, 1, 2) @ WJp)
+            V[is_fixed] = np.eye(3)
+            Wcp = np.swapaxes(Jc, 1, 2) @ WJp               # (M, 6, 3)
+            rr = np.where(a[:, None], r, 0.0)
+            gc = np.zeros((n_cam, 6))
+            np.add.at(gc, cam, np.einsum("nji,nj->ni", WJc, rr))
+            gp = np.zeros((len(pid), 3))
+            np.add.at(gp, pt, np.einsum("nji,nj->ni", WJp, rr))
+            Vinv = np.linalg.inv(V + 1e-12 * np.eye(3))
+            Y = Wcp @ Vinv[pt]                              # (M, 6, 3)
+            S = np.zeros((n_cam, n_cam, 6, 6))
+            order = np.argsort(pt, kind="stable")
+            spt = pt[order]
+            starts = np.searchsorted(spt, np.arange(len(pid)))
+            lens = np.bincount(spt, minlength=len(pid))
+            for ai in range(int(lens.max())):
+                for bi in range(int(lens.max())):
+                    ok = lens > max(ai, bi)
+                    i = order[starts[ok] + ai]
+                    j = order[starts[ok] + bi]
+                    np.add.at(S, (cam[i], cam[j]), Y[i] @ np.swapaxes(Wcp[j], 1, 2))
+            Sfull = -S.transpose(0, 2, 1, 3).reshape(6 * n_cam, 6 * n_cam)
+            for c in range(n_cam):
+                Sfull[6 * c:6 * c + 6, 6 * c:6 * c + 6] += U[c]
+            rhs = gc.copy()
+            np.add.at(rhs, cam, -np.einsum("nij,nj->ni", Y, gp[pt]))
+            rhs = rhs.reshape(-1)
+            free = ~held
+            dc = np.zeros(6 * n_cam)
+            dc[free] = np.linalg.solve(Sfull[np.ix_(free, free)], rhs[free])
+            dcc = dc.reshape(n_cam, 6)
+            tmp = gp.copy()
+            np.add.at(tmp, pt, -np.einsum("nji,nj->ni", Wcp, dcc[cam]))
+            dX = np.einsum("nij,nj->ni", Vinv, tmp)
+            dX[is_fixed] = 0.0
+            ang += dcc[:, :3]
+            C += dcc[:, 3:]
+            X += dX
+            if np.max(np.abs(dc)) < 1e-11 and np.max(np.abs(dX)) < 1e-9 * max(1.0, np.max(np.abs(X))):
+                break
+        R, d, q, r = residuals()
+        chi = np.einsum("ni,nij,nj->n", r, Wt, r)
+        n_unk = int((~held).sum()) + 3 * int((~is_fixed).sum())
+        dof = 2 * int(active.sum()) - n_unk
+        sigma0 = float(np.sqrt(np.sum(chi[active]) / max(dof, 1)))
+        if rnd == 0:
+            bad = active & (np.sqrt(chi) > 5.0 * max(sigma0, 1e-300))
+            if not np.any(bad):
+                break
+            n_rej = int(bad.sum())
+            active = active & ~bad
+            notes.append(f"joint adjustment: {n_rej} image observations rejected beyond 5 sigma")
+    Q = np.zeros((6 * n_cam, 6 * n_cam))
+    free = ~held
+    Q[np.ix_(free, free)] = np.linalg.inv(Sfull[np.ix_(free, free)])
+    cov = sigma0 ** 2 * Q
+    angle_cov = np.array([cov[6 * c:6 * c + 3, 6 * c:6 * c + 3] for c in range(n_cam)])
+    R = np.array([rotation_matrix(*a) for a in ang])
+    notes.append(f"joint adjustment of the strip: sigma0 {sigma0:.3f}, {int(active.sum())} image "
+                 f"observations, {int((~is_fixed).sum())} points"
+                 + (f", {int(is_fixed.sum())} control points held" if is_fixed.any() else
+                    "; datum: first photo and the first base's length held"))
+    return {"R": R, "C": C, "XYZ": X, "angle_cov": angle_cov, "sigma0": sigma0,
+            "iterations": it, "n_rejected": n_rej, "n_obs": int(active.sum()), "notes": notes}
+
+
+def _draw_strip(so: StripOrientation, out_dir: Path) -> None:
+    import cv2
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    W, H = 1000, 500
+    img = np.full((H, W, 3), 255, np.uint8)
+    pts = so.points_XYZ
+    lo, hi = pts[:, :2].min(0), pts[:, :2].max(0)
+    sc = min((W - 40) / (hi[0] - lo[0] + 1e-12), (H - 60) / (hi[1] - lo[1] + 1e-12))
+    z = pts[:, 2]
+    zn = (z - z.min()) / (np.ptp(z) + 1e-12)
+    step = max(1, len(pts) // 5000)
+    for (x, y), t in zip(pts[::step, :2], zn[::step]):
+        cv2.circle(img, (int(20 + (x - lo[0]) * sc), int(H - 20 - (y - lo[1]) * sc)), 1,
+                   (int(255 * (1 - t)), 80, int(255 * t)), -1)
+    for p, c in zip(so.photos, so.centers):
+        cv2.drawMarker(img, (int(20 + (c[0] - lo[0]) * sc), int(H - 20 - (c[1] - lo[1]) * sc)),
+                       (0, 0, 0), cv2.MARKER_CROSS, 14, 2)
+    cv2.putText(img, f"strip model ({so.levelling}), height as colour, centres +; sigma0 {so.sigma0:.2f}",
+                (10, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+    cv2.imwrite(str(out_dir / "strip_model.png"), img)

@@ -1,0 +1,362 @@
+"""Stage 4: ideal photo coordinates, and their correction to truly vertical photos.
+
+Two steps, both pure functions over arrays:
+
+* :func:`photo_coordinates`: scan pixels -> photo millimetres through each scan's
+  interior orientation, reduced to the principal point and corrected for the
+  certificate's radial distortion; covariances propagated from pixels.
+* :func:`correct_tilts`: the photo coordinates of every observation on the
+  equivalent truly vertical photo of the same projection centre and focal length,
+  with the nadir point as origin and the axes turned about the vertical only (the
+  photo keeps its kappa), plus ``nadir:<image>`` rows for each image's nadir point
+  in its own photo and in its neighbours.
+
+Conventions (those of the contract): a camera-frame ray of an ideal photo point
+``(x, y)`` about the principal point is ``v = (x, y, -f)``; a photo rotation
+``R = Rx(omega) Ry(phi) Rz(kappa)`` takes it into the ground frame (X east, Y north,
+Z up). The equivalent vertical photo has the rotation ``Rz(kappa)``, so a ray ``v``
+of the tilted photo is ``q = Rz(kappa)^T R v`` in the vertical photo's frame and
+its vertical coordinates are ``(-f q_x / q_z, -f q_y / q_z)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.camera import Camera
+from pipeline.geometry import rot_x, rot_y, rot_z
+from pipeline.types import (InteriorOrientation, Observations, PhotoOrientation,
+                            VerticalPhotoCoordinates)
+
+__all__ = ["PhotoCoordinates", "photo_coordinates", "correct_tilts", "NADIR_PREFIX"]
+
+NADIR_PREFIX = "nadir:"
+
+
+@dataclass(frozen=True)
+class PhotoCoordinates:
+    """Ideal photo coordinates of every observation row (output of :func:`photo_coordinates`).
+
+    Rows are those of the :class:`~pipeline.types.Observations` they came from, in
+    the same order. ``xy_mm`` is reduced to the principal point and free of the
+    certificate's radial distortion; ``cov_mm2`` is its 2 x 2 covariance.
+    """
+
+    images: tuple[str, ...]
+    point_id: np.ndarray             # (M,) str
+    image_index: np.ndarray          # (M,) int
+    xy_mm: np.ndarray                # (M, 2) ideal, about the principal point
+    cov_mm2: np.ndarray              # (M, 2, 2)
+    px: np.ndarray                   # (M, 2) the scan pixels they came from
+    focal_mm: float
+    format_mm: np.ndarray            # (2,) the photo format, for drawing and standard positions
+    ios: tuple[InteriorOrientation, ...]  # per image, in strip order
+
+    def __len__(self) -> int:
+        return len(self.point_id)
+
+    def in_image(self, index: int) -> "PhotoCoordinates":
+        """The rows observed in image ``index``."""
+        m = self.image_index == index
+        return PhotoCoordinates(self.images, self.point_id[m], self.image_index[m],
+                                self.xy_mm[m], self.cov_mm2[m], self.px[m], self.focal_mm,
+                                self.format_mm, self.ios)
+
+
+def photo_coordinates(obs: Observations, ios: list[InteriorOrientation],
+                      camera: Camera) -> PhotoCoordinates:
+    """Scan pixels to ideal photo millimetres about the principal point.
+
+    Parameters
+    ----------
+    obs : Observations
+        Image measurements (tie points, ``pp:`` transfers, control/check points).
+    ios : list of InteriorOrientation
+        One per image, in the order of ``obs.images`` (matched by ``io.image``).
+    camera : Camera
+        The calibration certificate (principal point, distortion table).
+
+    Returns
+    -------
+    PhotoCoordinates
+        ``xy_mm = camera.reduce_to_principal_point_mm(io.px_to_mm(px))`` per row, and
+        ``cov_mm2 = J cov_px J^T`` with ``J`` the product of the interior orientation's
+        Jacobian and the (numerically differentiated) distortion correction's.
+
+    Raises
+    ------
+    ValueError
+        When an image has no interior orientation, or a row is not finite.
+    """
+    by_name = {io.image: io for io in ios}
+    missing = [im for im in obs.images if im not in by_name]
+    if missing:
+        raise ValueError(f"photo_coordinates: no interior orientation for image(s) {missing}")
+    ordered = tuple(by_name[im] for im in obs.images)
+    px = np.asarray(obs.px, dtype=float).reshape(-1, 2)
+    cov_px = np.asarray(obs.cov_px, dtype=float).reshape(-1, 2, 2)
+    bad = ~(np.all(np.isfinite(px), axis=1) & np.all(np.isfinite(cov_px), axis=(1, 2)))
+    if np.any(bad):
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"photo_coordinates: observation of {obs.point_id[i]!r} in "
+                         f"{obs.images[obs.image_index[i]]} is not finite")
+    xy = np.empty_like(px)
+    cov = np.empty_like(cov_px)
+    for k, io in enumerate(ordered):
+        m = obs.image_index == k
+        if not np.any(m):
+            continue
+        rec_mm = io.px_to_mm(px[m])
+        xy[m] = camera.reduce_to_principal_point_mm(rec_mm)
+        J = _distortion_jacobian(camera, rec_mm) @ io.jacobian_mm_per_px(px[m])
+        cov[m] = J @ cov_px[m] @ np.swapaxes(J, 1, 2)
+    return PhotoCoordinates(tuple(obs.images), np.asarray(obs.point_id).astype(str),
+                            np.asarray(obs.image_index, dtype=int), xy, cov, px,
+                            float(camera.focal_mm), np.asarray(camera.format_mm, float), ordered)
+
+
+def _distortion_jacobian(camera: Camera, rec_mm: np.ndarray) -> np.ndarray:
+    """d(ideal)/d(recorded) of the distortion correction, (N, 2, 2), by central differences."""
+    h = 1e-4  # mm; the table varies over centimetres, so the error is ~1e-12
+    J = np.empty((len(rec_mm), 2, 2))
+    for j in range(2):
+        d = np.zeros(2)
+        d[j] = h
+        J[:, :, j] = (camera.reduce_to_principal_point_mm(rec_mm + d)
+                      - camera.reduce_to_principal_point_mm(rec_mm - d)) / (2 * h)
+    return J
+
+
+# ---------------------------------------------------------------- tilt correction
+def _to_vertical(T: np.ndarray, xy: np.ndarray, f: float):
+    """Vertical coordinates of tilted ``xy`` under ``q = T v``; with d(xv)/d(xy) and d(xv)/dq."""
+    v = np.column_stack([xy, np.full(len(xy), -f)])
+    q = v @ T.T
+    qz = q[:, 2]
+    xv = -f * q[:, :2] / qz[:, None]
+    dxv_dq = np.zeros((len(xy), 2, 3))
+    dxv_dq[:, 0, 0] = -f / qz
+    dxv_dq[:, 1, 1] = -f / qz
+    dxv_dq[:, :, 2] = f * q[:, :2] / qz[:, None] ** 2
+    return xv, dxv_dq @ T[:, :2], dxv_dq, v
+
+
+def _drot(angle: float, axis: str) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    if axis == "x":
+        return np.array([[0.0, 0, 0], [0, -s, -c], [0, c, -s]])
+    return np.array([[-s, 0, c], [0, 0, 0], [-c, 0, -s]])
+
+
+def correct_tilts(coords: PhotoCoordinates, photos, camera: Camera, *,
+                  include_orientation_uncertainty: bool = True,
+                  debug_dir: Path | None = None) -> VerticalPhotoCoordinates:
+    """Photo coordinates on the equivalent truly vertical photos.
+
+    Parameters
+    ----------
+    coords : PhotoCoordinates
+        Ideal photo coordinates of every observation (:func:`photo_coordinates`).
+    photos : sequence of PhotoOrientation
+        The absolute orientation of every image (same order as ``coords.images``).
+    camera : Camera
+        The certificate (its focal length is the vertical photo's).
+    include_orientation_uncertainty : bool
+        Add the effect of the standard errors of phi and omega to each row's
+        covariance (as a marginal: that error is common to all rows of a photo, which
+        a per-row 2 x 2 covariance cannot express). Kappa's error is left out: it
+        turns a whole bundle, which the radial method determines from the base lines.
+    debug_dir : Path, optional
+        Where to draw each photo's tilt displacement field.
+
+    Returns
+    -------
+    VerticalPhotoCoordinates
+        Every input row transformed, then ``nadir:<image>`` rows: each image's nadir
+        at ``(0, 0)`` of its own photo, and in each neighbour at the image of the
+        vertical below the projection centre (on the radial line along the
+        horizontal base, at the height of the terrain around the nadir, found by a
+        forward intersection of the pair with the corrected rays). ``nadir_px`` is
+        each nadir point in its own scan.
+
+    Raises
+    ------
+    ValueError
+        When ``photos`` does not match the images, or a pair has too few common
+        points to place the nadir points.
+    """
+    photos = tuple(photos)
+    names = tuple(p.image for p in photos)
+    if names != tuple(coords.images):
+        raise ValueError(f"correct_tilts: orientations are for {names}, the coordinates for "
+                         f"{tuple(coords.images)}")
+    f = float(camera.focal_mm)
+    n_img = len(photos)
+    T = [rot_z(p.kappa_rad).T @ p.rotation() for p in photos]
+    xy_v = np.empty_like(coords.xy_mm)
+    cov_v = np.empty_like(coords.cov_mm2)
+    for k, p in enumerate(photos):
+        m = coords.image_index == k
+        if not np.any(m):
+            continue
+        xv, J, dxv_dq, v = _to_vertical(T[k], coords.xy_mm[m], f)
+        xy_v[m] = xv
+        cov = J @ coords.cov_mm2[m] @ np.swapaxes(J, 1, 2)
+        if include_orientation_uncertainty:
+            Rz = rot_z(p.kappa_rad)
+            for dR, s in ((Rz.T @ _drot(p.omega_rad, "x") @ rot_y(p.phi_rad) @ Rz, p.sigma_omega_rad),
+                          (Rz.T @ rot_x(p.omega_rad) @ _drot(p.phi_rad, "y") @ Rz, p.sigma_phi_rad)):
+                g = dxv_dq @ (v @ dR.T)[:, :, None]          # (N, 2, 1)
+                cov = cov + s ** 2 * g @ np.swapaxes(g, 1, 2)
+        cov_v[m] = cov
+    # -- nadir points -------------------------------------------------------
+    nadir_ids, nadir_img, nadir_xy, nadir_cov = [], [], [], []
+    for k, p in enumerate(photos):
+        m = coords.image_index == k
+        floor = np.median(coords.cov_mm2[m], axis=0) if np.any(m) else np.eye(2) * 1e-6
+        c = floor.copy()
+        if include_orientation_uncertainty:
+            # a tilt error moves the nadir against the image content by f * error
+            c = c + np.diag([(f * p.sigma_phi_rad) ** 2, (f * p.sigma_omega_rad) ** 2])
+        nadir_ids.append(NADIR_PREFIX + p.image)
+        nadir_img.append(k)
+        nadir_xy.append(np.zeros(2))
+        nadir_cov.append(c)
+    for k in range(n_img - 1):
+        for src, dst, xy, cov in _nadirs_of_pair(coords, xy_v, cov_v, photos, k, f, camera):
+            nadir_ids.append(NADIR_PREFIX + photos[src].image)
+            nadir_img.append(dst)
+            nadir_xy.append(xy)
+            nadir_cov.append(cov)
+    nadir_px = np.array([_nadir_pixel(coords.ios[k], T[k], f, camera) for k in range(n_img)])
+    out = VerticalPhotoCoordinates(
+        images=tuple(coords.images),
+        point_id=np.concatenate([coords.point_id.astype(object), np.array(nadir_ids, dtype=object)]).astype(str),
+        image_index=np.concatenate([coords.image_index, np.array(nadir_img, dtype=int)]),
+        xy_mm=np.concatenate([xy_v, np.array(nadir_xy).reshape(-1, 2)]),
+        cov_mm2=np.concatenate([cov_v, np.array(nadir_cov).reshape(-1, 2, 2)]),
+        focal_mm=f, nadir_px=nadir_px)
+    if debug_dir is not None:
+        _draw_tilt_fields(coords, xy_v, photos, out, Path(debug_dir))
+    return out
+
+
+def _nadir_pixel(io: InteriorOrientation, T: np.ndarray, f: float, camera: Camera) -> np.ndarray:
+    """The nadir point (vertical origin) in the scan: the tilted image of the ray (0, 0, -f)."""
+    v = T.T @ np.array([0.0, 0.0, -f])
+    xy = -f * v[:2] / v[2]
+    rec = camera.distort_mm((xy + camera.principal_point_mm)[None])
+    return io.mm_to_px(rec)[0]
+
+
+def _nadirs_of_pair(coords, xy_v, cov_v, photos, k, f, camera):
+    """Place the nadir of photo k in photo k+1 and that of k+1 in k.
+
+    The base direction is the one vector perpendicular to the normals of all
+    epipolar planes of the corrected rays (smallest eigenvector), its sign from a
+    positive depth; the heights of the terrain below both centres come from the
+    forward intersection of the pair with this unit base.
+    """
+    a, b = k, k + 1
+    ma = np.flatnonzero(coords.image_index == a)
+    mb = np.flatnonzero(coords.image_index == b)
+    ida, idb = coords.point_id[ma], coords.point_id[mb]
+    common, ia, ib = np.intersect1d(ida, idb, return_indices=True)
+    if len(common) < 5:
+        raise ValueError(f"correct_tilts: only {len(common)} common points in "
+                         f"{photos[a].image} / {photos[b].image}; cannot place the nadir points")
+    ia, ib = ma[ia], mb[ib]
+    Ra, Rb = rot_z(photos[a].kappa_rad), rot_z(photos[b].kappa_rad)
+    da = np.column_stack([xy_v[ia], np.full(len(ia), -f)]) @ Ra.T
+    db = np.column_stack([xy_v[ib], np.full(len(ib), -f)]) @ Rb.T
+    da /= np.linalg.norm(da, axis=1, keepdims=True)
+    db /= np.linalg.norm(db, axis=1, keepdims=True)
+    n = np.cross(da, db)
+    M = n.T @ n
+    evals, evecs = np.linalg.eigh(M)
+    base = evecs[:, 0]
+    # depths of a ray pair with this base; flip when most are negative
+    s, t = _ray_params(da, db, base)
+    if np.median(s) < 0:
+        base = -base
+        s, t = -s, -t
+    good = (s > 0) & (t > 0)
+    P = 0.5 * ((s[:, None] * da) + (base + t[:, None] * db))
+    # cov of the base azimuth: residual variance over the eigen-gap in the horizontal
+    sigma_e2 = evals[0] / max(len(common) - 2, 1)
+    horiz = np.array([-base[1], base[0], 0.0])
+    hn = np.linalg.norm(horiz)
+    var_az = sigma_e2 / max(float(horiz @ M @ horiz) / hn ** 2, 1e-300) if hn > 0 else 0.0
+    out = []
+    for src, dst, xy_src_rows, C_src, C_dst, Rdst, p_dst in (
+            (b, a, xy_v[ib], base, np.zeros(3), Ra, photos[a]),
+            (a, b, xy_v[ia], np.zeros(3), base, Rb, photos[b])):
+        near = good & (np.hypot(xy_src_rows[:, 0], xy_src_rows[:, 1]) < 0.2 * float(np.min(coords.format_mm)))
+        if np.count_nonzero(near) < 3:
+            near = good
+        Z = P[near, 2]
+        z_ground = float(np.median(Z))
+        z_spread = 1.4826 * float(np.median(np.abs(Z - z_ground))) if len(Z) > 1 else 0.0
+        N = C_src.copy()
+        N[2] = z_ground
+        q = Rdst.T @ (N - C_dst)
+        xy = -f * q[:2] / q[2]
+        r = float(np.hypot(*xy))
+        # along the radial line: the spread of the terrain around the nadir; across: base azimuth
+        dq = Rdst.T @ np.array([0.0, 0.0, 1.0])
+        dxy_dz = -f * (dq[:2] * q[2] - q[:2] * dq[2]) / q[2] ** 2
+        e_along = xy / r if r > 0 else np.array([1.0, 0.0])
+        e_across = np.array([-e_along[1], e_along[0]])
+        cov = (np.outer(dxy_dz, dxy_dz) * z_spread ** 2
+               + np.outer(e_across, e_across) * r ** 2 * var_az)
+        cov = cov + np.median(cov_v[coords.image_index == dst], axis=0)
+        if p_dst is not None:
+            cov = cov + np.diag([(f * p_dst.sigma_phi_rad) ** 2, (f * p_dst.sigma_omega_rad) ** 2])
+        out.append((src, dst, xy, cov))
+    return out
+
+
+def _ray_params(da: np.ndarray, db: np.ndarray, base: np.ndarray):
+    """Closest-approach parameters of rays ``s da`` (from 0) and ``base + t db``."""
+    a = np.sum(da * da, 1)
+    b = np.sum(da * db, 1)
+    c = np.sum(db * db, 1)
+    d = da @ base
+    e = db @ base
+    den = a * c - b * b
+    s = (d * c - b * e) / den
+    t = (b * d - a * e) / den
+    return s, t
+
+
+def _draw_tilt_fields(coords, xy_v, photos, vpc, out_dir: Path) -> None:
+    import cv2
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    size = 800
+    half = 0.5 * float(np.max(coords.format_mm))
+    scale = (size / 2 - 20) / half
+    for k, p in enumerate(photos):
+        img = np.full((size, size, 3), 255, np.uint8)
+        m = coords.image_index == k
+        a = coords.xy_mm[m]
+        d = xy_v[m] - a
+        dmax = float(np.max(np.hypot(d[:, 0], d[:, 1]))) if len(d) else 0.0
+        gain = (0.06 * size / (dmax * scale)) if dmax > 0 else 1.0
+        step = max(1, len(a) // 600)
+        for (x, y), (dx, dy) in zip(a[::step], d[::step]):
+            p0 = (int(size / 2 + x * scale), int(size / 2 - y * scale))
+            p1 = (int(size / 2 + (x + gain * dx) * scale), int(size / 2 - (y + gain * dy) * scale))
+            cv2.arrowedLine(img, p0, p1, (160, 60, 0), 1, tipLength=0.25)
+        nm = (vpc.image_index == k) & np.char.startswith(vpc.point_id.astype(str), NADIR_PREFIX)
+        for (x, y) in vpc.xy_mm[nm]:
+            cv2.drawMarker(img, (int(size / 2 + x * scale), int(size / 2 - y * scale)),
+                           (0, 0, 220), cv2.MARKER_CROSS, 14, 2)
+        cv2.putText(img, f"{p.image}: tilt displacement x{gain:.0f} (max {dmax * 1000:.0f} um)",
+                    (10, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+        cv2.putText(img, f"omega {p.omega_rad:+.5f} phi {p.phi_rad:+.5f} kappa {p.kappa_rad:+.4f} rad",
+                    (10, 40), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+        cv2.imwrite(str(out_dir / f"tilt_{k:03d}_{Path(p.image).stem}.png"), img)

@@ -1,0 +1,301 @@
+"""Stage 3: y-parallax, relative orientation and the strip's tilts, against known truth.
+
+The strips here are simulated analytically (cameras of known rotation over a height
+field, points projected with the certificate's distortion and a per-scan interior
+orientation, Gaussian noise added), so every figure is compared with the true
+geometry, never with the code's own earlier output. The rendered strips of the
+renderer are used in ``test_parallax_rendered`` below when ``pipeline.synth`` exists.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.camera import camera_from_dict
+from pipeline.geometry import rot_z, rotation_angles, rotation_matrix
+from pipeline.stages.parallax import (orient_strip, relative_orientation, y_parallax_mm)
+from pipeline.stages.tilt import photo_coordinates
+from pipeline.types import ControlPoint, InteriorOrientation, Observations
+
+CAMERA = {"name": "sim RC10", "focal_length_mm": 153.0, "principal_point_mm": [0.01, -0.02],
+          "format_mm": [230.0, 230.0],
+          "fiducials_mm": {"1": [-106, -106], "2": [106, 106], "3": [-106, 106], "4": [106, -106]},
+          "radial_distortion": {"r_mm": [0, 20, 40, 60, 80, 100, 120, 140, 150],
+                                "dr_um": [0, 1.2, 2.0, 1.1, -0.8, -2.4, -1.9, 0.7, 2.5]}}
+PIXEL_UM = 20.0
+
+
+def terrain(X, Y, relief_m):
+    return relief_m * (0.5 * np.sin(X / 700.0) * np.cos(Y / 500.0)
+                       + 0.3 * np.sin((X + 2 * Y) / 300.0) + 2e-4 * X)
+
+
+class SimStrip:
+    """A strip of vertical-ish photos over a height field, with its truth.
+
+    ``photos[k] = (omega, phi, kappa, C)``; ``points`` id -> XYZ; observations of
+    tie points (``t<pair>_<i>``, ``n_per_pair`` per overlap) with ``noise_px``
+    and of control/check points (``G..``) with ``ctrl_noise_px``.
+    """
+
+    def __init__(self, n_photos=4, tilt_deg=1.0, relief_m=60.0, n_per_pair=2500,
+                 noise_px=0.09, ctrl_noise_px=0.1, seed=0, with_z=True, blunder_frac=0.0):
+        rng = np.random.default_rng(seed)
+        self.camera = cam = camera_from_dict(CAMERA)
+        f = cam.focal_mm
+        H = 1500.0
+        base = 0.4 * 230.0 * H / f
+        self.photos = []
+        for k in range(n_photos):
+            w, p = np.deg2rad(rng.uniform(-tilt_deg, tilt_deg, 2))
+            kap = np.deg2rad(rng.uniform(-2, 2))
+            C = np.array([k * base + rng.normal(0, 20), rng.normal(0, 20), H + rng.normal(0, 15)])
+            self.photos.append((w, p, kap, C))
+        npx = 230e3 / PIXEL_UM
+        self.ios = []
+        for k in range(n_photos):
+            rot = np.deg2rad(rng.uniform(-1, 1))
+            s = PIXEL_UM * 1e-3
+            A = s * np.array([[np.cos(rot), np.sin(rot)], [np.sin(rot), -np.cos(rot)]])
+            M = np.eye(3)
+            M[:2, :2] = A
+            M[:2, 2] = -A @ (npx / 2 + rng.normal(0, 3, 2))
+            self.ios.append(InteriorOrientation(f"{k + 1:03d}.tif", "affine", M, (), 0.0, 0.0,
+                                                (PIXEL_UM, PIXEL_UM)))
+        pts = {}
+        for k in range(n_photos - 1):
+            cx = 0.5 * (self.photos[k][3][0] + self.photos[k + 1][3][0])
+            m = int(1.9 * n_per_pair)
+            P = np.column_stack([rng.uniform(cx - 700, cx + 700, m), rng.uniform(-850, 850, m)])
+            P = np.column_stack([P, terrain(P[:, 0], P[:, 1], relief_m)])
+            inside = np.all([np.all(np.abs(self.ideal(j, P)) < 112, axis=1) for j in (k, k + 1)], axis=0)
+            for i, Pi in enumerate(P[inside][:n_per_pair]):
+                pts[f"t{k}_{i}"] = Pi
+        self.control = []
+        xs = np.linspace(self.photos[0][3][0], self.photos[-1][3][0], n_photos)
+        for i, x in enumerate(xs):
+            for j, y in enumerate((-600.0, 600.0)):
+                pid = f"G{i}{j}"
+                pts[pid] = np.array([x, y, terrain(x, y, relief_m)])
+                role = "check" if (i + j) % 3 == 0 else "control"
+                self.control.append(ControlPoint(pid, x, y, pts[pid][2] if with_z else None, role))
+        self.points = pts
+        ids_all = np.array(list(pts))
+        P_all = np.array(list(pts.values()))
+        ids, img, px = [], [], []
+        for k in range(n_photos):
+            xy = self.ideal(k, P_all)
+            ok = np.all(np.abs(xy) < 112, axis=1)
+            ids.append(ids_all[ok])
+            img.append(np.full(ok.sum(), k))
+            px.append(self.ios[k].mm_to_px(cam.distort_mm(xy[ok] + cam.principal_point_mm)))
+        ids, img, px = np.concatenate(ids), np.concatenate(img), np.concatenate(px)
+        self.px_true = px.copy()
+        sig = np.where(np.char.startswith(ids.astype(str), "G"), ctrl_noise_px, noise_px)
+        px = px + rng.normal(0.0, 1.0, px.shape) * sig[:, None]
+        self.blunder = np.zeros(len(ids), bool)
+        if blunder_frac > 0:
+            tie = np.flatnonzero(~np.char.startswith(ids.astype(str), "G"))
+            bad = rng.choice(tie, int(blunder_frac * len(tie)), replace=False)
+            px[bad] += rng.choice([-1, 1], (len(bad), 2)) * rng.uniform(3, 8, (len(bad), 2))
+            self.blunder[bad] = True
+        sig_cov = np.where(sig > 0, sig, 0.09)  # noise-free data still carry a nominal weight
+        cov = (sig_cov ** 2)[:, None, None] * np.eye(2)[None]
+        self.obs = Observations(tuple(io.image for io in self.ios), ids, img, px, cov)
+
+    def rotation(self, k):
+        w, p, kap, _ = self.photos[k]
+        return rotation_matrix(w, p, kap)
+
+    def ideal(self, k, P):
+        """Ideal photo coordinates (mm about the principal point) of ground points P."""
+        q = (np.asarray(P) - self.photos[k][3]) @ self.rotation(k)
+        return -self.camera.focal_mm * q[:, :2] / q[:, 2:3]
+
+
+def rotation_error_rad(R_est, R_true):
+    dR = R_est.T @ R_true
+    return float(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1.0, 1.0)))
+
+
+def relative_truth(sim, k):
+    return sim.rotation(k).T @ sim.rotation(k + 1)
+
+
+def small_angles(R):
+    """(rx, ry, rz) of a small rotation, rad."""
+    return np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2
+
+
+@pytest.fixture(scope="module")
+def nominal():
+    sim = SimStrip(seed=1)
+    coords = photo_coordinates(sim.obs, sim.ios, sim.camera)
+    ros = [relative_orientation(coords, k, k + 1) for k in range(len(sim.photos) - 1)]
+    return sim, coords, ros
+
+
+# ---------------------------------------------------------------- the y-parallax itself
+def test_y_parallax_gradient_matches_numerical_differentiation():
+    rng = np.random.default_rng(3)
+    xl, xr = rng.uniform(-100, 100, (20, 2)), rng.uniform(-100, 100, (20, 2))
+    R = rotation_matrix(0.02, -0.03, 0.05)
+    b = np.array([0.99, 0.05, -0.03])
+    _, G = y_parallax_mm(xl, xr, R, b, 153.0, grad=True)
+    h = 1e-5
+    for j in range(4):
+        d = np.zeros((20, 4))
+        d[:, j] = h
+        num = (y_parallax_mm(xl + d[:, :2], xr + d[:, 2:], R, b, 153.0)
+               - y_parallax_mm(xl - d[:, :2], xr - d[:, 2:], R, b, 153.0)) / (2 * h)
+        np.testing.assert_allclose(G[:, j], num, rtol=1e-6, atol=1e-9)
+
+
+def test_y_parallax_vanishes_exactly_on_coplanar_rays_and_only_there():
+    sim = SimStrip(n_photos=2, n_per_pair=300, noise_px=0.0, seed=4)
+    P = np.array([sim.points[k] for k in sim.points if k.startswith("t")])
+    xl, xr = sim.ideal(0, P), sim.ideal(1, P)
+    R = relative_truth(sim, 0)
+    b = sim.rotation(0).T @ (sim.photos[1][3] - sim.photos[0][3])
+    assert np.max(np.abs(y_parallax_mm(xl, xr, R, b, 153.0))) < 1e-10
+    # a wrong rotation of 1e-4 rad about the base leaves ~ f * 1e-4 = 15 um of y-parallax
+    Rw = R @ rotation_matrix(1e-4, 0, 0)
+    assert np.sqrt(np.mean(y_parallax_mm(xl, xr, Rw, b, 153.0) ** 2)) > 10e-3
+
+
+# ---------------------------------------------------------------- one pair
+def test_relative_orientation_is_exact_without_noise():
+    sim = SimStrip(n_photos=2, n_per_pair=400, noise_px=0.0, ctrl_noise_px=0.0, tilt_deg=3.0, seed=5)
+    coords = photo_coordinates(sim.obs, sim.ios, sim.camera)
+    ro = relative_orientation(coords, 0, 1)
+    assert rotation_error_rad(ro.rotation, relative_truth(sim, 0)) < 1e-9
+    b_true = sim.rotation(0).T @ (sim.photos[1][3] - sim.photos[0][3])
+    np.testing.assert_allclose(ro.base_unit, b_true / np.linalg.norm(b_true), atol=1e-9)
+    assert ro.y_parallax_rms_um < 1e-6
+    # the iterated six-point von Gruber solution is exact on exact data, too
+    assert ro.von_gruber["difference_to_least_squares_rad"] < 1e-8
+
+
+def test_nominal_pairs_relative_rotation_and_precision(nominal):
+    sim, coords, ros = nominal
+    sigma_mm = 0.09 * PIXEL_UM * 1e-3
+    for k, ro in enumerate(ros):
+        dR = ro.rotation.T @ relative_truth(sim, k)
+        err = small_angles(dR)
+        assert np.linalg.norm(err) < 5e-5, (k, err)
+        # the rotation error is consistent with the reported standard errors
+        sd = np.sqrt(np.diag(ro.covariance))[2:]
+        assert np.all(np.abs(err) < 3.5 * sd + 1e-7), (k, err, sd)
+        # the residual y-parallax is what two points measured at sigma_mm each predict
+        assert 0.9 < ro.sigma0 < 1.1
+        expected_um = 1e3 * np.sqrt(2) * sigma_mm
+        assert abs(ro.y_parallax_rms_um / expected_um - 1) < 0.1, ro.y_parallax_rms_um
+        # before the orientation the y-parallax is far larger (tilts of ~1 degree)
+        assert np.sqrt(np.mean(ro.y_parallax_before_um ** 2)) > 50 * ro.y_parallax_rms_um
+        assert ro.parameters == ("by", "bz", "omega", "phi", "kappa")
+        assert ro.covariance.shape == (5, 5) and len(ro.values) == 5
+        # the von Gruber cross-check agrees to what six points can give
+        assert ro.von_gruber["difference_to_least_squares_rad"] < 5e-4
+        assert len(ro.von_gruber["point_id"]) == 6
+
+
+def test_relative_orientation_standard_errors_by_monte_carlo():
+    """The reported standard errors match the scatter over independent noise draws."""
+    errs, sds = [], []
+    for seed in range(12):
+        sim = SimStrip(n_photos=2, n_per_pair=600, seed=100 + seed)
+        coords = photo_coordinates(sim.obs, sim.ios, sim.camera)
+        ro = relative_orientation(coords, 0, 1)
+        errs.append(small_angles(ro.rotation.T @ relative_truth(sim, 0)))
+        sds.append(np.sqrt(np.diag(ro.covariance))[2:])
+    z = np.array(errs) / np.array(sds)
+    # chi-square of 36 normalised errors: 36 +- 8.5; a wrong scale of 1.5 would give 81
+    assert 15 < float(np.sum(z ** 2)) < 62, z
+
+
+def test_blunders_are_removed_and_reported():
+    sim = SimStrip(n_photos=2, n_per_pair=1500, blunder_frac=0.03, seed=7)
+    coords = photo_coordinates(sim.obs, sim.ios, sim.camera)
+    ro = relative_orientation(coords, 0, 1)
+    bad_ids = set(sim.obs.point_id[sim.blunder])
+    is_bad = np.isin(ro.point_id, list(bad_ids))
+    # blunders that show as y-parallax (>= 4 sigma of it) are found; few good points are lost
+    big = is_bad & (np.abs(ro.y_parallax_after_um) > 4 * 1e3 * np.sqrt(2) * 0.09 * PIXEL_UM * 1e-3)
+    assert np.all(~ro.inlier[big])
+    assert np.count_nonzero(~ro.inlier & ~is_bad) <= 3
+    assert rotation_error_rad(ro.rotation, relative_truth(sim, 0)) < 5e-5
+    assert 0.9 < ro.sigma0 < 1.1
+
+
+def test_pair_with_too_few_points_raises_naming_the_pair():
+    sim = SimStrip(n_photos=2, n_per_pair=5, seed=8)
+    coords = photo_coordinates(sim.obs, sim.ios, sim.camera)
+    with pytest.raises(ValueError, match="001.tif / 002.tif"):
+        relative_orientation(coords, 0, 1)
+
+
+def test_debug_images_are_written(tmp_path):
+    sim = SimStrip(n_photos=2, n_per_pair=300, seed=9)
+    coords = photo_coordinates(sim.obs, sim.ios, sim.camera)
+    relative_orientation(coords, 0, 1, debug_dir=tmp_path)
+    assert (tmp_path / "parallax_001_002.png").stat().st_size > 1000
+    assert (tmp_path / "residuals_001_002.png").stat().st_size > 500
+
+
+# ---------------------------------------------------------------- the strip
+def _check_strip(sim, so, tol_rad, n_sigma=3.0):
+    for k, p in enumerate(so.photos):
+        w, ph, kap, _ = sim.photos[k]
+        dw, dp = p.omega_rad - w, p.phi_rad - ph
+        assert abs(dw) < tol_rad and abs(dp) < tol_rad, (p.image, dw, dp)
+        assert abs(dw) < n_sigma * p.sigma_omega_rad, (p.image, dw, p.sigma_omega_rad)
+        assert abs(dp) < n_sigma * p.sigma_phi_rad, (p.image, dp, p.sigma_phi_rad)
+        assert abs(p.kappa_rad - kap) < max(tol_rad, n_sigma * p.sigma_kappa_rad)
+
+
+def test_nominal_strip_tilts_with_height_control(nominal, tmp_path):
+    sim, coords, ros = nominal
+    so = orient_strip(coords, ros, sim.control, debug_dir=tmp_path)
+    assert so.levelling == "control"
+    assert all(p.levelling == "control" for p in so.photos)
+    assert any("3D similarity" in n for n in so.notes)
+    _check_strip(sim, so, 3e-4)
+    assert 0.9 < so.sigma0 < 1.1
+    # centres in ground metres
+    C_true = np.array([p[3] for p in sim.photos])
+    assert np.max(np.abs(so.centers - C_true)) < 1.0
+    assert (tmp_path / "strip_model.png").is_file()
+
+
+def test_hard_strip_three_degree_tilts_strong_relief():
+    sim = SimStrip(n_photos=4, tilt_deg=3.0, relief_m=250.0, seed=11)
+    coords = photo_coordinates(sim.obs, sim.ios, sim.camera)
+    ros = [relative_orientation(coords, k, k + 1) for k in range(3)]
+    for k, ro in enumerate(ros):
+        assert rotation_error_rad(ro.rotation, relative_truth(sim, k)) < 5e-5
+    so = orient_strip(coords, ros, sim.control)
+    _check_strip(sim, so, 4e-4)
+
+
+def test_terrain_plane_levelling_without_height_control():
+    sim = SimStrip(n_photos=4, relief_m=4.0, with_z=False, seed=12)
+    coords = photo_coordinates(sim.obs, sim.ios, sim.camera)
+    ros = [relative_orientation(coords, k, k + 1) for k in range(3)]
+    so = orient_strip(coords, ros, sim.control)
+    assert so.levelling == "terrain-plane"
+    assert any("best-fitting plane of the terrain" in n for n in so.notes)
+    assert any("relative to the strip's first photo" in n for n in so.notes)
+    # kappa is relative to the first photo: compare in that azimuth
+    Raz = rot_z(-sim.photos[0][2])
+    for k, p in enumerate(so.photos):
+        w, ph, kap = rotation_angles(Raz @ sim.rotation(k))
+        assert abs(p.omega_rad - w) < 1e-3 and abs(p.phi_rad - ph) < 1e-3, (k, p.omega_rad - w, p.phi_rad - ph)
+        assert abs(p.kappa_rad - kap) < 1e-3
+    assert so.photos[0].kappa_rad == pytest.approx(0.0, abs=1e-12)
+
+
+def test_strip_rejects_mismatched_relative_orientations(nominal):
+    sim, coords, ros = nominal
+    with pytest.raises(ValueError, match="relative orientation"):
+        orient_strip(coords, ros[::-1], sim.control)

@@ -1,0 +1,142 @@
+"""Stage 4: photo coordinates and the tilt correction, against known truth.
+
+Uses the analytic strips of ``test_parallax`` (cameras of known rotation over a
+height field). The central claim: after the correction the radial directions
+from each nadir point to the control and check points agree with the true ground
+azimuths within what the image precision (and the reported tilt precision)
+predicts, for tilted photos; without the correction they do not.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.geometry import rot_z
+from pipeline.stages.parallax import orient_strip, relative_orientation
+from pipeline.stages.tilt import correct_tilts, photo_coordinates
+from pipeline.types import PhotoOrientation
+
+from test_parallax import PIXEL_UM, SimStrip
+
+
+def true_photos(sim, sigma_rad=0.0):
+    return [PhotoOrientation(io.image, w, p, k, sigma_rad, sigma_rad, sigma_rad, "control")
+            for io, (w, p, k, _) in zip(sim.ios, sim.photos)]
+
+
+def true_vertical(sim, k, P, kappa):
+    """Truth: coordinates of ground points P on the vertical photo at C_k with azimuth kappa."""
+    q = (np.asarray(P) - sim.photos[k][3]) @ rot_z(kappa)
+    return -sim.camera.focal_mm * q[:, :2] / q[:, 2:3]
+
+
+def test_photo_coordinates_are_the_ideal_coordinates():
+    sim = SimStrip(n_photos=2, n_per_pair=200, noise_px=0.0, ctrl_noise_px=0.0, seed=21)
+    pc = photo_coordinates(sim.obs, sim.ios, sim.camera)
+    for k in range(2):
+        m = pc.image_index == k
+        P = np.array([sim.points[i] for i in pc.point_id[m]])
+        np.testing.assert_allclose(pc.xy_mm[m], sim.ideal(k, P), atol=1e-9)
+    # 0.09 px at 20 um is 1.8 um: the covariance carries the pixel size
+    sd_um = 1e3 * np.sqrt(pc.cov_mm2[:, 0, 0])
+    assert np.allclose(sd_um, 0.09 * PIXEL_UM, rtol=2e-3)
+
+
+def test_photo_coordinates_name_the_missing_interior_orientation():
+    sim = SimStrip(n_photos=2, n_per_pair=50, seed=22)
+    with pytest.raises(ValueError, match="002.tif"):
+        photo_coordinates(sim.obs, sim.ios[:1], sim.camera)
+
+
+def test_correction_with_true_tilts_gives_the_true_vertical_photo():
+    sim = SimStrip(n_photos=3, n_per_pair=300, tilt_deg=3.0, relief_m=200.0, noise_px=0.0,
+                   ctrl_noise_px=0.0, seed=23)
+    pc = photo_coordinates(sim.obs, sim.ios, sim.camera)
+    photos = true_photos(sim)
+    v = correct_tilts(pc, photos, sim.camera)
+    for k, p in enumerate(photos):
+        m = (v.image_index == k) & ~np.char.startswith(v.point_id.astype(str), "nadir:")
+        P = np.array([sim.points[i] for i in v.point_id[m]])
+        np.testing.assert_allclose(v.xy_mm[m], true_vertical(sim, k, P, p.kappa_rad), atol=1e-9)
+        # the nadir point in the scan is the image of the plumb line through the centre
+        C = sim.photos[k][3]
+        ideal = sim.ideal(k, (C - [0, 0, 1000.0])[None])
+        px = sim.ios[k].mm_to_px(sim.camera.distort_mm(ideal + sim.camera.principal_point_mm))
+        np.testing.assert_allclose(v.nadir_px[k], px[0], atol=1e-6)
+        # own nadir at the origin; the neighbours' nadirs exactly on the radial line of the base
+        own = v.xy_mm[(v.image_index == k) & (v.point_id == f"nadir:{p.image}")]
+        np.testing.assert_allclose(own, [[0.0, 0.0]])
+        for j in (k - 1, k + 1):
+            if not 0 <= j < len(photos):
+                continue
+            row = (v.image_index == k) & (v.point_id == f"nadir:{photos[j].image}")
+            assert row.sum() == 1
+            xy = v.xy_mm[row][0]
+            d = sim.photos[j][3] - C
+            az_true = np.arctan2(d[1], d[0]) - p.kappa_rad
+            assert abs(np.angle(np.exp(1j * (np.arctan2(xy[1], xy[0]) - az_true)))) < 1e-7
+            # and near where the plumb line meets the terrain (within the relief's effect)
+            Z = [sim.points[i][2] for i in sim.points]
+            N = np.array([[sim.photos[j][3][0], sim.photos[j][3][1], np.median(Z)]])
+            assert np.linalg.norm(xy - true_vertical(sim, k, N, p.kappa_rad)[0]) < 15.0
+
+
+def test_propagated_covariance_matches_monte_carlo():
+    sim = SimStrip(n_photos=2, n_per_pair=50, tilt_deg=3.0, seed=24)
+    pc = photo_coordinates(sim.obs, sim.ios, sim.camera)
+    photos = true_photos(sim, sigma_rad=2e-4)
+    v = correct_tilts(pc, photos, sim.camera)
+    rng = np.random.default_rng(0)
+    i = int(np.argmax(np.hypot(*pc.xy_mm.T)))       # a corner point: largest effects
+    k = pc.image_index[i]
+    draws = []
+    for _ in range(3000):
+        xy = pc.xy_mm[i] + rng.multivariate_normal(np.zeros(2), pc.cov_mm2[i])
+        w, p, kap = [photos[k].omega_rad + 2e-4 * rng.normal(), photos[k].phi_rad + 2e-4 * rng.normal(),
+                     photos[k].kappa_rad]
+        one = PhotoOrientation(photos[k].image, w, p, kap, 0, 0, 0, "control")
+        pc1 = type(pc)(pc.images[k:k + 1], pc.point_id[i:i + 1], np.zeros(1, int), xy[None],
+                       pc.cov_mm2[i:i + 1], pc.px[i:i + 1], pc.focal_mm, pc.format_mm, pc.ios[k:k + 1])
+        draws.append(correct_tilts(pc1, [one], sim.camera, include_orientation_uncertainty=False).xy_mm[0])
+    emp = np.cov(np.array(draws).T)
+    np.testing.assert_allclose(np.sqrt(np.diag(v.cov_mm2[i])), np.sqrt(np.diag(emp)), rtol=0.06)
+
+
+def _directions(sim, v, photos):
+    """Normalised errors of the radial directions to the control/check points, per photo."""
+    z_all, err_all = [], []
+    for k, p in enumerate(photos):
+        m = (v.image_index == k) & np.char.startswith(v.point_id.astype(str), "G")
+        P = np.array([sim.points[i] for i in v.point_id[m]])
+        d = P - sim.photos[k][3]
+        az_true = np.arctan2(d[:, 1], d[:, 0]) - p.kappa_rad
+        xy = v.xy_mm[m]
+        err = np.angle(np.exp(1j * (np.arctan2(xy[:, 1], xy[:, 0]) - az_true)))
+        g = np.column_stack([-xy[:, 1], xy[:, 0]]) / np.sum(xy ** 2, 1)[:, None]
+        sd = np.sqrt(np.einsum("ni,nij,nj->n", g, v.cov_mm2[m], g))
+        z_all.append(err / sd)
+        err_all.append(err)
+    return np.concatenate(z_all), np.concatenate(err_all)
+
+
+def test_radial_directions_of_tilted_photos_agree_with_truth_after_correction(tmp_path):
+    sim = SimStrip(n_photos=4, tilt_deg=2.0, relief_m=150.0, seed=25)
+    pc = photo_coordinates(sim.obs, sim.ios, sim.camera)
+    ros = [relative_orientation(pc, k, k + 1) for k in range(3)]
+    so = orient_strip(pc, ros, sim.control)
+    v = correct_tilts(pc, so.photos, sim.camera, debug_dir=tmp_path)
+    z, err = _directions(sim, v, so.photos)
+    assert len(z) >= 16
+    # within what the precision predicts: chi-square-like RMS and no outlier
+    assert np.sqrt(np.mean(z ** 2)) < 1.6, z
+    assert np.max(np.abs(z)) < 4.0, z
+    # with the true tilts, only the image noise is left (0.1 px over ~50-150 mm)
+    zt, errt = _directions(sim, correct_tilts(pc, true_photos(sim), sim.camera,
+                                              include_orientation_uncertainty=False), true_photos(sim))
+    assert np.sqrt(np.mean(zt ** 2)) < 1.6 and np.max(np.abs(zt)) < 4.0, zt
+    # the test can fail: the uncorrected (tilted) coordinates are far off
+    raw = type(v)(v.images, pc.point_id, pc.image_index, pc.xy_mm, pc.cov_mm2, v.focal_mm, v.nadir_px)
+    zr, errr = _directions(sim, raw, true_photos(sim))
+    assert np.max(np.abs(errr)) > 30 * np.max(np.abs(err))
+    assert len(list(tmp_path.glob("tilt_*.png"))) == 4
