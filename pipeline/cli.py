@@ -3,19 +3,145 @@
 from __future__ import annotations
 
 import argparse
+import json
+import logging
 import sys
+from pathlib import Path
 
 from pipeline import __version__
+
+STAGES = ("fiducials", "tiepoints", "parallax", "tilt", "strip")
+
+EPILOG_RUN = """\
+example:
+  radtri run flight_1957/scans --out flight_1957/results --debug --workers 2
+
+  SCANS_DIR holds camera.json, the scans (001.tif 002.tif ...; natural sort order
+  is the strip order unless --order names another), and optionally control.csv
+  and measurements.csv. A folder of such folders is processed folder by folder
+  into OUT_DIR/<folder>. OUT_DIR gets report.json, points.csv, tiepoints.csv,
+  report.html and debug/<stage>/. A rerun reuses every cached result whose inputs
+  did not change. Exit status 0 when everything was processed, 1 when any scan,
+  pair or input row failed (the report says what and why), 2 for a usage error.
+"""
+
+EPILOG_MAIN = """\
+commands:
+  run     process a folder of scans (or a folder of such folders)
+  demo    run the whole pipeline on the bundled synthetic strip
+  render  render a synthetic strip with known truth (for tests and trials)
+
+example:
+  radtri demo --out demo-results        # then open demo-results/report.html
+  radtri run scans/ --out results/ --debug
+"""
+
+
+def _workers(text: str) -> int:
+    n = int(text)
+    if n < 1:
+        raise argparse.ArgumentTypeError("must be 1 or more")
+    return n
+
+
+def _add_run_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--debug", action="store_true",
+                   help="write each stage's debug images into OUT_DIR/debug/<stage>/")
+    p.add_argument("--workers", type=_workers, default=1, metavar="N",
+                   help="process scans and pairs on N local processes (default 1)")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
+                   help="where the least-squares matching runs (default cpu)")
+    p.add_argument("--method", choices=("network", "sequential"), default="network",
+                   help="ground adjustment: simultaneous direction network (default) or Hallert's "
+                        "sequential pair, strip and transformation")
+    p.add_argument("--only", choices=STAGES, metavar="STAGE",
+                   help=f"stop after STAGE ({', '.join(STAGES)}); earlier stages come from the "
+                        "cache or are computed")
+    p.add_argument("--from", dest="from_stage", choices=STAGES, metavar="STAGE",
+                   help="recompute STAGE and every later one even when cached")
+    p.add_argument("--no-cache", action="store_true", help="ignore and do not write the cache")
+    verb = p.add_mutually_exclusive_group()
+    verb.add_argument("-q", "--quiet", action="store_true", help="print only what failed")
+    verb.add_argument("-v", "--verbose", action="store_true", help="print details (tracebacks of failures)")
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="radtri",
-        description="Analytical radial triangulation of a strip of scanned aerial film "
-                    "photographs (after B. Hallert, 1957).")
+        description="Analytical radial triangulation of a strip of scanned aerial film photographs "
+                    "(after B. Hallert, 1957): fiducial marks and interior orientation, sub-pixel tie "
+                    "points, y-parallaxes and the tilts phi and omega, tilt correction, and the radial "
+                    "intersection, strip formation and ground adjustment with standard errors.",
+        epilog=EPILOG_MAIN, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="version", version=f"radtri {__version__}")
-    parser.add_subparsers(dest="command")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    run = sub.add_parser("run", help="process a folder of scans into a results folder",
+                         description="Triangulate one strip of scans (or each strip of a folder of "
+                                     "strip folders) into a results folder.",
+                         epilog=EPILOG_RUN, formatter_class=argparse.RawDescriptionHelpFormatter)
+    run.add_argument("scans_dir", metavar="SCANS_DIR", type=Path)
+    run.add_argument("--out", dest="out_dir", metavar="OUT_DIR", type=Path, required=True)
+    run.add_argument("--order", metavar="FILE", type=Path,
+                     help="strip order: a text file with one scan name a line (default: natural "
+                          "sort order of the file names)")
+    _add_run_options(run)
+
+    demo = sub.add_parser("demo", help="run the whole pipeline on the bundled synthetic strip",
+                          description="Run the whole pipeline on the bundled synthetic strip "
+                                      "(fixtures/) and compare with its truth.",
+                          epilog="example:\n  radtri demo --out demo-results",
+                          formatter_class=argparse.RawDescriptionHelpFormatter)
+    demo.add_argument("--out", dest="out_dir", metavar="DIR", type=Path, default=Path("radtri-demo"),
+                      help="results folder (default ./radtri-demo)")
+    _add_run_options(demo)
+
+    render = sub.add_parser("render", help="render a synthetic strip with known truth",
+                            description="Render a named synthetic case into OUT: OUT/scans (a project "
+                                        "folder per the contract) and OUT/truth.json.",
+                            epilog="example:\n  radtri render nominal /tmp/nominal --seed 1 --set n_photos=6",
+                            formatter_class=argparse.RawDescriptionHelpFormatter)
+    render.add_argument("case", metavar="CASE", nargs="?", help="case name (see --list)")
+    render.add_argument("out", metavar="OUT", type=Path, nargs="?")
+    render.add_argument("--seed", type=int, default=0)
+    render.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a case parameter (VALUE read as JSON when it parses, else text); "
+                             "repeatable")
+    render.add_argument("--list", action="store_true", help="list the named cases")
     return parser
+
+
+def _configure_logging(args) -> None:
+    level = logging.ERROR if getattr(args, "quiet", False) else (
+        logging.DEBUG if getattr(args, "verbose", False) else logging.INFO)
+    logger = logging.getLogger("radtri")
+    logger.handlers.clear()
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname).1s %(message)s", "%H:%M:%S"))
+    logger.addHandler(handler)
+    logger.setLevel(level)
+    logger.propagate = False
+
+
+def _options(args):
+    from pipeline.batch import RunOptions
+
+    return RunOptions(out_dir=args.out_dir, debug=args.debug, workers=args.workers, device=args.device,
+                      order_file=getattr(args, "order", None), only=args.only,
+                      from_stage=args.from_stage, method=args.method, use_cache=not args.no_cache)
+
+
+def _parse_overrides(items: list[str], parser) -> dict:
+    out = {}
+    for item in items:
+        if "=" not in item:
+            parser.error(f"--set {item!r}: expected KEY=VALUE")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k.strip()] = v
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -24,7 +150,26 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
-    return 0
+    _configure_logging(args)
+    if args.command == "run":
+        from pipeline.batch import run
+
+        if not args.scans_dir.is_dir():
+            parser.error(f"SCANS_DIR {args.scans_dir}: no such folder")
+        return run(args.scans_dir, _options(args))
+    if args.command == "demo":
+        from pipeline.batch import run_demo
+
+        return run_demo(_options(args))
+    if args.command == "render":
+        from pipeline.batch import render_command
+
+        overrides = _parse_overrides(args.overrides, parser)
+        if not args.list and (args.case is None or args.out is None):
+            parser.error("render needs CASE and OUT (or --list)")
+        return render_command(args.case, args.out, args.seed, overrides, list_cases=args.list)
+    parser.print_help()
+    return 2
 
 
 if __name__ == "__main__":

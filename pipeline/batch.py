@@ -1,0 +1,606 @@
+"""The one orchestrator: the five stages over a project folder.
+
+``run(path, options)`` processes a scan folder (or a folder of such folders) into
+a results folder:
+
+1. ``fiducials``  per scan: interior orientation (parallel over scans);
+2. ``tiepoints``  per consecutive pair: matching (parallel over pairs), then the
+   merge into tracks;
+3. ``parallax``   photo coordinates, the relative orientation of every pair, the
+   tilts of the strip;
+4. ``tilt``       image coordinates on the equivalent vertical photos;
+5. ``strip``      the radial triangulation and the ground adjustment.
+
+Every unit of work (a scan, a pair, a global step) is cached in the results
+folder under a key of all its inputs, parameters and the code of its stage, so a
+rerun with nothing changed does no stage work, and a changed scan redoes only its
+scan, its two pairs and the global steps. A scan or a pair that fails is recorded
+with its reason and the batch goes on with the rest: the strip is cut at failed
+scans and pairs and its longest connected part is triangulated. Anything failed
+makes the exit status non-zero.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import time
+import traceback
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from pipeline.project import (Cache, Problem, Project, ProjectError, code_version, digest,
+                              is_project_folder, load_project, measurements_to_observations,
+                              natural_key, scan_fingerprint)
+
+__all__ = ["STAGES", "RunOptions", "RunState", "run", "run_project", "run_folder_of_folders"]
+
+log = logging.getLogger("radtri")
+
+STAGES = ("fiducials", "tiepoints", "parallax", "tilt", "strip")
+
+# The modules whose code a stage's cached results depend on.
+STAGE_CODE = {
+    "fiducials": ("pipeline.stages.fiducials", "pipeline.stages.marks", "pipeline.scan",
+                  "pipeline.geometry", "pipeline.camera", "pipeline.types"),
+    "tiepoints": ("pipeline.stages.tiepoints", "pipeline.stages.lsm", "pipeline.scan",
+                  "pipeline.types"),
+    "parallax": ("pipeline.stages.parallax", "pipeline.stages.tilt", "pipeline.geometry",
+                 "pipeline.camera", "pipeline.types"),
+    "tilt": ("pipeline.stages.tilt", "pipeline.geometry", "pipeline.types"),
+    "strip": ("pipeline.stages.strip", "pipeline.stages.radial", "pipeline.types"),
+}
+
+
+@dataclass
+class RunOptions:
+    """Everything the command line can set (see ``radtri run --help``)."""
+
+    out_dir: Path
+    debug: bool = False
+    workers: int = 1
+    device: str = "cpu"
+    order_file: Path | None = None
+    only: str | None = None           # stop after this stage
+    from_stage: str | None = None     # recompute this stage and the later ones
+    method: str = "network"
+    polynomial: str = "off"
+    io_model: str = "affine"
+    seed: int = 0
+    progress: str = "auto"            # 'auto' | 'bar' | 'lines' | 'none'
+    use_cache: bool = True
+
+
+@dataclass
+class RunState:
+    """What a run produced, stage by stage (the report is built from it)."""
+
+    scans_dir: Path
+    out_dir: Path
+    options: RunOptions
+    project: Project | None = None
+    ios: dict = field(default_factory=dict)              # image -> InteriorOrientation
+    scan_shapes: dict = field(default_factory=dict)      # image -> (rows, cols)
+    pair_matches: dict = field(default_factory=dict)     # (left, right) -> PairMatches
+    segment: tuple = ()                                  # images of the triangulated strip
+    tiepoints: Any = None                                # TiePoints
+    observations: Any = None                             # tie points + measurements
+    coords: Any = None
+    ros: list = field(default_factory=list)
+    strip: Any = None                                    # StripOrientation
+    vertical: Any = None
+    adjustment: Any = None
+    failures: list = field(default_factory=list)         # Problem
+    warnings: list = field(default_factory=list)
+    timings_s: dict = field(default_factory=dict)        # stage -> wall seconds
+    cache_counts: dict = field(default_factory=dict)
+    stopped_after: str | None = None
+    keys: dict = field(default_factory=dict)             # stage -> cache key(s)
+    total_s: float = 0.0
+
+    @property
+    def exit_code(self) -> int:
+        return 1 if self.failures else 0
+
+
+# ------------------------------------------------------------------ progress
+class Progress:
+    """A bar per stage on a terminal, plain log lines otherwise."""
+
+    def __init__(self, stage: str, total: int, mode: str):
+        self.stage, self.total, self.done = stage, total, 0
+        if mode == "auto":
+            mode = "bar" if sys.stderr.isatty() else "lines"
+        if mode == "bar" and not log.isEnabledFor(logging.INFO):
+            mode = "none"
+        self.mode = mode
+        self.t0 = time.perf_counter()
+
+    def step(self, item: str, status: str, seconds: float | None = None) -> None:
+        self.done += 1
+        took = f" in {seconds:.1f} s" if seconds is not None else ""
+        if self.mode == "lines":
+            log.info("%s %d/%d %s: %s%s", self.stage, self.done, self.total, item, status, took)
+        elif self.mode == "bar":
+            width = 30
+            fill = int(width * self.done / max(self.total, 1))
+            sys.stderr.write(f"\r{self.stage:<10} [{'#' * fill}{'.' * (width - fill)}] "
+                             f"{self.done}/{self.total} {item[:30]:<30}")
+            sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.mode == "bar":
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+# ------------------------------------------------------------------ workers
+def _init_worker() -> None:
+    # One process per scan or pair: keep each to one thread so N workers use N cores.
+    try:
+        import cv2
+        cv2.setNumThreads(1)
+    except Exception:
+        pass
+    try:
+        import torch
+        torch.set_num_threads(1)
+    except Exception:
+        pass
+
+
+def _fiducials_unit(path: str, camera, model: str, debug_dir: str | None):
+    """Interior orientation of one scan (runs in a worker)."""
+    from pipeline.scan import open_scan
+    from pipeline.stages.fiducials import interior_orientation
+
+    t0 = time.perf_counter()
+    scan = open_scan(path)
+    io = interior_orientation(scan, camera, model=model,
+                              debug_dir=Path(debug_dir) if debug_dir else None)
+    return {"io": io, "shape": tuple(scan.shape), "seconds": time.perf_counter() - t0}
+
+
+def _tiepoints_unit(path_l: str, path_r: str, io_l, io_r, camera, device: str, seed: int,
+                    debug_dir: str | None):
+    """Tie points of one pair (runs in a worker)."""
+    from pipeline.scan import open_scan
+    from pipeline.stages.tiepoints import match_pair
+
+    t0 = time.perf_counter()
+    matches = match_pair(open_scan(path_l), open_scan(path_r), io_l, io_r, camera,
+                         device=device, seed=seed,
+                         debug_dir=Path(debug_dir) if debug_dir else None)
+    return {"matches": matches, "seconds": time.perf_counter() - t0}
+
+
+def _log_failure(progress: Progress, stage: str, item: str, reason: str) -> None:
+    if progress.mode == "bar":
+        sys.stderr.write("\n")
+    log.warning("%s %s: FAILED: %s", stage, item, reason)
+
+
+def _guarded(fn: Callable, *args):
+    """Run a unit and turn any exception into a reason (the batch goes on)."""
+    try:
+        return "ok", fn(*args)
+    except Exception as exc:  # every stage has its own error types; all are reported
+        reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+        return "error", {"reason": reason, "traceback": traceback.format_exc()}
+
+
+def _map_units(units: list[tuple[str, Callable, tuple]], workers: int, progress: Progress,
+               on_done: Callable[[str, str, Any], str]) -> None:
+    """Run ``(item, fn, args)`` units, serially or on worker processes; ``on_done``
+    stores each result and returns the status word for the progress line."""
+    if workers <= 1 or len(units) <= 1:
+        for item, fn, args in units:
+            status, value = _guarded(fn, *args)
+            progress.step(item, on_done(item, status, value),
+                          value.get("seconds") if status == "ok" else None)
+        return
+    with ProcessPoolExecutor(max_workers=min(workers, len(units)), initializer=_init_worker) as pool:
+        futures = [(item, pool.submit(_guarded, fn, *args)) for item, fn, args in units]
+        for item, fut in futures:
+            try:
+                status, value = fut.result()
+            except Exception as exc:  # a worker that died (memory, signal)
+                status, value = "error", {"reason": f"worker process failed: {exc!r}", "traceback": ""}
+            progress.step(item, on_done(item, status, value),
+                          value.get("seconds") if status == "ok" else None)
+
+
+# ------------------------------------------------------------------ the run
+def _stage_index(name: str | None, default: int) -> int:
+    return STAGES.index(name) if name else default
+
+
+def _io_digest(io) -> str:
+    import numpy as np
+    return digest({"H": np.asarray(io.pixel_to_mm).round(12), "model": io.model})
+
+
+def run_project(scans_dir: str | Path, options: RunOptions) -> RunState:
+    """Process one scan folder into ``options.out_dir``; see the module notes."""
+    from pipeline import report
+
+    scans_dir, out = Path(scans_dir), Path(options.out_dir)
+    state = RunState(scans_dir, out, options)
+    t_start = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    cache = Cache(out / "cache", enabled=options.use_cache)
+    last = _stage_index(options.only, len(STAGES) - 1)
+    force_from = _stage_index(options.from_stage, len(STAGES))
+    try:
+        project = load_project(scans_dir, options.order_file)
+    except ProjectError as exc:
+        state.failures.append(Problem("input", scans_dir.name or str(scans_dir), str(exc)))
+        log.error("%s", exc)
+        state.total_s = time.perf_counter() - t_start
+        report.write_outputs(state)
+        return state
+    state.project = project
+    state.failures += project.problems
+    state.warnings += project.warnings
+    for p in project.problems:
+        log.warning("%s", p)
+    for w in project.warnings:
+        log.warning("%s", w)
+
+    steps = [_run_fiducials, _run_tiepoints, _run_parallax, _run_tilt, _run_strip]
+    for index, (name, step) in enumerate(zip(STAGES, steps)):
+        if index > last:
+            state.stopped_after = STAGES[last]
+            break
+        t0 = time.perf_counter()
+        ok = step(state, cache, force=index >= force_from)
+        state.timings_s[name] = time.perf_counter() - t0
+        if not ok:
+            break
+    state.cache_counts = cache.counts
+    state.total_s = time.perf_counter() - t_start
+    report.write_outputs(state)
+    return state
+
+
+def _debug_dir(state: RunState, stage: str) -> Path | None:
+    if not state.options.debug:
+        return None
+    d = state.out_dir / "debug" / stage
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def _camera_digest(project: Project) -> str:
+    return digest(project.camera.to_dict())
+
+
+def _run_fiducials(state: RunState, cache: Cache, force: bool) -> bool:
+    project, opts = state.project, state.options
+    debug_dir = _debug_dir(state, "fiducials")
+    code = code_version(*STAGE_CODE["fiducials"])
+    progress = Progress("fiducials", len(project.images), opts.progress)
+    keys, todo = {}, []
+    for name in project.images:
+        path = project.scan_path(name)
+        keys[name] = digest({"stage": "fiducials", "code": code, "scan": scan_fingerprint(path),
+                             "camera": _camera_digest(project), "model": opts.io_model})
+        hit = None if force else cache.get("fiducials", keys[name], need_debug=opts.debug)
+        if hit is not None:
+            state.ios[name] = hit["value"]["io"]
+            state.scan_shapes[name] = hit["value"]["shape"]
+            cache.count("fiducials", "cached")
+            progress.step(name, "cached")
+        else:
+            todo.append((name, _fiducials_unit,
+                         (str(path), project.camera, opts.io_model, str(debug_dir) if debug_dir else None)))
+
+    def done(name, status, value):
+        if status != "ok":
+            state.failures.append(Problem("fiducials", name, value["reason"]))
+            _log_failure(progress, "fiducials", name, value["reason"])
+            log.debug("%s", value.get("traceback", ""))
+            cache.count("fiducials", "failed")
+            return "failed"
+        state.ios[name] = value["io"]
+        state.scan_shapes[name] = value["shape"]
+        cache.put("fiducials", keys[name], {"io": value["io"], "shape": value["shape"]},
+                  debug=debug_dir is not None)
+        cache.count("fiducials", "computed")
+        return "computed"
+
+    _map_units(todo, opts.workers, progress, done)
+    progress.close()
+    state.keys['fiducials'] = keys
+    if len(state.ios) < 2:
+        state.failures.append(Problem("fiducials", "strip", f"{len(state.ios)} scan(s) with an interior "
+                                                            "orientation; a strip needs two"))
+        return False
+    return True
+
+
+def _pairs(state: RunState) -> list[tuple[str, str]]:
+    imgs = state.project.images
+    return [(a, b) for a, b in zip(imgs[:-1], imgs[1:]) if a in state.ios and b in state.ios]
+
+
+def _run_tiepoints(state: RunState, cache: Cache, force: bool) -> bool:
+    project, opts = state.project, state.options
+    debug_dir = _debug_dir(state, "tiepoints")
+    code = code_version(*STAGE_CODE["tiepoints"])
+    pairs = _pairs(state)
+    progress = Progress("tiepoints", len(pairs), opts.progress)
+    keys, todo = {}, []
+    by_item = {f"{a}-{b}": (a, b) for a, b in pairs}
+    for left, right in pairs:
+        item = f"{left}-{right}"
+        keys[(left, right)] = digest({
+            "stage": "tiepoints", "code": code,
+            "left": scan_fingerprint(project.scan_path(left)),
+            "right": scan_fingerprint(project.scan_path(right)),
+            "io_left": _io_digest(state.ios[left]), "io_right": _io_digest(state.ios[right]),
+            "camera": _camera_digest(project), "device": opts.device, "seed": opts.seed})
+        hit = None if force else cache.get("tiepoints", keys[(left, right)], need_debug=opts.debug)
+        if hit is not None:
+            state.pair_matches[(left, right)] = hit["value"]
+            cache.count("tiepoints", "cached")
+            progress.step(item, "cached")
+        else:
+            todo.append((item, _tiepoints_unit,
+                         (str(project.scan_path(left)), str(project.scan_path(right)),
+                          state.ios[left], state.ios[right], project.camera, opts.device, opts.seed,
+                          str(debug_dir) if debug_dir else None)))
+
+    def done(item, status, value):
+        left, right = by_item[item]
+        if status != "ok":
+            state.failures.append(Problem("tiepoints", item, value["reason"]))
+            _log_failure(progress, "tiepoints", item, value["reason"])
+            log.debug("%s", value.get("traceback", ""))
+            cache.count("tiepoints", "failed")
+            return "failed"
+        state.pair_matches[(left, right)] = value["matches"]
+        cache.put("tiepoints", keys[(left, right)], value["matches"], debug=debug_dir is not None)
+        cache.count("tiepoints", "computed")
+        return "computed"
+
+    _map_units(todo, opts.workers, progress, done)
+    progress.close()
+    state.keys['tiepoints'] = keys
+    return _choose_segment(state)
+
+
+def _choose_segment(state: RunState) -> bool:
+    """The longest run of consecutive scans joined by matched pairs; the rest reported."""
+    imgs = state.project.images
+    runs, cur = [], []
+    for i, name in enumerate(imgs):
+        if name not in state.ios:
+            if cur:
+                runs.append(cur)
+            cur = []
+            continue
+        if cur and (cur[-1], name) not in state.pair_matches:
+            runs.append(cur)
+            cur = []
+        cur.append(name)
+    if cur:
+        runs.append(cur)
+    runs = [r for r in runs if len(r) >= 2]
+    if not runs:
+        state.failures.append(Problem("tiepoints", "strip", "no two consecutive scans could be matched"))
+        return False
+    best = max(runs, key=len)          # first of the longest
+    state.segment = tuple(best)
+    for r in runs:
+        if r is not best:
+            state.failures.append(Problem(
+                "strip", f"{r[0]}..{r[-1]}",
+                f"{len(r)} scans cut off from the main strip {best[0]}..{best[-1]} by a failed scan "
+                "or pair; not triangulated (process them as a project of their own, e.g. with --order)"))
+    return True
+
+
+def _global_key(state: RunState, stage: str, upstream: str, **params) -> str:
+    return digest({"stage": stage, "code": code_version(*STAGE_CODE[stage]), "upstream": upstream,
+                   **params})
+
+
+def _run_parallax(state: RunState, cache: Cache, force: bool) -> bool:
+    from pipeline.stages import parallax, tilt
+    from pipeline.stages.tiepoints import merge_pairs
+    from pipeline.types import Observations
+
+    project, seg = state.project, state.segment
+    pairs = [(a, b) for a, b in zip(seg[:-1], seg[1:])]
+    # The tie points are merged every run: cheap, and the report needs them.
+    state.tiepoints = merge_pairs(seg, [state.pair_matches[p] for p in pairs])
+    meas = measurements_to_observations(project.measurements, seg)
+    parts = [state.tiepoints.observations] + ([meas] if len(meas) else [])
+    state.observations = Observations.concatenate(parts) if len(parts) > 1 else parts[0]
+    upstream = digest({"io": [state.keys['fiducials'][n] for n in seg],
+                       "pairs": [state.keys['tiepoints'][p] for p in pairs],
+                       "measurements": [m.__dict__ for m in project.measurements if m.image in seg],
+                       "control": [c.__dict__ for c in project.control]})
+    key = _global_key(state, "parallax", upstream)
+    state.keys['parallax'] = key
+    progress = Progress("parallax", 1, state.options.progress)
+    hit = None if force else cache.get("parallax", key, need_debug=state.options.debug)
+    if hit is not None:
+        state.coords, state.ros, state.strip = hit["value"]
+        cache.count("parallax", "cached")
+        progress.step("strip", "cached")
+        progress.close()
+        return True
+    debug_dir = _debug_dir(state, "parallax")
+    ios = [state.ios[n] for n in seg]
+    try:
+        state.coords = tilt.photo_coordinates(state.observations, ios, project.camera)
+        state.ros = [parallax.relative_orientation(state.coords, a, b, debug_dir=debug_dir)
+                     for a, b in pairs]
+        state.strip = parallax.orient_strip(state.coords, state.ros, list(project.control),
+                                            debug_dir=debug_dir)
+    except Exception as exc:
+        return _global_failure(state, cache, "parallax", exc, progress)
+    cache.put("parallax", key, (state.coords, state.ros, state.strip), debug=debug_dir is not None)
+    cache.count("parallax", "computed")
+    progress.step("strip", "computed")
+    progress.close()
+    return True
+
+
+def _global_failure(state, cache, stage, exc, progress) -> bool:
+    reason = f"{type(exc).__name__}: {exc}"
+    state.failures.append(Problem(stage, "strip", reason))
+    log.error("%s: %s", stage, reason)
+    log.debug("%s", traceback.format_exc())
+    cache.count(stage, "failed")
+    progress.step("strip", "failed")
+    progress.close()
+    return False
+
+
+def _run_tilt(state: RunState, cache: Cache, force: bool) -> bool:
+    from pipeline.stages import tilt
+
+    key = _global_key(state, "tilt", state.keys['parallax'])
+    state.keys['tilt'] = key
+    progress = Progress("tilt", 1, state.options.progress)
+    hit = None if force else cache.get("tilt", key)
+    if hit is not None:
+        state.vertical = hit["value"]
+        cache.count("tilt", "cached")
+        progress.step("strip", "cached")
+        progress.close()
+        return True
+    try:
+        state.vertical = tilt.correct_tilts(state.coords, state.strip.photos, state.project.camera)
+    except Exception as exc:
+        return _global_failure(state, cache, "tilt", exc, progress)
+    cache.put("tilt", key, state.vertical)
+    cache.count("tilt", "computed")
+    progress.step("strip", "computed")
+    progress.close()
+    return True
+
+
+def _run_strip(state: RunState, cache: Cache, force: bool) -> bool:
+    from pipeline.stages import strip
+
+    opts = state.options
+    key = _global_key(state, "strip", state.keys['tilt'], method=opts.method, polynomial=opts.polynomial)
+    progress = Progress("strip", 1, opts.progress)
+    hit = None if force else cache.get("strip", key)
+    if hit is not None:
+        state.adjustment = hit["value"]
+        cache.count("strip", "cached")
+        progress.step("strip", "cached")
+        progress.close()
+        return True
+    try:
+        state.adjustment = strip.triangulate(state.vertical, list(state.project.control),
+                                             method=opts.method, polynomial=opts.polynomial)
+    except Exception as exc:
+        return _global_failure(state, cache, "strip", exc, progress)
+    cache.put("strip", key, state.adjustment)
+    cache.count("strip", "computed")
+    progress.step("strip", "computed")
+    progress.close()
+    return True
+
+
+# ------------------------------------------------------------------ folders of folders
+def run_folder_of_folders(parent: Path, options: RunOptions) -> list[tuple[str, RunState]]:
+    """Each subfolder with a ``camera.json`` into ``OUT/<subfolder>``."""
+    subs = sorted((p for p in Path(parent).iterdir() if p.is_dir() and is_project_folder(p)),
+                  key=lambda p: natural_key(p.name))
+    results = []
+    for sub in subs:
+        log.info("== %s", sub.name)
+        opts = RunOptions(**{**options.__dict__, "out_dir": Path(options.out_dir) / sub.name})
+        results.append((sub.name, run_project(sub, opts)))
+    return results
+
+
+def run(path: str | Path, options: RunOptions) -> int:
+    """Process a scan folder or a folder of them; print the summary; return the exit status."""
+    from pipeline import report
+
+    path = Path(path)
+    if path.is_dir() and not is_project_folder(path) and any(
+            p.is_dir() and is_project_folder(p) for p in path.iterdir()):
+        results = run_folder_of_folders(path, options)
+        report.write_batch_summary(Path(options.out_dir), results)
+        for name, st in results:
+            report.print_summary(st, title=name)
+        failed = [n for n, st in results if st.exit_code]
+        if failed:
+            print(f"{len(failed)} of {len(results)} projects had failures: {', '.join(failed)}")
+        return 1 if failed else 0
+    state = run_project(path, options)
+    report.print_summary(state)
+    return state.exit_code
+
+
+# ------------------------------------------------------------------ demo and render
+FIXTURES = Path(__file__).resolve().parent.parent / "fixtures"
+
+
+def bundled_strip() -> tuple[Path, Path | None]:
+    """The bundled synthetic strip: its scan folder and its truth.json (or None)."""
+    found = sorted(FIXTURES.glob("*/scans/camera.json")) + sorted(FIXTURES.glob("*/camera.json"))
+    if not found:
+        raise FileNotFoundError(f"no bundled strip under {FIXTURES} (a folder with scans/camera.json)")
+    scans = found[0].parent
+    truth = scans.parent / "truth.json"
+    return scans, truth if truth.is_file() else None
+
+
+def run_demo(options: RunOptions) -> int:
+    """Run the whole pipeline on the bundled strip; compare the results with its truth."""
+    from pipeline import report
+
+    try:
+        scans, truth = bundled_strip()
+    except FileNotFoundError as exc:
+        log.error("%s", exc)
+        return 1
+    log.info("demo: the bundled strip %s", scans)
+    state = run_project(scans, options)
+    report.print_summary(state)
+    if truth is not None and state.adjustment is not None:
+        try:
+            cmp = report.truth_comparison(state, truth.parent)
+        except Exception as exc:  # the comparison is a courtesy; the run stands on its own
+            log.warning("comparison with the truth failed: %s: %s", type(exc).__name__, exc)
+        else:
+            from pipeline.project import atomic_write_json
+            atomic_write_json(Path(options.out_dir) / "truth_comparison.json", cmp)
+            if log.isEnabledFor(logging.INFO):
+                for line in report.truth_comparison_lines(cmp):
+                    print(line)
+    return state.exit_code
+
+
+def render_command(case: str | None, out: Path | None, seed: int, overrides: dict,
+                   list_cases: bool = False) -> int:
+    """``radtri render``: the renderer of :mod:`pipeline.synth` on the command line."""
+    import pipeline.synth as synth
+
+    if list_cases:
+        cases = getattr(synth, "CASES", None) or getattr(synth, "cases", None)
+        names = sorted(cases() if callable(cases) else cases) if cases else []
+        print("\n".join(names) if names else "(the renderer lists no named cases)")
+        return 0
+    t0 = time.perf_counter()
+    try:
+        synth.render_case(case, Path(out), seed=seed, **overrides)
+    except (KeyError, TypeError, ValueError) as exc:
+        log.error("render %s: %s", case, exc)
+        return 2
+    log.info("rendered %s (seed %d) into %s in %.1f s: %s/scans, %s/truth.json",
+             case, seed, out, time.perf_counter() - t0, out, out)
+    return 0

@@ -1,0 +1,686 @@
+"""The results folder's files: report.json, points.csv, tiepoints.csv, report.html.
+
+``write_outputs(state)`` turns a run's :class:`~pipeline.batch.RunState` into
+files, each written atomically. ``report.json`` holds every figure the stages
+give; ``report.html`` is self-contained (inline CSS, pictures as base64 PNG,
+no script, a Content-Security-Policy that forbids any) and escapes every string
+that comes from the input, so a point id like ``<script>`` shows as text.
+"""
+
+from __future__ import annotations
+
+import base64
+import csv
+import datetime as _dt
+import html
+import io
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from pipeline import __version__
+from pipeline import debug as dbg
+from pipeline.project import (DEFAULT_MEASUREMENT_SIGMA_PX, atomic_write_json, atomic_write_text,
+                              jsonable)
+
+__all__ = ["build_report", "write_outputs", "draw_strip_plot", "render_html", "print_summary",
+           "write_batch_summary", "sigma_px_of", "POINTS_HEADER", "TIEPOINTS_HEADER"]
+
+POINTS_HEADER = ["id", "kind", "X", "Y", "sX", "sY", "n_photos", "cXY"]
+TIEPOINTS_HEADER = ["id", "image", "col", "row", "sigma_px"]
+STRIP_PLOT = Path("debug") / "strip" / "strip_plot.png"
+
+
+def _f(v) -> float | None:
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) else None
+
+
+def sigma_px_of(cov_px: np.ndarray) -> np.ndarray:
+    """One standard error per measurement from its 2 x 2 covariance: the root of the
+    mean of the two variances (for a circular error, the per-coordinate sigma)."""
+    cov = np.asarray(cov_px, dtype=float).reshape(-1, 2, 2)
+    return np.sqrt(0.5 * (cov[:, 0, 0] + cov[:, 1, 1]))
+
+
+# ------------------------------------------------------------------ report.json
+def _image_entry(state, name: str) -> dict:
+    entry: dict[str, Any] = {"name": name}
+    io_ = state.ios.get(name)
+    failed = [p for p in state.failures if p.item == name]
+    if failed:
+        entry["status"] = "failed"
+        entry["reason"] = "; ".join(p.reason for p in failed)
+    elif state.segment and name not in state.segment:
+        entry["status"] = "not triangulated"
+    else:
+        entry["status"] = "ok"
+    if name in state.scan_shapes:
+        entry["shape_px"] = list(state.scan_shapes[name])
+    fids, excluded = {}, {}
+    if io_ is not None:
+        for m in io_.marks:
+            col, row = _f(m.col_px), _f(m.row_px)
+            rx, ry = (_f(m.residual_um[0]), _f(m.residual_um[1])) if m.residual_um else (None, None)
+            d = {"col": col, "row": row, "status": m.status,
+                 "residual_um": math.hypot(rx, ry) if rx is not None and ry is not None else None,
+                 "residual_x_um": rx, "residual_y_um": ry,
+                 "score": _f(m.score), "contrast": _f(m.contrast), "sigma_px": _f(m.sigma_px)}
+            if m.reason:
+                d["reason"] = m.reason
+            if col is None or row is None:
+                excluded[m.id] = {"status": m.status, "reason": m.reason}
+            else:
+                fids[m.id] = d
+        entry["interior"] = {
+            "model": io_.model, "rms_um": _f(io_.rms_um), "sigma0_um": _f(io_.sigma0_um),
+            "pixel_size_um": [_f(v) for v in io_.pixel_size_um],
+            "rotation_deg": _f(io_.rotation_deg), "pixel_to_mm": np.asarray(io_.pixel_to_mm).tolist(),
+            "warnings": list(io_.warnings)}
+    entry["fiducials"] = fids
+    if excluded:
+        entry["fiducials_missing"] = excluded
+    photos = {p.image: p for p in getattr(state.strip, "photos", ()) or ()}
+    if name in photos:
+        p = photos[name]
+        entry.update({"phi": _f(p.phi_rad), "omega": _f(p.omega_rad), "kappa": _f(p.kappa_rad),
+                      "sigma_phi": _f(p.sigma_phi_rad), "sigma_omega": _f(p.sigma_omega_rad),
+                      "sigma_kappa": _f(p.sigma_kappa_rad), "levelling": p.levelling})
+        entry = {k: v for k, v in entry.items() if not (k in ("phi", "omega", "kappa") and v is None)}
+    if state.vertical is not None and name in state.vertical.images:
+        i = state.vertical.images.index(name)
+        entry["nadir_px"] = [_f(v) for v in np.asarray(state.vertical.nadir_px)[i]]
+    return entry
+
+
+def _pair_entries(state) -> list[dict]:
+    stats = {(s.left, s.right): s for s in getattr(state.tiepoints, "pairs", ()) or ()}
+    ros = {(r.left, r.right): r for r in state.ros or ()}
+    imgs = state.project.images if state.project else ()
+    out = []
+    for left, right in zip(imgs[:-1], imgs[1:]):
+        item = f"{left}-{right}"
+        e: dict[str, Any] = {"left": left, "right": right}
+        failed = [p for p in state.failures if p.item == item]
+        if failed:
+            e["status"] = "failed"
+            e["reason"] = "; ".join(p.reason for p in failed)
+        elif (left, right) not in state.pair_matches:
+            e["status"] = "not matched"
+            e["reason"] = "a scan of the pair has no interior orientation"
+        else:
+            e["status"] = "ok"
+        s = stats.get((left, right))
+        if s is None and (left, right) in state.pair_matches:
+            s = getattr(state.pair_matches[(left, right)], "stats", None)
+        if s is not None:
+            e.update({"n_tiepoints": int(s.n_tiepoints), "n_candidates": int(s.n_candidates),
+                      "median_sigma_px": _f(s.median_sigma_px), "cells_covered": int(s.cells_covered),
+                      "n_rejected": dict(s.n_rejected),
+                      "principal_point_transfer_px": dict(s.principal_point_transfer_px)})
+        r = ros.get((left, right))
+        if r is not None:
+            sig = np.sqrt(np.clip(np.diag(np.asarray(r.covariance, float)), 0, None))
+            before = np.asarray(r.y_parallax_before_um, float)
+            inl = np.asarray(r.inlier, bool)
+            e.update({
+                "y_parallax_rms_um": _f(r.y_parallax_rms_um),
+                "y_parallax_before_rms_um": _f(np.sqrt(np.mean(before[inl] ** 2))) if inl.any() else None,
+                "ro_sigma0": _f(r.sigma0),
+                "ro_parameters": {n: {"value": _f(v), "sigma": _f(sg)}
+                                  for n, v, sg in zip(r.parameters, np.asarray(r.values), sig)},
+                "n_inliers": int(inl.sum()), "n_outliers": int((~inl).sum()),
+                "iterations": int(r.iterations), "von_gruber": r.von_gruber})
+        out.append(e)
+    return out
+
+
+def _adjustment_entry(state) -> dict | None:
+    adj = state.adjustment
+    if adj is None:
+        return None
+    ids = np.asarray(adj.point_id).astype(str)
+    kind = np.asarray(adj.kind).astype(str)
+    cov = np.asarray(adj.cov_XY_m2, float)
+    sx, sy = np.sqrt(cov[:, 0, 0]), np.sqrt(cov[:, 1, 1])
+    index = {pid: i for i, pid in enumerate(ids)}
+    control = [{"id": str(i), "vX": _f(v[0]), "vY": _f(v[1])}
+               for i, v in zip(np.asarray(adj.control_id).astype(str), np.asarray(adj.control_residual_m))]
+    check = []
+    for i, d in zip(np.asarray(adj.check_id).astype(str), np.asarray(adj.check_difference_m)):
+        j = index.get(i)
+        check.append({"id": i, "dX": _f(d[0]), "dY": _f(d[1]),
+                      "sX": _f(sx[j]) if j is not None else None, "sY": _f(sy[j]) if j is not None else None})
+    e: dict[str, Any] = {
+        "method": adj.method, "sigma0": _f(adj.sigma0), "redundancy": int(adj.redundancy),
+        "n_points": int(len(ids)), "n_points_by_kind": {k: int((kind == k).sum()) for k in np.unique(kind)},
+        "control": control, "check": check, "notes": list(adj.notes), "extra": adj.extra}
+    if control:
+        v = np.array([[c["vX"] or 0.0, c["vY"] or 0.0] for c in control])
+        e["control_rmse_m"] = _rmse(v)
+    d = np.array([[c["dX"], c["dY"]] for c in check if c["dX"] is not None and c["dY"] is not None])
+    if len(d):
+        e["check_rmse_m"] = _rmse(d)
+        s = np.array([[c["sX"], c["sY"]] for c in check if c["sX"] is not None and c["sY"] is not None])
+        if len(s):
+            # What the adjustment predicts for those differences (the given check
+            # coordinates taken as exact): the root mean square of the standard errors.
+            e["check_predicted_m"] = _rmse(s)
+    st = np.asarray(adj.stations_XY_m, float)
+    seg = state.segment or ()
+    e["stations"] = [{"image": seg[i] if i < len(seg) else str(i), "X": _f(x), "Y": _f(y)}
+                     for i, (x, y) in enumerate(st)]
+    return e
+
+
+def _rmse(v: np.ndarray) -> dict:
+    v = np.asarray(v, float).reshape(-1, 2)
+    return {"X": float(np.sqrt(np.mean(v[:, 0] ** 2))), "Y": float(np.sqrt(np.mean(v[:, 1] ** 2))),
+            "planimetric": float(np.sqrt(np.mean(np.sum(v ** 2, axis=1)))), "n": int(len(v))}
+
+
+def build_report(state) -> dict:
+    """Every figure of the run as a JSON-able dict (the contract's fields at least)."""
+    project = state.project
+    opts = state.options
+    images = list(project.images) if project else []
+    rep: dict[str, Any] = {
+        "radtri_version": __version__,
+        "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "scans_dir": str(state.scans_dir),
+        "status": "failed" if state.failures else "ok",
+        "options": {"debug": opts.debug, "workers": opts.workers, "device": opts.device,
+                    "order_file": str(opts.order_file) if opts.order_file else None,
+                    "only": opts.only, "from": opts.from_stage, "method": opts.method,
+                    "polynomial": opts.polynomial, "io_model": opts.io_model, "seed": opts.seed},
+        "camera": (dict(project.camera.to_dict()) if project else None),
+        "images": [_image_entry(state, n) for n in images],
+        "pairs": _pair_entries(state) if project else [],
+        "strip": {"images": list(state.segment),
+                  "levelling": getattr(state.strip, "levelling", None),
+                  "notes": list(getattr(state.strip, "notes", ()) or ())},
+        "adjustment": _adjustment_entry(state),
+        "failures": [p.to_dict() for p in state.failures],
+        "warnings": list(state.warnings),
+        "stopped_after": state.stopped_after,
+        "cache": state.cache_counts,
+        "timings_s": dict(state.timings_s),
+        "total_s": state.total_s,
+    }
+    if project:
+        rep["control"] = [{"id": c.id, "X": c.X_m, "Y": c.Y_m, "Z": c.Z_m, "role": c.role}
+                          for c in project.control]
+        rep["measurement_default_sigma_px"] = DEFAULT_MEASUREMENT_SIGMA_PX
+    if state.observations is not None:
+        rep["n_observations"] = int(len(state.observations))
+    if rep["adjustment"] is None:
+        del rep["adjustment"]
+    return rep
+
+
+# ------------------------------------------------------------------ CSVs
+def _csv_text(header: list[str], rows) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    w.writerows(rows)
+    return buf.getvalue()
+
+
+def _g(v: float) -> str:
+    return "" if v is None or not math.isfinite(v) else repr(float(v))
+
+
+def points_rows(adj) -> list[list]:
+    if adj is None:
+        return []
+    cov = np.asarray(adj.cov_XY_m2, float)
+    rows = []
+    for pid, k, xy, c, n in zip(np.asarray(adj.point_id).astype(str), np.asarray(adj.kind).astype(str),
+                                np.asarray(adj.XY_m, float), cov, np.asarray(adj.n_photos)):
+        rows.append([pid, k, _g(xy[0]), _g(xy[1]), _g(math.sqrt(c[0, 0])), _g(math.sqrt(c[1, 1])),
+                     int(n), _g(c[0, 1])])
+    return rows
+
+
+def tiepoint_rows(obs, adj) -> list[list]:
+    """Every image measurement of every point in points.csv, as measured."""
+    if obs is None or adj is None:
+        return []
+    keep = set(np.asarray(adj.point_id).astype(str))
+    ids = np.asarray(obs.point_id).astype(str)
+    sig = sigma_px_of(obs.cov_px)
+    rows = []
+    for pid, ii, px, s in zip(ids, np.asarray(obs.image_index), np.asarray(obs.px, float), sig):
+        if pid in keep:
+            rows.append([pid, obs.images[int(ii)], _g(px[0]), _g(px[1]), _g(s)])
+    return rows
+
+
+# ------------------------------------------------------------------ strip plot
+def draw_strip_plot(adj, segment=(), width_px: int = 1400, control=()) -> np.ndarray | None:
+    """The strip on the ground: every point with its standard-error ellipse, the
+    control residual vectors and the check-point errors (both exaggerated by stated
+    factors), the photo stations. Ground X to the right, Y up. BGR uint8."""
+    if adj is None:
+        return None
+    xy = np.asarray(adj.XY_m, float)
+    st = np.asarray(adj.stations_XY_m, float).reshape(-1, 2)
+    allxy = np.vstack([xy, st]) if len(st) else xy
+    allxy = allxy[np.all(np.isfinite(allxy), axis=1)]
+    if len(allxy) == 0:
+        return None
+    lo, hi = allxy.min(0), allxy.max(0)
+    span = np.maximum(hi - lo, 1e-9)
+    margin, legend_h = 60, 120
+    s = (width_px - 2 * margin) / span[0]
+    height = int(min(max(span[1] * s + 2 * margin + legend_h, 400), 3 * width_px))
+    s = min(s, (height - 2 * margin - legend_h) / span[1])
+    img = np.full((height, width_px, 3), (236, 244, 247), np.uint8)   # pale cream (BGR)
+
+    def to_px(p):
+        p = np.asarray(p, float)
+        return np.column_stack([margin + (p[..., 0] - lo[0]) * s,
+                                height - margin - (p[..., 1] - lo[1]) * s]) if p.ndim == 2 else \
+            np.array([margin + (p[0] - lo[0]) * s, height - margin - (p[1] - lo[1]) * s])
+
+    cov = np.asarray(adj.cov_XY_m2, float)
+    semi = np.sqrt(np.clip(np.linalg.eigvalsh(0.5 * (cov + np.swapaxes(cov, 1, 2)))[:, -1], 0, None))
+    k_ell = dbg.exaggeration_for(semi, 10.0, s)
+    ctrl = np.asarray(adj.control_residual_m, float).reshape(-1, 2)
+    chk = np.asarray(adj.check_difference_m, float).reshape(-1, 2)
+    vec_len = np.hypot(*np.vstack([ctrl, chk]).T) if len(ctrl) + len(chk) else np.zeros(0)
+    k_vec = dbg.exaggeration_for(vec_len, 40.0, s)
+    kind = np.asarray(adj.kind).astype(str)
+    ids = np.asarray(adj.point_id).astype(str)
+    pix = to_px(xy)
+    # Station line and labels first, points over them.
+    if len(st) >= 2:
+        cv2.polylines(img, [np.round(to_px(st) * 16).astype(np.int32)], False, (180, 180, 180), 1,
+                      cv2.LINE_AA, 4)
+    for i, p in enumerate(st):
+        q = to_px(p)
+        dbg.draw_marker(img, q, "circle", 5, dbg.COLOURS["station"], 2)
+        dbg.draw_text(img, (q[0] + 7, q[1] - 7), segment[i] if i < len(segment) else f"#{i}", scale=0.4)
+    tie = kind == "tie"
+    for p, c in zip(pix[tie], cov[tie]):
+        dbg.draw_ellipse(img, p, np.diag([1, -1]) @ c @ np.diag([1, -1]), k_ell * s, (120, 190, 235), 1)
+    for p in pix[tie]:
+        dbg.draw_marker(img, p, "dot", 1.2, (110, 110, 110))
+    index = {pid: i for i, pid in enumerate(ids)}
+    for role, shape, colour, vids, vecs in (
+            ("control", "triangle", dbg.COLOURS["control"], np.asarray(adj.control_id).astype(str), ctrl),
+            ("check", "square", dbg.COLOURS["check"], np.asarray(adj.check_id).astype(str), chk)):
+        done = set()
+        for pid, v in zip(vids, vecs):
+            j = index.get(pid)
+            if j is None:
+                continue
+            done.add(pid)
+            p = pix[j]
+            dbg.draw_ellipse(img, p, np.diag([1, -1]) @ cov[j] @ np.diag([1, -1]), k_ell * s,
+                             dbg.COLOURS["ellipse"], 1)
+            dbg.draw_marker(img, p, shape, 6, colour, 2)
+            dbg.draw_vector(img, p, (v[0], -v[1]), k_vec * s, colour, 2)
+            dbg.draw_text(img, (p[0] + 8, p[1] + 16), pid, colour=colour, scale=0.4)
+        for j in np.flatnonzero(kind == role):
+            if ids[j] not in done:
+                dbg.draw_marker(img, pix[j], shape, 6, colour, 2)
+                dbg.draw_text(img, (pix[j][0] + 8, pix[j][1] + 16), ids[j], colour=colour, scale=0.4)
+    dbg.draw_legend(img, [
+        (f"tie point ({int(tie.sum())}), standard-error ellipse x{k_ell:g}", (120, 190, 235)),
+        (f"control point ({int((kind == 'control').sum())}): residual (adjusted - given) x{k_vec:g}",
+         dbg.COLOURS["control"]),
+        (f"check point ({int((kind == 'check').sum())}): error (triangulated - given) x{k_vec:g}",
+         dbg.COLOURS["check"]),
+        ("photo station (nadir point on the ground)", dbg.COLOURS["station"]),
+    ], origin=(12, 22))
+    dbg.draw_scale_bar(img, s, "m", origin=(width_px - 260, height - 20))
+    dbg.draw_text(img, (width_px - 90, 40), "N ^", scale=0.6)
+    return img
+
+
+# ------------------------------------------------------------------ report.html
+_CSS = """
+body{font-family:system-ui,-apple-system,Segoe UI,sans-serif;margin:1.5em auto;max-width:1450px;
+color:#222;background:#fff;padding:0 1em}
+h1{font-size:1.5em;margin-bottom:.2em}h2{border-bottom:2px solid #ddd;padding-bottom:.2em;margin-top:1.6em}
+table{border-collapse:collapse;margin:.5em 0 1em;font-size:.88em}
+td,th{border:1px solid #ccc;padding:.25em .55em;text-align:right;vertical-align:top}
+th{background:#f2f2f2}td.t,th.t{text-align:left}
+.bad{background:#fde8e8}.ok{color:#176b17}.fail{color:#b00020;font-weight:bold}
+.box{display:inline-block;border:1px solid #ccc;border-radius:6px;padding:.5em 1em;margin:.3em;
+background:#fafafa}.box b{display:block;font-size:1.3em}
+img{max-width:100%;border:1px solid #ccc;margin:.3em 0}figure{margin:.8em 0}
+figcaption{font-size:.85em;color:#555}details{margin:.5em 0}summary{cursor:pointer;font-weight:bold}
+.muted{color:#777}code{background:#f4f4f4;padding:0 .2em}
+"""
+
+
+def _e(v) -> str:
+    """Escape anything for HTML text and attributes."""
+    return html.escape("" if v is None else str(v), quote=True)
+
+
+def _num(v, fmt: str = "{:.3f}") -> str:
+    v = _f(v)
+    return "&ndash;" if v is None else _e(fmt.format(v))
+
+
+def _table(header: list[str], rows: list[list[str]], left: int = 1, cls: list[str] | None = None) -> str:
+    """Rows of already-escaped cells; the first ``left`` columns are text."""
+    th = "".join(f"<th class='t'>{_e(h)}</th>" if i < left else f"<th>{_e(h)}</th>"
+                 for i, h in enumerate(header))
+    body = []
+    for r, row in enumerate(rows):
+        c = f" class='{cls[r]}'" if cls and cls[r] else ""
+        tds = "".join(f"<td class='t'>{v}</td>" if i < left else f"<td>{v}</td>" for i, v in enumerate(row))
+        body.append(f"<tr{c}>{tds}</tr>")
+    return f"<table><tr>{th}</tr>{''.join(body)}</table>"
+
+
+def _png_data_uri(image: np.ndarray, max_side: int = 1600) -> str:
+    h, w = image.shape[:2]
+    if max(h, w) > max_side:
+        f = max_side / max(h, w)
+        image = cv2.resize(image, (max(1, int(w * f)), max(1, int(h * f))), interpolation=cv2.INTER_AREA)
+    return "data:image/png;base64," + base64.b64encode(dbg.encode_png(image)).decode("ascii")
+
+
+def _img_file_uri(path: Path, max_side: int = 1600) -> str | None:
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        return None
+    return _png_data_uri(img, max_side)
+
+
+def _fmt_rad(v) -> str:
+    return _num(v, "{:.6f}")
+
+
+def render_html(rep: dict, out_dir: Path, strip_plot: np.ndarray | None, max_point_rows: int = 2000) -> str:
+    """The self-contained report page."""
+    parts: list[str] = []
+    cam = rep.get("camera") or {}
+    adj = rep.get("adjustment") or {}
+    title = f"radtri report: {Path(rep.get('scans_dir', '')).name}"
+    parts.append(f"<h1>{_e(title)}</h1>")
+    status = rep.get("status")
+    parts.append(f"<p>Scan folder <code>{_e(rep.get('scans_dir'))}</code> &middot; camera "
+                 f"<b>{_e(cam.get('name'))}</b> (f = {_num(cam.get('focal_length_mm'))} mm) &middot; "
+                 f"radtri {_e(rep.get('radtri_version'))} &middot; {_e(rep.get('created_utc'))} &middot; "
+                 f"status <span class='{'fail' if status != 'ok' else 'ok'}'>{_e(status)}</span></p>")
+    # Summary boxes
+    n_img = len(rep.get("images", []))
+    n_ok = sum(1 for i in rep.get("images", []) if i.get("status") == "ok")
+    n_pairs = sum(1 for p in rep.get("pairs", []) if p.get("status") == "ok")
+    chk, pred = adj.get("check_rmse_m"), adj.get("check_predicted_m")
+    boxes = [("scans", f"{n_ok} / {n_img}"), ("pairs", f"{n_pairs} / {len(rep.get('pairs', []))}"),
+             ("points", str(adj.get("n_points", "–"))), ("sigma0", _num(adj.get("sigma0"), "{:.3f}")),
+             ("check RMSE (m)", _num(chk.get("planimetric") if chk else None, "{:.3f}")),
+             ("predicted (m)", _num(pred.get("planimetric") if pred else None, "{:.3f}")),
+             ("time (s)", _num(rep.get("total_s"), "{:.1f}"))]
+    parts.append("<div>" + "".join(f"<div class='box'><span class='muted'>{_e(k)}</span><b>{v}</b></div>"
+                                   for k, v in boxes) + "</div>")
+    fails = rep.get("failures", [])
+    if fails:
+        parts.append("<h2 class='fail'>What failed</h2>")
+        parts.append(_table(["stage", "item", "reason"],
+                            [[_e(f["stage"]), _e(f["item"]), _e(f["reason"])] for f in fails], left=3,
+                            cls=["bad"] * len(fails)))
+    if rep.get("warnings"):
+        parts.append("<h2>Warnings</h2><ul>" + "".join(f"<li>{_e(w)}</li>" for w in rep["warnings"]) + "</ul>")
+    if rep.get("stopped_after"):
+        parts.append(f"<p class='muted'>Stopped after stage {_e(rep['stopped_after'])} (--only).</p>")
+
+    # The strip plot
+    if strip_plot is not None:
+        parts.append("<h2>The strip on the ground</h2>")
+        parts.append(f"<figure><img alt='strip plot' id='strip-plot' src='{_png_data_uri(strip_plot, 2000)}'>"
+                     "<figcaption>Every triangulated point with its standard-error ellipse; control points "
+                     "(triangles) with their residual vectors, check points (squares) with their errors, "
+                     "exaggerated by the factors in the legend; X east to the right, Y north up.</figcaption>"
+                     "</figure>")
+
+    # Adjustment
+    if adj:
+        parts.append("<h2>Adjustment</h2>")
+        rows = [["method", _e(adj.get("method"))], ["sigma0", _num(adj.get("sigma0"))],
+                ["redundancy", _e(adj.get("redundancy"))], ["points", _e(adj.get("n_points"))]]
+        for k, v in (adj.get("n_points_by_kind") or {}).items():
+            rows.append([f"&nbsp;&nbsp;{_e(k)}", _e(v)])
+        for key, label in (("control_rmse_m", "control residual RMS"), ("check_rmse_m", "check error RMSE"),
+                           ("check_predicted_m", "check error predicted")):
+            if adj.get(key):
+                r = adj[key]
+                rows.append([_e(label) + " X / Y / planimetric (m)",
+                             f"{_num(r['X'])} / {_num(r['Y'])} / {_num(r['planimetric'])}"])
+        parts.append(_table(["figure", "value"], rows))
+        if adj.get("control"):
+            parts.append("<h3>Control points: residuals (adjusted &minus; given), m</h3>")
+            parts.append(_table(["id", "vX", "vY"], [[_e(c["id"]), _num(c["vX"]), _num(c["vY"])]
+                                                     for c in adj["control"]]))
+        if adj.get("check"):
+            parts.append("<h3>Check points: errors (triangulated &minus; given), m</h3>")
+            parts.append(_table(["id", "dX", "dY", "sX", "sY"],
+                                [[_e(c["id"]), _num(c["dX"]), _num(c["dY"]), _num(c.get("sX")),
+                                  _num(c.get("sY"))] for c in adj["check"]]))
+        if adj.get("notes"):
+            parts.append("<ul>" + "".join(f"<li>{_e(n)}</li>" for n in adj["notes"]) + "</ul>")
+        if adj.get("extra"):
+            parts.append("<details><summary>method details</summary><pre>"
+                         f"{_e(json.dumps(jsonable(adj['extra']), indent=1))}</pre></details>")
+
+    # Images
+    parts.append("<h2>Scans: interior orientation and tilts</h2>")
+    rows, cls = [], []
+    for im in rep.get("images", []):
+        it = im.get("interior") or {}
+        ps = it.get("pixel_size_um") or [None, None]
+        rows.append([_e(im["name"]), _e(im.get("status")), _e(it.get("model")), _num(it.get("rms_um"), "{:.2f}"),
+                     f"{_num(ps[0], '{:.3f}')} / {_num(ps[1], '{:.3f}')}", _num(it.get("rotation_deg"), "{:.3f}"),
+                     f"{_fmt_rad(im.get('phi'))} &plusmn; {_fmt_rad(im.get('sigma_phi'))}",
+                     f"{_fmt_rad(im.get('omega'))} &plusmn; {_fmt_rad(im.get('sigma_omega'))}",
+                     f"{_fmt_rad(im.get('kappa'))} &plusmn; {_fmt_rad(im.get('sigma_kappa'))}",
+                     _e(im.get("reason", ""))])
+        cls.append("bad" if im.get("status") == "failed" else "")
+    parts.append(_table(["scan", "status", "IO model", "IO rms (um)", "pixel size col/row (um)",
+                         "scan rotation (deg)", "phi (rad)", "omega (rad)", "kappa (rad)", "reason"],
+                        rows, left=3, cls=cls))
+    lev = (rep.get("strip") or {}).get("levelling")
+    if lev:
+        parts.append(f"<p>Levelling of the strip: <b>{_e(lev)}</b>.</p>")
+    for n in (rep.get("strip") or {}).get("notes", []):
+        parts.append(f"<p class='muted'>{_e(n)}</p>")
+    parts.append("<details><summary>Fiducial marks of every scan</summary>")
+    for im in rep.get("images", []):
+        fr = [[_e(k), _num(v.get("col")), _num(v.get("row")), _e(v.get("status")),
+               _num(v.get("residual_x_um"), "{:.2f}"), _num(v.get("residual_y_um"), "{:.2f}"),
+               _num(v.get("score"), "{:.3f}"), _num(v.get("sigma_px"), "{:.3f}"), _e(v.get("reason", ""))]
+              for k, v in (im.get("fiducials") or {}).items()]
+        fr += [[_e(k), "&ndash;", "&ndash;", _e(v.get("status")), "", "", "", "", _e(v.get("reason"))]
+               for k, v in (im.get("fiducials_missing") or {}).items()]
+        parts.append(f"<h3>{_e(im['name'])}</h3>")
+        parts.append(_table(["mark", "col (px)", "row (px)", "status", "residual x (um)", "residual y (um)",
+                             "score", "sigma (px)", "reason"], fr) if fr else "<p class='muted'>none found</p>")
+    parts.append("</details>")
+
+    # Pairs
+    parts.append("<h2>Pairs: tie points and relative orientation</h2>")
+    rows, cls = [], []
+    for p in rep.get("pairs", []):
+        vg = p.get("von_gruber") or {}
+        vg_txt = ", ".join(f"{_e(k)}={_e(_short(v))}" for k, v in vg.items()) if isinstance(vg, dict) else _e(vg)
+        rows.append([_e(p["left"]), _e(p["right"]), _e(p.get("status")), _e(p.get("n_tiepoints", "")),
+                     _num(p.get("median_sigma_px"), "{:.3f}"), _e(p.get("cells_covered", "")),
+                     _num(p.get("y_parallax_before_rms_um"), "{:.2f}"), _num(p.get("y_parallax_rms_um"), "{:.2f}"),
+                     _num(p.get("ro_sigma0"), "{:.3f}"), _e(p.get("n_outliers", "")), vg_txt,
+                     _e(p.get("reason", ""))])
+        cls.append("bad" if p.get("status") == "failed" else "")
+    parts.append(_table(["left", "right", "status", "tie points", "median sigma (px)", "cells of 9",
+                         "y-parallax before (um)", "y-parallax after (um)", "RO sigma0", "outliers",
+                         "von Gruber cross-check", "reason"], rows, left=3, cls=cls))
+    ro_rows = []
+    for p in rep.get("pairs", []):
+        for name, v in (p.get("ro_parameters") or {}).items():
+            ro_rows.append([_e(f"{p['left']}-{p['right']}"), _e(name), _num(v.get("value"), "{:.7f}"),
+                            _num(v.get("sigma"), "{:.7f}")])
+    if ro_rows:
+        parts.append("<details><summary>Relative orientation parameters</summary>"
+                     + _table(["pair", "parameter", "value", "sigma"], ro_rows, left=2) + "</details>")
+
+    # Points
+    pts = _read_points_for_html(out_dir, max_point_rows)
+    if pts is not None:
+        rows, total = pts
+        parts.append(f"<h2>Points</h2><p>{total} points in <code>points.csv</code>"
+                     + (f"; control and check points and the first tie points shown" if total > len(rows) else "")
+                     + ".</p>")
+        parts.append(_table(["id", "kind", "X (m)", "Y (m)", "sX (m)", "sY (m)", "photos"],
+                            [[_e(r[0]), _e(r[1]), _num(r[2]), _num(r[3]), _num(r[4], "{:.4f}"),
+                              _num(r[5], "{:.4f}"), _e(r[6])] for r in rows], left=2))
+
+    # Debug images
+    dbg_root = out_dir / "debug"
+    figs = []
+    if dbg_root.is_dir():
+        for stage_dir in sorted(p for p in dbg_root.iterdir() if p.is_dir()):
+            pngs = sorted(stage_dir.rglob("*.png"))
+            pngs = [p for p in pngs if p.resolve() != (out_dir / STRIP_PLOT).resolve()]
+            if not pngs:
+                continue
+            figs.append(f"<details open><summary>{_e(stage_dir.name)} ({len(pngs)} images)</summary>")
+            for p in pngs:
+                uri = _img_file_uri(p)
+                if uri:
+                    figs.append(f"<figure><img alt='{_e(p.name)}' src='{uri}'>"
+                                f"<figcaption>{_e(p.relative_to(out_dir))}</figcaption></figure>")
+            figs.append("</details>")
+    parts.append("<h2>Debug images</h2>")
+    parts.append("".join(figs) if figs else "<p class='muted'>None written (run with <code>--debug</code>).</p>")
+
+    # Time and cache
+    parts.append("<h2>Time and cache</h2>")
+    cache = rep.get("cache") or {}
+    rows = [[_e(s), _num(t, "{:.2f}"), _e((cache.get(s) or {}).get("computed", "")),
+             _e((cache.get(s) or {}).get("cached", "")), _e((cache.get(s) or {}).get("failed", ""))]
+            for s, t in (rep.get("timings_s") or {}).items()]
+    parts.append(_table(["stage", "time (s)", "computed", "from cache", "failed"], rows))
+    opts = rep.get("options") or {}
+    parts.append("<p class='muted'>Options: " + _e(", ".join(f"{k}={v}" for k, v in opts.items())) + "</p>")
+    csp = ("default-src 'none'; img-src data:; style-src 'unsafe-inline'; script-src 'none'; "
+           "base-uri 'none'; form-action 'none'")
+    return ("<!DOCTYPE html>\n<html lang='en'><head><meta charset='utf-8'>"
+            f"<meta http-equiv='Content-Security-Policy' content=\"{csp}\">"
+            "<meta name='viewport' content='width=device-width, initial-scale=1'>"
+            f"<title>{_e(title)}</title><style>{_CSS}</style></head><body>\n"
+            + "\n".join(parts) + "\n</body></html>\n")
+
+
+def _short(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    if isinstance(v, (list, tuple)) and len(v) > 6:
+        return f"[{len(v)} values]"
+    return str(v)
+
+
+def _read_points_for_html(out_dir: Path, max_rows: int):
+    p = out_dir / "points.csv"
+    if not p.is_file():
+        return None
+    with open(p, newline="", encoding="utf-8") as fh:
+        rows = list(csv.reader(fh))[1:]
+    if not rows:
+        return None
+    special = [r for r in rows if r[1] != "tie"]
+    ties = [r for r in rows if r[1] == "tie"]
+    return special + ties[: max(0, max_rows - len(special))], len(rows)
+
+
+# ------------------------------------------------------------------ all outputs
+def write_outputs(state) -> dict:
+    """Write report.json, points.csv, tiepoints.csv, the strip plot and report.html."""
+    out = Path(state.out_dir)
+    (out / "debug").mkdir(parents=True, exist_ok=True)
+    rep = build_report(state)
+    atomic_write_text(out / "points.csv", _csv_text(POINTS_HEADER, points_rows(state.adjustment)))
+    atomic_write_text(out / "tiepoints.csv",
+                      _csv_text(TIEPOINTS_HEADER, tiepoint_rows(state.observations, state.adjustment)))
+    plot = None
+    try:
+        plot = draw_strip_plot(state.adjustment, state.segment)
+    except Exception as exc:  # a picture must never cost the figures
+        rep.setdefault("warnings", []).append(f"strip plot not drawn: {type(exc).__name__}: {exc}")
+    if plot is not None:
+        dbg.save_png(out / STRIP_PLOT, plot)
+    atomic_write_json(out / "report.json", rep)
+    atomic_write_text(out / "report.html", render_html(rep, out, plot))
+    return rep
+
+
+# ------------------------------------------------------------------ the summary
+def summary_lines(state) -> list[str]:
+    rep_adj = _adjustment_entry(state) if state.adjustment is not None else {}
+    imgs = state.project.images if state.project else ()
+    n_ok = len(state.segment) if state.adjustment is not None else len(state.ios)
+    lines = [f"scans     {n_ok} of {len(imgs)} processed" if imgs else "scans     none",
+             f"pairs     {len(state.pair_matches)} of {max(len(imgs) - 1, 0)} matched"]
+    if state.adjustment is not None:
+        lines.append(f"points    {rep_adj['n_points']} ({', '.join(f'{v} {k}' for k, v in rep_adj['n_points_by_kind'].items())})")
+        lines.append(f"sigma0    {rep_adj['sigma0']:.3f}  ({rep_adj['method']} adjustment, redundancy "
+                     f"{rep_adj['redundancy']})")
+        if rep_adj.get("check_rmse_m"):
+            c, p = rep_adj["check_rmse_m"], rep_adj.get("check_predicted_m") or {}
+            lines.append(f"check     RMSE {c['planimetric']:.3f} m planimetric over {c['n']} points"
+                         + (f" (predicted {p['planimetric']:.3f} m)" if p else ""))
+    times = "  ".join(f"{k} {v:.1f}s" for k, v in state.timings_s.items())
+    lines.append(f"time      {times}  total {state.total_s:.1f}s")
+    counts = state.cache_counts
+    if counts:
+        lines.append("work      " + "  ".join(f"{k} {v.get('computed', 0)} computed/{v.get('cached', 0)} cached"
+                                             for k, v in counts.items()))
+    if state.failures:
+        lines.append(f"FAILED    {len(state.failures)} problem(s):")
+        lines += [f"  - {p}" for p in state.failures]
+    lines.append(f"results   {state.out_dir}/report.html")
+    return lines
+
+
+def print_summary(state, title: str | None = None) -> None:
+    """The summary on stdout; with --quiet only what failed, on stderr."""
+    import logging
+    import sys
+
+    quiet = not logging.getLogger("radtri").isEnabledFor(logging.INFO)
+    lines = summary_lines(state)
+    if quiet:
+        lines = [ln for ln in lines if ln.startswith(("FAILED", "  - "))]
+        if lines and title:
+            lines.insert(0, f"== {title}")
+        for ln in lines:
+            print(ln, file=sys.stderr)
+        return
+    if title:
+        print(f"== {title}")
+    for line in lines:
+        print(line)
+
+
+def write_batch_summary(out_dir: Path, results) -> None:
+    """``OUT/summary.json`` for a folder of folders: each project's status and figures."""
+    rows = []
+    for name, st in results:
+        adj = _adjustment_entry(st) if st.adjustment is not None else {}
+        rows.append({"project": name, "status": "failed" if st.failures else "ok",
+                     "n_failures": len(st.failures), "sigma0": adj.get("sigma0"),
+                     "check_rmse_m": (adj.get("check_rmse_m") or {}).get("planimetric"),
+                     "report": f"{name}/report.json"})
+    atomic_write_json(Path(out_dir) / "summary.json", {"projects": rows})

@@ -1,0 +1,150 @@
+"""report.html and the result files from a known adjustment (no stage runs here).
+
+The adjustment is made up with known figures, so every number in the files can
+be checked; the ids, the camera name and a scan name carry HTML, which must show
+as text. A headless chromium (when installed) opens the page and must show the
+strip plot.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import tifffile
+
+from pipeline.batch import RunOptions, RunState
+from pipeline.project import Problem, load_project
+from pipeline.report import draw_strip_plot, write_outputs
+from pipeline.types import Adjustment, Observations
+
+EVIL_ID = "<script>alert('x')</script>"
+EVIL_CAMERA = "<img src=x onerror=alert(1)>"
+EVIL_SCAN = "a<b>&.tif"
+
+
+def _state(tmp_path) -> RunState:
+    d = tmp_path / "scans"
+    d.mkdir()
+    names = ["1.tif", "2.tif", EVIL_SCAN]
+    for n in names:
+        tifffile.imwrite(d / n, np.zeros((16, 16), np.uint8))
+    (d / "camera.json").write_text(json.dumps({
+        "name": EVIL_CAMERA, "focal_length_mm": 153.0, "principal_point_mm": [0, 0],
+        "format_mm": [230, 230], "fiducials_mm": {"1": [-106, -106], "2": [106, 106], "3": [-106, 106]}}))
+    project = load_project(d)
+    rng = np.random.default_rng(3)
+    n_tie = 60
+    xy = np.column_stack([rng.uniform(0, 3000, n_tie), rng.uniform(-800, 800, n_tie)])
+    ids = [f"t{i}" for i in range(n_tie)] + [EVIL_ID, "G2", "C&1"]
+    kinds = ["tie"] * n_tie + ["control", "control", "check"]
+    xy = np.vstack([xy, [[100, 500], [2900, -600], [1500, 0]]])
+    cov = np.tile(np.diag([0.04, 0.09]), (len(ids), 1, 1))
+    adj = Adjustment(method="network", point_id=np.array(ids), kind=np.array(kinds), XY_m=xy,
+                     cov_XY_m2=cov, n_photos=np.full(len(ids), 2), sigma0=1.03, redundancy=57,
+                     control_id=np.array([EVIL_ID, "G2"]),
+                     control_residual_m=np.array([[0.12, -0.05], [-0.12, 0.05]]),
+                     check_id=np.array(["C&1"]), check_difference_m=np.array([[0.3, -0.4]]),
+                     stations_XY_m=np.array([[0, 0], [1500, 0], [3000, 0]]))
+    obs = Observations(images=project.images, point_id=np.array([EVIL_ID, EVIL_ID, "t0", "gone"]),
+                       image_index=np.array([0, 1, 2, 0]),
+                       px=np.array([[1.5, 2.25], [3.0, 4.0], [5, 6], [7, 8]]),
+                       cov_px=np.tile(np.diag([0.01, 0.04]), (4, 1, 1)))
+    state = RunState(d, tmp_path / "out", RunOptions(out_dir=tmp_path / "out"), project=project,
+                     segment=project.images, observations=obs, adjustment=adj)
+    state.failures.append(Problem("fiducials", EVIL_SCAN, f"mark {EVIL_ID} missing"))
+    state.timings_s = {"fiducials": 1.0, "strip": 0.5}
+    return state
+
+
+def test_result_files_hold_the_adjustment(tmp_path):
+    state = _state(tmp_path)
+    rep = write_outputs(state)
+    out = state.out_dir
+    rows = list(csv.DictReader(open(out / "points.csv", newline="")))
+    assert len(rows) == 63
+    g = next(r for r in rows if r["id"] == EVIL_ID)
+    assert (g["kind"], float(g["X"]), float(g["sX"]), float(g["sY"]), g["n_photos"]) == (
+        "control", 100.0, 0.2, pytest.approx(0.3), "2")
+    tp = list(csv.DictReader(open(out / "tiepoints.csv", newline="")))
+    # every measurement of a point in points.csv, none of another point
+    assert [(r["id"], r["image"]) for r in tp] == [(EVIL_ID, "1.tif"), (EVIL_ID, "2.tif"), ("t0", EVIL_SCAN)]
+    assert float(tp[0]["col"]) == 1.5 and float(tp[0]["sigma_px"]) == pytest.approx(np.sqrt(0.025))
+    j = json.loads((out / "report.json").read_text())
+    assert j == json.loads(json.dumps(rep))
+    adj = j["adjustment"]
+    assert adj["control"][0] == {"id": EVIL_ID, "vX": 0.12, "vY": -0.05}
+    assert adj["check"][0]["dX"] == 0.3 and adj["check"][0]["dY"] == -0.4
+    assert adj["check_rmse_m"]["planimetric"] == pytest.approx(0.5)
+    assert adj["check_predicted_m"]["planimetric"] == pytest.approx(np.sqrt(0.13))
+    assert j["failures"][0]["item"] == EVIL_SCAN
+    assert [i["status"] for i in j["images"]] == ["ok", "ok", "failed"]
+    tool = Path("/work/shared/tools/check_contract.py")
+    if tool.is_file():
+        r = subprocess.run(["python", str(tool), "results", str(out)], capture_output=True, text=True)
+        assert r.returncode == 0, r.stdout
+
+
+def test_html_escapes_every_input_string(tmp_path):
+    state = _state(tmp_path)
+    write_outputs(state)
+    page = (state.out_dir / "report.html").read_text()
+    assert "<script" not in page.lower()
+    assert "onerror=alert" not in page.replace("onerror=alert(1)&gt;", "")  # only escaped
+    assert "&lt;script&gt;alert(&#x27;x&#x27;)&lt;/script&gt;" in page
+    assert html_escaped(EVIL_CAMERA) in page and EVIL_CAMERA not in page
+    assert html_escaped(EVIL_SCAN) in page and EVIL_SCAN not in page
+    assert "Content-Security-Policy" in page
+    # self-contained: no reference to any file or URL, pictures inline
+    srcs = re.findall(r"src='([^']*)'", page)
+    assert srcs and all(s.startswith("data:image/png;base64,") for s in srcs)
+    assert "http://" not in page and "https://" not in page
+
+
+def html_escaped(s: str) -> str:
+    import html
+    return html.escape(s, quote=True)
+
+
+def test_strip_plot_shows_points_vectors_and_ellipses(tmp_path):
+    state = _state(tmp_path)
+    img = draw_strip_plot(state.adjustment, state.segment)
+    assert img.ndim == 3 and img.shape[1] == 1400
+    control_red = np.all(img == (40, 40, 220), axis=2).sum()
+    check_blue = np.all(img == (200, 120, 0), axis=2).sum()
+    assert control_red > 50 and check_blue > 20
+
+
+def _chromium() -> str | None:
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        if shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+@pytest.mark.skipif(_chromium() is None, reason="chromium is not installed (apt-get install chromium)")
+def test_report_opens_in_headless_chromium(tmp_path):
+    state = _state(tmp_path)
+    write_outputs(state)
+    page = state.out_dir / "report.html"
+    shot = tmp_path / "shot.png"
+    r = subprocess.run([_chromium(), "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+                        "--enable-logging=stderr", "--v=0", f"--screenshot={shot}",
+                        "--window-size=1450,1400", page.as_uri()],
+                       capture_output=True, text=True, timeout=120)
+    assert shot.is_file(), r.stderr[-2000:]
+    console = [ln for ln in r.stderr.splitlines() if "CONSOLE" in ln or "Content Security Policy" in ln]
+    assert not console, console
+    img = cv2.imread(str(shot))
+    # The strip plot's cream background fills a large part of the first screen: the
+    # picture was decoded and shown (a broken image would leave it white).
+    cream = np.all(np.abs(img.astype(int) - (236, 244, 247)) <= 3, axis=2).sum()
+    assert cream > 200_000, cream
+    shutil.copy(shot, state.out_dir / "screenshot.png")
