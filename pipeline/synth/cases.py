@@ -155,5 +155,5 @@ def _validate(case: StripCase) -> None:
         raise ValueError(f"file_format {case.file_format!r}: use tif, png or jpg")
     if case.file_format == "jpg" and case.bit_depth != 8:
         raise ValueError("JPEG scans are 8-bit only")
-    if case.n_photos < 2:
-        raise ValueError("a strip needs at least two photos")
+    if case.n_photos < 1:
+        raise ValueError("n_photos must be at least 1")

@@ -21,7 +21,7 @@ import numpy as np
 from pipeline.geometry import apply_homogeneous, rotation_matrix
 
 __all__ = ["Photo", "HeightGrid", "film_to_pixel_matrix", "project_to_film",
-           "cast_rays", "photo_rays", "MARK_IDS"]
+           "cast_rays", "cast_ray_components", "photo_rays", "MARK_IDS"]
 
 # Mark ids: corners as in the contract's example, sides 5..8 (left, right, top, bottom).
 MARK_IDS = {
@@ -132,44 +132,80 @@ def cast_rays(heights: HeightGrid, centre_m: np.ndarray, dirs: np.ndarray, z_sta
               tol_m: float = 1e-9, max_iter: int = 60) -> np.ndarray:
     """First intersection of rays ``C + t d`` (t > 0, d pointing down) with the terrain.
 
+    Parameters
+    ----------
+    dirs : ndarray, shape (N, 3)
+        Ray directions in the ground frame.
+
+    Returns
+    -------
+    XYZ : ndarray, shape (N, 3)
+
+    See :func:`cast_ray_components`.
+    """
+    d = np.asarray(dirs, float).reshape(-1, 3)
+    X, Y, Z = cast_ray_components(heights, centre_m, d[:, 0], d[:, 1], d[:, 2], z_start,
+                                  tol_m, max_iter)
+    return np.column_stack([X, Y, Z])
+
+
+def cast_ray_components(heights: HeightGrid, centre_m, dx, dy, dz, z_start=None,
+                        tol_m: float = 1e-9, max_iter: int = 60, sample_check: int = 0):
+    """Ray casting on arrays of any shape: returns ``X, Y, Z`` of the intersections.
+
     Newton's method on ``g(Z) = h(X(Z), Y(Z)) - Z`` along each ray. ``g`` falls
     monotonically when the terrain slope times the ray's tangent stays below 1
     (the renderer's terrains are built so), so the root is unique and Newton
     converges from any start; the derivative is bounded away from 0 as a safeguard.
 
-    Returns
-    -------
-    XYZ : ndarray, shape (N, 3)
+    With ``sample_check = k > 0`` and a good ``z_start`` (the renderer's, from a
+    finer lattice of exact solutions), one Newton step is taken for every ray and
+    the misclosure is then evaluated on every k-th ray only; when any of those
+    exceeds ``tol_m / 2`` the full iteration runs on all rays.
 
     Raises
     ------
     RuntimeError
         When some ray has not converged (terrain too steep for the view angle).
     """
-    d = np.asarray(dirs, float).reshape(-1, 3)
     C = np.asarray(centre_m, float)
-    if np.any(d[:, 2] >= 0):
+    if sample_check and z_start is not None:
+        kx, ky = dx / dz, dy / dz
+        Z = np.array(z_start, dtype=float).reshape(np.shape(dz))
+        X = C[0] + (Z - C[2]) * kx
+        Y = C[1] + (Z - C[2]) * ky
+        h, gx, gy = heights.height_and_gradient(X, Y)
+        Z -= (h - Z) / np.minimum(gx * kx + gy * ky - 1.0, -0.1)
+        X = C[0] + (Z - C[2]) * kx
+        Y = C[1] + (Z - C[2]) * ky
+        sl = (slice(None, None, sample_check),) * np.ndim(Z)
+        if np.max(np.abs(heights.height(X[sl], Y[sl]) - Z[sl]), initial=0.0) < tol_m / 2:
+            return X, Y, Z
+        z_start = Z
+    if np.any(dz >= 0):
         raise ValueError("a ray does not point downwards")
-    kx, ky = d[:, 0] / d[:, 2], d[:, 1] / d[:, 2]
+    kx, ky = dx / dz, dy / dz
     z0, z1 = heights.z_range
-    Z = np.full(len(d), 0.5 * (z0 + z1)) if z_start is None else np.asarray(z_start, float).reshape(-1).copy()
+    if z_start is None:
+        Z = np.full(np.shape(dz), 0.5 * (z0 + z1))
+    else:
+        Z = np.array(z_start, dtype=float).reshape(np.shape(dz))
     for _ in range(max_iter):
         X = C[0] + (Z - C[2]) * kx
         Y = C[1] + (Z - C[2]) * ky
         h, gx, gy = heights.height_and_gradient(X, Y)
         g = h - Z
-        if np.max(np.abs(g), initial=0.0) < tol_m:
+        worst = float(np.max(np.abs(g), initial=0.0))
+        if worst < tol_m:
             break
         dg = np.minimum(gx * kx + gy * ky - 1.0, -0.1)
-        Z = Z - g / dg
+        Z -= g / dg
     else:
-        bad = int(np.sum(np.abs(g) >= tol_m))
-        if bad and np.max(np.abs(g)) > 1e3 * tol_m:
+        if worst > 1e3 * tol_m:
+            bad = int(np.sum(np.abs(g) >= tol_m))
             raise RuntimeError(f"ray casting did not converge for {bad} rays "
-                               f"(max misclosure {np.max(np.abs(g)):.3g} m)")
-    X = C[0] + (Z - C[2]) * kx
-    Y = C[1] + (Z - C[2]) * ky
-    return np.column_stack([X, Y, Z])
+                               f"(max misclosure {worst:.3g} m)")
+    return X, Y, Z
 
 
 def project_to_film(camera, photo: Photo, XYZ: np.ndarray) -> np.ndarray:

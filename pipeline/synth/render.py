@@ -21,7 +21,7 @@ from pipeline.camera import Camera
 from pipeline.geometry import apply_homogeneous
 from pipeline.synth import marks as mk
 from pipeline.synth.cases import StripCase, make_case
-from pipeline.synth.model import (Photo, cast_rays, film_to_pixel_matrix, nominal_mark_positions,
+from pipeline.synth.model import (Photo, cast_ray_components, cast_rays, film_to_pixel_matrix, nominal_mark_positions,
                                   photo_rays)
 from pipeline.synth.terrain import detail_tile, make_heights, make_texture
 from pipeline.synth.truth import Truth
@@ -138,9 +138,11 @@ class _ScanRenderer:
         self.grain_r = int(np.ceil(4 * case.grain_blur_px)) + 1 if case.grain_blur_px > 0 else 0
         self.halo = self.lens_r + self.scan_r + 2
         self.defects = self._defects()
-        self._z_coarse = self._coarse_heights()
+        # the start lattice must resolve the bilinear terrain cells for Newton to need one step
+        step = int(np.clip(heights.cell_m / gsd_m / 2, 2, 8))
+        self._z_coarse = self._coarse_heights(step)
 
-    def _coarse_heights(self, step: int = 16) -> np.ndarray:
+    def _coarse_heights(self, step: int = 8) -> np.ndarray:
         """Terrain height seen every ``step`` pixels: the start of the per-pixel Newton."""
         k = np.arange(-step, self.n + 2 * step, step, dtype=float)
         cc, rr = np.meshgrid(k, k)
@@ -148,63 +150,76 @@ class _ScanRenderer:
         lim = 0.5 * self.case.format_mm
         film = np.clip(film, -lim, lim)
         dirs = photo_rays(self.camera, self.photo, film)
-        Z = cast_rays(self.heights, self.photo.center_m, dirs, tol_m=1e-3)[:, 2]
+        Z = cast_rays(self.heights, self.photo.center_m, dirs, tol_m=1e-6)[:, 2]
         self._zc_step = step
-        return Z.reshape(cc.shape).astype(np.float32)
+        return Z.reshape(cc.shape)
 
-    def _z_start(self, col, row) -> np.ndarray:
-        s = self._zc_step
-        return _remap(self._z_coarse, col / s + 1.0, row / s + 1.0, cv2.BORDER_REPLICATE).astype(float)
+    def _z_block(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """Bilinear interpolation of the coarse heights on the block's pixel lattice
+        (separable, elementwise: no BLAS threads)."""
+        Z = self._z_coarse
+
+        def split(p, n_nodes):
+            f = np.clip(p / self._zc_step + 1.0, 0, n_nodes - 1.000001)
+            i = f.astype(int)
+            return i, (f - i)
+
+        ir, tr = split(rows, Z.shape[0])
+        ic, tc = split(cols, Z.shape[1])
+        Zr = Z[ir] * (1 - tr)[:, None] + Z[ir + 1] * tr[:, None]        # (rows, nodes)
+        return Zr[:, ic] * (1 - tc)[None, :] + Zr[:, ic + 1] * tc[None, :]
 
     # -- film coordinates and the ground ------------------------------------
-    def _undistort(self, xy):
+    def _undistort(self, x, y):
+        """Recorded film mm to ideal coordinates about the principal point (arrays)."""
         pp = self.camera.principal_point_mm
-        d = xy - pp
-        r = np.hypot(d[..., 0], d[..., 1])
+        dx, dy = x - pp[0], y - pp[1]
+        r = np.hypot(dx, dy)
         ri = np.interp(r, self._r_rec, self._r_ideal)
-        s = np.where(r > 0, ri / np.where(r > 0, r, 1), 1.0)
-        return d * s[..., None]
+        s = np.divide(ri, r, out=np.ones_like(r), where=r > 0)
+        return dx * s, dy * s
 
-    def _ground(self, film, inside, px):
-        """Ground reflectance for the pixels ``inside`` the format; returns (rho, X, Y)."""
-        ideal = self._undistort(film[inside])
-        pin = px[inside]
-        cam = np.column_stack([ideal, np.full(len(ideal), -self.camera.focal_mm)])
-        dirs = cam @ self.photo.R.T
-        XYZ = cast_rays(self.heights, self.photo.center_m, dirs,
-                        z_start=self._z_start(pin[:, 0], pin[:, 1]), tol_m=1e-4)
-        X, Y = XYZ[:, 0], XYZ[:, 1]
+    def _ground(self, x, y, rows, cols):
+        """Ground reflectance and ground X, Y at film positions ``x, y`` (2-D, clipped to the format)."""
+        ix, iy = self._undistort(x, y)
+        R = self.photo.R
+        f = self.camera.focal_mm
+        d = [R[k, 0] * ix + R[k, 1] * iy - R[k, 2] * f for k in range(3)]
+        X, Y, _ = cast_ray_components(self.heights, self.photo.center_m, d[0], d[1], d[2],
+                                      z_start=self._z_block(rows, cols), tol_m=1e-3,
+                                      sample_check=7)
         tc, tr = self.texture.texel(X, Y)
-        rho = _remap(self.texture.image, tc, tr, cv2.BORDER_REFLECT).astype(np.float64)
+        rho = _remap(self.texture.image, tc.ravel(), tr.ravel(), cv2.BORDER_REFLECT)
         # detail below the raster (periodic tile, two scales so no period shows)
         ds = 0.6 * self.gsd_m
         t = self.tile.shape[0]
-        d1 = _remap(self.tile, np.mod(X / ds, t), np.mod(Y / ds, t), cv2.BORDER_WRAP)
-        d2 = _remap(self.tile, np.mod(Y / (2.3 * ds) + 17.0, t), np.mod(X / (2.3 * ds) + 5.0, t),
+        Xf, Yf = X.ravel(), Y.ravel()
+        d1 = _remap(self.tile, np.mod(Xf / ds, t), np.mod(Yf / ds, t), cv2.BORDER_WRAP)
+        d2 = _remap(self.tile, np.mod(Yf / (2.3 * ds) + 17.0, t), np.mod(Xf / (2.3 * ds) + 5.0, t),
                     cv2.BORDER_WRAP)
-        rho *= 1 + self.case.texture_contrast * (0.035 * d1 + 0.03 * d2)
-        return rho, X, Y
+        rho = rho * (1 + self.case.texture_contrast * (0.035 * d1 + 0.03 * d2))
+        return rho.reshape(X.shape).astype(np.float64), X, Y
 
     # -- one block -----------------------------------------------------------
     def block(self, r0: int, r1: int) -> np.ndarray:
         """Digital numbers (float64, unquantised) of rows ``[r0, r1)``."""
         case, n = self.case, self.n
         h = self.halo
-        rows = np.arange(r0 - h, r1 + h, dtype=float)
-        cols = np.arange(n, dtype=float)
-        cc, rr = np.meshgrid(cols, rows)
-        px = np.stack([cc, rr], -1)
-        film = apply_homogeneous(self.H_p2f, px)
+        rows = np.arange(r0 - h, r1 + h, dtype=float)[:, None]
+        cols = np.arange(n, dtype=float)[None, :]
+        A = self.H_p2f
+        # explicit affine arithmetic: small matmuls on millions of rows hit BLAS threading
+        film = np.empty((len(rows), n, 2))
+        film[..., 0] = A[0, 0] * cols + A[0, 1] * rows + A[0, 2]
+        film[..., 1] = A[1, 0] * cols + A[1, 1] * rows + A[1, 2]
         x, y = film[..., 0], film[..., 1]
         half = case.format_mm / 2
         pix_mm = case.pixel_mm
         sig_mm = 0.5 * pix_mm
-        inside = (np.abs(x) < half + 3 * pix_mm) & (np.abs(y) < half + 3 * pix_mm)
-        rho = np.zeros(x.shape)
-        Xg = np.full(x.shape, np.nan)
-        Yg = np.full(x.shape, np.nan)
-        if inside.any():
-            rho[inside], Xg[inside], Yg[inside] = self._ground(film, inside, px)
+        # every pixel gets a ray (those outside the format along the format's edge):
+        # the frame covers them later, and full arrays beat masked gathers
+        lim = half + 3 * pix_mm
+        rho, Xg, Yg = self._ground(np.clip(x, -lim, lim), np.clip(y, -lim, lim), rows[:, 0], cols[0])
         self._targets(rho, Xg, Yg, r0 - h)
         if case.lens_blur_px > 0:
             rho = cv2.GaussianBlur(rho, (2 * self.lens_r - 1, 2 * self.lens_r - 1), case.lens_blur_px,
@@ -285,18 +300,20 @@ class _ScanRenderer:
             win[:] = win * (1 - outer) + TARGET_BLACK * (outer - white) + TARGET_WHITE * white
 
     def _grain(self, r0, r1):
-        """Correlated grain for rows [r0, r1): white noise per row (seeded by row) blurred.
+        """Correlated grain for rows [r0, r1): white noise seeded per 16-row chunk, blurred.
 
-        Seeding per row makes the grain independent of the block size."""
+        Seeding by absolute row chunks makes the grain independent of the block size."""
         g = self.grain_r
-        n = self.n
-        rows = [ _rng(self.seed, self.i, 1000 + r).standard_normal(n) for r in range(r0 - g, r1 + g)]
-        w = np.array(rows)
+        n, k = self.n, 16
+        a, b = r0 - g, r1 + g
+        chunks = [_rng(self.seed, self.i, 1000 + c).standard_normal((k, n))
+                  for c in range(a // k, (b - 1) // k + 1)]
+        w = np.concatenate(chunks)[a - (a // k) * k:][: b - a]
         s = self.case.grain_blur_px
         if s > 0:
-            k = 2 * g - 1
-            w = cv2.GaussianBlur(w, (k, k), s, borderType=cv2.BORDER_REFLECT)
-            k1 = cv2.getGaussianKernel(k, s, cv2.CV_64F)[:, 0]
+            ks = 2 * g - 1
+            w = cv2.GaussianBlur(w, (ks, ks), s, borderType=cv2.BORDER_REFLECT)
+            k1 = cv2.getGaussianKernel(ks, s, cv2.CV_64F)[:, 0]
             w /= float(np.sum(k1 ** 2))  # unit variance after blurring
         return w[g:g + (r1 - r0)]
 

@@ -90,7 +90,7 @@ def make_texture(rng, extent_m, res_m: float, contrast: float = 1.0) -> GroundTe
     rows = np.arange(nr, dtype=f32) * f32(res_m)
 
     def noise(sigma_m):
-        n = rng.standard_normal(shape).astype(f32)
+        n = rng.standard_normal(shape, dtype=f32)
         s = max(sigma_m / res_m, 0.3)
         n = cv2.GaussianBlur(n, (0, 0), s)
         return n / (n.std() + 1e-6)
@@ -116,34 +116,38 @@ def make_texture(rng, extent_m, res_m: float, contrast: float = 1.0) -> GroundTe
     n_rows = len(v_edges) + 1
     width = rng.uniform(70.0, 320.0, n_rows).astype(f32)
     shift = rng.uniform(0, 300.0, n_rows).astype(f32)
-    uu = (u + shift[row]) / width[row]
+    w_r = width[row]
+    uu = (u + shift[row]) / w_r
     colid = np.floor(uu).astype(np.int32)
     frac = uu - colid
-    pid = (row.astype(np.int64) * 7919 + colid.astype(np.int64) * 104729) % 65521
     del uu
-    tab_b = rng.uniform(0.22, 0.72, 65521).astype(f32)
-    tab_t = rng.choice(4, 65521, p=[0.35, 0.35, 0.2, 0.1]).astype(np.int8)
-    tab_ang = rng.uniform(0, np.pi, 65521).astype(f32)
-    tab_per = rng.uniform(2.5, 9.0, 65521).astype(f32)
-    base = tab_b[pid]
-    kind = tab_t[pid]
+    pid = (row * 7919 + colid * 104729) % 65521   # int32: row < 1e3, colid < 1e3
+    del colid
+    # per-parcel tables: brightness and the amplitudes of each texture component
+    # kinds: 0 meadow, 1 crop rows, 2 stubble, 3 orchard, 4 bare soil with blotches
+    m = 65521
+    kind_t = rng.choice(5, m, p=[0.3, 0.3, 0.17, 0.08, 0.15]).astype(np.int8)
+    tab_b = rng.uniform(0.22, 0.72, m).astype(f32)
+    amp_mid = np.choose(kind_t, [0.06, 0.0, 0.04, 0.0, 0.10]).astype(f32)
+    amp_fine = np.choose(kind_t, [0.03, 0.03, 0.10, 0.02, 0.04]).astype(f32)
+    amp_str = np.where(kind_t == 1, rng.uniform(0.04, 0.11, m), 0.0).astype(f32)
+    ang = rng.uniform(0, np.pi, m)
+    per = rng.uniform(2.5, 9.0, m)
+    kx = (2 * np.pi * np.cos(ang) / per).astype(f32)
+    ky = (2 * np.pi * np.sin(ang) / per).astype(f32)
     # distance to the parcel edge, in metres
     v_lo = np.concatenate([[vmin - 1e4], v_edges]).astype(f32)
     v_hi = np.concatenate([v_edges, [vmax + 1e4]]).astype(f32)
-    edge = np.minimum(np.minimum(v - v_lo[row], v_hi[row] - v),
-                      np.minimum(frac, 1 - frac) * width[row])
-    del v_lo, v_hi, frac
+    edge = np.minimum(np.minimum(v - v_lo[row], v_hi[row] - v), np.minimum(frac, 1 - frac) * w_r)
+    del v_lo, v_hi, frac, w_r, row
     fine, mid, crown = noise(0.6 * res_m), noise(2.5), noise(1.8)
-    img = base.copy()
-    img += np.where(kind == 0, 0.06 * mid + 0.03 * fine, 0)
-    ang = tab_ang[pid]
-    per = tab_per[pid]
-    stripes = np.sin(2 * np.pi * (u * np.cos(ang) + v * np.sin(ang)) / per)
-    img += np.where(kind == 1, 0.08 * stripes + 0.03 * fine, 0)
-    img += np.where(kind == 2, 0.10 * fine + 0.04 * mid, 0)
-    orchard = (np.sin(2 * np.pi * u / 8.0) * np.sin(2 * np.pi * v / 8.0)) > 0.55
-    img = np.where(kind == 3, np.where(orchard, 0.16 + 0.05 * crown, img + 0.03 * fine), img)
-    del stripes, ang, per, u, v, row, colid, pid, base, kind, orchard
+    img = tab_b[pid] + amp_mid[pid] * mid + amp_fine[pid] * fine
+    img += amp_str[pid] * np.sin(u * kx[pid] + v * ky[pid])
+    orch = np.nonzero(kind_t[pid] == 3)
+    uo, vo = u[orch], v[orch]
+    tree = (np.sin(2 * np.pi * uo / 8.0) * np.sin(2 * np.pi * vo / 8.0)) > 0.55
+    img[orch] = np.where(tree, 0.16 + 0.05 * crown[orch], img[orch])
+    del u, v, pid, orch, uo, vo, tree
     # hedges on some field edges (dark, with crowns)
     hedge = (edge < 2.0) & (lowfreq(150.0) > -0.3)
     img = np.where(hedge, 0.14 + 0.06 * crown, img)
