@@ -195,3 +195,19 @@ def test_nominal_positions_only_and_occluded_marks(tmp_path):
     dev = np.abs(cam.fiducials_mm - truth.camera.fiducials_mm)
     assert 0.002 < dev.max() < 0.1
     assert "3" not in truth.fiducials_px[1] and "3" in truth.fiducials_px[0]
+
+
+def test_bundled_fixture_is_consistent():
+    root = Path(__file__).resolve().parents[1] / "fixtures" / "nominal"
+    if not (root / "truth.json").is_file():
+        pytest.skip("fixtures/nominal is absent")
+    truth = load_truth(root)
+    assert len(truth.images) == 5
+    for name in truth.images:
+        assert open_scan(root / "scans" / name).shape == (1400, 1400)
+    with open(root / "scans" / "measurements.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    for row in rows:
+        P = truth.points[row["id"]]
+        px = truth.project(truth.images.index(row["image"]), np.array([[P["X"], P["Y"], P["Z"]]]))[0]
+        assert np.hypot(float(row["col"]) - px[0], float(row["row"]) - px[1]) < 1.0

@@ -525,7 +525,7 @@ def render_strip(case: StripCase, out_dir: Path, seed: int = 0) -> Truth:
 def _preview(path: Path, texture, truth: Truth, feet) -> None:
     """Photo footprints, centres and targets on the ground texture (north up)."""
     img = texture.image
-    k = max(1, int(np.ceil(max(img.shape) / 1600)))
+    k = max(1, int(np.ceil(max(img.shape) / 1200)))
     small = cv2.resize(img, (img.shape[1] // k, img.shape[0] // k), interpolation=cv2.INTER_AREA)
     view = cv2.cvtColor(np.clip(small * 255, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR)
     view = np.ascontiguousarray(view[::-1])  # row 0 = north

@@ -52,7 +52,14 @@ def make_heights(rng, extent_m, relief_m: float, base_m: float, scale_m: float) 
         z = z - z.mean()
     else:
         z[:] = 0.0
-    return HeightGrid(x0, y0, cell, base_m + z)
+    # whole millimetres, so the truth file stores the grid exactly as integers
+    return HeightGrid(x0, y0, cell, heights_from_mm(np.round((base_m + z) * 1000.0).astype(np.int64)))
+
+
+def heights_from_mm(z_mm: np.ndarray) -> np.ndarray:
+    """Height grid values (m, float64) from integer millimetres (one definition for
+    the renderer and the truth loader, so both see identical values)."""
+    return np.asarray(z_mm, dtype=np.int64) / 1000.0
 
 
 @dataclass(frozen=True)
@@ -156,11 +163,11 @@ def make_texture(rng, extent_m, res_m: float, contrast: float = 1.0) -> GroundTe
     del edge, hedge, track
     # --- forest and water from low-frequency noise ----------------------
     lf = lowfreq(250.0)
-    forest = lf > 0.9
+    forest = lf > 1.15
     canopy = 0.12 + 0.07 * crown + 0.05 * (crown > 0.8) + 0.02 * mid
     img = np.where(forest, canopy, img)
     # soft forest edge: a band of scattered trees
-    img = np.where((lf > 0.75) & ~forest & (crown > 1.0), 0.11, img)
+    img = np.where((lf > 0.95) & ~forest & (crown > 1.0), 0.11, img)
     lake = lowfreq(300.0) > 1.7
     img = np.where(lake, 0.07 + 0.01 * mid, img)
     del lf, forest, canopy, lake
@@ -209,7 +216,18 @@ def make_texture(rng, extent_m, res_m: float, contrast: float = 1.0) -> GroundTe
                 cv2.fillPoly(img, [np.round(poly * 16).astype(np.int32)], roof,
                              lineType=cv2.LINE_AA, shift=4)
     del bmask
+    # --- single trees and bushes in the open, with shadows --------------
+    n_trees = int((x1 - x0) * (y1 - y0) / 4000.0)
+    centres = np.column_stack([rng.uniform(0, nc, n_trees), rng.uniform(0, nr, n_trees)])
+    radii = rng.uniform(1.5, 5.0, n_trees) / res_m
+    shade = np.array([2.0, -2.0]) / res_m
+    for (cx, cy), rad in zip(centres, radii):
+        c = (int(cx * 16), int(cy * 16))
+        cs = (int((cx + shade[0] * rad * res_m / 3) * 16), int((cy + shade[1] * rad * res_m / 3) * 16))
+        cv2.circle(img, cs, int(rad * 16), 0.06, -1, cv2.LINE_AA, 4)
+        cv2.circle(img, c, int(rad * 16), float(rng.uniform(0.1, 0.22)), -1, cv2.LINE_AA, 4)
     # --- broad illumination / soil moisture variation --------------------
+    img *= (1.0 + 0.06 * lowfreq(30.0)).astype(f32)
     img *= (1.0 + 0.12 * lowfreq(400.0)).astype(f32)
     img = 0.45 + contrast * (img - 0.45)
     img = cv2.GaussianBlur(img, (0, 0), 0.5)  # band-limit before sampling

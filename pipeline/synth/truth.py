@@ -13,6 +13,7 @@ import numpy as np
 
 from pipeline.camera import Camera, camera_from_dict
 from pipeline.geometry import apply_homogeneous
+from pipeline.synth.terrain import heights_from_mm
 from pipeline.synth.model import HeightGrid, Photo, cast_rays, photo_rays, project_to_film
 
 __all__ = ["Truth", "load_truth", "TRUTH_FILE", "HEIGHTS_FILE"]
@@ -104,7 +105,10 @@ class Truth:
     def save(self, case_dir: Path) -> None:
         case_dir = Path(case_dir)
         g = self.heights
-        np.savez_compressed(case_dir / HEIGHTS_FILE, values=g.values,
+        z_mm = np.round(g.values * 1000.0).astype(np.int64)
+        if not np.array_equal(heights_from_mm(z_mm), g.values):
+            raise ValueError("height grid is not in whole millimetres; cannot be stored exactly")
+        np.savez_compressed(case_dir / HEIGHTS_FILE, z_mm=z_mm.astype(np.int32),
                             origin=np.array([g.x0_m, g.y0_m, g.cell_m]))
         (case_dir / TRUTH_FILE).write_text(json.dumps(self.to_json(), indent=1))
 
@@ -118,7 +122,7 @@ def load_truth(case_dir) -> Truth:
     d = json.loads(path.read_text())
     npz = np.load(case_dir / d.get("heights_file", HEIGHTS_FILE))
     x0, y0, cell = npz["origin"]
-    heights = HeightGrid(x0, y0, cell, npz["values"])
+    heights = HeightGrid(x0, y0, cell, heights_from_mm(npz["z_mm"]))
     photos = [Photo(p["omega_rad"], p["phi_rad"], p["kappa_rad"], np.array(p["center_m"], float))
               for p in d["photos"]]
     return Truth(
