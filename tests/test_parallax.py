@@ -299,3 +299,123 @@ def test_strip_rejects_mismatched_relative_orientations(nominal):
     sim, coords, ros = nominal
     with pytest.raises(ValueError, match="relative orientation"):
         orient_strip(coords, ros[::-1], sim.control)
+
+
+# ================================================================ rendered strips (renderer's truth)
+def truth_strip(case_dir, n_grid=60, noise_px=0.09, seed=0, measurements="case"):
+    """Observations of a rendered case built from its truth (the tie-point stage is not used).
+
+    Tie points: a regular grid of ``n_grid`` x ``n_grid`` film positions of each left
+    photo, cast onto the terrain and projected into every scan that sees them (so
+    tracks run through the triple overlaps), plus each photo's principal point
+    transferred the same way, all with ``noise_px`` Gaussian noise. Control/check
+    points: the case's ``measurements.csv`` (its own 0.1 px noise) or, with
+    ``measurements="truth"``, the true positions with fresh 0.1 px noise.
+    Interior orientation: the truth's pixel-to-film transformation.
+    """
+    from pipeline.camera import load_camera
+    from pipeline.geometry import apply_homogeneous
+    from pipeline.project import measurements_to_observations, read_control, read_measurements
+    from pipeline.synth import load_truth
+
+    truth = load_truth(case_dir)
+    scans = case_dir / "scans"
+    camera = load_camera(scans / "camera.json")
+    control, _ = read_control(scans / "control.csv")
+    meas, _ = read_measurements(scans / "measurements.csv", scans, truth.images)
+    mobs = measurements_to_observations(meas, truth.images)
+    rng = np.random.default_rng(seed)
+    if measurements == "truth":
+        px = np.array([truth.measurements_true_px[(mobs.images[i], p)]
+                       for i, p in zip(mobs.image_index, mobs.point_id)])
+        mobs = Observations(mobs.images, mobs.point_id, mobs.image_index,
+                            px + rng.normal(0, 0.1, px.shape), np.tile(np.eye(2) * 0.01, (len(px), 1, 1)))
+    n = len(truth.images)
+    ios = [InteriorOrientation(im, "affine", truth.pixel_to_film[i], (), 0.0, 0.0, (0.0, 0.0))
+           for i, im in enumerate(truth.images)]
+    half = 0.5 * float(truth.camera.format_mm[0]) - 3.0
+    g = np.linspace(-half, half, n_grid)
+    film = np.array(np.meshgrid(g, g)).reshape(2, -1).T
+    pts = {}
+    for k in range(n):
+        if k < n - 1:
+            P = truth.pixel_to_ground(k, apply_homogeneous(truth.film_to_pixel[k], film))
+            ok = np.isfinite(truth.project(k + 1, P)).all(1)
+            pts.update({f"t{k}_{i}": Pi for i, Pi in enumerate(P[ok])})
+        pp = apply_homogeneous(truth.film_to_pixel[k], truth.camera.principal_point_mm[None])
+        pts[f"pp:{truth.images[k]}"] = truth.pixel_to_ground(k, pp)[0]
+    ids_all, P_all = np.array(list(pts)), np.array(list(pts.values()))
+    ids, img, pxs = [], [], []
+    for k in range(n):
+        px = truth.project(k, P_all)
+        ok = np.isfinite(px).all(1)
+        ids.append(ids_all[ok])
+        img.append(np.full(ok.sum(), k))
+        pxs.append(px[ok])
+    px = np.concatenate(pxs)
+    ties = Observations(tuple(truth.images), np.concatenate(ids), np.concatenate(img),
+                        px + rng.normal(0, noise_px, px.shape),
+                        np.tile(np.eye(2) * noise_px ** 2, (len(px), 1, 1)))
+    return truth, Observations.concatenate([ties, mobs]), ios, camera, control
+
+
+def truth_rotation(truth, k):
+    p = truth.photos[k]
+    return rotation_matrix(p.omega_rad, p.phi_rad, p.kappa_rad)
+
+
+def orient_rendered(case_dir, **kw):
+    truth, obs, ios, camera, control = truth_strip(case_dir, **kw)
+    coords = photo_coordinates(obs, ios, camera)
+    ros = [relative_orientation(coords, k, k + 1) for k in range(len(coords.images) - 1)]
+    return truth, coords, ros, orient_strip(coords, ros, control), camera
+
+
+@pytest.fixture(scope="module")
+def rendered_nominal(render):
+    return orient_rendered(render("nominal"))
+
+
+def test_rendered_nominal_strip(rendered_nominal):
+    truth, coords, ros, so, _ = rendered_nominal
+    px_mm = float(np.sqrt(abs(np.linalg.det(truth.pixel_to_film[0][:2, :2]))))
+    for k, ro in enumerate(ros):
+        err = rotation_error_rad(ro.rotation, truth_rotation(truth, k).T @ truth_rotation(truth, k + 1))
+        assert err < 5e-5, (k, err)
+        assert len(ro.point_id) > 2000
+        # residual y-parallax as the tie points' precision predicts (two points of 0.09 px)
+        assert abs(ro.y_parallax_rms_um / (1e3 * np.sqrt(2) * 0.09 * px_mm) - 1) < 0.1
+        assert 0.9 < ro.sigma0 < 1.1
+    assert so.levelling == "control"
+    for k, p in enumerate(so.photos):
+        t = truth.photos[k]
+        for est, true, sd in ((p.omega_rad, t.omega_rad, p.sigma_omega_rad),
+                              (p.phi_rad, t.phi_rad, p.sigma_phi_rad)):
+            assert abs(est - true) < 3e-4, (p.image, est - true)
+            assert abs(est - true) < 3 * sd, (p.image, est - true, sd)
+        assert abs(p.kappa_rad - t.kappa_rad) < 3 * p.sigma_kappa_rad + 1e-6
+
+
+def test_rendered_hard_strip(render):
+    truth, coords, ros, so, _ = orient_rendered(render("hard"))
+    assert max(max(abs(p.omega_rad), abs(p.phi_rad)) for p in truth.photos) > 0.03
+    for k, p in enumerate(so.photos):
+        t = truth.photos[k]
+        assert abs(p.omega_rad - t.omega_rad) < 4e-4 and abs(p.phi_rad - t.phi_rad) < 4e-4, \
+            (p.image, p.omega_rad - t.omega_rad, p.phi_rad - t.phi_rad)
+
+
+def test_rendered_flat_strip_terrain_plane_levelling(render, tmp_path):
+    # a small, nearly flat rendered strip; its heights are withheld from the pipeline
+    case = render("nominal", n_photos=3, scan_size_px=500, relief_m=3.0, n_control=4, n_check=2)
+    truth, obs, ios, camera, control = truth_strip(case, n_grid=50)
+    control = [ControlPoint(c.id, c.X_m, c.Y_m, None, c.role) for c in control]
+    coords = photo_coordinates(obs, ios, camera)
+    ros = [relative_orientation(coords, k, k + 1) for k in range(2)]
+    so = orient_strip(coords, ros, control)
+    assert so.levelling == "terrain-plane"
+    assert any("best-fitting plane of the terrain" in n for n in so.notes)
+    Raz = rot_z(-truth.photos[0].kappa_rad)
+    for k, p in enumerate(so.photos):
+        w, ph, _ = rotation_angles(Raz @ truth_rotation(truth, k))
+        assert abs(p.omega_rad - w) < 1e-3 and abs(p.phi_rad - ph) < 1e-3, (k, p.omega_rad - w, p.phi_rad - ph)
