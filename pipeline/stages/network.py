@@ -1,0 +1,430 @@
+"""Simultaneous adjustment of the strip as a planar direction network (stage 5c).
+
+Beyond Hallert (1957): instead of joining pair models one after another, all radial
+directions of the strip are adjusted at once. Each photo's nadir point ``i`` is a
+station with ground position ``(X_i, Y_i)`` and an orientation unknown ``w_i``; it
+observes, in its equivalent vertical photo, the radial direction
+``t_ij = atan2(y_ij, x_ij)`` of every point (and every other nadir point) it sees::
+
+    t_ij + v_ij = atan2(Y_j - Y_i, X_j - X_i) - w_i
+
+The direction's variance follows from the image covariance ``C`` of the point (plus
+that of the station's own nadir row, correlations between directions of one station
+neglected), projected on the direction's normal ``n = (-y, x) / r``::
+
+    sigma_t^2 = n^T C n / r^2          (rad^2, r the radial distance in mm)
+
+Control points enter as weighted observations of their coordinates
+(``control_sigma_m`` per coordinate). Radial directions are independent of the
+flying height, of relief and of radial image errors, so scale and position come
+from the control alone (at least two points).
+
+The normal equations are reduced to the station unknowns (every point is linked to
+stations only, so its 2 x 2 block is inverted on its own, as in a bundle
+adjustment); the reduced 3S x 3S system is solved densely, the points are back-
+substituted. Covariances are a-priori (the weights are absolute); ``sigma0`` says
+how far the data agree with them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+from pipeline.stages.radial import NADIR_PREFIX, TriangulationError
+from pipeline.stages.strip import DEFAULT_CONTROL_SIGMA_M, _control_lists
+from pipeline.types import Adjustment, ControlPoint, VerticalPhotoCoordinates
+
+__all__ = ["adjust_network", "BLUNDER_THRESHOLD"]
+
+BLUNDER_THRESHOLD = 3.29
+"""Critical value of Baarda's standardised residual (normal, two-sided 0.1 %)."""
+
+_MIN_RADIUS_MM = 1.0   # directions closer than this to the nadir point are not used
+
+
+def _wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def _setup(vertical: VerticalPhotoCoordinates, min_radius_mm: float):
+    """Directions, their standard errors, stations and targets."""
+    names = list(vertical.images)
+    station_of = {NADIR_PREFIX + n: i for i, n in enumerate(names)}
+    pid = np.asarray(vertical.point_id).astype(str)
+    img = np.asarray(vertical.image_index, dtype=int)
+    xy = np.asarray(vertical.xy_mm, dtype=float)
+    cov = np.asarray(vertical.cov_mm2, dtype=float)
+    if not (np.all(np.isfinite(xy)) and np.all(np.isfinite(cov))):
+        bad = np.flatnonzero(~np.isfinite(xy).all(axis=1) | ~np.isfinite(cov).all(axis=(1, 2)))
+        raise TriangulationError(f"non-finite vertical-photo coordinates at rows {bad[:10].tolist()} "
+                                 f"(e.g. point {pid[bad[0]]!r} in image {names[img[bad[0]]]!r})")
+    own = np.array([station_of.get(p, -1) == i for p, i in zip(pid, img)])
+    own_cov = np.zeros((len(names), 2, 2))
+    for r in np.flatnonzero(own):
+        own_cov[img[r]] = cov[r]
+    for i, n in enumerate(names):
+        if not np.any(own & (img == i)):
+            raise TriangulationError(f"image {n!r} lacks its own nadir row {NADIR_PREFIX + n!r}")
+    notes = []
+    unknown_nadir = sorted({p for p in pid if p.startswith(NADIR_PREFIX) and p not in station_of})
+    if unknown_nadir:
+        notes.append(f"nadir rows of unknown images ignored: {unknown_nadir}")
+    r_mm = np.hypot(xy[:, 0], xy[:, 1])
+    use = ~own & ~np.isin(pid, unknown_nadir)
+    near = use & (r_mm < min_radius_mm)
+    if near.any():
+        notes.append(f"{int(near.sum())} directions within {min_radius_mm} mm of the nadir point not used")
+    use &= ~near
+    rows = np.flatnonzero(use)
+    x, y, r = xy[rows, 0], xy[rows, 1], r_mm[rows]
+    n = np.column_stack([-y, x]) / r[:, None]
+    C = cov[rows] + own_cov[img[rows]]
+    var = np.einsum("ni,nij,nj->n", n, C, n) / r ** 2
+    if np.any(var <= 0):
+        bad = rows[np.flatnonzero(var <= 0)[0]]
+        raise TriangulationError(f"observation of {pid[bad]!r} in image {names[img[bad]]!r} has a "
+                                 "zero or negative variance across its radial direction")
+    return dict(names=names, station_of=station_of, rows=rows, station=img[rows],
+                target_id=pid[rows], t=np.arctan2(y, x), sigma=np.sqrt(var), notes=notes)
+
+
+def _initial_values(obs, initial: Adjustment, pts: list[str], S: int):
+    st_xy = np.asarray(initial.stations_XY_m, dtype=float).copy()
+    if st_xy.shape != (S, 2) or not np.all(np.isfinite(st_xy)):
+        raise TriangulationError("initial adjustment: stations_XY_m must be (n_images, 2) and finite")
+    known = {p: xy for p, xy in zip(initial.point_id, initial.XY_m)}
+    P = len(pts)
+    pt_xy = np.zeros((P, 2))
+    have = np.zeros(P, bool)
+    for j, p in enumerate(pts):
+        if p in known:
+            pt_xy[j], have[j] = known[p], True
+    return st_xy, pt_xy, have
+
+
+def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoint],
+                   initial: Adjustment | None = None,
+                   control_sigma_m: float = DEFAULT_CONTROL_SIGMA_M,
+                   max_iterations: int = 20, tolerance_m: float = 1e-6,
+                   min_radius_mm: float = _MIN_RADIUS_MM,
+                   min_angle_deg: float = 3.0,
+                   chunk_points: int = 4000) -> Adjustment:
+    """Rigorous simultaneous least-squares adjustment of the strip's radial directions.
+
+    Parameters
+    ----------
+    vertical : VerticalPhotoCoordinates
+        Stage 4 output: every observation in the equivalent vertical photos (mm,
+        covariances mm^2), with the ``nadir:<image>`` rows.
+    control : list of ControlPoint
+        ``role='control'`` points are weighted observations of their ground ``X, Y``;
+        ``role='check'`` points are only compared (triangulated minus given).
+    initial : Adjustment, optional
+        Initial values (the sequential method's result); computed with
+        :func:`pipeline.stages.strip.triangulate` (``method='sequential'``) when None.
+    control_sigma_m : float
+        Standard error of one control coordinate, m (> 0; default
+        :data:`pipeline.stages.strip.DEFAULT_CONTROL_SIGMA_M`).
+    max_iterations : int
+        Gauss-Newton iterations at most.
+    tolerance_m : float
+        Convergence: largest coordinate correction, m.
+    min_radius_mm : float
+        Directions of points closer than this to the nadir point are not used.
+    min_angle_deg : float
+        Tie points whose rays all lie within this angle of one line (e.g. points on
+        the base line seen from two photos only) are not adjusted (a note says so).
+    chunk_points : int
+        Points per block when computing the covariances (memory bound).
+
+    Returns
+    -------
+    Adjustment
+        ``method='network'``; ``stations_XY_m`` the adjusted nadir points; ``extra``
+        holds the orientation unknowns, the station covariances, the residual,
+        standard error and standardised residual of every direction, the blunder
+        report, iterations, and the check-point RMSE.
+
+    Raises
+    ------
+    TriangulationError
+        Fewer than two control points, coincident control, a disconnected network,
+        missing nadir rows, no convergence.
+    """
+    if not control_sigma_m > 0:
+        raise TriangulationError(f"adjust_network: control_sigma_m must be > 0, got {control_sigma_m}")
+    obs = _setup(vertical, min_radius_mm)
+    names, notes = obs["names"], list(obs["notes"])
+    S = len(names)
+    is_station_target = np.isin(obs["target_id"], list(obs["station_of"]))
+    # points: non-station targets seen at least twice, or seen once and controlled
+    ctrl_ids = {c.id for c in control if c.role == "control"}
+    tid = obs["target_id"]
+    pts_all, counts = np.unique(tid[~is_station_target], return_counts=True)
+    keep_pt = (counts >= 2) | np.isin(pts_all, list(ctrl_ids))
+    dropped = pts_all[~keep_pt]
+    if len(dropped):
+        notes.append(f"{len(dropped)} points seen from one photo only are not adjusted "
+                     f"(e.g. {dropped[:5].tolist()})")
+    pts = pts_all[keep_pt]
+    P = len(pts)
+    pt_index = {p: j for j, p in enumerate(pts)}
+    use = is_station_target | np.isin(tid, pts)
+    for k in ("rows", "station", "target_id", "t", "sigma"):
+        obs[k] = obs[k][use]
+    is_station_target = is_station_target[use]
+    tid = obs["target_id"]
+    st = obs["station"]
+    # target unknown index: stations 0..S-1, points S..S+P-1
+    tgt = np.array([obs["station_of"][p] if s else S + pt_index[p]
+                    for p, s in zip(tid, is_station_target)], dtype=int)
+    self_obs = tgt == st
+    if self_obs.any():
+        raise TriangulationError("a station observes its own nadir point away from the origin")
+    _check_connected(names, st, tgt, S, P)
+    used, check, missing = _control_lists(list(pts), control)
+    if missing:
+        notes.append(f"control/check points not in the network (not used): {missing}")
+    if initial is None:
+        from pipeline.stages.strip import triangulate
+        initial = triangulate(vertical, control, method="sequential", control_sigma_m=control_sigma_m)
+    st_xy, pt_xy, have = _initial_values(obs, initial, list(pts), S)
+    # orientation unknowns from the initial positions, then points lacking initial values
+    xyall = np.vstack([st_xy, pt_xy])
+    known_t = np.concatenate([np.ones(S, bool), have])[tgt]
+    d = xyall[tgt] - xyall[st]
+    az = np.arctan2(d[:, 1], d[:, 0])
+    diff = np.where(known_t, _wrap(az - obs["t"]), 0.0)
+    w_or = np.arctan2(np.bincount(st, np.sin(diff) * known_t, S), np.bincount(st, np.cos(diff) * known_t, S))
+    # points whose rays cross at less than min_angle_deg (e.g. on the base line) are dropped
+    ang = obs["t"] + w_or[st]
+    nrm = np.column_stack([-np.sin(ang), np.cos(ang)])
+    M = np.zeros((P, 2, 2))
+    pm = ~is_station_target
+    np.add.at(M, tgt[pm] - S, np.einsum("ni,nj->nij", nrm[pm], nrm[pm]))
+    ev = np.linalg.eigvalsh(M)
+    weak = ev[:, 0] < np.tan(np.radians(min_angle_deg) / 2) ** 2 * ev[:, 1]
+    weak &= ~np.isin(pts, list(ctrl_ids))
+    if weak.any():
+        notes.append(f"{int(weak.sum())} points with rays crossing at less than {min_angle_deg} deg "
+                     f"are not adjusted (e.g. {pts[weak][:5].tolist()})")
+        keep_o = is_station_target | ~weak[np.maximum(tgt - S, 0)]
+        for k in ("rows", "station", "target_id", "t", "sigma"):
+            obs[k] = obs[k][keep_o]
+        is_station_target, st, tid = is_station_target[keep_o], st[keep_o], tid[keep_o]
+        newidx = np.cumsum(~weak) - 1
+        tgt = np.where(is_station_target, tgt[keep_o], S + newidx[np.maximum(tgt[keep_o] - S, 0)])
+        pts, pt_xy, have = pts[~weak], pt_xy[~weak], have[~weak]
+        P = len(pts)
+        pt_index = {p: j for j, p in enumerate(pts)}
+        used, check, missing = _control_lists(list(pts), control)
+    for c in used:                       # controlled points: their given coordinates
+        j = pt_index[c.id]
+        if not have[j]:
+            pt_xy[j], have[j] = (c.X_m, c.Y_m), True
+    if (~have).any():
+        pt_xy[~have] = _intersect_rays(st_xy, w_or, st, tgt - S, obs["t"], np.flatnonzero(~have),
+                                       is_station_target)
+    ci = np.array([pt_index[c.id] for c in used], dtype=int)
+    cxy = np.array([[c.X_m, c.Y_m] for c in used])
+    w_dir = 1.0 / obs["sigma"] ** 2
+    w_ctl = 1.0 / control_sigma_m ** 2
+    n_unk = 3 * S + 2 * P
+    it = 0
+    for it in range(1, max_iterations + 1):
+        A, v = _design(st_xy, w_or, pt_xy, st, tgt, obs["t"], S, P)
+        dx = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names)[0]
+        st_xy += dx[:3 * S].reshape(S, 3)[:, :2]
+        w_or += dx[:3 * S].reshape(S, 3)[:, 2]
+        pt_xy += dx[3 * S:].reshape(P, 2)
+        step = max(np.abs(dx[:3 * S].reshape(S, 3)[:, :2]).max(), np.abs(dx[3 * S:]).max(initial=0.0))
+        if step < tolerance_m:
+            break
+    else:
+        raise TriangulationError(f"network adjustment did not converge in {max_iterations} iterations "
+                                 f"(last correction {step:.3g} m)")
+    A, v = _design(st_xy, w_or, pt_xy, st, tgt, obs["t"], S, P)
+    _, Qss, Bmat, Npp_inv = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names)
+    # v: computed minus observed direction = the residual of the observation
+    res_dir = -v
+    res_ctl = pt_xy[ci] - cxy
+    omega = float((w_dir * res_dir ** 2).sum() + w_ctl * (res_ctl ** 2).sum())
+    n_obs = len(res_dir) + 2 * len(used)
+    red = n_obs - n_unk
+    if red <= 0:
+        notes.append("no redundancy: sigma0 is the a-priori value 1")
+    sigma0 = float(np.sqrt(omega / red)) if red > 0 else 1.0
+    cov_pts, qvv_dir = _covariances(A, Qss, Bmat, Npp_inv, st, tgt, obs["sigma"], S, P, chunk_points)
+    std_res = res_dir / np.sqrt(np.maximum(qvv_dir, 1e-30 * obs["sigma"] ** 2))
+    order = np.argsort(-np.abs(std_res))
+    flagged = order[np.abs(std_res[order]) > BLUNDER_THRESHOLD]
+    blunders = [{"image": names[st[k]], "id": str(tid[k]), "residual_rad": float(res_dir[k]),
+                 "standardised": float(std_res[k])} for k in flagged[:50]]
+    if len(flagged):
+        notes.append(f"{len(flagged)} directions with |standardised residual| > {BLUNDER_THRESHOLD} "
+                     f"(largest: {blunders[0]['id']} in {blunders[0]['image']}, "
+                     f"w = {blunders[0]['standardised']:.1f})")
+    role = {c.id: c.role for c in control}
+    kind = np.array([role.get(p, "tie") for p in pts], dtype="<U7")
+    n_photos = np.bincount(tgt[~is_station_target] - S, minlength=P)
+    chk = np.array([pt_xy[pt_index[c.id]] - (c.X_m, c.Y_m) for c in check]).reshape(-1, 2)
+    rmse = float(np.sqrt((chk ** 2).sum(axis=1).mean())) if len(check) else 0.0
+    Qs = Qss.reshape(S, 3, S, 3)
+    extra = {
+        "check_rmse_m": rmse,
+        "check_rmse_XY_m": np.sqrt((chk ** 2).mean(axis=0)).tolist() if len(check) else [0.0, 0.0],
+        "n_check": len(check),
+        "orientation_rad": w_or.tolist(),
+        "stations_cov_XY_m2": np.array([Qs[i, :2, i, :2] for i in range(S)]),
+        "direction_image": np.array(names)[st],
+        "direction_id": tid,
+        "direction_residual_rad": res_dir,
+        "direction_sigma_rad": obs["sigma"],
+        "direction_standardised_residual": std_res,
+        "direction_redundancy": qvv_dir / obs["sigma"] ** 2,
+        "blunders": blunders,
+        "n_blunders": int(len(flagged)),
+        "n_directions": int(len(res_dir)),
+        "iterations": it,
+        "control_sigma_m": control_sigma_m,
+        "omega": omega,
+    }
+    return Adjustment("network", pts.astype(str), kind, pt_xy.copy(), cov_pts, n_photos, sigma0, int(red),
+                      np.array([c.id for c in used], dtype=str), res_ctl,
+                      np.array([c.id for c in check], dtype=str), chk, st_xy.copy(), tuple(notes), extra)
+
+
+def _check_connected(names, st, tgt, S, P):
+    g = sp.csr_matrix((np.ones(len(st)), (st, tgt)), shape=(S + P, S + P))
+    # a point links two stations only if seen from both; stations are linked through points
+    n, lab = connected_components(g, directed=False)
+    if n > 1:
+        groups = {}
+        for i in range(S):
+            groups.setdefault(lab[i], []).append(names[i])
+        if len(groups) > 1:
+            parts = "; ".join(", ".join(g) for g in groups.values())
+            raise TriangulationError(f"the direction network is disconnected: separate groups of photos: {parts}")
+
+
+def _intersect_rays(st_xy, w_or, st, tj, t, which, is_station_target):
+    """Least-squares intersection of the rays of the points ``which`` (no initial value)."""
+    m = ~is_station_target & np.isin(tj, which)
+    ang = t[m] + w_or[st[m]]
+    n = np.column_stack([-np.sin(ang), np.cos(ang)])
+    c = np.einsum("ni,ni->n", n, st_xy[st[m]])
+    P = tj.max() + 1
+    N = np.zeros((P, 2, 2))
+    b = np.zeros((P, 2))
+    np.add.at(N, tj[m], np.einsum("ni,nj->nij", n, n))
+    np.add.at(b, tj[m], n * c[:, None])
+    out = np.linalg.solve(N[which] + 1e-12 * np.eye(2), b[which][..., None])[..., 0]
+    return out
+
+
+def _design(st_xy, w_or, pt_xy, st, tgt, t_obs, S, P):
+    """Jacobian (sparse, n_dir x (3S + 2P)) and misclosure computed - observed."""
+    xyall = np.vstack([st_xy, pt_xy])
+    d = xyall[tgt] - xyall[st]
+    d2 = (d ** 2).sum(axis=1)
+    az = np.arctan2(d[:, 1], d[:, 0])
+    misc = _wrap(az - w_or[st] - t_obs)
+    gx, gy = -d[:, 1] / d2, d[:, 0] / d2          # d az / d (X_target, Y_target)
+    col_t = np.where(tgt < S, 3 * tgt, 3 * S + 2 * (tgt - S))
+    n = len(st)
+    rows = np.repeat(np.arange(n), 5)
+    cols = np.column_stack([3 * st, 3 * st + 1, 3 * st + 2, col_t, col_t + 1]).ravel()
+    vals = np.column_stack([-gx, -gy, -np.ones(n), gx, gy]).ravel()
+    A = sp.csr_matrix((vals, (rows, cols)), shape=(n, 3 * S + 2 * P))
+    A.a_parts = (np.column_stack([-gx, -gy, -np.ones(n)]), np.column_stack([gx, gy]))
+    return A, misc
+
+
+def _solve(A, misc, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names):
+    """One Gauss-Newton step by reduction to the stations; returns dx and the pieces for Q."""
+    N = (A.T @ sp.diags(w_dir) @ A).tocsr()
+    b = -(A.T @ (w_dir * misc))
+    # control observations of point coordinates
+    diag_add = np.zeros(3 * S + 2 * P)
+    cidx = 3 * S + 2 * ci
+    diag_add[cidx] += w_ctl
+    diag_add[cidx + 1] += w_ctl
+    N = (N + sp.diags(diag_add)).tocsr()
+    b[cidx] += -w_ctl * (pt_xy[ci, 0] - cxy[:, 0])
+    b[cidx + 1] += -w_ctl * (pt_xy[ci, 1] - cxy[:, 1])
+    ns = 3 * S
+    Nss = N[:ns, :ns].toarray()
+    Nsp = N[:ns, ns:]
+    Npp = N[ns:, ns:]
+    a = Npp.diagonal()[0::2]
+    dd = Npp.diagonal()[1::2]
+    c = Npp.diagonal(1)[0::2] if P else np.zeros(0)
+    det = a * dd - c * c
+    scale = np.maximum(a * dd, 1e-300)
+    weak = det <= 1e-10 * scale
+    if weak.any():
+        raise TriangulationError(f"{int(weak.sum())} points are not determined (rays nearly parallel)")
+    inv = np.stack([np.stack([dd, -c], -1), np.stack([-c, a], -1)], -2) / det[:, None, None]
+    Npp_inv = sp.block_diag(list(inv), format="csr") if P < 64 else _blockdiag(inv)
+    B = (Npp_inv @ Nsp.T).tocsr()                      # (2P, 3S)
+    Sred = Nss - (Nsp @ B).toarray()
+    bs = b[:ns] - Nsp @ (Npp_inv @ b[ns:])
+    try:
+        cond = np.linalg.cond(Sred)
+    except np.linalg.LinAlgError:
+        cond = np.inf
+    if not cond < 1e13:
+        raise TriangulationError("the direction network is singular: too little control to fix its "
+                                 "position, scale and rotation, or photos without enough points")
+    Qss = np.linalg.inv(Sred)
+    Qss = 0.5 * (Qss + Qss.T)
+    dxs = Qss @ bs
+    dxp = Npp_inv @ (b[ns:] - Nsp.T @ dxs)
+    return np.concatenate([dxs, dxp]), Qss, B, inv
+
+
+def _blockdiag(C):
+    from pipeline.stages.radial import _block_diag_fast
+    return _block_diag_fast(C)
+
+
+def _covariances(A, Qss, B, Npp_inv, st, tgt, sigma, S, P, chunk):
+    """Per-point 2 x 2 covariances and the redundancy part q_vv of every direction."""
+    cov = Npp_inv.copy()
+    ns = 3 * S
+    qvv = sigma ** 2
+    a_s, a_t = A.a_parts       # d t / d (station X, Y, w) and d t / d (target X, Y)
+    Qs = Qss.reshape(S, 3, S, 3)
+    Qii = Qs[st, :, st, :]                                   # (n, 3, 3)
+    aQa = np.einsum("ni,nij,nj->n", a_s, Qii, a_s)
+    stt = tgt < S
+    if stt.any():
+        k = tgt[stt]
+        Qkk = Qs[k, :2, k, :2]
+        Qik = Qs[st[stt], :, k, :2]
+        aQa[stt] += (np.einsum("ni,nij,nj->n", a_t[stt], Qkk, a_t[stt])
+                     + 2 * np.einsum("ni,nij,nj->n", a_s[stt], Qik, a_t[stt]))
+    pt_obs = np.flatnonzero(~stt)
+    pj = tgt[pt_obs] - S
+    order = np.argsort(pj, kind="stable")
+    pt_obs, pj = pt_obs[order], pj[order]
+    for p0 in range(0, P, chunk):
+        p1 = min(P, p0 + chunk)
+        Bc = B[2 * p0:2 * p1]
+        BQ = np.asarray(Bc @ Qss)                             # (2n, 3S)
+        Bd = Bc.toarray()
+        cov[p0:p1, 0, 0] += (BQ[0::2] * Bd[0::2]).sum(axis=1)
+        cov[p0:p1, 1, 1] += (BQ[1::2] * Bd[1::2]).sum(axis=1)
+        off = (BQ[0::2] * Bd[1::2]).sum(axis=1)
+        cov[p0:p1, 0, 1] += off
+        cov[p0:p1, 1, 0] += off
+        lo, hi = np.searchsorted(pj, [p0, p1])
+        o, j = pt_obs[lo:hi], pj[lo:hi] - p0
+        cols = 3 * st[o][:, None] + np.arange(3)
+        Qps = -np.stack([BQ[2 * j][np.arange(len(o))[:, None], cols],
+                         BQ[2 * j + 1][np.arange(len(o))[:, None], cols]], 1)   # (n, 2, 3)
+        aQa[o] += (np.einsum("ni,nij,nj->n", a_t[o], cov[pj[lo:hi]], a_t[o])
+                   + 2 * np.einsum("ni,nij,nj->n", a_t[o], Qps, a_s[o]))
+    return cov, qvv - aQa
