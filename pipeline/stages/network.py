@@ -257,7 +257,9 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
         notes.append("no redundancy: sigma0 is the a-priori value 1")
     sigma0 = float(np.sqrt(omega / red)) if red > 0 else 1.0
     cov_pts, qvv_dir = _covariances(A, Qss, Bmat, Npp_inv, st, tgt, obs["sigma"], S, P, chunk_points)
-    std_res = res_dir / np.sqrt(np.maximum(qvv_dir, 1e-30 * obs["sigma"] ** 2))
+    red_num = qvv_dir / obs["sigma"] ** 2
+    testable = red_num > 1e-3      # a direction without redundancy cannot be tested
+    std_res = np.where(testable, res_dir / np.sqrt(np.where(testable, qvv_dir, 1.0)), 0.0)
     order = np.argsort(-np.abs(std_res))
     flagged = order[np.abs(std_res[order]) > BLUNDER_THRESHOLD]
     blunders = [{"image": names[st[k]], "id": str(tid[k]), "residual_rad": float(res_dir[k]),
@@ -283,7 +285,8 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
         "direction_residual_rad": res_dir,
         "direction_sigma_rad": obs["sigma"],
         "direction_standardised_residual": std_res,
-        "direction_redundancy": qvv_dir / obs["sigma"] ** 2,
+        "direction_redundancy": red_num,
+        "n_untestable_directions": int((~testable).sum()),
         "blunders": blunders,
         "n_blunders": int(len(flagged)),
         "n_directions": int(len(res_dir)),

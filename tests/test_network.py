@@ -1,0 +1,94 @@
+"""Tests of the simultaneous direction-network adjustment (pipeline.stages.network)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from pipeline.stages.network import adjust_network
+from pipeline.stages.radial import TriangulationError
+from pipeline.stages.strip import triangulate
+from pipeline.types import VerticalPhotoCoordinates
+from test_radial import simulate_strip
+from test_strip import _control
+
+
+@pytest.mark.parametrize("n_photos,seed", [(4, 31), (7, 32), (10, 33)])
+def test_network_not_worse_than_sequential_and_sigma0_consistent(n_photos, seed):
+    sim = simulate_strip(n_photos, 60 * n_photos, seed=seed, tilt=True)
+    v = sim["vertical"]
+    rng = np.random.default_rng(seed)
+    sc = 0.05
+    ctrl = _control(sim, v, 6, 40, rng=rng, sigma_m=sc)
+    net = triangulate(v, ctrl, method="network", control_sigma_m=sc)
+    seq_rmse, net_rmse = net.extra["sequential_check_rmse_m"], net.extra["check_rmse_m"]
+    chi2 = net.sigma0 ** 2 * net.redundancy
+    lo, hi = stats.chi2.ppf([0.005, 0.995], net.redundancy)
+    print(f"{n_photos} photos: check RMSE sequential {seq_rmse:.3f} m, network {net_rmse:.3f} m; "
+          f"network sigma0 {net.sigma0:.3f} (r = {net.redundancy}, chi2 {chi2:.1f} in [{lo:.1f}, {hi:.1f}])")
+    assert net.method == "network" and net.extra["n_check"] >= 30
+    assert net_rmse <= seq_rmse
+    assert lo < chi2 < hi
+    # every direction has its residual; check points never entered
+    assert len(net.extra["direction_residual_rad"]) == net.extra["n_directions"]
+    assert not set(net.check_id) & set(net.control_id)
+    assert np.all(np.isfinite(net.cov_XY_m2)) and np.all(np.linalg.eigvalsh(net.cov_XY_m2) > 0)
+    assert net.stations_XY_m.shape == (n_photos, 2)
+    assert np.max(np.abs(net.stations_XY_m - sim["C"][:, :2])) < 1.0
+
+
+def test_network_exact_without_noise_and_agrees_with_its_covariance():
+    sim = simulate_strip(5, 300, seed=34, noise=False)
+    v = sim["vertical"]
+    ctrl = _control(sim, v, 3, 10)
+    net = adjust_network(v, ctrl, control_sigma_m=0.01)
+    g = sim["ground"]
+    true = np.array([g[p] for p in net.point_id])
+    assert np.max(np.abs(net.XY_m - true)) < 1e-6
+    assert net.sigma0 < 1e-4
+
+
+def test_blunder_is_reported():
+    sim = simulate_strip(5, 300, seed=35)
+    v = sim["vertical"]
+    ctrl = _control(sim, v, 5, 10)
+    xy = v.xy_mm.copy()
+    # the direction (from photo 2) with the largest redundancy number in a clean run
+    clean = adjust_network(v, ctrl, control_sigma_m=0.05)
+    assert clean.extra["n_blunders"] == 0
+    assert np.sum(clean.extra["direction_redundancy"]) <= clean.redundancy + 1e-6
+    red = np.where(clean.extra["direction_image"] == "002", clean.extra["direction_redundancy"], 0)
+    pid = clean.extra["direction_id"][np.argmax(red)]
+    row = np.flatnonzero((v.image_index == 2) & (v.point_id == pid))[0]
+    r = np.hypot(*xy[row])
+    xy[row] += 0.2 * np.array([-xy[row, 1], xy[row, 0]]) / r     # 0.2 mm across the direction
+    vb = VerticalPhotoCoordinates(v.images, v.point_id, v.image_index, xy, v.cov_mm2, v.focal_mm,
+                                  v.nadir_px)
+    net = adjust_network(vb, ctrl, control_sigma_m=0.05)
+    top = net.extra["blunders"][0]
+    assert top["id"] == v.point_id[row] and top["image"] == "002"
+    assert abs(top["standardised"]) > 10
+    assert any("standardised residual" in n for n in net.notes)
+
+
+def test_network_bad_inputs():
+    sim = simulate_strip(4, 200, seed=36)
+    v = sim["vertical"]
+    ctrl = _control(sim, v, 4, 5)
+    with pytest.raises(TriangulationError, match="fewer than two ground control"):
+        adjust_network(v, ctrl[:1], initial=None)
+    with pytest.raises(TriangulationError, match="control_sigma_m must be > 0"):
+        adjust_network(v, ctrl, control_sigma_m=0.0)
+    # photos 0,1 and 2,3 share nothing: a disconnected network
+    a = set(v.point_id[v.image_index <= 1])
+    b = set(v.point_id[v.image_index >= 2])
+    both = list(a & b)
+    m = ~(np.isin(v.point_id, both) & (v.image_index >= 2))
+    own = v.point_id == np.char.add("nadir:", np.char.zfill(v.image_index.astype(str), 3))
+    m |= own
+    m &= ~((v.image_index <= 1) & np.isin(v.point_id, ["nadir:002", "nadir:003"]))
+    v2 = VerticalPhotoCoordinates(v.images, v.point_id[m], v.image_index[m], v.xy_mm[m],
+                                  v.cov_mm2[m], v.focal_mm, v.nadir_px)
+    with pytest.raises(TriangulationError, match="disconnected.*000, 001.*002, 003"):
+        adjust_network(v2, ctrl)
