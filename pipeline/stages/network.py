@@ -246,7 +246,7 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
         raise TriangulationError(f"network adjustment did not converge in {max_iterations} iterations "
                                  f"(last correction {step:.3g} m)")
     A, v = _design(st_xy, w_or, pt_xy, st, tgt, obs["t"], S, P)
-    _, Qss, Bmat, Npp_inv = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names)
+    _, Qss, Bmat, Npp_inv = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names, want_q=True)
     # v: computed minus observed direction = the residual of the observation
     res_dir = -v
     res_ctl = pt_xy[ci] - cxy
@@ -345,7 +345,7 @@ def _design(st_xy, w_or, pt_xy, st, tgt, t_obs, S, P):
     return A, misc
 
 
-def _solve(A, misc, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names):
+def _solve(A, misc, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names, want_q=False):
     """One Gauss-Newton step by reduction to the stations; returns dx and the pieces for Q."""
     N = (A.T @ sp.diags(w_dir) @ A).tocsr()
     b = -(A.T @ (w_dir * misc))
@@ -374,16 +374,23 @@ def _solve(A, misc, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names):
     B = (Npp_inv @ Nsp.T).tocsr()                      # (2P, 3S)
     Sred = Nss - (Nsp @ B).toarray()
     bs = b[:ns] - Nsp @ (Npp_inv @ b[ns:])
+    # Cholesky of the reduced normals; a datum defect shows as a (near) zero pivot
+    dsc = 1.0 / np.sqrt(np.maximum(np.diag(Sred), 1e-300))
+    Sn = Sred * dsc[:, None] * dsc[None, :]
     try:
-        cond = np.linalg.cond(Sred)
+        L = np.linalg.cholesky(Sn)
+        ok = np.min(np.diag(L)) ** 2 > 1e-13
     except np.linalg.LinAlgError:
-        cond = np.inf
-    if not cond < 1e13:
+        ok = False
+    if not ok:
         raise TriangulationError("the direction network is singular: too little control to fix its "
                                  "position, scale and rotation, or photos without enough points")
-    Qss = np.linalg.inv(Sred)
-    Qss = 0.5 * (Qss + Qss.T)
-    dxs = Qss @ bs
+    from scipy.linalg import cho_solve
+    dxs = dsc * cho_solve((L, True), dsc * bs)
+    Qss = None
+    if want_q:
+        Qss = dsc[:, None] * cho_solve((L, True), np.eye(len(bs))) * dsc[None, :]
+        Qss = 0.5 * (Qss + Qss.T)
     dxp = Npp_inv @ (b[ns:] - Nsp.T @ dxs)
     return np.concatenate([dxs, dxp]), Qss, B, inv
 
