@@ -482,7 +482,7 @@ def _control_lists(strip_ids, control: list[ControlPoint]):
     present = set(strip_ids)
     used = [c for c in control if c.role == "control" and c.id in present]
     check = [c for c in control if c.role == "check" and c.id in present]
-    missing = [c.id for c in control if c.id not in present]
+    missing = [str(c.id) for c in control if c.id not in present]
     if len(used) < 2:
         raise TriangulationError(
             f"fewer than two ground control points in the strip ({len(used)}: "
