@@ -439,8 +439,8 @@ def _run_parallax(state: RunState, cache: Cache, force: bool) -> bool:
     ios = [state.ios[n] for n in seg]
     try:
         state.coords = tilt.photo_coordinates(state.observations, ios, project.camera)
-        state.ros = [parallax.relative_orientation(state.coords, a, b, debug_dir=debug_dir)
-                     for a, b in pairs]
+        state.ros = [parallax.relative_orientation(state.coords, i, i + 1, debug_dir=debug_dir)
+                     for i in range(len(seg) - 1)]
         state.strip = parallax.orient_strip(state.coords, state.ros, list(project.control),
                                             debug_dir=debug_dir)
     except Exception as exc:
@@ -469,18 +469,20 @@ def _run_tilt(state: RunState, cache: Cache, force: bool) -> bool:
     key = _global_key(state, "tilt", state.keys['parallax'])
     state.keys['tilt'] = key
     progress = Progress("tilt", 1, state.options.progress)
-    hit = None if force else cache.get("tilt", key)
+    hit = None if force else cache.get("tilt", key, need_debug=state.options.debug)
     if hit is not None:
         state.vertical = hit["value"]
         cache.count("tilt", "cached")
         progress.step("strip", "cached")
         progress.close()
         return True
+    debug_dir = _debug_dir(state, "tilt")
     try:
-        state.vertical = tilt.correct_tilts(state.coords, state.strip.photos, state.project.camera)
+        state.vertical = tilt.correct_tilts(state.coords, state.strip.photos, state.project.camera,
+                                            debug_dir=debug_dir)
     except Exception as exc:
         return _global_failure(state, cache, "tilt", exc, progress)
-    cache.put("tilt", key, state.vertical)
+    cache.put("tilt", key, state.vertical, debug=debug_dir is not None)
     cache.count("tilt", "computed")
     progress.step("strip", "computed")
     progress.close()

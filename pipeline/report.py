@@ -120,6 +120,11 @@ def _pair_entries(state) -> list[dict]:
         s = stats.get((left, right))
         if s is None and (left, right) in state.pair_matches:
             s = getattr(state.pair_matches[(left, right)], "stats", None)
+        pm = state.pair_matches.get((left, right))
+        if pm is not None:
+            for name in ("gruber_counts", "cell_counts"):
+                if getattr(pm, name, None):
+                    e[name] = [int(v) for v in getattr(pm, name)]
         if s is not None:
             e.update({"n_tiepoints": int(s.n_tiepoints), "n_candidates": int(s.n_candidates),
                       "median_sigma_px": _f(s.median_sigma_px), "cells_covered": int(s.cells_covered),
@@ -186,6 +191,17 @@ def _rmse(v: np.ndarray) -> dict:
             "planimetric": float(np.sqrt(np.mean(np.sum(v ** 2, axis=1)))), "n": int(len(v))}
 
 
+def _strip_entry(state) -> dict:
+    st = state.strip
+    e: dict[str, Any] = {"images": list(state.segment), "levelling": getattr(st, "levelling", None),
+                         "notes": list(getattr(st, "notes", ()) or ())}
+    if st is not None:
+        for name in ("sigma0", "scales", "centers", "extra"):
+            if hasattr(st, name):
+                e[name] = jsonable(getattr(st, name))
+    return e
+
+
 def build_report(state) -> dict:
     """Every figure of the run as a JSON-able dict (the contract's fields at least)."""
     project = state.project
@@ -203,9 +219,7 @@ def build_report(state) -> dict:
         "camera": (dict(project.camera.to_dict()) if project else None),
         "images": [_image_entry(state, n) for n in images],
         "pairs": _pair_entries(state) if project else [],
-        "strip": {"images": list(state.segment),
-                  "levelling": getattr(state.strip, "levelling", None),
-                  "notes": list(getattr(state.strip, "notes", ()) or ())},
+        "strip": _strip_entry(state),
         "adjustment": _adjustment_entry(state),
         "failures": [p.to_dict() for p in state.failures],
         "warnings": list(state.warnings),
@@ -624,6 +638,73 @@ def write_outputs(state) -> dict:
     atomic_write_json(out / "report.json", rep)
     atomic_write_text(out / "report.html", render_html(rep, out, plot))
     return rep
+
+
+# ------------------------------------------------------------------ against truth
+def truth_comparison(state, case_dir: Path) -> dict:
+    """The run's figures against a rendered case's truth (for ``radtri demo``).
+
+    Fiducial centres (px), phi and omega (rad), and the check points' planimetric
+    error against the adjustment's prediction, in metres and in ground pixels.
+    """
+    from pipeline.synth import load_truth
+
+    truth = load_truth(case_dir)
+    fid_err = []
+    for name, io_ in state.ios.items():
+        if name not in truth.images:
+            continue
+        true = truth.fiducials_px[truth.images.index(name)]
+        for m in io_.marks:
+            if m.status == "ok" and m.id in true and math.isfinite(m.col_px):
+                fid_err.append(math.hypot(m.col_px - true[m.id][0], m.row_px - true[m.id][1]))
+    tilt = []
+    for p in getattr(state.strip, "photos", ()) or ():
+        if p.image in truth.images:
+            t = truth.photos[truth.images.index(p.image)]
+            tilt.append({"image": p.image, "dphi": p.phi_rad - t.phi_rad, "domega": p.omega_rad - t.omega_rad,
+                         "sigma_phi": p.sigma_phi_rad, "sigma_omega": p.sigma_omega_rad})
+    out: dict[str, Any] = {"case_dir": str(case_dir), "gsd_m": truth.gsd_m}
+    if fid_err:
+        e = np.array(fid_err)
+        out["fiducials"] = {"n": len(e), "rms_px": float(np.sqrt(np.mean(e ** 2))), "max_px": float(e.max())}
+    if tilt:
+        out["tilts"] = {"per_image": tilt,
+                        "max_abs_phi_rad": max(abs(t["dphi"]) for t in tilt),
+                        "max_abs_omega_rad": max(abs(t["domega"]) for t in tilt)}
+    adj = state.adjustment
+    if adj is not None:
+        ids = np.asarray(adj.point_id).astype(str)
+        kind = np.asarray(adj.kind).astype(str)
+        d, s2 = [], []
+        for j in np.flatnonzero(kind == "check"):
+            t = truth.points.get(ids[j])
+            if t is None:
+                continue
+            d.append(np.asarray(adj.XY_m[j], float) - (t["X"], t["Y"]))
+            s2.append(np.trace(np.asarray(adj.cov_XY_m2[j], float)))
+        if d:
+            d = np.array(d)
+            rmse = float(np.sqrt(np.mean(np.sum(d ** 2, axis=1))))
+            pred = float(np.sqrt(np.mean(s2)))
+            out["check"] = {"n": len(d), "rmse_m": rmse, "predicted_m": pred,
+                            "rmse_gsd": rmse / truth.gsd_m, "ratio_to_predicted": rmse / pred if pred else None}
+    return out
+
+
+def truth_comparison_lines(cmp: dict) -> list[str]:
+    lines = ["against the truth of the rendered strip:"]
+    if "fiducials" in cmp:
+        f = cmp["fiducials"]
+        lines.append(f"  fiducial centres  {f['rms_px']:.4f} px RMS, {f['max_px']:.4f} px max ({f['n']} marks)")
+    if "tilts" in cmp:
+        t = cmp["tilts"]
+        lines.append(f"  phi, omega        max error {t['max_abs_phi_rad']:.2e}, {t['max_abs_omega_rad']:.2e} rad")
+    if "check" in cmp:
+        c = cmp["check"]
+        lines.append(f"  check points      RMSE {c['rmse_m']:.3f} m = {c['rmse_gsd']:.2f} GSD, predicted "
+                     f"{c['predicted_m']:.3f} m ({c['n']} points)")
+    return lines
 
 
 # ------------------------------------------------------------------ the summary
