@@ -191,7 +191,8 @@ def _normalise(templates: torch.Tensor, windows: torch.Tensor):
 
 def lsm_refine(templates: torch.Tensor, windows: torch.Tensor, affine0: np.ndarray,
                weights: np.ndarray, *, max_iterations: int = 30, tol_px: float = 0.002,
-               max_step_px: float = 1.0, acf_radius_px: int = 3) -> LSMResult:
+               max_step_px: float = 1.0, acf_radius_px: int = 3,
+               acf_kernel: np.ndarray | None = None) -> LSMResult:
     """Refine the affine + radiometric match of every template in its search window.
 
     Parameters
@@ -213,6 +214,10 @@ def lsm_refine(templates: torch.Tensor, windows: torch.Tensor, affine0: np.ndarr
         Clamp of one step's shift (keeps far-off starts from flying away).
     acf_radius_px : int
         Largest lag of the residual autocorrelation used for the covariance.
+    acf_kernel : ndarray, shape (2 acf_radius_px + 1,) * 2, optional
+        A known residual autocorrelation (e.g. pooled over a bigger batch of the same
+        scans) instead of the one estimated from this batch; use it for batches too
+        small to estimate their own.
 
     Returns
     -------
@@ -273,7 +278,9 @@ def lsm_refine(templates: torch.Tensor, windows: torch.Tensor, affine0: np.ndarr
 
     resid, J, g, inside = _linearise(theta, stack, tmpl, ux, uy)
     converged &= inside
-    cov, cov_white, sigma0, corr, kernel, vif = _covariance(resid, J, g, tmpl, w, converged, acf_radius_px)
+    known = None if acf_kernel is None else torch.as_tensor(acf_kernel, dtype=torch.float32, device=device)
+    cov, cov_white, sigma0, corr, kernel, vif = _covariance(resid, J, g, tmpl, w, converged,
+                                                            acf_radius_px, known)
     # Unscale: theta_scaled = D theta with D = diag(1, h, h, 1, h, h, 1, 1).
     d = torch.tensor([1, h, h, 1, h, h, 1, 1], dtype=torch.float64, device=device)
     theta_u = theta / d
@@ -303,7 +310,7 @@ def _linearise(theta: torch.Tensor, stack: torch.Tensor, tmpl: torch.Tensor,
     return resid, J, g, inside.all(dim=(1, 2))
 
 
-def _covariance(resid, J, g, tmpl, w, converged, radius):
+def _covariance(resid, J, g, tmpl, w, converged, radius, known=None):
     """Sandwich covariance under stationary correlated noise (module docstring)."""
     n, t, _ = resid.shape
     sw = w.sum()
@@ -311,7 +318,7 @@ def _covariance(resid, J, g, tmpl, w, converged, radius):
     ms = (w * resid.square()).sum(dim=(1, 2)) / sw
     s2 = ms * n_eff / (n_eff - N_PARAMS)                          # per-point noise variance
     sigma0 = s2.sqrt()
-    kernel = residual_autocorrelation(resid, w, converged, radius)
+    kernel = residual_autocorrelation(resid, w, converged, radius) if known is None else known
     Jw = J * w                                                     # (N, 8, T, T)
     Nmat = (Jw.reshape(n, N_PARAMS, -1) @ J.reshape(n, N_PARAMS, -1).transpose(1, 2)).double()
     Nmat = Nmat + 1e-9 * torch.eye(N_PARAMS, dtype=torch.float64, device=J.device)

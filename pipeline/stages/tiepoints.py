@@ -77,6 +77,8 @@ class TiePointParams:
 
     grid_cells: int = 48                 # reference cells along a photo's longer side
     template_px: int = 25                # LSM window side (odd), full resolution
+    pp_template_px: int = 45             # larger window for the principal points: their
+                                         # place is fixed, not chosen for texture
     taper_px: float = 4.0                # cosine taper of the window weights at the rim
     overview_max_px: int = 1600          # coarse level: longer side at most this
     sift_features: int = 5000
@@ -549,24 +551,32 @@ def _match_direction(src: _Side, dst: _Side, ids, ref_px, predict, params, devic
         reason[idx[bad]] = "coarse"
         idx = idx[~bad]
     kernels = []
-    for chunk in np.array_split(idx, max(1, -(-idx.size // params.chunk_points))):
+    is_pp = np.array([str(i).startswith("pp:") for i in ids], dtype=bool)
+    grid_idx, pp_idx = idx[~is_pp[idx]], idx[is_pp[idx]]
+    chunks = [(c, params.template_px) for c in
+              np.array_split(grid_idx, max(1, -(-grid_idx.size // params.chunk_points)))]
+    chunks.append((pp_idx, params.pp_template_px))
+    for chunk, size in chunks:
         if chunk.size == 0:
             continue
         radius = params.fine_radius_px + 2 ** dst.level
-        fr = _refine(src.scan, dst.scan, ref_px[chunk], q[chunk], A[chunk], radius, params, device)
+        known = np.mean(kernels, axis=0) if size != params.template_px and kernels else None
+        fr = _refine(src.scan, dst.scan, ref_px[chunk], q[chunk], A[chunk], radius, size, params,
+                     device, known)
         q[chunk] = fr["q"]
         out["cov"][chunk] = fr["cov"]
         out["corr"][chunk] = fr["res"].correlation
         out["sigma0"][chunk] = fr["res"].sigma0
         out["iterations"][chunk] = fr["res"].iterations
         out["vif"][chunk] = fr["res"].shift_inflation
-        kernels.append(fr["res"].acf_kernel)
+        if size == params.template_px:
+            kernels.append(fr["res"].acf_kernel)
         reason[chunk[~fr["valid"]]] = "border"
         reason[chunk[fr["valid"] & ~fr["res"].converged]] = "not converged"
         # Two-way check: the matched point, matched back from its own window.
         A_back = np.linalg.inv(np.where(np.abs(np.linalg.det(fr["A"]))[:, None, None] > 1e-3,
                                         fr["A"], np.eye(2)))
-        back = _refine(dst.scan, src.scan, fr["q"], ref_px[chunk], A_back, 0, params, device)
+        back = _refine(dst.scan, src.scan, fr["q"], ref_px[chunk], A_back, 0, size, params, device)
         fb = np.linalg.norm(back["q"] - ref_px[chunk], axis=1)
         fb[~(back["valid"] & back["res"].converged)] = np.inf
         out["fb"][chunk] = fb
@@ -617,14 +627,14 @@ def _max_sv(A):
     return float(np.linalg.svd(A, compute_uv=False).max()) if len(A) else 1.0
 
 
-def _refine(src_scan: Scan, dst_scan: Scan, p, q_pred, A, radius, params, device):
+def _refine(src_scan: Scan, dst_scan: Scan, p, q_pred, A, radius, t, params, device, acf_kernel=None):
     """Full-resolution NCC (when ``radius`` > 0) and least-squares matching.
 
     ``p`` (N, 2) are source positions (any sub-pixel value; the template is centred
     on the nearest pixel and the result evaluated at the offset), ``q_pred`` their
-    predicted destination positions, ``A`` the local affines (N, 2, 2).
+    predicted destination positions, ``A`` the local affines (N, 2, 2), ``t`` the
+    template side.
     """
-    t = params.template_px
     h = t // 2
     # A local affine far from a similarity of scale ~1 is a failed fit upstream: it
     # must not size the windows of the whole batch.
@@ -650,7 +660,8 @@ def _refine(src_scan: Scan, dst_scan: Scan, p, q_pred, A, radius, params, device
         local = local + np.einsum("nij,nj->ni", A, shift.cpu().numpy().astype(float))
     affine0 = np.concatenate([local[:, :, None], A], axis=2)     # (N, 2, 3)
     res = lsm.lsm_refine(tmpl_t, win_t, affine0, lsm.window_weights(t, params.taper_px),
-                         max_iterations=params.max_iterations, tol_px=params.tol_px)
+                         max_iterations=params.max_iterations, tol_px=params.tol_px,
+                         acf_kernel=acf_kernel)
     q = lsm.matched_position(res.theta, delta) + wc - half_s
     cov = lsm.position_covariance(res.cov_theta, delta)
     A_est = res.theta[:, [1, 2, 4, 5]].reshape(-1, 2, 2)

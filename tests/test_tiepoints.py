@@ -1,0 +1,201 @@
+"""Tie-point matching on rendered strips, against the renderer's exact geometry.
+
+The true position in scan j of a reference pixel p of scan i is
+``truth.project(j, truth.pixel_to_ground(i, p))``: every figure below compares the
+matcher with that, never with its own earlier output.
+"""
+
+from __future__ import annotations
+
+import pickle
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from pipeline.scan import open_scan
+from pipeline.stages.tiepoints import (MatchError, PairMatches, TiePointParams, match_pair,
+                                       merge_pairs)
+from pipeline.types import InteriorOrientation, PairTiePointStats
+
+synth = pytest.importorskip("pipeline.synth")
+torch.set_num_threads(2)
+
+
+def io_from_truth(truth, i) -> InteriorOrientation:
+    """The true interior orientation (the fiducial stage is tested on its own)."""
+    return InteriorOrientation(image=truth.images[i], model="projective",
+                               pixel_to_mm=np.asarray(truth.pixel_to_film[i], float), marks=(),
+                               rms_um=0.0, sigma0_um=0.0, pixel_size_um=(0.0, 0.0))
+
+
+def match_rendered(case, i, j, debug_dir=None, **params):
+    truth = synth.load_truth(case)
+    scans = [open_scan(case / "scans" / truth.images[k]) for k in (i, j)]
+    pm = match_pair(scans[0], scans[1], io_from_truth(truth, i), io_from_truth(truth, j),
+                    truth.camera, params=TiePointParams(**params), debug_dir=debug_dir)
+    return truth, pm
+
+
+def errors(truth, i, j, pm: PairMatches):
+    """Error (M, 2) of each matched observation against truth, and its covariance."""
+    err = np.full((len(pm), 2), np.nan)
+    cov = np.zeros((len(pm), 2, 2))
+    for side, (src, dst) in enumerate(((i, j), (j, i))):
+        m = pm.reference == side
+        p, q = (pm.px_left[m], pm.px_right[m]) if side == 0 else (pm.px_right[m], pm.px_left[m])
+        cov[m] = pm.cov_right_px[m] if side == 0 else pm.cov_left_px[m]
+        err[m] = q - truth.project(dst, truth.pixel_to_ground(src, p))
+    ok = np.isfinite(err).all(axis=1)
+    assert ok.mean() > 0.99          # truth exists for (nearly) every accepted point
+    return err[ok], cov[ok]
+
+
+def rms_per_axis(err):
+    return float(np.sqrt((err ** 2).mean()))
+
+
+def predicted_per_axis(cov):
+    return float(np.sqrt(np.trace(cov, axis1=1, axis2=2).mean() / 2))
+
+
+# ------------------------------------------------------------------ nominal strip
+@pytest.fixture(scope="module")
+def nominal(render, tmp_path_factory):
+    case = render("nominal")
+    debug = tmp_path_factory.mktemp("tiepoints-debug")
+    out = [match_rendered(case, 0, 1, debug_dir=debug), match_rendered(case, 1, 2)]
+    return case, out, debug
+
+
+def test_nominal_accuracy_and_honest_precision(nominal):
+    _, pairs, _ = nominal
+    for k, (truth, pm) in enumerate(pairs):
+        err, cov = errors(truth, k, k + 1, pm)
+        rms, pred = rms_per_axis(err), predicted_per_axis(cov)
+        assert rms <= 0.09, (k, rms)
+        assert np.linalg.norm(err, axis=1).max() <= 0.5, k
+        assert 1 / 1.5 <= rms / pred <= 1.5, (k, rms, pred)
+
+
+def test_nominal_many_points_over_the_whole_overlap(nominal):
+    _, pairs, _ = nominal
+    for _, pm in pairs:
+        assert len(pm) >= 1000                    # thousands are the aim; at least 200
+        assert pm.stats.n_tiepoints == len(pm)
+        assert len(pm.cell_counts) == 9 and min(pm.cell_counts) >= 20
+        assert pm.stats.cells_covered == 9
+        assert len(pm.gruber_counts) == 6 and min(pm.gruber_counts) >= 10
+        both = set(pm.reference.tolist())
+        assert both == {0, 1}                     # both photos' reference points matched
+
+
+def test_nominal_principal_points_transferred(nominal):
+    case, pairs, _ = nominal
+    for k, (truth, pm) in enumerate(pairs):
+        pp = truth.camera.principal_point_mm[None]
+        transfers = pm.stats.principal_point_transfer_px
+        for src, dst in ((k, k + 1), (k + 1, k)):
+            key = f"pp:{truth.images[src]} -> {truth.images[dst]}"
+            assert key in transfers, (key, pm.stats.n_rejected)
+            p = io_from_truth(truth, src).mm_to_px(pp)
+            true = truth.project(dst, truth.pixel_to_ground(src, p))[0]
+            assert np.linalg.norm(np.array(transfers[key]) - true) <= 0.1, key
+            assert f"pp:{truth.images[src]}" in set(pm.point_id.tolist())
+
+
+def test_nominal_triple_overlap_tracks(nominal):
+    _, pairs, _ = nominal
+    truth = pairs[0][0]
+    images = tuple(truth.images)
+    tp = merge_pairs(images, [pm for _, pm in pairs])
+    obs = tp.observations
+    ids, counts = np.unique(obs.point_id, return_counts=True)
+    tracks = ids[counts == 3]
+    assert len(tracks) >= 100
+    # A track of photo 2's reference point: observed in photos 1, 2, 3, all true.
+    mid = [t for t in tracks if t.startswith(f"{images[1]}:")]
+    assert len(mid) >= 100
+    for t in mid[:50]:
+        rows = obs.select(obs.point_id == t)
+        assert sorted(rows.image_index.tolist()) == [0, 1, 2]
+        ref = rows.px[rows.image_index == 1]
+        ground = truth.pixel_to_ground(1, ref)
+        for r in (0, 2):
+            q = rows.px[rows.image_index == r][0]
+            assert np.linalg.norm(q - truth.project(r, ground)[0]) < 0.5
+    # Reference rows: correlation 1 and the floor covariance; one row per (id, image).
+    assert len(set(zip(obs.point_id.tolist(), obs.image_index.tolist()))) == len(obs)
+    assert obs.cov_px.shape == (len(obs), 2, 2) and np.all(np.linalg.eigvalsh(obs.cov_px) > 0)
+    assert len(tp.pairs) == 2 and len(tp.correlation) == len(obs)
+
+
+def test_nominal_debug_images_and_pickling(nominal):
+    _, pairs, debug = nominal
+    names = sorted(p.name for p in debug.iterdir())
+    assert any("matches-left" in n for n in names) and any("matches-right" in n for n in names)
+    assert any("coverage" in n for n in names) and any("histogram" in n for n in names)
+    img = cv2.imread(str(next(debug.glob("*coverage.png"))))
+    assert img is not None and img.shape[0] > 500
+    pm = pairs[0][1]
+    again = pickle.loads(pickle.dumps(pm))
+    assert np.array_equal(again.px_right, pm.px_right) and again.stats == pm.stats
+
+
+# ------------------------------------------------------------------ other strips
+def test_grain_free_strip(render):
+    case = render("nominal", grain_dn=0.0, n_photos=2)
+    truth, pm = match_rendered(case, 0, 1)
+    err, cov = errors(truth, 0, 1, pm)
+    rms, pred = rms_per_axis(err), predicted_per_axis(cov)
+    assert rms <= 0.03, rms
+    assert 1 / 1.5 <= rms / pred <= 1.5, (rms, pred)
+    assert len(pm) >= 1000
+
+
+def test_hard_strip(render):
+    case = render("hard")
+    truth, pm = match_rendered(case, 0, 1)
+    err, cov = errors(truth, 0, 1, pm)
+    assert rms_per_axis(err) <= 0.2, rms_per_axis(err)
+    assert np.linalg.norm(err, axis=1).max() <= 1.0
+    assert len(pm) >= 200 and pm.stats.cells_covered == 9
+
+
+# ------------------------------------------------------------------ units
+def _pm(left, right, ids, ref, pl, pr, corr):
+    n = len(ids)
+    cov = np.tile(np.eye(2) * 0.01, (n, 1, 1))
+    stats = PairTiePointStats(left, right, n, n, 0.1, 9)
+    return PairMatches(left, right, np.array(ids), np.array(ref), np.array(pl, float),
+                       np.array(pr, float), cov * np.where(np.array(ref)[:, None, None] == 0, 0.04, 1),
+                       cov * np.where(np.array(ref)[:, None, None] == 1, 0.04, 1), np.array(corr, float),
+                       np.zeros(n), np.zeros(n, int), np.ones(n), np.zeros(n), np.zeros(n),
+                       np.eye(3), np.zeros((7, 7)), stats)
+
+
+def test_merge_pairs_joins_tracks_by_id():
+    images = ("a.tif", "b.tif", "c.tif")
+    p1 = _pm("a.tif", "b.tif", ["b.tif:r01c01", "a.tif:r02c02"], [1, 0],
+             [[10, 10], [20, 20]], [[5, 5], [15, 15]], [0.9, 0.8])
+    p2 = _pm("b.tif", "c.tif", ["b.tif:r01c01"], [0], [[5, 5]], [[1, 1]], [0.7])
+    tp = merge_pairs(images, [p1, p2])
+    obs = tp.observations
+    track = obs.select(obs.point_id == "b.tif:r01c01")
+    assert sorted(track.image_index.tolist()) == [0, 1, 2]       # one track, three photos
+    ref_row = track.image_index.tolist().index(1)
+    assert tp.correlation[obs.point_id == "b.tif:r01c01"][ref_row] == 1.0
+    assert np.allclose(track.px[track.image_index == 2], [[1, 1]])
+    assert len(obs) == 5
+    with pytest.raises(ValueError, match="x.tif"):
+        merge_pairs(("a.tif", "x.tif"), [p1])
+
+
+def test_non_overlapping_scans_raise_naming_both(tmp_path):
+    rng = np.random.default_rng(0)
+    for name in ("u.png", "v.png"):
+        img = cv2.GaussianBlur(rng.uniform(0, 255, (400, 400)), (0, 0), 1.5)
+        cv2.imwrite(str(tmp_path / name), np.clip(img * 3 - 255, 0, 255).astype(np.uint8))
+    with pytest.raises(MatchError, match="u.png / v.png"):
+        match_pair(open_scan(tmp_path / "u.png"), open_scan(tmp_path / "v.png"), None, None, None)
