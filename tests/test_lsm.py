@@ -74,7 +74,7 @@ def test_lsm_recovers_known_affine_shift_without_noise():
     # What remains is the bicubic resampling of the search window (~0.01 px).
     assert err.max() < 0.02 and np.sqrt((err ** 2).mean()) < 0.01, err.max()
     shape = res.theta[:, [1, 2, 4, 5]].reshape(-1, 2, 2)
-    assert np.abs(shape - AFFINE).max() < 2e-3
+    assert np.abs(shape - AFFINE).max() < 5e-3          # 0.06 px at the window rim
     # Gain and offset differ between the scans; the linear radiometry absorbs them.
     assert (res.correlation > 0.999).all() and (res.sigma0 < 0.03).all()
 

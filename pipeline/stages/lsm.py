@@ -136,14 +136,12 @@ def ncc_search(templates: torch.Tensor, windows: torch.Tensor) -> tuple[torch.Te
     tz = templates - templates.mean(dim=(1, 2), keepdim=True)
     tz = tz / tz.square().sum(dim=(1, 2), keepdim=True).sqrt().clamp_min(1e-12)
     k = 2 * radius + 1
-    # One multiply-add per shift over the whole batch (a grouped convolution with a
-    # different kernel per point is slow on the CPU).
+    # Cross-correlation of every template with its own window by batched FFT (a
+    # grouped convolution with a different kernel per point is slow on the CPU).
     box = F.avg_pool2d(windows[:, None], t, stride=1)[:, 0] * (t * t)     # window sums
     box2 = F.avg_pool2d(windows[:, None].square(), t, stride=1)[:, 0] * (t * t)
-    num = torch.empty(n, k, k, dtype=windows.dtype, device=windows.device)
-    for r in range(k):
-        for c in range(k):
-            num[:, r, c] = (tz * windows[:, r:r + t, c:c + t]).sum(dim=(1, 2))
+    spec = torch.fft.rfft2(windows) * torch.conj(torch.fft.rfft2(tz, s=(size, size)))
+    num = torch.fft.irfft2(spec, s=(size, size))[:, :k, :k]
     var = (box2 - box.square() / (t * t)).clamp_min(1e-12)
     ncc = num / var.sqrt()
     flat = ncc.reshape(n, -1)
@@ -352,21 +350,18 @@ def residual_autocorrelation(resid: torch.Tensor, w: torch.Tensor, use: torch.Te
     With fewer than 5 usable points the white-noise kernel is returned.
     """
     t = resid.shape[-1]
-    k = torch.zeros(2 * radius + 1, 2 * radius + 1, dtype=torch.float32, device=resid.device)
     if int(use.sum()) < 5:
+        k = torch.zeros(2 * radius + 1, 2 * radius + 1, dtype=torch.float32, device=resid.device)
         k[radius, radius] = 1.0
         return k
     e = resid[use]
     e = e / ((w * e.square()).sum(dim=(1, 2), keepdim=True) / w.sum()).sqrt().clamp_min(1e-12)
     sw = w.sqrt()
-    for du in range(-radius, radius + 1):
-        for dv in range(-radius, radius + 1):
-            r0, r1 = max(0, -du), t - max(0, du)
-            c0, c1 = max(0, -dv), t - max(0, dv)
-            a = e[:, r0:r1, c0:c1]
-            b = e[:, r0 + du:r1 + du, c0 + dv:c1 + dv]
-            ww = sw[r0:r1, c0:c1] * sw[r0 + du:r1 + du, c0 + dv:c1 + dv]
-            k[du + radius, dv + radius] = (ww * a * b).sum() / (ww.sum() * e.shape[0])
+    size = (2 * t, 2 * t)                       # zero padding: linear, not circular, lags
+    ac = torch.fft.irfft2(torch.fft.rfft2(e * sw, s=size).abs().square().sum(0), s=size)
+    aw = torch.fft.irfft2(torch.fft.rfft2(sw, s=size).abs().square(), s=size)
+    lags = torch.arange(-radius, radius + 1, device=resid.device) % (2 * t)
+    k = (ac[lags][:, lags] / (aw[lags][:, lags].clamp_min(1e-12) * e.shape[0])).to(torch.float32)
     k = k / k[radius, radius].clamp_min(1e-12)
     # Symmetrise (the true autocorrelation is even) and keep it positive semi-definite
     # in effect: negative side lobes are estimation noise at these lags.
