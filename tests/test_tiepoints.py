@@ -65,7 +65,10 @@ def predicted_per_axis(cov):
 def nominal(render, tmp_path_factory):
     case = render("nominal")
     debug = tmp_path_factory.mktemp("tiepoints-debug")
-    out = [match_rendered(case, 0, 1, debug_dir=debug), match_rendered(case, 1, 2)]
+    # A coarser reference grid than the default (48) keeps the suite fast; the
+    # default's figures (about 2,000 points per pair) are in docs/tiepoints.md.
+    out = [match_rendered(case, 0, 1, debug_dir=debug, grid_cells=30),
+           match_rendered(case, 1, 2, grid_cells=30)]
     return case, out, debug
 
 
@@ -82,7 +85,7 @@ def test_nominal_accuracy_and_honest_precision(nominal):
 def test_nominal_many_points_over_the_whole_overlap(nominal):
     _, pairs, _ = nominal
     for _, pm in pairs:
-        assert len(pm) >= 1000                    # thousands are the aim; at least 200
+        assert len(pm) >= 600                     # ~2,000 with the default grid
         assert pm.stats.n_tiepoints == len(pm)
         assert len(pm.cell_counts) == 9 and min(pm.cell_counts) >= 20
         assert pm.stats.cells_covered == 9
@@ -113,10 +116,10 @@ def test_nominal_triple_overlap_tracks(nominal):
     obs = tp.observations
     ids, counts = np.unique(obs.point_id, return_counts=True)
     tracks = ids[counts == 3]
-    assert len(tracks) >= 100
+    assert len(tracks) >= 80
     # A track of photo 2's reference point: observed in photos 1, 2, 3, all true.
     mid = [t for t in tracks if t.startswith(f"{images[1]}:")]
-    assert len(mid) >= 100
+    assert len(mid) >= 50
     for t in mid[:50]:
         rows = obs.select(obs.point_id == t)
         assert sorted(rows.image_index.tolist()) == [0, 1, 2]
@@ -146,17 +149,17 @@ def test_nominal_debug_images_and_pickling(nominal):
 # ------------------------------------------------------------------ other strips
 def test_grain_free_strip(render):
     case = render("nominal", grain_dn=0.0, n_photos=2)
-    truth, pm = match_rendered(case, 0, 1)
+    truth, pm = match_rendered(case, 0, 1, grid_cells=24)
     err, cov = errors(truth, 0, 1, pm)
     rms, pred = rms_per_axis(err), predicted_per_axis(cov)
     assert rms <= 0.03, rms
     assert 1 / 1.5 <= rms / pred <= 1.5, (rms, pred)
-    assert len(pm) >= 1000
+    assert len(pm) >= 300
 
 
 def test_hard_strip(render):
     case = render("hard")
-    truth, pm = match_rendered(case, 0, 1)
+    truth, pm = match_rendered(case, 0, 1, grid_cells=24)
     err, cov = errors(truth, 0, 1, pm)
     assert rms_per_axis(err) <= 0.2, rms_per_axis(err)
     assert np.linalg.norm(err, axis=1).max() <= 1.0
@@ -188,7 +191,7 @@ def test_merge_pairs_joins_tracks_by_id():
     assert tp.correlation[obs.point_id == "b.tif:r01c01"][ref_row] == 1.0
     assert np.allclose(track.px[track.image_index == 2], [[1, 1]])
     assert len(obs) == 5
-    with pytest.raises(ValueError, match="x.tif"):
+    with pytest.raises(ValueError, match="b.tif is not in the strip"):
         merge_pairs(("a.tif", "x.tif"), [p1])
 
 

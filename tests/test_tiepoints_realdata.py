@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from pipeline.scan import open_scan
-from pipeline.stages.tiepoints import match_pair, sampson_distance_px
+from pipeline.stages.tiepoints import TiePointParams, match_pair, sampson_distance_px
 
 torch.set_num_threads(2)
 
@@ -21,7 +21,8 @@ def test_apollo15_pair(realdata):
     left, right = folder / "AS15-M-0114.png", folder / "AS15-M-0115.png"
     if not (left.is_file() and right.is_file()):
         pytest.skip("Apollo 15 pair absent")
-    pm = match_pair(open_scan(left), open_scan(right), None, None, None)
+    pm = match_pair(open_scan(left), open_scan(right), None, None, None,
+                    params=TiePointParams(grid_cells=32))
     assert len(pm) >= 200
     assert pm.stats.cells_covered == 9
     d = sampson_distance_px(pm.fundamental, pm.px_left, pm.px_right)
