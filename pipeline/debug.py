@@ -64,8 +64,8 @@ def to_bgr(image: np.ndarray) -> np.ndarray:
     return image.copy()
 
 
-def encode_png(image: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(".png", image)
+def encode_png(image: np.ndarray, compression: int = 6) -> bytes:
+    ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, int(compression)])
     if not ok:
         raise ValueError("PNG encoding failed")
     return buf.tobytes()

@@ -307,31 +307,33 @@ def draw_strip_plot(adj, segment=(), width_px: int = 1400, control=()) -> np.nda
 
     cov = np.asarray(adj.cov_XY_m2, float)
     semi = np.sqrt(np.clip(np.linalg.eigvalsh(0.5 * (cov + np.swapaxes(cov, 1, 2)))[:, -1], 0, None))
-    k_ell = dbg.exaggeration_for(semi, 10.0, s)
+    k_ell = dbg.exaggeration_for(semi, 8.0, s)
     ctrl = np.asarray(adj.control_residual_m, float).reshape(-1, 2)
     chk = np.asarray(adj.check_difference_m, float).reshape(-1, 2)
-    vec_len = np.hypot(*np.vstack([ctrl, chk]).T) if len(ctrl) + len(chk) else np.zeros(0)
-    k_vec = dbg.exaggeration_for(vec_len, 40.0, s)
+    # Control residuals are usually far smaller than check errors: each gets its own
+    # factor, chosen so the median vector is about 40 px and the longest at most 200 px.
+    k_ctrl, k_chk = (_vector_factor(v, s) for v in (ctrl, chk))
     kind = np.asarray(adj.kind).astype(str)
     ids = np.asarray(adj.point_id).astype(str)
     pix = to_px(xy)
-    # Station line and labels first, points over them.
+    flip = np.diag([1.0, -1.0])          # ground Y up is picture row down
+    tie = kind == "tie"
+    for p, c in zip(pix[tie], cov[tie]):
+        dbg.draw_ellipse(img, p, flip @ c @ flip, k_ell * s, (150, 205, 240), 1)
+    for p in pix[tie]:
+        dbg.draw_marker(img, p, "dot", 1.2, (110, 110, 110))
     if len(st) >= 2:
-        cv2.polylines(img, [np.round(to_px(st) * 16).astype(np.int32)], False, (180, 180, 180), 1,
+        cv2.polylines(img, [np.round(to_px(st) * 16).astype(np.int32)], False, (60, 60, 60), 1,
                       cv2.LINE_AA, 4)
     for i, p in enumerate(st):
         q = to_px(p)
-        dbg.draw_marker(img, q, "circle", 5, dbg.COLOURS["station"], 2)
-        dbg.draw_text(img, (q[0] + 7, q[1] - 7), segment[i] if i < len(segment) else f"#{i}", scale=0.4)
-    tie = kind == "tie"
-    for p, c in zip(pix[tie], cov[tie]):
-        dbg.draw_ellipse(img, p, np.diag([1, -1]) @ c @ np.diag([1, -1]), k_ell * s, (120, 190, 235), 1)
-    for p in pix[tie]:
-        dbg.draw_marker(img, p, "dot", 1.2, (110, 110, 110))
+        cv2.circle(img, (int(round(q[0])), int(round(q[1]))), 6, (255, 255, 255), -1, cv2.LINE_AA)
+        dbg.draw_marker(img, q, "circle", 6, dbg.COLOURS["station"], 2)
+        dbg.draw_text(img, (q[0] + 8, q[1] - 9), segment[i] if i < len(segment) else f"#{i}", scale=0.45)
     index = {pid: i for i, pid in enumerate(ids)}
-    for role, shape, colour, vids, vecs in (
-            ("control", "triangle", dbg.COLOURS["control"], np.asarray(adj.control_id).astype(str), ctrl),
-            ("check", "square", dbg.COLOURS["check"], np.asarray(adj.check_id).astype(str), chk)):
+    for role, shape, colour, vids, vecs, k in (
+            ("control", "triangle", dbg.COLOURS["control"], np.asarray(adj.control_id).astype(str), ctrl, k_ctrl),
+            ("check", "square", dbg.COLOURS["check"], np.asarray(adj.check_id).astype(str), chk, k_chk)):
         done = set()
         for pid, v in zip(vids, vecs):
             j = index.get(pid)
@@ -339,26 +341,37 @@ def draw_strip_plot(adj, segment=(), width_px: int = 1400, control=()) -> np.nda
                 continue
             done.add(pid)
             p = pix[j]
-            dbg.draw_ellipse(img, p, np.diag([1, -1]) @ cov[j] @ np.diag([1, -1]), k_ell * s,
-                             dbg.COLOURS["ellipse"], 1)
-            dbg.draw_marker(img, p, shape, 6, colour, 2)
-            dbg.draw_vector(img, p, (v[0], -v[1]), k_vec * s, colour, 2)
-            dbg.draw_text(img, (p[0] + 8, p[1] + 16), pid, colour=colour, scale=0.4)
+            dbg.draw_ellipse(img, p, flip @ cov[j] @ flip, k_ell * s, dbg.COLOURS["ellipse"], 2)
+            dbg.draw_marker(img, p, shape, 7, colour, 2)
+            dbg.draw_vector(img, p, (v[0], -v[1]), k * s, colour, 2)
+            dbg.draw_text(img, (p[0] + 9, p[1] + 18), pid, colour=colour, scale=0.45)
         for j in np.flatnonzero(kind == role):
             if ids[j] not in done:
-                dbg.draw_marker(img, pix[j], shape, 6, colour, 2)
-                dbg.draw_text(img, (pix[j][0] + 8, pix[j][1] + 16), ids[j], colour=colour, scale=0.4)
+                dbg.draw_marker(img, pix[j], shape, 7, colour, 2)
+                dbg.draw_text(img, (pix[j][0] + 9, pix[j][1] + 18), ids[j], colour=colour, scale=0.45)
     dbg.draw_legend(img, [
-        (f"tie point ({int(tie.sum())}), standard-error ellipse x{k_ell:g}", (120, 190, 235)),
-        (f"control point ({int((kind == 'control').sum())}): residual (adjusted - given) x{k_vec:g}",
+        (f"tie point ({int(tie.sum())}) with its standard-error ellipse x{k_ell:g}", (150, 205, 240)),
+        (f"control point ({int((kind == 'control').sum())}): residual (adjusted - given) x{k_ctrl:g}",
          dbg.COLOURS["control"]),
-        (f"check point ({int((kind == 'check').sum())}): error (triangulated - given) x{k_vec:g}",
+        (f"check point ({int((kind == 'check').sum())}): error (triangulated - given) x{k_chk:g}",
          dbg.COLOURS["check"]),
-        ("photo station (nadir point on the ground)", dbg.COLOURS["station"]),
+        ("photo station: the nadir point on the ground", dbg.COLOURS["station"]),
     ], origin=(12, 22))
     dbg.draw_scale_bar(img, s, "m", origin=(width_px - 260, height - 20))
-    dbg.draw_text(img, (width_px - 90, 40), "N ^", scale=0.6)
+    dbg.draw_vector(img, (width_px - 40, 70), (0, -1), 40, dbg.COLOURS["text"], 2)
+    dbg.draw_text(img, (width_px - 46, 88), "N", scale=0.6, background=None)
     return img
+
+
+def _vector_factor(vecs: np.ndarray, px_per_m: float) -> float:
+    lengths = np.hypot(*np.asarray(vecs, float).reshape(-1, 2).T)
+    lengths = lengths[np.isfinite(lengths) & (lengths > 0)]
+    if lengths.size == 0:
+        return 1.0
+    k = dbg.exaggeration_for(lengths, 40.0, px_per_m)
+    while k > 1e-6 and lengths.max() * k * px_per_m > 200:
+        k = dbg.nice_number(k * 0.99)
+    return k
 
 
 # ------------------------------------------------------------------ report.html
@@ -375,6 +388,7 @@ background:#fafafa}.box b{display:block;font-size:1.3em}
 img{max-width:100%;border:1px solid #ccc;margin:.3em 0}figure{margin:.8em 0}
 figcaption{font-size:.85em;color:#555}details{margin:.5em 0}summary{cursor:pointer;font-weight:bold}
 .muted{color:#777}code{background:#f4f4f4;padding:0 .2em}
+.grid{display:flex;flex-wrap:wrap;gap:.6em}.grid figure{margin:0;max-width:660px}
 """
 
 
@@ -419,7 +433,8 @@ def _fmt_rad(v) -> str:
     return _num(v, "{:.6f}")
 
 
-def render_html(rep: dict, out_dir: Path, strip_plot: np.ndarray | None, max_point_rows: int = 2000) -> str:
+def render_html(rep: dict, out_dir: Path, strip_plot: np.ndarray | None, max_point_rows: int = 2000,
+                max_debug_side: int = 640, max_debug_per_stage: int = 24) -> str:
     """The self-contained report page."""
     parts: list[str] = []
     cam = rep.get("camera") or {}
@@ -531,7 +546,10 @@ def render_html(rep: dict, out_dir: Path, strip_plot: np.ndarray | None, max_poi
     rows, cls = [], []
     for p in rep.get("pairs", []):
         vg = p.get("von_gruber") or {}
-        vg_txt = ", ".join(f"{_e(k)}={_e(_short(v))}" for k, v in vg.items()) if isinstance(vg, dict) else _e(vg)
+        # Only the scalar figures here (the six points and their parallaxes are in report.json).
+        vg_txt = "<br>".join(f"{_e(k)} = {_e(_short(v))}" for k, v in vg.items()
+                             if isinstance(v, (int, float)) and not isinstance(v, bool)) \
+            if isinstance(vg, dict) else _e(vg)
         rows.append([_e(p["left"]), _e(p["right"]), _e(p.get("status")), _e(p.get("n_tiepoints", "")),
                      _num(p.get("median_sigma_px"), "{:.3f}"), _e(p.get("cells_covered", "")),
                      _num(p.get("y_parallax_before_rms_um"), "{:.2f}"), _num(p.get("y_parallax_rms_um"), "{:.2f}"),
@@ -555,13 +573,14 @@ def render_html(rep: dict, out_dir: Path, strip_plot: np.ndarray | None, max_poi
     if pts is not None:
         rows, total = pts
         parts.append(f"<h2>Points</h2><p>{total} points in <code>points.csv</code>"
-                     + (f"; control and check points and the first tie points shown" if total > len(rows) else "")
-                     + ".</p>")
+                     + ("; control and check points and the first tie points shown" if total > len(rows) else "")
+                     + ".</p><details><summary>the table</summary>")
         parts.append(_table(["id", "kind", "X (m)", "Y (m)", "sX (m)", "sY (m)", "photos"],
                             [[_e(r[0]), _e(r[1]), _num(r[2]), _num(r[3]), _num(r[4], "{:.4f}"),
-                              _num(r[5], "{:.4f}"), _e(r[6])] for r in rows], left=2))
+                              _num(r[5], "{:.4f}"), _e(r[6])] for r in rows], left=2) + "</details>")
 
-    # Debug images
+    # Debug images: thumbnails inside the page (the page stays a few MB), each
+    # linked to its full-resolution file in the results folder.
     dbg_root = out_dir / "debug"
     figs = []
     if dbg_root.is_dir():
@@ -570,14 +589,23 @@ def render_html(rep: dict, out_dir: Path, strip_plot: np.ndarray | None, max_poi
             pngs = [p for p in pngs if p.resolve() != (out_dir / STRIP_PLOT).resolve()]
             if not pngs:
                 continue
-            figs.append(f"<details open><summary>{_e(stage_dir.name)} ({len(pngs)} images)</summary>")
-            for p in pngs:
-                uri = _img_file_uri(p)
+            figs.append(f"<details open><summary>{_e(stage_dir.name)} ({len(pngs)} images)</summary>"
+                        "<div class='grid'>")
+            for p in pngs[:max_debug_per_stage]:
+                uri = _img_file_uri(p, max_debug_side)
+                rel = p.relative_to(out_dir).as_posix()
                 if uri:
-                    figs.append(f"<figure><img alt='{_e(p.name)}' src='{uri}'>"
-                                f"<figcaption>{_e(p.relative_to(out_dir))}</figcaption></figure>")
+                    figs.append(f"<figure><a href='{_e(rel)}'><img alt='{_e(p.name)}' src='{uri}'></a>"
+                                f"<figcaption>{_e(rel)}</figcaption></figure>")
+            figs.append("</div>")
+            if len(pngs) > max_debug_per_stage:
+                figs.append(f"<p class='muted'>{len(pngs) - max_debug_per_stage} more in "
+                            f"<code>{_e(stage_dir.relative_to(out_dir).as_posix())}/</code>: "
+                            + ", ".join(_e(p.name) for p in pngs[max_debug_per_stage:]) + "</p>")
             figs.append("</details>")
     parts.append("<h2>Debug images</h2>")
+    parts.append("<p class='muted'>Thumbnails; each links to its full-resolution file in the results "
+                 "folder. See docs/usage.md, Reading the debug images.</p>" if figs else "")
     parts.append("".join(figs) if figs else "<p class='muted'>None written (run with <code>--debug</code>).</p>")
 
     # Time and cache

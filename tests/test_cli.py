@@ -91,3 +91,36 @@ def test_from_recomputes_the_stage_and_later_ones(nominal_run, tmp_path):
     assert c["tilt"]["computed"] == 1 and c["strip"]["computed"] == 1
     rep = json.loads((out / "report.json").read_text())
     assert rep["adjustment"]["sigma0"] == nominal_run.report["adjustment"]["sigma0"]
+
+
+def test_progress_bar_on_a_terminal_log_lines_otherwise(nominal_run, tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    from e2e_runs import ROOT
+
+    out = tmp_path / "out"
+    shutil.copytree(nominal_run.out, out)
+    master, slave = os.openpty()
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    r = subprocess.run([sys.executable, "-m", "pipeline", "run", str(nominal_run.scans), "--out", str(out)],
+                       stdout=subprocess.PIPE, stderr=slave, cwd=ROOT, env=env, timeout=600)
+    os.close(slave)
+    chunks = []
+    while True:
+        try:
+            data = os.read(master, 65536)
+        except OSError:
+            break
+        if not data:
+            break
+        chunks.append(data)
+    os.close(master)
+    tty_text = b"".join(chunks).decode(errors="replace")
+    assert r.returncode == 0
+    assert "\r" in tty_text and "[" + "#" * 30 + "]" in tty_text and "5/5" in tty_text
+    assert "fiducials 1/5" not in tty_text          # no log lines on a terminal
+    # not a terminal: one plain line per unit
+    rc, so, se, _ = radtri("run", nominal_run.scans, "--out", out)
+    assert "fiducials 1/5 001.tif: cached" in se and "\r" not in se
