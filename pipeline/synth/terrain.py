@@ -52,7 +52,14 @@ def make_heights(rng, extent_m, relief_m: float, base_m: float, scale_m: float) 
         z = z - z.mean()
     else:
         z[:] = 0.0
-    return HeightGrid(x0, y0, cell, base_m + z)
+    # whole millimetres, so the truth file stores the grid exactly as integers
+    return HeightGrid(x0, y0, cell, heights_from_mm(np.round((base_m + z) * 1000.0).astype(np.int64)))
+
+
+def heights_from_mm(z_mm: np.ndarray) -> np.ndarray:
+    """Height grid values (m, float64) from integer millimetres (one definition for
+    the renderer and the truth loader, so both see identical values)."""
+    return np.asarray(z_mm, dtype=np.int64) / 1000.0
 
 
 @dataclass(frozen=True)
@@ -90,7 +97,7 @@ def make_texture(rng, extent_m, res_m: float, contrast: float = 1.0) -> GroundTe
     rows = np.arange(nr, dtype=f32) * f32(res_m)
 
     def noise(sigma_m):
-        n = rng.standard_normal(shape).astype(f32)
+        n = rng.standard_normal(shape, dtype=f32)
         s = max(sigma_m / res_m, 0.3)
         n = cv2.GaussianBlur(n, (0, 0), s)
         return n / (n.std() + 1e-6)
@@ -116,34 +123,38 @@ def make_texture(rng, extent_m, res_m: float, contrast: float = 1.0) -> GroundTe
     n_rows = len(v_edges) + 1
     width = rng.uniform(70.0, 320.0, n_rows).astype(f32)
     shift = rng.uniform(0, 300.0, n_rows).astype(f32)
-    uu = (u + shift[row]) / width[row]
+    w_r = width[row]
+    uu = (u + shift[row]) / w_r
     colid = np.floor(uu).astype(np.int32)
     frac = uu - colid
-    pid = (row.astype(np.int64) * 7919 + colid.astype(np.int64) * 104729) % 65521
     del uu
-    tab_b = rng.uniform(0.22, 0.72, 65521).astype(f32)
-    tab_t = rng.choice(4, 65521, p=[0.35, 0.35, 0.2, 0.1]).astype(np.int8)
-    tab_ang = rng.uniform(0, np.pi, 65521).astype(f32)
-    tab_per = rng.uniform(2.5, 9.0, 65521).astype(f32)
-    base = tab_b[pid]
-    kind = tab_t[pid]
+    pid = (row * 7919 + colid * 104729) % 65521   # int32: row < 1e3, colid < 1e3
+    del colid
+    # per-parcel tables: brightness and the amplitudes of each texture component
+    # kinds: 0 meadow, 1 crop rows, 2 stubble, 3 orchard, 4 bare soil with blotches
+    m = 65521
+    kind_t = rng.choice(5, m, p=[0.3, 0.3, 0.17, 0.08, 0.15]).astype(np.int8)
+    tab_b = rng.uniform(0.22, 0.72, m).astype(f32)
+    amp_mid = np.choose(kind_t, [0.06, 0.0, 0.04, 0.0, 0.10]).astype(f32)
+    amp_fine = np.choose(kind_t, [0.03, 0.03, 0.10, 0.02, 0.04]).astype(f32)
+    amp_str = np.where(kind_t == 1, rng.uniform(0.04, 0.11, m), 0.0).astype(f32)
+    ang = rng.uniform(0, np.pi, m)
+    per = rng.uniform(2.5, 9.0, m)
+    kx = (2 * np.pi * np.cos(ang) / per).astype(f32)
+    ky = (2 * np.pi * np.sin(ang) / per).astype(f32)
     # distance to the parcel edge, in metres
     v_lo = np.concatenate([[vmin - 1e4], v_edges]).astype(f32)
     v_hi = np.concatenate([v_edges, [vmax + 1e4]]).astype(f32)
-    edge = np.minimum(np.minimum(v - v_lo[row], v_hi[row] - v),
-                      np.minimum(frac, 1 - frac) * width[row])
-    del v_lo, v_hi, frac
+    edge = np.minimum(np.minimum(v - v_lo[row], v_hi[row] - v), np.minimum(frac, 1 - frac) * w_r)
+    del v_lo, v_hi, frac, w_r, row
     fine, mid, crown = noise(0.6 * res_m), noise(2.5), noise(1.8)
-    img = base.copy()
-    img += np.where(kind == 0, 0.06 * mid + 0.03 * fine, 0)
-    ang = tab_ang[pid]
-    per = tab_per[pid]
-    stripes = np.sin(2 * np.pi * (u * np.cos(ang) + v * np.sin(ang)) / per)
-    img += np.where(kind == 1, 0.08 * stripes + 0.03 * fine, 0)
-    img += np.where(kind == 2, 0.10 * fine + 0.04 * mid, 0)
-    orchard = (np.sin(2 * np.pi * u / 8.0) * np.sin(2 * np.pi * v / 8.0)) > 0.55
-    img = np.where(kind == 3, np.where(orchard, 0.16 + 0.05 * crown, img + 0.03 * fine), img)
-    del stripes, ang, per, u, v, row, colid, pid, base, kind, orchard
+    img = tab_b[pid] + amp_mid[pid] * mid + amp_fine[pid] * fine
+    img += amp_str[pid] * np.sin(u * kx[pid] + v * ky[pid])
+    orch = np.nonzero(kind_t[pid] == 3)
+    uo, vo = u[orch], v[orch]
+    tree = (np.sin(2 * np.pi * uo / 8.0) * np.sin(2 * np.pi * vo / 8.0)) > 0.55
+    img[orch] = np.where(tree, 0.16 + 0.05 * crown[orch], img[orch])
+    del u, v, pid, orch, uo, vo, tree
     # hedges on some field edges (dark, with crowns)
     hedge = (edge < 2.0) & (lowfreq(150.0) > -0.3)
     img = np.where(hedge, 0.14 + 0.06 * crown, img)
@@ -152,11 +163,11 @@ def make_texture(rng, extent_m, res_m: float, contrast: float = 1.0) -> GroundTe
     del edge, hedge, track
     # --- forest and water from low-frequency noise ----------------------
     lf = lowfreq(250.0)
-    forest = lf > 0.9
+    forest = lf > 1.15
     canopy = 0.12 + 0.07 * crown + 0.05 * (crown > 0.8) + 0.02 * mid
     img = np.where(forest, canopy, img)
     # soft forest edge: a band of scattered trees
-    img = np.where((lf > 0.75) & ~forest & (crown > 1.0), 0.11, img)
+    img = np.where((lf > 0.95) & ~forest & (crown > 1.0), 0.11, img)
     lake = lowfreq(300.0) > 1.7
     img = np.where(lake, 0.07 + 0.01 * mid, img)
     del lf, forest, canopy, lake
@@ -205,7 +216,18 @@ def make_texture(rng, extent_m, res_m: float, contrast: float = 1.0) -> GroundTe
                 cv2.fillPoly(img, [np.round(poly * 16).astype(np.int32)], roof,
                              lineType=cv2.LINE_AA, shift=4)
     del bmask
+    # --- single trees and bushes in the open, with shadows --------------
+    n_trees = int((x1 - x0) * (y1 - y0) / 4000.0)
+    centres = np.column_stack([rng.uniform(0, nc, n_trees), rng.uniform(0, nr, n_trees)])
+    radii = rng.uniform(1.5, 5.0, n_trees) / res_m
+    shade = np.array([2.0, -2.0]) / res_m
+    for (cx, cy), rad in zip(centres, radii):
+        c = (int(cx * 16), int(cy * 16))
+        cs = (int((cx + shade[0] * rad * res_m / 3) * 16), int((cy + shade[1] * rad * res_m / 3) * 16))
+        cv2.circle(img, cs, int(rad * 16), 0.06, -1, cv2.LINE_AA, 4)
+        cv2.circle(img, c, int(rad * 16), float(rng.uniform(0.1, 0.22)), -1, cv2.LINE_AA, 4)
     # --- broad illumination / soil moisture variation --------------------
+    img *= (1.0 + 0.06 * lowfreq(30.0)).astype(f32)
     img *= (1.0 + 0.12 * lowfreq(400.0)).astype(f32)
     img = 0.45 + contrast * (img - 0.45)
     img = cv2.GaussianBlur(img, (0, 0), 0.5)  # band-limit before sampling
