@@ -256,7 +256,13 @@ def run_project(scans_dir: str | Path, options: RunOptions) -> RunState:
             state.stopped_after = STAGES[last]
             break
         t0 = time.perf_counter()
-        ok = step(state, cache, force=index >= force_from)
+        try:
+            ok = step(state, cache, force=index >= force_from)
+        except Exception as exc:  # a stage's unexpected error still leaves a report
+            state.failures.append(Problem(name, "strip", f"{type(exc).__name__}: {exc}"))
+            log.error("%s: %s: %s", name, type(exc).__name__, exc)
+            log.debug("%s", traceback.format_exc())
+            ok = False
         state.timings_s[name] = time.perf_counter() - t0
         if not ok:
             break

@@ -148,3 +148,23 @@ def test_report_opens_in_headless_chromium(tmp_path):
     cream = np.all(np.abs(img.astype(int) - (236, 244, 247)) <= 3, axis=2).sum()
     assert cream > 200_000, cream
     shutil.copy(shot, state.out_dir / "screenshot.png")
+
+
+def test_debug_ellipse_axes_follow_the_covariance():
+    from pipeline import debug as dbg
+
+    for cov, wide in ((np.diag([16.0, 1.0]), True), (np.diag([1.0, 16.0]), False)):
+        img = np.zeros((101, 101, 3), np.uint8)
+        dbg.draw_ellipse(img, (50, 50), cov, 5.0, (255, 255, 255), 1)
+        rows, cols = np.nonzero(img[:, :, 0] > 128)
+        width, height = cols.max() - cols.min(), rows.max() - rows.min()
+        # semi-axes 4 * 5 = 20 px and 1 * 5 = 5 px
+        assert abs((width if wide else height) - 40) <= 2 and abs((height if wide else width) - 10) <= 2
+    # a tilted covariance: the long axis along the diagonal col = row
+    img = np.zeros((101, 101), np.uint8)
+    dbg.draw_ellipse(img, (50, 50), np.array([[8.5, 7.5], [7.5, 8.5]]), 5.0, 255, 1)
+    rows, cols = np.nonzero(img > 128)
+    d = np.hypot(cols - 50, rows - 50)
+    far = d > 0.9 * d.max()
+    assert np.all(np.sign(cols[far] - 50) == np.sign(rows[far] - 50))
+    assert dbg.nice_number(0.037) == 0.02 and dbg.nice_number(730) == 500
