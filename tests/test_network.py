@@ -31,7 +31,7 @@ def test_network_not_worse_than_sequential_and_sigma0_consistent(n_photos, seed)
     assert net_rmse <= seq_rmse
     assert lo < chi2 < hi
     # every direction has its residual; check points never entered
-    assert len(net.extra["direction_residual_rad"]) == net.extra["n_directions"]
+    assert len(net.extra["directions"]["residual_rad"]) == net.extra["n_directions"]
     assert not set(net.check_id) & set(net.control_id)
     assert np.all(np.isfinite(net.cov_XY_m2)) and np.all(np.linalg.eigvalsh(net.cov_XY_m2) > 0)
     assert net.stations_XY_m.shape == (n_photos, 2)
@@ -57,9 +57,9 @@ def test_blunder_is_reported():
     # the direction (from photo 2) with the largest redundancy number in a clean run
     clean = adjust_network(v, ctrl, control_sigma_m=0.05)
     assert clean.extra["n_blunders"] == 0
-    assert np.sum(clean.extra["direction_redundancy"]) <= clean.redundancy + 1e-6
-    red = np.where(clean.extra["direction_image"] == "002", clean.extra["direction_redundancy"], 0)
-    pid = clean.extra["direction_id"][np.argmax(red)]
+    assert np.sum(clean.extra["directions"]["redundancy"]) <= clean.redundancy + 1e-6
+    red = np.where(clean.extra["directions"]["image"] == "002", clean.extra["directions"]["redundancy"], 0)
+    pid = clean.extra["directions"]["id"][np.argmax(red)]
     row = np.flatnonzero((v.image_index == 2) & (v.point_id == pid))[0]
     r = np.hypot(*xy[row])
     xy[row] += 0.2 * np.array([-xy[row, 1], xy[row, 0]]) / r     # 0.2 mm across the direction

@@ -60,7 +60,7 @@ def _setup(vertical: VerticalPhotoCoordinates, min_radius_mm: float):
         bad = np.flatnonzero(~np.isfinite(xy).all(axis=1) | ~np.isfinite(cov).all(axis=(1, 2)))
         raise TriangulationError(f"non-finite vertical-photo coordinates at rows {bad[:10].tolist()} "
                                  f"(e.g. point {pid[bad[0]]!r} in image {names[img[bad[0]]]!r})")
-    own = np.array([station_of.get(p, -1) == i for p, i in zip(pid, img)])
+    own = pid == np.array([NADIR_PREFIX + n for n in names])[img]
     own_cov = np.zeros((len(names), 2, 2))
     for r in np.flatnonzero(own):
         own_cov[img[r]] = cov[r]
@@ -143,9 +143,11 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
     -------
     Adjustment
         ``method='network'``; ``stations_XY_m`` the adjusted nadir points; ``extra``
-        holds the orientation unknowns, the station covariances, the residual,
-        standard error and standardised residual of every direction, the blunder
-        report, iterations, and the check-point RMSE.
+        holds the orientation unknowns, the station covariances, under
+        ``extra['directions']`` the image, point id, residual, standard error,
+        standardised residual and redundancy number of every direction (arrays), the
+        blunder report (``blunders``, ``n_blunders``), iterations, and the
+        check-point RMSE.
 
     Raises
     ------
@@ -178,8 +180,11 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
     tid = obs["target_id"]
     st = obs["station"]
     # target unknown index: stations 0..S-1, points S..S+P-1
-    tgt = np.array([obs["station_of"][p] if s else S + pt_index[p]
-                    for p, s in zip(tid, is_station_target)], dtype=int)
+    sid = np.array([NADIR_PREFIX + n for n in names])
+    sorder = np.argsort(sid)
+    st_pos = sorder[np.clip(np.searchsorted(sid[sorder], tid), 0, S - 1)]
+    pt_pos = np.clip(np.searchsorted(pts, tid), 0, max(P - 1, 0))
+    tgt = np.where(is_station_target, st_pos, S + pt_pos).astype(int)
     self_obs = tgt == st
     if self_obs.any():
         raise TriangulationError("a station observes its own nadir point away from the origin")
@@ -280,12 +285,15 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
         "n_check": len(check),
         "orientation_rad": w_or.tolist(),
         "stations_cov_XY_m2": np.array([Qs[i, :2, i, :2] for i in range(S)]),
-        "direction_image": np.array(names)[st],
-        "direction_id": tid,
-        "direction_residual_rad": res_dir,
-        "direction_sigma_rad": obs["sigma"],
-        "direction_standardised_residual": std_res,
-        "direction_redundancy": red_num,
+        # per direction (large: one entry per direction)
+        "directions": {
+            "image": np.array(names)[st],
+            "id": tid,
+            "residual_rad": res_dir,
+            "sigma_rad": obs["sigma"],
+            "standardised_residual": std_res,
+            "redundancy": red_num,
+        },
         "n_untestable_directions": int((~testable).sum()),
         "blunders": blunders,
         "n_blunders": int(len(flagged)),
@@ -377,15 +385,15 @@ def _solve(A, misc, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names, want_q=False):
     # Cholesky of the reduced normals; a datum defect shows as a (near) zero pivot
     dsc = 1.0 / np.sqrt(np.maximum(np.diag(Sred), 1e-300))
     Sn = Sred * dsc[:, None] * dsc[None, :]
+    from scipy.linalg import LinAlgError, cho_solve, cholesky
     try:
-        L = np.linalg.cholesky(Sn)
+        L = cholesky(Sn, lower=True)
         ok = np.min(np.diag(L)) ** 2 > 1e-13
-    except np.linalg.LinAlgError:
+    except LinAlgError:
         ok = False
     if not ok:
         raise TriangulationError("the direction network is singular: too little control to fix its "
                                  "position, scale and rotation, or photos without enough points")
-    from scipy.linalg import cho_solve
     dxs = dsc * cho_solve((L, True), dsc * bs)
     Qss = None
     if want_q:

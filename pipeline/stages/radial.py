@@ -370,7 +370,8 @@ def _pair_xy_batch(xy_mm: np.ndarray, plan: _PairPlan, base: float) -> np.ndarra
 
 def triangulate_pair(vertical: VerticalPhotoCoordinates, left: int, right: int,
                      base: float = 1.0,
-                     min_angle_deg: float = MIN_INTERSECTION_ANGLE_DEG) -> PairModel:
+                     min_angle_deg: float = MIN_INTERSECTION_ANGLE_DEG,
+                     index: list[dict] | None = None) -> PairModel:
     """Radial intersection of all points common to two photos, with full covariances.
 
     Each photo's vertical-photo coordinates are reduced to its own nadir row and
@@ -388,6 +389,9 @@ def triangulate_pair(vertical: VerticalPhotoCoordinates, left: int, right: int,
         Model base ``b`` (model units).
     min_angle_deg : float
         See :func:`intersect_pair`; flagged points go to ``rejected``.
+    index : list of dict, optional
+        :func:`observation_index` of ``vertical`` (pass it when triangulating many
+        pairs of one strip, to build it once).
 
     Returns
     -------
@@ -401,7 +405,8 @@ def triangulate_pair(vertical: VerticalPhotoCoordinates, left: int, right: int,
     names = vertical.images
     if left == right or not (0 <= left < len(names) and 0 <= right < len(names)):
         raise TriangulationError(f"triangulate_pair: bad image indices {left}, {right}")
-    index = observation_index(vertical)
+    if index is None:
+        index = observation_index(vertical)
     plan = _pair_plan(vertical, index, left, right)
     pairname = f"{names[left]!r}-{names[right]!r}"
     xy_mm = np.asarray(vertical.xy_mm, dtype=float)
@@ -443,7 +448,11 @@ def triangulate_pair(vertical: VerticalPhotoCoordinates, left: int, right: int,
     ids = np.concatenate([[NADIR_PREFIX + names[left], NADIR_PREFIX + names[right]], plan.ids])
     xy = np.vstack([[[0.0, 0.0], [base, 0.0]], np.column_stack([inter.x[ok], inter.y[ok]])])
     J = sp.vstack([sp.csr_matrix((4, 2 * M)), J]).tocsr()
-    cov = block_covariance(J, vertical.cov_mm2)
+    # each point's six rows are distinct rows of the input: its covariance is a sum
+    C_obs = np.asarray(vertical.cov_mm2, dtype=float)
+    cov = np.zeros((n + 2, 2, 2))
+    for rows, Ab in blocks:
+        cov[2:] += np.einsum("nij,njk,nlk->nil", Ab, C_obs[rows], Ab)
     return PairModel(names[left], names[right], int(left), int(right), float(base), ids, xy, cov, J,
                      (bl, br), np.concatenate([[0.0, 0.0], p1[:, 1] - p2[:, 1]]), rejected,
                      tuple(names), np.asarray(vertical.cov_mm2, dtype=float), plan)

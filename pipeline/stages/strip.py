@@ -37,11 +37,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
-from scipy import stats
 
 from pipeline.stages.radial import (NADIR_PREFIX, PairModel, TriangulationError,
-                                    block_covariance, observation_covariance,
-                                    triangulate_pair)
+                                    observation_covariance, observation_index, triangulate_pair)
 from pipeline.types import Adjustment, ControlPoint, VerticalPhotoCoordinates
 
 __all__ = [
@@ -339,12 +337,12 @@ def form_strip(models: list[PairModel], covariance: str = "auto") -> StripModel:
         est = sum(2 * len(m.point_id) * (2 * sum(len(mm.point_id) for mm in models[:k + 1]) * 3)
                   for k, m in enumerate(models) if k > 0)
         covariance = "exact" if est < _EXACT_NNZ_BUDGET else "approximate"
-    S_blocks = [_source_cov_of(models[0])]
-    n_src = nobs
+    src = _Sources(_source_cov_of(models[0]))
     m0 = models[0]
     placed_xy = [m0.xy]
     placed_J = [m0.jacobian]
     placed_ids = [m0.point_id]
+    placed_cov = [m0.cov_xy]
     transforms = [np.array([1.0, 0.0, 0.0, 0.0])]
     tcov = [np.zeros((4, 4))]
     common_ids = [np.array([], dtype=str)]
@@ -354,11 +352,13 @@ def form_strip(models: list[PairModel], covariance: str = "auto") -> StripModel:
     for k in range(1, len(models)):
         m = models[k]
         allid = np.concatenate(placed_ids)
+        model_of = np.concatenate([np.full(len(i), j) for j, i in enumerate(placed_ids)])
+        local_of = np.concatenate([np.arange(len(i)) for i in placed_ids])
         allxy = np.vstack(placed_xy)
         uniq, inv = np.unique(allid, return_inverse=True)
         counts = np.bincount(inv)
         in_m = {p: i for i, p in enumerate(m.point_id)}
-        com = [p for p in uniq if p in in_m]
+        com = uniq[np.isin(uniq, m.point_id)].tolist()
         name = f"pair {m.left!r}-{m.right!r}"
         if len(com) < 2:
             raise TriangulationError(
@@ -367,20 +367,27 @@ def form_strip(models: list[PairModel], covariance: str = "auto") -> StripModel:
                 "scale and azimuth (the strip is disconnected here)")
         u_pos = np.searchsorted(uniq, com)
         # averaging operator: strip estimate of each common point = mean of its placed estimates
-        sel = np.isin(inv, u_pos)
-        rows_sel = np.flatnonzero(sel)
-        col_of = {u: j for j, u in enumerate(u_pos)}
-        Avg = sp.csr_matrix((1.0 / counts[inv[rows_sel]], ([col_of[u] for u in inv[rows_sel]], rows_sel)),
-                            shape=(len(com), len(allid)))
+        rows_sel = np.flatnonzero(np.isin(inv, u_pos))
+        rows_sel = rows_sel[np.argsort(model_of[rows_sel], kind="stable")]
+        col_of = np.full(len(uniq), -1)
+        col_of[u_pos] = np.arange(len(u_pos))
+        wts = 1.0 / counts[inv[rows_sel]]
+        Avg = sp.csr_matrix((wts, (col_of[inv[rows_sel]], rows_sel)), shape=(len(com), len(allid)))
+        Avg_sel = sp.csr_matrix((wts, (col_of[inv[rows_sel]], np.arange(len(rows_sel)))),
+                                shape=(len(com), len(rows_sel)))
         q = Avg @ allxy
-        Jall = sp.vstack([_pad(J, n_src) for J in placed_J]).tocsr()
-        Jq = (sp.kron(Avg, sp.eye(2)) @ Jall).tocsr()
+        # only the rows of the placed points that are common enter (not the whole strip)
+        Jsel = sp.vstack([_pad(_rows(placed_J[j], local_of[rows_sel[model_of[rows_sel] == j]]), src.n)
+                          for j in np.unique(model_of[rows_sel])]).tocsr()
+        Jq = (sp.kron(Avg_sel, sp.eye(2)) @ Jsel).tocsr()
         mi = np.array([in_m[p] for p in com])
         p_xy = m.xy[mi]
-        Jp = _pad(_rows(m.jacobian, mi), n_src)
-        S = sp.block_diag(S_blocks, format="csr")
-        Cq = _blocks(Jq, S)
-        Cp = _blocks(Jp, S)
+        Jp = _pad(_rows(m.jacobian, mi), src.n)
+        # weights only (constants of the estimator; the propagation below stays rigorous):
+        # the model's own covariances, and the placed estimates' as if independent
+        Cp = m.cov_xy[mi]
+        Csel = np.vstack(placed_cov)[rows_sel].reshape(-1, 4)
+        Cq = (Avg_sel.power(2) @ Csel).reshape(-1, 2, 2)
         pre = fit_transform(p_xy, q, "similarity", what=name)
         Tp = pre.jacobian_xy(p_xy)
         Csum = np.einsum("nij,njk,nlk->nil", Tp, Cp, Tp) + Cq
@@ -388,20 +395,26 @@ def form_strip(models: list[PairModel], covariance: str = "auto") -> StripModel:
         fit = fit_transform(p_xy, q, "similarity", W, what=name)
         Dp, Dq = _fit_derivatives(fit, p_xy, W)
         Jth = _param_jacobian(Dp, Dq, Jp, Jq)
-        Cth = _dense_cov(Jth, S)
+        Cth = src.dense(Jth)
         if covariance == "approximate":
-            # The part of the transformation's error that comes from the strip so far
-            # becomes an independent source of its own; the part from this model's
-            # own observations (the larger correlation) is kept exactly.
-            Dq2 = sp.csr_matrix(Dq.reshape(4, -1))
-            S_blocks.append(sp.csr_matrix(_dense_cov(Dq2 @ Jq, S)))
-            n_src += 4
-            Jth = (_pad(sp.csr_matrix(Dp.reshape(4, -1)) @ Jp, n_src)
-                   + sp.csr_matrix((np.ones(4), (np.arange(4), np.arange(n_src - 4, n_src))),
-                                   shape=(4, n_src))).tocsr()
-        Jm = _transform_jacobian(fit, m.xy, _pad(m.jacobian, n_src), Jth)
+            # Keep exactly the dependence of the transformation on this model's four
+            # nadir rows (the base direction, shared by all its points: the largest
+            # correlation); the rest of its error becomes an independent source.
+            cols = np.concatenate([2 * np.array([m.plan.o_l, m.plan.t_l, m.plan.o_r, m.plan.t_r])[:, None]
+                                   + np.arange(2)]).ravel()
+            keep = np.zeros(src.n)
+            keep[cols] = 1.0
+            JthS = (Jth @ sp.diags(keep)).tocsr()
+            JthS.eliminate_zeros()
+            src.add(src.dense(Jth - JthS))
+            Jth = (_pad(JthS, src.n)
+                   + sp.csr_matrix((np.ones(4), (np.arange(4), np.arange(src.n - 4, src.n))),
+                                   shape=(4, src.n))).tocsr()
+        Jm = _transform_jacobian(fit, m.xy, _pad(m.jacobian, src.n), Jth)
         placed_xy.append(fit.apply(m.xy))
         placed_J.append(Jm)
+        Tm = fit.jacobian_xy(m.xy)
+        placed_cov.append(np.einsum("nij,njk,nlk->nil", Tm, m.cov_xy, Tm))
         placed_ids.append(m.point_id)
         transforms.append(np.array(fit.similarity_params))
         tcov.append(Cth)
@@ -414,17 +427,66 @@ def form_strip(models: list[PairModel], covariance: str = "auto") -> StripModel:
     counts = np.bincount(inv)
     Avg = sp.csr_matrix((1.0 / counts[inv], (inv, np.arange(len(allid)))), shape=(len(uniq), len(allid)))
     xy = Avg @ np.vstack(placed_xy)
-    J = (sp.kron(Avg, sp.eye(2)) @ sp.vstack([_pad(Jk, n_src) for Jk in placed_J])).tocsr()
-    S = sp.block_diag(S_blocks, format="csr")
+    J = (sp.kron(Avg, sp.eye(2)) @ sp.vstack([_pad(Jk, src.n) for Jk in placed_J])).tocsr()
+    S = src.matrix()
     n_photos = _count_photos(models, uniq)
     notes = []
     if covariance == "approximate":
-        notes.append("strip covariances: approximate mode (the correlation of each similarity "
-                     "transformation's error with the other errors is neglected)")
+        notes.append("strip covariances: approximate mode (each similarity transformation keeps "
+                     "its exact dependence on its own model's nadir rows; the correlation of the rest "
+                     "of its error with the other errors is neglected)")
     return StripModel(models[0].images or _images(models),
                       uniq, xy, _blocks(J, S), counts, n_photos, tuple(models),
                       np.array(transforms), np.array(tcov), tuple(common_ids), tuple(common_res),
                       np.array(link_s0), J, S, covariance, tuple(notes), (tuple(plan), Avg))
+
+
+class _Sources:
+    """Covariance of the error sources: the observations, then independent 4 x 4 blocks."""
+
+    def __init__(self, obs: sp.csr_matrix):
+        self.obs = obs
+        self.n_obs = obs.shape[0]
+        self.virtual: list[np.ndarray] = []
+
+    @property
+    def n(self) -> int:
+        return self.n_obs + 4 * len(self.virtual)
+
+    def add(self, C: np.ndarray) -> None:
+        self.virtual.append(0.5 * (C + C.T))
+
+    def matrix(self) -> sp.csr_matrix:
+        if not self.virtual:
+            return self.obs
+        return sp.block_diag([self.obs, self._virtual()], format="csr")
+
+    def _virtual(self) -> sp.csr_matrix:
+        cache = getattr(self, "_vcache", None)
+        if cache is None or cache[1] != len(self.virtual):
+            V = np.array(self.virtual)                       # (K, 4, 4)
+            k = np.arange(len(V))[:, None, None]
+            r = 4 * k + np.arange(4)[None, :, None] + 0 * np.arange(4)[None, None, :]
+            c = 4 * k + 0 * np.arange(4)[None, :, None] + np.arange(4)[None, None, :]
+            M = sp.csr_matrix((V.ravel(), (r.ravel(), c.ravel())), shape=(4 * len(V), 4 * len(V)))
+            self._vcache = cache = (M, len(self.virtual))
+        return cache[0]
+
+    def _split(self, J):
+        J = sp.csc_matrix(_pad(J, self.n))
+        return J[:, :self.n_obs], J[:, self.n_obs:]
+
+    def blocks(self, J) -> np.ndarray:
+        if not self.virtual:
+            return _blocks(_pad(J, self.n), self.obs)
+        Jo, Jv = self._split(J)
+        return _blocks(Jo.tocsr(), self.obs) + _blocks(Jv.tocsr(), self._virtual())
+
+    def dense(self, J) -> np.ndarray:
+        if not self.virtual:
+            return _dense_cov(_pad(J, self.n), self.obs)
+        Jo, Jv = self._split(J)
+        return _dense_cov(Jo, self.obs) + _dense_cov(Jv, self._virtual())
 
 
 def _images(models):
@@ -552,14 +614,11 @@ def _fit_ground(strip, control, model, control_sigma_m, significance):
     ci = np.array([pos[c.id] for c in used])
     src = strip.xy[ci]
     dst = np.array([[c.X_m, c.Y_m] for c in used])
-    n_src = strip.jacobian.shape[1]
     nC = len(used)
-    # control coordinates are sources of their own (independent, control_sigma_m)
-    S = sp.block_diag([strip.source_cov, sp.identity(2 * nC) * control_sigma_m ** 2], format="csr")
-    Jsrc = _pad(_rows(strip.jacobian, ci), n_src + 2 * nC)
-    Jdst = sp.csr_matrix((np.ones(2 * nC), (np.arange(2 * nC), n_src + np.arange(2 * nC))),
-                         shape=(2 * nC, n_src + 2 * nC))
-    Csrc = _blocks(Jsrc, S)
+    # cross-covariance of every strip point with the control points (2P x 2C)
+    Jc = _rows(strip.jacobian, ci)
+    Cpc = np.asarray((strip.jacobian @ (strip.source_cov @ Jc.T)).todense())
+    Csrc = strip.cov_xy[ci]
     notes = list(strip.notes)
     if missing:
         notes.append(f"control/check points not in the strip (not used): {missing}")
@@ -583,6 +642,7 @@ def _fit_ground(strip, control, model, control_sigma_m, significance):
             om_s = sim.sigma0 ** 2 * sim.redundancy
             om_p = poly.sigma0 ** 2 * poly.redundancy
             F = ((om_s - om_p) / 2) / (om_p / poly.redundancy) if om_p > 0 else np.inf
+            from scipy import stats   # imported here: scipy.stats is slow to import
             pval = float(stats.f.sf(F, 2, poly.redundancy)) if np.isfinite(F) else 0.0
             ftest = {"F": float(F) if np.isfinite(F) else 1e300, "p_value": pval,
                      "significant": bool(pval < significance), "level": significance}
@@ -593,10 +653,17 @@ def _fit_ground(strip, control, model, control_sigma_m, significance):
             else:
                 notes.append(f"polynomial strip correction not significant (p = {pval:.3g}); similarity used")
     Dp, Dq = _fit_derivatives(fit, src, W)
-    Jth = _param_jacobian(Dp, Dq, Jsrc, Jdst)
-    Jall = _transform_jacobian(fit, strip.xy, _pad(strip.jacobian, n_src + 2 * nC), Jth)
+    npar = Dp.shape[0]
+    Dp2, Dq2 = Dp.reshape(npar, -1), Dq.reshape(npar, -1)
+    cc = np.stack([2 * ci, 2 * ci + 1], -1).ravel()
+    Cth = Dp2 @ Cpc[cc] @ Dp2.T + control_sigma_m ** 2 * Dq2 @ Dq2.T   # control coords independent
+    X = (Cpc @ Dp2.T).reshape(-1, 2, npar)                             # cov(strip point, theta)
+    Tp = fit.jacobian_xy(strip.xy)
+    A = _design(fit.model, (strip.xy - fit.centre) / fit.scale)
+    TX = np.einsum("nij,njp,nkp->nik", Tp, X, A)
+    cov = (np.einsum("nij,njk,nlk->nil", Tp, strip.cov_xy, Tp)
+           + np.einsum("nip,pq,njq->nij", A, Cth, A) + TX + TX.transpose(0, 2, 1))
     XY = fit.apply(strip.xy)
-    cov = _blocks(Jall, S)
     adj = _assemble_adjustment("sequential", strip, XY, cov, control, used, check, fit, notes)
     extra = dict(adj.extra)
     extra.update({"ground_model": fit.model, "ground_theta": fit.theta.tolist(),
@@ -726,7 +793,8 @@ def triangulate(vertical: VerticalPhotoCoordinates, control: list[ControlPoint],
         raise TriangulationError(f"triangulate: polynomial must be 'off', 'auto' or 'on', got {polynomial!r}")
     if len(vertical.images) < 2:
         raise TriangulationError("triangulate: a strip needs at least two photos")
-    models = [triangulate_pair(vertical, i, j) for i, j in strip_pairs(vertical)]
+    index = observation_index(vertical)
+    models = [triangulate_pair(vertical, i, j, index=index) for i, j in strip_pairs(vertical)]
     strip = form_strip(models, covariance)
     seq = fit_ground(strip, control, gm, control_sigma_m)
     extra = dict(seq.extra)
