@@ -140,3 +140,35 @@ def test_radial_directions_of_tilted_photos_agree_with_truth_after_correction(tm
     zr, errr = _directions(sim, raw, true_photos(sim))
     assert np.max(np.abs(errr)) > 30 * np.max(np.abs(err))
     assert len(list(tmp_path.glob("tilt_*.png"))) == 4
+
+
+def test_rendered_nominal_radial_directions_after_correction(render):
+    """On the renderer's nominal strip: the corrected directions from each nadir point to
+    every measured control and check point agree with the true ground azimuths within the
+    propagated precision (0.1 px measurements and the reported phi/omega errors)."""
+    from test_parallax import orient_rendered
+
+    truth, coords, ros, so, camera = orient_rendered(render("nominal"))
+    v = correct_tilts(coords, so.photos, camera)
+    z_all, n = [], 0
+    for k, p in enumerate(so.photos):
+        m = (v.image_index == k) & np.isin(v.point_id, list(truth.points))
+        P = np.array([[truth.points[i][c] for c in "XYZ"] for i in v.point_id[m]])
+        d = P - truth.photos[k].center_m
+        az_true = np.arctan2(d[:, 1], d[:, 0]) - p.kappa_rad
+        xy = v.xy_mm[m]
+        err = np.angle(np.exp(1j * (np.arctan2(xy[:, 1], xy[:, 0]) - az_true)))
+        g = np.column_stack([-xy[:, 1], xy[:, 0]]) / np.sum(xy ** 2, 1)[:, None]
+        z_all.append(err / np.sqrt(np.einsum("ni,nij,nj->n", g, v.cov_mm2[m], g)))
+        n += int(m.sum())
+        # the nadir of each neighbour lies on the radial line towards its true centre
+        for j in (k - 1, k + 1):
+            if 0 <= j < len(so.photos):
+                xy_n = v.xy_mm[(v.image_index == k) & (v.point_id == f"nadir:{truth.images[j]}")][0]
+                dc = truth.photos[j].center_m - truth.photos[k].center_m
+                e = np.angle(np.exp(1j * (np.arctan2(xy_n[1], xy_n[0]) - np.arctan2(dc[1], dc[0])
+                                          + p.kappa_rad)))
+                assert abs(e) < 5e-4, (k, j, e)
+    z = np.concatenate(z_all)
+    assert n >= 20
+    assert np.sqrt(np.mean(z ** 2)) < 1.6 and np.max(np.abs(z)) < 4.0, z
