@@ -127,6 +127,10 @@ def main(argv=None) -> int:
     ap.add_argument("--n-grid", type=int, default=60, help="truth ties: grid over the format")
     ap.add_argument("--noise-px", type=float, default=0.09)
     ap.add_argument("--ransac-px", type=float, default=1.0)
+    ap.add_argument("--strip", action="store_true",
+                    help="also orient the whole strip (truth ties + the case's control "
+                         "measurements) and print each photo's phi/omega/kappa error and sigma")
+    ap.add_argument("--no-opencv", action="store_true", help="skip the SIFT/OpenCV columns")
     args = ap.parse_args(argv)
     from pipeline.synth import load_truth
 
@@ -153,8 +157,12 @@ def main(argv=None) -> int:
         sub = [ios[k], ios[k + 1]]
         co = photo_coordinates(pair_observations(names, pa, pb, args.noise_px), sub, camera)
         ro_t = relative_orientation(co, 0, 1)
+        if args.no_opencv:
+            e = rotation_error(ro_t.rotation, R_true)
+            rows.append((e, np.nan, np.nan))
+            print(f"{names[0] + '/' + names[1]:<18}{e:>12.2e}{len(ro_t.point_id):>7}")
+            continue
         a, b = read_grey8(scans / names[0]), read_grey8(scans / names[1])
-        t0 = time.time()
         sa, sb = sift_matches(a, b)
         co_s = photo_coordinates(pair_observations(names, sa, sb, 0.3), sub, camera)
         ro_s = relative_orientation(co_s, 0, 1)
@@ -167,7 +175,51 @@ def main(argv=None) -> int:
               f"{e[2]:>12.2e}{len(sa):>8}{n_in:>8}")
     mean = np.mean(rows, axis=0)
     print(f"{'mean':<18}{mean[0]:>12.2e}{'':>7}{mean[1]:>12.2e}{mean[2]:>12.2e}")
+    if args.strip:
+        strip_figures(case, truth, camera, ios, args)
     return 0
+
+
+def strip_figures(case, truth, camera, ios, args) -> None:
+    """The whole strip: truth ties on every scan (tracks through the triple overlaps),
+    the case's control measurements, :func:`orient_strip`; errors against truth."""
+    from pipeline.project import measurements_to_observations, read_control, read_measurements
+    from pipeline.stages.parallax import orient_strip
+
+    scans = case / "scans"
+    control, _ = read_control(scans / "control.csv")
+    meas, _ = read_measurements(scans / "measurements.csv", scans, truth.images)
+    rng = np.random.default_rng(args.seed + 1)
+    half = 0.5 * float(truth.camera.format_mm[0]) - 3.0
+    g = np.linspace(-half, half, args.n_grid)
+    film = np.array(np.meshgrid(g, g)).reshape(2, -1).T
+    P = np.concatenate([truth.pixel_to_ground(k, apply_homogeneous(truth.film_to_pixel[k], film))
+                        for k in range(len(truth.images) - 1)])
+    ids_all = np.array([f"t{i}" for i in range(len(P))])
+    parts = []
+    for k in range(len(truth.images)):
+        px = truth.project(k, P)
+        ok = np.isfinite(px).all(1)
+        parts.append(Observations(truth.images, ids_all[ok], np.full(ok.sum(), k),
+                                  px[ok] + rng.normal(0, args.noise_px, (ok.sum(), 2)),
+                                  np.tile(np.eye(2) * args.noise_px ** 2, (ok.sum(), 1, 1))))
+    parts.append(measurements_to_observations(meas, truth.images))
+    co = photo_coordinates(Observations.concatenate(parts), ios, camera)
+    t0 = time.time()
+    ros = [relative_orientation(co, k, k + 1) for k in range(len(truth.images) - 1)]
+    so = orient_strip(co, ros, control)
+    dt = time.time() - t0
+    print(f"strip: levelling {so.levelling}, sigma0 {so.sigma0:.3f}, {so.extra['n_points']} points, "
+          f"{so.extra['n_observations']} observations, {dt:.1f} s for all pairs and the strip")
+    print(f"{'photo':<10}{'d_omega':>11}{'s_omega':>10}{'d_phi':>11}{'s_phi':>10}{'d_kappa':>11}{'s_kappa':>10}")
+    for p, t in zip(so.photos, truth.photos):
+        print(f"{p.image:<10}{p.omega_rad - t.omega_rad:>+11.2e}{p.sigma_omega_rad:>10.1e}"
+              f"{p.phi_rad - t.phi_rad:>+11.2e}{p.sigma_phi_rad:>10.1e}"
+              f"{p.kappa_rad - t.kappa_rad:>+11.2e}{p.sigma_kappa_rad:>10.1e}")
+    for ro in ros:
+        print(f"{ro.left}/{ro.right}: y-parallax RMS before {np.sqrt(np.mean(ro.y_parallax_before_um ** 2)):.1f} um, "
+              f"after {ro.y_parallax_rms_um:.2f} um, sigma0 {ro.sigma0:.3f}, rejected {int((~ro.inlier).sum())}, "
+              f"von Gruber - least squares {ro.von_gruber['difference_to_least_squares_rad']:.1e} rad")
 
 
 if __name__ == "__main__":

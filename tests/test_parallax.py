@@ -40,7 +40,8 @@ class SimStrip:
     """
 
     def __init__(self, n_photos=4, tilt_deg=1.0, relief_m=60.0, n_per_pair=2500,
-                 noise_px=0.09, ctrl_noise_px=0.1, seed=0, with_z=True, blunder_frac=0.0):
+                 noise_px=0.09, ctrl_noise_px=0.1, seed=0, with_z=True, blunder_frac=0.0,
+                 kappa0_deg=0.0):
         rng = np.random.default_rng(seed)
         self.camera = cam = camera_from_dict(CAMERA)
         f = cam.focal_mm
@@ -49,7 +50,7 @@ class SimStrip:
         self.photos = []
         for k in range(n_photos):
             w, p = np.deg2rad(rng.uniform(-tilt_deg, tilt_deg, 2))
-            kap = np.deg2rad(rng.uniform(-2, 2))
+            kap = np.deg2rad(kappa0_deg + rng.uniform(-2, 2))
             C = np.array([k * base + rng.normal(0, 20), rng.normal(0, 20), H + rng.normal(0, 15)])
             self.photos.append((w, p, kap, C))
         npx = 230e3 / PIXEL_UM
@@ -295,6 +296,19 @@ def test_terrain_plane_levelling_without_height_control():
     assert so.photos[0].kappa_rad == pytest.approx(0.0, abs=1e-12)
 
 
+@pytest.mark.parametrize("kappa0_deg", [90.0, 180.0])
+def test_strip_flown_across_or_against_the_camera_axes(kappa0_deg):
+    # the camera turned by 90 or 180 degrees to the flight: the base is along y or -x
+    sim = SimStrip(n_photos=3, n_per_pair=800, kappa0_deg=kappa0_deg, seed=13)
+    coords = photo_coordinates(sim.obs, sim.ios, sim.camera)
+    ros = [relative_orientation(coords, k, k + 1) for k in range(2)]
+    for k, ro in enumerate(ros):
+        assert rotation_error_rad(ro.rotation, relative_truth(sim, k)) < 5e-5
+    so = orient_strip(coords, ros, sim.control)
+    for k, p in enumerate(so.photos):
+        assert rotation_error_rad(p.rotation(), sim.rotation(k)) < 3e-4
+
+
 def test_strip_rejects_mismatched_relative_orientations(nominal):
     sim, coords, ros = nominal
     with pytest.raises(ValueError, match="relative orientation"):
@@ -373,7 +387,7 @@ def orient_rendered(case_dir, **kw):
 
 @pytest.fixture(scope="module")
 def rendered_nominal(render):
-    return orient_rendered(render("nominal"))
+    return orient_rendered(render("nominal"), n_grid=70)
 
 
 def test_rendered_nominal_strip(rendered_nominal):

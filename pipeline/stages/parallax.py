@@ -313,15 +313,17 @@ def _von_gruber(ids, xl, xr, f, B0, p0, format_mm, R_rig):
     R_vg = B0 @ rotation_matrix(*dtheta) @ B0.T @ R0
     dR = R_vg.T @ R_rig
     diff = float(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
-    return {"point_id": [str(i) for i in ids[sel]],
-            "standard_positions_mm": std.tolist(),
-            "distance_to_standard_mm": dist,
-            "y_parallax_um": (1e3 * y_parallax_mm(xb[sel], xb2[sel], np.eye(3), np.array([1.0, 0, 0]), f)).tolist(),
-            "by": float(dby), "bz": float(dbz),
+    return {"difference_to_least_squares_rad": diff,
             "omega_rad": float(dtheta[0]), "phi_rad": float(dtheta[1]), "kappa_rad": float(dtheta[2]),
-            "rotation": R_vg.tolist(),
-            "residual_um": float(1e3 * np.max(np.abs(py))),
-            "difference_to_least_squares_rad": diff}
+            "by": float(dby), "bz": float(dbz),
+            "max_residual_um": float(1e3 * np.max(np.abs(py))),
+            "frame": "base frame of the near-vertical start (x along the base in the left photo)",
+            "point_id": [str(i) for i in ids[sel]],
+            "distance_to_standard_mm": [round(v, 3) for v in dist],
+            "y_parallax_um": [round(float(v), 3) for v in
+                              1e3 * y_parallax_mm(xb[sel], xb2[sel], np.eye(3), np.array([1.0, 0, 0]), f)],
+            "standard_positions_mm": std.round(3).tolist(),
+            "rotation": R_vg.tolist()}
 
 
 # ---------------------------------------------------------------- drawing
