@@ -13,6 +13,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent.parent
 CHECK_TOOL = ROOT.parent / "shared" / "tools" / "check_contract.py"
 if not CHECK_TOOL.is_file():
@@ -54,8 +56,50 @@ def copy_scans(case_dir: Path, dst: Path) -> Path:
     return dst
 
 
+def add_check_points(case_dir: Path, scans: Path, noise_px: float = 0.1, seed: int = 7) -> list[str]:
+    """Add check points off the flight line, measured from the truth.
+
+    The renderer's check points lie on the flight line, midway between two nadir
+    points: there the two radial directions are collinear and radial triangulation
+    cannot fix the point along the line (the adjustment says so with a large sX, or
+    leaves the point out). To test the accuracy where the method works, points beside
+    the line near each inner station (seen by three photos) are added as check
+    points: true ground position, true height, and their pixel positions projected
+    from the truth plus ``noise_px`` of noise, with that sigma_px, as an operator
+    measuring a natural point would give them.
+    """
+    from pipeline.synth import load_truth
+
+    truth = load_truth(case_dir)
+    rng = np.random.default_rng(seed)
+    centres = np.array([p.center_m for p in truth.photos], float)
+    base = np.median(np.diff(centres[:, 0]))
+    ids, control, meas = [], [], []
+    for k in range(1, len(centres) - 1):
+        for sign in (1.0, -1.0):
+            X, Y = centres[k, 0] + sign * 0.1 * base, centres[k, 1] + sign * 550.0
+            Z = float(np.asarray(truth.height(np.array([X]), np.array([Y]))).ravel()[0])
+            rows = []
+            for i, name in enumerate(truth.images):
+                px = truth.project(i, np.array([[X, Y, Z]]))[0]
+                if np.all(np.isfinite(px)):
+                    px = px + rng.normal(0.0, noise_px, 2)
+                    rows.append([name, px[0], px[1]])
+            if len(rows) >= 2:
+                pid = f"K{len(ids) + 1}"
+                ids.append(pid)
+                control.append(f"{pid},{X:.4f},{Y:.4f},{Z:.4f},check\n")
+                meas += [f"{n},{pid},{c:.4f},{r:.4f},{noise_px}\n" for n, c, r in rows]
+    with open(scans / "control.csv", "a") as fh:
+        fh.writelines(control)
+    with open(scans / "measurements.csv", "a") as fh:
+        fh.writelines(meas)
+    return ids
+
+
 def run_case(case_dir: Path, work: Path, *extra: str) -> Run:
     scans = copy_scans(case_dir, work / "scans")
+    add_check_points(case_dir, scans)
     out = work / "out"
     rc, so, se, sec = radtri("run", scans, "--out", out, "--debug", *extra)
     return Run(case_dir, scans, out, rc, so, se, sec)

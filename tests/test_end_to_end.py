@@ -63,16 +63,18 @@ def tilt_errors_rad(run: Run) -> np.ndarray:
     return np.array(err)
 
 
-def check_point_errors(run: Run):
-    """Planimetric errors of the check points in points.csv against the truth, and
-    the adjustment's predicted standard errors."""
+def check_point_errors(run: Run, prefix: str = "K"):
+    """Planimetric errors of the check points (ids starting with ``prefix``) in
+    points.csv against the truth, and the adjustment's predicted standard errors."""
     from pipeline.synth import load_truth
 
     truth = load_truth(run.case_dir)
+    added = {r["id"]: {"X": float(r["X"]), "Y": float(r["Y"])}      # true by construction
+             for r in csv.DictReader(open(run.scans / "control.csv", newline=""))}
     d, s = [], []
     for r in run.csv("points.csv"):
-        if r["kind"] == "check":
-            t = truth.points[r["id"]]
+        if r["kind"] == "check" and r["id"].startswith(prefix):
+            t = truth.points.get(r["id"]) or added[r["id"]]
             d.append([float(r["X"]) - t["X"], float(r["Y"]) - t["Y"]])
             s.append([float(r["sX"]), float(r["sY"])])
     return np.array(d), np.array(s), truth.gsd_m
@@ -137,8 +139,12 @@ def test_nominal_tilts_against_truth(nominal_run):
 
 
 def test_nominal_check_points_against_truth(nominal_run):
-    d, s, gsd = check_point_errors(nominal_run)
-    assert len(d) >= 3
+    # the renderer's check points on the flight line: only as good as predicted
+    d, s, gsd = check_point_errors(nominal_run, prefix="C")
+    assert np.all(np.abs(d) <= 4 * s), (d, s)
+    # check points beside the line (see e2e_runs.add_check_points): the accuracy
+    d, s, gsd = check_point_errors(nominal_run, prefix="K")
+    assert len(d) >= 4
     rmse = np.sqrt(np.mean(np.sum(d ** 2, axis=1)))
     predicted = np.sqrt(np.mean(np.sum(s ** 2, axis=1)))
     assert predicted / 2 <= rmse <= 2 * predicted, (rmse, predicted)
@@ -205,7 +211,8 @@ def test_hard_strip_against_truth(hard_run):
     assert np.sqrt(np.mean(tp ** 2)) <= 0.2, np.sqrt(np.mean(tp ** 2))
     e = tilt_errors_rad(hard_run)
     assert np.abs(e[:, :2]).max() <= 4e-4, e
-    d, s, gsd = check_point_errors(hard_run)
+    d, s, gsd = check_point_errors(hard_run, prefix="K")
+    assert len(d) >= 4
     rmse = np.sqrt(np.mean(np.sum(d ** 2, axis=1)))
     predicted = np.sqrt(np.mean(np.sum(s ** 2, axis=1)))
     assert rmse <= 2 * predicted, (rmse, predicted)
