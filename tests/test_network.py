@@ -92,3 +92,13 @@ def test_network_bad_inputs():
                                   v.cov_mm2[m], v.focal_mm, v.nadir_px)
     with pytest.raises(TriangulationError, match="disconnected.*000, 001.*002, 003"):
         adjust_network(v2, ctrl)
+
+
+def test_debug_image(tmp_path):
+    import cv2
+    sim = simulate_strip(4, 200, seed=37)
+    v = sim["vertical"]
+    ctrl = _control(sim, v, 4, 10)
+    triangulate(v, ctrl, method="network", debug_dir=tmp_path)
+    img = cv2.imread(str(tmp_path / "strip_debug.png"))
+    assert img is not None and img.shape[1] == 1600 and img.std() > 5

@@ -283,6 +283,7 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
         "check_rmse_m": rmse,
         "check_rmse_XY_m": np.sqrt((chk ** 2).mean(axis=0)).tolist() if len(check) else [0.0, 0.0],
         "n_check": len(check),
+        "station_images": list(names),
         "orientation_rad": w_or.tolist(),
         "stations_cov_XY_m2": np.array([Qs[i, :2, i, :2] for i in range(S)]),
         # per direction (large: one entry per direction)
