@@ -50,7 +50,9 @@ def test_network_exact_without_noise_and_agrees_with_its_covariance():
 
 
 def test_blunder_is_reported():
-    sim = simulate_strip(5, 300, seed=35)
+    # 75 % overlap: points in four photos, so a blunder can be told from its neighbours
+    # (a point in three photos has one redundant direction: its w-values are equal)
+    sim = simulate_strip(6, 300, seed=35, base_m=450.0)
     v = sim["vertical"]
     ctrl = _control(sim, v, 5, 10)
     xy = v.xy_mm.copy()
@@ -58,7 +60,9 @@ def test_blunder_is_reported():
     clean = adjust_network(v, ctrl, control_sigma_m=0.05)
     assert clean.extra["n_blunders"] == 0
     assert np.sum(clean.extra["directions"]["redundancy"]) <= clean.redundancy + 1e-6
-    red = np.where(clean.extra["directions"]["image"] == "002", clean.extra["directions"]["redundancy"], 0)
+    dirs = clean.extra["directions"]
+    red = np.where((dirs["image"] == "002") & ~np.char.startswith(dirs["id"].astype(str), "nadir:"),
+                   dirs["redundancy"], 0)
     pid = clean.extra["directions"]["id"][np.argmax(red)]
     row = np.flatnonzero((v.image_index == 2) & (v.point_id == pid))[0]
     r = np.hypot(*xy[row])
@@ -70,6 +74,17 @@ def test_blunder_is_reported():
     assert top["id"] == v.point_id[row] and top["image"] == "002"
     assert abs(top["standardised"]) > 10
     assert any("standardised residual" in n for n in net.notes)
+    # the robust re-weighting takes the blunder out: the point moves back to the clean solution
+    rob = adjust_network(vb, ctrl, control_sigma_m=0.05, robust=True)
+    k = np.flatnonzero((rob.extra["directions"]["id"] == pid) & (rob.extra["directions"]["image"] == "002"))
+    assert rob.extra["directions"]["robust_sigma_factor"][k[0]] > 3
+    j = {p: i for i, p in enumerate(clean.point_id)}[pid]
+    d_plain = np.hypot(*(net.XY_m[j] - clean.XY_m[j]))
+    d_rob = np.hypot(*(rob.XY_m[j] - clean.XY_m[j]))
+    s_pt = np.sqrt(np.trace(rob.cov_XY_m2[j]))
+    print(f"blundered point: plain {d_plain:.3f} m, robust {d_rob:.3f} m from the clean solution "
+          f"(its standard error {s_pt:.3f} m)")
+    assert d_rob < 0.5 * d_plain and d_rob < 2 * s_pt
 
 
 def test_network_bad_inputs():

@@ -107,10 +107,11 @@ def _initial_values(obs, initial: Adjustment, pts: list[str], S: int):
 def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoint],
                    initial: Adjustment | None = None,
                    control_sigma_m: float = DEFAULT_CONTROL_SIGMA_M,
-                   max_iterations: int = 20, tolerance_m: float = 1e-6,
+                   max_iterations: int = 20, tolerance_m: float = 1e-4,
                    min_radius_mm: float = _MIN_RADIUS_MM,
                    min_angle_deg: float = 3.0,
-                   chunk_points: int = 4000) -> Adjustment:
+                   chunk_points: int = 4000, robust: bool = False,
+                   robust_rounds: int = 8) -> Adjustment:
     """Rigorous simultaneous least-squares adjustment of the strip's radial directions.
 
     Parameters
@@ -138,6 +139,14 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
         the base line seen from two photos only) are not adjusted (a note says so).
     chunk_points : int
         Points per block when computing the covariances (memory bound).
+    robust : bool
+        After the plain adjustment, re-weight (at most ``robust_rounds``
+        rounds): a direction whose standardised residual ``|w|`` exceeds
+        :data:`BLUNDER_THRESHOLD` gets its standard error multiplied by
+        ``(|w| / 3.29)^2`` per round until all fit. ``extra['directions']['robust_sigma_factor']`` holds the
+        factors; the blunder report stays that of the plain adjustment.
+    robust_rounds : int
+        Re-weighting rounds at most.
 
     Returns
     -------
@@ -234,26 +243,43 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
                                        is_station_target)
     ci = np.array([pt_index[c.id] for c in used], dtype=int)
     cxy = np.array([[c.X_m, c.Y_m] for c in used])
-    w_dir = 1.0 / obs["sigma"] ** 2
     w_ctl = 1.0 / control_sigma_m ** 2
     n_unk = 3 * S + 2 * P
-    it = 0
-    for it in range(1, max_iterations + 1):
+    sigma_eff = obs["sigma"].copy()
+    first_std = None
+    for rnd in range(1 + (robust_rounds if robust else 0)):
+        w_dir = 1.0 / sigma_eff ** 2
+        it = 0
+        for it in range(1, max_iterations + 1):
+            A, v = _design(st_xy, w_or, pt_xy, st, tgt, obs["t"], S, P)
+            dx = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names)[0]
+            st_xy += dx[:3 * S].reshape(S, 3)[:, :2]
+            w_or += dx[:3 * S].reshape(S, 3)[:, 2]
+            pt_xy += dx[3 * S:].reshape(P, 2)
+            step = max(np.abs(dx[:3 * S].reshape(S, 3)[:, :2]).max(), np.abs(dx[3 * S:]).max(initial=0.0))
+            if step < tolerance_m:
+                break
+        else:
+            raise TriangulationError(f"network adjustment did not converge in {max_iterations} iterations "
+                                     f"(last correction {step:.3g} m)")
         A, v = _design(st_xy, w_or, pt_xy, st, tgt, obs["t"], S, P)
-        dx = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names)[0]
-        st_xy += dx[:3 * S].reshape(S, 3)[:, :2]
-        w_or += dx[:3 * S].reshape(S, 3)[:, 2]
-        pt_xy += dx[3 * S:].reshape(P, 2)
-        step = max(np.abs(dx[:3 * S].reshape(S, 3)[:, :2]).max(), np.abs(dx[3 * S:]).max(initial=0.0))
-        if step < tolerance_m:
+        _, Qss, Bmat, Npp_inv = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names, want_q=True)
+        cov_pts, qvv_dir = _covariances(A, Qss, Bmat, Npp_inv, st, tgt, sigma_eff, S, P, chunk_points)
+        res_dir = -v            # v: computed minus observed = the residual of the observation
+        red_num = qvv_dir / sigma_eff ** 2
+        testable = red_num > 1e-3      # a direction without redundancy cannot be tested
+        std_res = np.where(testable, res_dir / np.sqrt(np.where(testable, qvv_dir, 1.0)), 0.0)
+        if first_std is None:
+            first_std = std_res
+        if not robust:
             break
-    else:
-        raise TriangulationError(f"network adjustment did not converge in {max_iterations} iterations "
-                                 f"(last correction {step:.3g} m)")
-    A, v = _design(st_xy, w_or, pt_xy, st, tgt, obs["t"], S, P)
-    _, Qss, Bmat, Npp_inv = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names, want_q=True)
-    # v: computed minus observed direction = the residual of the observation
-    res_dir = -v
+        # re-weighting on the standardised residual (redescending: the weight falls with
+        # the fourth power of w beyond the critical value): directions beyond the
+        # critical value get their standard error inflated until they fit
+        factor = np.maximum(1.0, np.abs(std_res) / BLUNDER_THRESHOLD) ** 2
+        if np.all(factor < 1.05):
+            break
+        sigma_eff = sigma_eff * factor
     res_ctl = pt_xy[ci] - cxy
     omega = float((w_dir * res_dir ** 2).sum() + w_ctl * (res_ctl ** 2).sum())
     n_obs = len(res_dir) + 2 * len(used)
@@ -261,10 +287,11 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
     if red <= 0:
         notes.append("no redundancy: sigma0 is the a-priori value 1")
     sigma0 = float(np.sqrt(omega / red)) if red > 0 else 1.0
-    cov_pts, qvv_dir = _covariances(A, Qss, Bmat, Npp_inv, st, tgt, obs["sigma"], S, P, chunk_points)
-    red_num = qvv_dir / obs["sigma"] ** 2
-    testable = red_num > 1e-3      # a direction without redundancy cannot be tested
-    std_res = np.where(testable, res_dir / np.sqrt(np.where(testable, qvv_dir, 1.0)), 0.0)
+    downweighted = np.flatnonzero(sigma_eff > obs["sigma"] * 1.0001)
+    if robust and len(downweighted):
+        notes.append(f"robust adjustment: {len(downweighted)} directions down-weighted "
+                     f"(standard errors inflated up to {np.max(sigma_eff / obs['sigma']):.1f} times)")
+    std_res = first_std         # the blunder report is that of the plain adjustment
     order = np.argsort(-np.abs(std_res))
     flagged = order[np.abs(std_res[order]) > BLUNDER_THRESHOLD]
     blunders = [{"image": names[st[k]], "id": str(tid[k]), "residual_rad": float(res_dir[k]),
@@ -294,8 +321,11 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
             "sigma_rad": obs["sigma"],
             "standardised_residual": std_res,
             "redundancy": red_num,
+            "robust_sigma_factor": sigma_eff / obs["sigma"],
         },
         "n_untestable_directions": int((~testable).sum()),
+        "robust": bool(robust),
+        "n_downweighted": int(len(downweighted)),
         "blunders": blunders,
         "n_blunders": int(len(flagged)),
         "n_directions": int(len(res_dir)),
