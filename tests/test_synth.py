@@ -211,3 +211,67 @@ def test_bundled_fixture_is_consistent():
         P = truth.points[row["id"]]
         px = truth.project(truth.images.index(row["image"]), np.array([[P["X"], P["Y"], P["Z"]]]))[0]
         assert np.hypot(float(row["col"]) - px[0], float(row["row"]) - px[1]) < 1.0
+
+
+@pytest.mark.parametrize("shape", ["dot", "ring", "circle_cross", "notch"])
+def test_other_mark_shapes_are_centred(render, shape):
+    # the notch is not point-symmetric: its centroid survives blur but not a tone curve
+    d = render("nominal", seed=4, n_photos=1, scan_size_px=700, grain_dn=0.0, mark_shape=shape,
+               mark_layout="corner+side", mark_size_mm=4.0, scan_rotation_deg=4.0,
+               gamma=1.0 if shape == "notch" else 0.9)
+    truth = load_truth(d)
+    case = truth.case
+    pix_mm = case["scan_film_mm"] / case["scan_size_px"]
+    img = tifffile.imread(d / "scans" / truth.images[0])
+    F = np.linalg.inv(truth.pixel_to_film[0])
+    assert len(truth.fiducials_px[0]) == 8
+    for fid, (c, r) in truth.fiducials_px[0].items():
+        xy = truth.camera.fiducial_mm(fid)
+        want = np.array([c, r])
+        if shape == "notch":  # a triangle opening outwards: its centroid is 2/3 of the way out
+            out = xy / np.linalg.norm(xy)
+            want = apply_homogeneous(F, (xy + out * 2 / 3 * case["mark_size_mm"])[None])[0]
+        half = int(np.ceil((1.2 if shape == "notch" else 0.75) * case["mark_size_mm"] / pix_mm))
+        cc, rr = _centroid(img, c, r, half, np.median)   # the window is mostly the dark pad
+        assert np.hypot(cc - want[0], rr - want[1]) < 0.05, (fid, cc - want[0], rr - want[1])
+
+
+def test_image_content_agrees_with_projection_between_photos(clean):
+    """Patches around a ground point, cut from two scans where truth.project puts it,
+    correlate: the rendered images and the truth describe the same geometry."""
+    import cv2
+    truth = load_truth(clean)
+    a, b = (tifffile.imread(clean / "scans" / n).astype(np.float32) for n in truth.images[:2])
+    rng = np.random.default_rng(1)
+    px_a = rng.uniform(600, 950, (40, 2))  # right part of scan 1: the overlap
+    g = truth.pixel_to_ground(0, px_a)
+    px_b = truth.project(1, g)
+    scores, shifted = [], []
+    for pa, pb in zip(px_a, px_b):
+        if not np.isfinite(pb).all() or not (30 < pb[0] < 970 and 30 < pb[1] < 970):
+            continue
+        pa_i, pb_i = np.round(pa).astype(int), np.round(pb).astype(int)
+        tmpl = a[pa_i[1] - 10:pa_i[1] + 11, pa_i[0] - 10:pa_i[0] + 11]
+        if tmpl.std() < 4:
+            continue
+        search = b[pb_i[1] - 14:pb_i[1] + 15, pb_i[0] - 14:pb_i[0] + 15]
+        res = cv2.matchTemplate(search, tmpl, cv2.TM_CCOEFF_NORMED)
+        _, best, _, loc = cv2.minMaxLoc(res)
+        scores.append(res[4, 4])                   # correlation at the predicted position
+        shifted.append(np.hypot(loc[0] - 4, loc[1] - 4))
+    assert len(scores) >= 15
+    assert np.median(scores) > 0.8
+    assert np.median(shifted) <= 1.0
+
+
+def test_hard_case_renders_small(render):
+    d = render("hard", seed=1, n_photos=2, scan_size_px=500)
+    truth = load_truth(d)
+    scan = open_scan(d / "scans" / truth.images[0])
+    assert scan.dtype == np.uint16
+    assert len(truth.camera.fiducial_ids) == 8
+    z = truth.heights.values
+    assert np.ptp(z) == pytest.approx(380.0, abs=1.0)
+    px = np.array([[250.0, 250.0], [60.0, 60.0], [440.0, 440.0]])
+    g = truth.pixel_to_ground(1, px)
+    np.testing.assert_allclose(truth.project(1, g), px, atol=1e-6)

@@ -265,7 +265,7 @@ class _ScanRenderer:
         case = self.case
         size, line = case.mark_size_mm, case.mark_line_mm
         sig = 0.5 * case.pixel_mm
-        pad_r = 0.85 * size + 0.5
+        pad_r = (1.25 if case.mark_shape == "notch" else 0.85) * size + 0.5
         w = int(np.ceil(pad_r / case.pixel_mm / 0.99)) + 4
         for mid, (c, r, mx, my) in self.marks_px.items():
             ra, rb = int(np.floor(r)) - w - row0, int(np.ceil(r)) + w + 1 - row0
@@ -477,7 +477,9 @@ def render_strip(case: StripCase, out_dir: Path, seed: int = 0) -> Truth:
         marks_px = {}
         for k, xy in zip(true_cam.fiducial_ids, true_cam.fiducials_mm):
             c, r = apply_homogeneous(H_f2p, xy[None])[0]
-            if (i, k) in occluded:
+            m_px = case.mark_size_mm / case.pixel_mm
+            outside = not (m_px <= c <= case.scan_size_px - 1 - m_px and m_px <= r <= case.scan_size_px - 1 - m_px)
+            if (i, k) in occluded or outside:  # not rendered (or not wholly on the scan)
                 continue
             fid_px[k] = (float(c), float(r))
             marks_px[k] = (c, r, xy[0], xy[1])
