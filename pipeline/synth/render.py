@@ -126,10 +126,16 @@ class _ScanRenderer:
         self.n = n
         self.maxdn = 255.0 if case.bit_depth == 8 else 65535.0
         # inverse distortion as a dense radial table (exact to ~1e-12 mm)
-        r_rec = np.linspace(0, 0.75 * case.format_mm * 1.5, 40001)
+        # ideal / recorded radius on a uniform radial table (linear interpolation between
+        # 4-um steps of a function that changes by micrometres over centimetres: exact
+        # to ~1e-12 mm)
+        self._dr = 0.004
+        r_rec = np.arange(0, 0.75 * case.format_mm * 1.5, self._dr)
         pp = camera.principal_point_mm
         ideal = camera.undistort_mm(np.column_stack([r_rec + pp[0], np.full_like(r_rec, pp[1])]))
-        self._r_rec, self._r_ideal = r_rec, ideal[:, 0] - pp[0]
+        scale = np.ones_like(r_rec)
+        scale[1:] = (ideal[1:, 0] - pp[0]) / r_rec[1:]
+        self._scale_tab = np.append(scale, scale[-1])
         self.strip = (mk.data_strip_raster(_rng(seed, index, 7), index + 1, case.format_mm,
                                            0.8 * (case.film_width_mm - case.format_mm) / 2)
                       if case.data_strip else None)
@@ -174,9 +180,11 @@ class _ScanRenderer:
         """Recorded film mm to ideal coordinates about the principal point (arrays)."""
         pp = self.camera.principal_point_mm
         dx, dy = x - pp[0], y - pp[1]
-        r = np.hypot(dx, dy)
-        ri = np.interp(r, self._r_rec, self._r_ideal)
-        s = np.divide(ri, r, out=np.ones_like(r), where=r > 0)
+        f = np.hypot(dx, dy) / self._dr
+        i = f.astype(np.int64)
+        t = f - i
+        tab = self._scale_tab
+        s = tab[i] * (1 - t) + tab[i + 1] * t
         return dx * s, dy * s
 
     def _ground(self, x, y, rows, cols):
@@ -194,9 +202,9 @@ class _ScanRenderer:
         ds = 0.6 * self.gsd_m
         t = self.tile.shape[0]
         Xf, Yf = X.ravel(), Y.ravel()
-        d1 = _remap(self.tile, np.mod(Xf / ds, t), np.mod(Yf / ds, t), cv2.BORDER_WRAP)
-        d2 = _remap(self.tile, np.mod(Yf / (2.3 * ds) + 17.0, t), np.mod(Xf / (2.3 * ds) + 5.0, t),
-                    cv2.BORDER_WRAP)
+        # BORDER_WRAP takes coordinates modulo the tile size
+        d1 = _remap(self.tile, Xf / ds, Yf / ds, cv2.BORDER_WRAP)
+        d2 = _remap(self.tile, Yf / (2.3 * ds) + 17.0, Xf / (2.3 * ds) + 5.0, cv2.BORDER_WRAP)
         rho = rho * (1 + self.case.texture_contrast * (0.035 * d1 + 0.03 * d2))
         return rho.reshape(X.shape).astype(np.float64), X, Y
 
