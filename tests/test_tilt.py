@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.geometry import rot_z
+from pipeline.geometry import rot_z, rotation_matrix
 from pipeline.stages.parallax import orient_strip, relative_orientation
 from pipeline.stages.tilt import correct_tilts, photo_coordinates
 from pipeline.types import PhotoOrientation
@@ -88,19 +88,23 @@ def test_propagated_covariance_matches_monte_carlo():
     photos = true_photos(sim, sigma_rad=2e-4)
     v = correct_tilts(pc, photos, sim.camera)
     rng = np.random.default_rng(0)
-    i = int(np.argmax(np.hypot(*pc.xy_mm.T)))       # a corner point: largest effects
-    k = pc.image_index[i]
-    draws = []
-    for _ in range(3000):
-        xy = pc.xy_mm[i] + rng.multivariate_normal(np.zeros(2), pc.cov_mm2[i])
-        w, p, kap = [photos[k].omega_rad + 2e-4 * rng.normal(), photos[k].phi_rad + 2e-4 * rng.normal(),
-                     photos[k].kappa_rad]
-        one = PhotoOrientation(photos[k].image, w, p, kap, 0, 0, 0, "control")
-        pc1 = type(pc)(pc.images[k:k + 1], pc.point_id[i:i + 1], np.zeros(1, int), xy[None],
-                       pc.cov_mm2[i:i + 1], pc.px[i:i + 1], pc.focal_mm, pc.format_mm, pc.ios[k:k + 1])
-        draws.append(correct_tilts(pc1, [one], sim.camera, include_orientation_uncertainty=False).xy_mm[0])
-    emp = np.cov(np.array(draws).T)
-    np.testing.assert_allclose(np.sqrt(np.diag(v.cov_mm2[i])), np.sqrt(np.diag(emp)), rtol=0.06)
+    f = sim.camera.focal_mm
+    for i in (int(np.argmax(np.hypot(*pc.xy_mm.T))), int(np.argmin(np.hypot(*pc.xy_mm.T)))):
+        k = pc.image_index[i]
+        p = photos[k]
+        n = 10000
+        # independent re-computation of the vertical photo for perturbed inputs
+        xy = pc.xy_mm[i] + rng.multivariate_normal(np.zeros(2), pc.cov_mm2[i], n)
+        w = p.omega_rad + 2e-4 * rng.normal(size=n)
+        ph = p.phi_rad + 2e-4 * rng.normal(size=n)
+        out = np.empty((n, 2))
+        for j in range(n):
+            R = rotation_matrix(w[j], ph[j], p.kappa_rad)
+            q = rot_z(p.kappa_rad).T @ R @ np.array([xy[j, 0], xy[j, 1], -f])
+            out[j] = -f * q[:2] / q[2]
+        emp = np.cov(out.T)
+        np.testing.assert_allclose(out.mean(0), v.xy_mm[i], atol=3 * np.sqrt(np.max(np.diag(emp)) / n) + 1e-9)
+        np.testing.assert_allclose(v.cov_mm2[i], emp, rtol=0.05, atol=0.05 * np.sqrt(emp[0, 0] * emp[1, 1]))
 
 
 def _directions(sim, v, photos):
