@@ -309,6 +309,24 @@ def test_strip_flown_across_or_against_the_camera_axes(kappa0_deg):
         assert rotation_error_rad(p.rotation(), sim.rotation(k)) < 3e-4
 
 
+def test_two_photo_strip_and_collinear_control():
+    sim = SimStrip(n_photos=2, n_per_pair=800, seed=3)
+    coords = photo_coordinates(sim.obs, sim.ios, sim.camera)
+    ros = [relative_orientation(coords, 0, 1)]
+    so = orient_strip(coords, ros, sim.control)
+    assert so.levelling == "control"
+    _check_strip(sim, so, 3e-4)
+    # three control points on one line (tie points along the strip's axis used as control)
+    tie = [i for i in sim.points if i.startswith("t")]
+    P = np.array([sim.points[i] for i in tie])
+    line = np.argsort(np.abs(P[:, 1] - np.median(P[:, 1])))[:200]
+    pick = [tie[j] for j in line[np.argsort(P[line, 0])][[0, 100, 199]]]
+    ctrl = [ControlPoint(i, *sim.points[i], "control") for i in pick]
+    so = orient_strip(coords, ros, ctrl)
+    assert so.levelling == "terrain-plane"
+    assert any("nearly on a line" in n for n in so.notes)
+
+
 def test_strip_rejects_mismatched_relative_orientations(nominal):
     sim, coords, ros = nominal
     with pytest.raises(ValueError, match="relative orientation"):

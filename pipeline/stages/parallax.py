@@ -47,6 +47,7 @@ RO_PARAMETERS = ("by", "bz", "omega", "phi", "kappa")
 
 _REJECT_K = 4.0      # blunder threshold, in robust standard deviations of the normalised y-parallax
 _HUBER_K = 2.0       # Huber's constant for the robust iterations
+_MIN_CONTROL_SPREAD = 0.05  # control nearer to a line than this cannot level the strip
 
 
 # ================================================================ one pair
@@ -497,6 +498,12 @@ def orient_strip(coords: PhotoCoordinates, ros: list[RelativeOrientation],
     # -- levelling
     ctrl = {c.id: c for c in control if c.role == "control" and c.Z_m is not None}
     have = [i for i, p in enumerate(pid) if p in ctrl]
+    spread = _planar_spread([[ctrl[pid[i]].X_m, ctrl[pid[i]].Y_m] for i in have])
+    if len(have) >= 3 and spread < _MIN_CONTROL_SPREAD:
+        notes.append(f"the {len(have)} control points with heights lie nearly on a line (spread "
+                     f"ratio {spread:.3f} < {_MIN_CONTROL_SPREAD}): the tilt about that line is not "
+                     "fixed by them, so they are not used for the levelling")
+        have = []
     if len(have) >= 3:
         levelling = "control"
         src = XYZ[have]
@@ -564,6 +571,15 @@ def orient_strip(coords: PhotoCoordinates, ros: list[RelativeOrientation],
     if debug_dir is not None:
         _draw_strip(so, Path(debug_dir))
     return so
+
+
+def _planar_spread(XY) -> float:
+    """Smaller over larger singular value of the centred plan positions (0 = on a line)."""
+    XY = np.asarray(XY, float).reshape(-1, 2)
+    if len(XY) < 3:
+        return 0.0
+    sv = np.linalg.svd(XY - XY.mean(0), compute_uv=False)
+    return float(sv[1] / sv[0]) if sv[0] > 0 else 0.0
 
 
 def _triple_scale(coords, use, k, Rs, Cs, ro, images) -> float:
