@@ -179,6 +179,29 @@ def _solve_ro(xl, xr, cl, cr, f, p0, B0, robust: bool, max_iter: int = 50):
     return p, Nmat, py, var, it
 
 
+def _robust_ro(xl, xr, cl, cr, f, p0, B0, left_name, right_name):
+    """Huber-weighted start, then hard rejection and a plain weighted solution, until stable."""
+    p, _, py, var, it_total = _solve_ro(xl, xr, cl, cr, f, p0, B0, robust=True)
+    inl = np.ones(len(xl), bool)
+    for _ in range(6):
+        r = py / np.sqrt(var)
+        s = 1.4826 * np.median(np.abs(r[inl]))
+        new = np.abs(r) <= _REJECT_K * max(s, 1e-300)
+        if inl.sum() and np.array_equal(new, inl) and _ > 0:
+            break
+        inl = new
+        if inl.sum() < 12:
+            raise ValueError(f"relative_orientation: {left_name} / {right_name}: the robust "
+                             f"step left only {inl.sum()} points")
+        p, Nmat, py_i, var_i, it = _solve_ro(xl[inl], xr[inl], cl[inl], cr[inl], f, p, B0,
+                                             robust=False)
+        it_total += it
+        R, b = _ro_model(p, B0)
+        py, G = y_parallax_mm(xl, xr, R, b, f, grad=True)
+        var = _py_variance(G, cl, cr)
+    return p, Nmat, py, var, inl, it_total
+
+
 def relative_orientation(coords: PhotoCoordinates, left: int, right: int, *,
                          debug_dir: Path | None = None) -> RelativeOrientation:
     """Dependent relative orientation of photo ``right`` to photo ``left`` from y-parallaxes.
@@ -224,26 +247,12 @@ def relative_orientation(coords: PhotoCoordinates, left: int, right: int, *,
     R0, b0 = _ro_model(p0, B0)
     py_before = y_parallax_mm(xl, xr, R0, b0, f)
 
-    # robust start (Huber), then hard rejection and a plain weighted solution, until stable
-    p, _, py, var, it_total = _solve_ro(xl, xr, cl, cr, f, p0, B0, robust=True)
-    inl = np.ones(len(ids), bool)
-    for _ in range(6):
-        r = py / np.sqrt(var)
-        s = 1.4826 * np.median(np.abs(r[inl]))
-        new = np.abs(r) <= _REJECT_K * max(s, 1e-300)
-        if inl.sum() and np.array_equal(new, inl) and _ > 0:
-            break
-        inl = new
-        if inl.sum() < 12:
-            raise ValueError(f"relative_orientation: {names[left]} / {names[right]}: the robust "
-                             f"step left only {inl.sum()} points")
-        p, Nmat, py_i, var_i, it = _solve_ro(xl[inl], xr[inl], cl[inl], cr[inl], f, p, B0,
-                                             robust=False)
-        it_total += it
-        R, b = _ro_model(p, B0)
-        py, G = y_parallax_mm(xl, xr, R, b, f, grad=True)
-        var = _py_variance(G, cl, cr)
-    if not np.all(np.isfinite(p)):
+    try:
+        p, Nmat, py, var, inl, it_total = _robust_ro(xl, xr, cl, cr, f, p0, B0, names[left], names[right])
+    except np.linalg.LinAlgError:
+        raise ValueError(f"relative_orientation: {names[left]} / {names[right]}: the normal equations "
+                         "are singular (are the tie points all on a line?)") from None
+    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(py))):
         raise ValueError(f"relative_orientation: {names[left]} / {names[right]} did not converge")
     n_in = int(inl.sum())
     vtpv = float(np.sum(py[inl] ** 2 / var[inl]))
@@ -528,7 +537,14 @@ def orient_strip(coords: PhotoCoordinates, ros: list[RelativeOrientation],
         fixed = {}
 
     # -- final joint adjustment of all rotations and centres
-    ba = _bundle(coords, use, Rs, Cs, pid, XYZ, fixed, free_datum=(levelling != "control"))
+    try:
+        ba = _bundle(coords, use, Rs, Cs, pid, XYZ, fixed, free_datum=(levelling != "control"))
+    except np.linalg.LinAlgError:
+        raise ValueError(f"orient_strip: the joint adjustment of {images[0]} .. {images[-1]} is "
+                         "singular (a photo without enough points?)") from None
+    if not (np.all(np.isfinite(ba["R"])) and np.all(np.isfinite(ba["angle_cov"]))):
+        raise ValueError(f"orient_strip: the joint adjustment of {images[0]} .. {images[-1]} "
+                         "did not converge")
     notes.extend(ba["notes"])
     Rs, Cs, XYZ = ba["R"], ba["C"], ba["XYZ"]
     angle_cov = ba["angle_cov"]
@@ -608,6 +624,10 @@ def _triple_scale(coords, use, k, Rs, Cs, ro, images) -> float:
     Xb = _intersect(np.r_[np.repeat(Cs[k][None], len(triple), 0), np.repeat((Cs[k] + bn)[None], len(triple), 0)],
                     np.r_[_rays(coords, r1, Rs[k]), _rays(coords, r2, Rn)], grp, len(triple))
     ratio = np.linalg.norm(Xa - Cs[k], axis=1) / np.linalg.norm(Xb - Cs[k], axis=1)
+    ratio = ratio[np.isfinite(ratio) & (ratio > 0)]
+    if len(ratio) < 3:
+        raise ValueError(f"orient_strip: the scale cannot be carried through {images[k - 1]}, "
+                         f"{images[k]}, {images[k + 1]} (degenerate triple-overlap points)")
     return float(np.median(ratio))
 
 
