@@ -14,9 +14,11 @@ from test_radial import simulate_strip
 from test_strip import _control
 
 
-@pytest.mark.parametrize("n_photos,seed", [(4, 31), (7, 32), (10, 33)])
-def test_network_not_worse_than_sequential_and_sigma0_consistent(n_photos, seed):
-    sim = simulate_strip(n_photos, 60 * n_photos, seed=seed, tilt=True)
+@pytest.mark.parametrize("n_photos,seed,own_mm", [(4, 31, 0.0), (7, 32, 0.0), (10, 33, 0.0),
+                                                  (6, 38, 0.010)])
+def test_network_not_worse_than_sequential_and_sigma0_consistent(n_photos, seed, own_mm):
+    """own_mm: standard error of each photo's own nadir point (common to all its directions)."""
+    sim = simulate_strip(n_photos, 60 * n_photos, seed=seed, tilt=True, own_nadir_sigma_mm=own_mm)
     v = sim["vertical"]
     rng = np.random.default_rng(seed)
     sc = 0.05
@@ -25,7 +27,7 @@ def test_network_not_worse_than_sequential_and_sigma0_consistent(n_photos, seed)
     seq_rmse, net_rmse = net.extra["sequential_check_rmse_m"], net.extra["check_rmse_m"]
     chi2 = net.sigma0 ** 2 * net.redundancy
     lo, hi = stats.chi2.ppf([0.005, 0.995], net.redundancy)
-    print(f"{n_photos} photos: check RMSE sequential {seq_rmse:.3f} m, network {net_rmse:.3f} m; "
+    print(f"{n_photos} photos (nadir sigma {1000 * own_mm:.0f} um): check RMSE sequential {seq_rmse:.3f} m, network {net_rmse:.3f} m; "
           f"network sigma0 {net.sigma0:.3f} (r = {net.redundancy}, chi2 {chi2:.1f} in [{lo:.1f}, {hi:.1f}])")
     assert net.method == "network" and net.extra["n_check"] >= 30
     assert net_rmse <= seq_rmse

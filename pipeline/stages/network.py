@@ -8,11 +8,16 @@ observes, in its equivalent vertical photo, the radial direction
 
     t_ij + v_ij = atan2(Y_j - Y_i, X_j - X_i) - w_i
 
-The direction's variance follows from the image covariance ``C`` of the point (plus
-that of the station's own nadir row, correlations between directions of one station
-neglected), projected on the direction's normal ``n = (-y, x) / r``::
+The direction's variance follows from the image covariance ``C`` of the point,
+projected on the direction's normal ``n = (-y, x) / r``::
 
     sigma_t^2 = n^T C n / r^2          (rad^2, r the radial distance in mm)
+
+The error of the nadir point itself (the covariance of the photo's own ``nadir:``
+row, e.g. from its tilts) is common to all directions of that photo; it is carried
+rigorously by two more unknowns per station, the nadir point's offset ``e`` in the
+photo, with the pseudo-observation ``e = 0`` of that covariance: the direction is
+``atan2(xy - e)``. So each station has five unknowns ``X, Y, w, e_x, e_y``.
 
 Control points enter as weighted observations of their coordinates
 (``control_sigma_m`` per coordinate). Radial directions are independent of the
@@ -42,6 +47,7 @@ BLUNDER_THRESHOLD = 3.29
 """Critical value of Baarda's standardised residual (normal, two-sided 0.1 %)."""
 
 _MIN_RADIUS_MM = 1.0   # directions closer than this to the nadir point are not used
+_K = 5                 # unknowns per station: X, Y, orientation, nadir offset in the photo (x, y)
 
 
 def _wrap(a):
@@ -80,14 +86,14 @@ def _setup(vertical: VerticalPhotoCoordinates, min_radius_mm: float):
     rows = np.flatnonzero(use)
     x, y, r = xy[rows, 0], xy[rows, 1], r_mm[rows]
     n = np.column_stack([-y, x]) / r[:, None]
-    C = cov[rows] + own_cov[img[rows]]
-    var = np.einsum("ni,nij,nj->n", n, C, n) / r ** 2
+    var = np.einsum("ni,nij,nj->n", n, cov[rows], n) / r ** 2
     if np.any(var <= 0):
         bad = rows[np.flatnonzero(var <= 0)[0]]
         raise TriangulationError(f"observation of {pid[bad]!r} in image {names[img[bad]]!r} has a "
                                  "zero or negative variance across its radial direction")
     return dict(names=names, station_of=station_of, rows=rows, station=img[rows],
-                target_id=pid[rows], t=np.arctan2(y, x), sigma=np.sqrt(var), notes=notes)
+                target_id=pid[rows], t=np.arctan2(y, x), sigma=np.sqrt(var), notes=notes,
+                xy=xy[rows], own_cov=own_cov)
 
 
 def _initial_values(obs, initial: Adjustment, pts: list[str], S: int):
@@ -183,7 +189,7 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
     P = len(pts)
     pt_index = {p: j for j, p in enumerate(pts)}
     use = is_station_target | np.isin(tid, pts)
-    for k in ("rows", "station", "target_id", "t", "sigma"):
+    for k in ("rows", "station", "target_id", "t", "sigma", "xy"):
         obs[k] = obs[k][use]
     is_station_target = is_station_target[use]
     tid = obs["target_id"]
@@ -225,7 +231,7 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
         notes.append(f"{int(weak.sum())} points with rays crossing at less than {min_angle_deg} deg "
                      f"are not adjusted (e.g. {pts[weak][:5].tolist()})")
         keep_o = is_station_target | ~weak[np.maximum(tgt - S, 0)]
-        for k in ("rows", "station", "target_id", "t", "sigma"):
+        for k in ("rows", "station", "target_id", "t", "sigma", "xy"):
             obs[k] = obs[k][keep_o]
         is_station_target, st, tid = is_station_target[keep_o], st[keep_o], tid[keep_o]
         newidx = np.cumsum(~weak) - 1
@@ -244,26 +250,32 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
     ci = np.array([pt_index[c.id] for c in used], dtype=int)
     cxy = np.array([[c.X_m, c.Y_m] for c in used])
     w_ctl = 1.0 / control_sigma_m ** 2
-    n_unk = 3 * S + 2 * P
+    n_unk = _K * S + 2 * P
+    e_mm = np.zeros((S, 2))          # the nadir points' offsets in their photos (unknowns)
+    tiny = 1e-12 * max(float(np.max(np.einsum("nii->n", obs["own_cov"]))), 1e-6)
+    W_own = np.linalg.inv(obs["own_cov"] + tiny * np.eye(2))
     sigma_eff = obs["sigma"].copy()
     first_std = None
     for rnd in range(1 + (robust_rounds if robust else 0)):
         w_dir = 1.0 / sigma_eff ** 2
         it = 0
         for it in range(1, max_iterations + 1):
-            A, v = _design(st_xy, w_or, pt_xy, st, tgt, obs["t"], S, P)
-            dx = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names)[0]
-            st_xy += dx[:3 * S].reshape(S, 3)[:, :2]
-            w_or += dx[:3 * S].reshape(S, 3)[:, 2]
-            pt_xy += dx[3 * S:].reshape(P, 2)
-            step = max(np.abs(dx[:3 * S].reshape(S, 3)[:, :2]).max(), np.abs(dx[3 * S:]).max(initial=0.0))
+            A, v = _design(st_xy, w_or, e_mm, pt_xy, st, tgt, obs["xy"], S, P)
+            dx = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names, e_mm, W_own)[0]
+            ds = dx[:_K * S].reshape(S, _K)
+            st_xy += ds[:, :2]
+            w_or += ds[:, 2]
+            e_mm += ds[:, 3:5]
+            pt_xy += dx[_K * S:].reshape(P, 2)
+            step = max(np.abs(ds[:, :2]).max(), np.abs(dx[_K * S:]).max(initial=0.0))
             if step < tolerance_m:
                 break
         else:
             raise TriangulationError(f"network adjustment did not converge in {max_iterations} iterations "
                                      f"(last correction {step:.3g} m)")
-        A, v = _design(st_xy, w_or, pt_xy, st, tgt, obs["t"], S, P)
-        _, Qss, Bmat, Npp_inv = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names, want_q=True)
+        A, v = _design(st_xy, w_or, e_mm, pt_xy, st, tgt, obs["xy"], S, P)
+        _, Qss, Bmat, Npp_inv = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names, e_mm, W_own,
+                                       want_q=True)
         cov_pts, qvv_dir = _covariances(A, Qss, Bmat, Npp_inv, st, tgt, sigma_eff, S, P, chunk_points)
         res_dir = -v            # v: computed minus observed = the residual of the observation
         red_num = qvv_dir / sigma_eff ** 2
@@ -281,8 +293,9 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
             break
         sigma_eff = sigma_eff * factor
     res_ctl = pt_xy[ci] - cxy
-    omega = float((w_dir * res_dir ** 2).sum() + w_ctl * (res_ctl ** 2).sum())
-    n_obs = len(res_dir) + 2 * len(used)
+    omega = float((w_dir * res_dir ** 2).sum() + w_ctl * (res_ctl ** 2).sum()
+                  + np.einsum("si,sij,sj->", e_mm, W_own, e_mm))
+    n_obs = len(res_dir) + 2 * len(used) + 2 * S      # the nadir offsets' pseudo-observations
     red = n_obs - n_unk
     if red <= 0:
         notes.append("no redundancy: sigma0 is the a-priori value 1")
@@ -305,13 +318,14 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
     n_photos = np.bincount(tgt[~is_station_target] - S, minlength=P)
     chk = np.array([pt_xy[pt_index[c.id]] - (c.X_m, c.Y_m) for c in check]).reshape(-1, 2)
     rmse = float(np.sqrt((chk ** 2).sum(axis=1).mean())) if len(check) else 0.0
-    Qs = Qss.reshape(S, 3, S, 3)
+    Qs = Qss.reshape(S, _K, S, _K)
     extra = {
         "check_rmse_m": rmse,
         "check_rmse_XY_m": np.sqrt((chk ** 2).mean(axis=0)).tolist() if len(check) else [0.0, 0.0],
         "n_check": len(check),
         "station_images": list(names),
         "orientation_rad": w_or.tolist(),
+        "nadir_offset_mm": e_mm.copy(),
         "stations_cov_XY_m2": np.array([Qs[i, :2, i, :2] for i in range(S)]),
         # per direction (large: one entry per direction)
         "directions": {
@@ -366,38 +380,51 @@ def _intersect_rays(st_xy, w_or, st, tj, t, which, is_station_target):
     return out
 
 
-def _design(st_xy, w_or, pt_xy, st, tgt, t_obs, S, P):
-    """Jacobian (sparse, n_dir x (3S + 2P)) and misclosure computed - observed."""
+def _design(st_xy, w_or, e_mm, pt_xy, st, tgt, xy_obs, S, P):
+    """Jacobian (sparse, n_dir x (5S + 2P)) and misclosure computed - observed.
+
+    The image direction is taken from the (unknown) nadir point ``e`` of its photo:
+    ``atan2(xy - e) = az - w``; the misclosure is ``az - w - atan2(xy - e)``.
+    """
     xyall = np.vstack([st_xy, pt_xy])
     d = xyall[tgt] - xyall[st]
     d2 = (d ** 2).sum(axis=1)
     az = np.arctan2(d[:, 1], d[:, 0])
-    misc = _wrap(az - w_or[st] - t_obs)
+    vxy = xy_obs - e_mm[st]
+    r2 = (vxy ** 2).sum(axis=1)
+    misc = _wrap(az - w_or[st] - np.arctan2(vxy[:, 1], vxy[:, 0]))
     gx, gy = -d[:, 1] / d2, d[:, 0] / d2          # d az / d (X_target, Y_target)
-    col_t = np.where(tgt < S, 3 * tgt, 3 * S + 2 * (tgt - S))
+    hx, hy = -vxy[:, 1] / r2, vxy[:, 0] / r2      # d misc / d e
+    col_t = np.where(tgt < S, _K * tgt, _K * S + 2 * (tgt - S))
     n = len(st)
-    rows = np.repeat(np.arange(n), 5)
-    cols = np.column_stack([3 * st, 3 * st + 1, 3 * st + 2, col_t, col_t + 1]).ravel()
-    vals = np.column_stack([-gx, -gy, -np.ones(n), gx, gy]).ravel()
-    A = sp.csr_matrix((vals, (rows, cols)), shape=(n, 3 * S + 2 * P))
-    A.a_parts = (np.column_stack([-gx, -gy, -np.ones(n)]), np.column_stack([gx, gy]))
+    rows = np.repeat(np.arange(n), 7)
+    c0 = _K * st
+    cols = np.column_stack([c0, c0 + 1, c0 + 2, c0 + 3, c0 + 4, col_t, col_t + 1]).ravel()
+    a_s = np.column_stack([-gx, -gy, -np.ones(n), hx, hy])
+    vals = np.column_stack([a_s, gx, gy]).ravel()
+    A = sp.csr_matrix((vals, (rows, cols)), shape=(n, _K * S + 2 * P))
+    A.a_parts = (a_s, np.column_stack([gx, gy]))
     return A, misc
 
 
-def _solve(A, misc, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names, want_q=False):
+def _solve(A, misc, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names, e_mm, W_own, want_q=False):
     """One Gauss-Newton step by reduction to the stations; returns dx and the pieces for Q."""
     N = (A.T @ sp.diags(w_dir) @ A).tocsr()
     b = -(A.T @ (w_dir * misc))
     # control observations of point coordinates
-    diag_add = np.zeros(3 * S + 2 * P)
-    cidx = 3 * S + 2 * ci
+    diag_add = np.zeros(_K * S + 2 * P)
+    cidx = _K * S + 2 * ci
     diag_add[cidx] += w_ctl
     diag_add[cidx + 1] += w_ctl
     N = (N + sp.diags(diag_add)).tocsr()
     b[cidx] += -w_ctl * (pt_xy[ci, 0] - cxy[:, 0])
     b[cidx + 1] += -w_ctl * (pt_xy[ci, 1] - cxy[:, 1])
-    ns = 3 * S
+    ns = _K * S
     Nss = N[:ns, :ns].toarray()
+    # pseudo-observations e = 0 of the nadir offsets (covariance: the own nadir rows')
+    ei = _K * np.arange(S)[:, None] + np.array([3, 4])
+    Nss[ei[:, :, None], ei[:, None, :]] += W_own
+    b[ei] -= np.einsum("sij,sj->si", W_own, e_mm)
     Nsp = N[:ns, ns:]
     Npp = N[ns:, ns:]
     a = Npp.diagonal()[0::2]
@@ -410,7 +437,7 @@ def _solve(A, misc, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names, want_q=False):
         raise TriangulationError(f"{int(weak.sum())} points are not determined (rays nearly parallel)")
     inv = np.stack([np.stack([dd, -c], -1), np.stack([-c, a], -1)], -2) / det[:, None, None]
     Npp_inv = sp.block_diag(list(inv), format="csr") if P < 64 else _blockdiag(inv)
-    B = (Npp_inv @ Nsp.T).tocsr()                      # (2P, 3S)
+    B = (Npp_inv @ Nsp.T).tocsr()                      # (2P, 5S)
     Sred = Nss - (Nsp @ B).toarray()
     bs = b[:ns] - Nsp @ (Npp_inv @ b[ns:])
     # Cholesky of the reduced normals; a datum defect shows as a (near) zero pivot
@@ -442,11 +469,11 @@ def _blockdiag(C):
 def _covariances(A, Qss, B, Npp_inv, st, tgt, sigma, S, P, chunk):
     """Per-point 2 x 2 covariances and the redundancy part q_vv of every direction."""
     cov = Npp_inv.copy()
-    ns = 3 * S
+    ns = _K * S
     qvv = sigma ** 2
     a_s, a_t = A.a_parts       # d t / d (station X, Y, w) and d t / d (target X, Y)
-    Qs = Qss.reshape(S, 3, S, 3)
-    Qii = Qs[st, :, st, :]                                   # (n, 3, 3)
+    Qs = Qss.reshape(S, _K, S, _K)
+    Qii = Qs[st, :, st, :]                                   # (n, 5, 5)
     aQa = np.einsum("ni,nij,nj->n", a_s, Qii, a_s)
     stt = tgt < S
     if stt.any():
@@ -471,9 +498,9 @@ def _covariances(A, Qss, B, Npp_inv, st, tgt, sigma, S, P, chunk):
         cov[p0:p1, 1, 0] += off
         lo, hi = np.searchsorted(pj, [p0, p1])
         o, j = pt_obs[lo:hi], pj[lo:hi] - p0
-        cols = 3 * st[o][:, None] + np.arange(3)
+        cols = _K * st[o][:, None] + np.arange(_K)
         Qps = -np.stack([BQ[2 * j][np.arange(len(o))[:, None], cols],
-                         BQ[2 * j + 1][np.arange(len(o))[:, None], cols]], 1)   # (n, 2, 3)
+                         BQ[2 * j + 1][np.arange(len(o))[:, None], cols]], 1)   # (n, 2, 5)
         aQa[o] += (np.einsum("ni,nij,nj->n", a_t[o], cov[pj[lo:hi]], a_t[o])
                    + 2 * np.einsum("ni,nij,nj->n", a_t[o], Qps, a_s[o]))
     return cov, qvv - aQa
