@@ -74,6 +74,7 @@ class InteriorOrientation:
     pixel_size_um: tuple[float, float]  # along col and along row
     rotation_deg: float = 0.0        # scan's rotation against the nominal frame
     warnings: tuple[str, ...] = ()
+    redundancy: int = 0              # 2 * marks used - parameters of the model
 
     def px_to_mm(self, px: np.ndarray) -> np.ndarray:
         """Scan pixels ``(N, 2)`` as ``(col, row)`` to photo mm ``(N, 2)`` as ``(x, y)``."""

@@ -1,0 +1,706 @@
+"""Stage 1: fiducial marks and the interior orientation of one scan.
+
+Three steps, each a function:
+
+1. :func:`detect_fiducials` finds every mark of the certificate in a scan.
+   *Coarse*, on an overview (:meth:`Scan.overview`): candidates by normalised
+   correlation with a template built from the shape hint, at the scales the scan
+   can have (the resolution is unknown: the certificate's mark pattern must fit
+   inside the scan, and is assumed to span at least half of it); then the marks
+   are identified by a consensus of their geometry with the certificate (every
+   pair of candidates against every pair of marks proposes a similarity, the one
+   that brings most marks onto candidates wins), not by the best score. The same
+   consensus under the seven other turns and mirrorings of the pattern tells a
+   scan that is turned by 90 degrees or mirrored.
+   *Fine*, at full resolution in small windows (:meth:`Scan.read_window` only):
+   integer position by correlation, then the sub-pixel centre by point symmetry
+   (cross, dot, ring, circle with cross) or a least-squares template fit (notch,
+   template image), see :mod:`pipeline.stages.marks`.
+2. :func:`fit_interior_orientation` fits pixels to photo millimetres
+   (similarity, affine or projective), excludes a mark that disagrees with the
+   others, and refuses a fit that is not credible.
+3. :func:`interior_orientation` does both for the batch and draws the debug image.
+
+Conventions: pixels ``(col, row)`` with the top-left pixel centre at ``(0, 0)``;
+photo mm ``x`` right, ``y`` up (so ``y`` runs against ``row``). Residuals are
+*fitted minus certificate*, in photo micrometres ``(x, y)``. The scan's rotation
+``rotation_deg`` is the angle ``theta`` of ``mm -> px = c + diag(1, -1) R(theta) D / pixel``
+with ``R(theta)`` counter-clockwise in the photo frame (``D`` the film's
+deformation, upper triangular).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from pipeline.camera import Camera
+from pipeline.geometry import PLANE_MODELS, apply_homogeneous, fit_plane_transform
+from pipeline.scan import Scan, to_uint8
+from pipeline.stages.marks import (POINT_SYMMETRIC, MarkFitError, highpass, mark_support, match_template,
+                                   refine_point_symmetry, refine_template, render_mark)
+from pipeline.types import FiducialMark, InteriorOrientation
+
+__all__ = ["FiducialError", "interior_orientation", "detect_fiducials",
+           "fit_interior_orientation", "CoarseSolution"]
+
+# Detection settings (scan-independent; in overview pixels, mm or fractions).
+MIN_SPAN_FRACTION = 0.5        # the mark pattern spans at least this much of the scan
+MAX_ROTATION_DEG = 12.0        # nominal orientation +- 10 degrees, with a margin
+SCALE_STEP = 1.2               # ratio between template scales at the coarse level
+MIN_COARSE_SCORE = 0.35        # correlation of a candidate
+MAX_CANDIDATES = 60            # per pattern search, after non-maximum suppression
+MIN_FINE_SCORE = 0.5           # correlation of a mark at full resolution
+MIN_FINE_SCORE_IDENTIFIED = 0.3  # ... where the consensus has placed a candidate already
+MIN_SYMMETRY = 0.5             # point-symmetry score of a fitted mark
+MAX_RMS_PX = 3.0               # residuals above this (and MAX_RMS_UM) make a fit not credible
+MAX_RMS_UM = 1000.0            # nominal certificate positions are off by up to ~0.5 mm (and more)
+NOMINAL_TOLERANCE_MM = 2.0     # how far a mark may lie from where the certificate puts it
+MIN_FOUND_FRACTION = 0.6       # fewer marks found than this: wrong camera file, or no marks
+WARN_RMS_PX = 1.0
+MAX_PIXEL_ANISOTROPY = 0.03    # |size_col / size_row - 1| of a credible scan
+REJECT_PX = 3.0                # a mark predicted worse than this by the others is rejected
+
+
+class FiducialError(ValueError):
+    """The interior orientation of a scan cannot be fixed; the message names the scan."""
+
+
+# The eight turns and mirrorings of the mark pattern, as seen on the screen
+# (col right, row down), acting on pixel-frame vectors.
+_DIHEDRAL = {
+    "nominal": np.array([[1, 0], [0, 1]]),
+    "turned 90 degrees clockwise": np.array([[0, -1], [1, 0]]),
+    "turned 180 degrees": np.array([[-1, 0], [0, -1]]),
+    "turned 90 degrees counter-clockwise": np.array([[0, 1], [-1, 0]]),
+    "mirrored left-right": np.array([[-1, 0], [0, 1]]),
+    "mirrored top-bottom": np.array([[1, 0], [0, -1]]),
+    "mirrored about the main diagonal": np.array([[0, 1], [1, 0]]),
+    "mirrored about the anti-diagonal": np.array([[0, -1], [-1, 0]]),
+}
+
+
+@dataclass(frozen=True)
+class CoarseSolution:
+    """The marks identified on an overview.
+
+    ``mm_to_overview`` is the similarity (3 x 3) from certificate mm to overview
+    pixels fitted on the identified candidates; ``found`` maps mark ids to their
+    candidate's overview position ``(col, row)``.
+    """
+
+    level: int
+    shape: str | None
+    mm_to_overview: np.ndarray
+    found: dict
+    n_candidates: int
+    orientation: str = "nominal"
+    score: float = 0.0          # summed correlation of the identified candidates
+
+    @property
+    def px_per_mm(self) -> float:
+        """Full-resolution scale implied by the similarity."""
+        return float(math.hypot(*self.mm_to_overview[:2, 0])) * 2 ** self.level
+
+
+# ------------------------------------------------------------------ public API
+def interior_orientation(scan: Scan, camera: Camera, model: str = "affine",
+                         debug_dir: Path | None = None) -> InteriorOrientation:
+    """Find the fiducial marks of ``scan`` and fit its interior orientation.
+
+    Parameters
+    ----------
+    scan : Scan
+        An opened scan (:func:`pipeline.scan.open_scan`).
+    camera : Camera
+        The calibration certificate.
+    model : {'affine', 'similarity', 'projective'}
+        The pixel to mm transformation (affine by default; fewer marks than the
+        model needs fall back to the next simpler model, with a warning).
+    debug_dir : Path, optional
+        When given, ``<scan stem>_fiducials.png`` is written there: the overview
+        with every mark, its id and status, and a chip of each mark with the
+        fitted centre and the residual vector drawn to scale.
+
+    Returns
+    -------
+    InteriorOrientation
+
+    Raises
+    ------
+    FiducialError
+        Naming the scan, when the marks cannot be found or identified, the scan is
+        turned or mirrored, or the fit is not credible.
+    """
+    marks, ctx = _detect(scan, camera)
+    try:
+        io = fit_interior_orientation(scan.name, marks, camera, model=model)
+    except FiducialError:
+        if debug_dir is not None:
+            _draw_debug(Path(debug_dir), scan, camera, marks, None, ctx)
+        raise
+    io = dataclasses.replace(io, warnings=tuple(ctx.get("warnings", ())) + io.warnings)
+    if debug_dir is not None:
+        _draw_debug(Path(debug_dir), scan, camera, list(io.marks), io, ctx)
+    return io
+
+
+def detect_fiducials(scan: Scan, camera: Camera, debug_dir: Path | None = None) -> list[FiducialMark]:
+    """Find and identify every fiducial mark of the certificate in ``scan``.
+
+    Parameters
+    ----------
+    scan : Scan
+    camera : Camera
+    debug_dir : Path, optional
+        When given, the debug image (without the fit) is written there.
+
+    Returns
+    -------
+    list of FiducialMark
+        One per certificate mark, in the certificate's order, with status
+        ``'ok'`` (found) or ``'missing'`` (with the reason); full-resolution pixels.
+
+    Raises
+    ------
+    FiducialError
+        When no consistent set of marks is found, or the scan is turned by 90
+        degrees or mirrored against the certificate.
+    """
+    marks, ctx = _detect(scan, camera)
+    if debug_dir is not None:
+        _draw_debug(Path(debug_dir), scan, camera, marks, None, ctx)
+    return marks
+
+
+def fit_interior_orientation(image_name: str, marks: list[FiducialMark], camera: Camera,
+                             model: str = "affine") -> InteriorOrientation:
+    """Fit scan pixels to photo mm on the found marks; exclude a mark the others contradict.
+
+    Parameters
+    ----------
+    image_name : str
+        The scan's name, for messages.
+    marks : list of FiducialMark
+        From :func:`detect_fiducials`; only marks with status ``'ok'`` are used.
+    camera : Camera
+    model : {'affine', 'similarity', 'projective'}
+
+    Returns
+    -------
+    InteriorOrientation
+        Residuals (fitted minus certificate, micrometres) on every found mark,
+        RMS and sigma0 of the marks used, pixel sizes, rotation.
+
+    Raises
+    ------
+    FiducialError
+        With fewer than two marks, a mirrored or strongly anisotropic
+        transformation, or residuals that are not credible.
+    """
+    if model not in PLANE_MODELS:
+        raise FiducialError(f"{image_name}: unknown interior orientation model {model!r}; "
+                            f"use one of {', '.join(sorted(PLANE_MODELS))}")
+    mm_of = dict(zip(camera.fiducial_ids, camera.fiducials_mm))
+    unknown = [m.id for m in marks if m.id not in mm_of]
+    if unknown:
+        raise FiducialError(f"{image_name}: marks {unknown} are not in the certificate {camera.name!r}")
+    marks = list(marks)
+    warnings: list[str] = []
+    ok = [i for i, m in enumerate(marks) if m.status == "ok"]
+    if len(ok) < 2:
+        missing = [m.id for m in marks if m.status != "ok"]
+        raise FiducialError(f"{image_name}: only {len(ok)} fiducial mark(s) found "
+                            f"(missing or rejected: {', '.join(missing) or '-'}); at least two are needed")
+    n_needed = max(2, math.ceil(MIN_FOUND_FRACTION * len(marks)))
+    if len(ok) < n_needed:
+        missing = [m.id for m in marks if m.status != "ok"]
+        raise FiducialError(f"{image_name}: only {len(ok)} of {len(marks)} fiducial marks of camera "
+                            f"{camera.name!r} found (missing: {', '.join(missing)}): wrong camera file, "
+                            "or the marks are not visible")
+    used_model = _usable_model(model, len(ok))
+    if used_model != model:
+        warnings.append(f"{model} needs {PLANE_MODELS[model]} marks, {len(ok)} found: fitted {used_model}")
+    px = np.array([[m.col_px, m.row_px] for m in marks])
+    mm = np.array([mm_of[m.id] for m in marks])
+    # Leave-one-out: a mark the others predict badly is excluded (needs redundancy left).
+    while len(ok) - 1 > PLANE_MODELS[used_model]:
+        H = _fit(image_name, px[ok], mm[ok], used_model)
+        pix_um = _pixel_sizes_um(H, px[ok].mean(axis=0))
+        loo = []
+        for k in ok:
+            rest = [j for j in ok if j != k]
+            Hk = _fit(image_name, px[rest], mm[rest], used_model)
+            err_um = 1e3 * np.hypot(*(apply_homogeneous(Hk, px[k:k + 1])[0] - mm[k]))
+            loo.append(err_um / np.mean(pix_um))
+        worst = int(np.argmax(loo))
+        others = np.delete(np.array(loo), worst)
+        if loo[worst] > REJECT_PX and loo[worst] > 4.0 * max(np.median(others), 0.25):
+            k = ok[worst]
+            marks[k] = dataclasses.replace(
+                marks[k], status="rejected",
+                reason=f"{loo[worst]:.1f} px from where the other marks put it")
+            ok.remove(k)
+        else:
+            break
+    H = _fit(image_name, px[ok], mm[ok], used_model)
+    res_mm = apply_homogeneous(H, px) - mm
+    for i, m in enumerate(marks):
+        if m.status in ("ok", "rejected"):
+            marks[i] = dataclasses.replace(m, residual_um=(float(1e3 * res_mm[i, 0]), float(1e3 * res_mm[i, 1])))
+    r_ok = 1e3 * res_mm[ok]
+    rms_um = float(np.sqrt((r_ok ** 2).sum(axis=1).mean()))
+    redundancy = 2 * len(ok) - 2 * PLANE_MODELS[used_model]
+    if redundancy > 0:
+        sigma0_um = float(np.sqrt((r_ok ** 2).sum() / redundancy))
+    else:
+        sigma0_um = float("nan")
+        warnings.append(f"{len(ok)} marks for a {used_model} fit: no redundancy, sigma0 undefined")
+    centre = px[ok].mean(axis=0)
+    pix_um = _pixel_sizes_um(H, centre)
+    J = _linear_part(H, centre)
+    if np.linalg.det(J) > 0:
+        raise FiducialError(f"{image_name}: the marks found fit only a mirrored transformation "
+                            f"(photo y runs with the rows): the scan is mirrored")
+    aniso = pix_um[0] / pix_um[1] - 1.0
+    if abs(aniso) > MAX_PIXEL_ANISOTROPY:
+        raise FiducialError(f"{image_name}: pixel sizes {pix_um[0]:.2f} x {pix_um[1]:.2f} um differ by "
+                            f"{100 * aniso:+.1f} %: not a credible scan of camera {camera.name!r} "
+                            "(wrong camera file?)")
+    rms_px = rms_um / float(np.mean(pix_um))
+    if rms_px > MAX_RMS_PX and rms_um > MAX_RMS_UM:
+        raise FiducialError(f"{image_name}: interior orientation not credible: RMS residual "
+                            f"{rms_um:.0f} um ({rms_px:.1f} px) on marks {[marks[k].id for k in ok]} "
+                            f"of camera {camera.name!r} (wrong camera file?)")
+    if rms_px > WARN_RMS_PX:
+        warnings.append(f"RMS residual {rms_um:.1f} um ({rms_px:.2f} px) is large: the certificate's "
+                        "mark positions may be nominal only, or marks are damaged")
+    for m in marks:
+        if m.status != "ok":
+            warnings.append(f"mark {m.id} {m.status}: {m.reason}")
+    # Rotation of the film in the scan: mm -> px is diag(1,-1) R(theta) D / pixel.
+    A = np.linalg.inv(J)
+    M = np.diag([1.0, -1.0]) @ A
+    rotation_deg = float(np.degrees(np.arctan2(M[1, 0], M[0, 0])))
+    return InteriorOrientation(
+        image=image_name, model=used_model, pixel_to_mm=H, marks=tuple(marks), rms_um=rms_um,
+        sigma0_um=sigma0_um, pixel_size_um=(float(pix_um[0]), float(pix_um[1])),
+        rotation_deg=rotation_deg, warnings=tuple(warnings), redundancy=redundancy)
+
+
+def _usable_model(model: str, n: int) -> str:
+    for m in (model, "affine", "similarity"):
+        if PLANE_MODELS[m] <= n and PLANE_MODELS[m] <= PLANE_MODELS[model]:
+            return m
+    return "similarity"
+
+
+def _fit(image_name: str, px: np.ndarray, mm: np.ndarray, model: str) -> np.ndarray:
+    try:
+        return fit_plane_transform(px, mm, model)
+    except ValueError as exc:
+        raise FiducialError(f"{image_name}: {exc}") from None
+
+
+def _linear_part(H: np.ndarray, at_px: np.ndarray) -> np.ndarray:
+    """d(x, y)/d(col, row) of ``H`` at one pixel (exact for affine)."""
+    uvw = H @ np.array([at_px[0], at_px[1], 1.0])
+    xy = uvw[:2] / uvw[2]
+    return (H[:2, :2] - np.outer(xy, H[2, :2])) / uvw[2]
+
+
+def _pixel_sizes_um(H: np.ndarray, at_px: np.ndarray) -> np.ndarray:
+    J = _linear_part(H, at_px)
+    return 1e3 * np.hypot(J[0], J[1])
+
+
+# ------------------------------------------------------------------ detection
+def _detect(scan: Scan, camera: Camera) -> tuple[list[FiducialMark], dict]:
+    ctx: dict = {"warnings": []}
+    mark_mm = _mark_size_mm(camera)
+    s_hi = _max_px_per_mm(scan, camera, mark_mm)
+    s_lo = MIN_SPAN_FRACTION * s_hi
+    level = _overview_level(scan, mark_mm * s_lo)
+    ov = scan.overview(level, band_rows=max(2 ** level, 512)) if level > 0 else \
+        scan.read_window(0, 0, scan.shape[0], scan.shape[1])
+    ctx.update(level=level, overview=ov)
+    k = 2 ** level
+    shapes = [camera.mark_shape] if camera.mark_shape else \
+        (["template"] if camera.mark_template else list(POINT_SYMMETRIC))
+    best = None
+    for shape in shapes:
+        sol, per_orientation = _coarse(ov, camera, shape, mark_mm, s_lo / k, s_hi / k, level)
+        if sol is not None and (best is None or _better(sol, best)):
+            best, best_orient = sol, per_orientation
+    if best is None:
+        raise FiducialError(f"{scan.name}: no fiducial marks of camera {camera.name!r} found "
+                            f"(no {len(camera.fiducial_ids)}-mark pattern of {'/'.join(map(str, shapes))} "
+                            "marks at any plausible scale): no marks in this scan, or the wrong camera file")
+    n_nominal = len(best.found)
+    rival = [(name, len(s.found)) for name, s in best_orient.items()
+             if name != "nominal" and s is not None and len(s.found) > n_nominal]
+    if rival:
+        name, n = max(rival, key=lambda t: t[1])
+        raise FiducialError(f"{scan.name}: the scan is {name}: {n} marks of camera {camera.name!r} "
+                            f"agree with the certificate that way, {n_nominal} in the nominal orientation")
+    if best.orientation != "nominal":
+        raise FiducialError(f"{scan.name}: the scan is {best.orientation}")
+    min_found = min(3, len(camera.fiducial_ids))
+    if len(best.found) < min_found:
+        raise FiducialError(f"{scan.name}: only {len(best.found)} of {len(camera.fiducial_ids)} marks of "
+                            f"camera {camera.name!r} agree with the certificate (wrong camera file, "
+                            "or marks not visible)")
+    symmetric = [name for name, s in best_orient.items()
+                 if name != "nominal" and s is not None and len(s.found) == n_nominal]
+    if symmetric:
+        ctx["warnings"].append("the mark pattern is symmetric: a scan turned or mirrored "
+                               f"({', '.join(symmetric)}) would look the same; nominal orientation assumed")
+    ctx["coarse"] = best
+    ctx["mark_px"] = mark_mm * best.px_per_mm
+    ctx["predicted_px"] = {}
+    marks = [_fine(scan, camera, best, fid, mm_xy, mark_mm, ctx["predicted_px"])
+             for fid, mm_xy in zip(camera.fiducial_ids, camera.fiducials_mm)]
+    return marks, ctx
+
+
+def _better(a: CoarseSolution, b: CoarseSolution) -> bool:
+    return (len(a.found), a.score) > (len(b.found), b.score)
+
+
+def _mark_size_mm(camera: Camera) -> float:
+    if camera.mark_size_mm:
+        return float(camera.mark_size_mm)
+    return 0.013 * float(max(camera.format_mm))   # 3 mm on a 230 mm format
+
+
+def _max_px_per_mm(scan: Scan, camera: Camera, mark_mm: float) -> float:
+    """The largest scale at which the certificate's marks (turned by up to 12 degrees) fit the scan."""
+    xy = camera.fiducials_mm
+    best = 0.0
+    for deg in (-MAX_ROTATION_DEG, 0.0, MAX_ROTATION_DEG):
+        a = math.radians(deg)
+        R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+        q = xy @ R.T
+        span = np.ptp(q, axis=0) + mark_mm
+        best = max(best, min(scan.shape[1] / max(span[0], mark_mm), scan.shape[0] / max(span[1], mark_mm)))
+    return best
+
+
+def _overview_level(scan: Scan, mark_px_min: float) -> int:
+    """The coarsest overview where the smallest possible mark still spans about 6 pixels."""
+    level = 0
+    while mark_px_min / 2 ** (level + 1) >= 6.0 and max(scan.shape) / 2 ** (level + 1) >= 256:
+        level += 1
+    return level
+
+
+def _outward_px(xy_mm: np.ndarray, A_px_per_mm: np.ndarray) -> tuple[float, float]:
+    """Direction from the format centre to a mark, in the scan's pixel frame."""
+    v = A_px_per_mm @ np.asarray(xy_mm, float)
+    n = np.hypot(*v)
+    return (0.0, -1.0) if n == 0 else (float(v[0] / n), float(v[1] / n))
+
+
+def _coarse_templates(shape: str, camera: Camera, size_px: float, line_px: float | None):
+    """(template, outward) variants for the coarse search."""
+    if shape == "notch":
+        # Side notches point along the axes, corner notches along the diagonals.
+        dirs = [(math.cos(a), math.sin(a)) for a in np.radians(np.arange(0, 360, 45))]
+        return [(render_mark("notch", size_px, outward=o), o) for o in dirs]
+    if shape == "template":
+        return [(_template_image(camera, size_px), None)]
+    return [(render_mark(shape, size_px, line_px=line_px), None)]
+
+
+def _template_image(camera: Camera, size_px: float) -> np.ndarray:
+    """The certificate's template image, scaled so that its width is the mark size and margins."""
+    img = cv2.imread(str(camera.mark_template), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise FiducialError(f"template {camera.mark_template} cannot be read")
+    n = int(round(size_px * 1.7)) | 1
+    t = cv2.resize(img.astype(np.float32), (n, n), interpolation=cv2.INTER_AREA)
+    return (t - t.min()) / max(float(np.ptp(t)), 1e-6)
+
+
+def _candidates(ov_hp: np.ndarray, tpl: np.ndarray, hp_px: float) -> np.ndarray:
+    """Local maxima of the correlation: rows of (col, row, score), best first."""
+    score = match_template(ov_hp, highpass(tpl, hp_px))
+    size = max(3, tpl.shape[0] // 2) | 1
+    peak = (score >= cv2.dilate(score, np.ones((size, size), np.uint8))) & (score >= MIN_COARSE_SCORE)
+    r, c = np.nonzero(peak)
+    s = score[r, c]
+    order = np.argsort(-s)[:MAX_CANDIDATES]
+    return np.column_stack([c[order], r[order], s[order]]).astype(float)
+
+
+def _coarse(ov: np.ndarray, camera: Camera, shape: str, mark_mm: float, s_lo: float, s_hi: float,
+            level: int):
+    """Candidates at every plausible scale, then the consensus with the certificate.
+
+    Returns the nominal-orientation solution (or None) and the best solution per
+    orientation (for the turned/mirrored check).
+    """
+    n_scales = max(1, int(math.ceil(math.log(s_hi / s_lo) / math.log(SCALE_STEP))) + 1)
+    scales = np.geomspace(s_lo, s_hi, n_scales)
+    cands = []
+    hp_px = _highpass_px(mark_mm * math.sqrt(s_lo * s_hi))
+    ov_hp = highpass(ov, hp_px)
+    for s in scales:
+        size_px = mark_mm * s
+        for tpl, _ in _coarse_templates(shape, camera, size_px, None):
+            c = _candidates(ov_hp, tpl, hp_px)
+            cands.append(np.column_stack([c, np.full(len(c), s)]))
+    cand = _nms(np.vstack(cands), radius=0.4 * mark_mm * s_lo)[:MAX_CANDIDATES]
+    per = {}
+    for name, G in _DIHEDRAL.items():
+        per[name] = _consensus(cand, camera, G, s_lo, s_hi, mark_mm, level, shape, name)
+    return per["nominal"], per
+
+
+def _nms(c: np.ndarray, radius: float) -> np.ndarray:
+    """Keep the best candidate within ``radius`` of each other (rows sorted by score)."""
+    c = c[np.argsort(-c[:, 2])]
+    keep: list[int] = []
+    for i in range(len(c)):
+        if all(math.hypot(c[i, 0] - c[j, 0], c[i, 1] - c[j, 1]) > radius for j in keep):
+            keep.append(i)
+    return c[keep]
+
+
+def _consensus(cand: np.ndarray, camera: Camera, G: np.ndarray, s_lo: float, s_hi: float,
+               mark_mm: float, level: int, shape: str, name: str) -> CoarseSolution | None:
+    """Similarity hypotheses from pairs of candidates and pairs of marks; the best-supported wins.
+
+    Complex numbers stand for 2-D points: ``z_px = m * q + t`` with ``q`` the
+    certificate position in the pixel frame (``x``, ``-y``), turned by ``G``.
+    """
+    if len(cand) < 2:
+        return None
+    xy = camera.fiducials_mm
+    qv = np.column_stack([xy[:, 0], -xy[:, 1]]) @ G.T
+    q = qv[:, 0] + 1j * qv[:, 1]
+    z = cand[:, 0] + 1j * cand[:, 1]
+    M, K = len(q), len(z)
+    a, b = np.nonzero(~np.eye(M, dtype=bool))
+    i, j = np.nonzero(~np.eye(K, dtype=bool))
+    # All (mark pair) x (candidate pair) hypotheses.
+    dq = (q[b] - q[a])[:, None]
+    m = (z[j] - z[i])[None, :] / dq
+    mag = np.abs(m)
+    ang = np.degrees(np.abs(np.angle(m)))
+    # Candidates found with a template much smaller or larger than the hypothesis' scale are unlikely.
+    ratio = np.maximum(cand[i, 3][None, :], cand[j, 3][None, :]) / np.minimum(cand[i, 3], cand[j, 3])[None, :]
+    ok = (mag >= s_lo / 1.1) & (mag <= s_hi * 1.1) & (ang <= MAX_ROTATION_DEG) & (ratio <= 1.6)
+    ha, hc = np.nonzero(ok)
+    if len(ha) == 0:
+        return None
+    mm_ = m[ha, hc]
+    t = z[i[hc]] - mm_ * q[a[ha]]
+    # Tolerance: nominal positions (0.6 mm), film shrinkage and scan scale differences, 3 px.
+    tol = np.maximum(3.0, np.abs(mm_) * (NOMINAL_TOLERANCE_MM + 0.004 * np.abs(q).max()))
+    best = None
+    chunk = 4096
+    for s0 in range(0, len(mm_), chunk):
+        sl = slice(s0, s0 + chunk)
+        pred = mm_[sl, None] * q[None, :] + t[sl, None]            # (H, M)
+        d = np.abs(pred[:, :, None] - z[None, None, :])             # (H, M, K)
+        nearest = d.argmin(axis=2)
+        dmin = np.take_along_axis(d, nearest[:, :, None], axis=2)[:, :, 0]
+        inl = dmin <= tol[sl, None]
+        n_in = inl.sum(axis=1)
+        # Rank: most marks found, then closest fit (relative to the tolerance), then scores.
+        quality = n_in - 0.5 * (np.where(inl, dmin / tol[sl, None], 0).sum(axis=1) / np.maximum(n_in, 1)) \
+            + 0.1 * np.where(inl, cand[nearest, 2], 0).sum(axis=1) / M
+        h = int(np.argmax(quality))
+        if best is None or quality[h] > best[0]:
+            best = (float(quality[h]), s0 + h, nearest[h], inl[h])
+    _, h, nearest, inl = best
+    if inl.sum() < 2:
+        return None
+    # Each candidate may stand for one mark only.
+    used = nearest[inl]
+    if len(set(used.tolist())) < len(used):
+        inl = inl.copy()
+        seen = set()
+        for k in np.nonzero(inl)[0]:
+            if nearest[k] in seen:
+                inl[k] = False
+            seen.add(nearest[k])
+    ids = [camera.fiducial_ids[k] for k in np.nonzero(inl)[0]]
+    src = qv[inl]
+    dst = cand[nearest[inl], :2]
+    H = _similarity(src, dst) if len(ids) >= 2 else None
+    # Express as mm -> overview px (undo the pixel-frame flip and G).
+    T = np.eye(3)
+    T[:2, :2] = G @ np.diag([1.0, -1.0])
+    Hmm = H @ T
+    found = {fid: (float(dst[n, 0]), float(dst[n, 1])) for n, fid in enumerate(ids)}
+    return CoarseSolution(level=level, shape=shape, mm_to_overview=Hmm, found=found,
+                          n_candidates=len(cand), orientation=name,
+                          score=float(cand[nearest[inl], 2].sum()))
+
+
+def _similarity(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Least-squares similarity (3 x 3) from two or more point pairs."""
+    zs = src[:, 0] + 1j * src[:, 1]
+    zd = dst[:, 0] + 1j * dst[:, 1]
+    ms, md = zs.mean(), zd.mean()
+    m = np.vdot(zs - ms, zd - md) / max(np.vdot(zs - ms, zs - ms).real, 1e-12)
+    t = md - m * ms
+    return np.array([[m.real, -m.imag, t.real], [m.imag, m.real, t.imag], [0.0, 0.0, 1.0]])
+
+
+# ------------------------------------------------------------------ fine
+def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.ndarray,
+          mark_mm: float, predicted: dict) -> FiducialMark:
+    """One mark at full resolution, in a window around its coarse position."""
+    k = 2 ** sol.level
+    s_full = sol.px_per_mm
+    size_px = mark_mm * s_full
+    A_full = sol.mm_to_overview[:2, :2] * k
+    if fid in sol.found:
+        c_ov = np.array(sol.found[fid])
+        search = 2.0 * k + 3.0
+        how = "identified on the overview"
+    else:
+        c_ov = apply_homogeneous(sol.mm_to_overview, xy_mm[None])[0]
+        search = NOMINAL_TOLERANCE_MM * s_full + 6.0 * k    # nominal positions, deformation, coarse error
+        how = "predicted from the other marks"
+    start = (c_ov + 0.5) * k - 0.5
+    predicted[fid] = (float(start[0]), float(start[1]))
+    shape = sol.shape
+    outward = _outward_px(xy_mm, A_full)
+    if shape == "template":
+        tpl = _template_image(camera, size_px)
+    else:
+        tpl = render_mark(shape, size_px, outward=outward)
+    half = tpl.shape[0] // 2
+    r_win = int(math.ceil(half + search + 3))
+    row0, col0 = int(round(start[1])) - r_win, int(round(start[0])) - r_win
+    win = scan.read_window(row0, col0, 2 * r_win + 1, 2 * r_win + 1)
+    if np.isnan(win).mean() > 0.6:
+        return _missing(fid, start, f"{how}: the mark's window lies outside the scan")
+    score_map = match_template(win, tpl, highpass_px=_highpass_px(size_px))
+    yy, xx = np.mgrid[0:win.shape[0], 0:win.shape[1]]
+    score_map[np.hypot(xx - r_win, yy - r_win) > search] = 0.0
+    col, row, score = _peak(score_map)
+    if score < (MIN_FINE_SCORE_IDENTIFIED if fid in sol.found else MIN_FINE_SCORE):
+        return _missing(fid, start, f"{how}: no mark there (correlation {score:.2f})")
+    try:
+        if shape in POINT_SYMMETRIC:
+            radius = 0.5 * size_px * 1.15 + 2.0
+            support = mark_support(tpl, max(2.0, 0.08 * size_px))
+            loc = refine_point_symmetry(win, (col, row), radius, support=support, coverage=tpl)
+            quality = loc.score
+            if quality < MIN_SYMMETRY:
+                return _missing(fid, start, f"{how}: the mark is not symmetric (score {quality:.2f}): damaged?")
+        else:
+            loc = refine_template(win, tpl, (col, row))
+    except MarkFitError as exc:
+        return _missing(fid, start, f"{how}: sub-pixel fit failed ({exc})")
+    if math.hypot(loc.col_px - col, loc.row_px - row) > max(2.0, 0.25 * size_px):
+        return _missing(fid, start, f"{how}: sub-pixel fit moved {math.hypot(loc.col_px - col, loc.row_px - row):.1f} px")
+    return FiducialMark(id=fid, col_px=col0 + loc.col_px, row_px=row0 + loc.row_px, status="ok",
+                        score=float(score), contrast=float(loc.contrast), sigma_px=float(loc.sigma_px))
+
+
+def _highpass_px(size_px: float) -> float:
+    """High-pass scale for correlation: keeps a mark's lines, drops the scene behind it."""
+    return max(1.5, 0.25 * size_px)
+
+
+def _peak(score: np.ndarray) -> tuple[float, float, float]:
+    r, c = np.unravel_index(int(np.argmax(score)), score.shape)
+    return float(c), float(r), float(score[r, c])
+
+
+def _missing(fid: str, at_px: np.ndarray, reason: str) -> FiducialMark:
+    del at_px  # the prediction is kept in the detection context for the debug image
+    return FiducialMark(id=fid, col_px=float("nan"), row_px=float("nan"), status="missing", reason=reason)
+
+
+# ------------------------------------------------------------------ debug image
+def _draw_debug(out_dir: Path, scan: Scan, camera: Camera, marks: list[FiducialMark],
+                io: InteriorOrientation | None, ctx: dict) -> Path:
+    """Overview with every mark (id, status) beside a chip of each mark with its residual vector."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ov = ctx["overview"]
+    k = 2 ** ctx["level"]
+    view_scale = min(1.0, 900.0 / max(ov.shape))
+    ov8 = cv2.resize(to_uint8(ov), None, fx=view_scale, fy=view_scale, interpolation=cv2.INTER_AREA)
+    canvas = cv2.cvtColor(ov8, cv2.COLOR_GRAY2BGR)
+    colours = {"ok": (0, 200, 0), "rejected": (0, 140, 255), "missing": (0, 0, 255)}
+    sol: CoarseSolution | None = ctx.get("coarse")
+    mm_of = dict(zip(camera.fiducial_ids, camera.fiducials_mm))
+    f = view_scale / k
+    for m in marks:
+        if m.status == "missing":
+            if sol is None:
+                continue
+            c = (apply_homogeneous(sol.mm_to_overview, mm_of[m.id][None])[0] + 0.5) * k - 0.5
+        else:
+            c = np.array([m.col_px, m.row_px])
+        p = (int(round(c[0] * f)), int(round(c[1] * f)))
+        cv2.circle(canvas, p, 12, colours[m.status], 2, cv2.LINE_AA)
+        cv2.putText(canvas, f"{m.id} {m.status}", (p[0] + 14, p[1] - 6), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.5, colours[m.status], 1, cv2.LINE_AA)
+    title = f"{scan.name}  " + (f"{io.model} rms {io.rms_um:.1f} um  pixel {io.pixel_size_um[0]:.2f}x"
+                                f"{io.pixel_size_um[1]:.2f} um  rot {io.rotation_deg:+.3f} deg"
+                                if io is not None else "no fit")
+    cv2.putText(canvas, title, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 0), 1, cv2.LINE_AA)
+    chips = [_chip(scan, m, io, ctx, colours) for m in marks]
+    chips = [c for c in chips if c is not None]
+    if chips:
+        per_col = max(1, canvas.shape[0] // chips[0].shape[0])
+        cols = [np.vstack(chips[i:i + per_col] + [np.zeros_like(chips[0])] * (per_col - len(chips[i:i + per_col])))
+                for i in range(0, len(chips), per_col)]
+        strip = np.hstack(cols)
+        h = max(canvas.shape[0], strip.shape[0])
+        pad = lambda im: np.vstack([im, np.zeros((h - im.shape[0], im.shape[1], 3), np.uint8)])
+        canvas = np.hstack([pad(canvas), pad(strip)])
+    path = out_dir / f"{Path(scan.name).stem}_fiducials.png"
+    cv2.imwrite(str(path), canvas)
+    return path
+
+
+def _chip(scan, m, io, ctx, colours, side: int = 220):
+    """A zoomed window of one mark: the fitted centre and the residual vector (exaggerated)."""
+    size_px = ctx.get("mark_px", 20.0)
+    if m.status == "missing":
+        c = ctx.get("predicted_px", {}).get(m.id)
+        if c is None:
+            return None
+        c = np.array(c)
+    else:
+        c = np.array([m.col_px, m.row_px])
+    half = int(max(8, round(1.0 * size_px)))
+    win = scan.read_window(int(round(c[1])) - half, int(round(c[0])) - half, 2 * half + 1, 2 * half + 1)
+    z = side / (2 * half + 1)
+    chip = cv2.cvtColor(cv2.resize(to_uint8(win), (side, side), interpolation=cv2.INTER_NEAREST),
+                        cv2.COLOR_GRAY2BGR)
+    col = colours[m.status]
+    centre = ((c - np.round(c) + half + 0.5) * z)
+    p = (int(round(centre[0])), int(round(centre[1])))
+    cv2.drawMarker(chip, p, col, cv2.MARKER_CROSS, 16, 1, cv2.LINE_AA)
+    label = f"{m.id} {m.status}"
+    if io is not None and m.status != "missing" and np.all(np.isfinite(m.residual_um)):
+        # Residual vector (photo x right, y up) drawn in the chip's pixel frame, exaggerated.
+        r_um = np.array(m.residual_um)
+        pix = float(np.mean(io.pixel_size_um))
+        r_px = np.array([r_um[0], -r_um[1]]) / pix
+        gain = 0.35 * side / max(np.abs(r_px).max() * z, 1e-9)
+        gain = 10 ** math.floor(math.log10(max(gain, 1.0)))
+        tip = (int(round(centre[0] + r_px[0] * z * gain)), int(round(centre[1] + r_px[1] * z * gain)))
+        cv2.arrowedLine(chip, p, tip, (255, 0, 255), 2, cv2.LINE_AA, tipLength=0.2)
+        label += f" {np.hypot(*r_um):.1f}um x{gain:g}"
+    cv2.putText(chip, label, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.42, col, 1, cv2.LINE_AA)
+    if m.reason:
+        cv2.putText(chip, m.reason[:34], (4, side - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.32, col, 1, cv2.LINE_AA)
+    return chip
+

@@ -1,0 +1,552 @@
+"""Fiducial mark templates and sub-pixel mark location in one image window.
+
+The window-level half of the fiducial stage (:mod:`pipeline.stages.fiducials`
+does the scan-level half: finding, identifying and fitting). Everything here
+takes plain float arrays in the pixel convention of the contract (``col`` right,
+``row`` down, centre of the top-left pixel at ``(0, 0)``).
+
+Three ways to fix a mark's centre to a fraction of a pixel:
+
+* **point symmetry** (:func:`refine_point_symmetry`) for marks that look the same
+  turned by 180 degrees about their centre (cross, dot, ring, circle with cross):
+  the centre ``c`` minimises ``sum_d w(d) (I(c + d) - I(c - d) - 2 g.d)^2``. It needs
+  no model of the mark's line width or polarity, and the plane ``g`` absorbs an
+  exposure gradient across the window;
+* **least-squares template fit** (:func:`refine_template`) ``I(p) = a + b T(p - c)``
+  for marks without point symmetry (the notch) or a given template image;
+* **mirror symmetry** (:func:`locate_mark` with ``shape=None``) for unknown marks:
+  the best mirror axis, and along it the strongest edge.
+
+Integer-level search is normalised cross-correlation in both polarities
+(:func:`match_template`): a film positive shows dark marks, a negative bright ones.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+__all__ = [
+    "MarkLocation",
+    "MarkFitError",
+    "render_mark",
+    "mark_support",
+    "highpass",
+    "match_template",
+    "refine_point_symmetry",
+    "refine_template",
+    "locate_mark",
+    "POINT_SYMMETRIC",
+]
+
+POINT_SYMMETRIC = ("cross", "dot", "ring", "circle_cross")
+"""Shapes that are unchanged by a turn of 180 degrees about their centre."""
+
+_LINE_FRACTION = 0.1    # line width of crosses and rings as a fraction of the mark size
+
+
+class MarkFitError(ValueError):
+    """A sub-pixel fit that did not converge or left the window."""
+
+
+@dataclass(frozen=True)
+class MarkLocation:
+    """A mark located in a window (window pixel coordinates).
+
+    ``score`` is the normalised correlation with the template (or the symmetry
+    score, -1..1), ``contrast`` the mark minus the background in the window's
+    units (negative for a dark mark), ``sigma_px`` the standard error of the
+    centre from the fit's residuals (one coordinate, the mean of both).
+    """
+
+    col_px: float
+    row_px: float
+    score: float
+    contrast: float
+    sigma_px: float
+    method: str
+
+
+# ------------------------------------------------------------------ templates
+def render_mark(shape: str, size_px: float, line_px: float | None = None,
+                outward: tuple[float, float] = (0.0, -1.0), supersample: int = 5,
+                margin: float = 0.35) -> np.ndarray:
+    """An anti-aliased template of a mark, 1 on the mark and 0 on the background.
+
+    Parameters
+    ----------
+    shape : {'cross', 'dot', 'ring', 'circle_cross', 'notch'}
+    size_px : float
+        Overall size of the mark (cross arm to arm, circle diameter, notch base).
+    line_px : float, optional
+        Line width of crosses and rings; default ``0.1 * size_px`` (at least 1).
+    outward : (dcol, drow)
+        Notches only: direction from the apex to the film edge in the window's
+        pixel frame; the default ``(0, -1)`` is a notch in the top side.
+    supersample : int
+        Sub-samples per pixel along each axis for the anti-aliasing.
+    margin : float
+        Background around the mark, as a fraction of ``size_px`` on each side.
+
+    Returns
+    -------
+    template : ndarray, shape (n, n), float32
+        ``n`` is odd; the mark's centre (a notch's apex) is the central pixel
+        ``((n - 1) / 2, (n - 1) / 2)``.
+    """
+    if size_px <= 0:
+        raise ValueError(f"mark size must be positive, got {size_px}")
+    reach = 1.0 if shape == "notch" else 0.5   # a notch reaches ``size`` from its apex
+    half = int(math.ceil(size_px * (reach + margin))) + 1
+    n = 2 * half + 1
+    k = int(supersample)
+    # Sub-sample coordinates about the central pixel, in pixels.
+    s = (np.arange(n * k) - (n * k - 1) / 2.0) / k
+    x, y = np.meshgrid(s, s)          # x = col offset, y = row offset (down)
+    w = max(1.0, line_px if line_px is not None else _LINE_FRACTION * size_px)
+    r = np.hypot(x, y)
+    R = size_px / 2.0
+    if shape == "cross":
+        inside = ((np.abs(x) <= R) & (np.abs(y) <= w / 2)) | ((np.abs(y) <= R) & (np.abs(x) <= w / 2))
+    elif shape == "dot":
+        inside = r <= R
+    elif shape == "ring":
+        inside = (r <= R) & (r >= R - w)
+    elif shape == "circle_cross":
+        arm = R - w  # the cross fills the circle's inside
+        inside = ((r <= R) & (r >= R - w)) | \
+                 ((np.abs(x) <= arm) & (np.abs(y) <= w / 2)) | ((np.abs(y) <= arm) & (np.abs(x) <= w / 2))
+    elif shape == "notch":
+        ou = np.asarray(outward, dtype=float)
+        ou = ou / np.hypot(*ou)
+        # u: from the apex towards the film edge, v: across; the notch is a
+        # triangle of depth ``size`` and base ``size`` (its sides at 1:2).
+        u = x * ou[0] + y * ou[1]
+        v = -x * ou[1] + y * ou[0]
+        inside = (u >= 0) & (np.abs(v) <= 0.5 * u) & (u <= size_px)
+    else:
+        raise ValueError(f"unknown mark shape {shape!r}")
+    t = inside.astype(np.float32).reshape(n, k, n, k).mean(axis=(1, 3))
+    return t
+
+
+def mark_support(template: np.ndarray, dilate_px: float) -> np.ndarray:
+    """Weights for the symmetry fit: the template's mark, grown by ``dilate_px``, softly edged."""
+    t = np.asarray(template, dtype=np.float32)
+    r = max(1, int(math.ceil(dilate_px)))
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    disc = (xx ** 2 + yy ** 2 <= dilate_px ** 2).astype(np.uint8)
+    grown = cv2.dilate((t > 0.05).astype(np.uint8), disc).astype(np.float32)
+    return np.clip(cv2.GaussianBlur(grown, (0, 0), 1.0), 0, 1)
+
+
+# ------------------------------------------------------------------ integer search
+def _fill_nan(image: np.ndarray) -> np.ndarray:
+    """Pixels outside the scan (NaN) become the median of the real ones."""
+    bad = ~np.isfinite(image)
+    if not bad.any():
+        return image
+    out = image.copy()
+    out[bad] = np.median(image[~bad]) if (~bad).any() else 0.0
+    return out
+
+
+def highpass(image: np.ndarray, sigma_px: float) -> np.ndarray:
+    """``image`` minus its Gaussian blur: removes the background larger than a mark."""
+    img = _fill_nan(np.asarray(image, dtype=np.float32))
+    return img - cv2.GaussianBlur(img, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
+
+
+def match_template(image: np.ndarray, template: np.ndarray, polarity: str = "both",
+                   highpass_px: float | None = None) -> np.ndarray:
+    """Normalised cross-correlation of ``template`` at every position of ``image``.
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W), float
+        May contain NaN (outside the scan).
+    template : ndarray, shape (h, w)
+    polarity : {'both', 'bright', 'dark'}
+        'both' returns ``|ncc|`` so that a mark is found whatever its polarity.
+    highpass_px : float, optional
+        When given, image and template are first high-passed (:func:`highpass`)
+        with this Gaussian sigma, so that scene detail behind a mark and uneven
+        exposure weigh less than the mark's own lines.
+
+    Returns
+    -------
+    score : ndarray, shape (H, W), float32
+        Score at each pixel when the template's central pixel lies there; zero
+        where the template would not fit inside the image.
+    """
+    img = _fill_nan(np.asarray(image, dtype=np.float32))
+    tpl = np.asarray(template, dtype=np.float32)
+    if highpass_px is not None:
+        img = highpass(img, highpass_px)
+        tpl = highpass(tpl, highpass_px)
+    h, w = tpl.shape
+    out = np.zeros(img.shape, np.float32)
+    if img.shape[0] < h or img.shape[1] < w or np.ptp(tpl) == 0:
+        return out
+    ncc = cv2.matchTemplate(img, tpl, cv2.TM_CCOEFF_NORMED)
+    ncc = np.nan_to_num(ncc, nan=0.0, posinf=0.0, neginf=0.0)
+    if polarity == "both":
+        ncc = np.abs(ncc)
+    elif polarity == "dark":
+        ncc = -ncc
+    out[h // 2:h // 2 + ncc.shape[0], w // 2:w // 2 + ncc.shape[1]] = ncc
+    return out
+
+
+def _peak_subpixel(score: np.ndarray) -> tuple[float, float, float]:
+    """Position ``(col, row)`` and value of the maximum, refined by a parabola per axis."""
+    r, c = np.unravel_index(int(np.argmax(score)), score.shape)
+    best = float(score[r, c])
+    dc = dr = 0.0
+    if 0 < c < score.shape[1] - 1:
+        dc = _parabola(score[r, c - 1], best, score[r, c + 1])
+    if 0 < r < score.shape[0] - 1:
+        dr = _parabola(score[r - 1, c], best, score[r + 1, c])
+    return c + dc, r + dr, best
+
+
+def _parabola(a: float, b: float, c: float) -> float:
+    den = a - 2 * b + c
+    return 0.0 if den >= 0 else float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
+
+
+# ------------------------------------------------------------------ sub-pixel fits
+def _disc_offsets(radius_px: float, half_plane: bool) -> np.ndarray:
+    """Integer offsets ``(dcol, drow)`` within ``radius_px``; with ``half_plane`` one of each +-d pair."""
+    R = int(math.floor(radius_px))
+    dr, dc = np.mgrid[-R:R + 1, -R:R + 1]
+    keep = dc ** 2 + dr ** 2 <= radius_px ** 2
+    if half_plane:
+        keep &= (dr > 0) | ((dr == 0) & (dc > 0))
+    return np.column_stack([dc[keep], dr[keep]]).astype(np.float64)
+
+
+def _taper(d: np.ndarray, radius_px: float) -> np.ndarray:
+    """Weights that fall smoothly to zero at ``radius_px`` (so the fit is smooth in ``c``)."""
+    rho = np.hypot(d[:, 0], d[:, 1]) / radius_px
+    return np.where(rho < 0.7, 1.0, np.cos(np.clip((rho - 0.7) / 0.3, 0, 1) * np.pi / 2) ** 2)
+
+
+class _Sampler:
+    """Cubic-spline interpolation of a window and of its derivatives."""
+
+    def __init__(self, image: np.ndarray):
+        img = _fill_nan(np.asarray(image, dtype=np.float64))
+        self.shape = img.shape
+        self.coef = ndimage.spline_filter(img, order=3, mode="mirror")
+        gy, gx = np.gradient(img)
+        self.cgx = ndimage.spline_filter(gx, order=3, mode="mirror")
+        self.cgy = ndimage.spline_filter(gy, order=3, mode="mirror")
+
+    def __call__(self, pts: np.ndarray, which: str = "i") -> np.ndarray:
+        coef = {"i": self.coef, "x": self.cgx, "y": self.cgy}[which]
+        return ndimage.map_coordinates(coef, [pts[:, 1], pts[:, 0]], order=3,
+                                       mode="mirror", prefilter=False)
+
+
+def refine_point_symmetry(image: np.ndarray, start: tuple[float, float], radius_px: float,
+                          max_iter: int = 20, tol_px: float = 1e-4,
+                          support: np.ndarray | None = None,
+                          coverage: np.ndarray | None = None) -> MarkLocation:
+    """Sub-pixel centre of a point-symmetric mark by Gauss-Newton on its 180-degree symmetry.
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W)
+        The window (float; NaN outside the scan).
+    start : (col, row)
+        Starting centre, within about a quarter of the mark size.
+    radius_px : float
+        Radius of the disc compared with its turned copy (about the mark's half size
+        plus a little background).
+    support : ndarray, shape (n, n), optional
+        Weights (0..1) about the centre (its central pixel), point-symmetric: only
+        pixels on and near the mark are compared, so scene detail behind a thin
+        mark does not pull the centre. See :func:`mark_support`.
+    coverage : ndarray, shape (n, n), optional
+        The mark's template (1 on the mark), same layout as ``support``: the
+        background gradient is seen only where the mark does not cover it.
+
+    Returns
+    -------
+    MarkLocation
+        ``score`` is the correlation of the disc with its turned copy, ``contrast``
+        the mean of the inner half of the disc minus that of its outer ring,
+        ``sigma_px`` from the residuals and the normal matrix.
+
+    Raises
+    ------
+    MarkFitError
+        When the fit diverges or the disc leaves the window.
+    """
+    smp = _Sampler(image)
+    d = _disc_offsets(radius_px, half_plane=True)
+    w = _taper(d, radius_px)
+    bg = np.ones(len(d))
+    if support is not None:
+        h0 = support.shape[0] // 2
+        inside = (np.abs(d) <= h0).all(axis=1)
+        d, w = d[inside], w[inside]
+        idx = ((d[:, 1] + h0).astype(int), (d[:, 0] + h0).astype(int))
+        w = w * support[idx]
+        bg = 1.0 - np.clip(coverage[idx], 0, 1) if coverage is not None else np.ones(len(d))
+        keep = w > 1e-3
+        d, w, bg = d[keep], w[keep], bg[keep]
+    # The background's odd part up to cubic terms (the even part cancels in I(c+d) - I(c-d)).
+    u = d / max(radius_px, 1.0)
+    odd = np.column_stack([u[:, 0], u[:, 1], u[:, 0] ** 3, u[:, 0] ** 2 * u[:, 1],
+                           u[:, 0] * u[:, 1] ** 2, u[:, 1] ** 3])
+    dg = 2 * odd * bg[:, None]
+    c = np.array(start, dtype=float)
+    H, W = smp.shape
+    for it in range(max_iter):
+        if not (radius_px <= c[0] <= W - 1 - radius_px and radius_px <= c[1] <= H - 1 - radius_px):
+            raise MarkFitError(f"symmetry fit left the window at (col {c[0]:.1f}, row {c[1]:.1f})")
+        p, m = c + d, c - d
+        r = smp(p) - smp(m)
+        # Unknowns: centre shift (2) and background gradient (2): r = J dc + 2 g.d.
+        J = np.column_stack([smp(p, "x") - smp(m, "x"), smp(p, "y") - smp(m, "y"), dg])
+        JW = J * w[:, None]
+        N = JW.T @ J
+        try:
+            step = np.linalg.solve(N, -(JW.T @ (r - 0)))
+        except np.linalg.LinAlgError:
+            raise MarkFitError("symmetry fit is singular (flat window)") from None
+        # The gradient unknowns enter linearly; only the centre moves.
+        c = c + step[:2]
+        if np.max(np.abs(step[:2])) > radius_px:
+            raise MarkFitError("symmetry fit diverged")
+        if np.max(np.abs(step[:2])) < tol_px:
+            break
+    p, m = c + d, c - d
+    ip, im = smp(p), smp(m)
+    J = np.column_stack([smp(p, "x") - smp(m, "x"), smp(p, "y") - smp(m, "y"), dg])
+    JW = J * w[:, None]
+    N = JW.T @ J
+    x = np.linalg.solve(N, -(JW.T @ (ip - im)))
+    res = (ip - im) + J @ x
+    dof = max(1.0, w.sum() - J.shape[1])
+    s2 = float((w * res ** 2).sum() / dof)
+    cov = s2 * np.linalg.inv(N)[:2, :2]
+    sigma = float(math.sqrt(max(0.0, 0.5 * (cov[0, 0] + cov[1, 1]))))
+    # Quality: correlation of the half disc with its point reflection, gradient removed.
+    half_grad = 0.5 * dg @ x[2:]
+    a, b = ip + half_grad, im - half_grad
+    a, b = a - a.mean(), b - b.mean()
+    score = float((a * b).sum() / max(np.sqrt((a * a).sum() * (b * b).sum()), 1e-12))
+    contrast = _contrast(smp, c, radius_px)
+    return MarkLocation(float(c[0]), float(c[1]), score, contrast, sigma, "point-symmetry")
+
+
+def _contrast(smp: _Sampler, c: np.ndarray, radius_px: float) -> float:
+    """Mark minus background: the extreme tenth of the inner disc against the outer ring's median."""
+    d = _disc_offsets(radius_px, half_plane=False)
+    v = smp(c + d)
+    rho = np.hypot(d[:, 0], d[:, 1]) / radius_px
+    bg = float(np.median(v[rho > 0.85])) if (rho > 0.85).any() else float(np.median(v))
+    inner = v[rho <= 0.85] - bg
+    if inner.size == 0:
+        return 0.0
+    lo, hi = np.percentile(inner, [5, 95])
+    return float(lo if abs(lo) > abs(hi) else hi)
+
+
+def refine_template(image: np.ndarray, template: np.ndarray, start: tuple[float, float],
+                    max_iter: int = 30, tol_px: float = 1e-4,
+                    mask: np.ndarray | None = None) -> MarkLocation:
+    """Least-squares template fit ``I(p) = a + b T(p - c)`` for the centre ``c``.
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W)
+    template : ndarray, shape (n, n)
+        Odd size; the mark's reference point is the central pixel.
+    start : (col, row)
+        Starting position of the template's central pixel in ``image``.
+    mask : ndarray of bool, shape (n, n), optional
+        Template pixels to use (default: all).
+
+    Returns
+    -------
+    MarkLocation
+        ``score`` is the correlation between the image and the fitted template,
+        ``contrast`` the fitted ``b``.
+    """
+    smp = _Sampler(image)
+    tpl = np.asarray(template, dtype=np.float64)
+    n = tpl.shape[0]
+    h = (n - 1) / 2.0
+    rr, cc = np.mgrid[0:n, 0:n]
+    keep = np.ones(tpl.shape, bool) if mask is None else mask
+    d = np.column_stack([cc[keep] - h, rr[keep] - h]).astype(float)
+    t = tpl[keep]
+    gy, gx = np.gradient(tpl)
+    tx, ty = gx[keep], gy[keep]
+    c = np.array(start, dtype=float)
+    Hh, Ww = smp.shape
+    # Move the image under the fixed template: I(c + d) = a + b T(d).
+    for _ in range(max_iter):
+        if not (h <= c[0] <= Ww - 1 - h and h <= c[1] <= Hh - 1 - h):
+            raise MarkFitError(f"template fit left the window at (col {c[0]:.1f}, row {c[1]:.1f})")
+        p = c + d
+        v = smp(p)
+        A = np.column_stack([np.ones_like(t), t])
+        a, b = np.linalg.lstsq(A, v, rcond=None)[0]
+        r = v - (a + b * t)
+        J = np.column_stack([smp(p, "x"), smp(p, "y")])
+        try:
+            step = -np.linalg.solve(J.T @ J, J.T @ r)
+        except np.linalg.LinAlgError:
+            raise MarkFitError("template fit is singular (flat window)") from None
+        c = c + step
+        if np.max(np.abs(step)) > h:
+            raise MarkFitError("template fit diverged")
+        if np.max(np.abs(step)) < tol_px:
+            break
+    p = c + d
+    v = smp(p)
+    A = np.column_stack([np.ones_like(t), t])
+    (a, b), *_ = np.linalg.lstsq(A, v, rcond=None)
+    r = v - (a + b * t)
+    # Precision: the template's gradients scaled by b are the design of the shift.
+    Jt = np.column_stack([b * tx, b * ty, np.ones_like(t), t])
+    s2 = float((r ** 2).sum() / max(1, len(r) - 4))
+    try:
+        cov = s2 * np.linalg.inv(Jt.T @ Jt)[:2, :2]
+        sigma = float(math.sqrt(max(0.0, 0.5 * (cov[0, 0] + cov[1, 1]))))
+    except np.linalg.LinAlgError:
+        sigma = float("inf")
+    tv = t - t.mean()
+    vv = v - v.mean()
+    score = float(abs((tv * vv).sum()) / max(np.sqrt((tv ** 2).sum() * (vv ** 2).sum()), 1e-12))
+    return MarkLocation(float(c[0]), float(c[1]), score, float(b), sigma, "template-lsq")
+
+
+# ------------------------------------------------------------------ window-level locator
+def locate_mark(window: np.ndarray, shape: str | np.ndarray | None = None,
+                size_px: float | None = None,
+                outward: tuple[float, float] = (0.0, -1.0)) -> MarkLocation:
+    """Find one fiducial mark in a window and fix its centre to a fraction of a pixel.
+
+    Parameters
+    ----------
+    window : ndarray, shape (H, W) or (H, W, 3)
+        The window (any numeric type; colour is reduced to luminance).
+    shape : str, ndarray or None
+        A shape hint (see :func:`render_mark`), a template image (its central
+        pixel is the reference point), or None: then the mark is taken to be the
+        window's dominant mirror-symmetric structure (see Notes).
+    size_px : float, optional
+        The mark's size for a shape hint; default a third of the window's shorter side.
+    outward : (dcol, drow)
+        For notches: direction to the film edge (see :func:`render_mark`).
+
+    Returns
+    -------
+    MarkLocation
+        In the window's pixel coordinates.
+
+    Notes
+    -----
+    With ``shape=None`` the centre lies on the window's best mirror axis (vertical
+    or horizontal, by normalised mirror correlation, sub-pixel), at the strongest
+    edge along that axis (the apex of a notch, the inner edge of a side mark).
+    Both steps commute with turning the window by 180 degrees, so the same mark is
+    found whichever way the window is read.
+    """
+    win = np.asarray(window, dtype=np.float32)
+    if win.ndim == 3:
+        win = win[:, :, :3] @ np.array([0.299, 0.587, 0.114], np.float32)
+    win = _fill_nan(win)
+    if shape is None:
+        return _locate_by_mirror(win)
+    if isinstance(shape, np.ndarray):
+        tpl = np.asarray(shape, dtype=np.float32)
+        if tpl.ndim == 3:
+            tpl = tpl[:, :, :3] @ np.array([0.299, 0.587, 0.114], np.float32)
+        if tpl.shape[0] % 2 == 0 or tpl.shape[1] != tpl.shape[0]:
+            n = max(tpl.shape) | 1
+            pad = np.full((n, n), float(np.median(tpl)), np.float32)
+            pad[:tpl.shape[0], :tpl.shape[1]] = tpl
+            tpl = pad
+        kind = None
+    else:
+        size = size_px if size_px is not None else min(win.shape) / 3.0
+        tpl = render_mark(shape, size, outward=outward)
+        kind = shape
+    score = match_template(win, tpl)
+    col, row, _ = _peak_subpixel(score)
+    if kind in POINT_SYMMETRIC:
+        radius = 0.5 * (tpl.shape[0] - 1) * 0.95
+        return refine_point_symmetry(win, (col, row), radius)
+    return refine_template(win, tpl, (col, row))
+
+
+def _mirror_profile(win: np.ndarray, axis: int) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised correlation of the window with its mirror image about every axis position.
+
+    Returns the axis positions (in half pixels: ``t = 2 * a``) and the scores, for
+    mirror axes parallel to ``axis`` 0 (a vertical axis at column ``a``) or 1.
+    """
+    img = win if axis == 0 else win.T
+    img = img - img.mean()
+    n = img.shape[1]
+    # Row-wise autoconvolution, summed over rows: S(t) = sum I(c) I(t - c).
+    fa = np.fft.rfft(img, 2 * n, axis=1)
+    s = np.fft.irfft(fa * fa, 2 * n, axis=1).sum(axis=0)[:2 * n - 1]
+    sq = np.fft.irfft(np.fft.rfft(img ** 2, 2 * n, axis=1) * np.fft.rfft(np.ones_like(img), 2 * n, axis=1),
+                      2 * n, axis=1).sum(axis=0)[:2 * n - 1]
+    t = np.arange(2 * n - 1)
+    # A mirror axis near the window's edge compares too few columns to mean anything.
+    overlap = np.minimum(t + 1, 2 * n - 1 - t)
+    ok = overlap >= 0.4 * n
+    score = np.where(ok, s / np.maximum(sq, 1e-12), -1.0)
+    return t, score
+
+
+def _locate_by_mirror(win: np.ndarray) -> MarkLocation:
+    best = []
+    for axis in (0, 1):
+        t, sc = _mirror_profile(win, axis)
+        i = int(np.argmax(sc))
+        dt = _parabola(sc[i - 1], sc[i], sc[i + 1]) if 0 < i < len(sc) - 1 else 0.0
+        best.append(((t[i] + dt) / 2.0, float(sc[i])))
+    (a_col, s_col), (a_row, s_row) = best
+    # The stronger mirror axis carries the mark; along it, the strongest edge.
+    if s_col >= s_row:
+        along = _strongest_edge(win, a_col, axis=0)
+        col, row, score = a_col, along, s_col
+    else:
+        along = _strongest_edge(win, a_row, axis=1)
+        col, row, score = along, a_row, s_row
+    lo, hi = np.percentile(win, [5, 95])
+    return MarkLocation(float(col), float(row), score, float(hi - lo), float("nan"), "mirror-symmetry")
+
+
+def _strongest_edge(win: np.ndarray, a: float, axis: int, half_band: int = 3) -> float:
+    """Position along a mirror axis of the largest smoothed intensity step."""
+    img = win if axis == 0 else win.T
+    n = img.shape[1]
+    # Average a band symmetric about the axis (interpolated so that it stays symmetric).
+    offs = np.arange(-half_band, half_band + 1, dtype=float)
+    xs = np.clip(a + offs, 0, n - 1)
+    rows = np.arange(img.shape[0], dtype=float)
+    prof = ndimage.map_coordinates(img.astype(np.float64), [np.repeat(rows, len(xs)), np.tile(xs, len(rows))],
+                                   order=1, mode="nearest").reshape(len(rows), len(xs)).mean(axis=1)
+    sigma = max(1.0, img.shape[0] / 200.0)
+    g = np.abs(ndimage.gaussian_filter1d(prof, sigma, order=1, mode="nearest"))
+    margin = int(3 * sigma) + 1
+    g[:margin] = 0
+    g[-margin:] = 0
+    i = int(np.argmax(g))
+    di = _parabola(g[i - 1], g[i], g[i + 1]) if 0 < i < len(g) - 1 else 0.0
+    return float(i + di)
