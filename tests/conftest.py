@@ -20,7 +20,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 CACHE = Path(os.environ.get("RADTRI_TEST_CACHE", ROOT / ".radtri-cache"))
-REALDATA = ROOT.parent / "shared" / "realdata"
+REALDATA = Path(os.environ.get("RADTRI_REALDATA", ROOT.parent / "shared" / "realdata"))
 
 
 def _renderer_digest() -> str:

@@ -44,7 +44,7 @@ from pipeline.camera import Camera
 from pipeline.geometry import PLANE_MODELS, apply_homogeneous, fit_plane_transform
 from pipeline.scan import Scan, to_uint8
 from pipeline.stages.marks import (POINT_SYMMETRIC, MarkFitError, highpass, mark_support, match_template,
-                                   refine_point_symmetry, refine_template, render_mark)
+                                   notch_mask, refine_point_symmetry, refine_template, render_mark)
 from pipeline.types import FiducialMark, InteriorOrientation
 
 __all__ = ["FiducialError", "interior_orientation", "detect_fiducials",
@@ -55,7 +55,9 @@ MIN_SPAN_FRACTION = 0.5        # the mark pattern spans at least this much of th
 MAX_ROTATION_DEG = 12.0        # nominal orientation +- 10 degrees, with a margin
 SCALE_STEP = 1.2               # ratio between template scales at the coarse level
 MIN_COARSE_SCORE = 0.35        # correlation of a candidate
-MAX_CANDIDATES = 60            # per pattern search, after non-maximum suppression
+MAX_CANDIDATES = 120           # per pattern search, after non-maximum suppression
+PER_MARK_CANDIDATES = 12       # per mark and scale, where that mark can lie
+MIN_CANDIDATE_SYMMETRY = 0.3   # point-symmetric marks: a frame corner or an edge is not one
 MIN_FINE_SCORE = 0.5           # correlation of a mark at full resolution
 MIN_FINE_SCORE_IDENTIFIED = 0.3  # ... where the consensus has placed a candidate already
 MIN_SYMMETRY = 0.5             # point-symmetry score of a fitted mark
@@ -102,6 +104,7 @@ class CoarseSolution:
     n_candidates: int
     orientation: str = "nominal"
     score: float = 0.0          # summed correlation of the identified candidates
+    variants: dict = dataclasses.field(default_factory=dict)  # mark id -> template variant (notches)
 
     @property
     def px_per_mm(self) -> float:
@@ -268,16 +271,16 @@ def fit_interior_orientation(image_name: str, marks: list[FiducialMark], camera:
     if np.linalg.det(J) > 0:
         raise FiducialError(f"{image_name}: the marks found fit only a mirrored transformation "
                             f"(photo y runs with the rows): the scan is mirrored")
-    aniso = pix_um[0] / pix_um[1] - 1.0
-    if abs(aniso) > MAX_PIXEL_ANISOTROPY:
-        raise FiducialError(f"{image_name}: pixel sizes {pix_um[0]:.2f} x {pix_um[1]:.2f} um differ by "
-                            f"{100 * aniso:+.1f} %: not a credible scan of camera {camera.name!r} "
-                            "(wrong camera file?)")
     rms_px = rms_um / float(np.mean(pix_um))
     if rms_px > MAX_RMS_PX and rms_um > MAX_RMS_UM:
         raise FiducialError(f"{image_name}: interior orientation not credible: RMS residual "
                             f"{rms_um:.0f} um ({rms_px:.1f} px) on marks {[marks[k].id for k in ok]} "
                             f"of camera {camera.name!r} (wrong camera file?)")
+    aniso = pix_um[0] / pix_um[1] - 1.0
+    if abs(aniso) > MAX_PIXEL_ANISOTROPY:
+        raise FiducialError(f"{image_name}: pixel sizes {pix_um[0]:.2f} x {pix_um[1]:.2f} um differ by "
+                            f"{100 * aniso:+.1f} %: not a credible scan of camera {camera.name!r} "
+                            "(wrong camera file?)")
     if rms_px > WARN_RMS_PX:
         warnings.append(f"RMS residual {rms_um:.1f} um ({rms_px:.2f} px) is large: the certificate's "
                         "mark positions may be nominal only, or marks are damaged")
@@ -303,6 +306,10 @@ def _usable_model(model: str, n: int) -> str:
 
 def _fit(image_name: str, px: np.ndarray, mm: np.ndarray, model: str) -> np.ndarray:
     try:
+        if model == "similarity":
+            # A similarity cannot flip; photo y runs against the rows, so fit on (col, -row).
+            F = np.diag([1.0, -1.0, 1.0])
+            return fit_plane_transform(px * [1.0, -1.0], mm, model) @ F
         return fit_plane_transform(px, mm, model)
     except ValueError as exc:
         raise FiducialError(f"{image_name}: {exc}") from None
@@ -331,8 +338,12 @@ def _detect(scan: Scan, camera: Camera) -> tuple[list[FiducialMark], dict]:
         scan.read_window(0, 0, scan.shape[0], scan.shape[1])
     ctx.update(level=level, overview=ov)
     k = 2 ** level
-    shapes = [camera.mark_shape] if camera.mark_shape else \
-        (["template"] if camera.mark_template else list(POINT_SYMMETRIC))
+    if camera.mark_shape == "notch":
+        shapes = ["notch", "notch_edge"]   # inside the format, or cut into the film's edge
+    elif camera.mark_shape:
+        shapes = [camera.mark_shape]
+    else:
+        shapes = ["template"] if camera.mark_template else list(POINT_SYMMETRIC)
     best = None
     for shape in shapes:
         sol, per_orientation = _coarse(ov, camera, shape, mark_mm, s_lo / k, s_hi / k, level)
@@ -407,15 +418,20 @@ def _outward_px(xy_mm: np.ndarray, A_px_per_mm: np.ndarray) -> tuple[float, floa
     return (0.0, -1.0) if n == 0 else (float(v[0] / n), float(v[1] / n))
 
 
+NOTCH_HALVES = ("both", "left", "right")
+
+
 def _coarse_templates(shape: str, camera: Camera, size_px: float, line_px: float | None):
-    """(template, outward) variants for the coarse search."""
-    if shape == "notch":
-        # Side notches point along the axes, corner notches along the diagonals.
+    """(template, mask, outward, variant) for the coarse search."""
+    if shape in ("notch", "notch_edge"):
+        # Side notches point along the axes, corner notches along the diagonals; a
+        # notch in the film's edge may be isosceles or right-angled either way.
         dirs = [(math.cos(a), math.sin(a)) for a in np.radians(np.arange(0, 360, 45))]
-        return [(render_mark("notch", size_px, outward=o), o) for o in dirs]
+        halves = range(len(NOTCH_HALVES)) if shape == "notch_edge" else (0,)
+        return [(*_render(shape, size_px, o, v), o, v) for o in dirs for v in halves]
     if shape == "template":
-        return [(_template_image(camera, size_px), None)]
-    return [(render_mark(shape, size_px, line_px=line_px), None)]
+        return [(_template_image(camera, size_px), None, None, 0)]
+    return [(render_mark(shape, size_px, line_px=line_px), None, None, 0)]
 
 
 def _template_image(camera: Camera, size_px: float) -> np.ndarray:
@@ -428,9 +444,9 @@ def _template_image(camera: Camera, size_px: float) -> np.ndarray:
     return (t - t.min()) / max(float(np.ptp(t)), 1e-6)
 
 
-def _candidates(ov_hp: np.ndarray, tpl: np.ndarray, hp_px: float) -> np.ndarray:
+def _candidates(ov_hp: np.ndarray, tpl: np.ndarray, hp_px: float, mask=None) -> np.ndarray:
     """Local maxima of the correlation: rows of (col, row, score), best first."""
-    score = match_template(ov_hp, highpass(tpl, hp_px))
+    score = match_template(ov_hp, highpass(tpl, hp_px), mask=mask)
     size = max(3, tpl.shape[0] // 2) | 1
     peak = (score >= cv2.dilate(score, np.ones((size, size), np.uint8))) & (score >= MIN_COARSE_SCORE)
     r, c = np.nonzero(peak)
@@ -448,19 +464,85 @@ def _coarse(ov: np.ndarray, camera: Camera, shape: str, mark_mm: float, s_lo: fl
     """
     n_scales = max(1, int(math.ceil(math.log(s_hi / s_lo) / math.log(SCALE_STEP))) + 1)
     scales = np.geomspace(s_lo, s_hi, n_scales)
-    cands = []
-    hp_px = _highpass_px(mark_mm * math.sqrt(s_lo * s_hi))
+    hp_px = _highpass_px(mark_mm * math.sqrt(s_lo * s_hi), shape)
     ov_hp = highpass(ov, hp_px)
+    xy = camera.fiducials_mm
+    q = np.column_stack([xy[:, 0], -xy[:, 1]])
+    pool = []
     for s in scales:
         size_px = mark_mm * s
-        for tpl, _ in _coarse_templates(shape, camera, size_px, None):
-            c = _candidates(ov_hp, tpl, hp_px)
-            cands.append(np.column_stack([c, np.full(len(c), s)]))
-    cand = _nms(np.vstack(cands), radius=0.4 * mark_mm * s_lo)[:MAX_CANDIDATES]
+        found = []
+        for tpl, mask, outward, variant in _coarse_templates(shape, camera, size_px, None):
+            c = _candidates(ov_hp, tpl, hp_px, mask)
+            angle = math.atan2(outward[1], outward[0]) if outward is not None else np.nan
+            found.append(np.column_stack([c, np.full(len(c), s), np.full(len(c), angle),
+                                          np.full(len(c), variant)]))
+        c = _nms(np.vstack(found), radius=0.4 * size_px)
+        if shape in POINT_SYMMETRIC:
+            sym = np.array([_patch_symmetry(ov, v[0], v[1], 0.55 * size_px) for v in c])
+            c = c[sym >= MIN_CANDIDATE_SYMMETRY] if len(c) else c
+        # The best few where each mark can lie at this scale (the whole pattern inside the scan).
+        for k, region in enumerate(_mark_regions(q, s, ov.shape, size_px, NOMINAL_TOLERANCE_MM * s + 3)):
+            if region is None:
+                continue
+            (c0, c1), (r0, r1) = region
+            sel = (c[:, 0] >= c0) & (c[:, 0] <= c1) & (c[:, 1] >= r0) & (c[:, 1] <= r1)
+            if shape in ("notch", "notch_edge"):
+                mark_angle = math.atan2(q[k, 1], q[k, 0])
+                sel &= np.abs(np.angle(np.exp(1j * (c[:, 4] - mark_angle)))) <= math.radians(30.0)
+            pool.append(c[sel][:PER_MARK_CANDIDATES])
+    pool = [p for p in pool if len(p)]
+    if not pool:
+        return None, {name: None for name in _DIHEDRAL}
+    cand = _nms(np.vstack(pool), radius=0.3 * mark_mm * s_lo)[:MAX_CANDIDATES]
     per = {}
     for name, G in _DIHEDRAL.items():
         per[name] = _consensus(cand, camera, G, s_lo, s_hi, mark_mm, level, shape, name)
     return per["nominal"], per
+
+
+def _mark_regions(q: np.ndarray, s: float, shape: tuple[int, int], size_px: float, margin: float):
+    """Per mark, the rectangle ``((col0, col1), (row0, row1))`` where it can lie at scale ``s``.
+
+    The whole pattern (``q``: certificate positions in the pixel frame, mm), turned
+    by up to the largest rotation, must lie inside the image; None where it cannot.
+    """
+    out = []
+    H, W = shape
+    boxes = [[] for _ in range(len(q))]
+    for deg in (-MAX_ROTATION_DEG, 0.0, MAX_ROTATION_DEG):
+        a = math.radians(deg)
+        R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+        P = s * q @ R.T
+        lo, hi = P.min(axis=0) - size_px / 2, P.max(axis=0) + size_px / 2
+        c_lo, c_hi = -lo, np.array([W - 1.0, H - 1.0]) - hi   # range of the pattern's origin
+        if np.any(c_lo > c_hi + 2 * margin):
+            continue
+        for k in range(len(q)):
+            boxes[k].append((c_lo + P[k] - margin, c_hi + P[k] + margin))
+    for b in boxes:
+        if not b:
+            out.append(None)
+            continue
+        lo = np.min([v[0] for v in b], axis=0)
+        hi = np.max([v[1] for v in b], axis=0)
+        out.append(((lo[0], hi[0]), (lo[1], hi[1])))
+    return out
+
+
+def _patch_symmetry(ov: np.ndarray, col: float, row: float, radius: float) -> float:
+    """Correlation of a patch with itself turned by 180 degrees (1 for a cross, -1 for an edge)."""
+    h = max(2, int(round(radius)))
+    c, r = int(col), int(row)
+    if r - h < 0 or c - h < 0 or r + h >= ov.shape[0] or c + h >= ov.shape[1]:
+        return 0.0
+    p = ov[r - h:r + h + 1, c - h:c + h + 1].astype(np.float64)
+    if not np.isfinite(p).all():
+        return 0.0
+    a = p - p.mean()
+    b = a[::-1, ::-1]
+    den = math.sqrt(float((a * a).sum() * (b * b).sum()))
+    return float((a * b).sum() / den) if den > 0 else 0.0
 
 
 def _nms(c: np.ndarray, radius: float) -> np.ndarray:
@@ -496,7 +578,10 @@ def _consensus(cand: np.ndarray, camera: Camera, G: np.ndarray, s_lo: float, s_h
     ang = np.degrees(np.abs(np.angle(m)))
     # Candidates found with a template much smaller or larger than the hypothesis' scale are unlikely.
     ratio = np.maximum(cand[i, 3][None, :], cand[j, 3][None, :]) / np.minimum(cand[i, 3], cand[j, 3])[None, :]
-    ok = (mag >= s_lo / 1.1) & (mag <= s_hi * 1.1) & (ang <= MAX_ROTATION_DEG) & (ratio <= 1.6)
+    # ... and so is a candidate found at a scale far from the hypothesis' own.
+    near = (np.abs(np.log(mag / cand[i, 3][None, :])) <= math.log(1.45)) & \
+        (np.abs(np.log(mag / cand[j, 3][None, :])) <= math.log(1.45))
+    ok = (mag >= s_lo / 1.1) & (mag <= s_hi * 1.1) & (ang <= MAX_ROTATION_DEG) & (ratio <= 1.6) & near
     ha, hc = np.nonzero(ok)
     if len(ha) == 0:
         return None
@@ -504,19 +589,25 @@ def _consensus(cand: np.ndarray, camera: Camera, G: np.ndarray, s_lo: float, s_h
     t = z[i[hc]] - mm_ * q[a[ha]]
     # Tolerance: nominal positions (0.6 mm), film shrinkage and scan scale differences, 3 px.
     tol = np.maximum(3.0, np.abs(mm_) * (NOMINAL_TOLERANCE_MM + 0.004 * np.abs(q).max()))
+    # Oriented marks (notches): a candidate found pointing one way cannot be a mark pointing another.
+    mark_angle = np.angle(q)
+    diff = np.abs(np.angle(np.exp(1j * (mark_angle[:, None] - cand[None, :, 4]))))
+    incompatible = np.where(np.isnan(cand[None, :, 4]), False, diff > math.radians(30.0))
     best = None
     chunk = 4096
     for s0 in range(0, len(mm_), chunk):
         sl = slice(s0, s0 + chunk)
         pred = mm_[sl, None] * q[None, :] + t[sl, None]            # (H, M)
         d = np.abs(pred[:, :, None] - z[None, None, :])             # (H, M, K)
+        d[:, incompatible] = np.inf
         nearest = d.argmin(axis=2)
         dmin = np.take_along_axis(d, nearest[:, :, None], axis=2)[:, :, 0]
         inl = dmin <= tol[sl, None]
         n_in = inl.sum(axis=1)
         # Rank: most marks found, then closest fit (relative to the tolerance), then scores.
-        quality = n_in - 0.5 * (np.where(inl, dmin / tol[sl, None], 0).sum(axis=1) / np.maximum(n_in, 1)) \
-            + 0.1 * np.where(inl, cand[nearest, 2], 0).sum(axis=1) / M
+        n_safe = np.maximum(n_in, 1)
+        quality = n_in - 0.5 * np.where(inl, dmin / tol[sl, None], 0).sum(axis=1) / n_safe \
+            + np.where(inl, cand[nearest, 2], 0).sum(axis=1) / n_safe
         h = int(np.argmax(quality))
         if best is None or quality[h] > best[0]:
             best = (float(quality[h]), s0 + h, nearest[h], inl[h])
@@ -541,9 +632,10 @@ def _consensus(cand: np.ndarray, camera: Camera, G: np.ndarray, s_lo: float, s_h
     T[:2, :2] = G @ np.diag([1.0, -1.0])
     Hmm = H @ T
     found = {fid: (float(dst[n, 0]), float(dst[n, 1])) for n, fid in enumerate(ids)}
+    variants = {fid: int(v) for fid, v in zip(ids, cand[nearest[inl], 5])}
     return CoarseSolution(level=level, shape=shape, mm_to_overview=Hmm, found=found,
                           n_candidates=len(cand), orientation=name,
-                          score=float(cand[nearest[inl], 2].sum()))
+                          score=float(cand[nearest[inl], 2].sum()), variants=variants)
 
 
 def _similarity(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -576,17 +668,22 @@ def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.n
     predicted[fid] = (float(start[0]), float(start[1]))
     shape = sol.shape
     outward = _outward_px(xy_mm, A_full)
+    mask = None
     if shape == "template":
         tpl = _template_image(camera, size_px)
+    elif shape == "notch_edge" and fid not in sol.variants:
+        # Not seen on the overview: the variant most of the other marks showed.
+        v = max(set(sol.variants.values()), key=list(sol.variants.values()).count)
+        tpl, mask = _render(shape, size_px, outward, v)
     else:
-        tpl = render_mark(shape, size_px, outward=outward)
+        tpl, mask = _render(shape, size_px, outward, sol.variants.get(fid, 0))
     half = tpl.shape[0] // 2
     r_win = int(math.ceil(half + search + 3))
     row0, col0 = int(round(start[1])) - r_win, int(round(start[0])) - r_win
     win = scan.read_window(row0, col0, 2 * r_win + 1, 2 * r_win + 1)
     if np.isnan(win).mean() > 0.6:
         return _missing(fid, start, f"{how}: the mark's window lies outside the scan")
-    score_map = match_template(win, tpl, highpass_px=_highpass_px(size_px))
+    score_map = match_template(win, tpl, highpass_px=_highpass_px(size_px, shape), mask=mask)
     yy, xx = np.mgrid[0:win.shape[0], 0:win.shape[1]]
     score_map[np.hypot(xx - r_win, yy - r_win) > search] = 0.0
     col, row, score = _peak(score_map)
@@ -601,18 +698,49 @@ def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.n
             if quality < MIN_SYMMETRY:
                 return _missing(fid, start, f"{how}: the mark is not symmetric (score {quality:.2f}): damaged?")
         else:
-            loc = refine_template(win, tpl, (col, row))
+            loc = refine_template(win, tpl, (col, row), mask=None if mask is None else mask > 0)
     except MarkFitError as exc:
         return _missing(fid, start, f"{how}: sub-pixel fit failed ({exc})")
-    if math.hypot(loc.col_px - col, loc.row_px - row) > max(2.0, 0.25 * size_px):
-        return _missing(fid, start, f"{how}: sub-pixel fit moved {math.hypot(loc.col_px - col, loc.row_px - row):.1f} px")
+    moved = math.hypot(loc.col_px - col, loc.row_px - row)
+    if moved > max(2.0, 0.25 * size_px):
+        if shape in POINT_SYMMETRIC:
+            return _missing(fid, start, f"{how}: sub-pixel fit moved {moved:.1f} px")
+        # The mark is not quite the template's shape: keep the correlation peak.
+        col, row, _ = _peak_subpixel(score_map)
+        loc = dataclasses.replace(loc, col_px=col, row_px=row, sigma_px=0.5, method="correlation-peak")
     return FiducialMark(id=fid, col_px=col0 + loc.col_px, row_px=row0 + loc.row_px, status="ok",
                         score=float(score), contrast=float(loc.contrast), sigma_px=float(loc.sigma_px))
 
 
-def _highpass_px(size_px: float) -> float:
-    """High-pass scale for correlation: keeps a mark's lines, drops the scene behind it."""
+def _highpass_px(size_px: float, shape: str | None = None) -> float:
+    """High-pass scale for correlation: keeps a mark's lines, drops the scene behind it.
+
+    A notch is one solid wedge: only the background far larger than it is removed.
+    """
+    if shape in ("notch", "notch_edge", "template"):
+        return max(3.0, 2.0 * size_px)
     return max(1.5, 0.25 * size_px)
+
+
+def _render(shape: str, size_px: float, outward, variant: int = 0):
+    """(template, mask or None) of a mark at full scale."""
+    if shape == "notch_edge":
+        return (render_mark("notch", size_px, outward=outward, half=NOTCH_HALVES[variant]),
+                notch_mask(size_px, outward))
+    return render_mark(shape, size_px, outward=outward), None
+
+
+def _peak_subpixel(score: np.ndarray) -> tuple[float, float, float]:
+    c, r, best = _peak(score)
+    ci, ri = int(c), int(r)
+    dc = _parabola(*score[ri, ci - 1:ci + 2]) if 0 < ci < score.shape[1] - 1 else 0.0
+    dr = _parabola(*score[ri - 1:ri + 2, ci]) if 0 < ri < score.shape[0] - 1 else 0.0
+    return c + dc, r + dr, best
+
+
+def _parabola(a: float, b: float, c: float) -> float:
+    den = a - 2 * b + c
+    return 0.0 if den >= 0 else float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
 
 
 def _peak(score: np.ndarray) -> tuple[float, float, float]:

@@ -35,6 +35,7 @@ __all__ = [
     "MarkFitError",
     "render_mark",
     "mark_support",
+    "notch_mask",
     "highpass",
     "match_template",
     "refine_point_symmetry",
@@ -74,7 +75,7 @@ class MarkLocation:
 # ------------------------------------------------------------------ templates
 def render_mark(shape: str, size_px: float, line_px: float | None = None,
                 outward: tuple[float, float] = (0.0, -1.0), supersample: int = 5,
-                margin: float = 0.35) -> np.ndarray:
+                margin: float = 0.35, half: str = "both") -> np.ndarray:
     """An anti-aliased template of a mark, 1 on the mark and 0 on the background.
 
     Parameters
@@ -91,6 +92,9 @@ def render_mark(shape: str, size_px: float, line_px: float | None = None,
         Sub-samples per pixel along each axis for the anti-aliasing.
     margin : float
         Background around the mark, as a fraction of ``size_px`` on each side.
+    half : {'both', 'left', 'right'}
+        Notches only: an isosceles notch (sides at 1:2), or a right-angled one
+        that has its square side on the left or the right (looking outwards).
 
     Returns
     -------
@@ -127,11 +131,30 @@ def render_mark(shape: str, size_px: float, line_px: float | None = None,
         # triangle of depth ``size`` and base ``size`` (its sides at 1:2).
         u = x * ou[0] + y * ou[1]
         v = -x * ou[1] + y * ou[0]
-        inside = (u >= 0) & (np.abs(v) <= 0.5 * u) & (u <= size_px)
+        if half == "both":
+            inside = (u >= 0) & (np.abs(v) <= 0.5 * u) & (u <= size_px)
+        else:
+            side = v if half == "left" else -v
+            inside = (u >= 0) & (side >= 0) & (side <= u) & (u <= size_px)
     else:
         raise ValueError(f"unknown mark shape {shape!r}")
     t = inside.astype(np.float32).reshape(n, k, n, k).mean(axis=(1, 3))
     return t
+
+
+def notch_mask(size_px: float, outward: tuple[float, float], margin: float = 0.35) -> np.ndarray:
+    """Template pixels on the film's side of a notch's base (for a notch cut into the film's edge).
+
+    Same layout as :func:`render_mark` for ``'notch'``; beyond the base lies the
+    outside of the frame, which may be dark, bright or not scanned at all.
+    """
+    half = int(math.ceil(size_px * (1.0 + margin))) + 1
+    n = 2 * half + 1
+    s = np.arange(n) - (n - 1) / 2.0
+    x, y = np.meshgrid(s, s)
+    ou = np.asarray(outward, dtype=float)
+    ou = ou / np.hypot(*ou)
+    return (x * ou[0] + y * ou[1] <= size_px - 0.75).astype(np.uint8)
 
 
 def mark_support(template: np.ndarray, dilate_px: float) -> np.ndarray:
@@ -146,10 +169,17 @@ def mark_support(template: np.ndarray, dilate_px: float) -> np.ndarray:
 
 # ------------------------------------------------------------------ integer search
 def _fill_nan(image: np.ndarray) -> np.ndarray:
-    """Pixels outside the scan (NaN) become the median of the real ones."""
+    """Pixels outside the scan (NaN) repeat the scan's edge (or take the median of the real ones)."""
     bad = ~np.isfinite(image)
     if not bad.any():
         return image
+    rows = np.nonzero(~bad.all(axis=1))[0]
+    cols = np.nonzero(~bad.all(axis=0))[0]
+    if len(rows) and len(cols):
+        r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+        sub = image[r0:r1, c0:c1]
+        if np.isfinite(sub).all():   # a window straddling the scan's border
+            return np.pad(sub, ((r0, image.shape[0] - r1), (c0, image.shape[1] - c1)), mode="edge")
     out = image.copy()
     out[bad] = np.median(image[~bad]) if (~bad).any() else 0.0
     return out
@@ -162,7 +192,7 @@ def highpass(image: np.ndarray, sigma_px: float) -> np.ndarray:
 
 
 def match_template(image: np.ndarray, template: np.ndarray, polarity: str = "both",
-                   highpass_px: float | None = None) -> np.ndarray:
+                   highpass_px: float | None = None, mask: np.ndarray | None = None) -> np.ndarray:
     """Normalised cross-correlation of ``template`` at every position of ``image``.
 
     Parameters
@@ -176,12 +206,14 @@ def match_template(image: np.ndarray, template: np.ndarray, polarity: str = "bot
         When given, image and template are first high-passed (:func:`highpass`)
         with this Gaussian sigma, so that scene detail behind a mark and uneven
         exposure weigh less than the mark's own lines.
+    mask : ndarray of uint8, shape (h, w), optional
+        Template pixels to compare (1) and to ignore (0).
 
     Returns
     -------
     score : ndarray, shape (H, W), float32
-        Score at each pixel when the template's central pixel lies there; zero
-        where the template would not fit inside the image.
+        Score at each pixel when the template's central pixel lies there (beyond
+        the image's border its edge pixels are repeated).
     """
     img = _fill_nan(np.asarray(image, dtype=np.float32))
     tpl = np.asarray(template, dtype=np.float32)
@@ -189,17 +221,20 @@ def match_template(image: np.ndarray, template: np.ndarray, polarity: str = "bot
         img = highpass(img, highpass_px)
         tpl = highpass(tpl, highpass_px)
     h, w = tpl.shape
-    out = np.zeros(img.shape, np.float32)
-    if img.shape[0] < h or img.shape[1] < w or np.ptp(tpl) == 0:
-        return out
-    ncc = cv2.matchTemplate(img, tpl, cv2.TM_CCOEFF_NORMED)
+    if np.ptp(tpl) == 0:
+        return np.zeros(img.shape, np.float32)
+    # Marks at the very edge of a scan (notches) are searched with the border repeated.
+    padded = cv2.copyMakeBorder(img, h // 2, h - 1 - h // 2, w // 2, w - 1 - w // 2, cv2.BORDER_REPLICATE)
+    if mask is None:
+        ncc = cv2.matchTemplate(padded, tpl, cv2.TM_CCOEFF_NORMED)
+    else:
+        ncc = cv2.matchTemplate(padded, tpl, cv2.TM_CCOEFF_NORMED, mask=mask.astype(np.float32))
     ncc = np.nan_to_num(ncc, nan=0.0, posinf=0.0, neginf=0.0)
     if polarity == "both":
         ncc = np.abs(ncc)
     elif polarity == "dark":
         ncc = -ncc
-    out[h // 2:h // 2 + ncc.shape[0], w // 2:w // 2 + ncc.shape[1]] = ncc
-    return out
+    return ncc
 
 
 def _peak_subpixel(score: np.ndarray) -> tuple[float, float, float]:
