@@ -169,3 +169,26 @@ def test_bad_inputs_raise_clear_errors():
         triangulate(v3, ctrl, method="sequential")
     with pytest.raises(TriangulationError, match="unknown method"):
         triangulate(v, ctrl, method="magic")
+
+
+def test_approximate_covariance_mode_as_documented():
+    """Big strips: single-model points keep exact covariances, the others within 60 %."""
+    sim = simulate_strip(5, 250, seed=26, own_nadir_sigma_mm=0.002)
+    v = sim["vertical"]
+    models = [triangulate_pair(v, i, i + 1) for i in range(4)]
+    exact = form_strip(models, "exact")
+    approx = form_strip(models, "approximate")
+    assert approx.covariance_mode == "approximate" and approx.notes
+    np.testing.assert_allclose(approx.xy, exact.xy, rtol=0, atol=1e-12)
+    tie = ~np.char.startswith(exact.point_id.astype(str), "nadir:")
+    var = np.einsum("nii->ni", exact.cov_xy[tie]).max(axis=1)
+    rel = np.abs(approx.cov_xy[tie] - exact.cov_xy[tie]).max(axis=(1, 2)) / var
+    single = exact.n_models[tie] == 1
+    assert single.sum() > 50
+    assert rel[single].max() < 1e-9
+    assert rel.max() < 0.6
+    ctrl = _control(sim, v, 4, 10, eligible=exact.point_id)
+    a, b = fit_ground(exact, ctrl), fit_ground(approx, ctrl)
+    # only the control weights differ: the ground coordinates agree well within their errors
+    sd = np.sqrt(np.einsum("nii->ni", a.cov_XY_m2))
+    assert np.max(np.abs(b.XY_m - a.XY_m) / sd) < 0.2
