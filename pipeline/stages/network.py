@@ -15,9 +15,9 @@ projected on the direction's normal ``n = (-y, x) / r``::
 
 The error of the nadir point itself (the covariance of the photo's own ``nadir:``
 row, e.g. from its tilts) is common to all directions of that photo; it is carried
-rigorously by two more unknowns per station, the nadir point's offset ``e`` in the
-photo, with the pseudo-observation ``e = 0`` of that covariance: the direction is
-``atan2(xy - e)``. So each station has five unknowns ``X, Y, w, e_x, e_y``.
+rigorously by two more unknowns per station, the nadir point's position ``e`` in
+the photo, observed by that row (normally ``(0, 0)``) with its covariance: the
+direction is ``atan2(xy - e)``. So each station has five unknowns ``X, Y, w, e_x, e_y``.
 
 Control points enter as weighted observations of their coordinates
 (``control_sigma_m`` per coordinate). Radial directions are independent of the
@@ -68,8 +68,10 @@ def _setup(vertical: VerticalPhotoCoordinates, min_radius_mm: float):
                                  f"(e.g. point {pid[bad[0]]!r} in image {names[img[bad[0]]]!r})")
     own = pid == np.array([NADIR_PREFIX + n for n in names])[img]
     own_cov = np.zeros((len(names), 2, 2))
+    own_xy = np.zeros((len(names), 2))
     for r in np.flatnonzero(own):
         own_cov[img[r]] = cov[r]
+        own_xy[img[r]] = xy[r]
     for i, n in enumerate(names):
         if not np.any(own & (img == i)):
             raise TriangulationError(f"image {n!r} lacks its own nadir row {NADIR_PREFIX + n!r}")
@@ -93,7 +95,7 @@ def _setup(vertical: VerticalPhotoCoordinates, min_radius_mm: float):
                                  "zero or negative variance across its radial direction")
     return dict(names=names, station_of=station_of, rows=rows, station=img[rows],
                 target_id=pid[rows], t=np.arctan2(y, x), sigma=np.sqrt(var), notes=notes,
-                xy=xy[rows], own_cov=own_cov)
+                xy=xy[rows], own_cov=own_cov, own_xy=own_xy)
 
 
 def _initial_values(obs, initial: Adjustment, pts: list[str], S: int):
@@ -251,7 +253,7 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
     cxy = np.array([[c.X_m, c.Y_m] for c in used])
     w_ctl = 1.0 / control_sigma_m ** 2
     n_unk = _K * S + 2 * P
-    e_mm = np.zeros((S, 2))          # the nadir points' offsets in their photos (unknowns)
+    e_mm = obs["own_xy"].copy()      # the nadir points in their photos (unknowns; observed: own rows)
     tiny = 1e-12 * max(float(np.max(np.einsum("nii->n", obs["own_cov"]))), 1e-6)
     W_own = np.linalg.inv(obs["own_cov"] + tiny * np.eye(2))
     sigma_eff = obs["sigma"].copy()
@@ -261,7 +263,7 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
         it = 0
         for it in range(1, max_iterations + 1):
             A, v = _design(st_xy, w_or, e_mm, pt_xy, st, tgt, obs["xy"], S, P)
-            dx = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names, e_mm, W_own)[0]
+            dx = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names, e_mm - obs["own_xy"], W_own)[0]
             ds = dx[:_K * S].reshape(S, _K)
             st_xy += ds[:, :2]
             w_or += ds[:, 2]
@@ -274,8 +276,8 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
             raise TriangulationError(f"network adjustment did not converge in {max_iterations} iterations "
                                      f"(last correction {step:.3g} m)")
         A, v = _design(st_xy, w_or, e_mm, pt_xy, st, tgt, obs["xy"], S, P)
-        _, Qss, Bmat, Npp_inv = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names, e_mm, W_own,
-                                       want_q=True)
+        _, Qss, Bmat, Npp_inv = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names,
+                                       e_mm - obs["own_xy"], W_own, want_q=True)
         cov_pts, qvv_dir = _covariances(A, Qss, Bmat, Npp_inv, st, tgt, sigma_eff, S, P, chunk_points)
         res_dir = -v            # v: computed minus observed = the residual of the observation
         red_num = qvv_dir / sigma_eff ** 2
@@ -294,7 +296,7 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
         sigma_eff = sigma_eff * factor
     res_ctl = pt_xy[ci] - cxy
     omega = float((w_dir * res_dir ** 2).sum() + w_ctl * (res_ctl ** 2).sum()
-                  + np.einsum("si,sij,sj->", e_mm, W_own, e_mm))
+                  + np.einsum("si,sij,sj->", e_mm - obs["own_xy"], W_own, e_mm - obs["own_xy"]))
     n_obs = len(res_dir) + 2 * len(used) + 2 * S      # the nadir offsets' pseudo-observations
     red = n_obs - n_unk
     if red <= 0:
@@ -325,7 +327,7 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
         "n_check": len(check),
         "station_images": list(names),
         "orientation_rad": w_or.tolist(),
-        "nadir_offset_mm": e_mm.copy(),
+        "nadir_in_photo_mm": e_mm.copy(),
         "stations_cov_XY_m2": np.array([Qs[i, :2, i, :2] for i in range(S)]),
         # per direction (large: one entry per direction)
         "directions": {
@@ -421,7 +423,8 @@ def _solve(A, misc, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names, e_mm, W_own, want
     b[cidx + 1] += -w_ctl * (pt_xy[ci, 1] - cxy[:, 1])
     ns = _K * S
     Nss = N[:ns, :ns].toarray()
-    # pseudo-observations e = 0 of the nadir offsets (covariance: the own nadir rows')
+    # pseudo-observations of the nadir points in their photos: the own nadir rows
+    # (argument e_mm here: the current value minus the observed one)
     ei = _K * np.arange(S)[:, None] + np.array([3, 4])
     Nss[ei[:, :, None], ei[:, None, :]] += W_own
     b[ei] -= np.einsum("sij,sj->si", W_own, e_mm)
