@@ -11,11 +11,10 @@ import numpy as np
 import pytest
 
 from pipeline.geometry import rotation_matrix, rot_z
-from pipeline.stages.radial import (TriangulationError, block_covariance, hallert_cofactors,
-                                    intersect_pair, pair_covariance, pair_jacobian,
-                                    triangulate_pair, _pair_plan, _pair_xy_batch,
-                                    observation_index)
-from pipeline.types import ControlPoint, VerticalPhotoCoordinates
+from pipeline.stages.radial import (TriangulationError, hallert_cofactors, intersect_pair,
+                                    pair_covariance, pair_jacobian, triangulate_pair,
+                                    _pair_xy_batch)
+from pipeline.types import VerticalPhotoCoordinates
 
 F_MM = 153.0
 HALF_FORMAT_MM = 110.0

@@ -222,8 +222,8 @@ def pair_covariance(x1_mm, y1_mm, x2_mm, y2_mm, base: float = 1.0, *,
     mu_mm : float, optional
         Standard error of one measured image coordinate, mm.
     image_base_mm : float or (2,), optional
-        ``b'`` for the cofactors; default ``x' - x''`` is not used: it is required
-        with ``mu_mm``.
+        ``b'`` (mm) for the cofactors, one value or ``(b'_left, b'_right)``;
+        required with ``mu_mm``.
     image_cov_mm2 : ndarray, shape (N, 4, 4) or (N, 2, 2, 2), optional
         Covariance of ``(x', y', x'', y'')`` per point, mm^2; shape ``(N, 2, 2, 2)``
         means the left and the right 2 x 2 blocks (uncorrelated).
@@ -472,7 +472,7 @@ def _assemble_jacobian(n: int, ncols: int, blocks) -> sp.csr_matrix:
                          shape=(2 * n, ncols))
 
 
-def block_covariance(J: sp.spmatrix, cov_mm2: np.ndarray) -> np.ndarray:  # noqa: D401
+def block_covariance(J: sp.spmatrix, cov_mm2: np.ndarray) -> np.ndarray:
     """2 x 2 diagonal blocks of ``J Sigma J^T``, ``Sigma`` = block diag of ``cov_mm2``.
 
     Parameters
