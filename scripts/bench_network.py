@@ -3,12 +3,19 @@
 Usage::
 
     python scripts/bench_network.py [--photos 100] [--points 20000] [--seed 0]
+    python scripts/bench_network.py --monte-carlo 400 [--nadir-sigma-um 8]
 
 Simulates an exact strip (vertical photos at different flying heights over
 points at different heights, 5 um image noise), gives the network the true
 values perturbed by about 2 m as initial values (as the sequential method would),
 and reports the wall time of :func:`pipeline.stages.network.adjust_network`, its
 peak traced memory (tracemalloc) and the process's peak RSS.
+
+``--monte-carlo N`` instead checks the network's propagated covariances: N full
+adjustments of a 5-photo strip (138 points) with fresh image noise (and control
+noise, and optionally nadir-point noise), the empirical covariance of every point
+against the propagated one (relative element differences, off-diagonals scaled by
+the standard errors; the sampling error of a variance is sqrt(2 / N)).
 """
 
 from __future__ import annotations
@@ -35,7 +42,11 @@ def main() -> None:
     ap.add_argument("--photos", type=int, default=100)
     ap.add_argument("--points", type=int, default=20000)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--monte-carlo", type=int, default=0, metavar="N")
+    ap.add_argument("--nadir-sigma-um", type=float, default=0.0)
     a = ap.parse_args()
+    if a.monte_carlo:
+        return monte_carlo(a.monte_carlo, a.nadir_sigma_um / 1000.0)
     width = 1400.0
     sim = simulate_strip(a.photos, a.points, seed=a.seed, width_m=width)
     v = sim["vertical"]
@@ -64,6 +75,34 @@ def main() -> None:
     print(f"  {len(net.point_id)} points, {net.extra['n_directions']} directions, "
           f"{net.extra['iterations']} iterations, sigma0 {net.sigma0:.3f} (r = {net.redundancy}), "
           f"RMS error vs truth {np.sqrt(((net.XY_m - true) ** 2).sum(axis=1).mean()):.3f} m")
+
+
+def monte_carlo(n: int, nadir_sigma_mm: float) -> None:
+    from test_radial import empirical_cov, noise_sample, with_xy
+    from test_strip import _control
+
+    sim = simulate_strip(5, 150, seed=41, noise=False, own_nadir_sigma_mm=nadir_sigma_mm)
+    v = sim["vertical"]
+    ctrl = _control(sim, v, 4, 1)
+    ref = adjust_network(v, ctrl, control_sigma_m=0.05)
+    rng = np.random.default_rng(1)
+    out = []
+    t0 = time.perf_counter()
+    for _ in range(n):
+        e = noise_sample(rng, v.cov_mm2, 1)[0]
+        c2 = [ControlPoint(c.id, c.X_m + rng.normal(0, 0.05), c.Y_m + rng.normal(0, 0.05), None, c.role)
+              for c in ctrl]
+        adj = adjust_network(with_xy(v, v.xy_mm + e), c2, initial=ref, control_sigma_m=0.05)
+        if not np.array_equal(adj.point_id, ref.point_id):
+            raise RuntimeError("a sample changed the set of adjusted points")
+        out.append(adj.XY_m)
+    emp = empirical_cov(np.array(out))
+    s = np.sqrt(np.einsum("nii->ni", ref.cov_XY_m2))
+    rel = np.abs(emp - ref.cov_XY_m2) / (s[:, :, None] * s[:, None, :])
+    print(f"network Monte Carlo, {n} adjustments ({time.perf_counter() - t0:.0f} s), "
+          f"{len(ref.point_id)} points, nadir sigma {1000 * nadir_sigma_mm:.0f} um: relative element "
+          f"difference median {np.median(rel):.3f}, 95th percentile {np.percentile(rel, 95):.3f}, "
+          f"max {rel.max():.3f} (sampling error of a variance {np.sqrt(2 / n):.3f})")
 
 
 if __name__ == "__main__":
