@@ -119,3 +119,35 @@ def test_debug_image(tmp_path):
     triangulate(v, ctrl, method="network", debug_dir=tmp_path)
     img = cv2.imread(str(tmp_path / "strip_debug.png"))
     assert img is not None and img.shape[1] == 1600 and img.std() > 5
+
+
+def test_through_the_tilt_stage_exact_and_within_its_errors():
+    """Stage 4's real output (the tilt correction of analytic tilted photos) feeds the core:
+    exact without noise (conventions of the nadir rows agree), and with noise and
+    estimated tilts the errors stay within the reported standard errors."""
+    pytest.importorskip("pipeline.stages.tilt")
+    pytest.importorskip("pipeline.stages.parallax")
+    from test_parallax import SimStrip
+    from test_tilt import true_photos
+    from pipeline.stages.parallax import orient_strip, relative_orientation
+    from pipeline.stages.tilt import correct_tilts, photo_coordinates
+
+    sim = SimStrip(n_photos=4, tilt_deg=2.0, relief_m=150.0, n_per_pair=150, noise_px=0.0,
+                   ctrl_noise_px=0.0, seed=25)
+    pc = photo_coordinates(sim.obs, sim.ios, sim.camera)
+    v = correct_tilts(pc, true_photos(sim), sim.camera, include_orientation_uncertainty=False)
+    for method in ("sequential", "network"):
+        adj = triangulate(v, sim.control, method=method)
+        true = np.array([sim.points[p][:2] for p in adj.point_id])
+        assert len(adj.point_id) > 300
+        assert np.max(np.abs(adj.XY_m - true)) < 1e-6
+    sim = SimStrip(n_photos=4, tilt_deg=2.0, relief_m=150.0, n_per_pair=150, seed=25)
+    pc = photo_coordinates(sim.obs, sim.ios, sim.camera)
+    so = orient_strip(pc, [relative_orientation(pc, k, k + 1) for k in range(3)], sim.control)
+    v = correct_tilts(pc, so.photos, sim.camera)
+    adj = triangulate(v, sim.control)
+    d = adj.XY_m - np.array([sim.points[p][:2] for p in adj.point_id])
+    z = np.einsum("ni,nij,nj->n", d, np.linalg.inv(adj.cov_XY_m2), d)
+    print(f"through stage 4: RMS error {np.sqrt((d ** 2).sum(1).mean()):.3f} m, mean z^2/2 "
+          f"{z.mean() / 2:.2f}, sigma0 {adj.sigma0:.2f}")
+    assert np.sqrt(z.max()) < 5 and adj.sigma0 < 1.5
