@@ -327,6 +327,23 @@ def test_two_photo_strip_and_collinear_control():
     assert any("nearly on a line" in n for n in so.notes)
 
 
+def test_control_precision_enters_the_standard_errors():
+    # control coordinates off by 0.5 m (a map-derived control): with their sigma given,
+    # the errors of phi/omega stay within 3 reported sigmas; held as exact, the notes say
+    # they disagree with the images
+    sim = SimStrip(n_photos=3, n_per_pair=800, seed=41)
+    rng = np.random.default_rng(1)
+    ctrl = [ControlPoint(c.id, c.X_m + rng.normal(0, .5), c.Y_m + rng.normal(0, .5),
+                         c.Z_m + rng.normal(0, .5), c.role) for c in sim.control]
+    coords = photo_coordinates(sim.obs, sim.ios, sim.camera)
+    ros = [relative_orientation(coords, k, k + 1) for k in range(2)]
+    so = orient_strip(coords, ros, ctrl, control_sigma_m=0.5)
+    _check_strip(sim, so, 3e-3)
+    so0 = orient_strip(coords, ros, ctrl, control_sigma_m=0.0)
+    assert any("disagree with the images" in n for n in so0.notes)
+    assert so0.photos[0].sigma_omega_rad < so.photos[0].sigma_omega_rad / 3
+
+
 def test_strip_rejects_mismatched_relative_orientations(nominal):
     sim, coords, ros = nominal
     with pytest.raises(ValueError, match="relative orientation"):

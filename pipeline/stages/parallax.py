@@ -47,6 +47,7 @@ RO_PARAMETERS = ("by", "bz", "omega", "phi", "kappa")
 
 _REJECT_K = 4.0      # blunder threshold, in robust standard deviations of the normalised y-parallax
 _HUBER_K = 2.0       # Huber's constant for the robust iterations
+DEFAULT_CONTROL_SIGMA_M = 0.05  # same default as the radial core's control (X, Y); also used for Z
 _MIN_CONTROL_SPREAD = 0.05  # control nearer to a line than this cannot level the strip
 
 
@@ -439,7 +440,8 @@ def _similarity_3d(src: np.ndarray, dst: np.ndarray):
 
 
 def orient_strip(coords: PhotoCoordinates, ros: list[RelativeOrientation],
-                 control: list[ControlPoint], *, debug_dir: Path | None = None) -> StripOrientation:
+                 control: list[ControlPoint], *, control_sigma_m: float = DEFAULT_CONTROL_SIGMA_M,
+                 debug_dir: Path | None = None) -> StripOrientation:
     """Absolute tilts of every photo of the strip.
 
     Parameters
@@ -451,6 +453,10 @@ def orient_strip(coords: PhotoCoordinates, ros: list[RelativeOrientation],
     control : list of ControlPoint
         Control and check points; only ``role == 'control'`` points with a height
         and measured in at least two photos level the strip.
+    control_sigma_m : float
+        Standard error of each control coordinate (X, Y, Z), metres, in the joint
+        adjustment (0 holds them exact). The contract gives none; the default is
+        the radial core's default for X and Y.
     debug_dir : Path, optional
         Where to draw the strip model and the residuals of the final adjustment.
 
@@ -538,7 +544,8 @@ def orient_strip(coords: PhotoCoordinates, ros: list[RelativeOrientation],
 
     # -- final joint adjustment of all rotations and centres
     try:
-        ba = _bundle(coords, use, Rs, Cs, pid, XYZ, fixed, free_datum=(levelling != "control"))
+        ba = _bundle(coords, use, Rs, Cs, pid, XYZ, fixed, free_datum=(levelling != "control"),
+                     control_sigma_m=control_sigma_m)
     except np.linalg.LinAlgError:
         raise ValueError(f"orient_strip: the joint adjustment of {images[0]} .. {images[-1]} is "
                          "singular (a photo without enough points?)") from None
@@ -686,12 +693,14 @@ def _dR(w, p, k):
     return (d(w, 0) @ rot_y(p) @ rot_z(k), rot_x(w) @ d(p, 1) @ rot_z(k), rot_x(w) @ rot_y(p) @ d(k, 2))
 
 
-def _bundle(coords, use, Rs, Cs, pid, XYZ, fixed: dict, free_datum: bool, max_iter: int = 15):
+def _bundle(coords, use, Rs, Cs, pid, XYZ, fixed: dict, free_datum: bool, control_sigma_m: float = 0.0,
+            max_iter: int = 15):
     """Bundle adjustment of the strip with the Schur complement (points eliminated).
 
     Unknowns: omega, phi, kappa, X, Y, Z per photo and the coordinates of every
-    point not in ``fixed`` (control points with heights, held at their ground
-    coordinates). With ``free_datum`` the first photo's six elements and the
+    point. The points in ``fixed`` (control points with heights) are observed at
+    their ground coordinates with ``control_sigma_m`` in X, Y and Z (held when it is
+    0). With ``free_datum`` the first photo's six elements and the
     largest component of the second centre are held (the strip model's datum).
     Observations: the ideal photo coordinates with their 2 x 2 covariances.
     Returns the refined R, C, points, and the covariance of each photo's
@@ -706,10 +715,14 @@ def _bundle(coords, use, Rs, Cs, pid, XYZ, fixed: dict, free_datum: bool, max_it
     obs = coords.xy_mm[rows]
     Wt = np.linalg.inv(coords.cov_mm2[rows])
     is_fixed = np.zeros(len(pid), bool)
+    has_prior = np.zeros(len(pid), bool)
     X = XYZ.copy()
+    X0 = np.zeros_like(X)
     for p, xyz in fixed.items():
-        is_fixed[idx[p]] = True
+        (has_prior if control_sigma_m > 0 else is_fixed)[idx[p]] = True
         X[idx[p]] = xyz
+        X0[idx[p]] = xyz
+    w_prior = 1.0 / control_sigma_m ** 2 if control_sigma_m > 0 else 0.0
     ang = np.array([rotation_angles(R) for R in Rs])
     C = Cs.copy()
     held = np.zeros(6 * n_cam, bool)
@@ -755,12 +768,14 @@ def _bundle(coords, use, Rs, Cs, pid, XYZ, fixed: dict, free_datum: bool, max_it
             V = np.zeros((len(pid), 3, 3))
             np.add.at(V, pt, np.swapaxes(Jp, 1, 2) @ WJp)
             V[is_fixed] = np.eye(3)
+            V[has_prior] += w_prior * np.eye(3)
             Wcp = np.swapaxes(Jc, 1, 2) @ WJp               # (M, 6, 3)
             rr = np.where(a[:, None], r, 0.0)
             gc = np.zeros((n_cam, 6))
             np.add.at(gc, cam, np.einsum("nji,nj->ni", WJc, rr))
             gp = np.zeros((len(pid), 3))
             np.add.at(gp, pt, np.einsum("nji,nj->ni", WJp, rr))
+            gp[has_prior] += w_prior * (X0[has_prior] - X[has_prior])
             Vinv = np.linalg.inv(V + 1e-12 * np.eye(3))
             Y = Wcp @ Vinv[pt]                              # (M, 6, 3)
             S = np.zeros((n_cam, n_cam, 6, 6))
@@ -795,26 +810,47 @@ def _bundle(coords, use, Rs, Cs, pid, XYZ, fixed: dict, free_datum: bool, max_it
                 break
         R, d, q, r = residuals()
         chi = np.einsum("ni,nij,nj->n", r, Wt, r)
+        chi_prior = w_prior * float(np.sum((X0[has_prior] - X[has_prior]) ** 2))
         n_unk = int((~held).sum()) + 3 * int((~is_fixed).sum())
-        dof = 2 * int(active.sum()) - n_unk
-        sigma0 = float(np.sqrt(np.sum(chi[active]) / max(dof, 1)))
+        dof = 2 * int(active.sum()) + 3 * int(has_prior.sum()) - n_unk
+        sigma0 = float(np.sqrt((np.sum(chi[active]) + chi_prior) / max(dof, 1)))
         if rnd == 0:
-            bad = active & (np.sqrt(chi) > 5.0 * max(sigma0, 1e-300))
+            # the control points' own observations are the datum: never dropped, but named
+            ctl = (is_fixed | has_prior)[pt]
+            far = active & ctl & (np.sqrt(chi) > 5.0 * max(sigma0, 1e-300))
+            if np.any(far):
+                names_far = sorted(set(pid[pt[far]].tolist()))
+                notes.append(f"control points {names_far} disagree with the images by more than 5 sigma "
+                             f"(largest {np.sqrt(chi[far].max()):.1f}); check their coordinates and measurements")
+            bad = active & ~ctl & (np.sqrt(chi) > 5.0 * max(sigma0, 1e-300))
             if not np.any(bad):
                 break
             n_rej = int(bad.sum())
             active = active & ~bad
             notes.append(f"joint adjustment: {n_rej} image observations rejected beyond 5 sigma")
+    if has_prior.any():
+        dev = np.linalg.norm(X[has_prior] - X0[has_prior], axis=1)
+        off = dev > 5.0 * control_sigma_m * max(sigma0, 1.0)
+        if np.any(off):
+            notes.append("control points " + ", ".join(f"{p} ({d:.2f} m)" for p, d in
+                                                       zip(pid[has_prior][off], dev[off]))
+                         + f" moved by more than 5 x their {control_sigma_m:g} m in the joint "
+                           "adjustment: check their coordinates and measurements")
     Q = np.zeros((6 * n_cam, 6 * n_cam))
     free = ~held
-    Q[np.ix_(free, free)] = np.linalg.inv(Sfull[np.ix_(free, free)])
+    Sf = Sfull[np.ix_(free, free)]
+    dscale = 1.0 / np.sqrt(np.abs(np.diag(Sf)) + 1e-300)
+    if np.linalg.cond(Sf * dscale[:, None] * dscale[None, :]) > 1e12:
+        raise np.linalg.LinAlgError("reduced normal equations ill-conditioned")
+    Q[np.ix_(free, free)] = np.linalg.inv(Sf)
     cov = sigma0 ** 2 * Q
     angle_cov = np.array([cov[6 * c:6 * c + 3, 6 * c:6 * c + 3] for c in range(n_cam)])
     R = np.array([rotation_matrix(*a) for a in ang])
     notes.append(f"joint adjustment of the strip: sigma0 {sigma0:.3f}, {int(active.sum())} image "
                  f"observations, {int((~is_fixed).sum())} points"
                  + (f", {int(is_fixed.sum())} control points held" if is_fixed.any() else
-                    "; datum: first photo and the first base's length held"))
+                    f", {int(has_prior.sum())} control points observed at {control_sigma_m:g} m"
+                    if has_prior.any() else "; datum: first photo and the first base's length held"))
     return {"R": R, "C": C, "XYZ": X, "angle_cov": angle_cov, "sigma0": sigma0,
             "iterations": it, "n_rejected": n_rej, "n_obs": int(active.sum()), "notes": notes}
 
