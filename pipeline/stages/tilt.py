@@ -193,6 +193,10 @@ def correct_tilts(coords: PhotoCoordinates, photos, camera: Camera, *,
     if names != tuple(coords.images):
         raise ValueError(f"correct_tilts: orientations are for {names}, the coordinates for "
                          f"{tuple(coords.images)}")
+    for p in photos:
+        vals = (p.omega_rad, p.phi_rad, p.kappa_rad, p.sigma_omega_rad, p.sigma_phi_rad)
+        if not all(np.isfinite(vals)):
+            raise ValueError(f"correct_tilts: the orientation of {p.image} is not finite: {vals}")
     f = float(camera.focal_mm)
     n_img = len(photos)
     T = [rot_z(p.kappa_rad).T @ p.rotation() for p in photos]
