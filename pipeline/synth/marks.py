@@ -24,7 +24,7 @@ def edge_coverage(u, half: float, sigma: float):
     """``|u| <= half`` blurred by ``sigma`` for ``half >> sigma`` (the frame of the format):
     only pixels within 6 sigma of the edge evaluate the error function."""
     z = (half - np.abs(u)) / sigma
-    out = (z > 0).astype(float)
+    out = (z > 0).astype(z.dtype)
     band = np.abs(z) < 6
     out[band] = ndtr(z[band])
     return out

@@ -87,16 +87,23 @@ class HeightGrid:
         self.values = np.ascontiguousarray(values, dtype=np.float64)
         ny, nx = self.values.shape
         self._flat = self.values.ravel()
+        self._flat32 = self._flat.astype(np.float32)
         self._nx, self._ny = nx, ny
 
     def _cells(self, X, Y):
-        fx = np.clip((np.asarray(X, float) - self.x0_m) / self.cell_m, 0.0, self._nx - 1.0)
-        fy = np.clip((np.asarray(Y, float) - self.y0_m) / self.cell_m, 0.0, self._ny - 1.0)
+        # float32 input is evaluated in float32 (the renderer's working precision,
+        # ~1e-4 m here); anything else in float64 (the truth)
+        X, Y = np.asarray(X), np.asarray(Y)
+        f32 = X.dtype == np.float32 and Y.dtype == np.float32
+        if not f32:
+            X, Y = X.astype(float, copy=False), Y.astype(float, copy=False)
+        fx = np.clip((X - self.x0_m) / self.cell_m, 0.0, self._nx - 1.0)
+        fy = np.clip((Y - self.y0_m) / self.cell_m, 0.0, self._ny - 1.0)
         ix = np.minimum(fx.astype(np.int64), self._nx - 2)
         iy = np.minimum(fy.astype(np.int64), self._ny - 2)
-        tx, ty = fx - ix, fy - iy
+        tx, ty = fx - ix.astype(fx.dtype), fy - iy.astype(fy.dtype)
         i00 = iy * self._nx + ix
-        v = self._flat
+        v = self._flat32 if f32 else self._flat
         return tx, ty, v[i00], v[i00 + 1], v[i00 + self._nx], v[i00 + self._nx + 1]
 
     def height(self, X, Y) -> np.ndarray:
@@ -150,62 +157,65 @@ def cast_rays(heights: HeightGrid, centre_m: np.ndarray, dirs: np.ndarray, z_sta
 
 
 def cast_ray_components(heights: HeightGrid, centre_m, dx, dy, dz, z_start=None,
-                        tol_m: float = 1e-9, max_iter: int = 60, sample_check: int = 0):
+                        tol_m: float = 1e-9, max_iter: int = 60):
     """Ray casting on arrays of any shape: returns ``X, Y, Z`` of the intersections.
 
     Newton's method on ``g(Z) = h(X(Z), Y(Z)) - Z`` along each ray. ``g`` falls
     monotonically when the terrain slope times the ray's tangent stays below 1
     (the renderer's terrains are built so), so the root is unique and Newton
     converges from any start; the derivative is bounded away from 0 as a safeguard.
-
-    With ``sample_check = k > 0`` and a good ``z_start`` (the renderer's, from a
-    finer lattice of exact solutions), one Newton step is taken for every ray and
-    the misclosure is then evaluated on every k-th ray only; when any of those
-    exceeds ``tol_m / 2`` the full iteration runs on all rays.
+    Each ray stops as soon as its own misclosure is below ``tol_m``, so a ray's
+    result never depends on the other rays it is cast with (the renderer's bytes do
+    not depend on its block size). The working precision is that of ``dz``
+    (float32 in the renderer, float64 for the truth).
 
     Raises
     ------
     RuntimeError
         When some ray has not converged (terrain too steep for the view angle).
     """
-    C = np.asarray(centre_m, float)
-    if sample_check and z_start is not None:
-        kx, ky = dx / dz, dy / dz
-        Z = np.array(z_start, dtype=float).reshape(np.shape(dz))
-        X = C[0] + (Z - C[2]) * kx
-        Y = C[1] + (Z - C[2]) * ky
-        h, gx, gy = heights.height_and_gradient(X, Y)
-        Z -= (h - Z) / np.minimum(gx * kx + gy * ky - 1.0, -0.1)
-        X = C[0] + (Z - C[2]) * kx
-        Y = C[1] + (Z - C[2]) * ky
-        sl = (slice(None, None, sample_check),) * np.ndim(Z)
-        if np.max(np.abs(heights.height(X[sl], Y[sl]) - Z[sl]), initial=0.0) < tol_m / 2:
-            return X, Y, Z
-        z_start = Z
-    if np.any(dz >= 0):
+    C = [float(v) for v in centre_m]   # Python floats keep the rays' precision
+    dt = np.result_type(dz, np.float32)
+    shape = np.shape(dz)
+    kx = (np.asarray(dx, dt) / dz).reshape(-1)
+    ky = (np.asarray(dy, dt) / dz).reshape(-1)
+    if np.any(np.asarray(dz) >= 0):
         raise ValueError("a ray does not point downwards")
-    kx, ky = dx / dz, dy / dz
     z0, z1 = heights.z_range
     if z_start is None:
-        Z = np.full(np.shape(dz), 0.5 * (z0 + z1))
+        Z = np.full(kx.shape, 0.5 * (z0 + z1), dtype=dt)
     else:
-        Z = np.array(z_start, dtype=float).reshape(np.shape(dz))
+        Z = np.array(z_start, dtype=dt).reshape(-1)
+    X = C[0] + (Z - C[2]) * kx
+    Y = C[1] + (Z - C[2]) * ky
+    idx = None                      # rays still iterating (None: all)
     for _ in range(max_iter):
-        X = C[0] + (Z - C[2]) * kx
-        Y = C[1] + (Z - C[2]) * ky
-        h, gx, gy = heights.height_and_gradient(X, Y)
-        g = h - Z
-        worst = float(np.max(np.abs(g), initial=0.0))
-        if worst < tol_m:
-            break
-        dg = np.minimum(gx * kx + gy * ky - 1.0, -0.1)
-        Z -= g / dg
+        if idx is None:
+            h, gx, gy = heights.height_and_gradient(X, Y)
+            g = h - Z
+            bad = np.abs(g) >= tol_m
+            if not bad.any():
+                break
+            idx = np.nonzero(bad)[0]
+            g, gx, gy = g[idx], gx[idx], gy[idx]
+        else:
+            h, gx, gy = heights.height_and_gradient(X[idx], Y[idx])
+            g = h - Z[idx]
+            keep = np.abs(g) >= tol_m
+            if not keep.any():
+                break
+            idx, g, gx, gy = idx[keep], g[keep], gx[keep], gy[keep]
+        k_x, k_y = kx[idx], ky[idx]
+        Zi = Z[idx] - g / np.minimum(gx * k_x + gy * k_y - 1.0, -0.1)
+        Z[idx] = Zi
+        X[idx] = C[0] + (Zi - C[2]) * k_x
+        Y[idx] = C[1] + (Zi - C[2]) * k_y
     else:
+        worst = float(np.max(np.abs(g)))
         if worst > 1e3 * tol_m:
-            bad = int(np.sum(np.abs(g) >= tol_m))
-            raise RuntimeError(f"ray casting did not converge for {bad} rays "
+            raise RuntimeError(f"ray casting did not converge for {len(idx)} rays "
                                f"(max misclosure {worst:.3g} m)")
-    return X, Y, Z
+    return X.reshape(shape), Y.reshape(shape), Z.reshape(shape)
 
 
 def project_to_film(camera, photo: Photo, XYZ: np.ndarray) -> np.ndarray:

@@ -136,6 +136,7 @@ class _ScanRenderer:
         scale = np.ones_like(r_rec)
         scale[1:] = (ideal[1:, 0] - pp[0]) / r_rec[1:]
         self._scale_tab = np.append(scale, scale[-1])
+        self._scale_tab32 = self._scale_tab.astype(np.float32)
         self.strip = (mk.data_strip_raster(_rng(seed, index, 7), index + 1, case.format_mm,
                                            0.8 * (case.film_width_mm - case.format_mm) / 2)
                       if case.data_strip else None)
@@ -166,7 +167,7 @@ class _ScanRenderer:
         Z = self._z_coarse
 
         def split(p, n_nodes):
-            f = np.clip(p / self._zc_step + 1.0, 0, n_nodes - 1.000001)
+            f = np.clip(np.asarray(p, float) / self._zc_step + 1.0, 0, n_nodes - 1.000001)
             i = f.astype(int)
             return i, (f - i)
 
@@ -178,24 +179,23 @@ class _ScanRenderer:
     # -- film coordinates and the ground ------------------------------------
     def _undistort(self, x, y):
         """Recorded film mm to ideal coordinates about the principal point (arrays)."""
-        pp = self.camera.principal_point_mm
+        pp = [float(v) for v in self.camera.principal_point_mm]
         dx, dy = x - pp[0], y - pp[1]
         f = np.hypot(dx, dy) / self._dr
-        i = f.astype(np.int64)
-        t = f - i
-        tab = self._scale_tab
+        i = f.astype(np.int32)
+        t = f - i.astype(f.dtype)
+        tab = self._scale_tab32 if f.dtype == np.float32 else self._scale_tab
         s = tab[i] * (1 - t) + tab[i + 1] * t
         return dx * s, dy * s
 
     def _ground(self, x, y, rows, cols):
         """Ground reflectance and ground X, Y at film positions ``x, y`` (2-D, clipped to the format)."""
         ix, iy = self._undistort(x, y)
-        R = self.photo.R
-        f = self.camera.focal_mm
-        d = [R[k, 0] * ix + R[k, 1] * iy - R[k, 2] * f for k in range(3)]
+        R = [[float(v) for v in row] for row in self.photo.R]
+        f = float(self.camera.focal_mm)
+        d = [R[k][0] * ix + R[k][1] * iy - R[k][2] * f for k in range(3)]
         X, Y, _ = cast_ray_components(self.heights, self.photo.center_m, d[0], d[1], d[2],
-                                      z_start=self._z_block(rows, cols), tol_m=1e-3,
-                                      sample_check=7)
+                                      z_start=self._z_block(rows, cols).astype(ix.dtype), tol_m=1e-3)
         tc, tr = self.texture.texel(X, Y)
         rho = _remap(self.texture.image, tc.ravel(), tr.ravel(), cv2.BORDER_REFLECT)
         # detail below the raster (periodic tile, two scales so no period shows)
@@ -206,20 +206,22 @@ class _ScanRenderer:
         d1 = _remap(self.tile, Xf / ds, Yf / ds, cv2.BORDER_WRAP)
         d2 = _remap(self.tile, Yf / (2.3 * ds) + 17.0, Xf / (2.3 * ds) + 5.0, cv2.BORDER_WRAP)
         rho = rho * (1 + self.case.texture_contrast * (0.035 * d1 + 0.03 * d2))
-        return rho.reshape(X.shape).astype(np.float64), X, Y
+        return rho.reshape(X.shape), X, Y
 
     # -- one block -----------------------------------------------------------
     def block(self, r0: int, r1: int) -> np.ndarray:
-        """Digital numbers (float64, unquantised) of rows ``[r0, r1)``."""
+        """Digital numbers (float32, unquantised) of rows ``[r0, r1)``."""
         case, n = self.case, self.n
         h = self.halo
-        rows = np.arange(r0 - h, r1 + h, dtype=float)[:, None]
-        cols = np.arange(n, dtype=float)[None, :]
-        A = self.H_p2f
-        # explicit affine arithmetic: small matmuls on millions of rows hit BLAS threading
-        film = np.empty((len(rows), n, 2))
-        film[..., 0] = A[0, 0] * cols + A[0, 1] * rows + A[0, 2]
-        film[..., 1] = A[1, 0] * cols + A[1, 1] * rows + A[1, 2]
+        # Working precision float32 (film mm to ~1e-5 mm, ground to ~5e-4 m: far below a
+        # pixel); explicit affine arithmetic, as small matmuls on millions of rows hit
+        # BLAS threading. Python floats keep numpy from promoting to float64.
+        rows = np.arange(r0 - h, r1 + h, dtype=np.float32)[:, None]
+        cols = np.arange(n, dtype=np.float32)[None, :]
+        A = [[float(v) for v in row] for row in self.H_p2f]
+        film = np.empty((len(rows), n, 2), np.float32)
+        film[..., 0] = A[0][0] * cols + A[0][1] * rows + A[0][2]
+        film[..., 1] = A[1][0] * cols + A[1][1] * rows + A[1][2]
         x, y = film[..., 0], film[..., 1]
         half = case.format_mm / 2
         pix_mm = case.pixel_mm
@@ -234,7 +236,8 @@ class _ScanRenderer:
                                    borderType=cv2.BORDER_REFLECT)
         T = rho
         if case.vignetting > 0:
-            r2 = (x - self.camera.principal_point_mm[0]) ** 2 + (y - self.camera.principal_point_mm[1]) ** 2
+            pp = [float(v) for v in self.camera.principal_point_mm]
+            r2 = (x - pp[0]) ** 2 + (y - pp[1]) ** 2
             cos4 = (case.focal_mm ** 2 / (case.focal_mm ** 2 + r2)) ** 2
             T = T * (1 - case.vignetting + case.vignetting * cos4)
         fmt = mk.edge_coverage(x, half, sig_mm) * mk.edge_coverage(y, half, sig_mm)
@@ -247,7 +250,7 @@ class _ScanRenderer:
         T = T[h:h + (r1 - r0)]
         dn = self.maxdn * np.clip(T, 0, 1) ** (1.0 / case.gamma)
         if case.grain_dn > 0:
-            dn += self._grain(r0, r1) * case.grain_dn * (self.maxdn / 255.0)
+            dn += (self._grain(r0, r1) * (case.grain_dn * self.maxdn / 255.0)).astype(dn.dtype)
         return dn
 
     def _margin(self, x, y, sig_mm):
