@@ -114,6 +114,15 @@ CASES: dict[str, StripCase] = {
         mark_layout="corner+side", bigtiff=True, tiff_tile_px=512, bit_depth=16,
         block_rows=256, grain_blur_px=1.0, lens_blur_px=1.0, scanner_blur_px=0.8,
         target_size_px=15.0),
+    # variants for particular stages (3 photos keep them quick to render)
+    "rotated": StripCase(
+        name="rotated", n_photos=3, scan_rotation_deg=10.0, scan_offset_px=60.0,
+        scan_film_mm=262.0, film_width_mm=250.0, mark_layout="corner+side",
+        mark_shape="circle_cross"),
+    "notch": StripCase(
+        name="notch", n_photos=3, mark_shape="notch", mark_layout="side", mark_size_mm=4.0,
+        camera_fiducial_error_mm=0.01),
+    "rgb": StripCase(name="rgb", n_photos=3, rgb=True, file_format="jpg", mark_shape="ring"),
 }
 
 
