@@ -14,9 +14,11 @@ from test_radial import simulate_strip
 from test_strip import _control
 
 
-@pytest.mark.parametrize("n_photos,seed", [(4, 31), (7, 32), (10, 33)])
-def test_network_not_worse_than_sequential_and_sigma0_consistent(n_photos, seed):
-    sim = simulate_strip(n_photos, 60 * n_photos, seed=seed, tilt=True)
+@pytest.mark.parametrize("n_photos,seed,own_mm", [(4, 31, 0.0), (7, 32, 0.0), (10, 33, 0.0),
+                                                  (6, 38, 0.010)])
+def test_network_not_worse_than_sequential_and_sigma0_consistent(n_photos, seed, own_mm):
+    """own_mm: standard error of each photo's own nadir point (common to all its directions)."""
+    sim = simulate_strip(n_photos, 60 * n_photos, seed=seed, tilt=True, own_nadir_sigma_mm=own_mm)
     v = sim["vertical"]
     rng = np.random.default_rng(seed)
     sc = 0.05
@@ -25,7 +27,7 @@ def test_network_not_worse_than_sequential_and_sigma0_consistent(n_photos, seed)
     seq_rmse, net_rmse = net.extra["sequential_check_rmse_m"], net.extra["check_rmse_m"]
     chi2 = net.sigma0 ** 2 * net.redundancy
     lo, hi = stats.chi2.ppf([0.005, 0.995], net.redundancy)
-    print(f"{n_photos} photos: check RMSE sequential {seq_rmse:.3f} m, network {net_rmse:.3f} m; "
+    print(f"{n_photos} photos (nadir sigma {1000 * own_mm:.0f} um): check RMSE sequential {seq_rmse:.3f} m, network {net_rmse:.3f} m; "
           f"network sigma0 {net.sigma0:.3f} (r = {net.redundancy}, chi2 {chi2:.1f} in [{lo:.1f}, {hi:.1f}])")
     assert net.method == "network" and net.extra["n_check"] >= 30
     assert net_rmse <= seq_rmse
@@ -50,7 +52,9 @@ def test_network_exact_without_noise_and_agrees_with_its_covariance():
 
 
 def test_blunder_is_reported():
-    sim = simulate_strip(5, 300, seed=35)
+    # 75 % overlap: points in four photos, so a blunder can be told from its neighbours
+    # (a point in three photos has one redundant direction: its w-values are equal)
+    sim = simulate_strip(6, 300, seed=35, base_m=450.0)
     v = sim["vertical"]
     ctrl = _control(sim, v, 5, 10)
     xy = v.xy_mm.copy()
@@ -58,7 +62,9 @@ def test_blunder_is_reported():
     clean = adjust_network(v, ctrl, control_sigma_m=0.05)
     assert clean.extra["n_blunders"] == 0
     assert np.sum(clean.extra["directions"]["redundancy"]) <= clean.redundancy + 1e-6
-    red = np.where(clean.extra["directions"]["image"] == "002", clean.extra["directions"]["redundancy"], 0)
+    dirs = clean.extra["directions"]
+    red = np.where((dirs["image"] == "002") & ~np.char.startswith(dirs["id"].astype(str), "nadir:"),
+                   dirs["redundancy"], 0)
     pid = clean.extra["directions"]["id"][np.argmax(red)]
     row = np.flatnonzero((v.image_index == 2) & (v.point_id == pid))[0]
     r = np.hypot(*xy[row])
@@ -70,6 +76,17 @@ def test_blunder_is_reported():
     assert top["id"] == v.point_id[row] and top["image"] == "002"
     assert abs(top["standardised"]) > 10
     assert any("standardised residual" in n for n in net.notes)
+    # the robust re-weighting takes the blunder out: the point moves back to the clean solution
+    rob = adjust_network(vb, ctrl, control_sigma_m=0.05, robust=True)
+    k = np.flatnonzero((rob.extra["directions"]["id"] == pid) & (rob.extra["directions"]["image"] == "002"))
+    assert rob.extra["directions"]["robust_sigma_factor"][k[0]] > 3
+    j = {p: i for i, p in enumerate(clean.point_id)}[pid]
+    d_plain = np.hypot(*(net.XY_m[j] - clean.XY_m[j]))
+    d_rob = np.hypot(*(rob.XY_m[j] - clean.XY_m[j]))
+    s_pt = np.sqrt(np.trace(rob.cov_XY_m2[j]))
+    print(f"blundered point: plain {d_plain:.3f} m, robust {d_rob:.3f} m from the clean solution "
+          f"(its standard error {s_pt:.3f} m)")
+    assert d_rob < 0.5 * d_plain and d_rob < 2 * s_pt
 
 
 def test_network_bad_inputs():
