@@ -275,3 +275,32 @@ def test_hard_case_renders_small(render):
     px = np.array([[250.0, 250.0], [60.0, 60.0], [440.0, 440.0]])
     g = truth.pixel_to_ground(1, px)
     np.testing.assert_allclose(truth.project(1, g), px, atol=1e-6)
+
+
+def test_big_case_block_path_small(tmp_path):
+    """The big case's path (tiled 16-bit BigTIFF written block by block) at a small size."""
+    d = render_case("big", tmp_path, seed=0, n_photos=1, scan_size_px=600, scan_pixel_um=420.0,
+                    target_size_px=5.0, grain_dn=0.0)
+    truth = load_truth(d)
+    path = d / "scans" / truth.images[0]
+    with tifffile.TiffFile(path) as tf:
+        page = tf.pages[0]
+        assert tf.is_bigtiff and page.is_tiled and page.dtype == np.uint16
+        img = page.asarray()
+    assert len(truth.fiducials_px[0]) == 8
+    for c, r in truth.fiducials_px[0].values():
+        cc, rr = _centroid(img, c, r, int(np.ceil(0.75 * 3.0 / 0.42)), np.median)
+        assert np.hypot(cc - c, rr - r) < 0.1  # a 7-px mark: a coarse check of the path
+
+
+def test_script_renders(tmp_path):
+    script = Path(__file__).resolve().parents[1] / "scripts" / "render_strip.py"
+    out = subprocess.run([sys.executable, str(script), "nominal", str(tmp_path / "s"), "--size", "300",
+                          "--photos", "2", "--set", "grain_dn=0", "--measure"],
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert "peak RSS" in out.stdout
+    assert load_truth(tmp_path / "s").case["grain_dn"] == 0
+    bad = subprocess.run([sys.executable, str(script), "nominal", str(tmp_path / "t"), "--set", "nope=1"],
+                         capture_output=True, text=True)
+    assert bad.returncode != 0 and "nope" in bad.stderr
