@@ -77,6 +77,7 @@ class StripCase:
     scanner_blur_px: float = 0.35            # Gaussian sigma of the scanner optics
     gamma: float = 0.9                       # DN = 255 * T ** (1 / gamma)
     texture_contrast: float = 1.0
+    hillshade: float = 0.5                   # fraction of directional sunlight on the relief; 0 = off
     dust: int = 0                            # number of dust specks per scan
     scratches: int = 0                       # number of scratches per scan
     data_strip: bool = True                  # text and blocks outside the format

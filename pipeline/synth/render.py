@@ -466,7 +466,7 @@ def render_strip(case: StripCase, out_dir: Path, seed: int = 0) -> Truth:
     area = (extent[1] - extent[0]) * (extent[3] - extent[2])
     res = max(case.texture_res_gsd * gsd, np.sqrt(area / case.texture_max_px),
               max(extent[1] - extent[0], extent[3] - extent[2]) / 30000.0)  # cv2.remap limit
-    texture = make_texture(_rng(seed, 2), extent, res, case.texture_contrast)
+    texture = make_texture(_rng(seed, 2), extent, res, case.texture_contrast, heights, case.hillshade)
     tile = detail_tile(_rng(seed, 3))
     points = _points(case, photos, heights, foot_w, _rng(seed, 4))
     target_side_m = case.target_size_px * gsd

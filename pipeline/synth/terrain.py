@@ -86,8 +86,14 @@ def _line_mask(shape, polylines, widths_px, shift=4):
     return m.astype(np.float32) / 255.0
 
 
-def make_texture(rng, extent_m, res_m: float, contrast: float = 1.0) -> GroundTexture:
-    """Render the ground texture over ``extent_m = (x0, x1, y0, y1)`` at ``res_m`` spacing."""
+def make_texture(rng, extent_m, res_m: float, contrast: float = 1.0, height_grid: HeightGrid | None = None,
+                 hillshade: float = 0.0) -> GroundTexture:
+    """Render the ground texture over ``extent_m = (x0, x1, y0, y1)`` at ``res_m`` spacing.
+
+    With ``height_grid`` and ``hillshade > 0`` the reflectance is modulated by the
+    Lambertian shading of the terrain under a sun from the south-west at 40 deg
+    elevation (``hillshade`` is the fraction of the light that is directional).
+    """
     x0, x1, y0, y1 = extent_m
     nc = int(np.ceil((x1 - x0) / res_m)) + 1
     nr = int(np.ceil((y1 - y0) / res_m)) + 1
@@ -229,10 +235,33 @@ def make_texture(rng, extent_m, res_m: float, contrast: float = 1.0) -> GroundTe
     # --- broad illumination / soil moisture variation --------------------
     img *= (1.0 + 0.06 * lowfreq(30.0)).astype(f32)
     img *= (1.0 + 0.12 * lowfreq(400.0)).astype(f32)
+    if height_grid is not None and hillshade > 0:
+        img *= _hillshade(height_grid, x0, y0, res_m, shape, hillshade)
     img = 0.45 + contrast * (img - 0.45)
     img = cv2.GaussianBlur(img, (0, 0), 0.5)  # band-limit before sampling
     np.clip(img, 0.02, 0.98, out=img)
     return GroundTexture(float(x0), float(y0), float(res_m), img.astype(f32))
+
+
+def _hillshade(heights: HeightGrid, x0, y0, res_m, shape, strength) -> np.ndarray:
+    gy, gx = np.gradient(heights.values, heights.cell_m)
+    az, el = np.deg2rad(225.0), np.deg2rad(40.0)      # sun from the south-west
+    sun = np.array([-np.sin(az) * np.cos(el) * -1, -np.cos(az) * np.cos(el) * -1, np.sin(el)])
+    n = np.stack([-gx, -gy, np.ones_like(gx)]) / np.sqrt(gx ** 2 + gy ** 2 + 1)
+    lam = np.clip(np.tensordot(sun, n, 1), 0, 1) / np.sin(el)   # 1 on flat ground
+    shade = (1 - strength) + strength * lam
+    # onto the texture raster: texel (r, c) at X = x0 + c res, Y = y0 + r res
+    cc = ((x0 - heights.x0_m) + res_m * np.arange(shape[1])) / heights.cell_m
+    rr = ((y0 - heights.y0_m) + res_m * np.arange(shape[0])) / heights.cell_m
+    mx = np.broadcast_to(cc.astype(np.float32)[None, :], shape)
+    my = np.broadcast_to(rr.astype(np.float32)[:, None], shape)
+    out = np.empty(shape, np.float32)
+    step = 4096   # cv2.remap's size limit
+    for c0 in range(0, shape[1], step):
+        out[:, c0:c0 + step] = cv2.remap(shade.astype(np.float32), np.ascontiguousarray(mx[:, c0:c0 + step]),
+                                         np.ascontiguousarray(my[:, c0:c0 + step]), cv2.INTER_LINEAR,
+                                         borderMode=cv2.BORDER_REPLICATE)
+    return out
 
 
 def detail_tile(rng, size: int = 1021) -> np.ndarray:
