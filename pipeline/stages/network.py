@@ -8,11 +8,16 @@ observes, in its equivalent vertical photo, the radial direction
 
     t_ij + v_ij = atan2(Y_j - Y_i, X_j - X_i) - w_i
 
-The direction's variance follows from the image covariance ``C`` of the point (plus
-that of the station's own nadir row, correlations between directions of one station
-neglected), projected on the direction's normal ``n = (-y, x) / r``::
+The direction's variance follows from the image covariance ``C`` of the point,
+projected on the direction's normal ``n = (-y, x) / r``::
 
     sigma_t^2 = n^T C n / r^2          (rad^2, r the radial distance in mm)
+
+The error of the nadir point itself (the covariance of the photo's own ``nadir:``
+row, e.g. from its tilts) is common to all directions of that photo; it is carried
+rigorously by two more unknowns per station, the nadir point's position ``e`` in
+the photo, observed by that row (normally ``(0, 0)``) with its covariance: the
+direction is ``atan2(xy - e)``. So each station has five unknowns ``X, Y, w, e_x, e_y``.
 
 Control points enter as weighted observations of their coordinates
 (``control_sigma_m`` per coordinate). Radial directions are independent of the
@@ -42,6 +47,7 @@ BLUNDER_THRESHOLD = 3.29
 """Critical value of Baarda's standardised residual (normal, two-sided 0.1 %)."""
 
 _MIN_RADIUS_MM = 1.0   # directions closer than this to the nadir point are not used
+_K = 5                 # unknowns per station: X, Y, orientation, nadir offset in the photo (x, y)
 
 
 def _wrap(a):
@@ -62,8 +68,10 @@ def _setup(vertical: VerticalPhotoCoordinates, min_radius_mm: float):
                                  f"(e.g. point {pid[bad[0]]!r} in image {names[img[bad[0]]]!r})")
     own = pid == np.array([NADIR_PREFIX + n for n in names])[img]
     own_cov = np.zeros((len(names), 2, 2))
+    own_xy = np.zeros((len(names), 2))
     for r in np.flatnonzero(own):
         own_cov[img[r]] = cov[r]
+        own_xy[img[r]] = xy[r]
     for i, n in enumerate(names):
         if not np.any(own & (img == i)):
             raise TriangulationError(f"image {n!r} lacks its own nadir row {NADIR_PREFIX + n!r}")
@@ -80,14 +88,14 @@ def _setup(vertical: VerticalPhotoCoordinates, min_radius_mm: float):
     rows = np.flatnonzero(use)
     x, y, r = xy[rows, 0], xy[rows, 1], r_mm[rows]
     n = np.column_stack([-y, x]) / r[:, None]
-    C = cov[rows] + own_cov[img[rows]]
-    var = np.einsum("ni,nij,nj->n", n, C, n) / r ** 2
+    var = np.einsum("ni,nij,nj->n", n, cov[rows], n) / r ** 2
     if np.any(var <= 0):
         bad = rows[np.flatnonzero(var <= 0)[0]]
         raise TriangulationError(f"observation of {pid[bad]!r} in image {names[img[bad]]!r} has a "
                                  "zero or negative variance across its radial direction")
     return dict(names=names, station_of=station_of, rows=rows, station=img[rows],
-                target_id=pid[rows], t=np.arctan2(y, x), sigma=np.sqrt(var), notes=notes)
+                target_id=pid[rows], t=np.arctan2(y, x), sigma=np.sqrt(var), notes=notes,
+                xy=xy[rows], own_cov=own_cov, own_xy=own_xy)
 
 
 def _initial_values(obs, initial: Adjustment, pts: list[str], S: int):
@@ -107,10 +115,11 @@ def _initial_values(obs, initial: Adjustment, pts: list[str], S: int):
 def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoint],
                    initial: Adjustment | None = None,
                    control_sigma_m: float = DEFAULT_CONTROL_SIGMA_M,
-                   max_iterations: int = 20, tolerance_m: float = 1e-6,
+                   max_iterations: int = 20, tolerance_m: float = 1e-4,
                    min_radius_mm: float = _MIN_RADIUS_MM,
                    min_angle_deg: float = 3.0,
-                   chunk_points: int = 4000) -> Adjustment:
+                   chunk_points: int = 4000, robust: bool = False,
+                   robust_rounds: int = 8) -> Adjustment:
     """Rigorous simultaneous least-squares adjustment of the strip's radial directions.
 
     Parameters
@@ -138,6 +147,14 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
         the base line seen from two photos only) are not adjusted (a note says so).
     chunk_points : int
         Points per block when computing the covariances (memory bound).
+    robust : bool
+        After the plain adjustment, re-weight (at most ``robust_rounds``
+        rounds): a direction whose standardised residual ``|w|`` exceeds
+        :data:`BLUNDER_THRESHOLD` gets its standard error multiplied by
+        ``(|w| / 3.29)^2`` per round until all fit. ``extra['directions']['robust_sigma_factor']`` holds the
+        factors; the blunder report stays that of the plain adjustment.
+    robust_rounds : int
+        Re-weighting rounds at most.
 
     Returns
     -------
@@ -174,7 +191,7 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
     P = len(pts)
     pt_index = {p: j for j, p in enumerate(pts)}
     use = is_station_target | np.isin(tid, pts)
-    for k in ("rows", "station", "target_id", "t", "sigma"):
+    for k in ("rows", "station", "target_id", "t", "sigma", "xy"):
         obs[k] = obs[k][use]
     is_station_target = is_station_target[use]
     tid = obs["target_id"]
@@ -216,7 +233,7 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
         notes.append(f"{int(weak.sum())} points with rays crossing at less than {min_angle_deg} deg "
                      f"are not adjusted (e.g. {pts[weak][:5].tolist()})")
         keep_o = is_station_target | ~weak[np.maximum(tgt - S, 0)]
-        for k in ("rows", "station", "target_id", "t", "sigma"):
+        for k in ("rows", "station", "target_id", "t", "sigma", "xy"):
             obs[k] = obs[k][keep_o]
         is_station_target, st, tid = is_station_target[keep_o], st[keep_o], tid[keep_o]
         newidx = np.cumsum(~weak) - 1
@@ -234,37 +251,62 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
                                        is_station_target)
     ci = np.array([pt_index[c.id] for c in used], dtype=int)
     cxy = np.array([[c.X_m, c.Y_m] for c in used])
-    w_dir = 1.0 / obs["sigma"] ** 2
     w_ctl = 1.0 / control_sigma_m ** 2
-    n_unk = 3 * S + 2 * P
-    it = 0
-    for it in range(1, max_iterations + 1):
-        A, v = _design(st_xy, w_or, pt_xy, st, tgt, obs["t"], S, P)
-        dx = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names)[0]
-        st_xy += dx[:3 * S].reshape(S, 3)[:, :2]
-        w_or += dx[:3 * S].reshape(S, 3)[:, 2]
-        pt_xy += dx[3 * S:].reshape(P, 2)
-        step = max(np.abs(dx[:3 * S].reshape(S, 3)[:, :2]).max(), np.abs(dx[3 * S:]).max(initial=0.0))
-        if step < tolerance_m:
+    n_unk = _K * S + 2 * P
+    e_mm = obs["own_xy"].copy()      # the nadir points in their photos (unknowns; observed: own rows)
+    tiny = 1e-12 * max(float(np.max(np.einsum("nii->n", obs["own_cov"]))), 1e-6)
+    W_own = np.linalg.inv(obs["own_cov"] + tiny * np.eye(2))
+    sigma_eff = obs["sigma"].copy()
+    first_std = None
+    for rnd in range(1 + (robust_rounds if robust else 0)):
+        w_dir = 1.0 / sigma_eff ** 2
+        it = 0
+        for it in range(1, max_iterations + 1):
+            A, v = _design(st_xy, w_or, e_mm, pt_xy, st, tgt, obs["xy"], S, P)
+            dx = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names, e_mm - obs["own_xy"], W_own)[0]
+            ds = dx[:_K * S].reshape(S, _K)
+            st_xy += ds[:, :2]
+            w_or += ds[:, 2]
+            e_mm += ds[:, 3:5]
+            pt_xy += dx[_K * S:].reshape(P, 2)
+            step = max(np.abs(ds[:, :2]).max(), np.abs(dx[_K * S:]).max(initial=0.0))
+            if step < tolerance_m:
+                break
+        else:
+            raise TriangulationError(f"network adjustment did not converge in {max_iterations} iterations "
+                                     f"(last correction {step:.3g} m)")
+        A, v = _design(st_xy, w_or, e_mm, pt_xy, st, tgt, obs["xy"], S, P)
+        _, Qss, Bmat, Npp_inv = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names,
+                                       e_mm - obs["own_xy"], W_own, want_q=True)
+        cov_pts, qvv_dir = _covariances(A, Qss, Bmat, Npp_inv, st, tgt, sigma_eff, S, P, chunk_points)
+        res_dir = -v            # v: computed minus observed = the residual of the observation
+        red_num = qvv_dir / sigma_eff ** 2
+        testable = red_num > 1e-3      # a direction without redundancy cannot be tested
+        std_res = np.where(testable, res_dir / np.sqrt(np.where(testable, qvv_dir, 1.0)), 0.0)
+        if first_std is None:
+            first_std = std_res
+        if not robust:
             break
-    else:
-        raise TriangulationError(f"network adjustment did not converge in {max_iterations} iterations "
-                                 f"(last correction {step:.3g} m)")
-    A, v = _design(st_xy, w_or, pt_xy, st, tgt, obs["t"], S, P)
-    _, Qss, Bmat, Npp_inv = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names, want_q=True)
-    # v: computed minus observed direction = the residual of the observation
-    res_dir = -v
+        # re-weighting on the standardised residual (redescending: the weight falls with
+        # the fourth power of w beyond the critical value): directions beyond the
+        # critical value get their standard error inflated until they fit
+        factor = np.maximum(1.0, np.abs(std_res) / BLUNDER_THRESHOLD) ** 2
+        if np.all(factor < 1.05):
+            break
+        sigma_eff = sigma_eff * factor
     res_ctl = pt_xy[ci] - cxy
-    omega = float((w_dir * res_dir ** 2).sum() + w_ctl * (res_ctl ** 2).sum())
-    n_obs = len(res_dir) + 2 * len(used)
+    omega = float((w_dir * res_dir ** 2).sum() + w_ctl * (res_ctl ** 2).sum()
+                  + np.einsum("si,sij,sj->", e_mm - obs["own_xy"], W_own, e_mm - obs["own_xy"]))
+    n_obs = len(res_dir) + 2 * len(used) + 2 * S      # the nadir offsets' pseudo-observations
     red = n_obs - n_unk
     if red <= 0:
         notes.append("no redundancy: sigma0 is the a-priori value 1")
     sigma0 = float(np.sqrt(omega / red)) if red > 0 else 1.0
-    cov_pts, qvv_dir = _covariances(A, Qss, Bmat, Npp_inv, st, tgt, obs["sigma"], S, P, chunk_points)
-    red_num = qvv_dir / obs["sigma"] ** 2
-    testable = red_num > 1e-3      # a direction without redundancy cannot be tested
-    std_res = np.where(testable, res_dir / np.sqrt(np.where(testable, qvv_dir, 1.0)), 0.0)
+    downweighted = np.flatnonzero(sigma_eff > obs["sigma"] * 1.0001)
+    if robust and len(downweighted):
+        notes.append(f"robust adjustment: {len(downweighted)} directions down-weighted "
+                     f"(standard errors inflated up to {np.max(sigma_eff / obs['sigma']):.1f} times)")
+    std_res = first_std         # the blunder report is that of the plain adjustment
     order = np.argsort(-np.abs(std_res))
     flagged = order[np.abs(std_res[order]) > BLUNDER_THRESHOLD]
     blunders = [{"image": names[st[k]], "id": str(tid[k]), "residual_rad": float(res_dir[k]),
@@ -278,12 +320,14 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
     n_photos = np.bincount(tgt[~is_station_target] - S, minlength=P)
     chk = np.array([pt_xy[pt_index[c.id]] - (c.X_m, c.Y_m) for c in check]).reshape(-1, 2)
     rmse = float(np.sqrt((chk ** 2).sum(axis=1).mean())) if len(check) else 0.0
-    Qs = Qss.reshape(S, 3, S, 3)
+    Qs = Qss.reshape(S, _K, S, _K)
     extra = {
         "check_rmse_m": rmse,
         "check_rmse_XY_m": np.sqrt((chk ** 2).mean(axis=0)).tolist() if len(check) else [0.0, 0.0],
         "n_check": len(check),
+        "station_images": list(names),
         "orientation_rad": w_or.tolist(),
+        "nadir_in_photo_mm": e_mm.copy(),
         "stations_cov_XY_m2": np.array([Qs[i, :2, i, :2] for i in range(S)]),
         # per direction (large: one entry per direction)
         "directions": {
@@ -293,8 +337,11 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
             "sigma_rad": obs["sigma"],
             "standardised_residual": std_res,
             "redundancy": red_num,
+            "robust_sigma_factor": sigma_eff / obs["sigma"],
         },
         "n_untestable_directions": int((~testable).sum()),
+        "robust": bool(robust),
+        "n_downweighted": int(len(downweighted)),
         "blunders": blunders,
         "n_blunders": int(len(flagged)),
         "n_directions": int(len(res_dir)),
@@ -335,38 +382,52 @@ def _intersect_rays(st_xy, w_or, st, tj, t, which, is_station_target):
     return out
 
 
-def _design(st_xy, w_or, pt_xy, st, tgt, t_obs, S, P):
-    """Jacobian (sparse, n_dir x (3S + 2P)) and misclosure computed - observed."""
+def _design(st_xy, w_or, e_mm, pt_xy, st, tgt, xy_obs, S, P):
+    """Jacobian (sparse, n_dir x (5S + 2P)) and misclosure computed - observed.
+
+    The image direction is taken from the (unknown) nadir point ``e`` of its photo:
+    ``atan2(xy - e) = az - w``; the misclosure is ``az - w - atan2(xy - e)``.
+    """
     xyall = np.vstack([st_xy, pt_xy])
     d = xyall[tgt] - xyall[st]
     d2 = (d ** 2).sum(axis=1)
     az = np.arctan2(d[:, 1], d[:, 0])
-    misc = _wrap(az - w_or[st] - t_obs)
+    vxy = xy_obs - e_mm[st]
+    r2 = (vxy ** 2).sum(axis=1)
+    misc = _wrap(az - w_or[st] - np.arctan2(vxy[:, 1], vxy[:, 0]))
     gx, gy = -d[:, 1] / d2, d[:, 0] / d2          # d az / d (X_target, Y_target)
-    col_t = np.where(tgt < S, 3 * tgt, 3 * S + 2 * (tgt - S))
+    hx, hy = -vxy[:, 1] / r2, vxy[:, 0] / r2      # d misc / d e
+    col_t = np.where(tgt < S, _K * tgt, _K * S + 2 * (tgt - S))
     n = len(st)
-    rows = np.repeat(np.arange(n), 5)
-    cols = np.column_stack([3 * st, 3 * st + 1, 3 * st + 2, col_t, col_t + 1]).ravel()
-    vals = np.column_stack([-gx, -gy, -np.ones(n), gx, gy]).ravel()
-    A = sp.csr_matrix((vals, (rows, cols)), shape=(n, 3 * S + 2 * P))
-    A.a_parts = (np.column_stack([-gx, -gy, -np.ones(n)]), np.column_stack([gx, gy]))
+    rows = np.repeat(np.arange(n), 7)
+    c0 = _K * st
+    cols = np.column_stack([c0, c0 + 1, c0 + 2, c0 + 3, c0 + 4, col_t, col_t + 1]).ravel()
+    a_s = np.column_stack([-gx, -gy, -np.ones(n), hx, hy])
+    vals = np.column_stack([a_s, gx, gy]).ravel()
+    A = sp.csr_matrix((vals, (rows, cols)), shape=(n, _K * S + 2 * P))
+    A.a_parts = (a_s, np.column_stack([gx, gy]))
     return A, misc
 
 
-def _solve(A, misc, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names, want_q=False):
+def _solve(A, misc, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names, e_mm, W_own, want_q=False):
     """One Gauss-Newton step by reduction to the stations; returns dx and the pieces for Q."""
     N = (A.T @ sp.diags(w_dir) @ A).tocsr()
     b = -(A.T @ (w_dir * misc))
     # control observations of point coordinates
-    diag_add = np.zeros(3 * S + 2 * P)
-    cidx = 3 * S + 2 * ci
+    diag_add = np.zeros(_K * S + 2 * P)
+    cidx = _K * S + 2 * ci
     diag_add[cidx] += w_ctl
     diag_add[cidx + 1] += w_ctl
     N = (N + sp.diags(diag_add)).tocsr()
     b[cidx] += -w_ctl * (pt_xy[ci, 0] - cxy[:, 0])
     b[cidx + 1] += -w_ctl * (pt_xy[ci, 1] - cxy[:, 1])
-    ns = 3 * S
+    ns = _K * S
     Nss = N[:ns, :ns].toarray()
+    # pseudo-observations of the nadir points in their photos: the own nadir rows
+    # (argument e_mm here: the current value minus the observed one)
+    ei = _K * np.arange(S)[:, None] + np.array([3, 4])
+    Nss[ei[:, :, None], ei[:, None, :]] += W_own
+    b[ei] -= np.einsum("sij,sj->si", W_own, e_mm)
     Nsp = N[:ns, ns:]
     Npp = N[ns:, ns:]
     a = Npp.diagonal()[0::2]
@@ -379,7 +440,7 @@ def _solve(A, misc, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names, want_q=False):
         raise TriangulationError(f"{int(weak.sum())} points are not determined (rays nearly parallel)")
     inv = np.stack([np.stack([dd, -c], -1), np.stack([-c, a], -1)], -2) / det[:, None, None]
     Npp_inv = sp.block_diag(list(inv), format="csr") if P < 64 else _blockdiag(inv)
-    B = (Npp_inv @ Nsp.T).tocsr()                      # (2P, 3S)
+    B = (Npp_inv @ Nsp.T).tocsr()                      # (2P, 5S)
     Sred = Nss - (Nsp @ B).toarray()
     bs = b[:ns] - Nsp @ (Npp_inv @ b[ns:])
     # Cholesky of the reduced normals; a datum defect shows as a (near) zero pivot
@@ -411,11 +472,11 @@ def _blockdiag(C):
 def _covariances(A, Qss, B, Npp_inv, st, tgt, sigma, S, P, chunk):
     """Per-point 2 x 2 covariances and the redundancy part q_vv of every direction."""
     cov = Npp_inv.copy()
-    ns = 3 * S
+    ns = _K * S
     qvv = sigma ** 2
     a_s, a_t = A.a_parts       # d t / d (station X, Y, w) and d t / d (target X, Y)
-    Qs = Qss.reshape(S, 3, S, 3)
-    Qii = Qs[st, :, st, :]                                   # (n, 3, 3)
+    Qs = Qss.reshape(S, _K, S, _K)
+    Qii = Qs[st, :, st, :]                                   # (n, 5, 5)
     aQa = np.einsum("ni,nij,nj->n", a_s, Qii, a_s)
     stt = tgt < S
     if stt.any():
@@ -440,9 +501,9 @@ def _covariances(A, Qss, B, Npp_inv, st, tgt, sigma, S, P, chunk):
         cov[p0:p1, 1, 0] += off
         lo, hi = np.searchsorted(pj, [p0, p1])
         o, j = pt_obs[lo:hi], pj[lo:hi] - p0
-        cols = 3 * st[o][:, None] + np.arange(3)
+        cols = _K * st[o][:, None] + np.arange(_K)
         Qps = -np.stack([BQ[2 * j][np.arange(len(o))[:, None], cols],
-                         BQ[2 * j + 1][np.arange(len(o))[:, None], cols]], 1)   # (n, 2, 3)
+                         BQ[2 * j + 1][np.arange(len(o))[:, None], cols]], 1)   # (n, 2, 5)
         aQa[o] += (np.einsum("ni,nij,nj->n", a_t[o], cov[pj[lo:hi]], a_t[o])
                    + 2 * np.einsum("ni,nij,nj->n", a_t[o], Qps, a_s[o]))
     return cov, qvv - aQa
