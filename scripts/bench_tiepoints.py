@@ -9,8 +9,9 @@ own process so that its peak memory (max RSS) is its own.
     python scripts/bench_tiepoints.py --case big                # 11,500 px
     python scripts/bench_tiepoints.py --case-dir PATH           # an already rendered case
 
-The plain approach: full-resolution SIFT on both scans (8-bit stretch), Lowe's ratio
-test (0.8), RANSAC fundamental matrix (1 px), the inliers as tie points.
+The plain approach: full-resolution SIFT on both scans (8-bit stretch), FLANN
+matching with Lowe's ratio test (0.8), RANSAC fundamental matrix (1 px), the
+inliers as tie points.
 """
 
 from __future__ import annotations
@@ -57,7 +58,10 @@ def run_opencv(case: Path) -> dict:
     sift = cv2.SIFT_create()
     k1, d1 = sift.detectAndCompute(imgs[0], None)
     k2, d2 = sift.detectAndCompute(imgs[1], None)
-    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d1, d2, k=2)
+    # FLANN as in OpenCV's tutorial (brute force on 10^5..10^6 descriptors of a big
+    # scan would take hours).
+    flann = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 5}, {"checks": 50})
+    knn = flann.knnMatch(d1, d2, k=2)
     good = [m[0] for m in knn if len(m) == 2 and m[0].distance < 0.8 * m[1].distance]
     p = np.float64([k1[m.queryIdx].pt for m in good])
     q = np.float64([k2[m.trainIdx].pt for m in good])
