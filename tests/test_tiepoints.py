@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.scan import open_scan
+from pipeline.scan import Scan, open_scan
 from pipeline.stages.tiepoints import (MatchError, PairMatches, TiePointParams, match_pair,
                                        merge_pairs)
 from pipeline.types import InteriorOrientation, PairTiePointStats
@@ -147,9 +147,24 @@ def test_nominal_debug_images_and_pickling(nominal):
 
 
 # ------------------------------------------------------------------ other strips
-def test_grain_free_strip(render):
+def test_grain_free_strip(render, monkeypatch):
     case = render("nominal", grain_dn=0.0, n_photos=2)
-    truth, pm = match_rendered(case, 0, 1, grid_cells=24)
+    # Record every read: full resolution must come in windows, never the whole scan.
+    reads = []
+    original = Scan.read_window
+
+    def logged(self, row0, col0, rows, cols, fill=None):
+        reads.append((rows, cols, self.shape))
+        return original(self, row0, col0, rows, cols, fill)
+
+    monkeypatch.setattr(Scan, "read_window", logged)
+    truth, pm = match_rendered(case, 0, 1, grid_cells=24, tile_px=256)
+    monkeypatch.undo()
+    overview_bands = [r for r in reads if r[1] == r[2][1]]          # Scan.overview's bands
+    windows = [r for r in reads if r[1] != r[2][1]]
+    assert len(windows) > 20
+    assert max(r[0] * r[1] for r in windows) <= (256 + 150) ** 2
+    assert all(r[0] <= 2048 for r in overview_bands)
     err, cov = errors(truth, 0, 1, pm)
     rms, pred = rms_per_axis(err), predicted_per_axis(cov)
     assert rms <= 0.03, rms
