@@ -5,8 +5,8 @@ For each consecutive pair of a rendered case it prints the error of the relative
 rotation against the renderer's truth (rad, the angle of ``R_est^T R_true``) for
 
 * ``ours/ties``: :func:`pipeline.stages.parallax.relative_orientation` on tie
-  points: those of ``pipeline.stages.tiepoints.match_pair`` when that stage is
-  there and ``--ties matcher`` is asked for, otherwise a grid of ground points
+  points: with ``--ties matcher`` those of ``pipeline.stages.tiepoints.match_pair``
+  (the tie-point stage, at full resolution), otherwise a grid of ground points
   projected by the truth with ``--noise-px`` Gaussian noise (the tie-point
   stage's precision);
 * ``ours/sift``: the same function on the full-resolution SIFT matches below;
@@ -150,12 +150,20 @@ def main(argv=None) -> int:
     for k in range(len(truth.images) - 1):
         names = truth.images[k:k + 2]
         R_true = R[k].T @ R[k + 1]
-        if args.ties == "matcher":
-            from pipeline.stages.tiepoints import match_pair  # noqa: F401  (API of that stage)
-            raise SystemExit("--ties matcher: wire match_pair here once its API is fixed")
-        pa, pb = truth_ties(truth, k, args.n_grid, args.noise_px, rng)
         sub = [ios[k], ios[k + 1]]
-        co = photo_coordinates(pair_observations(names, pa, pb, args.noise_px), sub, camera)
+        if args.ties == "matcher":
+            from pipeline.scan import open_scan
+            from pipeline.stages.tiepoints import match_pair
+
+            pm = match_pair(open_scan(scans / names[0]), open_scan(scans / names[1]), sub[0], sub[1],
+                            camera, seed=args.seed)
+            obs = pair_observations(names, pm.px_left, pm.px_right, 0.0)
+            obs = Observations(obs.images, obs.point_id, obs.image_index, obs.px,
+                               np.concatenate([pm.cov_left_px, pm.cov_right_px]))
+        else:
+            pa, pb = truth_ties(truth, k, args.n_grid, args.noise_px, rng)
+            obs = pair_observations(names, pa, pb, args.noise_px)
+        co = photo_coordinates(obs, sub, camera)
         ro_t = relative_orientation(co, 0, 1)
         if args.no_opencv:
             e = rotation_error(ro_t.rotation, R_true)

@@ -71,11 +71,27 @@ def _ncc_refine(a, b, pa, pb, half=7, search=3, min_corr=0.7):
     return out, keep
 
 
-def _observations(names, pa, pb, sigma_px):
+def _observations(names, pa, pb, sigma_px, cov_a=None, cov_b=None):
     n = len(pa)
     ids = np.array([f"t{i}" for i in range(n)])
+    if cov_a is None:
+        cov = np.tile(np.eye(2) * sigma_px ** 2, (2 * n, 1, 1))
+    else:
+        cov = np.concatenate([cov_a, cov_b])
     return Observations(tuple(names), np.r_[ids, ids], np.r_[np.zeros(n, int), np.ones(n, int)],
-                        np.r_[pa, pb], np.tile(np.eye(2) * sigma_px ** 2, (2 * n, 1, 1)))
+                        np.r_[pa, pb], cov)
+
+
+def _matcher_pairs(d, names, ios, camera):
+    """The tie-point stage's matches (``match_pair``), or None while that stage is absent."""
+    try:
+        from pipeline.stages.tiepoints import match_pair
+    except ImportError:
+        return None
+    from pipeline.scan import open_scan
+
+    pm = match_pair(open_scan(d / names[0]), open_scan(d / names[1]), ios[0], ios[1], camera, seed=0)
+    return pm.px_left, pm.px_right, pm.cov_left_px, pm.cov_right_px
 
 
 def test_apollo15_pair_y_parallax_before_and_after(realdata, tmp_path):
@@ -93,9 +109,13 @@ def test_apollo15_pair_y_parallax_before_and_after(realdata, tmp_path):
     pa, pb = _sift_pairs(a, b)
     pb_ref, keep = _ncc_refine(a, b, pa, pb)
     assert keep.sum() >= 200
+    runs = {"sift": (pa, pb, 0.3, None, None), "sift+ncc": (pa[keep], pb_ref[keep], 0.2, None, None)}
+    matched = _matcher_pairs(d, names, ios, camera)
+    if matched is not None:
+        runs["tiepoints.match_pair"] = (matched[0], matched[1], None, matched[2], matched[3])
     figures = {}
-    for label, (qa, qb, s) in {"sift": (pa, pb, 0.3), "sift+ncc": (pa[keep], pb_ref[keep], 0.2)}.items():
-        coords = photo_coordinates(_observations(names, qa, qb, s), ios, camera)
+    for label, (qa, qb, s, ca, cb) in runs.items():
+        coords = photo_coordinates(_observations(names, qa, qb, s, ca, cb), ios, camera)
         ro = relative_orientation(coords, 0, 1, debug_dir=tmp_path / label)
         before = float(np.sqrt(np.mean(ro.y_parallax_before_um ** 2))) * 1e-3 / px_mm
         after = ro.y_parallax_rms_um * 1e-3 / px_mm
@@ -103,7 +123,10 @@ def test_apollo15_pair_y_parallax_before_and_after(realdata, tmp_path):
         print(f"Apollo 15 {label}: {len(ro.point_id)} points, {int((~ro.inlier).sum())} rejected, "
               f"y-parallax RMS before {before:.3f} px, after {after:.3f} px, sigma0 {ro.sigma0:.2f}, "
               f"von Gruber vs least squares {ro.von_gruber['difference_to_least_squares_rad']:.1e} rad")
-        assert after < before / 3
+        assert after < before / 3, (label, before, after)
     # with sub-pixel tie points the residual y-parallax is a small fraction of a pixel
     assert figures["sift+ncc"][3] < 0.3
+    if "tiepoints.match_pair" in figures:
+        assert figures["tiepoints.match_pair"][0] >= 200
+        assert figures["tiepoints.match_pair"][3] < 0.3
     assert (tmp_path / "sift+ncc" / "parallax_AS15-M-0114_AS15-M-0115.png").is_file()
