@@ -152,6 +152,8 @@ def test_contract_form(clean):
     truth = load_truth(clean)
     np.testing.assert_allclose(cam.fiducials_mm, truth.camera.fiducials_mm)
     assert (clean / "preview.png").is_file()
+    from pipeline.synth import make_case
+    assert truth.strip_case == make_case("nominal", **CLEAN)
 
 
 def test_deterministic_and_block_size_independent(tmp_path):

@@ -77,6 +77,7 @@ class StripCase:
     scanner_blur_px: float = 0.35            # Gaussian sigma of the scanner optics
     gamma: float = 0.9                       # DN = 255 * T ** (1 / gamma)
     texture_contrast: float = 1.0
+    exposure_var: float = 0.05               # per-photo exposure gain +- (ground image); 0 = off
     hillshade: float = 0.5                   # fraction of directional sunlight on the relief; 0 = off
     dust: int = 0                            # number of dust specks per scan
     scratches: int = 0                       # number of scratches per scan
@@ -108,7 +109,7 @@ CASES: dict[str, StripCase] = {
         kappa_max_rad=0.05, mark_shape="dot", mark_layout="corner+side",
         bit_depth=16, dust=60, scratches=6, film_shrink=(-1.2e-3, -4e-4),
         film_shear=4e-4, scan_rotation_deg=3.0, scan_offset_px=40.0, grain_dn=5.0,
-        grain_blur_px=0.8, flying_height_var_m=40.0, lateral_var_m=40.0,
+        grain_blur_px=0.8, flying_height_var_m=40.0, lateral_var_m=40.0, exposure_var=0.12,
         tiff_compression="zlib"),
     "big": StripCase(
         name="big", n_photos=2, scan_size_px=11500, scan_pixel_um=20.0,

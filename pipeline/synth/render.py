@@ -145,6 +145,7 @@ class _ScanRenderer:
         self.grain_r = int(np.ceil(4 * case.grain_blur_px)) + 1 if case.grain_blur_px > 0 else 0
         self.halo = self.lens_r + self.scan_r + 2
         self.defects = self._defects()
+        self.exposure = float(1.0 + _rng(seed, index, 98).uniform(-1, 1) * case.exposure_var)
         # the start lattice must resolve the bilinear terrain cells for Newton to need one step
         step = int(np.clip(heights.cell_m / gsd_m / 2, 2, 8))
         self._z_coarse = self._coarse_heights(step)
@@ -234,7 +235,7 @@ class _ScanRenderer:
         if case.lens_blur_px > 0:
             rho = cv2.GaussianBlur(rho, (2 * self.lens_r - 1, 2 * self.lens_r - 1), case.lens_blur_px,
                                    borderType=cv2.BORDER_REFLECT)
-        T = rho
+        T = rho * self.exposure if self.exposure != 1.0 else rho
         if case.vignetting > 0:
             pp = [float(v) for v in self.camera.principal_point_mm]
             r2 = (x - pp[0]) ** 2 + (y - pp[1]) ** 2

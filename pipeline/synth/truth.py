@@ -58,6 +58,14 @@ class Truth:
     measurements_true_px: dict = field(default_factory=dict)  # (image, id) -> (col, row)
 
     @property
+    def strip_case(self):
+        """The :class:`StripCase` used (``case`` holds it as a dict)."""
+        from pipeline.synth.cases import StripCase
+        fields = {k: (tuple(tuple(x) if isinstance(x, list) else x for x in v) if isinstance(v, list) else v)
+                  for k, v in self.case.items()}
+        return StripCase(**fields)
+
+    @property
     def film_to_pixel(self) -> list:
         return [np.linalg.inv(H) for H in self.pixel_to_film]
 
