@@ -306,3 +306,15 @@ def test_script_renders(tmp_path):
     bad = subprocess.run([sys.executable, str(script), "nominal", str(tmp_path / "t"), "--set", "nope=1"],
                          capture_output=True, text=True)
     assert bad.returncode != 0 and "nope" in bad.stderr
+
+
+def test_rgb_luminance_is_the_grey_rendering(tmp_path):
+    kw = dict(TINY, gamma=1.0, grain_dn=0.0)
+    grey = tifffile.imread(render_case("nominal", tmp_path / "g", seed=7, **kw) / "scans" / "001.tif")
+    rgb = tifffile.imread(render_case("nominal", tmp_path / "c", seed=7, rgb=True, **kw) / "scans" / "001.tif")
+    assert rgb.shape == grey.shape + (3,)
+    lum = rgb.astype(float) @ [0.299, 0.587, 0.114]
+    assert np.abs(lum - grey).max() <= 1.0
+    # and it is colour: vegetation and soil differ in hue
+    chroma = rgb[..., 1].astype(float) - rgb[..., 0]
+    assert np.percentile(chroma, 95) - np.percentile(chroma, 5) > 20

@@ -23,7 +23,7 @@ from pipeline.synth import marks as mk
 from pipeline.synth.cases import StripCase, make_case
 from pipeline.synth.model import (Photo, cast_ray_components, cast_rays, film_to_pixel_matrix, nominal_mark_positions,
                                   photo_rays)
-from pipeline.synth.terrain import detail_tile, make_heights, make_texture
+from pipeline.synth.terrain import LAND_COLOURS, detail_tile, make_heights, make_texture
 from pipeline.synth.truth import Truth
 
 __all__ = ["render_case", "render_strip"]
@@ -207,7 +207,12 @@ class _ScanRenderer:
         d1 = _remap(self.tile, Xf / ds, Yf / ds, cv2.BORDER_WRAP)
         d2 = _remap(self.tile, Yf / (2.3 * ds) + 17.0, Xf / (2.3 * ds) + 5.0, cv2.BORDER_WRAP)
         rho = rho * (1 + self.case.texture_contrast * (0.035 * d1 + 0.03 * d2))
-        return rho.reshape(X.shape), X, Y
+        if self.texture.classes is None:
+            return rho.reshape(X.shape), X, Y
+        cls = _remap(self.texture.classes, tc.ravel(), tr.ravel(), cv2.BORDER_REPLICATE,
+                     interpolation=cv2.INTER_NEAREST)
+        rgb = rho[:, None] * LAND_COLOURS[cls]
+        return rgb.reshape(X.shape + (3,)), X, Y
 
     # -- one block -----------------------------------------------------------
     def block(self, r0: int, r1: int) -> np.ndarray:
@@ -240,9 +245,9 @@ class _ScanRenderer:
             pp = [float(v) for v in self.camera.principal_point_mm]
             r2 = (x - pp[0]) ** 2 + (y - pp[1]) ** 2
             cos4 = (case.focal_mm ** 2 / (case.focal_mm ** 2 + r2)) ** 2
-            T = T * (1 - case.vignetting + case.vignetting * cos4)
-        fmt = mk.edge_coverage(x, half, sig_mm) * mk.edge_coverage(y, half, sig_mm)
-        T = T * fmt + self._margin(x, y, sig_mm) * (1 - fmt)
+            T = T * _ch(1 - case.vignetting + case.vignetting * cos4, T)
+        fmt = _ch(mk.edge_coverage(x, half, sig_mm) * mk.edge_coverage(y, half, sig_mm), T)
+        T = T * fmt + _ch(self._margin(x, y, sig_mm), T) * (1 - fmt)
         self._marks(T, film, r0 - h)
         self._apply_defects(T, r0 - h)
         if case.scanner_blur_px > 0:
@@ -251,7 +256,8 @@ class _ScanRenderer:
         T = T[h:h + (r1 - r0)]
         dn = self.maxdn * np.clip(T, 0, 1) ** (1.0 / case.gamma)
         if case.grain_dn > 0:
-            dn += (self._grain(r0, r1) * (case.grain_dn * self.maxdn / 255.0)).astype(dn.dtype)
+            # one grain for all three dye layers: the luminance grain is the grey one
+            dn += _ch((self._grain(r0, r1) * (case.grain_dn * self.maxdn / 255.0)).astype(dn.dtype), dn)
         return dn
 
     def _margin(self, x, y, sig_mm):
@@ -292,6 +298,7 @@ class _ScanRenderer:
             pad = mk.ndtr((pad_r - np.hypot(u, v)) / sig)
             cov = mk.mark_coverage(case.mark_shape, u, v, size, line, sig, (mx / nrm, my / nrm))
             win = T[ra:rb, ca:cb]
+            pad, cov = _ch(pad, win), _ch(cov, win)
             win[:] = win * (1 - pad) + FRAME_T * pad
             win[:] = win * (1 - cov) + MARK_T * cov
 
@@ -309,6 +316,7 @@ class _ScanRenderer:
             ok = np.isfinite(u)
             white, outer = mk.square_target(np.where(ok, u, 1e6), np.where(ok, v, 1e6), side, sig)
             win = rho[ra:rb, ca:cb]
+            white, outer = _ch(white, win), _ch(outer, win)
             win[:] = win * (1 - outer) + TARGET_BLACK * (outer - white) + TARGET_WHITE * white
 
     def _grain(self, r0, r1):
@@ -354,7 +362,7 @@ class _ScanRenderer:
 
     def _apply_defects(self, T, row0):
         specks, lines = self.defects
-        nr, nc = T.shape
+        nr, nc = T.shape[:2]
         for c, r, rad, val in specks:
             w = int(rad) + 3
             ra, rb = max(int(r) - w - row0, 0), min(int(r) + w + 1 - row0, nr)
@@ -364,6 +372,7 @@ class _ScanRenderer:
             yy, xx = np.mgrid[ra:rb, ca:cb]
             cov = mk.ndtr((rad - np.hypot(xx - c, yy + row0 - r)) / 0.5)
             win = T[ra:rb, ca:cb]
+            cov = _ch(cov, win)
             win[:] = win * (1 - cov) + val * cov
         for p0, p1, wid, val in lines:
             lo, hi = min(p0[1], p1[1]), max(p0[1], p1[1])
@@ -375,10 +384,16 @@ class _ScanRenderer:
             d = _seg_dist(np.stack([xx, yy + row0], -1).astype(float), p0, p1)
             cov = 0.7 * mk.ndtr((wid / 2 - d) / 0.4)
             win = T[ra:rb, ca:cb]
+            cov = _ch(cov, win)
             win[:] = win * (1 - cov) + val * cov
 
 
-def _remap(img, x, y, border, value=0.0):
+def _ch(a, like):
+    """``a`` (rows, cols) broadcast against ``like`` (rows, cols) or (rows, cols, 3)."""
+    return a[..., None] if like.ndim == 3 and a.ndim == 2 else a
+
+
+def _remap(img, x, y, border, value=0.0, interpolation=cv2.INTER_LINEAR):
     """cv2.remap at scattered points (1-D float arrays), in rows of 4096 (remap's size limit)."""
     n = len(x)
     k = 4096
@@ -386,7 +401,7 @@ def _remap(img, x, y, border, value=0.0):
     mx = np.zeros(m, np.float32)
     my = np.zeros(m, np.float32)
     mx[:n], my[:n] = x, y
-    out = cv2.remap(img, mx.reshape(-1, k), my.reshape(-1, k), cv2.INTER_LINEAR,
+    out = cv2.remap(img, mx.reshape(-1, k), my.reshape(-1, k), interpolation,
                     borderMode=border, borderValue=value)
     return out.reshape(-1)[:n]
 
@@ -401,9 +416,6 @@ def _seg_dist(p, a, b):
 def _to_samples(dn: np.ndarray, case: StripCase) -> np.ndarray:
     dt = np.uint8 if case.bit_depth == 8 else np.uint16
     q = np.clip(np.rint(dn), 0, 255 if case.bit_depth == 8 else 65535).astype(dt)
-    if case.rgb:
-        tint = np.array([1.0, 0.96, 0.86])
-        q = np.clip(np.rint(dn[..., None] * tint), 0, np.iinfo(dt).max).astype(dt)
     return q
 
 
@@ -467,7 +479,8 @@ def render_strip(case: StripCase, out_dir: Path, seed: int = 0) -> Truth:
     area = (extent[1] - extent[0]) * (extent[3] - extent[2])
     res = max(case.texture_res_gsd * gsd, np.sqrt(area / case.texture_max_px),
               max(extent[1] - extent[0], extent[3] - extent[2]) / 30000.0)  # cv2.remap limit
-    texture = make_texture(_rng(seed, 2), extent, res, case.texture_contrast, heights, case.hillshade)
+    texture = make_texture(_rng(seed, 2), extent, res, case.texture_contrast, heights, case.hillshade,
+                           classes=case.rgb)
     tile = detail_tile(_rng(seed, 3))
     points = _points(case, photos, heights, foot_w, _rng(seed, 4))
     target_side_m = case.target_size_px * gsd

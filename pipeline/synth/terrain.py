@@ -16,7 +16,13 @@ from scipy.ndimage import gaussian_filter
 
 from pipeline.synth.model import HeightGrid
 
-__all__ = ["make_heights", "GroundTexture", "make_texture"]
+__all__ = ["make_heights", "GroundTexture", "make_texture", "LAND_COLOURS"]
+
+SOIL, VEG, WATER, BUILT = 0, 1, 2, 3
+_RGB = np.array([[1.12, 1.0, 0.80], [0.80, 1.08, 0.72], [0.70, 0.92, 1.15], [1.05, 1.0, 0.97]])
+LAND_COLOURS = (_RGB / (_RGB @ [0.299, 0.587, 0.114])[:, None]).astype(np.float32)
+"""RGB factors of the land classes (soil, vegetation, water, built), each of unit
+luminance (0.299 R + 0.587 G + 0.114 B), so a colour scan's luminance is the grey scan."""
 
 
 def _octave_noise(rng, shape, sigma_px: float) -> np.ndarray:
@@ -70,6 +76,7 @@ class GroundTexture:
     y0_m: float
     res_m: float
     image: np.ndarray  # (rows, cols) float32, 0..1
+    classes: np.ndarray | None = None  # (rows, cols) uint8 land class, for colour
 
     def texel(self, X, Y):
         """Ground X, Y to (col, row) texel coordinates (float)."""
@@ -87,12 +94,14 @@ def _line_mask(shape, polylines, widths_px, shift=4):
 
 
 def make_texture(rng, extent_m, res_m: float, contrast: float = 1.0, height_grid: HeightGrid | None = None,
-                 hillshade: float = 0.0) -> GroundTexture:
+                 hillshade: float = 0.0, classes: bool = False) -> GroundTexture:
     """Render the ground texture over ``extent_m = (x0, x1, y0, y1)`` at ``res_m`` spacing.
 
     With ``height_grid`` and ``hillshade > 0`` the reflectance is modulated by the
     Lambertian shading of the terrain under a sun from the south-west at 40 deg
     elevation (``hillshade`` is the fraction of the light that is directional).
+    With ``classes`` a land-class raster (:data:`LAND_COLOURS`) is made as well,
+    for colour scans; it draws no random numbers, so the grey texture is the same.
     """
     x0, x1, y0, y1 = extent_m
     nc = int(np.ceil((x1 - x0) / res_m)) + 1
@@ -156,6 +165,7 @@ def make_texture(rng, extent_m, res_m: float, contrast: float = 1.0, height_grid
     fine, mid, crown = noise(0.6 * res_m), noise(2.5), noise(1.8)
     img = tab_b[pid] + amp_mid[pid] * mid + amp_fine[pid] * fine
     img += amp_str[pid] * np.sin(u * kx[pid] + v * ky[pid])
+    cls = np.where(np.isin(kind_t, (2, 4)), SOIL, VEG).astype(np.uint8)[pid] if classes else None
     orch = np.nonzero(kind_t[pid] == 3)
     uo, vo = u[orch], v[orch]
     tree = (np.sin(2 * np.pi * uo / 8.0) * np.sin(2 * np.pi * vo / 8.0)) > 0.55
@@ -164,6 +174,8 @@ def make_texture(rng, extent_m, res_m: float, contrast: float = 1.0, height_grid
     # hedges on some field edges (dark, with crowns)
     hedge = (edge < 2.0) & (lowfreq(150.0) > -0.3)
     img = np.where(hedge, 0.14 + 0.06 * crown, img)
+    if classes:
+        cls[hedge] = VEG
     track = (edge < 0.8) & ~hedge
     img = np.where(track, img * 0.7, img)
     del edge, hedge, track
@@ -172,10 +184,14 @@ def make_texture(rng, extent_m, res_m: float, contrast: float = 1.0, height_grid
     forest = lf > 1.15
     canopy = 0.12 + 0.07 * crown + 0.05 * (crown > 0.8) + 0.02 * mid
     img = np.where(forest, canopy, img)
+    if classes:
+        cls[forest] = VEG
     # soft forest edge: a band of scattered trees
     img = np.where((lf > 0.95) & ~forest & (crown > 1.0), 0.11, img)
     lake = lowfreq(300.0) > 1.7
     img = np.where(lake, 0.07 + 0.01 * mid, img)
+    if classes:
+        cls[lake] = WATER
     del lf, forest, canopy, lake
     # --- river and roads -------------------------------------------------
     def wiggle(n_pts, along, start, end, amp, lam):
@@ -192,6 +208,8 @@ def make_texture(rng, extent_m, res_m: float, contrast: float = 1.0, height_grid
                    np.array([L, rng.uniform(0.1, 0.9) * Wd]), 0.08 * Wd, 900.0)
     rmask = _line_mask(shape, [river], [rng.uniform(14, 28) / res_m])
     img = img * (1 - rmask) + (0.06 + 0.01 * mid) * rmask
+    if classes:
+        cls[rmask > 0.5] = WATER
     roads = [wiggle(300, L, np.array([0.0, rng.uniform(0.3, 0.7) * Wd]),
                     np.array([L, rng.uniform(0.3, 0.7) * Wd]), 0.05 * Wd, 1500.0)]
     xs = np.sort(rng.uniform(0.05, 0.95, max(3, int(L / 1200)))) * L
@@ -201,6 +219,8 @@ def make_texture(rng, extent_m, res_m: float, contrast: float = 1.0, height_grid
     widths = [9.0 / res_m] + [rng.uniform(4.0, 7.0) / res_m for _ in xs]
     road = _line_mask(shape, roads, widths)
     img = img * (1 - road) + (0.78 + 0.02 * fine) * road
+    if classes:
+        cls[road > 0.5] = BUILT
     del road, rmask
     # --- villages: buildings with shadows along the roads ----------------
     bmask = np.zeros(shape, np.float32)
@@ -221,6 +241,8 @@ def make_texture(rng, extent_m, res_m: float, contrast: float = 1.0, height_grid
                 roof = float(rng.choice([rng.uniform(0.55, 0.92), rng.uniform(0.25, 0.4)]))
                 cv2.fillPoly(img, [np.round(poly * 16).astype(np.int32)], roof,
                              lineType=cv2.LINE_AA, shift=4)
+                if classes:
+                    cv2.fillPoly(cls, [np.round(poly * 16).astype(np.int32)], BUILT, shift=4)
     del bmask
     # --- single trees and bushes in the open, with shadows --------------
     n_trees = int((x1 - x0) * (y1 - y0) / 4000.0)
@@ -232,6 +254,8 @@ def make_texture(rng, extent_m, res_m: float, contrast: float = 1.0, height_grid
         cs = (int((cx + shade[0] * rad * res_m / 3) * 16), int((cy + shade[1] * rad * res_m / 3) * 16))
         cv2.circle(img, cs, int(rad * 16), 0.06, -1, cv2.LINE_AA, 4)
         cv2.circle(img, c, int(rad * 16), float(rng.uniform(0.1, 0.22)), -1, cv2.LINE_AA, 4)
+        if classes:
+            cv2.circle(cls, c, int(rad * 16), VEG, -1, cv2.LINE_8, 4)
     # --- broad illumination / soil moisture variation --------------------
     img *= (1.0 + 0.06 * lowfreq(30.0)).astype(f32)
     img *= (1.0 + 0.12 * lowfreq(400.0)).astype(f32)
@@ -240,7 +264,7 @@ def make_texture(rng, extent_m, res_m: float, contrast: float = 1.0, height_grid
     img = 0.45 + contrast * (img - 0.45)
     img = cv2.GaussianBlur(img, (0, 0), 0.5)  # band-limit before sampling
     np.clip(img, 0.02, 0.98, out=img)
-    return GroundTexture(float(x0), float(y0), float(res_m), img.astype(f32))
+    return GroundTexture(float(x0), float(y0), float(res_m), img.astype(f32), cls)
 
 
 def _hillshade(heights: HeightGrid, x0, y0, res_m, shape, strength) -> np.ndarray:
