@@ -9,7 +9,7 @@ half-width of a uniform distribution drawn per photo (seeded).
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 __all__ = ["StripCase", "CASES", "make_case"]
 

@@ -112,7 +112,7 @@ class _ScanRenderer:
     """Renders one scan block by block (all state needed by a block, nothing more)."""
 
     def __init__(self, case, seed, index, camera, photo, H_f2p, heights, texture, tile,
-                 gsd_m, marks_px, points, target_side_m, z_mean):
+                 gsd_m, marks_px, points, target_side_m):
         self.case, self.seed, self.i = case, seed, index
         self.camera, self.photo = camera, photo
         self.H_f2p, self.H_p2f = H_f2p, np.linalg.inv(H_f2p)
@@ -121,11 +121,9 @@ class _ScanRenderer:
         self.marks_px = marks_px       # id -> (col, row, x_mm, y_mm)
         self.points = points           # id -> (col, row, X, Y)
         self.target_side_m = target_side_m
-        self.z_mean = z_mean
         n = case.scan_size_px
         self.n = n
         self.maxdn = 255.0 if case.bit_depth == 8 else 65535.0
-        # inverse distortion as a dense radial table (exact to ~1e-12 mm)
         # ideal / recorded radius on a uniform radial table (linear interpolation between
         # 4-um steps of a function that changes by micrometres over centimetres: exact
         # to ~1e-12 mm)
@@ -523,7 +521,7 @@ def render_strip(case: StripCase, out_dir: Path, seed: int = 0) -> Truth:
                 noisy = p + noise_rng.normal(0, case.measurement_noise_px, 2)
                 meas.append((name, pid, float(noisy[0]), float(noisy[1])))
         sr = _ScanRenderer(case, seed, i, true_cam, photo, H_f2p, heights, texture, tile, gsd,
-                           marks_px, vis, target_side_m, case.terrain_base_m)
+                           marks_px, vis, target_side_m)
         step = case.block_rows
         if case.tiff_tile_px > 0:
             step = max(case.tiff_tile_px, (step // case.tiff_tile_px) * case.tiff_tile_px)

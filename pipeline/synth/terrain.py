@@ -223,7 +223,6 @@ def make_texture(rng, extent_m, res_m: float, contrast: float = 1.0, height_grid
         cls[road > 0.5] = BUILT
     del road, rmask
     # --- villages: buildings with shadows along the roads ----------------
-    bmask = np.zeros(shape, np.float32)
     for pts in roads:
         for _ in range(max(1, int(len(pts) * res_m / 1500))):
             k = rng.integers(0, len(pts))
@@ -243,7 +242,6 @@ def make_texture(rng, extent_m, res_m: float, contrast: float = 1.0, height_grid
                              lineType=cv2.LINE_AA, shift=4)
                 if classes:
                     cv2.fillPoly(cls, [np.round(poly * 16).astype(np.int32)], BUILT, shift=4)
-    del bmask
     # --- single trees and bushes in the open, with shadows --------------
     n_trees = int((x1 - x0) * (y1 - y0) / 4000.0)
     centres = np.column_stack([rng.uniform(0, nc, n_trees), rng.uniform(0, nr, n_trees)])
