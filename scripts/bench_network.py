@@ -8,8 +8,8 @@ Usage::
 Simulates an exact strip (vertical photos at different flying heights over
 points at different heights, 5 um image noise), gives the network the true
 values perturbed by about 2 m as initial values (as the sequential method would),
-and reports the wall time of :func:`pipeline.stages.network.adjust_network`, its
-peak traced memory (tracemalloc) and the process's peak RSS.
+and reports the wall and CPU time of :func:`pipeline.stages.network.adjust_network`,
+then (a second run) its peak traced memory (tracemalloc) and the process's peak RSS.
 
 ``--monte-carlo N`` instead checks the network's propagated covariances: N full
 adjustments of a 5-photo strip (138 points) with fresh image noise (and control
@@ -62,15 +62,17 @@ def main() -> None:
                       np.array([]), np.zeros((0, 2)), np.array([]), np.zeros((0, 2)),
                       sim["C"][:, :2] + rng.normal(0, 2.0, (a.photos, 2)))
     print(f"{a.photos} photos, {len(present)} points, {len(v.point_id)} observations")
-    tracemalloc.start()
-    t0 = time.perf_counter()
+    # timed without tracemalloc (which slows every allocation), then again for memory
+    t0, c0 = time.perf_counter(), time.process_time()
     net = adjust_network(v, control, initial=init, control_sigma_m=0.05)
-    dt = time.perf_counter() - t0
+    dt, dc = time.perf_counter() - t0, time.process_time() - c0
+    tracemalloc.start()
+    adjust_network(v, control, initial=init, control_sigma_m=0.05)
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     true = np.array([g[p] for p in net.point_id])
-    print(f"adjust_network: {dt:.2f} s, peak traced memory {peak / 2**20:.0f} MiB, "
+    print(f"adjust_network: {dt:.2f} s wall, {dc:.2f} s CPU (all threads), peak traced memory {peak / 2**20:.0f} MiB, "
           f"peak RSS {rss:.0f} MiB")
     print(f"  {len(net.point_id)} points, {net.extra['n_directions']} directions, "
           f"{net.extra['iterations']} iterations, sigma0 {net.sigma0:.3f} (r = {net.redundancy}), "

@@ -443,22 +443,26 @@ def _solve(A, misc, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names, e_mm, W_own, want
     B = (Npp_inv @ Nsp.T).tocsr()                      # (2P, 5S)
     Sred = Nss - (Nsp @ B).toarray()
     bs = b[:ns] - Nsp @ (Npp_inv @ b[ns:])
-    # Cholesky of the reduced normals; a datum defect shows as a (near) zero pivot
+    # a datum defect shows as a (near) zero pivot
     dsc = 1.0 / np.sqrt(np.maximum(np.diag(Sred), 1e-300))
     Sn = Sred * dsc[:, None] * dsc[None, :]
-    from scipy.linalg import LinAlgError, cho_solve, cholesky
+    # LU without pivoting of the scaled, symmetric positive definite reduced normals
+    # (its pivots are those of the Cholesky factor squared); SuperLU rather than LAPACK:
+    # a dense LAPACK call on a machine shared by many processes can take seconds
+    from scipy.sparse.linalg import splu
     try:
-        L = cholesky(Sn, lower=True)
-        ok = np.min(np.diag(L)) ** 2 > 1e-13
-    except LinAlgError:
+        lu = splu(sp.csc_matrix(Sn), permc_spec="NATURAL", diag_pivot_thresh=0.0,
+                  options={"SymmetricMode": True})
+        ok = bool(np.min(lu.U.diagonal()) > 1e-13)
+    except RuntimeError:
         ok = False
     if not ok:
         raise TriangulationError("the direction network is singular: too little control to fix its "
                                  "position, scale and rotation, or photos without enough points")
-    dxs = dsc * cho_solve((L, True), dsc * bs)
+    dxs = dsc * lu.solve(dsc * bs)
     Qss = None
     if want_q:
-        Qss = dsc[:, None] * cho_solve((L, True), np.eye(len(bs))) * dsc[None, :]
+        Qss = dsc[:, None] * lu.solve(np.eye(len(bs))) * dsc[None, :]
         Qss = 0.5 * (Qss + Qss.T)
     dxp = Npp_inv @ (b[ns:] - Nsp.T @ dxs)
     return np.concatenate([dxs, dxp]), Qss, B, inv
