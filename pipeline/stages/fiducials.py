@@ -63,7 +63,9 @@ MIN_FINE_SCORE_IDENTIFIED = 0.3  # ... where the consensus has placed a candidat
 MIN_SYMMETRY = 0.5             # point-symmetry score of a fitted mark
 MAX_RMS_PX = 3.0               # residuals above this (and MAX_RMS_UM) make a fit not credible
 MAX_RMS_UM = 1000.0            # nominal certificate positions are off by up to ~0.5 mm (and more)
-NOMINAL_TOLERANCE_MM = 2.0     # how far a mark may lie from where the certificate puts it
+TOLERANCES_MM = (0.7, 2.0)     # how far a mark may lie from where the certificate puts it:
+                               # calibrated positions first, then nominal ones (off by up to ~0.5 mm)
+NOMINAL_TOLERANCE_MM = TOLERANCES_MM[-1]
 MIN_FOUND_FRACTION = 0.6       # fewer marks found than this: wrong camera file, or no marks
 WARN_RMS_PX = 1.0
 MAX_PIXEL_ANISOTROPY = 0.03    # |size_col / size_row - 1| of a credible scan
@@ -105,6 +107,7 @@ class CoarseSolution:
     orientation: str = "nominal"
     score: float = 0.0          # summed correlation of the identified candidates
     variants: dict = dataclasses.field(default_factory=dict)  # mark id -> template variant (notches)
+    tolerance_mm: float = NOMINAL_TOLERANCE_MM   # of the consensus: certificate vs. scan
 
     @property
     def px_per_mm(self) -> float:
@@ -469,6 +472,11 @@ def _coarse(ov: np.ndarray, camera: Camera, shape: str, mark_mm: float, s_lo: fl
     xy = camera.fiducials_mm
     q = np.column_stack([xy[:, 0], -xy[:, 1]])
     pool = []
+    if shape == "notch_edge":
+        cand = _edge_notch_candidates(ov, mark_mm * s_lo, mark_mm * s_hi)
+        if len(cand) < 2:
+            return None, {n: None for n in _DIHEDRAL}
+        return _consensus_all(cand, camera, s_lo, s_hi, mark_mm, level, shape)
     for s in scales:
         size_px = mark_mm * s
         found = []
@@ -477,7 +485,7 @@ def _coarse(ov: np.ndarray, camera: Camera, shape: str, mark_mm: float, s_lo: fl
             angle = math.atan2(outward[1], outward[0]) if outward is not None else np.nan
             found.append(np.column_stack([c, np.full(len(c), s), np.full(len(c), angle),
                                           np.full(len(c), variant)]))
-        c = _nms(np.vstack(found), radius=0.4 * size_px)
+        c = _nms(np.vstack(found), radius=0.4 * size_px)   # per orientation
         if shape in POINT_SYMMETRIC:
             sym = np.array([_patch_symmetry(ov, v[0], v[1], 0.55 * size_px) for v in c])
             c = c[sym >= MIN_CANDIDATE_SYMMETRY] if len(c) else c
@@ -495,10 +503,21 @@ def _coarse(ov: np.ndarray, camera: Camera, shape: str, mark_mm: float, s_lo: fl
     if not pool:
         return None, {name: None for name in _DIHEDRAL}
     cand = _nms(np.vstack(pool), radius=0.3 * mark_mm * s_lo)[:MAX_CANDIDATES]
-    per = {}
-    for name, G in _DIHEDRAL.items():
-        per[name] = _consensus(cand, camera, G, s_lo, s_hi, mark_mm, level, shape, name)
-    return per["nominal"], per
+    return _consensus_all(cand, camera, s_lo, s_hi, mark_mm, level, shape)
+
+
+def _consensus_all(cand, camera, s_lo, s_hi, mark_mm, level, shape):
+    """The consensus in every orientation, with the tight tolerance unless the loose one finds more."""
+    best = None
+    for tol_mm in TOLERANCES_MM:
+        per = {name: _consensus(cand, camera, G, s_lo, s_hi, mark_mm, level, shape, name, tol_mm)
+               for name, G in _DIHEDRAL.items()}
+        n = len(per["nominal"].found) if per["nominal"] is not None else 0
+        if best is None or n > best[0]:
+            best = (n, per)
+        if n == len(camera.fiducial_ids):
+            break
+    return best[1]["nominal"], best[1]
 
 
 def _mark_regions(q: np.ndarray, s: float, shape: tuple[int, int], size_px: float, margin: float):
@@ -546,17 +565,29 @@ def _patch_symmetry(ov: np.ndarray, col: float, row: float, radius: float) -> fl
 
 
 def _nms(c: np.ndarray, radius: float) -> np.ndarray:
-    """Keep the best candidate within ``radius`` of each other (rows sorted by score)."""
-    c = c[np.argsort(-c[:, 2])]
+    """Keep the best candidate within ``radius`` of each other (rows sorted by score).
+
+    Oriented candidates (column 4, notches) only suppress others of their orientation.
+    """
+    if len(c) == 0:
+        return c
+    c = c[np.argsort(-c[:, 2], kind="stable")]
+    angle = np.nan_to_num(c[:, 4], nan=99.0) if c.shape[1] > 4 else np.zeros(len(c))
     keep: list[int] = []
     for i in range(len(c)):
-        if all(math.hypot(c[i, 0] - c[j, 0], c[i, 1] - c[j, 1]) > radius for j in keep):
+        if not keep:
+            keep.append(i)
+            continue
+        kk = np.array(keep)
+        close = np.hypot(c[kk, 0] - c[i, 0], c[kk, 1] - c[i, 1]) <= radius
+        if not np.any(close & (np.abs(angle[kk] - angle[i]) < 1e-6)):
             keep.append(i)
     return c[keep]
 
 
 def _consensus(cand: np.ndarray, camera: Camera, G: np.ndarray, s_lo: float, s_hi: float,
-               mark_mm: float, level: int, shape: str, name: str) -> CoarseSolution | None:
+               mark_mm: float, level: int, shape: str, name: str,
+               tol_mm: float = NOMINAL_TOLERANCE_MM) -> CoarseSolution | None:
     """Similarity hypotheses from pairs of candidates and pairs of marks; the best-supported wins.
 
     Complex numbers stand for 2-D points: ``z_px = m * q + t`` with ``q`` the
@@ -577,10 +608,11 @@ def _consensus(cand: np.ndarray, camera: Camera, G: np.ndarray, s_lo: float, s_h
     mag = np.abs(m)
     ang = np.degrees(np.abs(np.angle(m)))
     # Candidates found with a template much smaller or larger than the hypothesis' scale are unlikely.
-    ratio = np.maximum(cand[i, 3][None, :], cand[j, 3][None, :]) / np.minimum(cand[i, 3], cand[j, 3])[None, :]
+    ratio = np.nan_to_num(np.maximum(cand[i, 3], cand[j, 3]) / np.minimum(cand[i, 3], cand[j, 3]), nan=1.0)[None, :]
     # ... and so is a candidate found at a scale far from the hypothesis' own.
-    near = (np.abs(np.log(mag / cand[i, 3][None, :])) <= math.log(1.45)) & \
-        (np.abs(np.log(mag / cand[j, 3][None, :])) <= math.log(1.45))
+    with np.errstate(invalid="ignore"):
+        near = ((np.abs(np.log(mag / cand[i, 3][None, :])) <= math.log(1.45)) | np.isnan(cand[i, 3])[None, :]) & \
+            ((np.abs(np.log(mag / cand[j, 3][None, :])) <= math.log(1.45)) | np.isnan(cand[j, 3])[None, :])
     ok = (mag >= s_lo / 1.1) & (mag <= s_hi * 1.1) & (ang <= MAX_ROTATION_DEG) & (ratio <= 1.6) & near
     ha, hc = np.nonzero(ok)
     if len(ha) == 0:
@@ -588,7 +620,7 @@ def _consensus(cand: np.ndarray, camera: Camera, G: np.ndarray, s_lo: float, s_h
     mm_ = m[ha, hc]
     t = z[i[hc]] - mm_ * q[a[ha]]
     # Tolerance: nominal positions (0.6 mm), film shrinkage and scan scale differences, 3 px.
-    tol = np.maximum(3.0, np.abs(mm_) * (NOMINAL_TOLERANCE_MM + 0.004 * np.abs(q).max()))
+    tol = np.maximum(3.0, np.abs(mm_) * (tol_mm + 0.004 * np.abs(q).max()))
     # Oriented marks (notches): a candidate found pointing one way cannot be a mark pointing another.
     mark_angle = np.angle(q)
     diff = np.abs(np.angle(np.exp(1j * (mark_angle[:, None] - cand[None, :, 4]))))
@@ -635,7 +667,8 @@ def _consensus(cand: np.ndarray, camera: Camera, G: np.ndarray, s_lo: float, s_h
     variants = {fid: int(v) for fid, v in zip(ids, cand[nearest[inl], 5])}
     return CoarseSolution(level=level, shape=shape, mm_to_overview=Hmm, found=found,
                           n_candidates=len(cand), orientation=name,
-                          score=float(cand[nearest[inl], 2].sum()), variants=variants)
+                          score=float(cand[nearest[inl], 2].sum()), variants=variants,
+                          tolerance_mm=tol_mm)
 
 
 def _similarity(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -662,19 +695,17 @@ def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.n
         how = "identified on the overview"
     else:
         c_ov = apply_homogeneous(sol.mm_to_overview, xy_mm[None])[0]
-        search = NOMINAL_TOLERANCE_MM * s_full + 6.0 * k    # nominal positions, deformation, coarse error
+        search = sol.tolerance_mm * s_full + 6.0 * k    # certificate errors, deformation, coarse error
         how = "predicted from the other marks"
     start = (c_ov + 0.5) * k - 0.5
     predicted[fid] = (float(start[0]), float(start[1]))
     shape = sol.shape
     outward = _outward_px(xy_mm, A_full)
     mask = None
+    if shape == "notch_edge":
+        return _fine_edge_notch(scan, fid, start, outward, size_px, search, how)
     if shape == "template":
         tpl = _template_image(camera, size_px)
-    elif shape == "notch_edge" and fid not in sol.variants:
-        # Not seen on the overview: the variant most of the other marks showed.
-        v = max(set(sol.variants.values()), key=list(sol.variants.values()).count)
-        tpl, mask = _render(shape, size_px, outward, v)
     else:
         tpl, mask = _render(shape, size_px, outward, sol.variants.get(fid, 0))
     half = tpl.shape[0] // 2
@@ -724,10 +755,109 @@ def _highpass_px(size_px: float, shape: str | None = None) -> float:
 
 def _render(shape: str, size_px: float, outward, variant: int = 0):
     """(template, mask or None) of a mark at full scale."""
-    if shape == "notch_edge":
-        return (render_mark("notch", size_px, outward=outward, half=NOTCH_HALVES[variant]),
-                notch_mask(size_px, outward))
     return render_mark(shape, size_px, outward=outward), None
+
+
+# ------------------------------------------------------------------ notches cut into the frame's edge
+_SIDES = {"top": (0.0, -1.0), "bottom": (0.0, 1.0), "left": (-1.0, 0.0), "right": (1.0, 0.0)}
+
+
+def _to_side(img: np.ndarray, side: str) -> np.ndarray:
+    """The image turned so that ``side`` is on top (rows go inwards, columns along the side)."""
+    return {"top": img, "bottom": img[::-1], "left": img.T, "right": img.T[::-1]}[side]
+
+
+def _from_side(t: float, depth: float, side: str, shape: tuple[int, int]) -> tuple[float, float]:
+    """(col, row) of the point ``t`` along ``side`` and ``depth`` inwards from it."""
+    H, W = shape
+    return {"top": (t, depth), "bottom": (t, H - 1 - depth), "left": (depth, t),
+            "right": (W - 1 - depth, t)}[side]
+
+
+def _edge_depths(img: np.ndarray, max_depth: int) -> tuple[np.ndarray, float]:
+    """How far the dark outside reaches inwards from the top edge, per column (sub-pixel)."""
+    band = np.nan_to_num(img[:max_depth].astype(np.float64), nan=0.0)
+    dark_level = float(np.percentile(band[:2], 5)) if band.shape[0] >= 2 else 0.0
+    inside_level = float(np.nanmedian(img[max_depth:3 * max_depth])) if img.shape[0] > max_depth else 255.0
+    thr = 0.5 * (dark_level + inside_level)
+    dark = band < thr
+    first_light = np.where(dark.all(axis=0), max_depth, np.argmax(~dark, axis=0))
+    # Sub-pixel: the threshold crossing between the last dark and the first light pixel.
+    cols = np.arange(band.shape[1])
+    r1 = np.clip(first_light, 1, max_depth - 1)
+    a, b = band[r1 - 1, cols], band[r1, cols]
+    frac = np.clip((thr - a) / np.where(b != a, b - a, 1.0), 0.0, 1.0)
+    depth = np.where(first_light == 0, 0.0, r1 - 1 + frac + 0.5)
+    return depth, inside_level - dark_level
+
+
+def _edge_notch_candidates(ov: np.ndarray, size_lo: float, size_hi: float,
+                           max_depth: int | None = None) -> np.ndarray:
+    """Notches cut into the frame's edge: bumps of the dark outside reaching inwards.
+
+    Rows of (col, row, score, nan, outward angle, 0) at each notch's apex. The
+    score is the bump's depth against the edge's running median, relative to a
+    notch as deep as it is wide (1 at the smallest plausible size).
+    """
+    out = []
+    for side, o in _SIDES.items():
+        img = _to_side(ov, side)
+        if max_depth is None:
+            reach = int(min(img.shape[0] // 4, 3 * size_hi + 0.05 * img.shape[0])) + 2
+        else:
+            reach = min(max_depth, img.shape[0] // 2)
+        depth, contrast = _edge_depths(img, reach)
+        if contrast <= 0:
+            continue
+        win = min(int(6 * size_hi), len(depth)) | 1
+        base = ndimage.median_filter(depth, size=win, mode="nearest")
+        bump = depth - base
+        peak = (bump == ndimage.maximum_filter(bump, size=max(3, int(size_lo)) | 1)) & \
+            (bump >= 0.4 * size_lo) & (bump <= 2.5 * size_hi)
+        for t in np.nonzero(peak)[0]:
+            # The notch's width at half its depth must be that of a notch (not a dark area).
+            half = bump > 0.5 * bump[t]
+            lo, hi = t, t
+            while lo > 0 and half[lo - 1]:
+                lo -= 1
+            while hi < len(half) - 1 and half[hi + 1]:
+                hi += 1
+            width = hi - lo + 1
+            if not (0.2 * size_lo <= width <= 1.5 * size_hi):
+                continue
+            tops = np.nonzero(depth[lo:hi + 1] >= depth[t] - 0.5)[0] + lo
+            col, row = _from_side(float(tops.mean()), float(depth[t]) - 0.5, side, ov.shape)
+            out.append((col, row, min(1.0, bump[t] / size_lo), np.nan, math.atan2(o[1], o[0]), 0.0))
+    return np.array(out, dtype=float).reshape(-1, 6)
+
+
+def _fine_edge_notch(scan: Scan, fid: str, start: np.ndarray, outward, size_px: float,
+                     search: float, how: str) -> FiducialMark:
+    """A notch in the frame's edge at full resolution: its apex from the edge's depth profile."""
+    side = max(_SIDES, key=lambda k: _SIDES[k][0] * outward[0] + _SIDES[k][1] * outward[1])
+    H, W = scan.shape
+    reach = int(math.ceil(search + 2 * size_px)) + 2
+    if side in ("top", "bottom"):
+        depth_px = int(min(H, (start[1] if side == "top" else H - 1 - start[1]) + 2 * size_px + search + 3))
+        row0 = 0 if side == "top" else H - depth_px
+        col0 = int(round(start[0])) - reach
+        win = scan.read_window(row0, col0, depth_px, 2 * reach + 1)
+    else:
+        depth_px = int(min(W, (start[0] if side == "left" else W - 1 - start[0]) + 2 * size_px + search + 3))
+        col0 = 0 if side == "left" else W - depth_px
+        row0 = int(round(start[1])) - reach
+        win = scan.read_window(row0, col0, 2 * reach + 1, depth_px)
+    cand = [c for c in _edge_notch_candidates(win, 0.7 * size_px, 1.4 * size_px,
+                                              max_depth=int(depth_px - size_px))
+            if abs(c[4] - math.atan2(*_SIDES[side][::-1])) < 1e-6]
+    if not cand:
+        return _missing(fid, start, f"{how}: no notch in the frame's edge there")
+    c = min(cand, key=lambda c: math.hypot(c[0] + col0 - start[0], c[1] + row0 - start[1]))
+    col, row = c[0] + col0, c[1] + row0
+    if math.hypot(col - start[0], row - start[1]) > search + 2:
+        return _missing(fid, start, f"{how}: the nearest notch is {math.hypot(col - start[0], row - start[1]):.0f} px away")
+    return FiducialMark(id=fid, col_px=float(col), row_px=float(row), status="ok", score=float(c[2]),
+                        contrast=float("nan"), sigma_px=0.5)
 
 
 def _peak_subpixel(score: np.ndarray) -> tuple[float, float, float]:

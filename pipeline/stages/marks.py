@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from scipy import ndimage
+from scipy.fft import irfft, next_fast_len, rfft
 
 __all__ = [
     "MarkLocation",
@@ -75,7 +76,7 @@ class MarkLocation:
 # ------------------------------------------------------------------ templates
 def render_mark(shape: str, size_px: float, line_px: float | None = None,
                 outward: tuple[float, float] = (0.0, -1.0), supersample: int = 5,
-                margin: float = 0.35, half: str = "both") -> np.ndarray:
+                margin: float = 0.35, half: str = "both", open_edge: bool = False) -> np.ndarray:
     """An anti-aliased template of a mark, 1 on the mark and 0 on the background.
 
     Parameters
@@ -95,6 +96,9 @@ def render_mark(shape: str, size_px: float, line_px: float | None = None,
     half : {'both', 'left', 'right'}
         Notches only: an isosceles notch (sides at 1:2), or a right-angled one
         that has its square side on the left or the right (looking outwards).
+    open_edge : bool
+        Notches only: the notch is cut into the film's edge, and beyond its base
+        lies what lies inside it (the dark outside of the frame).
 
     Returns
     -------
@@ -136,6 +140,8 @@ def render_mark(shape: str, size_px: float, line_px: float | None = None,
         else:
             side = v if half == "left" else -v
             inside = (u >= 0) & (side >= 0) & (side <= u) & (u <= size_px)
+        if open_edge:
+            inside |= u >= size_px
     else:
         raise ValueError(f"unknown mark shape {shape!r}")
     t = inside.astype(np.float32).reshape(n, k, n, k).mean(axis=(1, 3))
@@ -492,11 +498,12 @@ def locate_mark(window: np.ndarray, shape: str | np.ndarray | None = None,
 
     Notes
     -----
-    With ``shape=None`` the centre lies on the window's best mirror axis (vertical
-    or horizontal, by normalised mirror correlation, sub-pixel), at the strongest
-    edge along that axis (the apex of a notch, the inner edge of a side mark).
-    Both steps commute with turning the window by 180 degrees, so the same mark is
-    found whichever way the window is read.
+    With ``shape=None`` the centre lies on the window's mirror axis (sub-pixel, by
+    normalised mirror correlation; across the window's long side, or the stronger
+    of the vertical and the horizontal one in a square window), at the mean
+    position along that axis of the rows that are mirror-symmetric about it,
+    weighted by their symmetry and contrast. Every step commutes with turning the
+    window by 180 degrees, so the same mark is found whichever way it is read.
     """
     win = np.asarray(window, dtype=np.float32)
     if win.ndim == 3:
@@ -533,13 +540,13 @@ def _mirror_profile(win: np.ndarray, axis: int) -> tuple[np.ndarray, np.ndarray]
     mirror axes parallel to ``axis`` 0 (a vertical axis at column ``a``) or 1.
     """
     img = win if axis == 0 else win.T
-    img = img - img.mean()
     n = img.shape[1]
     # Row-wise autoconvolution, summed over rows: S(t) = sum I(c) I(t - c).
-    fa = np.fft.rfft(img, 2 * n, axis=1)
-    s = np.fft.irfft(fa * fa, 2 * n, axis=1).sum(axis=0)[:2 * n - 1]
-    sq = np.fft.irfft(np.fft.rfft(img ** 2, 2 * n, axis=1) * np.fft.rfft(np.ones_like(img), 2 * n, axis=1),
-                      2 * n, axis=1).sum(axis=0)[:2 * n - 1]
+    nfft = next_fast_len(2 * n - 1, real=True)
+    fa = rfft(img, nfft, axis=1)
+    s = irfft(fa * fa, nfft, axis=1).sum(axis=0)[:2 * n - 1]
+    sq = irfft(rfft(img ** 2, nfft, axis=1) * rfft(np.ones_like(img), nfft, axis=1),
+               nfft, axis=1).sum(axis=0)[:2 * n - 1]
     t = np.arange(2 * n - 1)
     # A mirror axis near the window's edge compares too few columns to mean anything.
     overlap = np.minimum(t + 1, 2 * n - 1 - t)
@@ -549,39 +556,55 @@ def _mirror_profile(win: np.ndarray, axis: int) -> tuple[np.ndarray, np.ndarray]
 
 
 def _locate_by_mirror(win: np.ndarray) -> MarkLocation:
+    # Edges, not grey levels: a flat area is mirror-symmetric about any axis.
+    sigma = max(1.0, min(win.shape) / 150.0)
+    edges = ndimage.gaussian_gradient_magnitude(win.astype(np.float64), sigma)
     best = []
     for axis in (0, 1):
-        t, sc = _mirror_profile(win, axis)
+        t, sc = _mirror_profile(edges, axis)
         i = int(np.argmax(sc))
         dt = _parabola(sc[i - 1], sc[i], sc[i + 1]) if 0 < i < len(sc) - 1 else 0.0
         best.append(((t[i] + dt) / 2.0, float(sc[i])))
     (a_col, s_col), (a_row, s_row) = best
-    # The stronger mirror axis carries the mark; along it, the strongest edge.
-    if s_col >= s_row:
-        along = _strongest_edge(win, a_col, axis=0)
-        col, row, score = a_col, along, s_col
+    H, W = win.shape
+    # A side mark's window is long along the side; its mirror axis runs across it.
+    if W > 1.3 * H:
+        vertical = True
+    elif H > 1.3 * W:
+        vertical = False
     else:
-        along = _strongest_edge(win, a_row, axis=1)
-        col, row, score = along, a_row, s_row
+        vertical = s_col >= s_row
+    if vertical:
+        col, row, score = a_col, _along_axis(win, a_col), s_col
+    else:
+        row, col, score = a_row, _along_axis(win.T, a_row), s_row
     lo, hi = np.percentile(win, [5, 95])
     return MarkLocation(float(col), float(row), score, float(hi - lo), float("nan"), "mirror-symmetry")
 
 
-def _strongest_edge(win: np.ndarray, a: float, axis: int, half_band: int = 3) -> float:
-    """Position along a mirror axis of the largest smoothed intensity step."""
-    img = win if axis == 0 else win.T
+def _along_axis(img: np.ndarray, a: float) -> float:
+    """Where along a vertical mirror axis at column ``a`` the mirror-symmetric structure lies.
+
+    Each row is weighted by how mirror-symmetric it is about ``a`` (correlation of its
+    two halves) times its contrast; the weighted mean row is returned. Scene rows are
+    not symmetric, flat rows have no contrast: the mark's rows carry the weight.
+    """
     n = img.shape[1]
-    # Average a band symmetric about the axis (interpolated so that it stays symmetric).
-    offs = np.arange(-half_band, half_band + 1, dtype=float)
-    xs = np.clip(a + offs, 0, n - 1)
+    D = int(min(a, n - 1 - a))
+    if D < 2:
+        return float((img.shape[0] - 1) / 2)
+    d = np.arange(1, D + 1, dtype=float)
     rows = np.arange(img.shape[0], dtype=float)
-    prof = ndimage.map_coordinates(img.astype(np.float64), [np.repeat(rows, len(xs)), np.tile(xs, len(rows))],
-                                   order=1, mode="nearest").reshape(len(rows), len(xs)).mean(axis=1)
-    sigma = max(1.0, img.shape[0] / 200.0)
-    g = np.abs(ndimage.gaussian_filter1d(prof, sigma, order=1, mode="nearest"))
-    margin = int(3 * sigma) + 1
-    g[:margin] = 0
-    g[-margin:] = 0
-    i = int(np.argmax(g))
-    di = _parabola(g[i - 1], g[i], g[i + 1]) if 0 < i < len(g) - 1 else 0.0
-    return float(i + di)
+    src = img.astype(np.float64)
+    R = len(rows)
+    right = ndimage.map_coordinates(src, [np.repeat(rows, D), np.tile(a + d, R)], order=1).reshape(R, D)
+    left = ndimage.map_coordinates(src, [np.repeat(rows, D), np.tile(a - d, R)], order=1).reshape(R, D)
+    both = np.concatenate([left, right], axis=1)
+    mu = both.mean(axis=1, keepdims=True)
+    l, r = left - mu, right - mu
+    den = np.sqrt((l * l).sum(axis=1) * (r * r).sum(axis=1))
+    sym = np.where(den > 0, (l * r).sum(axis=1) / np.maximum(den, 1e-12), 0.0)
+    w = np.clip(sym, 0.0, None) ** 2 * both.std(axis=1)
+    if w.sum() <= 0:
+        return float((img.shape[0] - 1) / 2)
+    return float((rows * w).sum() / w.sum())
