@@ -23,7 +23,7 @@ from pipeline.synth import marks as mk
 from pipeline.synth.cases import StripCase, make_case
 from pipeline.synth.model import (Photo, cast_ray_components, cast_rays, film_to_pixel_matrix, nominal_mark_positions,
                                   photo_rays)
-from pipeline.synth.terrain import detail_tile, make_heights, make_texture
+from pipeline.synth.terrain import LAND_COLOURS, detail_tile, make_heights, make_texture
 from pipeline.synth.truth import Truth
 
 __all__ = ["render_case", "render_strip"]
@@ -126,10 +126,17 @@ class _ScanRenderer:
         self.n = n
         self.maxdn = 255.0 if case.bit_depth == 8 else 65535.0
         # inverse distortion as a dense radial table (exact to ~1e-12 mm)
-        r_rec = np.linspace(0, 0.75 * case.format_mm * 1.5, 40001)
+        # ideal / recorded radius on a uniform radial table (linear interpolation between
+        # 4-um steps of a function that changes by micrometres over centimetres: exact
+        # to ~1e-12 mm)
+        self._dr = 0.004
+        r_rec = np.arange(0, 0.75 * case.format_mm * 1.5, self._dr)
         pp = camera.principal_point_mm
         ideal = camera.undistort_mm(np.column_stack([r_rec + pp[0], np.full_like(r_rec, pp[1])]))
-        self._r_rec, self._r_ideal = r_rec, ideal[:, 0] - pp[0]
+        scale = np.ones_like(r_rec)
+        scale[1:] = (ideal[1:, 0] - pp[0]) / r_rec[1:]
+        self._scale_tab = np.append(scale, scale[-1])
+        self._scale_tab32 = self._scale_tab.astype(np.float32)
         self.strip = (mk.data_strip_raster(_rng(seed, index, 7), index + 1, case.format_mm,
                                            0.8 * (case.film_width_mm - case.format_mm) / 2)
                       if case.data_strip else None)
@@ -138,6 +145,7 @@ class _ScanRenderer:
         self.grain_r = int(np.ceil(4 * case.grain_blur_px)) + 1 if case.grain_blur_px > 0 else 0
         self.halo = self.lens_r + self.scan_r + 2
         self.defects = self._defects()
+        self.exposure = float(1.0 + _rng(seed, index, 98).uniform(-1, 1) * case.exposure_var)
         # the start lattice must resolve the bilinear terrain cells for Newton to need one step
         step = int(np.clip(heights.cell_m / gsd_m / 2, 2, 8))
         self._z_coarse = self._coarse_heights(step)
@@ -160,7 +168,7 @@ class _ScanRenderer:
         Z = self._z_coarse
 
         def split(p, n_nodes):
-            f = np.clip(p / self._zc_step + 1.0, 0, n_nodes - 1.000001)
+            f = np.clip(np.asarray(p, float) / self._zc_step + 1.0, 0, n_nodes - 1.000001)
             i = f.astype(int)
             return i, (f - i)
 
@@ -172,46 +180,54 @@ class _ScanRenderer:
     # -- film coordinates and the ground ------------------------------------
     def _undistort(self, x, y):
         """Recorded film mm to ideal coordinates about the principal point (arrays)."""
-        pp = self.camera.principal_point_mm
+        pp = [float(v) for v in self.camera.principal_point_mm]
         dx, dy = x - pp[0], y - pp[1]
-        r = np.hypot(dx, dy)
-        ri = np.interp(r, self._r_rec, self._r_ideal)
-        s = np.divide(ri, r, out=np.ones_like(r), where=r > 0)
+        f = np.hypot(dx, dy) / self._dr
+        i = f.astype(np.int32)
+        t = f - i.astype(f.dtype)
+        tab = self._scale_tab32 if f.dtype == np.float32 else self._scale_tab
+        s = tab[i] * (1 - t) + tab[i + 1] * t
         return dx * s, dy * s
 
     def _ground(self, x, y, rows, cols):
         """Ground reflectance and ground X, Y at film positions ``x, y`` (2-D, clipped to the format)."""
         ix, iy = self._undistort(x, y)
-        R = self.photo.R
-        f = self.camera.focal_mm
-        d = [R[k, 0] * ix + R[k, 1] * iy - R[k, 2] * f for k in range(3)]
+        R = [[float(v) for v in row] for row in self.photo.R]
+        f = float(self.camera.focal_mm)
+        d = [R[k][0] * ix + R[k][1] * iy - R[k][2] * f for k in range(3)]
         X, Y, _ = cast_ray_components(self.heights, self.photo.center_m, d[0], d[1], d[2],
-                                      z_start=self._z_block(rows, cols), tol_m=1e-3,
-                                      sample_check=7)
+                                      z_start=self._z_block(rows, cols).astype(ix.dtype), tol_m=1e-3)
         tc, tr = self.texture.texel(X, Y)
         rho = _remap(self.texture.image, tc.ravel(), tr.ravel(), cv2.BORDER_REFLECT)
         # detail below the raster (periodic tile, two scales so no period shows)
         ds = 0.6 * self.gsd_m
         t = self.tile.shape[0]
         Xf, Yf = X.ravel(), Y.ravel()
-        d1 = _remap(self.tile, np.mod(Xf / ds, t), np.mod(Yf / ds, t), cv2.BORDER_WRAP)
-        d2 = _remap(self.tile, np.mod(Yf / (2.3 * ds) + 17.0, t), np.mod(Xf / (2.3 * ds) + 5.0, t),
-                    cv2.BORDER_WRAP)
+        # BORDER_WRAP takes coordinates modulo the tile size
+        d1 = _remap(self.tile, Xf / ds, Yf / ds, cv2.BORDER_WRAP)
+        d2 = _remap(self.tile, Yf / (2.3 * ds) + 17.0, Xf / (2.3 * ds) + 5.0, cv2.BORDER_WRAP)
         rho = rho * (1 + self.case.texture_contrast * (0.035 * d1 + 0.03 * d2))
-        return rho.reshape(X.shape).astype(np.float64), X, Y
+        if self.texture.classes is None:
+            return rho.reshape(X.shape), X, Y
+        cls = _remap(self.texture.classes, tc.ravel(), tr.ravel(), cv2.BORDER_REPLICATE,
+                     interpolation=cv2.INTER_NEAREST)
+        rgb = rho[:, None] * LAND_COLOURS[cls]
+        return rgb.reshape(X.shape + (3,)), X, Y
 
     # -- one block -----------------------------------------------------------
     def block(self, r0: int, r1: int) -> np.ndarray:
-        """Digital numbers (float64, unquantised) of rows ``[r0, r1)``."""
+        """Digital numbers (float32, unquantised) of rows ``[r0, r1)``."""
         case, n = self.case, self.n
         h = self.halo
-        rows = np.arange(r0 - h, r1 + h, dtype=float)[:, None]
-        cols = np.arange(n, dtype=float)[None, :]
-        A = self.H_p2f
-        # explicit affine arithmetic: small matmuls on millions of rows hit BLAS threading
-        film = np.empty((len(rows), n, 2))
-        film[..., 0] = A[0, 0] * cols + A[0, 1] * rows + A[0, 2]
-        film[..., 1] = A[1, 0] * cols + A[1, 1] * rows + A[1, 2]
+        # Working precision float32 (film mm to ~1e-5 mm, ground to ~5e-4 m: far below a
+        # pixel); explicit affine arithmetic, as small matmuls on millions of rows hit
+        # BLAS threading. Python floats keep numpy from promoting to float64.
+        rows = np.arange(r0 - h, r1 + h, dtype=np.float32)[:, None]
+        cols = np.arange(n, dtype=np.float32)[None, :]
+        A = [[float(v) for v in row] for row in self.H_p2f]
+        film = np.empty((len(rows), n, 2), np.float32)
+        film[..., 0] = A[0][0] * cols + A[0][1] * rows + A[0][2]
+        film[..., 1] = A[1][0] * cols + A[1][1] * rows + A[1][2]
         x, y = film[..., 0], film[..., 1]
         half = case.format_mm / 2
         pix_mm = case.pixel_mm
@@ -224,13 +240,14 @@ class _ScanRenderer:
         if case.lens_blur_px > 0:
             rho = cv2.GaussianBlur(rho, (2 * self.lens_r - 1, 2 * self.lens_r - 1), case.lens_blur_px,
                                    borderType=cv2.BORDER_REFLECT)
-        T = rho
+        T = rho * self.exposure if self.exposure != 1.0 else rho
         if case.vignetting > 0:
-            r2 = (x - self.camera.principal_point_mm[0]) ** 2 + (y - self.camera.principal_point_mm[1]) ** 2
+            pp = [float(v) for v in self.camera.principal_point_mm]
+            r2 = (x - pp[0]) ** 2 + (y - pp[1]) ** 2
             cos4 = (case.focal_mm ** 2 / (case.focal_mm ** 2 + r2)) ** 2
-            T = T * (1 - case.vignetting + case.vignetting * cos4)
-        fmt = mk.edge_coverage(x, half, sig_mm) * mk.edge_coverage(y, half, sig_mm)
-        T = T * fmt + self._margin(x, y, sig_mm) * (1 - fmt)
+            T = T * _ch(1 - case.vignetting + case.vignetting * cos4, T)
+        fmt = _ch(mk.edge_coverage(x, half, sig_mm) * mk.edge_coverage(y, half, sig_mm), T)
+        T = T * fmt + _ch(self._margin(x, y, sig_mm), T) * (1 - fmt)
         self._marks(T, film, r0 - h)
         self._apply_defects(T, r0 - h)
         if case.scanner_blur_px > 0:
@@ -239,7 +256,8 @@ class _ScanRenderer:
         T = T[h:h + (r1 - r0)]
         dn = self.maxdn * np.clip(T, 0, 1) ** (1.0 / case.gamma)
         if case.grain_dn > 0:
-            dn += self._grain(r0, r1) * case.grain_dn * (self.maxdn / 255.0)
+            # one grain for all three dye layers: the luminance grain is the grey one
+            dn += _ch((self._grain(r0, r1) * (case.grain_dn * self.maxdn / 255.0)).astype(dn.dtype), dn)
         return dn
 
     def _margin(self, x, y, sig_mm):
@@ -265,7 +283,7 @@ class _ScanRenderer:
         case = self.case
         size, line = case.mark_size_mm, case.mark_line_mm
         sig = 0.5 * case.pixel_mm
-        pad_r = 0.85 * size + 0.5
+        pad_r = (1.25 if case.mark_shape == "notch" else 0.85) * size + 0.5
         w = int(np.ceil(pad_r / case.pixel_mm / 0.99)) + 4
         for mid, (c, r, mx, my) in self.marks_px.items():
             ra, rb = int(np.floor(r)) - w - row0, int(np.ceil(r)) + w + 1 - row0
@@ -280,6 +298,7 @@ class _ScanRenderer:
             pad = mk.ndtr((pad_r - np.hypot(u, v)) / sig)
             cov = mk.mark_coverage(case.mark_shape, u, v, size, line, sig, (mx / nrm, my / nrm))
             win = T[ra:rb, ca:cb]
+            pad, cov = _ch(pad, win), _ch(cov, win)
             win[:] = win * (1 - pad) + FRAME_T * pad
             win[:] = win * (1 - cov) + MARK_T * cov
 
@@ -297,6 +316,7 @@ class _ScanRenderer:
             ok = np.isfinite(u)
             white, outer = mk.square_target(np.where(ok, u, 1e6), np.where(ok, v, 1e6), side, sig)
             win = rho[ra:rb, ca:cb]
+            white, outer = _ch(white, win), _ch(outer, win)
             win[:] = win * (1 - outer) + TARGET_BLACK * (outer - white) + TARGET_WHITE * white
 
     def _grain(self, r0, r1):
@@ -342,7 +362,7 @@ class _ScanRenderer:
 
     def _apply_defects(self, T, row0):
         specks, lines = self.defects
-        nr, nc = T.shape
+        nr, nc = T.shape[:2]
         for c, r, rad, val in specks:
             w = int(rad) + 3
             ra, rb = max(int(r) - w - row0, 0), min(int(r) + w + 1 - row0, nr)
@@ -352,6 +372,7 @@ class _ScanRenderer:
             yy, xx = np.mgrid[ra:rb, ca:cb]
             cov = mk.ndtr((rad - np.hypot(xx - c, yy + row0 - r)) / 0.5)
             win = T[ra:rb, ca:cb]
+            cov = _ch(cov, win)
             win[:] = win * (1 - cov) + val * cov
         for p0, p1, wid, val in lines:
             lo, hi = min(p0[1], p1[1]), max(p0[1], p1[1])
@@ -363,10 +384,16 @@ class _ScanRenderer:
             d = _seg_dist(np.stack([xx, yy + row0], -1).astype(float), p0, p1)
             cov = 0.7 * mk.ndtr((wid / 2 - d) / 0.4)
             win = T[ra:rb, ca:cb]
+            cov = _ch(cov, win)
             win[:] = win * (1 - cov) + val * cov
 
 
-def _remap(img, x, y, border, value=0.0):
+def _ch(a, like):
+    """``a`` (rows, cols) broadcast against ``like`` (rows, cols) or (rows, cols, 3)."""
+    return a[..., None] if like.ndim == 3 and a.ndim == 2 else a
+
+
+def _remap(img, x, y, border, value=0.0, interpolation=cv2.INTER_LINEAR):
     """cv2.remap at scattered points (1-D float arrays), in rows of 4096 (remap's size limit)."""
     n = len(x)
     k = 4096
@@ -374,7 +401,7 @@ def _remap(img, x, y, border, value=0.0):
     mx = np.zeros(m, np.float32)
     my = np.zeros(m, np.float32)
     mx[:n], my[:n] = x, y
-    out = cv2.remap(img, mx.reshape(-1, k), my.reshape(-1, k), cv2.INTER_LINEAR,
+    out = cv2.remap(img, mx.reshape(-1, k), my.reshape(-1, k), interpolation,
                     borderMode=border, borderValue=value)
     return out.reshape(-1)[:n]
 
@@ -389,9 +416,6 @@ def _seg_dist(p, a, b):
 def _to_samples(dn: np.ndarray, case: StripCase) -> np.ndarray:
     dt = np.uint8 if case.bit_depth == 8 else np.uint16
     q = np.clip(np.rint(dn), 0, 255 if case.bit_depth == 8 else 65535).astype(dt)
-    if case.rgb:
-        tint = np.array([1.0, 0.96, 0.86])
-        q = np.clip(np.rint(dn[..., None] * tint), 0, np.iinfo(dt).max).astype(dt)
     return q
 
 
@@ -455,7 +479,8 @@ def render_strip(case: StripCase, out_dir: Path, seed: int = 0) -> Truth:
     area = (extent[1] - extent[0]) * (extent[3] - extent[2])
     res = max(case.texture_res_gsd * gsd, np.sqrt(area / case.texture_max_px),
               max(extent[1] - extent[0], extent[3] - extent[2]) / 30000.0)  # cv2.remap limit
-    texture = make_texture(_rng(seed, 2), extent, res, case.texture_contrast)
+    texture = make_texture(_rng(seed, 2), extent, res, case.texture_contrast, heights, case.hillshade,
+                           classes=case.rgb)
     tile = detail_tile(_rng(seed, 3))
     points = _points(case, photos, heights, foot_w, _rng(seed, 4))
     target_side_m = case.target_size_px * gsd
@@ -477,7 +502,9 @@ def render_strip(case: StripCase, out_dir: Path, seed: int = 0) -> Truth:
         marks_px = {}
         for k, xy in zip(true_cam.fiducial_ids, true_cam.fiducials_mm):
             c, r = apply_homogeneous(H_f2p, xy[None])[0]
-            if (i, k) in occluded:
+            m_px = case.mark_size_mm / case.pixel_mm
+            outside = not (m_px <= c <= case.scan_size_px - 1 - m_px and m_px <= r <= case.scan_size_px - 1 - m_px)
+            if (i, k) in occluded or outside:  # not rendered (or not wholly on the scan)
                 continue
             fid_px[k] = (float(c), float(r))
             marks_px[k] = (c, r, xy[0], xy[1])
