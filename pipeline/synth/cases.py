@@ -114,7 +114,8 @@ CASES: dict[str, StripCase] = {
     "big": StripCase(
         name="big", n_photos=2, scan_size_px=11500, scan_pixel_um=20.0,
         mark_layout="corner+side", bigtiff=True, tiff_tile_px=512, bit_depth=16,
-        block_rows=256, grain_blur_px=1.0, lens_blur_px=1.0, scanner_blur_px=0.8,
+        block_rows=128, grain_blur_px=1.0, lens_blur_px=1.0, scanner_blur_px=0.8,
+        texture_max_px=12_000_000,
         target_size_px=15.0),
     # variants for particular stages (3 photos keep them quick to render)
     "rotated": StripCase(

@@ -151,14 +151,17 @@ class _ScanRenderer:
     def _coarse_heights(self, step: int = 8) -> np.ndarray:
         """Terrain height seen every ``step`` pixels: the start of the per-pixel Newton."""
         k = np.arange(-step, self.n + 2 * step, step, dtype=float)
-        cc, rr = np.meshgrid(k, k)
-        film = apply_homogeneous(self.H_p2f, np.stack([cc, rr], -1).reshape(-1, 2))
         lim = 0.5 * self.case.format_mm
-        film = np.clip(film, -lim, lim)
-        dirs = photo_rays(self.camera, self.photo, film)
-        Z = cast_rays(self.heights, self.photo.center_m, dirs, tol_m=1e-6)[:, 2]
+        Z = np.empty((len(k), len(k)))
+        chunk = max(1, 250_000 // len(k))   # lattice rows per cast: bounded memory
+        for a in range(0, len(k), chunk):
+            cc, rr = np.meshgrid(k, k[a:a + chunk])
+            film = apply_homogeneous(self.H_p2f, np.stack([cc, rr], -1).reshape(-1, 2))
+            dirs = photo_rays(self.camera, self.photo, np.clip(film, -lim, lim))
+            Z[a:a + chunk] = cast_rays(self.heights, self.photo.center_m, dirs,
+                                       tol_m=1e-6)[:, 2].reshape(cc.shape)
         self._zc_step = step
-        return Z.reshape(cc.shape)
+        return Z
 
     def _z_block(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """Bilinear interpolation of the coarse heights on the block's pixel lattice
@@ -427,12 +430,22 @@ def _write_scan(path: Path, blocks, case: StripCase) -> None:
         dt = np.uint8 if case.bit_depth == 8 else np.uint16
 
         def tiles():
+            # blocks of any height are collected into one row of tiles at a time
+            band = np.zeros((t, n) + ((spp,) if spp > 1 else ()), dt)
+            band_r0 = 0
             for r0, r1, q in blocks:
-                for c0 in range(0, n, t):
-                    tile = np.zeros((t, t) + ((spp,) if spp > 1 else ()), dt)
-                    part = q[:, c0:c0 + t]
-                    tile[:part.shape[0], :part.shape[1]] = part
-                    yield tile
+                while r0 < r1:
+                    take = min(r1, band_r0 + t) - r0
+                    band[r0 - band_r0:r0 - band_r0 + take] = q[:take]
+                    q, r0 = q[take:], r0 + take
+                    if r0 == min(band_r0 + t, n):
+                        for c0 in range(0, n, t):
+                            tile = np.zeros((t, t) + band.shape[2:], dt)
+                            part = band[:, c0:c0 + t]
+                            tile[:, :part.shape[1]] = part
+                            yield tile
+                        band[:] = 0
+                        band_r0 += t
 
         shape = (n, n, spp) if spp > 1 else (n, n)
         tifffile.imwrite(path, tiles(), shape=shape, dtype=dt, tile=(t, t), bigtiff=case.bigtiff,
@@ -523,8 +536,6 @@ def render_strip(case: StripCase, out_dir: Path, seed: int = 0) -> Truth:
         sr = _ScanRenderer(case, seed, i, true_cam, photo, H_f2p, heights, texture, tile, gsd,
                            marks_px, vis, target_side_m)
         step = case.block_rows
-        if case.tiff_tile_px > 0:
-            step = max(case.tiff_tile_px, (step // case.tiff_tile_px) * case.tiff_tile_px)
         n = case.scan_size_px
         blocks = ((r0, min(r0 + step, n), _to_samples(sr.block(r0, min(r0 + step, n)), case))
                   for r0 in range(0, n, step))
