@@ -350,36 +350,38 @@ def form_strip(models: list[PairModel], covariance: str = "auto") -> StripModel:
     common_res = [np.zeros((0, 2))]
     link_s0 = [1.0]
     plan = [None]
+    where: dict[str, list[int]] = {}          # point id -> its rows in the placed models
+    for i, p in enumerate(m0.point_id):
+        where.setdefault(p, []).append(i)
+    offsets = [0]
+    total = len(m0.point_id)
     for k in range(1, len(models)):
         m = models[k]
-        allid = np.concatenate(placed_ids)
-        model_of = np.concatenate([np.full(len(i), j) for j, i in enumerate(placed_ids)])
-        local_of = np.concatenate([np.arange(len(i)) for i in placed_ids])
         allxy = np.vstack(placed_xy)
-        uniq, inv = np.unique(allid, return_inverse=True)
-        counts = np.bincount(inv)
         in_m = {p: i for i, p in enumerate(m.point_id)}
-        com = uniq[np.isin(uniq, m.point_id)].tolist()
+        com = sorted(p for p in m.point_id if p in where)
         name = f"pair {m.left!r}-{m.right!r}"
         if len(com) < 2:
             raise TriangulationError(
                 f"{name} shares {len(com)} point(s) with the strip before it "
                 f"({', '.join(com) if com else 'none'}); at least two are needed to carry "
                 "scale and azimuth (the strip is disconnected here)")
-        u_pos = np.searchsorted(uniq, com)
         # averaging operator: strip estimate of each common point = mean of its placed estimates
-        rows_sel = np.flatnonzero(np.isin(inv, u_pos))
-        rows_sel = rows_sel[np.argsort(model_of[rows_sel], kind="stable")]
-        col_of = np.full(len(uniq), -1)
-        col_of[u_pos] = np.arange(len(u_pos))
-        wts = 1.0 / counts[inv[rows_sel]]
-        Avg = sp.csr_matrix((wts, (col_of[inv[rows_sel]], rows_sel)), shape=(len(com), len(allid)))
-        Avg_sel = sp.csr_matrix((wts, (col_of[inv[rows_sel]], np.arange(len(rows_sel)))),
-                                shape=(len(com), len(rows_sel)))
+        lists = [where[p] for p in com]
+        counts_c = np.array([len(r) for r in lists])
+        rows_sel = np.concatenate(lists)
+        col = np.repeat(np.arange(len(com)), counts_c)
+        model_of = np.searchsorted(offsets, rows_sel, side="right") - 1
+        order = np.argsort(model_of, kind="stable")
+        rows_sel, col, model_of = rows_sel[order], col[order], model_of[order]
+        local_of = rows_sel - np.asarray(offsets)[model_of]
+        wts = 1.0 / counts_c[col]
+        Avg = sp.csr_matrix((wts, (col, rows_sel)), shape=(len(com), total))
+        Avg_sel = sp.csr_matrix((wts, (col, np.arange(len(rows_sel)))), shape=(len(com), len(rows_sel)))
         q = Avg @ allxy
         # only the rows of the placed points that are common enter (not the whole strip)
-        Jsel = sp.vstack([_pad(_rows(placed_J[j], local_of[rows_sel[model_of[rows_sel] == j]]), src.n)
-                          for j in np.unique(model_of[rows_sel])]).tocsr()
+        Jsel = sp.vstack([_pad(_rows(placed_J[j], local_of[model_of == j]), src.n)
+                          for j in np.unique(model_of)]).tocsr()
         Jq = (sp.kron(Avg_sel, sp.eye(2)) @ Jsel).tocsr()
         mi = np.array([in_m[p] for p in com])
         p_xy = m.xy[mi]
@@ -387,7 +389,8 @@ def form_strip(models: list[PairModel], covariance: str = "auto") -> StripModel:
         # weights only (constants of the estimator; the propagation below stays rigorous):
         # the model's own covariances, and the placed estimates' as if independent
         Cp = m.cov_xy[mi]
-        Csel = np.vstack(placed_cov)[rows_sel].reshape(-1, 4)
+        Csel = np.concatenate([placed_cov[j][local_of[model_of == j]] for j in np.unique(model_of)]
+                              ).reshape(-1, 4)
         Cq = (Avg_sel.power(2) @ Csel).reshape(-1, 2, 2)
         pre = fit_transform(p_xy, q, "similarity", what=name)
         Tp = pre.jacobian_xy(p_xy)
@@ -417,6 +420,10 @@ def form_strip(models: list[PairModel], covariance: str = "auto") -> StripModel:
         Tm = fit.jacobian_xy(m.xy)
         placed_cov.append(np.einsum("nij,njk,nlk->nil", Tm, m.cov_xy, Tm))
         placed_ids.append(m.point_id)
+        offsets.append(total)
+        for i, p in enumerate(m.point_id):
+            where.setdefault(p, []).append(total + i)
+        total += len(m.point_id)
         transforms.append(np.array(fit.similarity_params))
         tcov.append(Cth)
         common_ids.append(np.array(com, dtype=str))
