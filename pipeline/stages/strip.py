@@ -556,12 +556,12 @@ def _control_lists(strip_ids, control: list[ControlPoint]):
     if len(used) < 2:
         raise TriangulationError(
             f"fewer than two ground control points in the strip ({len(used)}: "
-            f"{[c.id for c in used]}); missing from the strip: {missing}; at least two are needed")
+            f"{[str(c.id) for c in used]}); missing from the strip: {missing}; at least two are needed")
     XY = np.array([[c.X_m, c.Y_m] for c in used])
     d = np.hypot(*(XY[:, None, :] - XY[None, :, :]).transpose(2, 0, 1))
     iu = np.triu_indices(len(used), 1)
     span = d.max()
-    close = [(used[i].id, used[j].id) for i, j in zip(*iu) if d[i, j] <= 1e-6 * max(span, 1.0)]
+    close = [(str(used[i].id), str(used[j].id)) for i, j in zip(*iu) if d[i, j] <= 1e-6 * max(span, 1.0)]
     if close:
         raise TriangulationError(f"coincident ground control points: {close}")
     return used, check, missing
