@@ -533,11 +533,30 @@ def run_folder_of_folders(parent: Path, options: RunOptions) -> list[tuple[str, 
     return results
 
 
+def device_problem(device: str) -> str | None:
+    """Why ``device`` cannot be used, or None."""
+    if device == "cpu":
+        return None
+    if device != "cuda":
+        return f"unknown device {device!r} (cpu or cuda)"
+    try:
+        import torch
+    except ImportError:
+        return "--device cuda needs torch"
+    if not torch.cuda.is_available():
+        return "--device cuda: no CUDA device is available here (use --device cpu)"
+    return None
+
+
 def run(path: str | Path, options: RunOptions) -> int:
     """Process a scan folder or a folder of them; print the summary; return the exit status."""
     from pipeline import report
 
     path = Path(path)
+    why = device_problem(options.device)
+    if why:
+        log.error("%s", why)
+        return 2
     if path.is_dir() and not is_project_folder(path) and any(
             p.is_dir() and is_project_folder(p) for p in path.iterdir()):
         results = run_folder_of_folders(path, options)
@@ -571,6 +590,10 @@ def run_demo(options: RunOptions) -> int:
     """Run the whole pipeline on the bundled strip; compare the results with its truth."""
     from pipeline import report
 
+    why = device_problem(options.device)
+    if why:
+        log.error("%s", why)
+        return 2
     try:
         scans, truth = bundled_strip()
     except FileNotFoundError as exc:

@@ -124,3 +124,11 @@ def test_progress_bar_on_a_terminal_log_lines_otherwise(nominal_run, tmp_path):
     # not a terminal: one plain line per unit
     rc, so, se, _ = radtri("run", nominal_run.scans, "--out", out)
     assert "fiducials 1/5 001.tif: cached" in se and "\r" not in se
+
+
+def test_cuda_without_a_gpu_is_a_usage_error(tmp_path):
+    torch = pytest.importorskip("torch")
+    if torch.cuda.is_available():
+        pytest.skip("a CUDA device is present")
+    rc, so, se, _ = radtri("run", tmp_path, "--out", tmp_path / "o", "--device", "cuda")
+    assert rc == 2 and "no CUDA device" in se
