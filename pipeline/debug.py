@@ -111,9 +111,11 @@ def draw_vector(img: np.ndarray, pt, vec, scale: float, colour=COLOURS["vector"]
     if not all(map(math.isfinite, (c, r, dc, dr))):
         return
     length = math.hypot(dc, dr)
-    tip = 0.25 if length > 8 else 0.0
+    if length <= 8:   # too short for a readable head (cv2 refuses a zero tip)
+        cv2.line(img, (_fx(c), _fx(r)), (_fx(c + dc), _fx(r + dr)), colour, thickness, cv2.LINE_AA, _SHIFT)
+        return
     cv2.arrowedLine(img, (_fx(c), _fx(r)), (_fx(c + dc), _fx(r + dr)), colour, thickness, cv2.LINE_AA,
-                    _SHIFT, tip)
+                    _SHIFT, min(0.25, 10.0 / length) if length > 40 else 0.25)
 
 
 def draw_ellipse(img: np.ndarray, pt, cov, scale: float, colour=COLOURS["ellipse"], thickness: int = 1) -> None:

@@ -308,7 +308,9 @@ def draw_strip_plot(adj, segment=(), width_px: int = 1400, control=()) -> np.nda
             np.array([margin + (p[0] - lo[0]) * s, height - margin - (p[1] - lo[1]) * s])
 
     cov = np.asarray(adj.cov_XY_m2, float)
-    semi = np.sqrt(np.clip(np.linalg.eigvalsh(0.5 * (cov + np.swapaxes(cov, 1, 2)))[:, -1], 0, None))
+    good = np.all(np.isfinite(cov.reshape(len(cov), -1)), axis=1)
+    semi = np.sqrt(np.clip(np.linalg.eigvalsh(0.5 * (cov[good] + np.swapaxes(cov[good], 1, 2)))[:, -1], 0, None)) \
+        if good.any() else np.zeros(0)
     k_ell = dbg.exaggeration_for(semi, 8.0, s)
     ctrl = np.asarray(adj.control_residual_m, float).reshape(-1, 2)
     chk = np.asarray(adj.check_difference_m, float).reshape(-1, 2)

@@ -168,3 +168,12 @@ def test_debug_ellipse_axes_follow_the_covariance():
     far = d > 0.9 * d.max()
     assert np.all(np.sign(cols[far] - 50) == np.sign(rows[far] - 50))
     assert dbg.nice_number(0.037) == 0.02 and dbg.nice_number(730) == 500
+
+
+def test_vectors_of_any_length_are_drawn():
+    from pipeline import debug as dbg
+
+    img = np.zeros((60, 60, 3), np.uint8)
+    for length in (0.0, 0.3, 5.0, 30.0, 200.0):
+        dbg.draw_vector(img, (30, 30), (length, 0.0), 1.0, (255, 255, 255), 1)
+    assert img[30, 31:58].min() > 0
