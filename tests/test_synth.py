@@ -152,6 +152,8 @@ def test_contract_form(clean):
     truth = load_truth(clean)
     np.testing.assert_allclose(cam.fiducials_mm, truth.camera.fiducials_mm)
     assert (clean / "preview.png").is_file()
+    from pipeline.synth import make_case
+    assert truth.strip_case == make_case("nominal", **CLEAN)
 
 
 def test_deterministic_and_block_size_independent(tmp_path):
@@ -304,3 +306,15 @@ def test_script_renders(tmp_path):
     bad = subprocess.run([sys.executable, str(script), "nominal", str(tmp_path / "t"), "--set", "nope=1"],
                          capture_output=True, text=True)
     assert bad.returncode != 0 and "nope" in bad.stderr
+
+
+def test_rgb_luminance_is_the_grey_rendering(tmp_path):
+    kw = dict(TINY, gamma=1.0, grain_dn=0.0)
+    grey = tifffile.imread(render_case("nominal", tmp_path / "g", seed=7, **kw) / "scans" / "001.tif")
+    rgb = tifffile.imread(render_case("nominal", tmp_path / "c", seed=7, rgb=True, **kw) / "scans" / "001.tif")
+    assert rgb.shape == grey.shape + (3,)
+    lum = rgb.astype(float) @ [0.299, 0.587, 0.114]
+    assert np.abs(lum - grey).max() <= 1.0
+    # and it is colour: vegetation and soil differ in hue
+    chroma = rgb[..., 1].astype(float) - rgb[..., 0]
+    assert np.percentile(chroma, 95) - np.percentile(chroma, 5) > 20
