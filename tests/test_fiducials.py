@@ -359,3 +359,31 @@ def test_detect_reads_only_windows_at_full_resolution(render, monkeypatch):
     assert all(m.status == "ok" for m in marks)
     assert levels and min(levels) >= 1
     assert max(reads) < 0.01 * scan.shape[0] * scan.shape[1]
+
+
+@pytest.mark.parametrize("how,expected", [
+    ("rot90", "turned 90 degrees counter-clockwise"),
+    ("rot270", "turned 90 degrees clockwise"),
+    ("fliplr", "turned 180 degrees or mirrored left-right"),
+])
+def test_turned_or_mirrored_scan_is_named(render, tmp_path, how, expected):
+    """With a pattern that is not symmetric (the corners and the left side mark only), a scan
+    turned by 90 degrees or mirrored is refused and the error says which way."""
+    case = render("nominal", **CASE_B)
+    truth = load_truth(case)
+    cam = load_camera(case / "scans" / "camera.json").to_dict()
+    cam["fiducials_mm"] = {k: v for k, v in cam["fiducials_mm"].items() if k in ("1", "2", "3", "4", "5")}
+    camera = camera_from_dict(cam)
+    name = truth.images[1]
+    # The scan shows only those marks too: the other side marks are painted out.
+    others = {k: v for k, v in truth.fiducials_px[1].items() if k in ("6", "7", "8")}
+    (tmp_path / "as_is").mkdir()
+    _paint_out_marks(case / "scans" / name, tmp_path / "as_is" / name, others, radius_px=20)
+    img = tifffile.imread(tmp_path / "as_is" / name)
+    img = {"rot90": np.rot90(img), "rot270": np.rot90(img, 3), "fliplr": img[:, ::-1]}[how]
+    tifffile.imwrite(tmp_path / name, np.ascontiguousarray(img))
+    with pytest.raises(FiducialError, match=f"{name}: the scan is {expected}"):
+        interior_orientation(open_scan(tmp_path / name), camera)
+    # The same certificate on the scan as it is: every mark found.
+    io = interior_orientation(open_scan(tmp_path / "as_is" / name), camera)
+    assert all(m.status == "ok" for m in io.marks)

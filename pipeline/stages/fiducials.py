@@ -360,8 +360,10 @@ def _detect(scan: Scan, camera: Camera) -> tuple[list[FiducialMark], dict]:
     rival = [(name, len(s.found)) for name, s in best_orient.items()
              if name != "nominal" and s is not None and len(s.found) > n_nominal]
     if rival:
-        name, n = max(rival, key=lambda t: t[1])
-        raise FiducialError(f"{scan.name}: the scan is {name}: {n} marks of camera {camera.name!r} "
+        n = max(r[1] for r in rival)
+        # A pattern with a mirror symmetry cannot tell some turns from mirrorings: name them all.
+        names = " or ".join(name for name, k in rival if k == n)
+        raise FiducialError(f"{scan.name}: the scan is {names}: {n} marks of camera {camera.name!r} "
                             f"agree with the certificate that way, {n_nominal} in the nominal orientation")
     if best.orientation != "nominal":
         raise FiducialError(f"{scan.name}: the scan is {best.orientation}")
@@ -470,7 +472,9 @@ def _coarse(ov: np.ndarray, camera: Camera, shape: str, mark_mm: float, s_lo: fl
     hp_px = _highpass_px(mark_mm * math.sqrt(s_lo * s_hi), shape)
     ov_hp = highpass(ov, hp_px)
     xy = camera.fiducials_mm
-    q = np.column_stack([xy[:, 0], -xy[:, 1]])
+    q0 = np.column_stack([xy[:, 0], -xy[:, 1]])
+    # Where the marks can lie if the scan is as it should be, or turned or mirrored.
+    q = np.unique(np.round(np.vstack([q0 @ G.T for G in _DIHEDRAL.values()]), 6), axis=0)
     pool = []
     if shape == "notch_edge":
         cand = _edge_notch_candidates(ov, mark_mm * s_lo, mark_mm * s_hi)

@@ -1,0 +1,111 @@
+"""Benchmark of the fiducial stage: centre error against truth, time per scan, peak memory.
+
+Renders (once, cached under ``--cache``) the renderer's cases and runs
+:func:`pipeline.stages.fiducials.interior_orientation` on every scan::
+
+    python scripts/bench_fiducials.py                      # 2,000 px cases only
+    python scripts/bench_fiducials.py --big                # and the 11,500 px 'big' case
+
+Figures per case: centre error (RMS and max over all marks, px), time per scan
+(s, wall clock, the stage alone), peak memory of the stage (the largest
+numpy/Python allocation peak seen by ``tracemalloc`` during one scan, MB) and the
+process's peak resident size after the run (MB, includes the interpreter and the
+renderer when it ran in this process).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import resource
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from pipeline.camera import load_camera  # noqa: E402
+from pipeline.scan import open_scan  # noqa: E402
+from pipeline.stages.fiducials import interior_orientation  # noqa: E402
+from pipeline.synth import load_truth, render_case  # noqa: E402
+
+CASES = {
+    "nominal-cross-corner": ("nominal", dict(seed=1, n_photos=2, mark_shape="cross", mark_layout="corner")),
+    "nominal-dot-corner+side": ("nominal", dict(seed=1, n_photos=2, mark_shape="dot",
+                                                mark_layout="corner+side")),
+    "nominal-ring-corner": ("nominal", dict(seed=1, n_photos=2, mark_shape="ring", mark_layout="corner")),
+    "nominal-circle_cross-corner+side": ("nominal", dict(seed=1, n_photos=2, mark_shape="circle_cross",
+                                                         mark_layout="corner+side")),
+    "hard": ("hard", dict(seed=1, n_photos=2)),
+}
+BIG = {"big": ("big", dict(seed=1))}
+
+
+def _rendered(cache: Path, key: str, name: str, overrides: dict) -> Path:
+    out = cache / key
+    if not (out / "truth.json").is_file():
+        t0 = time.perf_counter()
+        render_case(name, out, **overrides)
+        print(f"  rendered {key} in {time.perf_counter() - t0:.0f} s", flush=True)
+    return out
+
+
+def bench_case(case_dir: Path, debug_dir: Path | None) -> dict:
+    truth = load_truth(case_dir)
+    camera = load_camera(case_dir / "scans" / "camera.json")
+    errs, times, peaks, shapes = [], [], [], []
+    for i, name in enumerate(truth.images):
+        scan = open_scan(case_dir / "scans" / name)
+        shapes.append(scan.shape)
+        tracemalloc.start()
+        t0 = time.perf_counter()
+        io = interior_orientation(scan, camera, debug_dir=debug_dir)
+        times.append(time.perf_counter() - t0)
+        peaks.append(tracemalloc.get_traced_memory()[1] / 2 ** 20)
+        tracemalloc.stop()
+        for m in io.marks:
+            if m.status == "ok" and m.id in truth.fiducials_px[i]:
+                c, r = truth.fiducials_px[i][m.id]
+                errs.append(math.hypot(m.col_px - c, m.row_px - r))
+    e = np.array(errs)
+    return {"scan_px": list(shapes[0]), "n_scans": len(times), "n_marks": int(len(e)),
+            "centre_rms_px": float(np.sqrt(np.mean(e ** 2))), "centre_max_px": float(e.max()),
+            "time_per_scan_s": float(np.mean(times)), "time_max_s": float(np.max(times)),
+            "peak_traced_mb": float(np.max(peaks))}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cache", type=Path, default=ROOT / ".radtri-cache" / "bench-fiducials")
+    ap.add_argument("--big", action="store_true", help="also the 11,500 px 'big' case (slow to render)")
+    ap.add_argument("--only-big", action="store_true", help="only the 'big' case")
+    ap.add_argument("--debug", type=Path, default=None, help="write the debug images here")
+    ap.add_argument("--json", type=Path, default=None, help="write the figures as JSON")
+    args = ap.parse_args(argv)
+    cases = {} if args.only_big else dict(CASES)
+    if args.big or args.only_big:
+        cases.update(BIG)
+    results = {}
+    print(f"{'case':34s} {'scan':>11s} {'marks':>5s} {'rms px':>7s} {'max px':>7s} "
+          f"{'s/scan':>7s} {'peak MB':>8s}")
+    for key, (name, ov) in cases.items():
+        case_dir = _rendered(args.cache, key, name, ov)
+        r = bench_case(case_dir, args.debug)
+        results[key] = r
+        print(f"{key:34s} {r['scan_px'][0]:>5d}x{r['scan_px'][1]:<5d} {r['n_marks']:5d} "
+              f"{r['centre_rms_px']:7.3f} {r['centre_max_px']:7.3f} {r['time_per_scan_s']:7.2f} "
+              f"{r['peak_traced_mb']:8.1f}", flush=True)
+    rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"process peak resident size: {rss_mb:.0f} MB")
+    if args.json:
+        args.json.write_text(json.dumps({"cases": results, "process_peak_rss_mb": rss_mb}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
