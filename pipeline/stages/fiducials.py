@@ -513,9 +513,18 @@ def _coarse(ov: np.ndarray, camera: Camera, shape: str, mark_mm: float, s_lo: fl
 def _consensus_all(cand, camera, s_lo, s_hi, mark_mm, level, shape):
     """The consensus in every orientation, with the tight tolerance unless the loose one finds more."""
     best = None
+    xy = camera.fiducials_mm
+    q = np.column_stack([xy[:, 0], -xy[:, 1]])
+    key = lambda pts: sorted(map(tuple, np.round(pts, 3).tolist()))
     for tol_mm in TOLERANCES_MM:
-        per = {name: _consensus(cand, camera, G, s_lo, s_hi, mark_mm, level, shape, name, tol_mm)
-               for name, G in _DIHEDRAL.items()}
+        per = {"nominal": _consensus(cand, camera, _DIHEDRAL["nominal"], s_lo, s_hi, mark_mm, level,
+                                     shape, "nominal", tol_mm)}
+        for name, G in _DIHEDRAL.items():
+            if name == "nominal":
+                continue
+            # A turn or mirroring that maps the pattern onto itself finds what the nominal one does.
+            per[name] = per["nominal"] if key(q @ G.T) == key(q) else \
+                _consensus(cand, camera, G, s_lo, s_hi, mark_mm, level, shape, name, tol_mm)
         n = len(per["nominal"].found) if per["nominal"] is not None else 0
         if best is None or n > best[0]:
             best = (n, per)
