@@ -360,8 +360,10 @@ def _detect(scan: Scan, camera: Camera) -> tuple[list[FiducialMark], dict]:
     rival = [(name, len(s.found)) for name, s in best_orient.items()
              if name != "nominal" and s is not None and len(s.found) > n_nominal]
     if rival:
-        name, n = max(rival, key=lambda t: t[1])
-        raise FiducialError(f"{scan.name}: the scan is {name}: {n} marks of camera {camera.name!r} "
+        n = max(r[1] for r in rival)
+        # A pattern with a mirror symmetry cannot tell some turns from mirrorings: name them all.
+        names = " or ".join(name for name, k in rival if k == n)
+        raise FiducialError(f"{scan.name}: the scan is {names}: {n} marks of camera {camera.name!r} "
                             f"agree with the certificate that way, {n_nominal} in the nominal orientation")
     if best.orientation != "nominal":
         raise FiducialError(f"{scan.name}: the scan is {best.orientation}")
@@ -470,7 +472,9 @@ def _coarse(ov: np.ndarray, camera: Camera, shape: str, mark_mm: float, s_lo: fl
     hp_px = _highpass_px(mark_mm * math.sqrt(s_lo * s_hi), shape)
     ov_hp = highpass(ov, hp_px)
     xy = camera.fiducials_mm
-    q = np.column_stack([xy[:, 0], -xy[:, 1]])
+    q0 = np.column_stack([xy[:, 0], -xy[:, 1]])
+    # Where the marks can lie if the scan is as it should be, or turned or mirrored.
+    q = np.unique(np.round(np.vstack([q0 @ G.T for G in _DIHEDRAL.values()]), 6), axis=0)
     pool = []
     if shape == "notch_edge":
         cand = _edge_notch_candidates(ov, mark_mm * s_lo, mark_mm * s_hi)
@@ -509,9 +513,18 @@ def _coarse(ov: np.ndarray, camera: Camera, shape: str, mark_mm: float, s_lo: fl
 def _consensus_all(cand, camera, s_lo, s_hi, mark_mm, level, shape):
     """The consensus in every orientation, with the tight tolerance unless the loose one finds more."""
     best = None
+    xy = camera.fiducials_mm
+    q = np.column_stack([xy[:, 0], -xy[:, 1]])
+    key = lambda pts: sorted(map(tuple, np.round(pts, 3).tolist()))
     for tol_mm in TOLERANCES_MM:
-        per = {name: _consensus(cand, camera, G, s_lo, s_hi, mark_mm, level, shape, name, tol_mm)
-               for name, G in _DIHEDRAL.items()}
+        per = {"nominal": _consensus(cand, camera, _DIHEDRAL["nominal"], s_lo, s_hi, mark_mm, level,
+                                     shape, "nominal", tol_mm)}
+        for name, G in _DIHEDRAL.items():
+            if name == "nominal":
+                continue
+            # A turn or mirroring that maps the pattern onto itself finds what the nominal one does.
+            per[name] = per["nominal"] if key(q @ G.T) == key(q) else \
+                _consensus(cand, camera, G, s_lo, s_hi, mark_mm, level, shape, name, tol_mm)
         n = len(per["nominal"].found) if per["nominal"] is not None else 0
         if best is None or n > best[0]:
             best = (n, per)
