@@ -82,7 +82,9 @@ def _image_entry(state, name: str) -> dict:
         entry["interior"] = {
             "model": io_.model, "rms_um": _f(io_.rms_um), "sigma0_um": _f(io_.sigma0_um),
             "pixel_size_um": [_f(v) for v in io_.pixel_size_um],
-            "rotation_deg": _f(io_.rotation_deg), "pixel_to_mm": np.asarray(io_.pixel_to_mm).tolist(),
+            "rotation_deg": _f(io_.rotation_deg), "redundancy": getattr(io_, "redundancy", None),
+            "n_marks_used": sum(1 for m in io_.marks if m.status == "ok"),
+            "pixel_to_mm": np.asarray(io_.pixel_to_mm).tolist(),
             "warnings": list(io_.warnings)}
     entry["fiducials"] = fids
     if excluded:
@@ -306,7 +308,9 @@ def draw_strip_plot(adj, segment=(), width_px: int = 1400, control=()) -> np.nda
             np.array([margin + (p[0] - lo[0]) * s, height - margin - (p[1] - lo[1]) * s])
 
     cov = np.asarray(adj.cov_XY_m2, float)
-    semi = np.sqrt(np.clip(np.linalg.eigvalsh(0.5 * (cov + np.swapaxes(cov, 1, 2)))[:, -1], 0, None))
+    good = np.all(np.isfinite(cov.reshape(len(cov), -1)), axis=1)
+    semi = np.sqrt(np.clip(np.linalg.eigvalsh(0.5 * (cov[good] + np.swapaxes(cov[good], 1, 2)))[:, -1], 0, None)) \
+        if good.any() else np.zeros(0)
     k_ell = dbg.exaggeration_for(semi, 8.0, s)
     ctrl = np.asarray(adj.control_residual_m, float).reshape(-1, 2)
     chk = np.asarray(adj.check_difference_m, float).reshape(-1, 2)
