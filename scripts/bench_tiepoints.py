@@ -138,7 +138,9 @@ def main(argv=None) -> int:
         proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0:
             print(proc.stderr[-2000:], file=sys.stderr)
-            rows.append({"method": method, "error": proc.stderr.strip().splitlines()[-1:]})
+            why = proc.stderr.strip().splitlines()[-1:] or [
+                f"exit status {proc.returncode}" + (" (killed: out of memory?)" if proc.returncode in (-9, 137) else "")]
+            rows.append({"method": method, "error": why})
             continue
         rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
     from pipeline.scan import open_scan

@@ -64,7 +64,7 @@ from pipeline.stages import lsm
 from pipeline.types import InteriorOrientation, Observations, PairTiePointStats, TiePoints
 
 __all__ = ["TiePointParams", "PairMatches", "MatchError", "match_pair", "merge_pairs",
-           "reference_grid", "sampson_distance_px"]
+           "reference_grid", "sampson_distance_px", "window_sizes"]
 
 
 class MatchError(RuntimeError):
@@ -76,9 +76,11 @@ class TiePointParams:
     """Options of :func:`match_pair` (defaults are those the tests prove)."""
 
     grid_cells: int = 48                 # reference cells along a photo's longer side
-    template_px: int = 25                # LSM window side (odd), full resolution
+    template_px: int = 25                # LSM window side (odd) for a 2,000 px scan
     pp_template_px: int = 45             # larger window for the principal points: their
                                          # place is fixed, not chosen for texture
+    scale_windows: bool = True           # windows grow with sqrt(scan side / 2,000 px):
+                                         # a finer scan has smoother pixels, needs more
     taper_px: float = 4.0                # cosine taper of the window weights at the rim
     overview_max_px: int = 1600          # coarse level: longer side at most this
     sift_features: int = 5000
@@ -129,7 +131,7 @@ class PairMatches:
     forward_backward_px: np.ndarray      # (M,) two-way check discrepancy
     sampson_px: np.ndarray               # (M,) distance to the epipolar geometry
     fundamental: np.ndarray              # (3, 3)
-    acf_kernel: np.ndarray               # (7, 7) pooled residual autocorrelation
+    acf_kernel: np.ndarray               # (2L+1, 2L+1) pooled residual autocorrelation
     stats: PairTiePointStats
     gruber_counts: tuple[int, ...] = ()  # points in the six von Gruber regions
     cell_counts: tuple[int, ...] = ()    # points in the 3 x 3 cells of the overlap (row-major)
@@ -338,12 +340,13 @@ def reference_grid(scan: Scan, overview: np.ndarray, level: int,
     rows, cols = scan.shape
     cell_px = int(math.ceil(max(rows, cols) / params.grid_cells))
     img = np.nan_to_num(overview, nan=float(np.nanmean(overview))).astype(np.float32)
-    block = max(3, int(round(params.template_px / k)) | 1)
+    t, _ = window_sizes(params, scan.shape)
+    block = max(3, int(round(t / k)) | 1)
     interest = cv2.cornerMinEigenVal(img, blockSize=block, ksize=3)
     ovr, ovc = np.mgrid[0:overview.shape[0], 0:overview.shape[1]]
     full_c = np.rint((ovc + 0.5) * k - 0.5)
     full_r = np.rint((ovr + 0.5) * k - 0.5)
-    margin = params.template_px + 8
+    margin = t + 8
     valid = (full_c >= margin) & (full_c < cols - margin) & (full_r >= margin) & (full_r < rows - margin)
     valid &= np.isfinite(overview)
     if io is not None and camera is not None:
@@ -371,6 +374,23 @@ def reference_grid(scan: Scan, overview: np.ndarray, level: int,
     px = np.column_stack([full_c[pos[:, 0], pos[:, 1]], full_r[pos[:, 0], pos[:, 1]]]).astype(float)
     ids = np.array([f"{scan.name}:r{r:02d}c{c:02d}" for r, c in zip(cr, cc)])
     return ids, px
+
+
+def window_sizes(params: TiePointParams, shape: tuple[int, int]) -> tuple[int, int]:
+    """LSM window sides (odd) for tie points and principal points of a scan of ``shape``.
+
+    With ``params.scale_windows`` they grow with ``sqrt(longer side / 2000)``: the same
+    photo scanned finer has smoother pixels (the film's and lens's blur spans more of
+    them), so a window of the same pixel count holds less signal; the square root keeps
+    the cost bounded while the window's ground extent, and with it the relief inside,
+    shrinks.
+    """
+    f = max(1.0, math.sqrt(max(shape) / 2000.0)) if params.scale_windows else 1.0
+
+    def odd(v):
+        return int(round(v)) // 2 * 2 + 1
+
+    return odd(params.template_px * f), min(odd(params.pp_template_px * f), 101)
 
 
 def sampson_distance_px(F: np.ndarray, px_left: np.ndarray, px_right: np.ndarray) -> np.ndarray:
@@ -535,14 +555,16 @@ def _match_direction(src: _Side, dst: _Side, ids, ref_px, predict, params, devic
     n = len(ids)
     reason = np.full(n, "", dtype=object)
     q0, A = predict(ref_px) if n else (np.zeros((0, 2)), np.zeros((0, 2, 2)))
-    margin = params.template_px * 2 + 2 ** dst.level * (params.coarse_radius_px + 2)
+    t_grid, t_pp = window_sizes(params, src.scan.shape)
+    acf_radius = max(3, int(round(t_grid / 10)))
+    margin = t_grid * 2 + 2 ** dst.level * (params.coarse_radius_px + 2)
     inside = _inside_area(dst, q0, margin, params) if n else np.zeros(0, bool)
     reason[~inside] = "outside"
     q = q0.copy()
     out = {"id": np.asarray(ids, dtype=object), "p": ref_px, "q": q,
            "cov": np.tile(np.eye(2), (n, 1, 1)), "corr": np.zeros(n), "sigma0": np.zeros(n),
            "iterations": np.zeros(n, int), "vif": np.zeros(n), "fb": np.full(n, np.nan),
-           "kernel": np.zeros((7, 7))}
+           "kernel": np.zeros((2 * acf_radius + 1,) * 2)}
     idx = np.nonzero(inside)[0]
     # -- coarse: NCC on the overviews
     if idx.size:
@@ -553,30 +575,31 @@ def _match_direction(src: _Side, dst: _Side, ids, ref_px, predict, params, devic
     kernels = []
     is_pp = np.array([str(i).startswith("pp:") for i in ids], dtype=bool)
     grid_idx, pp_idx = idx[~is_pp[idx]], idx[is_pp[idx]]
-    chunks = [(c, params.template_px) for c in
-              np.array_split(grid_idx, max(1, -(-grid_idx.size // params.chunk_points)))]
-    chunks.append((pp_idx, params.pp_template_px))
+    per_chunk = max(64, int(params.chunk_points * (25.0 / t_grid) ** 2))   # memory
+    chunks = [(c, t_grid) for c in np.array_split(grid_idx, max(1, -(-grid_idx.size // per_chunk)))]
+    chunks.append((pp_idx, t_pp))
     for chunk, size in chunks:
         if chunk.size == 0:
             continue
         radius = params.fine_radius_px + 2 ** dst.level
-        known = np.mean(kernels, axis=0) if size != params.template_px and kernels else None
+        known = np.mean(kernels, axis=0) if size != t_grid and kernels else None
         fr = _refine(src.scan, dst.scan, ref_px[chunk], q[chunk], A[chunk], radius, size, params,
-                     device, known)
+                     device, known, acf_radius)
         q[chunk] = fr["q"]
         out["cov"][chunk] = fr["cov"]
         out["corr"][chunk] = fr["res"].correlation
         out["sigma0"][chunk] = fr["res"].sigma0
         out["iterations"][chunk] = fr["res"].iterations
         out["vif"][chunk] = fr["res"].shift_inflation
-        if size == params.template_px:
+        if size == t_grid:
             kernels.append(fr["res"].acf_kernel)
         reason[chunk[~fr["valid"]]] = "border"
         reason[chunk[fr["valid"] & ~fr["res"].converged]] = "not converged"
         # Two-way check: the matched point, matched back from its own window.
         A_back = np.linalg.inv(np.where(np.abs(np.linalg.det(fr["A"]))[:, None, None] > 1e-3,
                                         fr["A"], np.eye(2)))
-        back = _refine(dst.scan, src.scan, fr["q"], ref_px[chunk], A_back, 0, size, params, device)
+        back = _refine(dst.scan, src.scan, fr["q"], ref_px[chunk], A_back, 0, size, params, device,
+                       None, acf_radius)
         fb = np.linalg.norm(back["q"] - ref_px[chunk], axis=1)
         fb[~(back["valid"] & back["res"].converged)] = np.inf
         out["fb"][chunk] = fb
@@ -627,7 +650,8 @@ def _max_sv(A):
     return float(np.linalg.svd(A, compute_uv=False).max()) if len(A) else 1.0
 
 
-def _refine(src_scan: Scan, dst_scan: Scan, p, q_pred, A, radius, t, params, device, acf_kernel=None):
+def _refine(src_scan: Scan, dst_scan: Scan, p, q_pred, A, radius, t, params, device,
+            acf_kernel=None, acf_radius=3):
     """Full-resolution NCC (when ``radius`` > 0) and least-squares matching.
 
     ``p`` (N, 2) are source positions (any sub-pixel value; the template is centred
@@ -661,7 +685,7 @@ def _refine(src_scan: Scan, dst_scan: Scan, p, q_pred, A, radius, t, params, dev
     affine0 = np.concatenate([local[:, :, None], A], axis=2)     # (N, 2, 3)
     res = lsm.lsm_refine(tmpl_t, win_t, affine0, lsm.window_weights(t, params.taper_px),
                          max_iterations=params.max_iterations, tol_px=params.tol_px,
-                         acf_kernel=acf_kernel)
+                         acf_kernel=acf_kernel, acf_radius_px=acf_radius)
     q = lsm.matched_position(res.theta, delta) + wc - half_s
     cov = lsm.position_covariance(res.cov_theta, delta)
     A_est = res.theta[:, [1, 2, 4, 5]].reshape(-1, 2, 2)
