@@ -111,8 +111,8 @@ def test_fiducial_and_target_centres_measured_on_the_image(clean):
         for (im, pid), (c, r) in truth.measurements_true_px.items():
             if im != name:
                 continue
-            # the white square inside its black surround
-            cc, rr = _centroid(img, c, r, int(np.ceil(case["target_size_px"] / 2 + 1)), np.min)
+            # the white square (half-diagonal 0.71 side, blurred) inside its black surround
+            cc, rr = _centroid(img, c, r, int(round(0.71 * case["target_size_px"] + 1.5)), np.min)
             errs_t.append(np.hypot(cc - c, rr - r))
             n_t += 1
         assert n_t >= 5
