@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 from pathlib import Path
 
 import cv2
@@ -474,6 +475,10 @@ def render_strip(case: StripCase, out_dir: Path, seed: int = 0) -> Truth:
     out_dir = Path(out_dir)
     scans = out_dir / "scans"
     scans.mkdir(parents=True, exist_ok=True)
+    # scans of an earlier rendering into the same folder would join this strip
+    for old in scans.iterdir():
+        if re.fullmatch(r"\d{3}\.(tif|png|jpg)", old.name):
+            old.unlink()
     rng = _rng(seed, 0)
     cv2.setRNGSeed(int(seed))
     true_cam, written_cam = _cameras(case, rng)
