@@ -44,7 +44,7 @@ from pipeline.camera import Camera
 from pipeline.geometry import PLANE_MODELS, apply_homogeneous, fit_plane_transform
 from pipeline.scan import Scan, to_uint8
 from pipeline.stages.marks import (POINT_SYMMETRIC, MarkFitError, highpass, mark_support, match_template,
-                                   notch_mask, refine_point_symmetry, refine_template, render_mark)
+                                   refine_point_symmetry, refine_template, render_mark)
 from pipeline.types import FiducialMark, InteriorOrientation
 
 __all__ = ["FiducialError", "interior_orientation", "detect_fiducials",
@@ -106,7 +106,6 @@ class CoarseSolution:
     n_candidates: int
     orientation: str = "nominal"
     score: float = 0.0          # summed correlation of the identified candidates
-    variants: dict = dataclasses.field(default_factory=dict)  # mark id -> template variant (notches)
     tolerance_mm: float = NOMINAL_TOLERANCE_MM   # of the consensus: certificate vs. scan
 
     @property
@@ -375,8 +374,8 @@ def _detect(scan: Scan, camera: Camera) -> tuple[list[FiducialMark], dict]:
     symmetric = [name for name, s in best_orient.items()
                  if name != "nominal" and s is not None and len(s.found) == n_nominal]
     if symmetric:
-        ctx["warnings"].append("the mark pattern is symmetric: a scan turned or mirrored "
-                               f"({', '.join(symmetric)}) would look the same; nominal orientation assumed")
+        ctx["warnings"].append(f"the mark pattern looks the same turned or mirrored {len(symmetric)} ways: "
+                               "a turned or mirrored scan cannot be told; nominal orientation assumed")
     ctx["coarse"] = best
     ctx["mark_px"] = mark_mm * best.px_per_mm
     ctx["predicted_px"] = {}
@@ -423,17 +422,12 @@ def _outward_px(xy_mm: np.ndarray, A_px_per_mm: np.ndarray) -> tuple[float, floa
     return (0.0, -1.0) if n == 0 else (float(v[0] / n), float(v[1] / n))
 
 
-NOTCH_HALVES = ("both", "left", "right")
-
-
 def _coarse_templates(shape: str, camera: Camera, size_px: float, line_px: float | None):
     """(template, mask, outward, variant) for the coarse search."""
-    if shape in ("notch", "notch_edge"):
-        # Side notches point along the axes, corner notches along the diagonals; a
-        # notch in the film's edge may be isosceles or right-angled either way.
+    if shape == "notch":
+        # Side notches point along the axes, corner notches along the diagonals.
         dirs = [(math.cos(a), math.sin(a)) for a in np.radians(np.arange(0, 360, 45))]
-        halves = range(len(NOTCH_HALVES)) if shape == "notch_edge" else (0,)
-        return [(*_render(shape, size_px, o, v), o, v) for o in dirs for v in halves]
+        return [(*_render(shape, size_px, o), o, 0) for o in dirs]
     if shape == "template":
         return [(_template_image(camera, size_px), None, None, 0)]
     return [(render_mark(shape, size_px, line_px=line_px), None, None, 0)]
@@ -677,11 +671,9 @@ def _consensus(cand: np.ndarray, camera: Camera, G: np.ndarray, s_lo: float, s_h
     T[:2, :2] = G @ np.diag([1.0, -1.0])
     Hmm = H @ T
     found = {fid: (float(dst[n, 0]), float(dst[n, 1])) for n, fid in enumerate(ids)}
-    variants = {fid: int(v) for fid, v in zip(ids, cand[nearest[inl], 5])}
     return CoarseSolution(level=level, shape=shape, mm_to_overview=Hmm, found=found,
                           n_candidates=len(cand), orientation=name,
-                          score=float(cand[nearest[inl], 2].sum()), variants=variants,
-                          tolerance_mm=tol_mm)
+                          score=float(cand[nearest[inl], 2].sum()), tolerance_mm=tol_mm)
 
 
 def _similarity(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -720,7 +712,7 @@ def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.n
     if shape == "template":
         tpl = _template_image(camera, size_px)
     else:
-        tpl, mask = _render(shape, size_px, outward, sol.variants.get(fid, 0))
+        tpl, mask = _render(shape, size_px, outward)
     half = tpl.shape[0] // 2
     r_win = int(math.ceil(half + search + 3))
     row0, col0 = int(round(start[1])) - r_win, int(round(start[0])) - r_win
@@ -766,7 +758,7 @@ def _highpass_px(size_px: float, shape: str | None = None) -> float:
     return max(1.5, 0.25 * size_px)
 
 
-def _render(shape: str, size_px: float, outward, variant: int = 0):
+def _render(shape: str, size_px: float, outward):
     """(template, mask or None) of a mark at full scale."""
     return render_mark(shape, size_px, outward=outward), None
 

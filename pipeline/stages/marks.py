@@ -36,7 +36,6 @@ __all__ = [
     "MarkFitError",
     "render_mark",
     "mark_support",
-    "notch_mask",
     "highpass",
     "match_template",
     "refine_point_symmetry",
@@ -76,7 +75,7 @@ class MarkLocation:
 # ------------------------------------------------------------------ templates
 def render_mark(shape: str, size_px: float, line_px: float | None = None,
                 outward: tuple[float, float] = (0.0, -1.0), supersample: int = 5,
-                margin: float = 0.35, half: str = "both", open_edge: bool = False) -> np.ndarray:
+                margin: float = 0.35, half: str = "both") -> np.ndarray:
     """An anti-aliased template of a mark, 1 on the mark and 0 on the background.
 
     Parameters
@@ -96,9 +95,6 @@ def render_mark(shape: str, size_px: float, line_px: float | None = None,
     half : {'both', 'left', 'right'}
         Notches only: an isosceles notch (sides at 1:2), or a right-angled one
         that has its square side on the left or the right (looking outwards).
-    open_edge : bool
-        Notches only: the notch is cut into the film's edge, and beyond its base
-        lies what lies inside it (the dark outside of the frame).
 
     Returns
     -------
@@ -140,27 +136,10 @@ def render_mark(shape: str, size_px: float, line_px: float | None = None,
         else:
             side = v if half == "left" else -v
             inside = (u >= 0) & (side >= 0) & (side <= u) & (u <= size_px)
-        if open_edge:
-            inside |= u >= size_px
     else:
         raise ValueError(f"unknown mark shape {shape!r}")
     t = inside.astype(np.float32).reshape(n, k, n, k).mean(axis=(1, 3))
     return t
-
-
-def notch_mask(size_px: float, outward: tuple[float, float], margin: float = 0.35) -> np.ndarray:
-    """Template pixels on the film's side of a notch's base (for a notch cut into the film's edge).
-
-    Same layout as :func:`render_mark` for ``'notch'``; beyond the base lies the
-    outside of the frame, which may be dark, bright or not scanned at all.
-    """
-    half = int(math.ceil(size_px * (1.0 + margin))) + 1
-    n = 2 * half + 1
-    s = np.arange(n) - (n - 1) / 2.0
-    x, y = np.meshgrid(s, s)
-    ou = np.asarray(outward, dtype=float)
-    ou = ou / np.hypot(*ou)
-    return (x * ou[0] + y * ou[1] <= size_px - 0.75).astype(np.uint8)
 
 
 def mark_support(template: np.ndarray, dilate_px: float) -> np.ndarray:
