@@ -509,7 +509,10 @@ def _consensus_all(cand, camera, s_lo, s_hi, mark_mm, level, shape):
     best = None
     xy = camera.fiducials_mm
     q = np.column_stack([xy[:, 0], -xy[:, 1]])
-    key = lambda pts: sorted(map(tuple, np.round(pts, 3).tolist()))
+    def maps_onto_itself(G):   # within a millimetre: certificates scatter about the nominal pattern
+        d = np.abs((q @ G.T)[:, None, :] - q[None, :, :]).max(axis=2)
+        return bool(np.all(d.min(axis=1) < 1.0))
+
     for tol_mm in TOLERANCES_MM:
         per = {"nominal": _consensus(cand, camera, _DIHEDRAL["nominal"], s_lo, s_hi, mark_mm, level,
                                      shape, "nominal", tol_mm)}
@@ -517,7 +520,7 @@ def _consensus_all(cand, camera, s_lo, s_hi, mark_mm, level, shape):
             if name == "nominal":
                 continue
             # A turn or mirroring that maps the pattern onto itself finds what the nominal one does.
-            per[name] = per["nominal"] if key(q @ G.T) == key(q) else \
+            per[name] = per["nominal"] if maps_onto_itself(G) else \
                 _consensus(cand, camera, G, s_lo, s_hi, mark_mm, level, shape, name, tol_mm)
         n = len(per["nominal"].found) if per["nominal"] is not None else 0
         if best is None or n > best[0]:
