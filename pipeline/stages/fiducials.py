@@ -62,7 +62,7 @@ MIN_FINE_SCORE = 0.5           # correlation of a mark at full resolution
 MIN_FINE_SCORE_IDENTIFIED = 0.3  # ... where the consensus has placed a candidate already
 MIN_SYMMETRY = 0.5             # point-symmetry score of a fitted mark
 MAX_RMS_PX = 3.0               # residuals above this (and MAX_RMS_UM) make a fit not credible
-MAX_RMS_UM = 1000.0            # nominal certificate positions are off by up to ~0.5 mm (and more)
+MAX_RMS_UM = 1500.0            # nominal certificate positions: the renderer scatters them N(0, 0.5 mm)
 TOLERANCES_MM = (0.7, 2.0)     # how far a mark may lie from where the certificate puts it:
                                # calibrated positions first, then nominal ones (off by up to ~0.5 mm)
 NOMINAL_TOLERANCE_MM = TOLERANCES_MM[-1]
@@ -636,7 +636,7 @@ def _consensus(cand: np.ndarray, camera: Camera, G: np.ndarray, s_lo: float, s_h
     diff = np.abs(np.angle(np.exp(1j * (mark_angle[:, None] - cand[None, :, 4]))))
     incompatible = np.where(np.isnan(cand[None, :, 4]), False, diff > math.radians(30.0))
     best = None
-    chunk = 4096
+    chunk = 1024   # hypotheses at a time: bounds the (H, M, K) distance array
     for s0 in range(0, len(mm_), chunk):
         sl = slice(s0, s0 + chunk)
         pred = mm_[sl, None] * q[None, :] + t[sl, None]            # (H, M)
@@ -914,13 +914,16 @@ def _draw_debug(out_dir: Path, scan: Scan, camera: Camera, marks: list[FiducialM
             c = np.array([m.col_px, m.row_px])
         p = (int(round(c[0] * f)), int(round(c[1] * f)))
         cv2.circle(canvas, p, 12, colours[m.status], 2, cv2.LINE_AA)
-        cv2.putText(canvas, f"{m.id} {m.status}", (p[0] + 14, p[1] - 6), cv2.FONT_HERSHEY_SIMPLEX,
-                    0.5, colours[m.status], 1, cv2.LINE_AA)
+        label = f"{m.id} {m.status}"
+        x = p[0] + 14 if p[0] < canvas.shape[1] - 110 else p[0] - 14 - 9 * len(label)
+        y = p[1] - 6 if p[1] > 30 else p[1] + 24
+        cv2.putText(canvas, label, (x, y), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colours[m.status], 1, cv2.LINE_AA)
     title = f"{scan.name}  " + (f"{io.model} rms {io.rms_um:.1f} um  pixel {io.pixel_size_um[0]:.2f}x"
                                 f"{io.pixel_size_um[1]:.2f} um  rot {io.rotation_deg:+.3f} deg"
                                 if io is not None else "no fit")
     cv2.putText(canvas, title, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 0), 1, cv2.LINE_AA)
-    chips = [_chip(scan, m, io, ctx, colours) for m in marks]
+    gain = _residual_gain(marks, io, ctx)
+    chips = [_chip(scan, m, io, ctx, colours, gain) for m in marks]
     chips = [c for c in chips if c is not None]
     if chips:
         per_col = max(1, canvas.shape[0] // chips[0].shape[0])
@@ -935,7 +938,19 @@ def _draw_debug(out_dir: Path, scan: Scan, camera: Camera, marks: list[FiducialM
     return path
 
 
-def _chip(scan, m, io, ctx, colours, side: int = 220):
+def _residual_gain(marks, io, ctx, side: int = 220) -> float:
+    """One magnification (a power of ten) for every residual vector of the scan."""
+    if io is None:
+        return 1.0
+    pix = float(np.mean(io.pixel_size_um))
+    r = [np.hypot(*m.residual_um) / pix for m in marks if m.status == "ok" and np.all(np.isfinite(m.residual_um))]
+    half = int(max(8, round(ctx.get("mark_px", 20.0))))
+    z = side / (2 * half + 1)
+    biggest = max(r, default=0.0) * z
+    return 10 ** math.floor(math.log10(max(0.35 * side / max(biggest, 1e-9), 1.0)))
+
+
+def _chip(scan, m, io, ctx, colours, gain: float, side: int = 220):
     """A zoomed window of one mark: the fitted centre and the residual vector (exaggerated)."""
     size_px = ctx.get("mark_px", 20.0)
     if m.status == "missing":
@@ -960,8 +975,6 @@ def _chip(scan, m, io, ctx, colours, side: int = 220):
         r_um = np.array(m.residual_um)
         pix = float(np.mean(io.pixel_size_um))
         r_px = np.array([r_um[0], -r_um[1]]) / pix
-        gain = 0.35 * side / max(np.abs(r_px).max() * z, 1e-9)
-        gain = 10 ** math.floor(math.log10(max(gain, 1.0)))
         tip = (int(round(centre[0] + r_px[0] * z * gain)), int(round(centre[1] + r_px[1] * z * gain)))
         cv2.arrowedLine(chip, p, tip, (255, 0, 255), 2, cv2.LINE_AA, tipLength=0.2)
         label += f" {np.hypot(*r_um):.1f}um x{gain:g}"
