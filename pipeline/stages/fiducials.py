@@ -44,7 +44,7 @@ from pipeline.camera import Camera
 from pipeline.geometry import PLANE_MODELS, apply_homogeneous, fit_plane_transform
 from pipeline.scan import Scan, to_uint8
 from pipeline.stages.marks import (POINT_SYMMETRIC, MarkFitError, highpass, mark_support, match_template,
-                                   notch_mask, refine_point_symmetry, refine_template, render_mark)
+                                   refine_point_symmetry, refine_template, render_mark)
 from pipeline.types import FiducialMark, InteriorOrientation
 
 __all__ = ["FiducialError", "interior_orientation", "detect_fiducials",
@@ -62,7 +62,7 @@ MIN_FINE_SCORE = 0.5           # correlation of a mark at full resolution
 MIN_FINE_SCORE_IDENTIFIED = 0.3  # ... where the consensus has placed a candidate already
 MIN_SYMMETRY = 0.5             # point-symmetry score of a fitted mark
 MAX_RMS_PX = 3.0               # residuals above this (and MAX_RMS_UM) make a fit not credible
-MAX_RMS_UM = 1000.0            # nominal certificate positions are off by up to ~0.5 mm (and more)
+MAX_RMS_UM = 1500.0            # nominal certificate positions: the renderer scatters them N(0, 0.5 mm)
 TOLERANCES_MM = (0.7, 2.0)     # how far a mark may lie from where the certificate puts it:
                                # calibrated positions first, then nominal ones (off by up to ~0.5 mm)
 NOMINAL_TOLERANCE_MM = TOLERANCES_MM[-1]
@@ -106,7 +106,6 @@ class CoarseSolution:
     n_candidates: int
     orientation: str = "nominal"
     score: float = 0.0          # summed correlation of the identified candidates
-    variants: dict = dataclasses.field(default_factory=dict)  # mark id -> template variant (notches)
     tolerance_mm: float = NOMINAL_TOLERANCE_MM   # of the consensus: certificate vs. scan
 
     @property
@@ -360,8 +359,10 @@ def _detect(scan: Scan, camera: Camera) -> tuple[list[FiducialMark], dict]:
     rival = [(name, len(s.found)) for name, s in best_orient.items()
              if name != "nominal" and s is not None and len(s.found) > n_nominal]
     if rival:
-        name, n = max(rival, key=lambda t: t[1])
-        raise FiducialError(f"{scan.name}: the scan is {name}: {n} marks of camera {camera.name!r} "
+        n = max(r[1] for r in rival)
+        # A pattern with a mirror symmetry cannot tell some turns from mirrorings: name them all.
+        names = " or ".join(name for name, k in rival if k == n)
+        raise FiducialError(f"{scan.name}: the scan is {names}: {n} marks of camera {camera.name!r} "
                             f"agree with the certificate that way, {n_nominal} in the nominal orientation")
     if best.orientation != "nominal":
         raise FiducialError(f"{scan.name}: the scan is {best.orientation}")
@@ -373,8 +374,8 @@ def _detect(scan: Scan, camera: Camera) -> tuple[list[FiducialMark], dict]:
     symmetric = [name for name, s in best_orient.items()
                  if name != "nominal" and s is not None and len(s.found) == n_nominal]
     if symmetric:
-        ctx["warnings"].append("the mark pattern is symmetric: a scan turned or mirrored "
-                               f"({', '.join(symmetric)}) would look the same; nominal orientation assumed")
+        ctx["warnings"].append(f"the mark pattern looks the same turned or mirrored {len(symmetric)} ways: "
+                               "a turned or mirrored scan cannot be told; nominal orientation assumed")
     ctx["coarse"] = best
     ctx["mark_px"] = mark_mm * best.px_per_mm
     ctx["predicted_px"] = {}
@@ -421,17 +422,12 @@ def _outward_px(xy_mm: np.ndarray, A_px_per_mm: np.ndarray) -> tuple[float, floa
     return (0.0, -1.0) if n == 0 else (float(v[0] / n), float(v[1] / n))
 
 
-NOTCH_HALVES = ("both", "left", "right")
-
-
 def _coarse_templates(shape: str, camera: Camera, size_px: float, line_px: float | None):
     """(template, mask, outward, variant) for the coarse search."""
-    if shape in ("notch", "notch_edge"):
-        # Side notches point along the axes, corner notches along the diagonals; a
-        # notch in the film's edge may be isosceles or right-angled either way.
+    if shape == "notch":
+        # Side notches point along the axes, corner notches along the diagonals.
         dirs = [(math.cos(a), math.sin(a)) for a in np.radians(np.arange(0, 360, 45))]
-        halves = range(len(NOTCH_HALVES)) if shape == "notch_edge" else (0,)
-        return [(*_render(shape, size_px, o, v), o, v) for o in dirs for v in halves]
+        return [(*_render(shape, size_px, o), o, 0) for o in dirs]
     if shape == "template":
         return [(_template_image(camera, size_px), None, None, 0)]
     return [(render_mark(shape, size_px, line_px=line_px), None, None, 0)]
@@ -470,7 +466,9 @@ def _coarse(ov: np.ndarray, camera: Camera, shape: str, mark_mm: float, s_lo: fl
     hp_px = _highpass_px(mark_mm * math.sqrt(s_lo * s_hi), shape)
     ov_hp = highpass(ov, hp_px)
     xy = camera.fiducials_mm
-    q = np.column_stack([xy[:, 0], -xy[:, 1]])
+    q0 = np.column_stack([xy[:, 0], -xy[:, 1]])
+    # Where the marks can lie if the scan is as it should be, or turned or mirrored.
+    q = np.unique(np.round(np.vstack([q0 @ G.T for G in _DIHEDRAL.values()]), 6), axis=0)
     pool = []
     if shape == "notch_edge":
         cand = _edge_notch_candidates(ov, mark_mm * s_lo, mark_mm * s_hi)
@@ -509,9 +507,21 @@ def _coarse(ov: np.ndarray, camera: Camera, shape: str, mark_mm: float, s_lo: fl
 def _consensus_all(cand, camera, s_lo, s_hi, mark_mm, level, shape):
     """The consensus in every orientation, with the tight tolerance unless the loose one finds more."""
     best = None
+    xy = camera.fiducials_mm
+    q = np.column_stack([xy[:, 0], -xy[:, 1]])
+    def maps_onto_itself(G):   # within a millimetre: certificates scatter about the nominal pattern
+        d = np.abs((q @ G.T)[:, None, :] - q[None, :, :]).max(axis=2)
+        return bool(np.all(d.min(axis=1) < 1.0))
+
     for tol_mm in TOLERANCES_MM:
-        per = {name: _consensus(cand, camera, G, s_lo, s_hi, mark_mm, level, shape, name, tol_mm)
-               for name, G in _DIHEDRAL.items()}
+        per = {"nominal": _consensus(cand, camera, _DIHEDRAL["nominal"], s_lo, s_hi, mark_mm, level,
+                                     shape, "nominal", tol_mm)}
+        for name, G in _DIHEDRAL.items():
+            if name == "nominal":
+                continue
+            # A turn or mirroring that maps the pattern onto itself finds what the nominal one does.
+            per[name] = per["nominal"] if maps_onto_itself(G) else \
+                _consensus(cand, camera, G, s_lo, s_hi, mark_mm, level, shape, name, tol_mm)
         n = len(per["nominal"].found) if per["nominal"] is not None else 0
         if best is None or n > best[0]:
             best = (n, per)
@@ -626,7 +636,7 @@ def _consensus(cand: np.ndarray, camera: Camera, G: np.ndarray, s_lo: float, s_h
     diff = np.abs(np.angle(np.exp(1j * (mark_angle[:, None] - cand[None, :, 4]))))
     incompatible = np.where(np.isnan(cand[None, :, 4]), False, diff > math.radians(30.0))
     best = None
-    chunk = 4096
+    chunk = 1024   # hypotheses at a time: bounds the (H, M, K) distance array
     for s0 in range(0, len(mm_), chunk):
         sl = slice(s0, s0 + chunk)
         pred = mm_[sl, None] * q[None, :] + t[sl, None]            # (H, M)
@@ -664,11 +674,9 @@ def _consensus(cand: np.ndarray, camera: Camera, G: np.ndarray, s_lo: float, s_h
     T[:2, :2] = G @ np.diag([1.0, -1.0])
     Hmm = H @ T
     found = {fid: (float(dst[n, 0]), float(dst[n, 1])) for n, fid in enumerate(ids)}
-    variants = {fid: int(v) for fid, v in zip(ids, cand[nearest[inl], 5])}
     return CoarseSolution(level=level, shape=shape, mm_to_overview=Hmm, found=found,
                           n_candidates=len(cand), orientation=name,
-                          score=float(cand[nearest[inl], 2].sum()), variants=variants,
-                          tolerance_mm=tol_mm)
+                          score=float(cand[nearest[inl], 2].sum()), tolerance_mm=tol_mm)
 
 
 def _similarity(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -707,7 +715,7 @@ def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.n
     if shape == "template":
         tpl = _template_image(camera, size_px)
     else:
-        tpl, mask = _render(shape, size_px, outward, sol.variants.get(fid, 0))
+        tpl, mask = _render(shape, size_px, outward)
     half = tpl.shape[0] // 2
     r_win = int(math.ceil(half + search + 3))
     row0, col0 = int(round(start[1])) - r_win, int(round(start[0])) - r_win
@@ -753,7 +761,7 @@ def _highpass_px(size_px: float, shape: str | None = None) -> float:
     return max(1.5, 0.25 * size_px)
 
 
-def _render(shape: str, size_px: float, outward, variant: int = 0):
+def _render(shape: str, size_px: float, outward):
     """(template, mask or None) of a mark at full scale."""
     return render_mark(shape, size_px, outward=outward), None
 
@@ -906,13 +914,16 @@ def _draw_debug(out_dir: Path, scan: Scan, camera: Camera, marks: list[FiducialM
             c = np.array([m.col_px, m.row_px])
         p = (int(round(c[0] * f)), int(round(c[1] * f)))
         cv2.circle(canvas, p, 12, colours[m.status], 2, cv2.LINE_AA)
-        cv2.putText(canvas, f"{m.id} {m.status}", (p[0] + 14, p[1] - 6), cv2.FONT_HERSHEY_SIMPLEX,
-                    0.5, colours[m.status], 1, cv2.LINE_AA)
+        label = f"{m.id} {m.status}"
+        x = p[0] + 14 if p[0] < canvas.shape[1] - 110 else p[0] - 14 - 9 * len(label)
+        y = p[1] - 6 if p[1] > 30 else p[1] + 24
+        cv2.putText(canvas, label, (x, y), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colours[m.status], 1, cv2.LINE_AA)
     title = f"{scan.name}  " + (f"{io.model} rms {io.rms_um:.1f} um  pixel {io.pixel_size_um[0]:.2f}x"
                                 f"{io.pixel_size_um[1]:.2f} um  rot {io.rotation_deg:+.3f} deg"
                                 if io is not None else "no fit")
     cv2.putText(canvas, title, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 0), 1, cv2.LINE_AA)
-    chips = [_chip(scan, m, io, ctx, colours) for m in marks]
+    gain = _residual_gain(marks, io, ctx)
+    chips = [_chip(scan, m, io, ctx, colours, gain) for m in marks]
     chips = [c for c in chips if c is not None]
     if chips:
         per_col = max(1, canvas.shape[0] // chips[0].shape[0])
@@ -927,7 +938,19 @@ def _draw_debug(out_dir: Path, scan: Scan, camera: Camera, marks: list[FiducialM
     return path
 
 
-def _chip(scan, m, io, ctx, colours, side: int = 220):
+def _residual_gain(marks, io, ctx, side: int = 220) -> float:
+    """One magnification (a power of ten) for every residual vector of the scan."""
+    if io is None:
+        return 1.0
+    pix = float(np.mean(io.pixel_size_um))
+    r = [np.hypot(*m.residual_um) / pix for m in marks if m.status == "ok" and np.all(np.isfinite(m.residual_um))]
+    half = int(max(8, round(ctx.get("mark_px", 20.0))))
+    z = side / (2 * half + 1)
+    biggest = max(r, default=0.0) * z
+    return 10 ** math.floor(math.log10(max(0.35 * side / max(biggest, 1e-9), 1.0)))
+
+
+def _chip(scan, m, io, ctx, colours, gain: float, side: int = 220):
     """A zoomed window of one mark: the fitted centre and the residual vector (exaggerated)."""
     size_px = ctx.get("mark_px", 20.0)
     if m.status == "missing":
@@ -952,8 +975,6 @@ def _chip(scan, m, io, ctx, colours, side: int = 220):
         r_um = np.array(m.residual_um)
         pix = float(np.mean(io.pixel_size_um))
         r_px = np.array([r_um[0], -r_um[1]]) / pix
-        gain = 0.35 * side / max(np.abs(r_px).max() * z, 1e-9)
-        gain = 10 ** math.floor(math.log10(max(gain, 1.0)))
         tip = (int(round(centre[0] + r_px[0] * z * gain)), int(round(centre[1] + r_px[1] * z * gain)))
         cv2.arrowedLine(chip, p, tip, (255, 0, 255), 2, cv2.LINE_AA, tipLength=0.2)
         label += f" {np.hypot(*r_um):.1f}um x{gain:g}"
