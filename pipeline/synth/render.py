@@ -96,8 +96,12 @@ def _points(case: StripCase, photos, heights, foot_w: float, rng) -> dict:
     xs = [p.center_m[0] for p in photos]
     cand_c = [(x, s * 0.36 * foot_w) for x in xs for s in (-1, 1)]
     idx = np.unique(np.round(np.linspace(0, len(cand_c) - 1, min(case.n_control, len(cand_c)))).astype(int))
-    mids = [(0.5 * (a + b), 0.0) for a, b in zip(xs[:-1], xs[1:])]
-    mids += [(0.5 * (a + b), s * 0.22 * foot_w) for a, b in zip(xs[:-1], xs[1:]) for s in (1, -1)]
+    # check points off the flight line (on the base line a radial intersection is
+    # degenerate): beside the inner photos' centres (triple overlap), then beside the
+    # midpoints of the bases
+    mids = [(x, (-1) ** i * 0.2 * foot_w) for i, x in enumerate(xs) if 0 < i < len(xs) - 1]
+    mids += [(0.5 * (a + b), (-1) ** j * s * 0.28 * foot_w)
+             for j, (a, b) in enumerate(zip(xs[:-1], xs[1:])) for s in (-1, 1)]
     pts = {}
     for k, j in enumerate(idx):
         x, y = cand_c[j]
