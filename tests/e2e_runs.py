@@ -135,6 +135,6 @@ def hard(render, tmp_path_factory) -> Run:
     if "hard" in _RUNS:
         return _RUNS["hard"]
     case = render("hard")
-    run = run_case(case, tmp_path_factory.mktemp("hard"))
+    run = run_case(case, tmp_path_factory.mktemp("hard"), "--workers", "2")
     _RUNS["hard"] = run
     return run

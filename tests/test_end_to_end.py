@@ -194,7 +194,7 @@ def test_changing_one_scan_redoes_its_scan_and_its_two_pairs(nominal_run, tmp_pa
     shutil.copytree(nominal_run.out, out)
     st = os.stat(scans / "003.tif")
     os.utime(scans / "003.tif", ns=(st.st_atime_ns, st.st_mtime_ns + 10 ** 9))   # "fixed" scan
-    rc, so, se, sec = radtri("run", scans, "--out", out)
+    rc, so, se, sec = radtri("run", scans, "--out", out, "--workers", "2")
     assert rc == 0, se[-3000:]
     c = json.loads((out / "report.json").read_text())["cache"]
     assert c["fiducials"] == {"computed": 1, "cached": 4, "failed": 0}
