@@ -254,6 +254,15 @@ def test_occluded_mark_16bit_rgb_deformed_film(render):
         _check_transformation(io, truth, i)
 
 
+def test_notches_inside_the_format(render):
+    """The renderer's notches (side layout): every mark identified, centres to a fraction of a pixel."""
+    case = render("nominal", seed=5, n_photos=2, mark_shape="notch", mark_layout="side", grain_dn=3.0)
+    truth, camera, ios = _run_case(case)
+    errs = np.concatenate([_errors_px(io, truth.fiducials_px[i]) for i, io in enumerate(ios)])
+    assert len(errs) == 8
+    assert np.sqrt(np.mean(errs ** 2)) <= 0.15 and errs.max() <= 0.3
+
+
 def _rotate_scan(src: Path, dst: Path, angle_deg: float, pad_px: int, fill: float):
     """The scan turned by ``angle_deg`` (counter-clockwise on screen) into a larger canvas of ``fill``."""
     img = tifffile.imread(src)

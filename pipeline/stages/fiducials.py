@@ -385,6 +385,8 @@ def _detect(scan: Scan, camera: Camera) -> tuple[list[FiducialMark], dict]:
 
 
 def _better(a: CoarseSolution, b: CoarseSolution) -> bool:
+    """More marks identified wins; on a tie the higher summed score (correlation, or an
+    edge notch's relative depth)."""
     return (len(a.found), a.score) > (len(b.found), b.score)
 
 
@@ -425,8 +427,12 @@ def _outward_px(xy_mm: np.ndarray, A_px_per_mm: np.ndarray) -> tuple[float, floa
 def _coarse_templates(shape: str, camera: Camera, size_px: float, line_px: float | None):
     """(template, mask, outward, variant) for the coarse search."""
     if shape == "notch":
-        # Side notches point along the axes, corner notches along the diagonals.
-        dirs = [(math.cos(a), math.sin(a)) for a in np.radians(np.arange(0, 360, 45))]
+        # Notches point outwards: along the axes at the sides, the diagonals at the corners.
+        xy = camera.fiducials_mm
+        q = np.column_stack([xy[:, 0], -xy[:, 1]])
+        steps = {int(round(math.degrees(math.atan2(p[1], p[0])) / 45.0)) % 8
+                 for G in _DIHEDRAL.values() for p in q @ G.T}
+        dirs = [(math.cos(math.radians(45 * k)), math.sin(math.radians(45 * k))) for k in sorted(steps)]
         return [(*_render(shape, size_px, o), o, 0) for o in dirs]
     if shape == "template":
         return [(_template_image(camera, size_px), None, None, 0)]

@@ -105,8 +105,8 @@ def render_mark(shape: str, size_px: float, line_px: float | None = None,
     if size_px <= 0:
         raise ValueError(f"mark size must be positive, got {size_px}")
     reach = 1.0 if shape == "notch" else 0.5   # a notch reaches ``size`` from its apex
-    half = int(math.ceil(size_px * (reach + margin))) + 1
-    n = 2 * half + 1
+    radius = int(math.ceil(size_px * (reach + margin))) + 1
+    n = 2 * radius + 1
     k = int(supersample)
     # Sub-sample coordinates about the central pixel, in pixels.
     s = (np.arange(n * k) - (n * k - 1) / 2.0) / k
