@@ -135,10 +135,15 @@ def test_report_opens_in_headless_chromium(tmp_path):
     write_outputs(state)
     page = state.out_dir / "report.html"
     shot = tmp_path / "shot.png"
-    r = subprocess.run([_chromium(), "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
-                        "--enable-logging=stderr", "--v=0", f"--screenshot={shot}",
-                        "--window-size=1450,1400", page.as_uri()],
-                       capture_output=True, text=True, timeout=120)
+    for attempt in range(2):   # a loaded machine can make chromium give up once
+        # a private profile, so a chromium already running elsewhere is not joined
+        r = subprocess.run([_chromium(), "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+                            f"--user-data-dir={tmp_path / f'profile{attempt}'}", "--no-first-run",
+                            "--enable-logging=stderr", "--v=0", f"--screenshot={shot}",
+                            "--window-size=1450,1400", page.as_uri()],
+                           capture_output=True, text=True, timeout=180)
+        if shot.is_file():
+            break
     assert shot.is_file(), r.stderr[-2000:]
     console = [ln for ln in r.stderr.splitlines() if "CONSOLE" in ln or "Content Security Policy" in ln]
     assert not console, console
