@@ -86,7 +86,7 @@ def test_propagated_covariance_matches_monte_carlo():
     sim = SimStrip(n_photos=2, n_per_pair=50, tilt_deg=3.0, seed=24)
     pc = photo_coordinates(sim.obs, sim.ios, sim.camera)
     photos = true_photos(sim, sigma_rad=2e-4)
-    v = correct_tilts(pc, photos, sim.camera)
+    v = correct_tilts(pc, photos, sim.camera, include_orientation_uncertainty=True)
     rng = np.random.default_rng(0)
     f = sim.camera.focal_mm
     for i in (int(np.argmax(np.hypot(*pc.xy_mm.T))), int(np.argmin(np.hypot(*pc.xy_mm.T)))):
@@ -129,7 +129,9 @@ def test_radial_directions_of_tilted_photos_agree_with_truth_after_correction(tm
     pc = photo_coordinates(sim.obs, sim.ios, sim.camera)
     ros = [relative_orientation(pc, k, k + 1) for k in range(3)]
     so = orient_strip(pc, ros, sim.control)
-    v = correct_tilts(pc, so.photos, sim.camera, debug_dir=tmp_path)
+    # one direction on its own carries the photo's tilt error: test it with the marginal
+    v = correct_tilts(pc, so.photos, sim.camera, include_orientation_uncertainty=True,
+                      debug_dir=tmp_path)
     z, err = _directions(sim, v, so.photos)
     assert len(z) >= 16
     # within what the precision predicts: chi-square-like RMS and no outlier
@@ -153,7 +155,7 @@ def test_rendered_nominal_radial_directions_after_correction(render):
     from test_parallax import orient_rendered
 
     truth, coords, ros, so, camera = orient_rendered(render("nominal"))
-    v = correct_tilts(coords, so.photos, camera)
+    v = correct_tilts(coords, so.photos, camera, include_orientation_uncertainty=True)
     z_all, n = [], 0
     for k, p in enumerate(so.photos):
         m = (v.image_index == k) & np.isin(v.point_id, list(truth.points))

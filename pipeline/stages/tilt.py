@@ -152,7 +152,7 @@ def _drot(angle: float, axis: str) -> np.ndarray:
 
 
 def correct_tilts(coords: PhotoCoordinates, photos, camera: Camera, *,
-                  include_orientation_uncertainty: bool = True,
+                  include_orientation_uncertainty: bool = False,
                   debug_dir: Path | None = None) -> VerticalPhotoCoordinates:
     """Photo coordinates on the equivalent truly vertical photos.
 
@@ -165,10 +165,14 @@ def correct_tilts(coords: PhotoCoordinates, photos, camera: Camera, *,
     camera : Camera
         The certificate (its focal length is the vertical photo's).
     include_orientation_uncertainty : bool
-        Add the effect of the standard errors of phi and omega to each row's
-        covariance (as a marginal: that error is common to all rows of a photo, which
-        a per-row 2 x 2 covariance cannot express). Kappa's error is left out: it
-        turns a whole bundle, which the radial method determines from the base lines.
+        Also add the effect of the standard errors of phi and omega to every row's
+        covariance, as a marginal. Off by default: that error is common to all rows
+        of a photo, and its main part, the displacement of the nadir point by
+        ``f * error``, is always carried by the ``nadir:`` rows, which the direction
+        network adjusts as the nadir's position in its photo. Adding it to every
+        row as well counts it twice (the network's sigma0 then falls to about 0.5).
+        Kappa's error is left out: it turns a whole bundle, which the radial method
+        determines from the base lines.
     debug_dir : Path, optional
         Where to draw each photo's tilt displacement field.
 
@@ -221,10 +225,8 @@ def correct_tilts(coords: PhotoCoordinates, photos, camera: Camera, *,
     for k, p in enumerate(photos):
         m = coords.image_index == k
         floor = np.median(coords.cov_mm2[m], axis=0) if np.any(m) else np.eye(2) * 1e-6
-        c = floor.copy()
-        if include_orientation_uncertainty:
-            # a tilt error moves the nadir against the image content by f * error
-            c = c + np.diag([(f * p.sigma_phi_rad) ** 2, (f * p.sigma_omega_rad) ** 2])
+        # a tilt error moves the nadir against the image content by f * error
+        c = floor + np.diag([(f * p.sigma_phi_rad) ** 2, (f * p.sigma_omega_rad) ** 2])
         nadir_ids.append(NADIR_PREFIX + p.image)
         nadir_img.append(k)
         nadir_xy.append(np.zeros(2))
