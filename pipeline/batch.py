@@ -501,7 +501,7 @@ def _run_strip(state: RunState, cache: Cache, force: bool) -> bool:
     opts = state.options
     key = _global_key(state, "strip", state.keys['tilt'], method=opts.method, polynomial=opts.polynomial)
     progress = Progress("strip", 1, opts.progress)
-    hit = None if force else cache.get("strip", key)
+    hit = None if force else cache.get("strip", key, need_debug=opts.debug)
     if hit is not None:
         state.adjustment = hit["value"]
         cache.count("strip", "cached")
@@ -510,10 +510,11 @@ def _run_strip(state: RunState, cache: Cache, force: bool) -> bool:
         return True
     try:
         state.adjustment = strip.triangulate(state.vertical, list(state.project.control),
-                                             method=opts.method, polynomial=opts.polynomial)
+                                             method=opts.method, polynomial=opts.polynomial,
+                                             debug_dir=_debug_dir(state, "strip"))
     except Exception as exc:
         return _global_failure(state, cache, "strip", exc, progress)
-    cache.put("strip", key, state.adjustment)
+    cache.put("strip", key, state.adjustment, debug=opts.debug)
     cache.count("strip", "computed")
     progress.step("strip", "computed")
     progress.close()

@@ -31,6 +31,9 @@ __all__ = ["build_report", "write_outputs", "draw_strip_plot", "render_html", "p
            "write_batch_summary", "sigma_px_of", "POINTS_HEADER", "TIEPOINTS_HEADER"]
 
 POINTS_HEADER = ["id", "kind", "X", "Y", "sX", "sY", "n_photos", "cXY"]
+DIRECTIONS_HEADER = ["image", "id", "residual_rad", "sigma_rad", "standardised_residual",
+                     "redundancy", "robust_sigma_factor"]
+DIRECTIONS_CSV = "directions.csv"
 TIEPOINTS_HEADER = ["id", "image", "col", "row", "sigma_px"]
 STRIP_PLOT = Path("debug") / "strip" / "strip_plot.png"
 
@@ -168,7 +171,11 @@ def _adjustment_entry(state) -> dict | None:
     e: dict[str, Any] = {
         "method": adj.method, "sigma0": _f(adj.sigma0), "redundancy": int(adj.redundancy),
         "n_points": int(len(ids)), "n_points_by_kind": {k: int((kind == k).sum()) for k in np.unique(kind)},
-        "control": control, "check": check, "notes": list(adj.notes), "extra": adj.extra}
+        "control": control, "check": check, "notes": list(adj.notes),
+        "extra": _extra_summary(adj.extra)}
+    lost = _checks_not_triangulated(state, set(np.asarray(adj.check_id).astype(str)))
+    if lost:
+        e["check_not_triangulated"] = lost
     if control:
         v = np.array([[c["vX"] or 0.0, c["vY"] or 0.0] for c in control])
         e["control_rmse_m"] = _rmse(v)
@@ -185,6 +192,56 @@ def _adjustment_entry(state) -> dict | None:
     e["stations"] = [{"image": seg[i] if i < len(seg) else str(i), "X": _f(x), "Y": _f(y)}
                      for i, (x, y) in enumerate(st)]
     return e
+
+
+def _extra_summary(extra: dict) -> dict:
+    """The method's figures for report.json; the residual of every direction goes to
+    directions.csv (one row each: tens of thousands on a long strip), summarised here."""
+    out = {k: v for k, v in extra.items() if k != "directions"}
+    d = extra.get("directions")
+    if isinstance(d, dict) and len(d.get("id", ())):
+        w = np.asarray(d["standardised_residual"], float)
+        w = w[np.isfinite(w)]
+        out["directions"] = {"file": DIRECTIONS_CSV, "n": int(len(d["id"])),
+                             "rms_standardised_residual": _f(np.sqrt(np.mean(w ** 2))) if len(w) else None,
+                             "max_abs_standardised_residual": _f(np.max(np.abs(w))) if len(w) else None}
+    return out
+
+
+def _checks_not_triangulated(state, triangulated: set[str]) -> list[dict]:
+    """Check points of control.csv that have no triangulated position, with the reason,
+    so that a missing check point is never silently left out of the check RMSE."""
+    obs = state.observations
+    lost = []
+    for c in getattr(state.project, "control", ()) or ():
+        if c.role != "check" or c.id in triangulated:
+            continue
+        n = 0 if obs is None else int(len(np.unique(obs.image_index[obs.point_id == c.id])))
+        if n == 0:
+            why = "not measured in any scan of the strip (measurements.csv)"
+        elif n == 1:
+            why = "measured in one scan only: a radial direction from one photo fixes no point"
+        else:
+            why = (f"measured in {n} scans, but its rays cross at too small an angle (a point on "
+                   "or near the base line between nadir points, where radial triangulation "
+                   "cannot fix the position along the line); see the adjustment notes")
+        lost.append({"id": c.id, "n_photos": n, "reason": why})
+    return lost
+
+
+def directions_rows(adj):
+    """Rows of directions.csv: the residual of every direction of the network."""
+    d = (getattr(adj, "extra", None) or {}).get("directions") if adj is not None else None
+    if not isinstance(d, dict):
+        return []
+    cols = [d.get(k, ()) for k in DIRECTIONS_HEADER]
+    return [[str(a), str(b)] + [_num_csv(v) for v in rest]
+            for a, b, *rest in zip(*cols)]
+
+
+def _num_csv(v) -> str:
+    v = float(v)
+    return repr(v) if math.isfinite(v) else ""
 
 
 def _rmse(v: np.ndarray) -> dict:
@@ -505,6 +562,11 @@ def render_html(rep: dict, out_dir: Path, strip_plot: np.ndarray | None, max_poi
             parts.append(_table(["id", "dX", "dY", "sX", "sY"],
                                 [[_e(c["id"]), _num(c["dX"]), _num(c["dY"]), _num(c.get("sX")),
                                   _num(c.get("sY"))] for c in adj["check"]]))
+        if adj.get("check_not_triangulated"):
+            parts.append("<h3>Check points not triangulated</h3>")
+            parts.append(_table(["id", "photos", "why"],
+                                [[_e(c["id"]), str(c["n_photos"]), _e(c["reason"])]
+                                 for c in adj["check_not_triangulated"]]))
         if adj.get("notes"):
             parts.append("<ul>" + "".join(f"<li>{_e(n)}</li>" for n in adj["notes"]) + "</ul>")
         if adj.get("extra"):
@@ -660,6 +722,9 @@ def write_outputs(state) -> dict:
     atomic_write_text(out / "points.csv", _csv_text(POINTS_HEADER, points_rows(state.adjustment)))
     atomic_write_text(out / "tiepoints.csv",
                       _csv_text(TIEPOINTS_HEADER, tiepoint_rows(state.observations, state.adjustment)))
+    dir_rows = directions_rows(state.adjustment)
+    if dir_rows:
+        atomic_write_text(out / DIRECTIONS_CSV, _csv_text(DIRECTIONS_HEADER, dir_rows))
     plot = None
     try:
         plot = draw_strip_plot(state.adjustment, state.segment)
@@ -754,6 +819,8 @@ def summary_lines(state) -> list[str]:
             c, p = rep_adj["check_rmse_m"], rep_adj.get("check_predicted_m") or {}
             lines.append(f"check     RMSE {c['planimetric']:.3f} m planimetric over {c['n']} points"
                          + (f" (predicted {p['planimetric']:.3f} m)" if p else ""))
+        for c in rep_adj.get("check_not_triangulated", ()):
+            lines.append(f"          check point {c['id']} not triangulated: {c['reason']}")
     times = "  ".join(f"{k} {v:.1f}s" for k, v in state.timings_s.items())
     lines.append(f"time      {times}  total {state.total_s:.1f}s")
     counts = state.cache_counts
