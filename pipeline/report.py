@@ -671,7 +671,7 @@ def render_html(rep: dict, out_dir: Path, strip_plot: np.ndarray | None, max_poi
             figs.append("</details>")
     parts.append("<h2>Debug images</h2>")
     parts.append("<p class='muted'>Thumbnails; each links to its full-resolution file in the results "
-                 "folder. See docs/usage.md, Reading the debug images.</p>" if figs else "")
+                 "folder. See the README, Reading the debug images.</p>" if figs else "")
     parts.append("".join(figs) if figs else "<p class='muted'>None written (run with <code>--debug</code>).</p>")
 
     # Time and cache
