@@ -484,7 +484,15 @@ def block_covariance(J: sp.spmatrix, cov_mm2: np.ndarray) -> np.ndarray:
     -------
     ndarray, shape (P, 2, 2)
     """
-    S = observation_covariance(cov_mm2)
+    return point_covariance_blocks(J, observation_covariance(cov_mm2))
+
+
+def point_covariance_blocks(J, S) -> np.ndarray:
+    """The 2 x 2 diagonal blocks of ``J S J^T`` (one per point), without forming it.
+
+    ``J`` is (2P, 2M) sparse, ``S`` the (2M, 2M) sparse covariance of the
+    observations; returns shape (P, 2, 2).
+    """
     JS = (J @ S).tocsr()
     J = sp.csr_matrix(J)
     c00 = np.asarray(JS[0::2].multiply(J[0::2]).sum(axis=1)).ravel()

@@ -40,7 +40,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from pipeline.stages.radial import (NADIR_PREFIX, PairModel, TriangulationError,
-                                    observation_covariance, observation_index, triangulate_pair)
+                                    observation_covariance, observation_index,
+                                    point_covariance_blocks, triangulate_pair)
 from pipeline.types import Adjustment, ControlPoint, VerticalPhotoCoordinates
 
 __all__ = [
@@ -444,7 +445,7 @@ def form_strip(models: list[PairModel], covariance: str = "auto") -> StripModel:
                      "its exact dependence on its own model's nadir rows; the correlation of the rest "
                      "of its error with the other errors is neglected)")
     return StripModel(models[0].images or _images(models),
-                      uniq, xy, _blocks(J, S), counts, n_photos, tuple(models),
+                      uniq, xy, point_covariance_blocks(J, S), counts, n_photos, tuple(models),
                       np.array(transforms), np.array(tcov), tuple(common_ids), tuple(common_res),
                       np.array(link_s0), J, S, covariance, tuple(notes), (tuple(plan), Avg))
 
@@ -486,9 +487,10 @@ class _Sources:
 
     def blocks(self, J) -> np.ndarray:
         if not self.virtual:
-            return _blocks(_pad(J, self.n), self.obs)
+            return point_covariance_blocks(_pad(J, self.n), self.obs)
         Jo, Jv = self._split(J)
-        return _blocks(Jo.tocsr(), self.obs) + _blocks(Jv.tocsr(), self._virtual())
+        return (point_covariance_blocks(Jo.tocsr(), self.obs)
+                + point_covariance_blocks(Jv.tocsr(), self._virtual()))
 
     def dense(self, J) -> np.ndarray:
         if not self.virtual:
@@ -515,15 +517,6 @@ def _count_photos(models, ids):
         for p in m.point_id:
             seen.setdefault(p, set()).update((m.left_index, m.right_index))
     return np.array([len(seen[p]) for p in ids], dtype=int)
-
-
-def _blocks(J, S):
-    JS = (J @ S).tocsr()
-    J = sp.csr_matrix(J)
-    c00 = np.asarray(JS[0::2].multiply(J[0::2]).sum(axis=1)).ravel()
-    c11 = np.asarray(JS[1::2].multiply(J[1::2]).sum(axis=1)).ravel()
-    c01 = np.asarray(JS[0::2].multiply(J[1::2]).sum(axis=1)).ravel()
-    return np.stack([np.stack([c00, c01], -1), np.stack([c01, c11], -1)], -2)
 
 
 def _dense_cov(J, S):
