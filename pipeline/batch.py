@@ -445,8 +445,16 @@ def _run_parallax(state: RunState, cache: Cache, force: bool) -> bool:
     ios = [state.ios[n] for n in seg]
     try:
         state.coords = tilt.photo_coordinates(state.observations, ios, project.camera)
-        state.ros = [parallax.relative_orientation(state.coords, i, i + 1, debug_dir=debug_dir)
-                     for i in range(len(seg) - 1)]
+        ros, failed = [], []
+        for i in range(len(seg) - 1):
+            try:
+                ros.append(parallax.relative_orientation(state.coords, i, i + 1, debug_dir=debug_dir))
+            except Exception as exc:  # one pair's orientation failed: cut the strip there
+                failed.append(((seg[i], seg[i + 1]), exc))
+        if failed:
+            progress.close()
+            return _cut_at_failed_orientations(state, cache, force, failed)
+        state.ros = ros
         state.strip = parallax.orient_strip(state.coords, state.ros, list(project.control),
                                             debug_dir=debug_dir)
     except Exception as exc:
@@ -456,6 +464,22 @@ def _run_parallax(state: RunState, cache: Cache, force: bool) -> bool:
     progress.step("strip", "computed")
     progress.close()
     return True
+
+
+def _cut_at_failed_orientations(state: RunState, cache: Cache, force: bool, failed) -> bool:
+    """Report each pair whose relative orientation failed, cut the strip there and
+    orient the longest part that is left (the other parts are reported)."""
+    for (left, right), exc in failed:
+        reason = (f"relative orientation failed ({type(exc).__name__}: {exc}); "
+                  "the strip is cut at this pair")
+        state.failures.append(Problem("parallax", f"{left}-{right}", reason))
+        log.error("parallax: %s-%s: %s", left, right, reason)
+        log.debug("%s", traceback.format_exception(exc))
+        cache.count("parallax", "failed")
+        state.pair_matches.pop((left, right), None)
+    if not _choose_segment(state):
+        return False
+    return _run_parallax(state, cache, force)
 
 
 def _global_failure(state, cache, stage, exc, progress) -> bool:

@@ -202,3 +202,32 @@ def test_folder_of_folders_goes_on_after_a_bad_project(nominal_run, tmp_path):
     good = json.loads((out / "b_good" / "report.json").read_text())
     assert good["status"] == "ok" and good["adjustment"]["check"]
     assert "focal_length_mm" in json.loads((out / "a_bad" / "report.json").read_text())["failures"][0]["reason"]
+
+
+def test_failed_relative_orientation_cuts_the_strip_there(nominal_run, tmp_path, monkeypatch):
+    """A pair whose relative orientation fails is reported, and the longest part of the
+    strip on either side of it is still oriented and triangulated (in process, from the
+    nominal run's cache: only the global steps are redone)."""
+    from pipeline import batch
+    from pipeline.stages import parallax
+
+    scans = copy_scans(nominal_run.case_dir, tmp_path / "scans")
+    out = tmp_path / "out"
+    shutil.copytree(nominal_run.out, out)
+    real = parallax.relative_orientation
+
+    def failing(coords, left, right, **kw):
+        if coords.images[right] == "005.tif":
+            raise ValueError("singular normal equations (simulated)")
+        return real(coords, left, right, **kw)
+
+    monkeypatch.setattr(parallax, "relative_orientation", failing)
+    state = batch.run_project(scans, batch.RunOptions(out_dir=out, progress="none", from_stage="parallax"))
+    assert state.exit_code == 1
+    failed = [p for p in state.failures if p.stage == "parallax"]
+    assert [p.item for p in failed] == ["004.tif-005.tif"], state.failures
+    assert "simulated" in failed[0].reason and "cut" in failed[0].reason
+    assert state.segment == ("001.tif", "002.tif", "003.tif", "004.tif")
+    assert state.adjustment is not None and len(state.adjustment.stations_XY_m) == 4
+    rep = json.loads((out / "report.json").read_text())
+    assert any(f["item"] == "004.tif-005.tif" for f in rep["failures"])
