@@ -66,3 +66,23 @@ def realdata() -> Path:
     if not REALDATA.is_dir():
         pytest.skip("../shared/realdata is absent")
     return REALDATA
+
+
+def _case_run(name, render, tmp_path_factory):
+    from e2e_runs import case_run
+
+    run = case_run(name, render, tmp_path_factory)
+    assert run.rc == 0, run.stdout + run.stderr[-4000:]
+    return run
+
+
+@pytest.fixture(scope="session")
+def nominal_run(render, tmp_path_factory):
+    """The rendered nominal strip run through the command line once per session."""
+    return _case_run("nominal", render, tmp_path_factory)
+
+
+@pytest.fixture(scope="session")
+def hard_run(render, tmp_path_factory):
+    """The rendered hard strip run through the command line once per session."""
+    return _case_run("hard", render, tmp_path_factory)

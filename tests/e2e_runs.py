@@ -106,35 +106,9 @@ def run_case(case_dir: Path, work: Path, *extra: str) -> Run:
 
 
 _RUNS: dict[str, Run] = {}
-STAGE_MODULES = ("pipeline.synth", "pipeline.stages.fiducials", "pipeline.stages.tiepoints",
-                 "pipeline.stages.parallax", "pipeline.stages.tilt", "pipeline.stages.strip")
-
-
-def need_stages() -> None:
-    """Skip (not fail) while a stage or the renderer is not on this branch yet."""
-    import pytest
-
-    for name in STAGE_MODULES:
-        pytest.importorskip(name)
-
-
-def nominal(render, tmp_path_factory) -> Run:
-    """The nominal strip, run once per session with --debug --workers 2."""
-    need_stages()
-    if "nominal" in _RUNS:
-        return _RUNS["nominal"]
-    case = render("nominal")
-    run = run_case(case, tmp_path_factory.mktemp("nominal"), "--workers", "2")
-    _RUNS["nominal"] = run
-    return run
-
-
-def hard(render, tmp_path_factory) -> Run:
-    """The hard strip, run once per session."""
-    need_stages()
-    if "hard" in _RUNS:
-        return _RUNS["hard"]
-    case = render("hard")
-    run = run_case(case, tmp_path_factory.mktemp("hard"), "--workers", "2")
-    _RUNS["hard"] = run
-    return run
+def case_run(name: str, render, tmp_path_factory) -> Run:
+    """The rendered case ``name`` run through the command line once per session
+    (--workers 2); later calls return the same run."""
+    if name not in _RUNS:
+        _RUNS[name] = run_case(render(name), tmp_path_factory.mktemp(name), "--workers", "2")
+    return _RUNS[name]

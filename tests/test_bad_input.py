@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import tifffile
 
-from e2e_runs import Run, copy_scans, nominal, radtri
+from e2e_runs import Run, copy_scans, radtri
 
 CAMERA = {
     "name": "test", "focal_length_mm": 153.0, "principal_point_mm": [0.0, 0.0],
@@ -57,13 +57,6 @@ def test_usage_errors_exit_2(tmp_path):
 
 
 # ------------------------------------------------------------------ damaged nominal strips
-@pytest.fixture(scope="module")
-def nominal_run(render, tmp_path_factory) -> Run:
-    run = nominal(render, tmp_path_factory)
-    assert run.rc == 0, run.stdout + run.stderr[-4000:]
-    return run
-
-
 def _rewrite_csv(path, fn):
     rows = list(csv.reader(open(path, newline="")))
     rows = fn(rows)

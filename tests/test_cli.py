@@ -7,7 +7,7 @@ import shutil
 
 import pytest
 
-from e2e_runs import Run, nominal, radtri
+from e2e_runs import radtri
 from pipeline import __version__
 from pipeline.cli import build_parser, main
 
@@ -59,13 +59,6 @@ def test_demo_finds_the_bundled_strip(tmp_path):
     rep = json.loads((tmp_path / "demo" / "report.json").read_text())
     assert rep["stopped_after"] == "fiducials" and len(rep["images"]) >= 2
     assert all(i["fiducials"] for i in rep["images"])
-
-
-@pytest.fixture(scope="module")
-def nominal_run(render, tmp_path_factory) -> Run:
-    run = nominal(render, tmp_path_factory)
-    assert run.rc == 0, run.stdout + run.stderr[-4000:]
-    return run
 
 
 def test_only_stops_after_the_stage(nominal_run, tmp_path):

@@ -18,23 +18,9 @@ import sys
 import numpy as np
 import pytest
 
-from e2e_runs import CHECK_TOOL, Run, copy_scans, hard, nominal, radtri
+from e2e_runs import CHECK_TOOL, Run, copy_scans, radtri
 
 pytestmark = pytest.mark.slow
-
-
-@pytest.fixture(scope="session")
-def nominal_run(render, tmp_path_factory) -> Run:
-    run = nominal(render, tmp_path_factory)
-    assert run.rc == 0, run.stdout + run.stderr[-4000:]
-    return run
-
-
-@pytest.fixture(scope="session")
-def hard_run(render, tmp_path_factory) -> Run:
-    run = hard(render, tmp_path_factory)
-    assert run.rc == 0, run.stdout + run.stderr[-4000:]
-    return run
 
 
 # ------------------------------------------------------------------ figures against truth
