@@ -177,6 +177,16 @@ def _tiepoints_unit(path_l: str, path_r: str, io_l, io_r, camera, device: str, s
     return {"matches": matches, "seconds": time.perf_counter() - t0}
 
 
+def _unit_failed(state: RunState, cache: Cache, progress: Progress, stage: str, item: str,
+                 value: dict) -> str:
+    """Record a scan's or a pair's failure for the report; the batch goes on."""
+    state.failures.append(Problem(stage, item, value["reason"]))
+    _log_failure(progress, stage, item, value["reason"])
+    log.debug("%s", value.get("traceback", ""))
+    cache.count(stage, "failed")
+    return "failed"
+
+
 def _log_failure(progress: Progress, stage: str, item: str, reason: str) -> None:
     if progress.mode == "bar":
         sys.stderr.write("\n")
@@ -306,11 +316,7 @@ def _run_fiducials(state: RunState, cache: Cache, force: bool) -> bool:
 
     def done(name, status, value):
         if status != "ok":
-            state.failures.append(Problem("fiducials", name, value["reason"]))
-            _log_failure(progress, "fiducials", name, value["reason"])
-            log.debug("%s", value.get("traceback", ""))
-            cache.count("fiducials", "failed")
-            return "failed"
+            return _unit_failed(state, cache, progress, "fiducials", name, value)
         state.ios[name] = value["io"]
         state.scan_shapes[name] = value["shape"]
         cache.put("fiducials", keys[name], {"io": value["io"], "shape": value["shape"]},
@@ -363,11 +369,7 @@ def _run_tiepoints(state: RunState, cache: Cache, force: bool) -> bool:
     def done(item, status, value):
         left, right = by_item[item]
         if status != "ok":
-            state.failures.append(Problem("tiepoints", item, value["reason"]))
-            _log_failure(progress, "tiepoints", item, value["reason"])
-            log.debug("%s", value.get("traceback", ""))
-            cache.count("tiepoints", "failed")
-            return "failed"
+            return _unit_failed(state, cache, progress, "tiepoints", item, value)
         state.pair_matches[(left, right)] = value["matches"]
         cache.put("tiepoints", keys[(left, right)], value["matches"], debug=debug_dir is not None)
         cache.count("tiepoints", "computed")
