@@ -495,30 +495,39 @@ def _global_failure(state, cache, stage, exc, progress) -> bool:
     return False
 
 
+def _global_step(state: RunState, cache: Cache, stage: str, key: str, force: bool,
+                 compute: Callable[[], Any]) -> Any:
+    """One whole-strip step through the cache: its result, cached or computed, or
+    None after a failure (recorded for the report)."""
+    progress = Progress(stage, 1, state.options.progress)
+    hit = None if force else cache.get(stage, key, need_debug=state.options.debug)
+    if hit is not None:
+        cache.count(stage, "cached")
+        progress.step("strip", "cached")
+        progress.close()
+        return hit["value"]
+    try:
+        value = compute()
+    except Exception as exc:
+        _global_failure(state, cache, stage, exc, progress)
+        return None
+    cache.put(stage, key, value, debug=state.options.debug)
+    cache.count(stage, "computed")
+    progress.step("strip", "computed")
+    progress.close()
+    return value
+
+
 def _run_tilt(state: RunState, cache: Cache, force: bool) -> bool:
     from pipeline.stages import tilt
 
     key = _global_key(state, "tilt", state.keys['parallax'])
     state.keys['tilt'] = key
-    progress = Progress("tilt", 1, state.options.progress)
-    hit = None if force else cache.get("tilt", key, need_debug=state.options.debug)
-    if hit is not None:
-        state.vertical = hit["value"]
-        cache.count("tilt", "cached")
-        progress.step("strip", "cached")
-        progress.close()
-        return True
-    debug_dir = _debug_dir(state, "tilt")
-    try:
-        state.vertical = tilt.correct_tilts(state.coords, state.strip.photos, state.project.camera,
-                                            debug_dir=debug_dir)
-    except Exception as exc:
-        return _global_failure(state, cache, "tilt", exc, progress)
-    cache.put("tilt", key, state.vertical, debug=debug_dir is not None)
-    cache.count("tilt", "computed")
-    progress.step("strip", "computed")
-    progress.close()
-    return True
+    state.vertical = _global_step(
+        state, cache, "tilt", key, force,
+        lambda: tilt.correct_tilts(state.coords, state.strip.photos, state.project.camera,
+                                   debug_dir=_debug_dir(state, "tilt")))
+    return state.vertical is not None
 
 
 def _run_strip(state: RunState, cache: Cache, force: bool) -> bool:
@@ -526,25 +535,11 @@ def _run_strip(state: RunState, cache: Cache, force: bool) -> bool:
 
     opts = state.options
     key = _global_key(state, "strip", state.keys['tilt'], method=opts.method, polynomial=opts.polynomial)
-    progress = Progress("strip", 1, opts.progress)
-    hit = None if force else cache.get("strip", key, need_debug=opts.debug)
-    if hit is not None:
-        state.adjustment = hit["value"]
-        cache.count("strip", "cached")
-        progress.step("strip", "cached")
-        progress.close()
-        return True
-    try:
-        state.adjustment = strip.triangulate(state.vertical, list(state.project.control),
-                                             method=opts.method, polynomial=opts.polynomial,
-                                             debug_dir=_debug_dir(state, "strip"))
-    except Exception as exc:
-        return _global_failure(state, cache, "strip", exc, progress)
-    cache.put("strip", key, state.adjustment, debug=opts.debug)
-    cache.count("strip", "computed")
-    progress.step("strip", "computed")
-    progress.close()
-    return True
+    state.adjustment = _global_step(
+        state, cache, "strip", key, force,
+        lambda: strip.triangulate(state.vertical, list(state.project.control), method=opts.method,
+                                  polynomial=opts.polynomial, debug_dir=_debug_dir(state, "strip")))
+    return state.adjustment is not None
 
 
 # ------------------------------------------------------------------ folders of folders
