@@ -48,10 +48,11 @@ STAGE_CODE = {
                   "pipeline.geometry", "pipeline.camera", "pipeline.types"),
     "tiepoints": ("pipeline.stages.tiepoints", "pipeline.stages.lsm", "pipeline.scan",
                   "pipeline.types"),
-    "parallax": ("pipeline.stages.parallax", "pipeline.stages.tilt", "pipeline.geometry",
+    "parallax": ("pipeline.stages.parallax", "pipeline.stages.photo", "pipeline.geometry",
                  "pipeline.camera", "pipeline.types"),
     "tilt": ("pipeline.stages.tilt", "pipeline.geometry", "pipeline.types"),
-    "strip": ("pipeline.stages.strip", "pipeline.stages.radial", "pipeline.types"),
+    "strip": ("pipeline.stages.adjustment", "pipeline.stages.strip", "pipeline.stages.network",
+              "pipeline.stages.datum", "pipeline.stages.radial", "pipeline.geometry", "pipeline.types"),
 }
 
 
@@ -67,6 +68,7 @@ class RunOptions:
     only: str | None = None           # stop after this stage
     from_stage: str | None = None     # recompute this stage and the later ones
     method: str = "network"
+    flying_height_m: float | None = None   # scale of a strip without control (else camera.json's)
     polynomial: str = "off"
     io_model: str = "affine"
     seed: int = 0
@@ -418,7 +420,7 @@ def _global_key(state: RunState, stage: str, upstream: str, **params) -> str:
 
 
 def _run_parallax(state: RunState, cache: Cache, force: bool) -> bool:
-    from pipeline.stages import parallax, tilt
+    from pipeline.stages import parallax, photo
     from pipeline.stages.tiepoints import merge_pairs
     from pipeline.types import Observations
 
@@ -446,7 +448,7 @@ def _run_parallax(state: RunState, cache: Cache, force: bool) -> bool:
     debug_dir = _debug_dir(state, "parallax")
     ios = [state.ios[n] for n in seg]
     try:
-        state.coords = tilt.photo_coordinates(state.observations, ios, project.camera)
+        state.coords = photo.photo_coordinates(state.observations, ios, project.camera)
         ros, failed = [], []
         for i in range(len(seg) - 1):
             try:
@@ -531,15 +533,31 @@ def _run_tilt(state: RunState, cache: Cache, force: bool) -> bool:
 
 
 def _run_strip(state: RunState, cache: Cache, force: bool) -> bool:
-    from pipeline.stages import strip
+    from pipeline.stages import adjustment
 
     opts = state.options
-    key = _global_key(state, "strip", state.keys['tilt'], method=opts.method, polynomial=opts.polynomial)
+    height = _flying_height_m(state)
+    key = _global_key(state, "strip", state.keys['tilt'], method=opts.method, polynomial=opts.polynomial,
+                      flying_height_m=height)
     state.adjustment = _global_step(
         state, cache, "strip", key, force,
-        lambda: strip.triangulate(state.vertical, list(state.project.control), method=opts.method,
-                                  polynomial=opts.polynomial, debug_dir=_debug_dir(state, "strip")))
+        lambda: adjustment.triangulate(state.vertical, list(state.project.control), method=opts.method,
+                                       polynomial=opts.polynomial, debug_dir=_debug_dir(state, "strip"),
+                                       flying_height_m=height))
     return state.adjustment is not None
+
+
+def _flying_height_m(state: RunState) -> float | None:
+    """The mean flying height over the terrain: ``--flying-height``, else the optional
+    ``flying_height_m`` of camera.json; the scale of a strip without control."""
+    if state.options.flying_height_m is not None:
+        return float(state.options.flying_height_m)
+    import json
+    try:
+        value = json.loads((state.scans_dir / "camera.json").read_text()).get("flying_height_m")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return float(value) if isinstance(value, (int, float)) and value > 0 else None
 
 
 # ------------------------------------------------------------------ folders of folders

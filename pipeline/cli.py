@@ -54,6 +54,9 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--method", choices=("network", "sequential"), default="network",
                    help="ground adjustment: simultaneous direction network (default) or Hallert's "
                         "sequential pair, strip and transformation")
+    p.add_argument("--flying-height", dest="flying_height_m", type=float, metavar="M",
+                   help="mean flying height over the terrain, m: the scale of a strip adjusted "
+                        "without ground control (default: camera.json's flying_height_m, else a unit base)")
     p.add_argument("--only", choices=STAGES, metavar="STAGE",
                    help=f"stop after STAGE ({', '.join(STAGES)}); earlier stages come from the "
                         "cache or are computed")
@@ -128,7 +131,8 @@ def _options(args):
 
     return RunOptions(out_dir=args.out_dir, debug=args.debug, workers=args.workers, device=args.device,
                       order_file=getattr(args, "order", None), only=args.only,
-                      from_stage=args.from_stage, method=args.method, use_cache=not args.no_cache)
+                      from_stage=args.from_stage, method=args.method, use_cache=not args.no_cache,
+                      flying_height_m=args.flying_height_m)
 
 
 def _parse_overrides(items: list[str], parser) -> dict:

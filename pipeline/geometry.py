@@ -14,6 +14,7 @@ Conventions (stated once, here):
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
 
 __all__ = [
     "rot_x",
@@ -24,6 +25,7 @@ __all__ = [
     "apply_homogeneous",
     "fit_plane_transform",
     "PLANE_MODELS",
+    "block_diagonal",
 ]
 
 
@@ -77,6 +79,25 @@ def apply_homogeneous(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
     uvw = flat @ H[:, :2].T + H[:, 2]
     out = uvw[:, :2] / uvw[:, 2:3]
     return out.reshape(xy.shape)
+
+
+def block_diagonal(blocks: np.ndarray) -> sp.csr_matrix:
+    """Sparse block-diagonal matrix of ``(n, k, k)`` blocks, shape ``(n k, n k)``.
+
+    The one builder of the project (covariances of observations, inverted point
+    blocks of the normal equations, independent error sources).
+
+    Examples
+    --------
+    >>> block_diagonal(np.ones((2, 2, 2))).toarray().sum()
+    8.0
+    """
+    B = np.asarray(blocks, dtype=float)
+    n, k = B.shape[0], B.shape[-1]
+    base = k * np.arange(n)[:, None, None]
+    r = np.broadcast_to(base + np.arange(k)[None, :, None], B.shape)
+    c = np.broadcast_to(base + np.arange(k)[None, None, :], B.shape)
+    return sp.csr_matrix((B.ravel(), (r.ravel(), c.ravel())), shape=(n * k, n * k))
 
 
 PLANE_MODELS = {"similarity": 2, "affine": 3, "projective": 4}

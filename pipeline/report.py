@@ -169,11 +169,14 @@ def _adjustment_entry(state) -> dict | None:
         check.append({"id": i, "dX": _f(d[0]), "dY": _f(d[1]),
                       "sX": _f(sx[j]) if j is not None else None, "sY": _f(sy[j]) if j is not None else None})
     e: dict[str, Any] = {
-        "method": adj.method, "sigma0": _f(adj.sigma0), "redundancy": int(adj.redundancy),
+        "method": adj.method, "datum": getattr(adj, "datum", ""),
+        "sigma0": _f(adj.sigma0), "redundancy": int(adj.redundancy),
         "n_points": int(len(ids)), "n_points_by_kind": {k: int((kind == k).sum()) for k in np.unique(kind)},
         "control": control, "check": check, "notes": list(adj.notes),
         "extra": _extra_summary(adj.extra)}
-    lost = _checks_not_triangulated(state, set(np.asarray(adj.check_id).astype(str)))
+    # in a local datum check points are not compared (their coordinates are in another system)
+    lost = [] if getattr(adj, "relative", False) else _checks_not_triangulated(
+        state, set(np.asarray(adj.check_id).astype(str)))
     if lost:
         e["check_not_triangulated"] = lost
     if control:
@@ -261,6 +264,13 @@ def _strip_entry(state) -> dict:
     return e
 
 
+def run_status(state) -> str:
+    """``failed``, ``relative`` (adjusted in a local datum, without ground control) or ``ok``."""
+    if state.failures:
+        return "failed"
+    return "relative" if getattr(state.adjustment, "relative", False) else "ok"
+
+
 def build_report(state) -> dict:
     """Every figure of the run as a JSON-able dict (the contract's fields at least)."""
     project = state.project
@@ -270,7 +280,7 @@ def build_report(state) -> dict:
         "radtri_version": __version__,
         "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "scans_dir": str(state.scans_dir),
-        "status": "failed" if state.failures else "ok",
+        "status": run_status(state),
         "options": {"debug": opts.debug, "workers": opts.workers, "device": opts.device,
                     "order_file": str(opts.order_file) if opts.order_file else None,
                     "only": opts.only, "from": opts.from_stage, "method": opts.method,
@@ -815,6 +825,8 @@ def summary_lines(state) -> list[str]:
         lines.append(f"points    {rep_adj['n_points']} ({', '.join(f'{v} {k}' for k, v in rep_adj['n_points_by_kind'].items())})")
         lines.append(f"sigma0    {rep_adj['sigma0']:.3f}  ({rep_adj['method']} adjustment, redundancy "
                      f"{rep_adj['redundancy']})")
+        if getattr(state.adjustment, "relative", False):
+            lines.append(f"datum     RELATIVE: {rep_adj['datum']}")
         if rep_adj.get("check_rmse_m"):
             c, p = rep_adj["check_rmse_m"], rep_adj.get("check_predicted_m") or {}
             lines.append(f"check     RMSE {c['planimetric']:.3f} m planimetric over {c['n']} points"
@@ -859,7 +871,7 @@ def write_batch_summary(out_dir: Path, results) -> None:
     rows = []
     for name, st in results:
         adj = _adjustment_entry(st) if st.adjustment is not None else {}
-        rows.append({"project": name, "status": "failed" if st.failures else "ok",
+        rows.append({"project": name, "status": run_status(st),
                      "n_failures": len(st.failures), "sigma0": adj.get("sigma0"),
                      "check_rmse_m": (adj.get("check_rmse_m") or {}).get("planimetric"),
                      "report": f"{name}/report.json"})

@@ -22,9 +22,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.geometry import apply_homogeneous
+from pipeline.geometry import apply_homogeneous, rotation_matrix
 
 __all__ = [
+    "NADIR_PREFIX",
     "FiducialMark",
     "InteriorOrientation",
     "Observations",
@@ -32,9 +33,16 @@ __all__ = [
     "TiePoints",
     "RelativeOrientation",
     "PhotoOrientation",
+    "PhotoCoordinates",
     "VerticalPhotoCoordinates",
+    "StripOrientation",
     "ControlPoint",
+    "DEFAULT_CONTROL_SIGMA_M",
+    "Adjustment",
 ]
+
+NADIR_PREFIX = "nadir:"
+"""Prefix of the reserved ids of the nadir points (see the module docstring)."""
 
 
 # ---------------------------------------------------------------- stage 1
@@ -159,6 +167,39 @@ class TiePoints:
     correlation: np.ndarray          # (M,) per observation row (1 for the reference row)
 
 
+# ---------------------------------------------------------------- stages 3 and 4 input
+@dataclass(frozen=True)
+class PhotoCoordinates:
+    """Ideal photo coordinates of every observation row.
+
+    The output of :func:`pipeline.stages.photo.photo_coordinates`, the input of the
+    relative orientation (stage 3) and of the tilt correction (stage 4). Rows are
+    those of the :class:`Observations` they came from, in the same order. ``xy_mm``
+    is reduced to the principal point and free of the certificate's radial
+    distortion; ``cov_mm2`` is its 2 x 2 covariance.
+    """
+
+    images: tuple[str, ...]
+    point_id: np.ndarray             # (M,) str
+    image_index: np.ndarray          # (M,) int
+    xy_mm: np.ndarray                # (M, 2) ideal, about the principal point
+    cov_mm2: np.ndarray              # (M, 2, 2)
+    px: np.ndarray                   # (M, 2) the scan pixels they came from
+    focal_mm: float
+    format_mm: np.ndarray            # (2,) the photo format, for drawing and standard positions
+    ios: tuple[InteriorOrientation, ...]  # per image, in strip order
+
+    def __len__(self) -> int:
+        return len(self.point_id)
+
+    def in_image(self, index: int) -> "PhotoCoordinates":
+        """The rows observed in image ``index``."""
+        m = self.image_index == index
+        return PhotoCoordinates(self.images, self.point_id[m], self.image_index[m],
+                                self.xy_mm[m], self.cov_mm2[m], self.px[m], self.focal_mm,
+                                self.format_mm, self.ios)
+
+
 # ---------------------------------------------------------------- stage 3
 @dataclass(frozen=True)
 class RelativeOrientation:
@@ -200,8 +241,30 @@ class PhotoOrientation:
     levelling: str                   # 'control' (3D similarity to height control) | 'terrain-plane'
 
     def rotation(self) -> np.ndarray:
-        from pipeline.geometry import rotation_matrix
         return rotation_matrix(self.omega_rad, self.phi_rad, self.kappa_rad)
+
+
+@dataclass(frozen=True)
+class StripOrientation:
+    """Absolute orientation of every photo of a strip (stage 3 output,
+    :func:`pipeline.stages.parallax.orient_strip`).
+
+    ``centers`` and ``points_XYZ`` are in the levelled frame: ground metres when
+    ``levelling == 'control'``; otherwise a frame whose Z is the normal of the
+    terrain's best-fitting plane, X along the first photo's x axis, and unit the
+    first base.
+    """
+
+    photos: tuple[PhotoOrientation, ...]
+    levelling: str                   # 'control' | 'terrain-plane'
+    notes: tuple[str, ...]
+    centers: np.ndarray              # (n_images, 3) projection centres
+    rotation_covariance: np.ndarray  # (n_images, 3, 3) of (omega, phi, kappa), rad^2
+    point_id: np.ndarray             # (P,) str, the points of the strip model
+    points_XYZ: np.ndarray           # (P, 3)
+    sigma0: float                    # of the final joint adjustment
+    scales: np.ndarray               # (n_images - 1,) the base lengths carried through the strip
+    extra: dict = field(default_factory=dict)
 
 
 # ---------------------------------------------------------------- stage 4
@@ -243,6 +306,13 @@ class ControlPoint:
     role: str                        # 'control' | 'check'
 
 
+DEFAULT_CONTROL_SIGMA_M = 0.05
+"""Default standard error of one ground control coordinate (X, Y in stage 5, also Z
+in the levelling of stage 3), metres: the level of a good historical geodetic or
+map-derived control point. ``ControlPoint`` carries no precision of its own; pass
+``control_sigma_m`` to change it."""
+
+
 # ---------------------------------------------------------------- stage 5 output
 @dataclass(frozen=True)
 class Adjustment:
@@ -250,6 +320,9 @@ class Adjustment:
 
     Residual conventions: a control residual is ``adjusted minus given``; a check
     point difference is ``triangulated minus given``, both ground metres.
+    ``datum`` names the datum (:mod:`pipeline.stages.datum`); ``relative`` is true
+    for a local datum (fewer than two control points): coordinates and standard
+    errors are then relative to it and check points are not compared.
     """
 
     method: str                      # 'network' (simultaneous) | 'sequential' (pairs, strip, transform)
@@ -267,3 +340,5 @@ class Adjustment:
     stations_XY_m: np.ndarray        # (n_images, 2) the nadir points on the ground
     notes: tuple[str, ...] = ()
     extra: dict = field(default_factory=dict)   # method-specific figures for the report
+    datum: str = ""
+    relative: bool = False

@@ -35,7 +35,7 @@ sys.path.insert(0, str(ROOT))
 from pipeline.camera import load_camera  # noqa: E402
 from pipeline.geometry import apply_homogeneous, rotation_matrix  # noqa: E402
 from pipeline.stages.parallax import relative_orientation  # noqa: E402
-from pipeline.stages.tilt import photo_coordinates  # noqa: E402
+from pipeline.stages.photo import photo_coordinates  # noqa: E402
 from pipeline.types import InteriorOrientation, Observations  # noqa: E402
 
 

@@ -8,7 +8,7 @@ from scipy import stats
 
 from pipeline.stages.network import adjust_network
 from pipeline.stages.radial import TriangulationError
-from pipeline.stages.strip import triangulate
+from pipeline.stages.adjustment import triangulate
 from pipeline.types import VerticalPhotoCoordinates
 from test_radial import simulate_strip
 from test_strip import _control
@@ -93,8 +93,9 @@ def test_network_bad_inputs():
     sim = simulate_strip(4, 200, seed=36)
     v = sim["vertical"]
     ctrl = _control(sim, v, 4, 5)
+    seq = triangulate(v, ctrl, method="sequential")
     with pytest.raises(TriangulationError, match="fewer than two ground control"):
-        adjust_network(v, ctrl[:1], initial=None)
+        adjust_network(v, ctrl[:1], initial=seq)   # initial values in a ground datum: needs control
     with pytest.raises(TriangulationError, match="control_sigma_m must be > 0"):
         adjust_network(v, ctrl, control_sigma_m=0.0)
     # photos 0,1 and 2,3 share nothing: a disconnected network
@@ -125,12 +126,11 @@ def test_through_the_tilt_stage_exact_and_within_its_errors():
     """Stage 4's real output (the tilt correction of analytic tilted photos) feeds the core:
     exact without noise (conventions of the nadir rows agree), and with noise and
     estimated tilts the errors stay within the reported standard errors."""
-    pytest.importorskip("pipeline.stages.tilt")
-    pytest.importorskip("pipeline.stages.parallax")
     from test_parallax import SimStrip
     from test_tilt import true_photos
     from pipeline.stages.parallax import orient_strip, relative_orientation
-    from pipeline.stages.tilt import correct_tilts, photo_coordinates
+    from pipeline.stages.photo import photo_coordinates
+    from pipeline.stages.tilt import correct_tilts
 
     sim = SimStrip(n_photos=4, tilt_deg=2.0, relief_m=150.0, n_per_pair=150, noise_px=0.0,
                    ctrl_noise_px=0.0, seed=25)

@@ -15,7 +15,7 @@ import pytest
 from pipeline.camera import camera_from_dict
 from pipeline.geometry import rot_z, rotation_angles, rotation_matrix
 from pipeline.stages.parallax import (orient_strip, relative_orientation, y_parallax_mm)
-from pipeline.stages.tilt import photo_coordinates
+from pipeline.stages.photo import photo_coordinates
 from pipeline.types import ControlPoint, InteriorOrientation, Observations
 
 CAMERA = {"name": "sim RC10", "focal_length_mm": 153.0, "principal_point_mm": [0.01, -0.02],

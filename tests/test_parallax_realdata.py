@@ -14,7 +14,7 @@ import pytest
 
 from pipeline.camera import camera_from_dict
 from pipeline.stages.parallax import relative_orientation
-from pipeline.stages.tilt import photo_coordinates
+from pipeline.stages.photo import photo_coordinates
 from pipeline.types import InteriorOrientation, Observations
 
 pytestmark = pytest.mark.realdata

@@ -13,7 +13,7 @@ import pytest
 from pipeline.geometry import rotation_matrix, rot_z
 from pipeline.stages.radial import (TriangulationError, hallert_cofactors, intersect_pair,
                                     pair_covariance, pair_jacobian, triangulate_pair,
-                                    _pair_xy_batch)
+                                    pair_xy_batch)
 from pipeline.types import VerticalPhotoCoordinates
 
 F_MM = 153.0
@@ -222,8 +222,8 @@ def test_triangulate_pair_jacobian_numeric():
         xp, xm = x0.copy(), x0.copy()
         xp[k] += h
         xm[k] -= h
-        Jn[:, k] = ((_pair_xy_batch(xp.reshape(-1, 2), plan, 1.0)
-                     - _pair_xy_batch(xm.reshape(-1, 2), plan, 1.0)) / (2 * h)).ravel()
+        Jn[:, k] = ((pair_xy_batch(xp.reshape(-1, 2), plan, 1.0)
+                     - pair_xy_batch(xm.reshape(-1, 2), plan, 1.0)) / (2 * h)).ravel()
     Ja = pm.jacobian.toarray()[4:]
     assert np.max(np.abs(Jn - Ja)) < 1e-7 * np.max(np.abs(Ja))
 
@@ -291,7 +291,7 @@ def test_pair_monte_carlo_over_a_grid():
     assert len(pm.point_id) >= 20
     rng = np.random.default_rng(7)
     batch = v.xy_mm[None] + noise_sample(rng, v.cov_mm2, 4000)
-    xy = _pair_xy_batch(batch, pm.plan, pm.base)
+    xy = pair_xy_batch(batch, pm.plan, pm.base)
     err = mc_compare(empirical_cov(xy), pm.cov_xy[2:])
     print(f"pair Monte Carlo: max relative element difference {err:.3f} over {len(pm.point_id) - 2} points")
     assert err < 0.10

@@ -7,7 +7,8 @@ import pytest
 
 from pipeline.stages.radial import TriangulationError, triangulate_pair
 from pipeline.stages.strip import (_fit_derivatives, _fit_ground, _ground_batch, _strip_batch,
-                                   fit_ground, fit_transform, form_strip, triangulate)
+                                   fit_ground, fit_transform, form_strip)
+from pipeline.stages.adjustment import triangulate
 from pipeline.types import ControlPoint, VerticalPhotoCoordinates
 from test_radial import (empirical_cov, mc_compare, noise_sample, simulate_strip)
 
@@ -142,7 +143,7 @@ def test_bad_inputs_raise_clear_errors():
     v = sim["vertical"]
     ctrl = _control(sim, v, 4, 5)
     with pytest.raises(TriangulationError, match="fewer than two ground control"):
-        triangulate(v, ctrl[:1] + ctrl[4:], method="sequential")
+        fit_ground(form_strip([triangulate_pair(v, i, i + 1) for i in range(3)]), ctrl[:1] + ctrl[4:])
     # a coincident control point needs to be in the strip: reuse an existing id's position
     ids = [p for p in sim["ids"] if p in set(v.point_id) and p not in {c.id for c in ctrl}]
     twin = ControlPoint(ids[0], ctrl[0].X_m, ctrl[0].Y_m, None, "control")

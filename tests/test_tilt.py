@@ -14,7 +14,8 @@ import pytest
 
 from pipeline.geometry import rot_z, rotation_matrix
 from pipeline.stages.parallax import orient_strip, relative_orientation
-from pipeline.stages.tilt import correct_tilts, photo_coordinates
+from pipeline.stages.photo import photo_coordinates
+from pipeline.stages.tilt import correct_tilts
 from pipeline.types import PhotoOrientation
 
 from test_parallax import PIXEL_UM, SimStrip

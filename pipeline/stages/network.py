@@ -37,9 +37,13 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from pipeline.stages.radial import NADIR_PREFIX, TriangulationError
-from pipeline.stages.strip import DEFAULT_CONTROL_SIGMA_M, _control_lists
-from pipeline.types import Adjustment, ControlPoint, VerticalPhotoCoordinates
+from pipeline.geometry import block_diagonal
+from pipeline.stages.datum import (Datum, anchor_shift, free_network_blocks, require_control,
+                                   select_control, similarity_basis)
+from pipeline.stages.radial import TriangulationError
+from pipeline.stages.strip import check_summary, sequential
+from pipeline.types import (DEFAULT_CONTROL_SIGMA_M, NADIR_PREFIX, Adjustment, ControlPoint,
+                            VerticalPhotoCoordinates)
 
 __all__ = ["adjust_network", "BLUNDER_THRESHOLD"]
 
@@ -113,7 +117,7 @@ def _initial_values(obs, initial: Adjustment, pts: list[str], S: int):
 
 
 def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoint],
-                   initial: Adjustment | None = None,
+                   initial: Adjustment | None = None, datum: Datum | None = None,
                    control_sigma_m: float = DEFAULT_CONTROL_SIGMA_M,
                    max_iterations: int = 20, tolerance_m: float = 1e-4,
                    min_radius_mm: float = _MIN_RADIUS_MM,
@@ -132,10 +136,16 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
         ``role='check'`` points are only compared (triangulated minus given).
     initial : Adjustment, optional
         Initial values (the sequential method's result); computed with
-        :func:`pipeline.stages.strip.triangulate` (``method='sequential'``) when None.
+        :func:`pipeline.stages.strip.sequential` (with its datum) when None.
+    datum : Datum, optional
+        The datum of ``initial`` (:func:`pipeline.stages.datum.choose_datum`); by
+        default ground control (two control points at least). In a local datum the
+        first two stations are held at their initial positions (the first nadir
+        point at the origin, the second on +X at the datum's base), no control is
+        observed, and the result is shifted onto the datum's one control point.
     control_sigma_m : float
         Standard error of one control coordinate, m (> 0; default
-        :data:`pipeline.stages.strip.DEFAULT_CONTROL_SIGMA_M`).
+        :data:`pipeline.types.DEFAULT_CONTROL_SIGMA_M`).
     max_iterations : int
         Gauss-Newton iterations at most.
     tolerance_m : float
@@ -174,12 +184,17 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
     """
     if not control_sigma_m > 0:
         raise TriangulationError(f"adjust_network: control_sigma_m must be > 0, got {control_sigma_m}")
+    if initial is not None and datum is None:
+        datum = Datum("control", "ground control")
+    # without initial values: the datum the sequential method will choose (checked below)
+    local = datum.relative if datum is not None else (
+        len(select_control(vertical.point_id, control).used) < 2)
     obs = _setup(vertical, min_radius_mm)
     names, notes = obs["names"], list(obs["notes"])
     S = len(names)
     is_station_target = np.isin(obs["target_id"], list(obs["station_of"]))
     # points: non-station targets seen at least twice, or seen once and controlled
-    ctrl_ids = {c.id for c in control if c.role == "control"}
+    ctrl_ids = set() if local else {c.id for c in control if c.role == "control"}
     tid = obs["target_id"]
     pts_all, counts = np.unique(tid[~is_station_target], return_counts=True)
     keep_pt = (counts >= 2) | np.isin(pts_all, list(ctrl_ids))
@@ -206,12 +221,12 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
     if self_obs.any():
         raise TriangulationError("a station observes its own nadir point away from the origin")
     _check_connected(names, st, tgt, S, P)
-    used, check, missing = _control_lists(list(pts), control)
-    if missing:
-        notes.append(f"control/check points not in the network (not used): {missing}")
+    used, check = _network_control(pts, control, local, notes, report_missing=True)
     if initial is None:
-        from pipeline.stages.strip import triangulate
-        initial = triangulate(vertical, control, method="sequential", control_sigma_m=control_sigma_m)
+        initial, datum = sequential(vertical, control, control_sigma_m=control_sigma_m)
+        if datum.relative != local:
+            raise TriangulationError("the control points in the network and in the sequential strip "
+                                     "differ; pass initial values and their datum")
     st_xy, pt_xy, have = _initial_values(obs, initial, list(pts), S)
     # orientation unknowns from the initial positions, then points lacking initial values
     xyall = np.vstack([st_xy, pt_xy])
@@ -241,7 +256,7 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
         pts, pt_xy, have = pts[~weak], pt_xy[~weak], have[~weak]
         P = len(pts)
         pt_index = {p: j for j, p in enumerate(pts)}
-        used, check, missing = _control_lists(list(pts), control)
+        used, check = _network_control(pts, control, local, notes)
     for c in used:                       # controlled points: their given coordinates
         j = pt_index[c.id]
         if not have[j]:
@@ -250,12 +265,14 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
         pt_xy[~have] = _intersect_rays(st_xy, w_or, st, tgt - S, obs["t"], np.flatnonzero(~have),
                                        is_station_target)
     ci = np.array([pt_index[c.id] for c in used], dtype=int)
-    cxy = np.array([[c.X_m, c.Y_m] for c in used])
+    cxy = np.array([[c.X_m, c.Y_m] for c in used]).reshape(-1, 2)
     w_ctl = 1.0 / control_sigma_m ** 2
     n_unk = _K * S + 2 * P
     e_mm = obs["own_xy"].copy()      # the nadir points in their photos (unknowns; observed: own rows)
     tiny = 1e-12 * max(float(np.max(np.einsum("nii->n", obs["own_cov"]))), 1e-6)
     W_own = np.linalg.inv(obs["own_cov"] + tiny * np.eye(2))
+    # a local datum holds X, Y of the first station and of the second (see the docstring)
+    held = np.array([0, 1, _K, _K + 1]) if local else np.zeros(0, int)
     sigma_eff = obs["sigma"].copy()
     first_std = None
     for rnd in range(1 + (robust_rounds if robust else 0)):
@@ -263,7 +280,7 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
         it = 0
         for it in range(1, max_iterations + 1):
             A, v = _design(st_xy, w_or, e_mm, pt_xy, st, tgt, obs["xy"], S, P)
-            dx = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names, e_mm - obs["own_xy"], W_own)[0]
+            dx = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P, e_mm - obs["own_xy"], W_own, held)[0]
             ds = dx[:_K * S].reshape(S, _K)
             st_xy += ds[:, :2]
             w_or += ds[:, 2]
@@ -276,8 +293,8 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
             raise TriangulationError(f"network adjustment did not converge in {max_iterations} iterations "
                                      f"(last correction {step:.3g} m)")
         A, v = _design(st_xy, w_or, e_mm, pt_xy, st, tgt, obs["xy"], S, P)
-        _, Qss, Bmat, Npp_inv = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names,
-                                       e_mm - obs["own_xy"], W_own, want_q=True)
+        _, Qss, Bmat, Npp_inv = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P,
+                                       e_mm - obs["own_xy"], W_own, held, want_q=True)
         cov_pts, qvv_dir = _covariances(A, Qss, Bmat, Npp_inv, st, tgt, sigma_eff, S, P, chunk_points)
         res_dir = -v            # v: computed minus observed = the residual of the observation
         red_num = qvv_dir / sigma_eff ** 2
@@ -298,7 +315,7 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
     omega = float((w_dir * res_dir ** 2).sum() + w_ctl * (res_ctl ** 2).sum()
                   + np.einsum("si,sij,sj->", e_mm - obs["own_xy"], W_own, e_mm - obs["own_xy"]))
     n_obs = len(res_dir) + 2 * len(used) + 2 * S      # the nadir offsets' pseudo-observations
-    red = n_obs - n_unk
+    red = n_obs - (n_unk - len(held))
     if red <= 0:
         notes.append("no redundancy: sigma0 is the a-priori value 1")
     sigma0 = float(np.sqrt(omega / red)) if red > 0 else 1.0
@@ -318,13 +335,21 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
     role = {c.id: c.role for c in control}
     kind = np.array([role.get(p, "tie") for p in pts], dtype="<U7")
     n_photos = np.bincount(tgt[~is_station_target] - S, minlength=P)
+    if local:
+        # standard errors of the free network (see pipeline.stages.datum)
+        G = similarity_basis(pt_xy)
+        CG = (np.einsum("nij,njk->nik", Npp_inv, G.reshape(-1, 2, 4)).reshape(-1, 4)
+              + Bmat @ (Qss @ (Bmat.T @ G)))
+        cov_pts = free_network_blocks(pt_xy, cov_pts, CG)
+        shift = anchor_shift(datum, pts, pt_xy)
+        pt_xy, st_xy = pt_xy + shift, st_xy + shift
+        if datum.anchor is not None and datum.anchor.id in pt_index:
+            used, res_ctl = [datum.anchor], np.zeros((1, 2))
+        notes.append("datum: " + datum.text)
     chk = np.array([pt_xy[pt_index[c.id]] - (c.X_m, c.Y_m) for c in check]).reshape(-1, 2)
-    rmse = float(np.sqrt((chk ** 2).sum(axis=1).mean())) if len(check) else 0.0
     Qs = Qss.reshape(S, _K, S, _K)
     extra = {
-        "check_rmse_m": rmse,
-        "check_rmse_XY_m": np.sqrt((chk ** 2).mean(axis=0)).tolist() if len(check) else [0.0, 0.0],
-        "n_check": len(check),
+        **check_summary(chk),
         "station_images": list(names),
         "orientation_rad": w_or.tolist(),
         "nadir_in_photo_mm": e_mm.copy(),
@@ -351,7 +376,21 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
     }
     return Adjustment("network", pts.astype(str), kind, pt_xy.copy(), cov_pts, n_photos, sigma0, int(red),
                       np.array([c.id for c in used], dtype=str), res_ctl,
-                      np.array([c.id for c in check], dtype=str), chk, st_xy.copy(), tuple(notes), extra)
+                      np.array([c.id for c in check], dtype=str), chk, st_xy.copy(), tuple(notes), extra,
+                      datum.text, datum.relative)
+
+
+def _network_control(pts, control, local: bool, notes: list, report_missing: bool = False):
+    """Control observed and check points compared (none of either in a local datum)."""
+    sel = select_control(list(pts), control)
+    if report_missing and sel.missing:
+        notes.append(f"control/check points not in the network (not used): {list(sel.missing)}")
+    if local:
+        if report_missing and sel.check:
+            notes.append(f"{len(sel.check)} check points not compared: the datum is local")
+        return [], []
+    require_control(sel)
+    return list(sel.used), list(sel.check)
 
 
 def _check_connected(names, st, tgt, S, P):
@@ -409,8 +448,14 @@ def _design(st_xy, w_or, e_mm, pt_xy, st, tgt, xy_obs, S, P):
     return A, misc
 
 
-def _solve(A, misc, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names, e_mm, W_own, want_q=False):
-    """One Gauss-Newton step by reduction to the stations; returns dx and the pieces for Q."""
+def _solve(A, misc, w_dir, ci, cxy, pt_xy, w_ctl, S, P, e_mm, W_own, held, want_q=False):
+    """One Gauss-Newton step by reduction to the stations; returns dx and the pieces for Q.
+
+    ``held`` station unknowns (a local datum) keep their values: their rows and
+    columns of the reduced system are replaced by the identity, so their
+    corrections and their rows of the cofactor matrix are zero (exactly the
+    system without them).
+    """
     N = (A.T @ sp.diags(w_dir) @ A).tocsr()
     b = -(A.T @ (w_dir * misc))
     # control observations of point coordinates
@@ -439,10 +484,15 @@ def _solve(A, misc, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names, e_mm, W_own, want
     if weak.any():
         raise TriangulationError(f"{int(weak.sum())} points are not determined (rays nearly parallel)")
     inv = np.stack([np.stack([dd, -c], -1), np.stack([-c, a], -1)], -2) / det[:, None, None]
-    Npp_inv = sp.block_diag(list(inv), format="csr") if P < 64 else _blockdiag(inv)
+    Npp_inv = block_diagonal(inv)
     B = (Npp_inv @ Nsp.T).tocsr()                      # (2P, 5S)
     Sred = Nss - (Nsp @ B).toarray()
     bs = b[:ns] - Nsp @ (Npp_inv @ b[ns:])
+    if len(held):
+        Sred[held, :] = 0.0
+        Sred[:, held] = 0.0
+        Sred[held, held] = 1.0
+        bs[held] = 0.0
     # a datum defect shows as a (near) zero pivot
     dsc = 1.0 / np.sqrt(np.maximum(np.diag(Sred), 1e-300))
     Sn = Sred * dsc[:, None] * dsc[None, :]
@@ -464,19 +514,15 @@ def _solve(A, misc, w_dir, ci, cxy, pt_xy, w_ctl, S, P, names, e_mm, W_own, want
     if want_q:
         Qss = dsc[:, None] * lu.solve(np.eye(len(bs))) * dsc[None, :]
         Qss = 0.5 * (Qss + Qss.T)
+        Qss[held, :] = 0.0
+        Qss[:, held] = 0.0
     dxp = Npp_inv @ (b[ns:] - Nsp.T @ dxs)
     return np.concatenate([dxs, dxp]), Qss, B, inv
-
-
-def _blockdiag(C):
-    from pipeline.stages.radial import _block_diag_fast
-    return _block_diag_fast(C)
 
 
 def _covariances(A, Qss, B, Npp_inv, st, tgt, sigma, S, P, chunk):
     """Per-point 2 x 2 covariances and the redundancy part q_vv of every direction."""
     cov = Npp_inv.copy()
-    ns = _K * S
     qvv = sigma ** 2
     a_s, a_t = A.a_parts       # d t / d (station X, Y, w) and d t / d (target X, Y)
     Qs = Qss.reshape(S, _K, S, _K)

@@ -30,16 +30,15 @@ standard errors of every phi, omega and kappa.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from pipeline.geometry import rot_x, rot_y, rot_z, rotation_angles, rotation_matrix
-from pipeline.stages.tilt import PhotoCoordinates
-from pipeline.types import ControlPoint, PhotoOrientation, RelativeOrientation
+from pipeline.types import (DEFAULT_CONTROL_SIGMA_M, ControlPoint, PhotoCoordinates, PhotoOrientation, RelativeOrientation,
+                            StripOrientation)
 
-__all__ = ["relative_orientation", "orient_strip", "StripOrientation", "y_parallax_mm",
+__all__ = ["relative_orientation", "orient_strip", "y_parallax_mm",
            "RO_PARAMETERS"]
 
 RO_PARAMETERS = ("by", "bz", "omega", "phi", "kappa")
@@ -47,7 +46,6 @@ RO_PARAMETERS = ("by", "bz", "omega", "phi", "kappa")
 
 _REJECT_K = 4.0      # blunder threshold, in robust standard deviations of the normalised y-parallax
 _HUBER_K = 2.0       # Huber's constant for the robust iterations
-DEFAULT_CONTROL_SIGMA_M = 0.05  # same default as the radial core's control (X, Y); also used for Z
 _MIN_CONTROL_SPREAD = 0.05  # control nearer to a line than this cannot level the strip
 
 
@@ -390,28 +388,6 @@ def _draw_pair(ro, xl, f, B0, vg, format_mm, out_dir: Path) -> None:
 
 
 # ================================================================ the strip
-@dataclass(frozen=True)
-class StripOrientation:
-    """Absolute orientation of every photo of a strip (output of :func:`orient_strip`).
-
-    ``centers`` and ``points_XYZ`` are in the levelled frame: ground metres when
-    ``levelling == 'control'``; otherwise a frame whose Z is the normal of the
-    terrain's best-fitting plane, X along the first photo's x axis, and unit the
-    first base.
-    """
-
-    photos: tuple[PhotoOrientation, ...]
-    levelling: str                   # 'control' | 'terrain-plane'
-    notes: tuple[str, ...]
-    centers: np.ndarray              # (n_images, 3) projection centres
-    rotation_covariance: np.ndarray  # (n_images, 3, 3) of (omega, phi, kappa), rad^2
-    point_id: np.ndarray             # (P,) str, the points of the strip model
-    points_XYZ: np.ndarray           # (P, 3)
-    sigma0: float                    # of the final joint adjustment
-    scales: np.ndarray               # (n_images - 1,) the base lengths carried through the strip
-    extra: dict = field(default_factory=dict)
-
-
 def _intersect(centers: np.ndarray, dirs: np.ndarray, groups: np.ndarray, n_groups: int):
     """Least-squares intersection of rays ``centers + s dirs`` grouped by point index."""
     d = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
@@ -482,7 +458,6 @@ def orient_strip(coords: PhotoCoordinates, ros: list[RelativeOrientation],
             raise ValueError(f"orient_strip: relative orientation {k} is {ro.left}/{ro.right}, "
                              f"expected {images[k]}/{images[k + 1]}")
     notes: list[str] = []
-    f = coords.focal_mm
     # rows of blunders found in any pair are left out of the strip
     rejected = set()
     for ro in ros:

@@ -47,7 +47,8 @@ from typing import NamedTuple
 import numpy as np
 import scipy.sparse as sp
 
-from pipeline.types import VerticalPhotoCoordinates
+from pipeline.geometry import block_diagonal
+from pipeline.types import NADIR_PREFIX, VerticalPhotoCoordinates
 
 __all__ = [
     "TriangulationError",
@@ -59,10 +60,8 @@ __all__ = [
     "pair_covariance",
     "triangulate_pair",
     "observation_index",
-    "NADIR_PREFIX",
 ]
 
-NADIR_PREFIX = "nadir:"
 MIN_INTERSECTION_ANGLE_DEG = 3.0
 """Default least angle between the two rays (and least angle short of 180 degrees
 for points between the nadir points, on the base line). Below it the error of the
@@ -361,7 +360,7 @@ def _pair_frame(xy_mm: np.ndarray, plan: _PairPlan):
     return p1, p2, th_l, th_r, v, w, d, e
 
 
-def _pair_xy_batch(xy_mm: np.ndarray, plan: _PairPlan, base: float) -> np.ndarray:
+def pair_xy_batch(xy_mm: np.ndarray, plan: _PairPlan, base: float) -> np.ndarray:
     """Model xy (..., N, 2) of the plan's points for a batch of observations."""
     p1, p2, *_ = _pair_frame(xy_mm, plan)
     D = p1[..., 0] * p2[..., 1] - p1[..., 1] * p2[..., 0]
@@ -503,12 +502,4 @@ def point_covariance_blocks(J, S) -> np.ndarray:
 
 def observation_covariance(cov_mm2: np.ndarray) -> sp.csr_matrix:
     """Block-diagonal sparse (2M, 2M) covariance of all observation coordinates."""
-    return sp.block_diag(list(np.asarray(cov_mm2, dtype=float)), format="csr") \
-        if len(cov_mm2) < 64 else _block_diag_fast(np.asarray(cov_mm2, dtype=float))
-
-
-def _block_diag_fast(C: np.ndarray) -> sp.csr_matrix:
-    M = len(C)
-    r = (2 * np.arange(M))[:, None, None] + np.arange(2)[None, :, None] + 0 * np.arange(2)[None, None, :]
-    c = (2 * np.arange(M))[:, None, None] + 0 * np.arange(2)[None, :, None] + np.arange(2)[None, None, :]
-    return sp.csr_matrix((C.ravel(), (r.ravel(), c.ravel())), shape=(2 * M, 2 * M))
+    return block_diagonal(cov_mm2)

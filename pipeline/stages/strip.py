@@ -5,9 +5,10 @@ its own base frame (:func:`pipeline.stages.radial.triangulate_pair`); consecutiv
 models are joined by 2D similarity transformations through their common points (the
 triple-overlap points and the shared nadir point), so the whole strip lands in the
 first model's frame (:func:`form_strip`); two or more ground control points then
-carry it into the ground system (:func:`fit_ground`). :func:`triangulate` is the
-single entry point for the batch orchestrator and also runs the simultaneous
-network adjustment (:mod:`pipeline.stages.network`).
+carry it into the ground system (:func:`fit_ground`); with fewer, the strip is put
+into the local datum of :mod:`pipeline.stages.datum`. :func:`sequential` runs the
+whole method; the entry point of stage 5 is
+:func:`pipeline.stages.adjustment.triangulate`.
 
 Error propagation is linear and rigorous: every strip coordinate carries its sparse
 derivative with respect to all image observations (``StripModel.jacobian``), so the
@@ -33,16 +34,20 @@ derived from the normal equations ``N theta = sum A^T W q``::
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
 
-from pipeline.stages.radial import (NADIR_PREFIX, PairModel, TriangulationError,
-                                    observation_covariance, observation_index,
-                                    point_covariance_blocks, triangulate_pair)
-from pipeline.types import Adjustment, ControlPoint, VerticalPhotoCoordinates
+from pipeline.geometry import block_diagonal
+from pipeline.stages.datum import (ControlSelection, Datum, anchor_shift, choose_datum,
+                                   free_network_blocks, require_control, select_control,
+                                   similarity_basis)
+from pipeline.stages.radial import (PairModel, TriangulationError, observation_covariance,
+                                    observation_index, pair_xy_batch, point_covariance_blocks,
+                                    triangulate_pair)
+from pipeline.types import (DEFAULT_CONTROL_SIGMA_M, NADIR_PREFIX, Adjustment, ControlPoint,
+                            VerticalPhotoCoordinates)
 
 __all__ = [
     "StripModel",
@@ -50,15 +55,9 @@ __all__ = [
     "fit_transform",
     "form_strip",
     "fit_ground",
-    "triangulate",
-    "DEFAULT_CONTROL_SIGMA_M",
-    "TriangulationError",
+    "sequential",
+    "strip_pairs",
 ]
-
-DEFAULT_CONTROL_SIGMA_M = 0.05
-"""Default standard error of one ground control coordinate (X or Y), metres: the
-level of a good historical geodetic or map-derived control point. ``ControlPoint``
-carries no precision of its own; pass ``control_sigma_m`` to change it."""
 
 _EXACT_NNZ_BUDGET = 20_000_000   # beyond this the chain's Jacobian would be too dense
 
@@ -248,11 +247,6 @@ def _rows(J: sp.csr_matrix, idx: np.ndarray) -> sp.csr_matrix:
     return J[r]
 
 
-def _left_blocks(B: np.ndarray) -> sp.csr_matrix:
-    """Block-diagonal sparse matrix of (n, 2, 2) blocks."""
-    return observation_covariance(B)
-
-
 def _param_jacobian(Dp, Dq, Jp, Jq):
     """Sparse d theta / d sources from the fit derivatives and the points' Jacobians."""
     P = Dp.shape[0]
@@ -265,7 +259,7 @@ def _transform_jacobian(fit: TransformFit, xy, Jp, Jtheta):
     """Jacobian of ``T(p)`` from that of ``p`` and of ``theta``."""
     Tp = fit.jacobian_xy(xy)
     A = _design(fit.model, (xy - fit.centre) / fit.scale)      # (n, 2, P)
-    return (_left_blocks(Tp) @ Jp + sp.csr_matrix(A.reshape(-1, A.shape[-1])) @ Jtheta).tocsr()
+    return (block_diagonal(Tp) @ Jp + sp.csr_matrix(A.reshape(-1, A.shape[-1])) @ Jtheta).tocsr()
 
 
 # ---------------------------------------------------------------- strip
@@ -473,12 +467,7 @@ class _Sources:
     def _virtual(self) -> sp.csr_matrix:
         cache = getattr(self, "_vcache", None)
         if cache is None or cache[1] != len(self.virtual):
-            V = np.array(self.virtual)                       # (K, 4, 4)
-            k = np.arange(len(V))[:, None, None]
-            r = 4 * k + np.arange(4)[None, :, None] + 0 * np.arange(4)[None, None, :]
-            c = 4 * k + 0 * np.arange(4)[None, :, None] + np.arange(4)[None, None, :]
-            M = sp.csr_matrix((V.ravel(), (r.ravel(), c.ravel())), shape=(4 * len(V), 4 * len(V)))
-            self._vcache = cache = (M, len(self.virtual))
+            self._vcache = cache = (block_diagonal(np.array(self.virtual)), len(self.virtual))
         return cache[0]
 
     def _split(self, J):
@@ -532,34 +521,6 @@ def _inverse_with_floor(C):
 
 
 # ---------------------------------------------------------------- ground control
-def _control_lists(strip_ids, control: list[ControlPoint]):
-    ids = [c.id for c in control]
-    dup = sorted({i for i in ids if ids.count(i) > 1})
-    if dup:
-        raise TriangulationError(f"control list: duplicate ids {dup}")
-    for c in control:
-        if c.role not in ("control", "check"):
-            raise TriangulationError(f"control point {c.id!r}: role must be 'control' or 'check', got {c.role!r}")
-        if not (np.isfinite(c.X_m) and np.isfinite(c.Y_m)):
-            raise TriangulationError(f"control point {c.id!r}: non-finite ground coordinates")
-    present = set(strip_ids)
-    used = [c for c in control if c.role == "control" and c.id in present]
-    check = [c for c in control if c.role == "check" and c.id in present]
-    missing = [str(c.id) for c in control if c.id not in present]
-    if len(used) < 2:
-        raise TriangulationError(
-            f"fewer than two ground control points in the strip ({len(used)}: "
-            f"{[str(c.id) for c in used]}); missing from the strip: {missing}; at least two are needed")
-    XY = np.array([[c.X_m, c.Y_m] for c in used])
-    d = np.hypot(*(XY[:, None, :] - XY[None, :, :]).transpose(2, 0, 1))
-    iu = np.triu_indices(len(used), 1)
-    span = d.max()
-    close = [(str(used[i].id), str(used[j].id)) for i, j in zip(*iu) if d[i, j] <= 1e-6 * max(span, 1.0)]
-    if close:
-        raise TriangulationError(f"coincident ground control points: {close}")
-    return used, check, missing
-
-
 def _collinear(XY: np.ndarray, tol: float = 1e-3) -> bool:
     d = XY - XY.mean(axis=0)
     sv = np.linalg.svd(d, compute_uv=False)
@@ -568,7 +529,7 @@ def _collinear(XY: np.ndarray, tol: float = 1e-3) -> bool:
 
 def fit_ground(strip: StripModel, control: list[ControlPoint], model: str = "similarity",
                control_sigma_m: float = DEFAULT_CONTROL_SIGMA_M,
-               significance: float = 0.05) -> Adjustment:
+               significance: float = 0.05, datum: Datum | None = None) -> Adjustment:
     """Transform the strip into the ground system through the control points.
 
     Parameters
@@ -585,74 +546,113 @@ def fit_ground(strip: StripModel, control: list[ControlPoint], model: str = "sim
         (F-test at ``significance``), else the similarity.
     control_sigma_m : float
         Standard error of one control coordinate, m (default
-        :data:`DEFAULT_CONTROL_SIGMA_M`).
+        :data:`~pipeline.types.DEFAULT_CONTROL_SIGMA_M`).
     significance : float
         Level of the F-test for the polynomial terms.
+    datum : Datum, optional
+        From :func:`pipeline.stages.datum.choose_datum`. A local datum puts the strip
+        into it instead (no fit; ``model`` is not used). Default: ground control,
+        which needs two control points.
 
     Returns
     -------
     Adjustment
         ``method='sequential'``; covariances are a-priori (absolute weights: image
         covariances and ``control_sigma_m``), ``sigma0`` the a-posteriori standard
-        error of unit weight of the ground fit (1.0 where there is no redundancy).
+        error of unit weight of the ground fit (1.0 where there is no redundancy;
+        in a local datum: of the joins of the strip).
 
     Raises
     ------
     TriangulationError
-        Fewer than two control points in the strip, coincident control, or a
-        polynomial without the control to support it.
+        Fewer than two control points in the strip without a local datum,
+        coincident control, or a polynomial without the control to support it.
     """
-    return _fit_ground(strip, control, model, control_sigma_m, significance)[0]
+    return _fit_ground(strip, control, model, control_sigma_m, significance, datum)[0]
 
 
-def _fit_ground(strip, control, model, control_sigma_m, significance):
+def _fit_ground(strip, control, model, control_sigma_m, significance, datum=None):
     if model not in ("similarity", "polynomial2", "auto"):
         raise TriangulationError(f"fit_ground: unknown model {model!r}")
     if not control_sigma_m >= 0:
         raise TriangulationError(f"fit_ground: control_sigma_m must be >= 0, got {control_sigma_m}")
-    used, check, missing = _control_lists(strip.point_id, control)
+    sel = select_control(strip.point_id, control)
+    notes = list(strip.notes)
+    if sel.missing:
+        notes.append(f"control/check points not in the strip (not used): {list(sel.missing)}")
+    if datum is not None and datum.relative:
+        return _local_ground(strip, control, sel, datum, notes), None
+    require_control(sel)
+    used, check = sel.used, sel.check
     pos = {p: i for i, p in enumerate(strip.point_id)}
     ci = np.array([pos[c.id] for c in used])
     src = strip.xy[ci]
     dst = np.array([[c.X_m, c.Y_m] for c in used])
-    nC = len(used)
-    # cross-covariance of every strip point with the control points (2P x 2C)
-    Jc = _rows(strip.jacobian, ci)
-    Cpc = np.asarray((strip.jacobian @ (strip.source_cov @ Jc.T)).todense())
+    W = _ground_weights(strip, ci, src, dst, control_sigma_m)
+    fit, ftest = _ground_model(src, dst, W, model, significance, notes)
+    cov = _ground_covariance(strip, ci, src, W, fit, control_sigma_m)
+    XY = fit.apply(strip.xy)
+    adj = _assemble_adjustment("sequential", strip, XY, cov, control, used, check, fit.residual,
+                               fit.sigma0, fit.redundancy, notes,
+                               datum or Datum("control", f"ground control ({len(used)} points)"))
+    extra = dict(adj.extra)
+    extra.update({"ground_model": fit.model, "ground_theta": fit.theta.tolist(),
+                  "ground_centre": fit.centre.tolist(), "ground_scale": fit.scale,
+                  "polynomial_test": ftest, "control_sigma_m": control_sigma_m,
+                  "covariance_mode": strip.covariance_mode,
+                  "link_sigma0": strip.link_sigma0.tolist()})
+    plan = {"ci": ci, "dst": dst, "W": W, "model": fit.model, "centre": fit.centre,
+            "scale": fit.scale}
+    return replace(adj, extra=extra), plan
+
+
+def _ground_weights(strip, ci, src, dst, control_sigma_m):
+    """Weights of the control points: inverse of their transformed strip covariance
+    plus the control's own (a tiny floor keeps exact control invertible)."""
     Csrc = strip.cov_xy[ci]
-    notes = list(strip.notes)
-    if missing:
-        notes.append(f"control/check points not in the strip (not used): {missing}")
-    pre = fit_transform(src, dst, "similarity", what="ground control")
-    Tp = pre.jacobian_xy(src)
-    W = np.linalg.inv(np.einsum("nij,njk,nlk->nil", Tp, Csrc, Tp)
-                      + (control_sigma_m ** 2 + 1e-12 * np.einsum("nii->n", Csrc).max()
-                         * np.max(np.abs(Tp)) ** 2 + 1e-30) * np.eye(2))
+    Tp = fit_transform(src, dst, "similarity", what="ground control").jacobian_xy(src)
+    return np.linalg.inv(np.einsum("nij,njk,nlk->nil", Tp, Csrc, Tp)
+                         + (control_sigma_m ** 2 + 1e-12 * np.einsum("nii->n", Csrc).max()
+                            * np.max(np.abs(Tp)) ** 2 + 1e-30) * np.eye(2))
+
+
+def _ground_model(src, dst, W, model, significance, notes):
+    """The similarity, or the polynomial where asked for or significant (F-test)."""
     sim = fit_transform(src, dst, "similarity", W, what="ground control")
-    fit, ftest = sim, {}
-    if model in ("polynomial2", "auto"):
-        if nC < 4 or _collinear(dst):
-            why = (f"{nC} control points" if nC < 4 else "collinear control points")
-            if model == "polynomial2":
-                raise TriangulationError(
-                    f"polynomial strip correction needs at least 4 non-collinear control points "
-                    f"(redundancy), got {why}")
-            notes.append(f"polynomial strip correction not tried: {why}")
-        else:
-            poly = fit_transform(src, dst, "polynomial2", W, what="ground control")
-            om_s = sim.sigma0 ** 2 * sim.redundancy
-            om_p = poly.sigma0 ** 2 * poly.redundancy
-            F = ((om_s - om_p) / 2) / (om_p / poly.redundancy) if om_p > 0 else np.inf
-            from scipy import stats   # imported here: scipy.stats is slow to import
-            pval = float(stats.f.sf(F, 2, poly.redundancy)) if np.isfinite(F) else 0.0
-            ftest = {"F": float(F) if np.isfinite(F) else 1e300, "p_value": pval,
-                     "significant": bool(pval < significance), "level": significance}
-            if model == "polynomial2" or pval < significance:
-                fit = poly
-                if not ftest["significant"]:
-                    notes.append(f"polynomial strip correction forced although not significant (p = {pval:.3g})")
-            else:
-                notes.append(f"polynomial strip correction not significant (p = {pval:.3g}); similarity used")
+    if model == "similarity":
+        return sim, {}
+    nC = len(src)
+    if nC < 4 or _collinear(dst):
+        why = (f"{nC} control points" if nC < 4 else "collinear control points")
+        if model == "polynomial2":
+            raise TriangulationError(
+                f"polynomial strip correction needs at least 4 non-collinear control points "
+                f"(redundancy), got {why}")
+        notes.append(f"polynomial strip correction not tried: {why}")
+        return sim, {}
+    poly = fit_transform(src, dst, "polynomial2", W, what="ground control")
+    om_s = sim.sigma0 ** 2 * sim.redundancy
+    om_p = poly.sigma0 ** 2 * poly.redundancy
+    F = ((om_s - om_p) / 2) / (om_p / poly.redundancy) if om_p > 0 else np.inf
+    from scipy import stats   # imported here: scipy.stats is slow to import
+    pval = float(stats.f.sf(F, 2, poly.redundancy)) if np.isfinite(F) else 0.0
+    ftest = {"F": float(F) if np.isfinite(F) else 1e300, "p_value": pval,
+             "significant": bool(pval < significance), "level": significance}
+    if model == "polynomial2" or pval < significance:
+        if not ftest["significant"]:
+            notes.append(f"polynomial strip correction forced although not significant (p = {pval:.3g})")
+        return poly, ftest
+    notes.append(f"polynomial strip correction not significant (p = {pval:.3g}); similarity used")
+    return sim, ftest
+
+
+def _ground_covariance(strip, ci, src, W, fit, control_sigma_m):
+    """Covariance of every transformed point: its strip covariance, the parameters'
+    (from the control points' strip errors and the control's own) and their
+    cross-covariance (the ground fit never forms the dense strip Jacobian: only
+    the cross-covariance of every point with the control points)."""
+    Jc = _rows(strip.jacobian, ci)
+    Cpc = np.asarray((strip.jacobian @ (strip.source_cov @ Jc.T)).todense())   # 2P x 2C
     Dp, Dq = _fit_derivatives(fit, src, W)
     npar = Dp.shape[0]
     Dp2, Dq2 = Dp.reshape(npar, -1), Dq.reshape(npar, -1)
@@ -662,29 +662,50 @@ def _fit_ground(strip, control, model, control_sigma_m, significance):
     Tp = fit.jacobian_xy(strip.xy)
     A = _design(fit.model, (strip.xy - fit.centre) / fit.scale)
     TX = np.einsum("nij,njp,nkp->nik", Tp, X, A)
-    cov = (np.einsum("nij,njk,nlk->nil", Tp, strip.cov_xy, Tp)
-           + np.einsum("nip,pq,njq->nij", A, Cth, A) + TX + TX.transpose(0, 2, 1))
-    XY = fit.apply(strip.xy)
-    adj = _assemble_adjustment("sequential", strip, XY, cov, control, used, check, fit, notes)
+    return (np.einsum("nij,njk,nlk->nil", Tp, strip.cov_xy, Tp)
+            + np.einsum("nip,pq,njq->nij", A, Cth, A) + TX + TX.transpose(0, 2, 1))
+
+
+def _local_ground(strip: StripModel, control, sel: ControlSelection, datum: Datum, notes) -> Adjustment:
+    """The strip in a local datum: first nadir point at the origin, the second on +X
+    at ``datum.base``, then the shift onto the one control point, if any.
+
+    The strip frame is that of the first pair model (first nadir at the origin,
+    second on +x, both exact); only the scale (and, in general, the rotation onto
+    +X) is applied to the coordinates. The covariances are those of the free
+    network (:func:`pipeline.stages.datum.free_network_blocks` over all points).
+    """
+    pos = {p: i for i, p in enumerate(strip.point_id)}
+    pts = np.flatnonzero(~np.char.startswith(strip.point_id.astype(str), NADIR_PREFIX))
+    Jp = _rows(strip.jacobian, pts)
+    CG = Jp @ (strip.source_cov @ (Jp.T @ similarity_basis(strip.xy[pts])))
+    cov_xy = strip.cov_xy.copy()
+    cov_xy[pts] = free_network_blocks(strip.xy[pts], strip.cov_xy[pts], CG)
+    n0, n1 = (NADIR_PREFIX + im for im in strip.images[:2])
+    p0, p1 = strip.xy[pos[n0]], strip.xy[pos[n1]]
+    d = p1 - p0
+    k = datum.base / np.hypot(*d)
+    c, s = d / np.hypot(*d)
+    R = k * np.array([[c, s], [-s, c]])              # scale and turn the base onto +X
+    XY = (strip.xy - p0) @ R.T
+    cov = np.einsum("ij,njk,lk->nil", R, cov_xy, R)
+    XY = XY + anchor_shift(datum, strip.point_id, XY)
+    used = [datum.anchor] if datum.anchor is not None and datum.anchor.id in pos else []
+    red = np.array([2 * len(r) - 4 for r in strip.common_residual[1:]], float)
+    s0 = np.asarray(strip.link_sigma0[1:], float)
+    sigma0 = float(np.sqrt(np.sum(s0 ** 2 * red) / red.sum())) if red.sum() > 0 else 1.0
+    if sel.check:
+        notes.append(f"{len(sel.check)} check points not compared: the datum is local")
+    notes.append("datum: " + datum.text)
+    adj = _assemble_adjustment("sequential", strip, XY, cov, control, used, (), np.zeros((len(used), 2)),
+                               sigma0, int(red.sum()), notes, datum)
     extra = dict(adj.extra)
-    extra.update({"ground_model": fit.model, "ground_theta": fit.theta.tolist(),
-                  "ground_centre": fit.centre.tolist(), "ground_scale": fit.scale,
-                  "polynomial_test": ftest, "control_sigma_m": control_sigma_m,
-                  "covariance_mode": strip.covariance_mode,
-                  "link_sigma0": strip.link_sigma0.tolist()})
-    adj = _replace(adj, extra=extra)
-    plan = {"ci": ci, "dst": dst, "W": W, "model": fit.model, "centre": fit.centre,
-            "scale": fit.scale}
-    return adj, plan
+    extra.update({"covariance_mode": strip.covariance_mode, "link_sigma0": strip.link_sigma0.tolist()})
+    return replace(adj, extra=extra)
 
 
-def _replace(adj: Adjustment, **kw) -> Adjustment:
-    from dataclasses import replace
-    return replace(adj, **kw)
-
-
-def _assemble_adjustment(method, strip, XY, cov, control, used, check, fit, notes,
-                         sigma0=None, redundancy=None):
+def _assemble_adjustment(method, strip, XY, cov, control, used, check, residual, sigma0, redundancy,
+                         notes, datum: Datum) -> Adjustment:
     role = {c.id: c.role for c in control}
     is_station = np.char.startswith(strip.point_id.astype(str), NADIR_PREFIX)
     pos = {p: i for i, p in enumerate(strip.point_id)}
@@ -698,16 +719,20 @@ def _assemble_adjustment(method, strip, XY, cov, control, used, check, fit, note
     pid = strip.point_id[keep]
     kind = np.array([role.get(p, "tie") for p in pid], dtype="<U7")
     chk_xy = np.array([XY[pos[c.id]] - (c.X_m, c.Y_m) for c in check]).reshape(-1, 2)
-    rmse = float(np.sqrt((chk_xy ** 2).sum(axis=1).mean())) if len(check) else 0.0
-    extra = {"check_rmse_m": rmse,
-             "check_rmse_XY_m": np.sqrt((chk_xy ** 2).mean(axis=0)).tolist() if len(check) else [0.0, 0.0],
-             "n_check": len(check)}
     return Adjustment(method, pid, kind, XY[keep], cov[keep], strip.n_photos[keep],
-                      float(fit.sigma0 if sigma0 is None else sigma0),
-                      int(fit.redundancy if redundancy is None else redundancy),
-                      np.array([c.id for c in used], dtype=str), fit.residual,
+                      float(sigma0), int(redundancy),
+                      np.array([c.id for c in used], dtype=str), np.asarray(residual).reshape(-1, 2),
                       np.array([c.id for c in check], dtype=str), chk_xy,
-                      np.array(stations), tuple(notes), extra)
+                      np.array(stations), tuple(notes), check_summary(chk_xy),
+                      datum.text, datum.relative)
+
+
+def check_summary(chk_xy: np.ndarray) -> dict:
+    """``extra`` figures of the check-point differences (K, 2)."""
+    n = len(chk_xy)
+    return {"check_rmse_m": float(np.sqrt((chk_xy ** 2).sum(axis=1).mean())) if n else 0.0,
+            "check_rmse_XY_m": np.sqrt((chk_xy ** 2).mean(axis=0)).tolist() if n else [0.0, 0.0],
+            "n_check": n}
 
 
 # ---------------------------------------------------------------- batched re-evaluation (Monte Carlo)
@@ -717,11 +742,10 @@ def _strip_batch(strip: StripModel, xy_mm: np.ndarray) -> np.ndarray:
     Repeats exactly the computation of :func:`form_strip` (same points, weights and
     conditioning), vectorised over the batch, for Monte Carlo checks.
     """
-    from pipeline.stages.radial import _pair_xy_batch
     plans, Avg_final = strip.plan
     placed = []
     for k, m in enumerate(strip.models):
-        inner = _pair_xy_batch(xy_mm, m.plan, m.base)
+        inner = pair_xy_batch(xy_mm, m.plan, m.base)
         fixed = np.broadcast_to(m.xy[:2], inner.shape[:-2] + (2, 2))
         local = np.concatenate([fixed, inner], axis=-2)
         if k == 0:
@@ -743,151 +767,45 @@ def _ground_batch(plan: dict, strip_xy: np.ndarray) -> np.ndarray:
     return _apply(plan["model"], theta, plan["centre"], plan["scale"], strip_xy)
 
 
-# ---------------------------------------------------------------- entry point
+
+
+# ---------------------------------------------------------------- the whole method
 def strip_pairs(vertical: VerticalPhotoCoordinates) -> list[tuple[int, int]]:
     """Consecutive pairs in strip order."""
     return [(i, i + 1) for i in range(len(vertical.images) - 1)]
 
 
-def triangulate(vertical: VerticalPhotoCoordinates, control: list[ControlPoint],
-                method: str = "network", polynomial: str = "off",
-                control_sigma_m: float = DEFAULT_CONTROL_SIGMA_M,
-                covariance: str = "auto", debug_dir: Path | None = None) -> Adjustment:
-    """The radial triangulation of one strip: the batch orchestrator's entry point.
-
-    Runs the sequential method (pair models, strip formation, ground control) and,
-    for ``method='network'``, the simultaneous direction-network adjustment started
-    from it.
+def sequential(vertical: VerticalPhotoCoordinates, control: list[ControlPoint],
+               model: str = "similarity", control_sigma_m: float = DEFAULT_CONTROL_SIGMA_M,
+               covariance: str = "auto", flying_height_m: float | None = None
+               ) -> tuple[Adjustment, Datum]:
+    """Hallert's sequential method: pair models, strip formation, ground datum.
 
     Parameters
     ----------
     vertical : VerticalPhotoCoordinates
         Stage 4 output (mm, covariances mm^2, ``nadir:<image>`` rows).
     control : list of ControlPoint
-        Control (>= 2 in the strip) and check points, ground metres.
-    method : {'network', 'sequential'}
-    polynomial : {'off', 'auto', 'on'}
-        The sequential method's second-degree conformal strip correction: never
-        ('off', default), where significant ('auto'), or always ('on', needs >= 4
-        control points).
+        Control and check points, ground metres (fewer than two control points in
+        the strip: a local datum, see :mod:`pipeline.stages.datum`).
+    model : {'similarity', 'polynomial2', 'auto'}
+        The ground transformation (see :func:`fit_ground`).
     control_sigma_m : float
         Standard error of one control coordinate, m.
     covariance : {'auto', 'exact', 'approximate'}
-        Propagation mode of the sequential method (see :func:`form_strip`).
-    debug_dir : Path, optional
-        Where to write ``strip_debug.png``: the points on the ground with the
-        displacement from the sequential to the final solution (exaggerated, factor
-        in the legend), the rays of flagged directions, control and check points.
+        Propagation mode (see :func:`form_strip`).
+    flying_height_m : float, optional
+        Mean flying height over the terrain, m: the scale of a local datum.
 
     Returns
     -------
-    Adjustment
-        ``extra`` holds ``sequential_check_rmse_m`` and ``sequential_sigma0`` (for
-        the report) besides the method's own figures.
-
-    Raises
-    ------
-    TriangulationError
-        For every bad input (too little control, coincident control, missing nadir
-        transfers, disconnected strips), naming the problem.
+    (Adjustment, Datum)
     """
-    if method not in ("network", "sequential"):
-        raise TriangulationError(f"triangulate: unknown method {method!r}; use 'network' or 'sequential'")
-    gm = {"off": "similarity", "auto": "auto", "on": "polynomial2"}.get(polynomial)
-    if gm is None:
-        raise TriangulationError(f"triangulate: polynomial must be 'off', 'auto' or 'on', got {polynomial!r}")
     if len(vertical.images) < 2:
         raise TriangulationError("triangulate: a strip needs at least two photos")
     index = observation_index(vertical)
     models = [triangulate_pair(vertical, i, j, index=index) for i, j in strip_pairs(vertical)]
     strip = form_strip(models, covariance)
-    seq = fit_ground(strip, control, gm, control_sigma_m)
-    extra = dict(seq.extra)
-    extra.update({"sequential_check_rmse_m": seq.extra["check_rmse_m"],
-                  "sequential_sigma0": seq.sigma0})
-    seq = _replace(seq, extra=extra)
-    if method == "sequential":
-        if debug_dir is not None:
-            draw_debug(seq, None, Path(debug_dir))
-        return seq
-    from pipeline.stages.network import adjust_network
-    net = adjust_network(vertical, control, initial=seq, control_sigma_m=control_sigma_m)
-    extra = dict(net.extra)
-    extra.update({"sequential_check_rmse_m": seq.extra["check_rmse_m"],
-                  "sequential_sigma0": seq.sigma0})
-    net = _replace(net, extra=extra)
-    if debug_dir is not None:
-        draw_debug(seq, net, Path(debug_dir))
-    return net
-
-
-def draw_debug(seq: Adjustment, net: Adjustment | None, debug_dir: Path,
-               width_px: int = 1600) -> Path:
-    """Write ``strip_debug.png`` (see :func:`triangulate`); returns its path."""
-    import cv2
-
-    from pipeline import debug as dbg
-
-    final = net if net is not None else seq
-    xy = np.asarray(final.XY_m, float)
-    st = np.asarray(final.stations_XY_m, float)
-    allxy = np.vstack([xy, st])
-    lo, hi = allxy.min(0), allxy.max(0)
-    margin, legend_h = 60, 130
-    s = (width_px - 2 * margin) / max(hi[0] - lo[0], 1e-9)
-    height = int(min(max((hi[1] - lo[1]) * s + 2 * margin + legend_h, 400), 3 * width_px))
-    s = min(s, (height - 2 * margin - legend_h) / max(hi[1] - lo[1], 1e-9))
-    img = np.full((height, width_px, 3), 250, np.uint8)
-
-    def px(p):
-        p = np.atleast_2d(p)
-        return np.column_stack([margin + (p[:, 0] - lo[0]) * s, height - margin - (p[:, 1] - lo[1]) * s])
-
-    lines = [(f"{final.method}: {len(xy)} points, sigma0 {final.sigma0:.3f}, redundancy {final.redundancy}",
-              dbg.COLOURS["text"])]
-    P = px(xy)
-    for p in P:
-        dbg.draw_marker(img, p, "dot", 1.2, dbg.COLOURS["tie"])
-    if net is not None:
-        pos = {p: i for i, p in enumerate(seq.point_id)}
-        both = [(i, pos[p]) for i, p in enumerate(net.point_id) if p in pos]
-        if both:
-            a, b = np.array(both).T
-            d = net.XY_m[a] - seq.XY_m[b]
-            k = dbg.exaggeration_for(np.hypot(*d.T), 25.0, s)
-            for p, v in zip(P[a], d):
-                q = p + v * [1, -1] * k * s
-                if np.hypot(*(q - p)) >= 1.0:
-                    cv2.arrowedLine(img, tuple(np.round(p).astype(int)), tuple(np.round(q).astype(int)),
-                                    dbg.COLOURS["vector"], 1, cv2.LINE_AA, 0, 0.25)
-            lines.append((f"network minus sequential, x{k:g} (RMS {np.sqrt((d ** 2).sum(1).mean()):.3f} m)",
-                          dbg.COLOURS["vector"]))
-        bl = net.extra.get("blunders", [])
-        ids = {p: i for i, p in enumerate(net.point_id)}
-        stations = list(net.extra.get("station_images", []))
-        for b_ in bl:
-            j = ids.get(b_["id"])
-            if j is None or b_["image"] not in stations:
-                continue
-            i = stations.index(b_["image"])
-            q0, q1 = px(st[i])[0], P[j]
-            cv2.line(img, tuple(np.round(q0).astype(int)), tuple(np.round(q1).astype(int)),
-                     dbg.COLOURS["bad"], 1, cv2.LINE_AA)
-        lines.append((f"{len(bl)} flagged directions (|w| > 3.29) drawn as rays", dbg.COLOURS["bad"]))
-        lines.append((f"check RMSE: sequential {seq.extra['check_rmse_m']:.3f} m, "
-                      f"network {net.extra['check_rmse_m']:.3f} m", dbg.COLOURS["check"]))
-    else:
-        lines.append((f"check RMSE {seq.extra['check_rmse_m']:.3f} m", dbg.COLOURS["check"]))
-    index = {p: i for i, p in enumerate(final.point_id)}
-    for pid in final.control_id:
-        if pid in index:
-            dbg.draw_marker(img, P[index[pid]], "triangle", 7, dbg.COLOURS["control"], 2)
-    for pid in final.check_id:
-        if pid in index:
-            dbg.draw_marker(img, P[index[pid]], "square", 6, dbg.COLOURS["check"], 2)
-    for q in px(st):
-        dbg.draw_marker(img, q, "circle", 6, dbg.COLOURS["station"], 2)
-    dbg.draw_legend(img, lines)
-    dbg.draw_scale_bar(img, s, "m")
-    debug_dir.mkdir(parents=True, exist_ok=True)
-    return dbg.save_png(debug_dir / "strip_debug.png", img)
+    datum = choose_datum(select_control(strip.point_id, control), strip.images,
+                         float(np.mean(models[0].image_base_mm)), vertical.focal_mm, flying_height_m)
+    return fit_ground(strip, control, model, control_sigma_m, datum=datum), datum

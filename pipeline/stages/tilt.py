@@ -1,12 +1,8 @@
-"""Stage 4: ideal photo coordinates, and their correction to truly vertical photos.
+"""Stage 4: the correction of the photo coordinates to truly vertical photos.
 
-Two steps, both pure functions over arrays:
-
-* :func:`photo_coordinates`: scan pixels -> photo millimetres through each scan's
-  interior orientation, reduced to the principal point and corrected for the
-  certificate's radial distortion; covariances propagated from pixels.
-* :func:`correct_tilts`: the photo coordinates of every observation on the
-  equivalent truly vertical photo of the same projection centre and focal length,
+:func:`correct_tilts` (a pure function over arrays) puts the ideal photo
+coordinates (:func:`pipeline.stages.photo.photo_coordinates`) of every observation
+on the equivalent truly vertical photo of the same projection centre and focal length,
   with the nadir point as origin and the axes turned about the vertical only (the
   photo keeps its kappa), plus ``nadir:<image>`` rows for each image's nadir point
   in its own photo and in its neighbours.
@@ -21,113 +17,16 @@ its vertical coordinates are ``(-f q_x / q_z, -f q_y / q_z)``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from pipeline.camera import Camera
 from pipeline.geometry import rot_x, rot_y, rot_z
-from pipeline.types import (InteriorOrientation, Observations, PhotoOrientation,
+from pipeline.types import (NADIR_PREFIX, InteriorOrientation, PhotoCoordinates,
                             VerticalPhotoCoordinates)
 
-__all__ = ["PhotoCoordinates", "photo_coordinates", "correct_tilts", "NADIR_PREFIX"]
-
-NADIR_PREFIX = "nadir:"
-
-
-@dataclass(frozen=True)
-class PhotoCoordinates:
-    """Ideal photo coordinates of every observation row (output of :func:`photo_coordinates`).
-
-    Rows are those of the :class:`~pipeline.types.Observations` they came from, in
-    the same order. ``xy_mm`` is reduced to the principal point and free of the
-    certificate's radial distortion; ``cov_mm2`` is its 2 x 2 covariance.
-    """
-
-    images: tuple[str, ...]
-    point_id: np.ndarray             # (M,) str
-    image_index: np.ndarray          # (M,) int
-    xy_mm: np.ndarray                # (M, 2) ideal, about the principal point
-    cov_mm2: np.ndarray              # (M, 2, 2)
-    px: np.ndarray                   # (M, 2) the scan pixels they came from
-    focal_mm: float
-    format_mm: np.ndarray            # (2,) the photo format, for drawing and standard positions
-    ios: tuple[InteriorOrientation, ...]  # per image, in strip order
-
-    def __len__(self) -> int:
-        return len(self.point_id)
-
-    def in_image(self, index: int) -> "PhotoCoordinates":
-        """The rows observed in image ``index``."""
-        m = self.image_index == index
-        return PhotoCoordinates(self.images, self.point_id[m], self.image_index[m],
-                                self.xy_mm[m], self.cov_mm2[m], self.px[m], self.focal_mm,
-                                self.format_mm, self.ios)
-
-
-def photo_coordinates(obs: Observations, ios: list[InteriorOrientation],
-                      camera: Camera) -> PhotoCoordinates:
-    """Scan pixels to ideal photo millimetres about the principal point.
-
-    Parameters
-    ----------
-    obs : Observations
-        Image measurements (tie points, ``pp:`` transfers, control/check points).
-    ios : list of InteriorOrientation
-        One per image, in the order of ``obs.images`` (matched by ``io.image``).
-    camera : Camera
-        The calibration certificate (principal point, distortion table).
-
-    Returns
-    -------
-    PhotoCoordinates
-        ``xy_mm = camera.reduce_to_principal_point_mm(io.px_to_mm(px))`` per row, and
-        ``cov_mm2 = J cov_px J^T`` with ``J`` the product of the interior orientation's
-        Jacobian and the (numerically differentiated) distortion correction's.
-
-    Raises
-    ------
-    ValueError
-        When an image has no interior orientation, or a row is not finite.
-    """
-    by_name = {io.image: io for io in ios}
-    missing = [im for im in obs.images if im not in by_name]
-    if missing:
-        raise ValueError(f"photo_coordinates: no interior orientation for image(s) {missing}")
-    ordered = tuple(by_name[im] for im in obs.images)
-    px = np.asarray(obs.px, dtype=float).reshape(-1, 2)
-    cov_px = np.asarray(obs.cov_px, dtype=float).reshape(-1, 2, 2)
-    bad = ~(np.all(np.isfinite(px), axis=1) & np.all(np.isfinite(cov_px), axis=(1, 2)))
-    if np.any(bad):
-        i = int(np.flatnonzero(bad)[0])
-        raise ValueError(f"photo_coordinates: observation of {obs.point_id[i]!r} in "
-                         f"{obs.images[obs.image_index[i]]} is not finite")
-    xy = np.empty_like(px)
-    cov = np.empty_like(cov_px)
-    for k, io in enumerate(ordered):
-        m = obs.image_index == k
-        if not np.any(m):
-            continue
-        rec_mm = io.px_to_mm(px[m])
-        xy[m] = camera.reduce_to_principal_point_mm(rec_mm)
-        J = _distortion_jacobian(camera, rec_mm) @ io.jacobian_mm_per_px(px[m])
-        cov[m] = J @ cov_px[m] @ np.swapaxes(J, 1, 2)
-    return PhotoCoordinates(tuple(obs.images), np.asarray(obs.point_id).astype(str),
-                            np.asarray(obs.image_index, dtype=int), xy, cov, px,
-                            float(camera.focal_mm), np.asarray(camera.format_mm, float), ordered)
-
-
-def _distortion_jacobian(camera: Camera, rec_mm: np.ndarray) -> np.ndarray:
-    """d(ideal)/d(recorded) of the distortion correction, (N, 2, 2), by central differences."""
-    h = 1e-4  # mm; the table varies over centimetres, so the error is ~1e-12
-    J = np.empty((len(rec_mm), 2, 2))
-    for j in range(2):
-        d = np.zeros(2)
-        d[j] = h
-        J[:, :, j] = (camera.reduce_to_principal_point_mm(rec_mm + d)
-                      - camera.reduce_to_principal_point_mm(rec_mm - d)) / (2 * h)
-    return J
+__all__ = ["correct_tilts"]
 
 
 # ---------------------------------------------------------------- tilt correction

@@ -1,0 +1,166 @@
+"""The entry point of stage 5: the radial triangulation of one strip.
+
+:func:`triangulate` runs the sequential method (:mod:`pipeline.stages.strip`:
+pair models, strip formation, ground datum) and, for ``method='network'``
+(default), the simultaneous direction-network adjustment
+(:mod:`pipeline.stages.network`) started from it, in the same datum
+(:mod:`pipeline.stages.datum`). :func:`draw_debug` writes the strip's debug image.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.stages.network import adjust_network
+from pipeline.stages.radial import TriangulationError
+from pipeline.stages.strip import sequential
+from pipeline.types import DEFAULT_CONTROL_SIGMA_M, Adjustment, ControlPoint, VerticalPhotoCoordinates
+
+__all__ = ["triangulate", "draw_debug"]
+
+_GROUND_MODEL = {"off": "similarity", "auto": "auto", "on": "polynomial2"}
+
+
+def triangulate(vertical: VerticalPhotoCoordinates, control: list[ControlPoint],
+                method: str = "network", polynomial: str = "off",
+                control_sigma_m: float = DEFAULT_CONTROL_SIGMA_M,
+                covariance: str = "auto", debug_dir: Path | None = None,
+                flying_height_m: float | None = None) -> Adjustment:
+    """The radial triangulation of one strip: the batch orchestrator's entry point.
+
+    Parameters
+    ----------
+    vertical : VerticalPhotoCoordinates
+        Stage 4 output (mm, covariances mm^2, ``nadir:<image>`` rows).
+    control : list of ControlPoint
+        Control and check points, ground metres. Two or more control points in the
+        strip give the ground datum; fewer a local datum (``Adjustment.relative``,
+        see :mod:`pipeline.stages.datum`).
+    method : {'network', 'sequential'}
+    polynomial : {'off', 'auto', 'on'}
+        The sequential method's second-degree conformal strip correction: never
+        ('off', default), where significant ('auto'), or always ('on', needs >= 4
+        control points).
+    control_sigma_m : float
+        Standard error of one control coordinate, m.
+    covariance : {'auto', 'exact', 'approximate'}
+        Propagation mode of the sequential method (see
+        :func:`pipeline.stages.strip.form_strip`).
+    debug_dir : Path, optional
+        Where to write ``strip_debug.png`` (see :func:`draw_debug`).
+    flying_height_m : float, optional
+        Mean flying height over the terrain, m: the scale of a local datum.
+
+    Returns
+    -------
+    Adjustment
+        ``extra`` holds ``sequential_check_rmse_m`` and ``sequential_sigma0`` (for
+        the report) besides the method's own figures; ``datum`` names the datum.
+
+    Raises
+    ------
+    TriangulationError
+        For every bad input (coincident control, missing nadir transfers,
+        disconnected strips, a polynomial without the control for it), naming the
+        problem.
+    """
+    if method not in ("network", "sequential"):
+        raise TriangulationError(f"triangulate: unknown method {method!r}; use 'network' or 'sequential'")
+    gm = _GROUND_MODEL.get(polynomial)
+    if gm is None:
+        raise TriangulationError(f"triangulate: polynomial must be 'off', 'auto' or 'on', got {polynomial!r}")
+    seq, datum = sequential(vertical, control, gm, control_sigma_m, covariance, flying_height_m)
+    seq = _with_sequential_figures(seq, seq)
+    if method == "sequential":
+        if debug_dir is not None:
+            draw_debug(seq, None, Path(debug_dir))
+        return seq
+    net = adjust_network(vertical, control, initial=seq, datum=datum, control_sigma_m=control_sigma_m)
+    net = _with_sequential_figures(net, seq)
+    if debug_dir is not None:
+        draw_debug(seq, net, Path(debug_dir))
+    return net
+
+
+def _with_sequential_figures(adj: Adjustment, seq: Adjustment) -> Adjustment:
+    extra = dict(adj.extra)
+    extra.update({"sequential_check_rmse_m": seq.extra["check_rmse_m"],
+                  "sequential_sigma0": seq.sigma0})
+    return replace(adj, extra=extra)
+
+
+def draw_debug(seq: Adjustment, net: Adjustment | None, debug_dir: Path,
+               width_px: int = 1600) -> Path:
+    """Write ``strip_debug.png``: the points on the ground with the displacement from
+    the sequential to the final solution (exaggerated, factor in the legend), the
+    rays of flagged directions, control and check points; returns its path."""
+    import cv2
+
+    from pipeline import debug as dbg
+
+    final = net if net is not None else seq
+    xy = np.asarray(final.XY_m, float)
+    st = np.asarray(final.stations_XY_m, float)
+    allxy = np.vstack([xy, st])
+    lo, hi = allxy.min(0), allxy.max(0)
+    margin, legend_h = 60, 130
+    s = (width_px - 2 * margin) / max(hi[0] - lo[0], 1e-9)
+    height = int(min(max((hi[1] - lo[1]) * s + 2 * margin + legend_h, 400), 3 * width_px))
+    s = min(s, (height - 2 * margin - legend_h) / max(hi[1] - lo[1], 1e-9))
+    img = np.full((height, width_px, 3), 250, np.uint8)
+
+    def px(p):
+        p = np.atleast_2d(p)
+        return np.column_stack([margin + (p[:, 0] - lo[0]) * s, height - margin - (p[:, 1] - lo[1]) * s])
+
+    lines = [(f"{final.method}: {len(xy)} points, sigma0 {final.sigma0:.3f}, redundancy {final.redundancy}",
+              dbg.COLOURS["text"])]
+    P = px(xy)
+    for p in P:
+        dbg.draw_marker(img, p, "dot", 1.2, dbg.COLOURS["tie"])
+    if net is not None:
+        pos = {p: i for i, p in enumerate(seq.point_id)}
+        both = [(i, pos[p]) for i, p in enumerate(net.point_id) if p in pos]
+        if both:
+            a, b = np.array(both).T
+            d = net.XY_m[a] - seq.XY_m[b]
+            k = dbg.exaggeration_for(np.hypot(*d.T), 25.0, s)
+            for p, v in zip(P[a], d):
+                q = p + v * [1, -1] * k * s
+                if np.hypot(*(q - p)) >= 1.0:
+                    cv2.arrowedLine(img, tuple(np.round(p).astype(int)), tuple(np.round(q).astype(int)),
+                                    dbg.COLOURS["vector"], 1, cv2.LINE_AA, 0, 0.25)
+            lines.append((f"network minus sequential, x{k:g} (RMS {np.sqrt((d ** 2).sum(1).mean()):.3f} m)",
+                          dbg.COLOURS["vector"]))
+        bl = net.extra.get("blunders", [])
+        ids = {p: i for i, p in enumerate(net.point_id)}
+        stations = list(net.extra.get("station_images", []))
+        for b_ in bl:
+            j = ids.get(b_["id"])
+            if j is None or b_["image"] not in stations:
+                continue
+            i = stations.index(b_["image"])
+            q0, q1 = px(st[i])[0], P[j]
+            cv2.line(img, tuple(np.round(q0).astype(int)), tuple(np.round(q1).astype(int)),
+                     dbg.COLOURS["bad"], 1, cv2.LINE_AA)
+        lines.append((f"{len(bl)} flagged directions (|w| > 3.29) drawn as rays", dbg.COLOURS["bad"]))
+        lines.append((f"check RMSE: sequential {seq.extra['check_rmse_m']:.3f} m, "
+                      f"network {net.extra['check_rmse_m']:.3f} m", dbg.COLOURS["check"]))
+    else:
+        lines.append((f"check RMSE {seq.extra['check_rmse_m']:.3f} m", dbg.COLOURS["check"]))
+    index = {p: i for i, p in enumerate(final.point_id)}
+    for pid in final.control_id:
+        if pid in index:
+            dbg.draw_marker(img, P[index[pid]], "triangle", 7, dbg.COLOURS["control"], 2)
+    for pid in final.check_id:
+        if pid in index:
+            dbg.draw_marker(img, P[index[pid]], "square", 6, dbg.COLOURS["check"], 2)
+    for q in px(st):
+        dbg.draw_marker(img, q, "circle", 6, dbg.COLOURS["station"], 2)
+    dbg.draw_legend(img, lines)
+    dbg.draw_scale_bar(img, s, "m")
+    debug_dir.mkdir(parents=True, exist_ok=True)
+    return dbg.save_png(debug_dir / "strip_debug.png", img)
