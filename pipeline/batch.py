@@ -543,7 +543,7 @@ def _run_strip(state: RunState, cache: Cache, force: bool) -> bool:
         state, cache, "strip", key, force,
         lambda: adjustment.triangulate(state.vertical, list(state.project.control), method=opts.method,
                                        polynomial=opts.polynomial, debug_dir=_debug_dir(state, "strip"),
-                                       flying_height_m=height))
+                                       flying_height_m=height, levelling=state.strip))
     return state.adjustment is not None
 
 

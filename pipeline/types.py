@@ -252,7 +252,10 @@ class StripOrientation:
     ``centers`` and ``points_XYZ`` are in the levelled frame: ground metres when
     ``levelling == 'control'``; otherwise a frame whose Z is the normal of the
     terrain's best-fitting plane, X along the first photo's x axis, and unit the
-    first base.
+    first base. ``vertical_cov_rad2`` is the covariance of the error of that frame's
+    vertical common to all photos (about X, about Y; zero when levelled by
+    control): it is not in ``rotation_covariance`` nor in the photos' sigmas, which
+    are relative to the levelling.
     """
 
     photos: tuple[PhotoOrientation, ...]
@@ -265,6 +268,7 @@ class StripOrientation:
     sigma0: float                    # of the final joint adjustment
     scales: np.ndarray               # (n_images - 1,) the base lengths carried through the strip
     extra: dict = field(default_factory=dict)
+    vertical_cov_rad2: np.ndarray = field(default_factory=lambda: np.zeros((2, 2)))
 
 
 # ---------------------------------------------------------------- stage 4

@@ -34,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
 from pipeline.stages.network import adjust_network  # noqa: E402
 from pipeline.types import Adjustment, ControlPoint  # noqa: E402
-from test_radial import simulate_strip  # noqa: E402
+from helpers import simulate_strip  # noqa: E402
 
 
 def main() -> None:
@@ -80,8 +80,7 @@ def main() -> None:
 
 
 def monte_carlo(n: int, nadir_sigma_mm: float) -> None:
-    from test_radial import empirical_cov, noise_sample, with_xy
-    from test_strip import _control
+    from helpers import empirical_cov, noise_sample, strip_control as _control, with_xy
 
     sim = simulate_strip(5, 150, seed=41, noise=False, own_nadir_sigma_mm=nadir_sigma_mm)
     v = sim["vertical"]

@@ -10,8 +10,7 @@ from pipeline.stages.network import adjust_network
 from pipeline.stages.radial import TriangulationError
 from pipeline.stages.adjustment import triangulate
 from pipeline.types import VerticalPhotoCoordinates
-from test_radial import simulate_strip
-from test_strip import _control
+from helpers import simulate_strip, strip_control as _control
 
 
 @pytest.mark.parametrize("n_photos,seed,own_mm", [(4, 31, 0.0), (7, 32, 0.0), (10, 33, 0.0),
@@ -126,8 +125,7 @@ def test_through_the_tilt_stage_exact_and_within_its_errors():
     """Stage 4's real output (the tilt correction of analytic tilted photos) feeds the core:
     exact without noise (conventions of the nadir rows agree), and with noise and
     estimated tilts the errors stay within the reported standard errors."""
-    from test_parallax import SimStrip
-    from test_tilt import true_photos
+    from helpers import SimStrip, true_photos
     from pipeline.stages.parallax import orient_strip, relative_orientation
     from pipeline.stages.photo import photo_coordinates
     from pipeline.stages.tilt import correct_tilts

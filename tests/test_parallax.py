@@ -4,7 +4,7 @@ The strips here are simulated analytically (cameras of known rotation over a hei
 field, points projected with the certificate's distortion and a per-scan interior
 orientation, Gaussian noise added), so every figure is compared with the true
 geometry, never with the code's own earlier output. The rendered strips of the
-renderer are used in ``test_parallax_rendered`` below when ``pipeline.synth`` exists.
+renderer are used in the ``test_rendered_*`` tests below.
 """
 
 from __future__ import annotations
@@ -12,107 +12,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.camera import camera_from_dict
 from pipeline.geometry import rot_z, rotation_angles, rotation_matrix
 from pipeline.stages.parallax import (orient_strip, relative_orientation, y_parallax_mm)
 from pipeline.stages.photo import photo_coordinates
-from pipeline.types import ControlPoint, InteriorOrientation, Observations
-
-CAMERA = {"name": "sim RC10", "focal_length_mm": 153.0, "principal_point_mm": [0.01, -0.02],
-          "format_mm": [230.0, 230.0],
-          "fiducials_mm": {"1": [-106, -106], "2": [106, 106], "3": [-106, 106], "4": [106, -106]},
-          "radial_distortion": {"r_mm": [0, 20, 40, 60, 80, 100, 120, 140, 150],
-                                "dr_um": [0, 1.2, 2.0, 1.1, -0.8, -2.4, -1.9, 0.7, 2.5]}}
-PIXEL_UM = 20.0
-
-
-def terrain(X, Y, relief_m):
-    return relief_m * (0.5 * np.sin(X / 700.0) * np.cos(Y / 500.0)
-                       + 0.3 * np.sin((X + 2 * Y) / 300.0) + 2e-4 * X)
-
-
-class SimStrip:
-    """A strip of vertical-ish photos over a height field, with its truth.
-
-    ``photos[k] = (omega, phi, kappa, C)``; ``points`` id -> XYZ; observations of
-    tie points (``t<pair>_<i>``, ``n_per_pair`` per overlap) with ``noise_px``
-    and of control/check points (``G..``) with ``ctrl_noise_px``.
-    """
-
-    def __init__(self, n_photos=4, tilt_deg=1.0, relief_m=60.0, n_per_pair=2500,
-                 noise_px=0.09, ctrl_noise_px=0.1, seed=0, with_z=True, blunder_frac=0.0,
-                 kappa0_deg=0.0):
-        rng = np.random.default_rng(seed)
-        self.camera = cam = camera_from_dict(CAMERA)
-        f = cam.focal_mm
-        H = 1500.0
-        base = 0.4 * 230.0 * H / f
-        self.photos = []
-        for k in range(n_photos):
-            w, p = np.deg2rad(rng.uniform(-tilt_deg, tilt_deg, 2))
-            kap = np.deg2rad(kappa0_deg + rng.uniform(-2, 2))
-            C = np.array([k * base + rng.normal(0, 20), rng.normal(0, 20), H + rng.normal(0, 15)])
-            self.photos.append((w, p, kap, C))
-        npx = 230e3 / PIXEL_UM
-        self.ios = []
-        for k in range(n_photos):
-            rot = np.deg2rad(rng.uniform(-1, 1))
-            s = PIXEL_UM * 1e-3
-            A = s * np.array([[np.cos(rot), np.sin(rot)], [np.sin(rot), -np.cos(rot)]])
-            M = np.eye(3)
-            M[:2, :2] = A
-            M[:2, 2] = -A @ (npx / 2 + rng.normal(0, 3, 2))
-            self.ios.append(InteriorOrientation(f"{k + 1:03d}.tif", "affine", M, (), 0.0, 0.0,
-                                                (PIXEL_UM, PIXEL_UM)))
-        pts = {}
-        for k in range(n_photos - 1):
-            cx = 0.5 * (self.photos[k][3][0] + self.photos[k + 1][3][0])
-            m = int(1.9 * n_per_pair)
-            P = np.column_stack([rng.uniform(cx - 700, cx + 700, m), rng.uniform(-850, 850, m)])
-            P = np.column_stack([P, terrain(P[:, 0], P[:, 1], relief_m)])
-            inside = np.all([np.all(np.abs(self.ideal(j, P)) < 112, axis=1) for j in (k, k + 1)], axis=0)
-            for i, Pi in enumerate(P[inside][:n_per_pair]):
-                pts[f"t{k}_{i}"] = Pi
-        self.control = []
-        xs = np.linspace(self.photos[0][3][0], self.photos[-1][3][0], n_photos)
-        for i, x in enumerate(xs):
-            for j, y in enumerate((-600.0, 600.0)):
-                pid = f"G{i}{j}"
-                pts[pid] = np.array([x, y, terrain(x, y, relief_m)])
-                role = "check" if (i + j) % 3 == 0 else "control"
-                self.control.append(ControlPoint(pid, x, y, pts[pid][2] if with_z else None, role))
-        self.points = pts
-        ids_all = np.array(list(pts))
-        P_all = np.array(list(pts.values()))
-        ids, img, px = [], [], []
-        for k in range(n_photos):
-            xy = self.ideal(k, P_all)
-            ok = np.all(np.abs(xy) < 112, axis=1)
-            ids.append(ids_all[ok])
-            img.append(np.full(ok.sum(), k))
-            px.append(self.ios[k].mm_to_px(cam.distort_mm(xy[ok] + cam.principal_point_mm)))
-        ids, img, px = np.concatenate(ids), np.concatenate(img), np.concatenate(px)
-        self.px_true = px.copy()
-        sig = np.where(np.char.startswith(ids.astype(str), "G"), ctrl_noise_px, noise_px)
-        px = px + rng.normal(0.0, 1.0, px.shape) * sig[:, None]
-        self.blunder = np.zeros(len(ids), bool)
-        if blunder_frac > 0:
-            tie = np.flatnonzero(~np.char.startswith(ids.astype(str), "G"))
-            bad = rng.choice(tie, int(blunder_frac * len(tie)), replace=False)
-            px[bad] += rng.choice([-1, 1], (len(bad), 2)) * rng.uniform(3, 8, (len(bad), 2))
-            self.blunder[bad] = True
-        sig_cov = np.where(sig > 0, sig, 0.09)  # noise-free data still carry a nominal weight
-        cov = (sig_cov ** 2)[:, None, None] * np.eye(2)[None]
-        self.obs = Observations(tuple(io.image for io in self.ios), ids, img, px, cov)
-
-    def rotation(self, k):
-        w, p, kap, _ = self.photos[k]
-        return rotation_matrix(w, p, kap)
-
-    def ideal(self, k, P):
-        """Ideal photo coordinates (mm about the principal point) of ground points P."""
-        q = (np.asarray(P) - self.photos[k][3]) @ self.rotation(k)
-        return -self.camera.focal_mm * q[:, :2] / q[:, 2:3]
+from pipeline.types import ControlPoint
+from helpers import PIXEL_UM, SimStrip, orient_rendered, truth_rotation, truth_strip
 
 
 def rotation_error_rad(R_est, R_true):
@@ -351,73 +255,6 @@ def test_strip_rejects_mismatched_relative_orientations(nominal):
 
 
 # ================================================================ rendered strips (renderer's truth)
-def truth_strip(case_dir, n_grid=60, noise_px=0.09, seed=0, measurements="case"):
-    """Observations of a rendered case built from its truth (the tie-point stage is not used).
-
-    Tie points: a regular grid of ``n_grid`` x ``n_grid`` film positions of each left
-    photo, cast onto the terrain and projected into every scan that sees them (so
-    tracks run through the triple overlaps), plus each photo's principal point
-    transferred the same way, all with ``noise_px`` Gaussian noise. Control/check
-    points: the case's ``measurements.csv`` (its own 0.1 px noise) or, with
-    ``measurements="truth"``, the true positions with fresh 0.1 px noise.
-    Interior orientation: the truth's pixel-to-film transformation.
-    """
-    from pipeline.camera import load_camera
-    from pipeline.geometry import apply_homogeneous
-    from pipeline.project import measurements_to_observations, read_control, read_measurements
-    from pipeline.synth import load_truth
-
-    truth = load_truth(case_dir)
-    scans = case_dir / "scans"
-    camera = load_camera(scans / "camera.json")
-    control, _ = read_control(scans / "control.csv")
-    meas, _ = read_measurements(scans / "measurements.csv", scans, truth.images)
-    mobs = measurements_to_observations(meas, truth.images)
-    rng = np.random.default_rng(seed)
-    if measurements == "truth":
-        px = np.array([truth.measurements_true_px[(mobs.images[i], p)]
-                       for i, p in zip(mobs.image_index, mobs.point_id)])
-        mobs = Observations(mobs.images, mobs.point_id, mobs.image_index,
-                            px + rng.normal(0, 0.1, px.shape), np.tile(np.eye(2) * 0.01, (len(px), 1, 1)))
-    n = len(truth.images)
-    ios = [InteriorOrientation(im, "affine", truth.pixel_to_film[i], (), 0.0, 0.0, (0.0, 0.0))
-           for i, im in enumerate(truth.images)]
-    half = 0.5 * float(truth.camera.format_mm[0]) - 3.0
-    g = np.linspace(-half, half, n_grid)
-    film = np.array(np.meshgrid(g, g)).reshape(2, -1).T
-    pts = {}
-    for k in range(n):
-        if k < n - 1:
-            P = truth.pixel_to_ground(k, apply_homogeneous(truth.film_to_pixel[k], film))
-            ok = np.isfinite(truth.project(k + 1, P)).all(1)
-            pts.update({f"t{k}_{i}": Pi for i, Pi in enumerate(P[ok])})
-        pp = apply_homogeneous(truth.film_to_pixel[k], truth.camera.principal_point_mm[None])
-        pts[f"pp:{truth.images[k]}"] = truth.pixel_to_ground(k, pp)[0]
-    ids_all, P_all = np.array(list(pts)), np.array(list(pts.values()))
-    ids, img, pxs = [], [], []
-    for k in range(n):
-        px = truth.project(k, P_all)
-        ok = np.isfinite(px).all(1)
-        ids.append(ids_all[ok])
-        img.append(np.full(ok.sum(), k))
-        pxs.append(px[ok])
-    px = np.concatenate(pxs)
-    ties = Observations(tuple(truth.images), np.concatenate(ids), np.concatenate(img),
-                        px + rng.normal(0, noise_px, px.shape),
-                        np.tile(np.eye(2) * noise_px ** 2, (len(px), 1, 1)))
-    return truth, Observations.concatenate([ties, mobs]), ios, camera, control
-
-
-def truth_rotation(truth, k):
-    p = truth.photos[k]
-    return rotation_matrix(p.omega_rad, p.phi_rad, p.kappa_rad)
-
-
-def orient_rendered(case_dir, **kw):
-    truth, obs, ios, camera, control = truth_strip(case_dir, **kw)
-    coords = photo_coordinates(obs, ios, camera)
-    ros = [relative_orientation(coords, k, k + 1) for k in range(len(coords.images) - 1)]
-    return truth, coords, ros, orient_strip(coords, ros, control), camera
 
 
 @pytest.fixture(scope="module")

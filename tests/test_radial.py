@@ -1,8 +1,8 @@
 """Tests of Hallert's radial intersection (pipeline.stages.radial) on exact simulated geometry.
 
-The module also holds the strip simulator used by test_strip.py and test_network.py:
-cameras at different flying heights (optionally tilted, then rectified analytically
-to the equivalent vertical photo) over points at very different terrain heights.
+The strip simulator (tests/helpers.py): cameras at different flying heights
+(optionally tilted, then rectified analytically to the equivalent vertical photo)
+over points at very different terrain heights.
 """
 
 from __future__ import annotations
@@ -10,111 +10,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.geometry import rotation_matrix, rot_z
 from pipeline.stages.radial import (TriangulationError, hallert_cofactors, intersect_pair,
                                     pair_covariance, pair_jacobian, triangulate_pair,
                                     pair_xy_batch)
 from pipeline.types import VerticalPhotoCoordinates
-
-F_MM = 153.0
-HALF_FORMAT_MM = 110.0
+from helpers import F_MM, empirical_cov, mc_compare, noise_sample, simulate_strip, with_xy
 
 
 # ---------------------------------------------------------------- simulator
-def project_vertical(P, C, kappa):
-    """Equivalent vertical photo (nadir origin, axes turned by kappa) of ground points P."""
-    d = (P - C) @ rot_z(kappa)          # = (Rz^T (P - C))^T
-    return F_MM * d[:, :2] / (C[2] - P[:, 2])[:, None]
-
-
-def project_tilted_then_rectify(P, C, omega, phi, kappa):
-    """Project into the tilted photo, then rectify analytically to the vertical photo."""
-    R = rotation_matrix(omega, phi, kappa)
-    c = (P - C) @ R                      # camera frame, rows R^T (P - C)
-    xy_tilt = -F_MM * c[:, :2] / c[:, 2:3]
-    ray = np.column_stack([xy_tilt, np.full(len(P), -F_MM)]) @ R.T   # ground-frame rays
-    ray_v = ray @ rot_z(kappa)           # in the vertical photo's frame
-    return -F_MM * ray_v[:, :2] / ray_v[:, 2:3]
-
-
-def random_cov(rng, n, sigma_mm):
-    s = sigma_mm * rng.uniform(0.6, 1.4, (n, 2))
-    a = rng.uniform(0, np.pi, n)
-    c, sn = np.cos(a), np.sin(a)
-    R = np.stack([np.stack([c, -sn], -1), np.stack([sn, c], -1)], -2)
-    return np.einsum("nij,nj,nkj->nik", R, s ** 2, R)
-
-
-def simulate_strip(n_photos=4, n_points=120, seed=0, tilt=False, sigma_mm=0.005,
-                   own_nadir_sigma_mm=0.0, noise=True, base_m=850.0, width_m=1400.0, grid=False):
-    """Exact strip geometry; returns a dict with the vertical coordinates and the truth."""
-    rng = np.random.default_rng(seed)
-    C = np.column_stack([np.arange(n_photos) * base_m + rng.uniform(-40, 40, n_photos),
-                         rng.uniform(-40, 40, n_photos),
-                         rng.uniform(1700, 2000, n_photos)])
-    kappa = rng.uniform(-0.15, 0.15, n_photos)
-    omega = rng.uniform(-0.03, 0.03, n_photos) if tilt else np.zeros(n_photos)
-    phi = rng.uniform(-0.03, 0.03, n_photos) if tilt else np.zeros(n_photos)
-    P = np.column_stack([rng.uniform(-600, (n_photos - 1) * base_m + 600, n_points),
-                         rng.uniform(-width_m / 2, width_m / 2, n_points),
-                         rng.uniform(0, 400, n_points)])
-    if grid:   # a regular grid over the strip (n_points per row of 5 across)
-        gx, gy = np.meshgrid(np.linspace(-500, (n_photos - 1) * base_m + 500, n_points // 5),
-                             np.linspace(-width_m / 2, width_m / 2, 5))
-        P = np.column_stack([gx.ravel(), gy.ravel(), rng.uniform(0, 400, gx.size)])
-        n_points = len(P)
-    ids = [f"p{j:05d}" for j in range(n_points)]
-    nad_ground = np.column_stack([C[:, :2], rng.uniform(0, 400, n_photos)])
-    allP = np.vstack([P, nad_ground])
-    allid = ids + [f"nadir:{i:03d}" for i in range(n_photos)]
-    pid, img, xy = [], [], []
-    for i in range(n_photos):
-        if tilt:
-            q = project_tilted_then_rectify(allP, C[i], omega[i], phi[i], kappa[i])
-        else:
-            q = project_vertical(allP, C[i], kappa[i])
-        inside = np.all(np.abs(q) < HALF_FORMAT_MM, axis=1)
-        inside[n_points + i] = True
-        for j in np.flatnonzero(inside):
-            pid.append(allid[j]); img.append(i)
-            xy.append(np.zeros(2) if j == n_points + i else q[j])
-    pid = np.array(pid); img = np.array(img); xy = np.array(xy)
-    own = np.array([p == f"nadir:{i:03d}" for p, i in zip(pid, img)])
-    cov = random_cov(rng, len(pid), sigma_mm)
-    cov[own] = own_nadir_sigma_mm ** 2 * np.eye(2)
-    truth_xy = xy.copy()
-    if noise:
-        xy = xy + noise_sample(rng, cov, 1)[0]
-    images = tuple(f"{i:03d}" for i in range(n_photos))
-    vert = VerticalPhotoCoordinates(images, pid, img, xy, cov, F_MM, np.zeros((n_photos, 2)))
-    return dict(vertical=vert, truth_xy_mm=truth_xy, C=C, kappa=kappa, P=P, ids=np.array(ids),
-                ground={**dict(zip(ids, P[:, :2])),
-                        **{f"nadir:{i:03d}": C[i, :2] for i in range(n_photos)}})
-
-
-def noise_sample(rng, cov, n_samples):
-    """(S, M, 2) Gaussian errors with per-row 2 x 2 covariances."""
-    L = np.linalg.cholesky(cov + 1e-30 * np.eye(2))
-    z = rng.standard_normal((n_samples, len(cov), 2))
-    return np.einsum("mij,smj->smi", L, z)
-
-
-def with_xy(vert, xy):
-    return VerticalPhotoCoordinates(vert.images, vert.point_id, vert.image_index, xy,
-                                    vert.cov_mm2, vert.focal_mm, vert.nadir_px)
-
-
-def mc_compare(emp, prop, tol=0.10):
-    """Max relative disagreement per element (off-diagonals scaled by sqrt of diagonals)."""
-    s = np.sqrt(np.einsum("...ii->...i", prop))
-    scale = s[..., :, None] * s[..., None, :]
-    return float(np.max(np.abs(emp - prop) / scale))
-
-
-def empirical_cov(samples):
-    """samples (S, N, 2) -> (N, 2, 2)."""
-    d = samples - samples.mean(axis=0)
-    return np.einsum("sni,snj->nij", d, d) / (len(samples) - 1)
 
 
 def model_truth(sim, pm):

@@ -10,19 +10,8 @@ from pipeline.stages.strip import (_fit_derivatives, _fit_ground, _ground_batch,
                                    fit_ground, fit_transform, form_strip)
 from pipeline.stages.adjustment import triangulate
 from pipeline.types import ControlPoint, VerticalPhotoCoordinates
-from test_radial import (empirical_cov, mc_compare, noise_sample, simulate_strip)
-
-
-def _control(sim, v, n_control, n_check, rng=None, sigma_m=0.0, start=0, eligible=None):
-    g = sim["ground"]
-    present = set(v.point_id) if eligible is None else set(eligible)
-    ids = [p for p in sim["ids"] if p in present]
-    ctrl_ids = ids[start::max(1, len(ids) // n_control)][:n_control]  # spread along the strip
-    rest = [p for p in ids if p not in ctrl_ids]
-    chk_ids = rest[::max(1, len(rest) // n_check)][:n_check]
-    noise = (lambda: rng.normal(0, sigma_m, 2)) if rng is not None else (lambda: np.zeros(2))
-    return ([ControlPoint(p, *(g[p] + noise()), None, "control") for p in ctrl_ids]
-            + [ControlPoint(p, *g[p], 0.0, "check") for p in chk_ids])
+from helpers import (empirical_cov, mc_compare, noise_sample, simulate_strip,
+                     strip_control as _control)
 
 
 def test_helmert_textbook_example():

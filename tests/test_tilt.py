@@ -16,14 +16,8 @@ from pipeline.geometry import rot_z, rotation_matrix
 from pipeline.stages.parallax import orient_strip, relative_orientation
 from pipeline.stages.photo import photo_coordinates
 from pipeline.stages.tilt import correct_tilts
-from pipeline.types import PhotoOrientation
 
-from test_parallax import PIXEL_UM, SimStrip
-
-
-def true_photos(sim, sigma_rad=0.0):
-    return [PhotoOrientation(io.image, w, p, k, sigma_rad, sigma_rad, sigma_rad, "control")
-            for io, (w, p, k, _) in zip(sim.ios, sim.photos)]
+from helpers import PIXEL_UM, SimStrip, true_photos
 
 
 def true_vertical(sim, k, P, kappa):
@@ -153,7 +147,7 @@ def test_rendered_nominal_radial_directions_after_correction(render):
     """On the renderer's nominal strip: the corrected directions from each nadir point to
     every measured control and check point agree with the true ground azimuths within the
     propagated precision (0.1 px measurements and the reported phi/omega errors)."""
-    from test_parallax import orient_rendered
+    from helpers import orient_rendered
 
     truth, coords, ros, so, camera = orient_rendered(render("nominal"))
     v = correct_tilts(coords, so.photos, camera, include_orientation_uncertainty=True)

@@ -14,10 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.stages.datum import Datum, vertical_blocks
 from pipeline.stages.network import adjust_network
 from pipeline.stages.radial import TriangulationError
 from pipeline.stages.strip import sequential
-from pipeline.types import DEFAULT_CONTROL_SIGMA_M, Adjustment, ControlPoint, VerticalPhotoCoordinates
+from pipeline.types import (DEFAULT_CONTROL_SIGMA_M, Adjustment, ControlPoint, StripOrientation,
+                            VerticalPhotoCoordinates)
 
 __all__ = ["triangulate", "draw_debug"]
 
@@ -28,7 +30,8 @@ def triangulate(vertical: VerticalPhotoCoordinates, control: list[ControlPoint],
                 method: str = "network", polynomial: str = "off",
                 control_sigma_m: float = DEFAULT_CONTROL_SIGMA_M,
                 covariance: str = "auto", debug_dir: Path | None = None,
-                flying_height_m: float | None = None) -> Adjustment:
+                flying_height_m: float | None = None,
+                levelling: StripOrientation | None = None) -> Adjustment:
     """The radial triangulation of one strip: the batch orchestrator's entry point.
 
     Parameters
@@ -53,6 +56,10 @@ def triangulate(vertical: VerticalPhotoCoordinates, control: list[ControlPoint],
         Where to write ``strip_debug.png`` (see :func:`draw_debug`).
     flying_height_m : float, optional
         Mean flying height over the terrain, m: the scale of a local datum.
+    levelling : StripOrientation, optional
+        Stage 3's strip (its heights and the uncertainty of its vertical): in a local
+        datum on a strip levelled on the terrain's plane, the standard errors include
+        the effect of that vertical's error (:func:`pipeline.stages.datum.vertical_blocks`).
 
     Returns
     -------
@@ -73,16 +80,34 @@ def triangulate(vertical: VerticalPhotoCoordinates, control: list[ControlPoint],
     if gm is None:
         raise TriangulationError(f"triangulate: polynomial must be 'off', 'auto' or 'on', got {polynomial!r}")
     seq, datum = sequential(vertical, control, gm, control_sigma_m, covariance, flying_height_m)
-    seq = _with_sequential_figures(seq, seq)
+    seq = _with_vertical_error(_with_sequential_figures(seq, seq), datum, levelling)
     if method == "sequential":
         if debug_dir is not None:
             draw_debug(seq, None, Path(debug_dir))
         return seq
     net = adjust_network(vertical, control, initial=seq, datum=datum, control_sigma_m=control_sigma_m)
-    net = _with_sequential_figures(net, seq)
+    net = _with_vertical_error(_with_sequential_figures(net, seq), datum, levelling)
     if debug_dir is not None:
         draw_debug(seq, net, Path(debug_dir))
     return net
+
+
+def _with_vertical_error(adj: Adjustment, datum: Datum, levelling: StripOrientation | None) -> Adjustment:
+    """Add the effect of the common error of the vertical to a local datum's
+    standard errors (the points' heights from stage 3, in units of the first base)."""
+    if not datum.relative or levelling is None or not np.any(levelling.vertical_cov_rad2):
+        return adj
+    height = dict(zip(np.asarray(levelling.point_id).astype(str), np.asarray(levelling.points_XYZ)[:, 2]))
+    z = np.array([height.get(p, np.nan) for p in adj.point_id], float)
+    have = np.isfinite(z)
+    if not have.any():
+        return adj
+    dz = np.where(have, z - z[have].mean(), 0.0) * datum.base
+    cov = adj.cov_XY_m2 + vertical_blocks(adj.XY_m, dz, levelling.vertical_cov_rad2)
+    s = np.sqrt(np.diag(levelling.vertical_cov_rad2))
+    note = (f"standard errors include the uncertainty of the vertical ({s[0]:.3g}, {s[1]:.3g} rad, "
+            f"levelling on the terrain's plane) through the heights of {int(have.sum())} points")
+    return replace(adj, cov_XY_m2=cov, notes=adj.notes + (note,))
 
 
 def _with_sequential_figures(adj: Adjustment, seq: Adjustment) -> Adjustment:

@@ -190,3 +190,22 @@ def free_network_blocks(xy: np.ndarray, cov: np.ndarray, CG: np.ndarray) -> np.n
     out = (cov - np.einsum("nik,njk->nij", GM, CGi) - np.einsum("nik,njk->nij", CGi, GM)
            + np.einsum("nik,kl,njl->nij", Gi, core, Gi))
     return 0.5 * (out + out.transpose(0, 2, 1))
+
+
+def vertical_blocks(xy: np.ndarray, dz: np.ndarray, vertical_cov_rad2: np.ndarray) -> np.ndarray:
+    """The free-network covariance blocks ``(P, 2, 2)`` that an error of the vertical
+    common to all photos gives (levelling on the terrain's plane, no height control).
+
+    Rectified to a vertical off by the small rotation ``e = (about X, about Y)``, the
+    radial triangulation maps the terrain by an oblique projection: a point at
+    height ``dz`` (about the points' mean, in the units of ``xy``) moves by
+    ``dz * (e_Y, -e_X)``. Its covariance ``D cov(e) D^T`` is S-transformed like the
+    rest (:func:`free_network_blocks`): the part that a similarity absorbs goes.
+    """
+    dz = np.asarray(dz, float)
+    J0 = np.array([[0.0, 1.0], [-1.0, 0.0]])
+    D = (dz[:, None, None] * J0).reshape(-1, 2)                # (2P, 2)
+    V = np.asarray(vertical_cov_rad2, float)
+    blocks = dz[:, None, None] ** 2 * (J0 @ V @ J0.T)
+    CG = D @ (V @ (D.T @ similarity_basis(xy)))
+    return free_network_blocks(xy, blocks, CG)

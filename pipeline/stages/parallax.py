@@ -47,6 +47,10 @@ RO_PARAMETERS = ("by", "bz", "omega", "phi", "kappa")
 _REJECT_K = 4.0      # blunder threshold, in robust standard deviations of the normalised y-parallax
 _HUBER_K = 2.0       # Huber's constant for the robust iterations
 _MIN_CONTROL_SPREAD = 0.05  # control nearer to a line than this cannot level the strip
+TERRAIN_SLOPE_SIGMA_RAD = 0.015
+"""Without height control the strip is levelled on the terrain's best-fitting plane:
+the assumed standard deviation of that plane's true slope (about X and about Y,
+0.86 degrees), the uncertainty of the vertical common to all photos."""
 
 
 # ================================================================ one pair
@@ -554,8 +558,13 @@ def orient_strip(coords: PhotoCoordinates, ros: list[RelativeOrientation],
         angle_cov[:, 0, 0] += sy ** 2
         notes.append(f"terrain departs from its plane by {rms:.4f} (RMS, units of the first base); "
                      f"plane slope standard errors {sx:.1e}, {sy:.1e} rad added to phi, omega; "
-                     "a terrain that is not flat biases phi and omega by its mean slope")
+                     "a terrain that is not flat biases phi and omega by its mean slope: taken as "
+                     f"0 +- {TERRAIN_SLOPE_SIGMA_RAD} rad about each axis, common to all photos "
+                     "(not in their standard errors, which are relative to the plane)")
         extra["terrain_plane_rms"] = rms
+        vertical_cov = TERRAIN_SLOPE_SIGMA_RAD ** 2 * np.eye(2)
+    else:
+        vertical_cov = np.zeros((2, 2))
     photos = []
     for k in range(n):
         w, p, kap = rotation_angles(Rs[k])
@@ -565,7 +574,8 @@ def orient_strip(coords: PhotoCoordinates, ros: list[RelativeOrientation],
                                        sigma_kappa_rad=float(sd[2]), levelling=levelling))
     so = StripOrientation(photos=tuple(photos), levelling=levelling, notes=tuple(notes),
                           centers=Cs, rotation_covariance=angle_cov, point_id=pid,
-                          points_XYZ=XYZ, sigma0=ba["sigma0"], scales=np.array(scales), extra=extra)
+                          points_XYZ=XYZ, sigma0=ba["sigma0"], scales=np.array(scales), extra=extra,
+                          vertical_cov_rad2=vertical_cov)
     if debug_dir is not None:
         _draw_strip(so, Path(debug_dir))
     return so
