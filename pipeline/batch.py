@@ -23,7 +23,6 @@ makes the exit status non-zero.
 from __future__ import annotations
 
 import logging
-import os
 import sys
 import time
 import traceback

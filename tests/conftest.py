@@ -5,6 +5,10 @@
 cached under ``.radtri-cache/`` (or ``$RADTRI_TEST_CACHE``) keyed by the case,
 its overrides and the renderer's source, so the suite renders each case once
 and a change to the renderer invalidates the cache.
+
+Every test that uses the session's command-line runs (``nominal_run``,
+``hard_run``, directly or through another fixture) is marked ``slow`` here, so
+``pytest -m "not slow"`` is the fast loop (see :func:`pytest_collection_modifyitems`).
 """
 
 from __future__ import annotations
@@ -21,6 +25,16 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 CACHE = Path(os.environ.get("RADTRI_TEST_CACHE", ROOT / ".radtri-cache"))
 REALDATA = Path(os.environ.get("RADTRI_REALDATA", ROOT.parent / "shared" / "realdata"))
+
+
+E2E_FIXTURES = frozenset({"nominal_run", "hard_run"})
+
+
+def pytest_collection_modifyitems(config, items):
+    """Mark ``slow`` every test whose fixtures include an end-to-end run."""
+    for item in items:
+        if E2E_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
 
 
 def _renderer_digest() -> str:

@@ -49,6 +49,17 @@ def radtri(*args: str, timeout: float = 1500) -> tuple[int, str, str, float]:
     return r.returncode, r.stdout, r.stderr, time.perf_counter() - t0
 
 
+def check_contract(kind: str, path: Path) -> None:
+    """Run the contract checker of the shared tools on a results (``kind='results'``)
+    or input folder; an explicit skip, with the reason, where the tool is absent."""
+    import pytest
+
+    if not CHECK_TOOL.is_file():
+        pytest.skip(f"the contract checker {CHECK_TOOL} is absent")
+    r = subprocess.run([sys.executable, str(CHECK_TOOL), kind, str(path)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
 def copy_scans(case_dir: Path, dst: Path) -> Path:
     """A private copy of a case's scan folder (copy2 keeps the times, so the cache
     of a run on the original still applies to the copy)."""

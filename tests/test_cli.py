@@ -40,7 +40,6 @@ def test_parser_options():
 
 
 def test_render_lists_cases():
-    pytest.importorskip("pipeline.synth")
     rc, so, se, _ = radtri("render", "--list")
     assert rc == 0 and "nominal" in so.split() and "hard" in so.split()
     rc, so, se, _ = radtri("render", "no-such-case", "/tmp/radtri-none")
@@ -120,7 +119,8 @@ def test_progress_bar_on_a_terminal_log_lines_otherwise(nominal_run, tmp_path):
 
 
 def test_cuda_without_a_gpu_is_a_usage_error(tmp_path):
-    torch = pytest.importorskip("torch")
+    import torch
+
     if torch.cuda.is_available():
         pytest.skip("a CUDA device is present")
     rc, so, se, _ = radtri("run", tmp_path, "--out", tmp_path / "o", "--device", "cuda")

@@ -12,13 +12,11 @@ import csv
 import json
 import os
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
-from e2e_runs import CHECK_TOOL, Run, copy_scans, radtri
+from e2e_runs import Run, check_contract, copy_scans, radtri
 
 pytestmark = pytest.mark.slow
 
@@ -100,10 +98,6 @@ def test_nominal_results_folder_per_contract(nominal_run):
     for stage in ("fiducials", "tiepoints", "parallax"):
         assert list((out / "debug" / stage).glob("*.png")), f"no debug images of {stage}"
     assert (out / "debug" / "strip" / "strip_plot.png").is_file()
-    if CHECK_TOOL.is_file():
-        r = subprocess.run([sys.executable, str(CHECK_TOOL), "results", str(out)],
-                           capture_output=True, text=True)
-        assert r.returncode == 0, r.stdout
     rep = nominal_run.report
     assert rep["status"] == "ok" and rep["failures"] == []
     assert len(rep["images"]) == 5 and len(rep["pairs"]) == 4
@@ -111,6 +105,7 @@ def test_nominal_results_folder_per_contract(nominal_run):
     # the summary on stdout names the figures a user looks for
     for word in ("scans", "pairs", "points", "sigma0", "check", "time"):
         assert word in nominal_run.stdout
+    check_contract("results", out)
 
 
 def test_nominal_fiducials_against_truth(nominal_run):

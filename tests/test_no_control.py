@@ -14,13 +14,11 @@ from __future__ import annotations
 import csv
 import json
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
-from e2e_runs import CHECK_TOOL, radtri
+from e2e_runs import check_contract, radtri
 
 pytestmark = pytest.mark.slow
 
@@ -67,9 +65,7 @@ def test_without_control_the_run_is_relative_and_follows_the_contract(no_control
     datum = rep["adjustment"]["datum"]
     assert datum.startswith("local: nadir point of") and "unit base" in datum, datum
     assert "RELATIVE" in text
-    assert CHECK_TOOL.is_file(), f"the contract checker {CHECK_TOOL} is missing"
-    r = subprocess.run([sys.executable, str(CHECK_TOOL), "results", str(out)], capture_output=True, text=True)
-    assert r.returncode == 0, r.stdout + r.stderr
+    check_contract("results", out)
 
 
 def test_without_control_the_measured_points_keep_their_ids(no_control):

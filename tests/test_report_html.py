@@ -13,7 +13,6 @@ import json
 import re
 import shutil
 import subprocess
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -24,6 +23,7 @@ from pipeline.batch import RunOptions, RunState
 from pipeline.project import Problem, load_project
 from pipeline.report import draw_strip_plot, write_outputs
 from pipeline.types import Adjustment, Observations
+from e2e_runs import check_contract
 
 EVIL_ID = "<script>alert('x')</script>"
 EVIL_CAMERA = "<img src=x onerror=alert(1)>"
@@ -86,10 +86,7 @@ def test_result_files_hold_the_adjustment(tmp_path):
     assert adj["check_predicted_m"]["planimetric"] == pytest.approx(np.sqrt(0.13))
     assert j["failures"][0]["item"] == EVIL_SCAN
     assert [i["status"] for i in j["images"]] == ["ok", "ok", "failed"]
-    tool = Path("/work/shared/tools/check_contract.py")
-    if tool.is_file():
-        r = subprocess.run(["python", str(tool), "results", str(out)], capture_output=True, text=True)
-        assert r.returncode == 0, r.stdout
+    check_contract("results", out)
 
 
 def test_html_escapes_every_input_string(tmp_path):

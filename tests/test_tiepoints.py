@@ -19,7 +19,7 @@ from pipeline.stages.tiepoints import (MatchError, PairMatches, TiePointParams, 
                                        merge_pairs)
 from pipeline.types import InteriorOrientation, PairTiePointStats
 
-synth = pytest.importorskip("pipeline.synth")
+from pipeline import synth
 torch.set_num_threads(2)
 
 

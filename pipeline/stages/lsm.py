@@ -223,7 +223,6 @@ def lsm_refine(templates: torch.Tensor, windows: torch.Tensor, affine0: np.ndarr
     """
     device = templates.device
     n, t, _ = templates.shape
-    s = windows.shape[-1]
     h = (t - 1) / 2.0
     tmpl, win = _normalise(templates, windows)
     stack = _gradients(win)

@@ -49,7 +49,7 @@ photo's grain); that correlation is not represented.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
