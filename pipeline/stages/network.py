@@ -37,6 +37,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
+from pipeline import lsq
 from pipeline.geometry import block_diagonal
 from pipeline.stages.datum import (Datum, anchor_shift, free_network_blocks, require_control,
                                    select_control, similarity_basis)
@@ -280,7 +281,7 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
         it = 0
         for it in range(1, max_iterations + 1):
             A, v = _design(st_xy, w_or, e_mm, pt_xy, st, tgt, obs["xy"], S, P)
-            dx = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P, e_mm - obs["own_xy"], W_own, held)[0]
+            dx = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, e_mm - obs["own_xy"], W_own, held).dx
             ds = dx[:_K * S].reshape(S, _K)
             st_xy += ds[:, :2]
             w_or += ds[:, 2]
@@ -293,9 +294,9 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
             raise TriangulationError(f"network adjustment did not converge in {max_iterations} iterations "
                                      f"(last correction {step:.3g} m)")
         A, v = _design(st_xy, w_or, e_mm, pt_xy, st, tgt, obs["xy"], S, P)
-        _, Qss, Bmat, Npp_inv = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, P,
-                                       e_mm - obs["own_xy"], W_own, held, want_q=True)
-        cov_pts, qvv_dir = _covariances(A, Qss, Bmat, Npp_inv, st, tgt, sigma_eff, S, P, chunk_points)
+        sol = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, e_mm - obs["own_xy"], W_own, held, want_q=True)
+        cov_pts = lsq.point_covariances(sol, chunk_points)
+        qvv_dir = sigma_eff ** 2 - lsq.cofactor_diagonal(A, sol, chunk_points)
         res_dir = -v            # v: computed minus observed = the residual of the observation
         red_num = qvv_dir / sigma_eff ** 2
         testable = red_num > 1e-3      # a direction without redundancy cannot be tested
@@ -338,8 +339,8 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
     if local:
         # standard errors of the free network (see pipeline.stages.datum)
         G = similarity_basis(pt_xy)
-        CG = (np.einsum("nij,njk->nik", Npp_inv, G.reshape(-1, 2, 4)).reshape(-1, 4)
-              + Bmat @ (Qss @ (Bmat.T @ G)))
+        CG = (np.einsum("nij,njk->nik", sol.Npp_inv, G.reshape(-1, 2, 4)).reshape(-1, 4)
+              + sol.B @ (sol.Qss @ (sol.B.T @ G)))
         cov_pts = free_network_blocks(pt_xy, cov_pts, CG)
         shift = anchor_shift(datum, pts, pt_xy)
         pt_xy, st_xy = pt_xy + shift, st_xy + shift
@@ -347,7 +348,7 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
             used, res_ctl = [datum.anchor], np.zeros((1, 2))
         notes.append("datum: " + datum.text)
     chk = np.array([pt_xy[pt_index[c.id]] - (c.X_m, c.Y_m) for c in check]).reshape(-1, 2)
-    Qs = Qss.reshape(S, _K, S, _K)
+    Qs = sol.Qss.reshape(S, _K, S, _K)
     extra = {
         **check_summary(chk),
         "station_images": list(names),
@@ -444,116 +445,32 @@ def _design(st_xy, w_or, e_mm, pt_xy, st, tgt, xy_obs, S, P):
     a_s = np.column_stack([-gx, -gy, -np.ones(n), hx, hy])
     vals = np.column_stack([a_s, gx, gy]).ravel()
     A = sp.csr_matrix((vals, (rows, cols)), shape=(n, _K * S + 2 * P))
-    A.a_parts = (a_s, np.column_stack([gx, gy]))
     return A, misc
 
 
-def _solve(A, misc, w_dir, ci, cxy, pt_xy, w_ctl, S, P, e_mm, W_own, held, want_q=False):
-    """One Gauss-Newton step by reduction to the stations; returns dx and the pieces for Q.
+def _solve(A, misc, w_dir, ci, cxy, pt_xy, w_ctl, S, e_mm, W_own, held, want_q=False) -> lsq.ReducedSolution:
+    """One Gauss-Newton step through the least-squares engine (points eliminated).
 
-    ``held`` station unknowns (a local datum) keep their values: their rows and
-    columns of the reduced system are replaced by the identity, so their
-    corrections and their rows of the cofactor matrix are zero (exactly the
-    system without them).
+    The observations: the directions (design ``A``, misclosure ``misc`` computed
+    minus observed, weights ``w_dir``), the control points' coordinates (weight
+    ``w_ctl``) and the nadir points in their photos (``e_mm`` the current value
+    minus the observed one, 2 x 2 weights ``W_own``). ``held`` station unknowns keep
+    their values (a local datum).
     """
-    N = (A.T @ sp.diags(w_dir) @ A).tocsr()
-    b = -(A.T @ (w_dir * misc))
-    # control observations of point coordinates
-    diag_add = np.zeros(_K * S + 2 * P)
-    cidx = _K * S + 2 * ci
-    diag_add[cidx] += w_ctl
-    diag_add[cidx + 1] += w_ctl
-    N = (N + sp.diags(diag_add)).tocsr()
-    b[cidx] += -w_ctl * (pt_xy[ci, 0] - cxy[:, 0])
-    b[cidx + 1] += -w_ctl * (pt_xy[ci, 1] - cxy[:, 1])
-    ns = _K * S
-    Nss = N[:ns, :ns].toarray()
-    # pseudo-observations of the nadir points in their photos: the own nadir rows
-    # (argument e_mm here: the current value minus the observed one)
-    ei = _K * np.arange(S)[:, None] + np.array([3, 4])
-    Nss[ei[:, :, None], ei[:, None, :]] += W_own
-    b[ei] -= np.einsum("sij,sj->si", W_own, e_mm)
-    Nsp = N[:ns, ns:]
-    Npp = N[ns:, ns:]
-    a = Npp.diagonal()[0::2]
-    dd = Npp.diagonal()[1::2]
-    c = Npp.diagonal(1)[0::2] if P else np.zeros(0)
-    det = a * dd - c * c
-    scale = np.maximum(a * dd, 1e-300)
-    weak = det <= 1e-10 * scale
-    if weak.any():
-        raise TriangulationError(f"{int(weak.sum())} points are not determined (rays nearly parallel)")
-    inv = np.stack([np.stack([dd, -c], -1), np.stack([-c, a], -1)], -2) / det[:, None, None]
-    Npp_inv = block_diagonal(inv)
-    B = (Npp_inv @ Nsp.T).tocsr()                      # (2P, 5S)
-    Sred = Nss - (Nsp @ B).toarray()
-    bs = b[:ns] - Nsp @ (Npp_inv @ b[ns:])
-    if len(held):
-        Sred[held, :] = 0.0
-        Sred[:, held] = 0.0
-        Sred[held, held] = 1.0
-        bs[held] = 0.0
-    # a datum defect shows as a (near) zero pivot
-    dsc = 1.0 / np.sqrt(np.maximum(np.diag(Sred), 1e-300))
-    Sn = Sred * dsc[:, None] * dsc[None, :]
-    # LU without pivoting of the scaled, symmetric positive definite reduced normals
-    # (its pivots are those of the Cholesky factor squared); SuperLU rather than LAPACK:
-    # a dense LAPACK call on a machine shared by many processes can take seconds
-    from scipy.sparse.linalg import splu
+    n_unk = A.shape[1]
+    n_ctl, rows = 2 * len(ci), []
+    cols_ctl = (_K * S + 2 * np.repeat(ci, 2) + np.tile([0, 1], len(ci))).astype(int)
+    rows.append(sp.csr_matrix((np.ones(n_ctl), (np.arange(n_ctl), cols_ctl)), shape=(n_ctl, n_unk)))
+    cols_own = (_K * np.repeat(np.arange(S), 2) + np.tile([3, 4], S)).astype(int)
+    rows.append(sp.csr_matrix((np.ones(2 * S), (np.arange(2 * S), cols_own)), shape=(2 * S, n_unk)))
+    A_all = sp.vstack([A] + rows).tocsr()
+    W = sp.block_diag([sp.diags(w_dir), w_ctl * sp.eye(n_ctl), block_diagonal(W_own)], format="csr")
+    r = np.concatenate([-misc, (cxy - pt_xy[ci]).ravel(), -np.asarray(e_mm).ravel()])
+    N, b = lsq.normal_equations(A_all, W, r)
     try:
-        lu = splu(sp.csc_matrix(Sn), permc_spec="NATURAL", diag_pivot_thresh=0.0,
-                  options={"SymmetricMode": True})
-        ok = bool(np.min(lu.U.diagonal()) > 1e-13)
-    except RuntimeError:
-        ok = False
-    if not ok:
+        return lsq.solve_reduced(N, b, _K * S, 2, held=held, want_q=want_q)
+    except lsq.SingularSystem as exc:
+        if exc.what == "points":
+            raise TriangulationError(f"{exc.count} points are not determined (rays nearly parallel)") from None
         raise TriangulationError("the direction network is singular: too little control to fix its "
-                                 "position, scale and rotation, or photos without enough points")
-    dxs = dsc * lu.solve(dsc * bs)
-    Qss = None
-    if want_q:
-        Qss = dsc[:, None] * lu.solve(np.eye(len(bs))) * dsc[None, :]
-        Qss = 0.5 * (Qss + Qss.T)
-        Qss[held, :] = 0.0
-        Qss[:, held] = 0.0
-    dxp = Npp_inv @ (b[ns:] - Nsp.T @ dxs)
-    return np.concatenate([dxs, dxp]), Qss, B, inv
-
-
-def _covariances(A, Qss, B, Npp_inv, st, tgt, sigma, S, P, chunk):
-    """Per-point 2 x 2 covariances and the redundancy part q_vv of every direction."""
-    cov = Npp_inv.copy()
-    qvv = sigma ** 2
-    a_s, a_t = A.a_parts       # d t / d (station X, Y, w) and d t / d (target X, Y)
-    Qs = Qss.reshape(S, _K, S, _K)
-    Qii = Qs[st, :, st, :]                                   # (n, 5, 5)
-    aQa = np.einsum("ni,nij,nj->n", a_s, Qii, a_s)
-    stt = tgt < S
-    if stt.any():
-        k = tgt[stt]
-        Qkk = Qs[k, :2, k, :2]
-        Qik = Qs[st[stt], :, k, :2]
-        aQa[stt] += (np.einsum("ni,nij,nj->n", a_t[stt], Qkk, a_t[stt])
-                     + 2 * np.einsum("ni,nij,nj->n", a_s[stt], Qik, a_t[stt]))
-    pt_obs = np.flatnonzero(~stt)
-    pj = tgt[pt_obs] - S
-    order = np.argsort(pj, kind="stable")
-    pt_obs, pj = pt_obs[order], pj[order]
-    for p0 in range(0, P, chunk):
-        p1 = min(P, p0 + chunk)
-        Bc = B[2 * p0:2 * p1]
-        BQ = np.asarray(Bc @ Qss)                             # (2n, 3S)
-        Bd = Bc.toarray()
-        cov[p0:p1, 0, 0] += (BQ[0::2] * Bd[0::2]).sum(axis=1)
-        cov[p0:p1, 1, 1] += (BQ[1::2] * Bd[1::2]).sum(axis=1)
-        off = (BQ[0::2] * Bd[1::2]).sum(axis=1)
-        cov[p0:p1, 0, 1] += off
-        cov[p0:p1, 1, 0] += off
-        lo, hi = np.searchsorted(pj, [p0, p1])
-        o, j = pt_obs[lo:hi], pj[lo:hi] - p0
-        cols = _K * st[o][:, None] + np.arange(_K)
-        Qps = -np.stack([BQ[2 * j][np.arange(len(o))[:, None], cols],
-                         BQ[2 * j + 1][np.arange(len(o))[:, None], cols]], 1)   # (n, 2, 5)
-        aQa[o] += (np.einsum("ni,nij,nj->n", a_t[o], cov[pj[lo:hi]], a_t[o])
-                   + 2 * np.einsum("ni,nij,nj->n", a_t[o], Qps, a_s[o]))
-    return cov, qvv - aQa
+                                 "position, scale and rotation, or photos without enough points") from None
