@@ -33,10 +33,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import scipy.sparse as sp
 
-from pipeline.geometry import rot_x, rot_y, rot_z, rotation_angles, rotation_matrix
-from pipeline.types import (DEFAULT_CONTROL_SIGMA_M, ControlPoint, PhotoCoordinates, PhotoOrientation, RelativeOrientation,
-                            StripOrientation)
+from pipeline import lsq
+from pipeline.geometry import block_diagonal, rot_x, rot_y, rot_z, rotation_angles, rotation_matrix
+from pipeline.types import (DEFAULT_CONTROL_SIGMA_M, ControlPoint, PhotoCoordinates, PhotoOrientation,
+                            RelativeOrientation, StripOrientation)
 
 __all__ = ["relative_orientation", "orient_strip", "y_parallax_mm",
            "RO_PARAMETERS"]
@@ -680,25 +682,72 @@ def _dR(w, p, k):
 
 def _bundle(coords, use, Rs, Cs, pid, XYZ, fixed: dict, free_datum: bool, control_sigma_m: float = 0.0,
             max_iter: int = 15):
-    """Bundle adjustment of the strip with the Schur complement (points eliminated).
+    """Bundle adjustment of the strip through the least-squares engine (points eliminated).
 
     Unknowns: omega, phi, kappa, X, Y, Z per photo and the coordinates of every
     point. The points in ``fixed`` (control points with heights) are observed at
     their ground coordinates with ``control_sigma_m`` in X, Y and Z (held when it is
     0). With ``free_datum`` the first photo's six elements and the
     largest component of the second centre are held (the strip model's datum).
-    Observations: the ideal photo coordinates with their 2 x 2 covariances.
+    Observations: the ideal photo coordinates with their 2 x 2 covariances; image
+    observations beyond 5 sigma are rejected once (never those of control points).
     Returns the refined R, C, points, and the covariance of each photo's
-    (omega, phi, kappa) as ``sigma0^2`` times the inverse of the reduced normals.
+    (omega, phi, kappa) as ``sigma0^2`` times the cofactors of the reduced normals.
     """
-    f = coords.focal_mm
+    bp = _bundle_problem(coords, use, pid, XYZ, fixed, control_sigma_m)
+    ang = np.array([rotation_angles(R) for R in Rs])
+    C = Cs.copy()
+    X = bp["X"]
     n_cam = len(Rs)
+    held = np.zeros(6 * n_cam, bool)
+    if free_datum:
+        held[:6] = True
+        held[6 + 3 + int(np.argmax(np.abs(C[1] - C[0])))] = True
+    held = np.flatnonzero(held)
+    active = np.ones(len(bp["rows"]), bool)
+    notes, n_rej, it = [], 0, 0
+    for rnd in range(2):
+        for it in range(1, max_iter + 1):
+            sol = _bundle_solve(bp, ang, C, X, active, held)
+            dcc = sol.dx_groups.reshape(n_cam, 6)
+            dX = sol.dx_points
+            ang += dcc[:, :3]
+            C += dcc[:, 3:]
+            X += dX
+            if np.max(np.abs(dcc)) < 1e-11 and np.max(np.abs(dX)) < 1e-9 * max(1.0, np.max(np.abs(X))):
+                break
+        chi, sigma0 = _bundle_fit(bp, ang, C, X, active, len(held))
+        if rnd == 0:
+            bad, more = _bundle_outliers(bp, chi, sigma0, active)
+            notes += more
+            if not np.any(bad):
+                break
+            n_rej = int(bad.sum())
+            active = active & ~bad
+            notes.append(f"joint adjustment: {n_rej} image observations rejected beyond 5 sigma")
+    notes += _bundle_control_moves(bp, X, sigma0, control_sigma_m)
+    try:
+        sol = _bundle_solve(bp, ang, C, X, active, held, want_q=True)
+    except np.linalg.LinAlgError:
+        raise np.linalg.LinAlgError("reduced normal equations ill-conditioned") from None
+    cov = sigma0 ** 2 * sol.Qss
+    angle_cov = np.array([cov[6 * c:6 * c + 3, 6 * c:6 * c + 3] for c in range(n_cam)])
+    R = np.array([rotation_matrix(*a) for a in ang])
+    is_fixed, has_prior = bp["is_fixed"], bp["has_prior"]
+    notes.append(f"joint adjustment of the strip: sigma0 {sigma0:.3f}, {int(active.sum())} image "
+                 f"observations, {int((~is_fixed).sum())} points"
+                 + (f", {int(is_fixed.sum())} control points held" if is_fixed.any() else
+                    f", {int(has_prior.sum())} control points observed at {control_sigma_m:g} m"
+                    if has_prior.any() else "; datum: first photo and the first base's length held"))
+    return {"R": R, "C": C, "XYZ": X, "angle_cov": angle_cov, "sigma0": sigma0,
+            "iterations": it, "n_rejected": n_rej, "n_obs": int(active.sum()), "notes": notes}
+
+
+def _bundle_problem(coords, use, pid, XYZ, fixed, control_sigma_m) -> dict:
+    """The observations of the bundle: rows, their photo and point, weights, and the
+    control points (held, or observed with ``control_sigma_m``)."""
     idx = {p: i for i, p in enumerate(pid)}
     rows = np.flatnonzero(use & np.isin(coords.point_id, pid))
-    pt = np.array([idx[p] for p in coords.point_id[rows]])
-    cam = coords.image_index[rows]
-    obs = coords.xy_mm[rows]
-    Wt = np.linalg.inv(coords.cov_mm2[rows])
     is_fixed = np.zeros(len(pid), bool)
     has_prior = np.zeros(len(pid), bool)
     X = XYZ.copy()
@@ -707,137 +756,108 @@ def _bundle(coords, use, Rs, Cs, pid, XYZ, fixed: dict, free_datum: bool, contro
         (has_prior if control_sigma_m > 0 else is_fixed)[idx[p]] = True
         X[idx[p]] = xyz
         X0[idx[p]] = xyz
-    w_prior = 1.0 / control_sigma_m ** 2 if control_sigma_m > 0 else 0.0
-    ang = np.array([rotation_angles(R) for R in Rs])
-    C = Cs.copy()
-    held = np.zeros(6 * n_cam, bool)
-    if free_datum:
-        held[:6] = True
-        held[6 + 3 + int(np.argmax(np.abs(C[1] - C[0])))] = True
-    active = np.ones(len(rows), bool)
-    notes = []
-    n_rej = 0
+    return {"rows": rows, "pt": np.array([idx[p] for p in coords.point_id[rows]], dtype=int),
+            "cam": coords.image_index[rows], "obs": coords.xy_mm[rows],
+            "Wt": np.linalg.inv(coords.cov_mm2[rows]), "f": coords.focal_mm, "pid": pid,
+            "X": X, "X0": X0, "is_fixed": is_fixed, "has_prior": has_prior,
+            "w_prior": 1.0 / control_sigma_m ** 2 if control_sigma_m > 0 else 0.0}
 
-    def residuals():
-        R = np.array([rotation_matrix(*a) for a in ang])
-        d = X[pt] - C[cam]
-        q = np.einsum("nji,nj->ni", R[cam], d)          # R^T d
-        pred = -f * q[:, :2] / q[:, 2:3]
-        return R, d, q, obs - pred
 
-    it = 0
-    for rnd in range(2):
-        for it in range(1, max_iter + 1):
-            R, d, q, r = residuals()
-            a = active
-            dR = [np.array([_dR(*ang[c])[j] for c in range(n_cam)]) for j in range(3)]
-            qz = q[:, 2]
-            Jq = np.zeros((len(q), 2, 3))                   # d pred / d q
-            Jq[:, 0, 0] = -f / qz
-            Jq[:, 1, 1] = -f / qz
-            Jq[:, :, 2] = f * q[:, :2] / qz[:, None] ** 2
-            Rt = np.swapaxes(R[cam], 1, 2)
-            Jp = Jq @ Rt                                    # d pred / d X
-            Jc = np.empty((len(q), 2, 6))
-            for j in range(3):
-                dq = np.einsum("nji,nj->ni", dR[j][cam], d)
-                Jc[:, :, j] = np.einsum("nij,nj->ni", Jq, dq)
-            Jc[:, :, 3:] = -Jp
-            Jc[~a] = 0.0
-            Jp = np.where(a[:, None, None], Jp, 0.0)
-            Jp[is_fixed[pt]] = 0.0
-            WJc = Wt @ Jc
-            WJp = Wt @ Jp
-            U = np.zeros((n_cam, 6, 6))
-            np.add.at(U, cam, np.swapaxes(Jc, 1, 2) @ WJc)
-            V = np.zeros((len(pid), 3, 3))
-            np.add.at(V, pt, np.swapaxes(Jp, 1, 2) @ WJp)
-            V[is_fixed] = np.eye(3)
-            V[has_prior] += w_prior * np.eye(3)
-            Wcp = np.swapaxes(Jc, 1, 2) @ WJp               # (M, 6, 3)
-            rr = np.where(a[:, None], r, 0.0)
-            gc = np.zeros((n_cam, 6))
-            np.add.at(gc, cam, np.einsum("nji,nj->ni", WJc, rr))
-            gp = np.zeros((len(pid), 3))
-            np.add.at(gp, pt, np.einsum("nji,nj->ni", WJp, rr))
-            gp[has_prior] += w_prior * (X0[has_prior] - X[has_prior])
-            Vinv = np.linalg.inv(V + 1e-12 * np.eye(3))
-            Y = Wcp @ Vinv[pt]                              # (M, 6, 3)
-            S = np.zeros((n_cam, n_cam, 6, 6))
-            order = np.argsort(pt, kind="stable")
-            spt = pt[order]
-            starts = np.searchsorted(spt, np.arange(len(pid)))
-            lens = np.bincount(spt, minlength=len(pid))
-            for ai in range(int(lens.max())):
-                for bi in range(int(lens.max())):
-                    ok = lens > max(ai, bi)
-                    i = order[starts[ok] + ai]
-                    j = order[starts[ok] + bi]
-                    np.add.at(S, (cam[i], cam[j]), Y[i] @ np.swapaxes(Wcp[j], 1, 2))
-            Sfull = -S.transpose(0, 2, 1, 3).reshape(6 * n_cam, 6 * n_cam)
-            for c in range(n_cam):
-                Sfull[6 * c:6 * c + 6, 6 * c:6 * c + 6] += U[c]
-            rhs = gc.copy()
-            np.add.at(rhs, cam, -np.einsum("nij,nj->ni", Y, gp[pt]))
-            rhs = rhs.reshape(-1)
-            free = ~held
-            dc = np.zeros(6 * n_cam)
-            dc[free] = np.linalg.solve(Sfull[np.ix_(free, free)], rhs[free])
-            dcc = dc.reshape(n_cam, 6)
-            tmp = gp.copy()
-            np.add.at(tmp, pt, -np.einsum("nji,nj->ni", Wcp, dcc[cam]))
-            dX = np.einsum("nij,nj->ni", Vinv, tmp)
-            dX[is_fixed] = 0.0
-            ang += dcc[:, :3]
-            C += dcc[:, 3:]
-            X += dX
-            if np.max(np.abs(dc)) < 1e-11 and np.max(np.abs(dX)) < 1e-9 * max(1.0, np.max(np.abs(X))):
-                break
-        R, d, q, r = residuals()
-        chi = np.einsum("ni,nij,nj->n", r, Wt, r)
-        chi_prior = w_prior * float(np.sum((X0[has_prior] - X[has_prior]) ** 2))
-        n_unk = int((~held).sum()) + 3 * int((~is_fixed).sum())
-        dof = 2 * int(active.sum()) + 3 * int(has_prior.sum()) - n_unk
-        sigma0 = float(np.sqrt((np.sum(chi[active]) + chi_prior) / max(dof, 1)))
-        if rnd == 0:
-            # the control points' own observations are the datum: never dropped, but named
-            ctl = (is_fixed | has_prior)[pt]
-            far = active & ctl & (np.sqrt(chi) > 5.0 * max(sigma0, 1e-300))
-            if np.any(far):
-                names_far = sorted(set(pid[pt[far]].tolist()))
-                notes.append(f"control points {names_far} disagree with the images by more than 5 sigma "
-                             f"(largest {np.sqrt(chi[far].max()):.1f}); check their coordinates and measurements")
-            bad = active & ~ctl & (np.sqrt(chi) > 5.0 * max(sigma0, 1e-300))
-            if not np.any(bad):
-                break
-            n_rej = int(bad.sum())
-            active = active & ~bad
-            notes.append(f"joint adjustment: {n_rej} image observations rejected beyond 5 sigma")
-    if has_prior.any():
-        dev = np.linalg.norm(X[has_prior] - X0[has_prior], axis=1)
-        off = dev > 5.0 * control_sigma_m * max(sigma0, 1.0)
-        if np.any(off):
-            notes.append("control points " + ", ".join(f"{p} ({d:.2f} m)" for p, d in
-                                                       zip(pid[has_prior][off], dev[off]))
-                         + f" moved by more than 5 x their {control_sigma_m:g} m in the joint "
-                           "adjustment: check their coordinates and measurements")
-    Q = np.zeros((6 * n_cam, 6 * n_cam))
-    free = ~held
-    Sf = Sfull[np.ix_(free, free)]
-    dscale = 1.0 / np.sqrt(np.abs(np.diag(Sf)) + 1e-300)
-    if np.linalg.cond(Sf * dscale[:, None] * dscale[None, :]) > 1e12:
-        raise np.linalg.LinAlgError("reduced normal equations ill-conditioned")
-    Q[np.ix_(free, free)] = np.linalg.inv(Sf)
-    cov = sigma0 ** 2 * Q
-    angle_cov = np.array([cov[6 * c:6 * c + 3, 6 * c:6 * c + 3] for c in range(n_cam)])
+def _bundle_residuals(bp, ang, C, X):
+    """Rotations, ``R^T (X - C)`` per observation and the residuals observed - computed."""
     R = np.array([rotation_matrix(*a) for a in ang])
-    notes.append(f"joint adjustment of the strip: sigma0 {sigma0:.3f}, {int(active.sum())} image "
-                 f"observations, {int((~is_fixed).sum())} points"
-                 + (f", {int(is_fixed.sum())} control points held" if is_fixed.any() else
-                    f", {int(has_prior.sum())} control points observed at {control_sigma_m:g} m"
-                    if has_prior.any() else "; datum: first photo and the first base's length held"))
-    return {"R": R, "C": C, "XYZ": X, "angle_cov": angle_cov, "sigma0": sigma0,
-            "iterations": it, "n_rejected": n_rej, "n_obs": int(active.sum()), "notes": notes}
+    d = X[bp["pt"]] - C[bp["cam"]]
+    q = np.einsum("nji,nj->ni", R[bp["cam"]], d)          # R^T d
+    pred = -bp["f"] * q[:, :2] / q[:, 2:3]
+    return R, d, q, bp["obs"] - pred
+
+
+def _bundle_design(bp, ang, C, X):
+    """d pred / d (photo elements) (M, 2, 6) and d pred / d point (M, 2, 3); residuals."""
+    R, d, q, r = _bundle_residuals(bp, ang, C, X)
+    cam, f = bp["cam"], bp["f"]
+    dR = [np.array([_dR(*a)[j] for a in ang]) for j in range(3)]
+    qz = q[:, 2]
+    Jq = np.zeros((len(q), 2, 3))                   # d pred / d q
+    Jq[:, 0, 0] = -f / qz
+    Jq[:, 1, 1] = -f / qz
+    Jq[:, :, 2] = f * q[:, :2] / qz[:, None] ** 2
+    Jp = Jq @ np.swapaxes(R[cam], 1, 2)             # d pred / d X
+    Jc = np.empty((len(q), 2, 6))
+    for j in range(3):
+        Jc[:, :, j] = np.einsum("nij,nj->ni", Jq, np.einsum("nji,nj->ni", dR[j][cam], d))
+    Jc[:, :, 3:] = -Jp
+    return Jc, Jp, r
+
+
+def _bundle_solve(bp, ang, C, X, active, held, want_q=False):
+    """One Gauss-Newton step: image rows, control observations, held control points
+    (identity rows) and a 1e-12 regularisation of every point (a point left with one
+    ray keeps its place), through :func:`pipeline.lsq.solve_reduced`."""
+    Jc, Jp, r = _bundle_design(bp, ang, C, X)
+    cam, pt = bp["cam"], bp["pt"]
+    n_cam, P = len(ang), len(bp["pid"])
+    n_s, M = 6 * n_cam, len(pt)
+    Jp[bp["is_fixed"][pt]] = 0.0
+    rr = np.repeat(np.arange(2 * M).reshape(M, 2), 9, axis=1).reshape(M, 2, 9)
+    cc = np.concatenate([np.broadcast_to((6 * cam)[:, None] + np.arange(6), (M, 6)),
+                         np.broadcast_to(n_s + (3 * pt)[:, None] + np.arange(3), (M, 3))], 1)
+    cc = np.broadcast_to(cc[:, None, :], (M, 2, 9))
+    vals = np.concatenate([Jc, Jp], axis=2)
+    A_img = sp.csr_matrix((vals.ravel(), (rr.ravel(), cc.ravel())), shape=(2 * M, n_s + 3 * P))
+    pts = np.arange(P)
+    A_pts = sp.csr_matrix((np.ones(3 * P), (np.arange(3 * P), n_s + 3 * np.repeat(pts, 3) + np.tile(np.arange(3), P))),
+                          shape=(3 * P, n_s + 3 * P))
+    w_pts = np.full(P, 1e-12)
+    w_pts[bp["is_fixed"]] = 1.0
+    w_pts[bp["has_prior"]] += bp["w_prior"]
+    r_pts = np.where(bp["has_prior"][:, None], bp["X0"] - X, 0.0)
+    A = sp.vstack([A_img, A_pts]).tocsr()
+    W = sp.block_diag([block_diagonal(bp["Wt"] * active[:, None, None]), sp.diags(np.repeat(w_pts, 3))],
+                      format="csr")
+    N, b = lsq.normal_equations(A, W, np.concatenate([(r * active[:, None]).ravel(), r_pts.ravel()]))
+    try:
+        return lsq.solve_reduced(N, b, n_s, 3, held=held, want_q=want_q, weak_ratio=0.0)
+    except lsq.SingularSystem:
+        raise np.linalg.LinAlgError("the bundle's normal equations are singular") from None
+
+
+def _bundle_fit(bp, ang, C, X, active, n_held):
+    """chi^2 of every image observation and sigma0 of the adjustment."""
+    r = _bundle_residuals(bp, ang, C, X)[3]
+    chi = np.einsum("ni,nij,nj->n", r, bp["Wt"], r)
+    has_prior, is_fixed = bp["has_prior"], bp["is_fixed"]
+    chi_prior = bp["w_prior"] * float(np.sum((bp["X0"][has_prior] - X[has_prior]) ** 2))
+    n_unk = 6 * len(ang) - n_held + 3 * int((~is_fixed).sum())
+    dof = 2 * int(active.sum()) + 3 * int(has_prior.sum()) - n_unk
+    return chi, lsq.sigma0(float(np.sum(chi[active])) + chi_prior, dof)
+
+
+def _bundle_outliers(bp, chi, sigma0, active):
+    """Image observations beyond 5 sigma (to reject); control points' are only named."""
+    ctl = (bp["is_fixed"] | bp["has_prior"])[bp["pt"]]
+    far = np.sqrt(chi) > 5.0 * max(sigma0, 1e-300)
+    notes = []
+    if np.any(active & ctl & far):
+        names = sorted(set(bp["pid"][bp["pt"][active & ctl & far]].tolist()))
+        notes.append(f"control points {names} disagree with the images by more than 5 sigma "
+                     f"(largest {np.sqrt(chi[active & ctl & far].max()):.1f}); check their coordinates "
+                     "and measurements")
+    return active & ~ctl & far, notes
+
+
+def _bundle_control_moves(bp, X, sigma0, control_sigma_m):
+    """Notes on control points that moved by more than 5 times their precision."""
+    has_prior = bp["has_prior"]
+    if not has_prior.any():
+        return []
+    dev = np.linalg.norm(X[has_prior] - bp["X0"][has_prior], axis=1)
+    off = dev > 5.0 * control_sigma_m * max(sigma0, 1.0)
+    if not np.any(off):
+        return []
+    return ["control points " + ", ".join(f"{p} ({d:.2f} m)" for p, d in zip(bp["pid"][has_prior][off], dev[off]))
+            + f" moved by more than 5 x their {control_sigma_m:g} m in the joint "
+              "adjustment: check their coordinates and measurements"]
 
 
 def _draw_strip(so: StripOrientation, out_dir: Path) -> None:
