@@ -13,6 +13,8 @@ Conventions (stated once, here):
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import scipy.sparse as sp
 
@@ -26,6 +28,13 @@ __all__ = [
     "fit_plane_transform",
     "PLANE_MODELS",
     "block_diagonal",
+    "TRANSFORM_PARAMETERS",
+    "TransformFit",
+    "fit_transform",
+    "transform_apply",
+    "transform_derivatives",
+    "transform_design",
+    "solve_transform",
 ]
 
 
@@ -132,22 +141,12 @@ def fit_plane_transform(src: np.ndarray, dst: np.ndarray, model: str = "affine")
     n_min = PLANE_MODELS[model]
     if len(src) < n_min:
         raise ValueError(f"a {model} transformation needs at least {n_min} points, got {len(src)}")
+    if model != "projective":
+        fit = fit_transform(src, dst, model, what=f"a {model} transformation")
+        return fit.matrix
     # Condition the problem: centre and scale both point sets.
     Ts, Td = _normaliser(src), _normaliser(dst)
-    s = apply_homogeneous(Ts, src)
-    d = apply_homogeneous(Td, dst)
-    if model == "similarity":
-        A = np.zeros((2 * len(s), 4))
-        A[0::2] = np.column_stack([s[:, 0], -s[:, 1], np.ones(len(s)), np.zeros(len(s))])
-        A[1::2] = np.column_stack([s[:, 1], s[:, 0], np.zeros(len(s)), np.ones(len(s))])
-        p = _lstsq_checked(A, d.reshape(-1), model)
-        Hn = np.array([[p[0], -p[1], p[2]], [p[1], p[0], p[3]], [0.0, 0.0, 1.0]])
-    elif model == "affine":
-        A = np.column_stack([s, np.ones(len(s))])
-        P = np.column_stack([_lstsq_checked(A, d[:, k], model) for k in range(2)])
-        Hn = np.vstack([P.T, [0.0, 0.0, 1.0]])
-    else:
-        Hn = _fit_projective(s, d)
+    Hn = _fit_projective(apply_homogeneous(Ts, src), apply_homogeneous(Td, dst))
     H = np.linalg.inv(Td) @ Hn @ Ts
     return H / H[2, 2]
 
@@ -159,14 +158,6 @@ def _normaliser(xy: np.ndarray) -> np.ndarray:
         raise ValueError("points are coincident: no plane transformation is defined")
     k = np.sqrt(2.0) / spread
     return np.array([[k, 0.0, -k * centre[0]], [0.0, k, -k * centre[1]], [0.0, 0.0, 1.0]])
-
-
-def _lstsq_checked(A: np.ndarray, b: np.ndarray, model: str) -> np.ndarray:
-    sv = np.linalg.svd(A, compute_uv=False)
-    if sv[-1] < 1e-9 * sv[0]:
-        raise ValueError(f"degenerate point configuration for a {model} transformation "
-                         "(collinear or coincident points)")
-    return np.linalg.lstsq(A, b, rcond=None)[0]
 
 
 def _fit_projective(s: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -199,3 +190,211 @@ def _fit_projective(s: np.ndarray, d: np.ndarray) -> np.ndarray:
         if np.max(np.abs(step)) < 1e-14:
             break
     return np.append(h, 1.0).reshape(3, 3)
+
+
+# ---------------------------------------------------------------- weighted plane transformations
+# Linear in their parameters ``theta`` on the conditioned source ``z = (xy - centre) / scale``:
+#
+#     similarity   X + iY = (a + ib) z + (tx + i ty)
+#     affine       X = p0 zx + p1 zy + p2,  Y = p3 zx + p4 zy + p5
+#     polynomial2  X + iY = (a + ib) z + (tx + i ty) + (a2 + i b2) z^2
+#
+# Weighted least squares with full 2 x 2 weights; the derivatives of the estimate with
+# respect to source and target points (for error propagation) follow from the normal
+# equations ``N theta = sum A^T W q``:
+#
+#     d theta / d q_i = N^-1 A_i^T W_i
+#     d theta / d p_i = N^-1 ( (dA_i/dp)^T W_i r_i - A_i^T W_i dT/dp_i )
+
+TRANSFORM_PARAMETERS = {"similarity": 4, "affine": 6, "polynomial2": 6}
+"""The linear plane transformations of :func:`fit_transform` and their numbers of parameters."""
+
+
+def transform_design(model: str, z: np.ndarray) -> np.ndarray:
+    """Design matrix ``A`` (..., n, 2, P) of the transformation at conditioned ``z`` (..., n, 2)."""
+    x, y = z[..., 0], z[..., 1]
+    one, zero = np.ones_like(x), np.zeros_like(x)
+    if model == "affine":
+        r0, r1 = [x, y, one, zero, zero, zero], [zero, zero, zero, x, y, one]
+    else:
+        r0, r1 = [x, -y, one, zero], [y, x, zero, one]
+        if model == "polynomial2":
+            r0 += [x * x - y * y, -2 * x * y]
+            r1 += [2 * x * y, x * x - y * y]
+    return np.stack([np.stack(r0, -1), np.stack(r1, -1)], -2)
+
+
+def _design_d(model: str, z: np.ndarray):
+    """``dA/dx`` and ``dA/dy`` (each (..., n, 2, P)) at ``z``."""
+    x, y = z[..., 0], z[..., 1]
+    one, zero = np.ones_like(x), np.zeros_like(x)
+    if model == "affine":
+        ax0, ax1 = [one, zero, zero, zero, zero, zero], [zero, zero, zero, one, zero, zero]
+        ay0, ay1 = [zero, one, zero, zero, zero, zero], [zero, zero, zero, zero, one, zero]
+    else:
+        ax0, ax1 = [one, zero, zero, zero], [zero, one, zero, zero]
+        ay0, ay1 = [zero, -one, zero, zero], [one, zero, zero, zero]
+        if model == "polynomial2":
+            ax0 += [2 * x, -2 * y]
+            ax1 += [2 * y, 2 * x]
+            ay0 += [-2 * y, -2 * x]
+            ay1 += [2 * x, -2 * y]
+
+    def st(a, b):
+        return np.stack([np.stack(a, -1), np.stack(b, -1)], -2)
+    return st(ax0, ax1), st(ay0, ay1)
+
+
+@dataclass(frozen=True)
+class TransformFit:
+    """A fitted plane transformation ``dst ~ T(src)`` (see :func:`fit_transform`).
+
+    ``theta`` refers to the conditioned source ``z = (src - centre) / scale``;
+    :attr:`matrix` is the 3 x 3 homogeneous matrix on the raw source (similarity,
+    affine). ``residual`` is ``T(src) - dst``.
+    """
+
+    model: str
+    theta: np.ndarray                # (P,)
+    centre: np.ndarray               # (2,)
+    scale: float
+    residual: np.ndarray             # (n, 2)
+    sigma0: float                    # sqrt(v^T W v / redundancy); 1.0 where redundancy is 0
+    redundancy: int
+    cov_theta: np.ndarray            # (P, P) = N^-1 (a priori, weights absolute)
+
+    def apply(self, xy: np.ndarray) -> np.ndarray:
+        """Transform points ``(..., n, 2)``."""
+        return transform_apply(self.model, self.theta, self.centre, self.scale, xy)
+
+    def jacobian_xy(self, xy: np.ndarray) -> np.ndarray:
+        """d T / d (x, y), shape (n, 2, 2)."""
+        z = (np.asarray(xy, dtype=float) - self.centre) / self.scale
+        ax, ay = _design_d(self.model, z)
+        return np.stack([ax @ self.theta, ay @ self.theta], -1) / self.scale
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """``H`` (3 x 3) with ``T(src) = H @ [src, 1]`` (similarity and affine only)."""
+        t = self.theta
+        if self.model == "similarity":
+            M, c = np.array([[t[0], -t[1]], [t[1], t[0]]]), t[2:4]
+        elif self.model == "affine":
+            M, c = np.array([[t[0], t[1]], [t[3], t[4]]]), t[[2, 5]]
+        else:
+            raise ValueError("TransformFit.matrix: a polynomial is not a homogeneous matrix")
+        M = M / self.scale
+        return np.vstack([np.column_stack([M, c - M @ self.centre]), [0.0, 0.0, 1.0]])
+
+    @property
+    def similarity_params(self) -> tuple[float, float, float, float]:
+        """``(a, b, tx, ty)`` of ``X = a x - b y + tx``, ``Y = b x + a y + ty`` on the raw source."""
+        if self.model != "similarity":
+            raise ValueError("similarity_params: the transformation is not a similarity")
+        H = self.matrix
+        return float(H[0, 0]), float(H[1, 0]), float(H[0, 2]), float(H[1, 2])
+
+
+def transform_apply(model, theta, centre, scale, xy):
+    """``T(xy)`` for parameters ``theta`` (..., P) on the conditioning ``centre``, ``scale``."""
+    z = (np.asarray(xy, dtype=float) - centre) / scale
+    return np.einsum("...nij,...j->...ni", transform_design(model, z), theta)
+
+
+def solve_transform(model, src, dst, W, centre, scale):
+    """Batched weighted least squares; src, dst (..., n, 2), W (n, 2, 2) -> theta (..., P), N."""
+    A = transform_design(model, (src - centre) / scale)
+    AtW = np.einsum("...nip,nij->...npj", A, W)
+    N = np.einsum("...npj,...njq->...pq", AtW, A)
+    rhs = np.einsum("...npj,...nj->...p", AtW, dst)
+    return np.linalg.solve(N, rhs[..., None])[..., 0], N
+
+
+def _check_geometry(model, src, what):
+    n_min = {"similarity": 2, "affine": 3, "polynomial2": 3}[model]
+    if len(src) < n_min:
+        raise ValueError(f"{what}: a {model} transformation needs at least {n_min} points, got {len(src)}")
+    d = src - src.mean(axis=0)
+    spread = np.sqrt((d ** 2).sum(axis=1).max())
+    if not spread > 0:
+        raise ValueError(f"{what}: the points are coincident")
+    if model != "similarity":
+        sv = np.linalg.svd(d / spread, compute_uv=False)
+        if sv[-1] < 1e-6:
+            raise ValueError(f"{what}: degenerate point configuration for a {model} transformation "
+                             "(the points are collinear; it needs a spread in 2D)")
+    return spread
+
+
+def fit_transform(src, dst, model: str = "similarity", weights=None,
+                  what: str = "transformation") -> TransformFit:
+    """Weighted least-squares plane transformation ``dst ~ T(src)``.
+
+    Parameters
+    ----------
+    src, dst : array_like, shape (n, 2)
+        Corresponding points (any units).
+    model : {'similarity', 'affine', 'polynomial2'}
+        4-parameter similarity (Helmert), 6-parameter affine, or the second-degree
+        conformal polynomial.
+    weights : ndarray, shape (n, 2, 2) or (n,), optional
+        Weight matrices of the target points (inverse covariances); default unit.
+    what : str
+        Name used in error messages.
+
+    Returns
+    -------
+    TransformFit
+
+    Raises
+    ------
+    ValueError
+        Too few, coincident or (affine, polynomial) collinear points.
+    """
+    src = np.asarray(src, dtype=float).reshape(-1, 2)
+    dst = np.asarray(dst, dtype=float).reshape(-1, 2)
+    if model not in TRANSFORM_PARAMETERS:
+        raise ValueError(f"{what}: unknown model {model!r}; use one of {sorted(TRANSFORM_PARAMETERS)}")
+    if len(src) != len(dst):
+        raise ValueError(f"{what}: src and dst differ in length")
+    if not (np.all(np.isfinite(src)) and np.all(np.isfinite(dst))):
+        raise ValueError(f"{what}: non-finite coordinates")
+    W = _weights(weights, len(src))
+    centre = src.mean(axis=0)
+    scale = _check_geometry(model, src, what)
+    theta, N = solve_transform(model, src, dst, W, centre, scale)
+    if np.linalg.cond(N) > 1e12:
+        raise ValueError(f"{what}: degenerate point configuration")
+    res = transform_apply(model, theta, centre, scale, src) - dst
+    red = 2 * len(src) - TRANSFORM_PARAMETERS[model]
+    omega = float(np.einsum("ni,nij,nj->", res, W, res))
+    s0 = float(np.sqrt(omega / red)) if red > 0 else 1.0
+    return TransformFit(model, theta, centre, float(scale), res, s0, red, np.linalg.inv(N))
+
+
+def _weights(weights, n):
+    if weights is None:
+        return np.broadcast_to(np.eye(2), (n, 2, 2)).copy()
+    w = np.asarray(weights, dtype=float)
+    if w.shape == (n,):
+        return w[:, None, None] * np.eye(2)
+    if w.shape != (n, 2, 2):
+        raise ValueError(f"weights must be (n,) or (n,2,2), got {w.shape}")
+    return w
+
+
+def transform_derivatives(fit: TransformFit, src, W):
+    """d theta / d src (P, n, 2) and d theta / d dst (P, n, 2) at the estimate."""
+    z = (src - fit.centre) / fit.scale
+    A = transform_design(fit.model, z)
+    ax, ay = _design_d(fit.model, z)
+    Ninv = fit.cov_theta
+    u = np.einsum("nij,nj->ni", W, -fit.residual)          # W r with r = dst - T(src)
+    Tp = fit.jacobian_xy(src)                                # (n,2,2)
+    AtW = np.einsum("nip,nij->npj", A, W)
+    term_x = np.einsum("nip,ni->np", ax, u) / fit.scale
+    term_y = np.einsum("nip,ni->np", ay, u) / fit.scale
+    dp = np.stack([term_x, term_y], -1) - np.einsum("npj,njk->npk", AtW, Tp)   # (n,P,2)
+    Dp = np.einsum("pq,nqk->pnk", Ninv, dp)
+    Dq = np.einsum("pq,nqk->pnk", Ninv, AtW)
+    return Dp, Dq

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from pipeline.stages.radial import TriangulationError, triangulate_pair
-from pipeline.stages.strip import (_fit_derivatives, _fit_ground, _ground_batch, _strip_batch,
-                                   fit_ground, fit_transform, form_strip)
+from pipeline.geometry import fit_transform, transform_derivatives, transform_design
+from pipeline.stages.strip import _fit_ground, _ground_batch, _strip_batch, fit_ground, form_strip
 from pipeline.stages.adjustment import triangulate
 from pipeline.types import ControlPoint, VerticalPhotoCoordinates
 from helpers import (empirical_cov, mc_compare, noise_sample, simulate_strip,
@@ -35,7 +35,7 @@ def test_fit_derivatives_against_numerical_differentiation():
     W = np.linalg.inv(np.array([np.diag(rng.uniform(0.5, 2, 2)) for _ in range(7)]))
     for model in ("similarity", "polynomial2"):
         fit = fit_transform(src, dst, model, W)
-        Dp, Dq = _fit_derivatives(fit, src, W)
+        Dp, Dq = transform_derivatives(fit, src, W)
         h = 1e-6
         for i in range(7):
             for k in range(2):
@@ -47,8 +47,7 @@ def test_fit_derivatives_against_numerical_differentiation():
                     fm = fit_transform(am if arr is src else src, am if arr is dst else dst, model, W)
                     # same conditioning (centre, scale) for the comparison: compare T(points)
                     num = (fp.apply(src) - fm.apply(src)) / (2 * h)
-                    from pipeline.stages.strip import _design
-                    A = _design(model, (src - fit.centre) / fit.scale)
+                    A = transform_design(model, (src - fit.centre) / fit.scale)
                     ana = np.einsum("nip,p->ni", A, D[:, i, k])
                     if arr is src:   # T(src) also moves with the point itself
                         ana[i] += fit.jacobian_xy(src[i:i + 1])[0][:, k]

@@ -18,18 +18,9 @@ kept. For very large strips the full chain would make that matrix dense; then
 source with its propagated 4 x 4 covariance, and only its correlation with the
 other errors is dropped (a note says so).
 
-Plane transformations are linear in their parameters ``theta``::
-
-    similarity   X + iY = (a + ib) z + (tx + i ty)
-    polynomial2  X + iY = (a + ib) z + (tx + i ty) + (a2 + i b2) z^2
-
-with ``z = ((x, y) - centre) / scale`` (a fixed conditioning of the source
-coordinates). Weighted least squares with full 2 x 2 weights; the derivatives of
-the estimate with respect to source and target points (for the propagation) are
-derived from the normal equations ``N theta = sum A^T W q``::
-
-    d theta / d q_i = N^-1 A_i^T W_i
-    d theta / d p_i = N^-1 ( (dA_i/dp)^T W_i r_i - A_i^T W_i dT/dp_i )
+The plane transformations (similarity joins, the similarity or second-degree
+conformal polynomial onto control) and the derivatives of their estimates are
+those of :func:`pipeline.geometry.fit_transform`.
 """
 
 from __future__ import annotations
@@ -39,7 +30,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import scipy.sparse as sp
 
-from pipeline.geometry import block_diagonal
+from pipeline.geometry import (TransformFit, block_diagonal, fit_transform, solve_transform,
+                               transform_apply, transform_derivatives, transform_design)
 from pipeline.stages.datum import (ControlSelection, Datum, anchor_shift, choose_datum,
                                    free_network_blocks, require_control, select_control,
                                    similarity_basis)
@@ -51,8 +43,6 @@ from pipeline.types import (DEFAULT_CONTROL_SIGMA_M, NADIR_PREFIX, Adjustment, C
 
 __all__ = [
     "StripModel",
-    "TransformFit",
-    "fit_transform",
     "form_strip",
     "fit_ground",
     "sequential",
@@ -63,176 +53,12 @@ _EXACT_NNZ_BUDGET = 20_000_000   # beyond this the chain's Jacobian would be too
 
 
 # ---------------------------------------------------------------- transforms
-def _design(model: str, z: np.ndarray) -> np.ndarray:
-    """Design matrix ``A`` (..., n, 2, P) of the transformation at ``z`` (..., n, 2)."""
-    x, y = z[..., 0], z[..., 1]
-    one, zero = np.ones_like(x), np.zeros_like(x)
-    r0, r1 = [x, -y, one, zero], [y, x, zero, one]
-    if model == "polynomial2":
-        r0 += [x * x - y * y, -2 * x * y]
-        r1 += [2 * x * y, x * x - y * y]
-    return np.stack([np.stack(r0, -1), np.stack(r1, -1)], -2)
-
-
-def _design_d(model: str, z: np.ndarray):
-    """``dA/dx`` and ``dA/dy`` (each (..., n, 2, P)) at ``z``."""
-    x, y = z[..., 0], z[..., 1]
-    one, zero = np.ones_like(x), np.zeros_like(x)
-    ax0, ax1 = [one, zero, zero, zero], [zero, one, zero, zero]
-    ay0, ay1 = [zero, -one, zero, zero], [one, zero, zero, zero]
-    if model == "polynomial2":
-        ax0 += [2 * x, -2 * y]; ax1 += [2 * y, 2 * x]
-        ay0 += [-2 * y, -2 * x]; ay1 += [2 * x, -2 * y]
-    st = lambda a, b: np.stack([np.stack(a, -1), np.stack(b, -1)], -2)  # noqa: E731
-    return st(ax0, ax1), st(ay0, ay1)
-
-
-_NPARAM = {"similarity": 4, "polynomial2": 6}
-
-
-@dataclass(frozen=True)
-class TransformFit:
-    """A fitted plane transformation ``dst ~ T(src)`` (see the module docstring).
-
-    ``theta`` refers to the conditioned source ``z = (src - centre) / scale``;
-    :attr:`similarity_params` gives ``(a, b, tx, ty)`` of ``X = a x - b y + tx``,
-    ``Y = b x + a y + ty`` on the raw source. ``residual`` is ``T(src) - dst``.
-    """
-
-    model: str
-    theta: np.ndarray                # (P,)
-    centre: np.ndarray               # (2,)
-    scale: float
-    residual: np.ndarray             # (n, 2)
-    sigma0: float                    # sqrt(v^T W v / redundancy); 1.0 where redundancy is 0
-    redundancy: int
-    cov_theta: np.ndarray            # (P, P) = N^-1 (a priori, weights absolute)
-
-    def apply(self, xy: np.ndarray) -> np.ndarray:
-        """Transform points ``(..., n, 2)``."""
-        return _apply(self.model, self.theta, self.centre, self.scale, xy)
-
-    def jacobian_xy(self, xy: np.ndarray) -> np.ndarray:
-        """d T / d (x, y), shape (n, 2, 2)."""
-        return _jac_xy(self.model, self.theta, self.centre, self.scale, xy)
-
-    @property
-    def similarity_params(self) -> tuple[float, float, float, float]:
-        if self.model != "similarity":
-            raise TriangulationError("similarity_params: the transformation is a polynomial")
-        a, b, tx, ty = self.theta
-        a, b = a / self.scale, b / self.scale
-        cx, cy = self.centre
-        return float(a), float(b), float(tx - (a * cx - b * cy)), float(ty - (b * cx + a * cy))
-
-
-def _apply(model, theta, centre, scale, xy):
-    z = (np.asarray(xy, dtype=float) - centre) / scale
-    return np.einsum("...nij,...j->...ni", _design(model, z), theta)
-
-
-def _jac_xy(model, theta, centre, scale, xy):
-    z = (np.asarray(xy, dtype=float) - centre) / scale
-    ax, ay = _design_d(model, z)
-    return np.stack([ax @ theta, ay @ theta], -1) / scale
-
-
-def _solve_fit(model, src, dst, W, centre, scale):
-    """Batched weighted LS; src, dst (..., n, 2), W (n, 2, 2) -> theta (..., P)."""
-    A = _design(model, (src - centre) / scale)
-    AtW = np.einsum("...nip,nij->...npj", A, W)
-    N = np.einsum("...npj,...njq->...pq", AtW, A)
-    rhs = np.einsum("...npj,...nj->...p", AtW, dst)
-    return np.linalg.solve(N, rhs[..., None])[..., 0], N
-
-
-def _check_geometry(model, src, what):
-    n_min = {"similarity": 2, "polynomial2": 3}[model]
-    if len(src) < n_min:
-        raise TriangulationError(f"{what}: a {model} transformation needs at least {n_min} points, "
-                                 f"got {len(src)}")
-    d = src - src.mean(axis=0)
-    spread = np.sqrt((d ** 2).sum(axis=1).max())
-    if not spread > 0:
-        raise TriangulationError(f"{what}: the points are coincident")
-    if model == "polynomial2":
-        sv = np.linalg.svd(d / spread, compute_uv=False)
-        if sv[-1] < 1e-6:
-            raise TriangulationError(f"{what}: the points are collinear; a polynomial needs a spread in 2D")
-    return spread
-
-
-def fit_transform(src, dst, model: str = "similarity", weights=None,
-                  what: str = "transformation") -> TransformFit:
-    """Weighted least-squares plane transformation ``dst ~ T(src)``.
-
-    Parameters
-    ----------
-    src, dst : array_like, shape (n, 2)
-        Corresponding points (any units).
-    model : {'similarity', 'polynomial2'}
-        4-parameter similarity (Helmert) or the second-degree conformal polynomial.
-    weights : ndarray, shape (n, 2, 2) or (n,), optional
-        Weight matrices of the target points (inverse covariances); default unit.
-    what : str
-        Name used in error messages.
-
-    Returns
-    -------
-    TransformFit
-
-    Raises
-    ------
-    TriangulationError
-        Too few, coincident or (for the polynomial) collinear points.
-    """
-    src = np.asarray(src, dtype=float).reshape(-1, 2)
-    dst = np.asarray(dst, dtype=float).reshape(-1, 2)
-    if model not in _NPARAM:
-        raise TriangulationError(f"{what}: unknown model {model!r}; use 'similarity' or 'polynomial2'")
-    if len(src) != len(dst):
-        raise TriangulationError(f"{what}: src and dst differ in length")
-    if not (np.all(np.isfinite(src)) and np.all(np.isfinite(dst))):
-        raise TriangulationError(f"{what}: non-finite coordinates")
-    W = _weights(weights, len(src))
-    centre = src.mean(axis=0)
-    scale = _check_geometry(model, src, what)
-    theta, N = _solve_fit(model, src, dst, W, centre, scale)
-    if np.linalg.cond(N) > 1e12:
-        raise TriangulationError(f"{what}: degenerate point configuration")
-    res = _apply(model, theta, centre, scale, src) - dst
-    red = 2 * len(src) - _NPARAM[model]
-    omega = float(np.einsum("ni,nij,nj->", res, W, res))
-    s0 = float(np.sqrt(omega / red)) if red > 0 else 1.0
-    return TransformFit(model, theta, centre, float(scale), res, s0, red, np.linalg.inv(N))
-
-
-def _weights(weights, n):
-    if weights is None:
-        return np.broadcast_to(np.eye(2), (n, 2, 2)).copy()
-    w = np.asarray(weights, dtype=float)
-    if w.shape == (n,):
-        return w[:, None, None] * np.eye(2)
-    if w.shape != (n, 2, 2):
-        raise TriangulationError(f"weights must be (n,) or (n,2,2), got {w.shape}")
-    return w
-
-
-def _fit_derivatives(fit: TransformFit, src, W):
-    """d theta / d src (P, n, 2) and d theta / d dst (P, n, 2) at the estimate."""
-    z = (src - fit.centre) / fit.scale
-    A = _design(fit.model, z)
-    ax, ay = _design_d(fit.model, z)
-    Ninv = fit.cov_theta
-    u = np.einsum("nij,nj->ni", W, -fit.residual)          # W r with r = dst - T(src)
-    Tp = _jac_xy(fit.model, fit.theta, fit.centre, fit.scale, src)   # (n,2,2)
-    AtW = np.einsum("nip,nij->npj", A, W)
-    term_x = np.einsum("nip,ni->np", ax, u) / fit.scale
-    term_y = np.einsum("nip,ni->np", ay, u) / fit.scale
-    dp = np.stack([term_x, term_y], -1) - np.einsum("npj,njk->npk", AtW, Tp)   # (n,P,2)
-    Dp = np.einsum("pq,nqk->pnk", Ninv, dp)
-    Dq = np.einsum("pq,nqk->pnk", Ninv, AtW)
-    return Dp, Dq
+def _fit(src, dst, model="similarity", weights=None, what="transformation") -> TransformFit:
+    """:func:`pipeline.geometry.fit_transform`, its errors as ``TriangulationError``."""
+    try:
+        return fit_transform(src, dst, model, weights, what)
+    except ValueError as exc:
+        raise TriangulationError(str(exc)) from None
 
 
 # ---------------------------------------------------------------- linear error bookkeeping
@@ -258,7 +84,7 @@ def _param_jacobian(Dp, Dq, Jp, Jq):
 def _transform_jacobian(fit: TransformFit, xy, Jp, Jtheta):
     """Jacobian of ``T(p)`` from that of ``p`` and of ``theta``."""
     Tp = fit.jacobian_xy(xy)
-    A = _design(fit.model, (xy - fit.centre) / fit.scale)      # (n, 2, P)
+    A = transform_design(fit.model, (xy - fit.centre) / fit.scale)      # (n, 2, P)
     return (block_diagonal(Tp) @ Jp + sp.csr_matrix(A.reshape(-1, A.shape[-1])) @ Jtheta).tocsr()
 
 
@@ -387,12 +213,12 @@ def form_strip(models: list[PairModel], covariance: str = "auto") -> StripModel:
         Csel = np.concatenate([placed_cov[j][local_of[model_of == j]] for j in np.unique(model_of)]
                               ).reshape(-1, 4)
         Cq = (Avg_sel.power(2) @ Csel).reshape(-1, 2, 2)
-        pre = fit_transform(p_xy, q, "similarity", what=name)
+        pre = _fit(p_xy, q, "similarity", what=name)
         Tp = pre.jacobian_xy(p_xy)
         Csum = np.einsum("nij,njk,nlk->nil", Tp, Cp, Tp) + Cq
         W = _inverse_with_floor(Csum)
-        fit = fit_transform(p_xy, q, "similarity", W, what=name)
-        Dp, Dq = _fit_derivatives(fit, p_xy, W)
+        fit = _fit(p_xy, q, "similarity", W, what=name)
+        Dp, Dq = transform_derivatives(fit, p_xy, W)
         Jth = _param_jacobian(Dp, Dq, Jp, Jq)
         Cth = src.dense(Jth)
         if covariance == "approximate":
@@ -610,7 +436,7 @@ def _ground_weights(strip, ci, src, dst, control_sigma_m):
     """Weights of the control points: inverse of their transformed strip covariance
     plus the control's own (a tiny floor keeps exact control invertible)."""
     Csrc = strip.cov_xy[ci]
-    Tp = fit_transform(src, dst, "similarity", what="ground control").jacobian_xy(src)
+    Tp = _fit(src, dst, "similarity", what="ground control").jacobian_xy(src)
     return np.linalg.inv(np.einsum("nij,njk,nlk->nil", Tp, Csrc, Tp)
                          + (control_sigma_m ** 2 + 1e-12 * np.einsum("nii->n", Csrc).max()
                             * np.max(np.abs(Tp)) ** 2 + 1e-30) * np.eye(2))
@@ -618,7 +444,7 @@ def _ground_weights(strip, ci, src, dst, control_sigma_m):
 
 def _ground_model(src, dst, W, model, significance, notes):
     """The similarity, or the polynomial where asked for or significant (F-test)."""
-    sim = fit_transform(src, dst, "similarity", W, what="ground control")
+    sim = _fit(src, dst, "similarity", W, what="ground control")
     if model == "similarity":
         return sim, {}
     nC = len(src)
@@ -630,7 +456,7 @@ def _ground_model(src, dst, W, model, significance, notes):
                 f"(redundancy), got {why}")
         notes.append(f"polynomial strip correction not tried: {why}")
         return sim, {}
-    poly = fit_transform(src, dst, "polynomial2", W, what="ground control")
+    poly = _fit(src, dst, "polynomial2", W, what="ground control")
     om_s = sim.sigma0 ** 2 * sim.redundancy
     om_p = poly.sigma0 ** 2 * poly.redundancy
     F = ((om_s - om_p) / 2) / (om_p / poly.redundancy) if om_p > 0 else np.inf
@@ -653,14 +479,14 @@ def _ground_covariance(strip, ci, src, W, fit, control_sigma_m):
     the cross-covariance of every point with the control points)."""
     Jc = _rows(strip.jacobian, ci)
     Cpc = np.asarray((strip.jacobian @ (strip.source_cov @ Jc.T)).todense())   # 2P x 2C
-    Dp, Dq = _fit_derivatives(fit, src, W)
+    Dp, Dq = transform_derivatives(fit, src, W)
     npar = Dp.shape[0]
     Dp2, Dq2 = Dp.reshape(npar, -1), Dq.reshape(npar, -1)
     cc = np.stack([2 * ci, 2 * ci + 1], -1).ravel()
     Cth = Dp2 @ Cpc[cc] @ Dp2.T + control_sigma_m ** 2 * Dq2 @ Dq2.T   # control coords independent
     X = (Cpc @ Dp2.T).reshape(-1, 2, npar)                             # cov(strip point, theta)
     Tp = fit.jacobian_xy(strip.xy)
-    A = _design(fit.model, (strip.xy - fit.centre) / fit.scale)
+    A = transform_design(fit.model, (strip.xy - fit.centre) / fit.scale)
     TX = np.einsum("nij,njp,nkp->nik", Tp, X, A)
     return (np.einsum("nij,njk,nlk->nil", Tp, strip.cov_xy, Tp)
             + np.einsum("nip,pq,njq->nij", A, Cth, A) + TX + TX.transpose(0, 2, 1))
@@ -754,8 +580,8 @@ def _strip_batch(strip: StripModel, xy_mm: np.ndarray) -> np.ndarray:
         mi, Avg, W, centre, scale = plans[k]
         allxy = np.concatenate(placed, axis=-2)
         q = np.einsum("cp,...pi->...ci", Avg.toarray(), allxy)
-        theta, _ = _solve_fit("similarity", local[..., mi, :], q, W, centre, scale)
-        placed.append(_apply("similarity", theta, centre, scale, local))
+        theta, _ = solve_transform("similarity", local[..., mi, :], q, W, centre, scale)
+        placed.append(transform_apply("similarity", theta, centre, scale, local))
     return np.einsum("up,...pi->...ui", Avg_final.toarray(), np.concatenate(placed, axis=-2))
 
 
@@ -763,8 +589,8 @@ def _ground_batch(plan: dict, strip_xy: np.ndarray) -> np.ndarray:
     """Ground coordinates (S, P, 2) of a batch of strips (S, P, 2) (control fixed)."""
     src = strip_xy[..., plan["ci"], :]
     dst = np.broadcast_to(plan["dst"], src.shape)
-    theta, _ = _solve_fit(plan["model"], src, dst, plan["W"], plan["centre"], plan["scale"])
-    return _apply(plan["model"], theta, plan["centre"], plan["scale"], strip_xy)
+    theta, _ = solve_transform(plan["model"], src, dst, plan["W"], plan["centre"], plan["scale"])
+    return transform_apply(plan["model"], theta, plan["centre"], plan["scale"], strip_xy)
 
 
 
