@@ -33,6 +33,8 @@ how far the data agree with them.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
@@ -101,20 +103,6 @@ def _setup(vertical: VerticalPhotoCoordinates, min_radius_mm: float):
     return dict(names=names, station_of=station_of, rows=rows, station=img[rows],
                 target_id=pid[rows], t=np.arctan2(y, x), sigma=np.sqrt(var), notes=notes,
                 xy=xy[rows], own_cov=own_cov, own_xy=own_xy)
-
-
-def _initial_values(obs, initial: Adjustment, pts: list[str], S: int):
-    st_xy = np.asarray(initial.stations_XY_m, dtype=float).copy()
-    if st_xy.shape != (S, 2) or not np.all(np.isfinite(st_xy)):
-        raise TriangulationError("initial adjustment: stations_XY_m must be (n_images, 2) and finite")
-    known = {p: xy for p, xy in zip(initial.point_id, initial.XY_m)}
-    P = len(pts)
-    pt_xy = np.zeros((P, 2))
-    have = np.zeros(P, bool)
-    for j, p in enumerate(pts):
-        if p in known:
-            pt_xy[j], have[j] = known[p], True
-    return st_xy, pt_xy, have
 
 
 def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoint],
@@ -191,194 +179,305 @@ def adjust_network(vertical: VerticalPhotoCoordinates, control: list[ControlPoin
     local = datum.relative if datum is not None else (
         len(select_control(vertical.point_id, control).used) < 2)
     obs = _setup(vertical, min_radius_mm)
-    names, notes = obs["names"], list(obs["notes"])
-    S = len(names)
-    is_station_target = np.isin(obs["target_id"], list(obs["station_of"]))
-    # points: non-station targets seen at least twice, or seen once and controlled
+    notes = list(obs["notes"])
     ctrl_ids = set() if local else {c.id for c in control if c.role == "control"}
+    net = _select_points(obs, ctrl_ids, notes)
+    _check_connected(obs["names"], net.st, net.tgt, net.S, net.P)
+    used, check = _network_control(net.pts, control, local, notes, report_missing=True)
+    if initial is None:
+        initial, datum = sequential(vertical, control, control_sigma_m=control_sigma_m)
+        if datum.relative != local:
+            raise TriangulationError("the control points in the network and in the sequential strip "
+                                     "differ; pass initial values and their datum")
+    _initial_values(net, initial)
+    if _drop_weak_points(net, ctrl_ids, min_angle_deg, notes):
+        used, check = _network_control(net.pts, control, local, notes)
+    _fill_initial_points(net, used)
+    # a local datum holds X, Y of the first station and of the second (see the docstring)
+    held = np.array([0, 1, _K, _K + 1]) if local else np.zeros(0, int)
+    fit = _adjust(net, used, control_sigma_m, held, max_iterations, tolerance_m,
+                  robust_rounds if robust else 0, chunk_points)
+    red = len(fit.res_dir) + 2 * len(used) + 2 * net.S - (_K * net.S + 2 * net.P - len(held))
+    if red <= 0:
+        notes.append("no redundancy: sigma0 is the a-priori value 1")
+    sigma0 = lsq.sigma0(fit.omega, red)
+    if robust and fit.n_downweighted:
+        notes.append(f"robust adjustment: {fit.n_downweighted} directions down-weighted "
+                     f"(standard errors inflated up to {np.max(fit.sigma_eff / net.sigma):.1f} times)")
+    blunders, n_flagged = _blunder_report(net, fit, notes)
+    res_ctl = net.pt_xy[[net.index[c.id] for c in used]] - np.array([[c.X_m, c.Y_m] for c in used]).reshape(-1, 2)
+    cov_pts = fit.cov_pts
+    if local:
+        cov_pts, used, res_ctl = _to_local_datum(net, fit, datum, notes)
+    return _assemble(net, fit, control, used, check, res_ctl, cov_pts, sigma0, red, blunders, n_flagged,
+                     notes, datum, robust, control_sigma_m)
+
+
+@dataclass
+class _Network:
+    """The unknowns and the directions of the network while it is adjusted."""
+
+    names: list                      # station images
+    pts: np.ndarray                  # (P,) point ids
+    st: np.ndarray                   # (n,) observing station of each direction
+    tgt: np.ndarray                  # (n,) target unknown: stations 0..S-1, points S..S+P-1
+    tid: np.ndarray                  # (n,) target id
+    is_station_target: np.ndarray    # (n,) bool
+    t: np.ndarray                    # (n,) observed direction, rad
+    sigma: np.ndarray                # (n,) its standard error
+    xy: np.ndarray                   # (n, 2) the observed image point, mm
+    own_xy: np.ndarray               # (S, 2) the own nadir rows (observations of e)
+    own_cov: np.ndarray              # (S, 2, 2)
+    st_xy: np.ndarray = None         # (S, 2) station positions
+    pt_xy: np.ndarray = None         # (P, 2) point positions
+    have: np.ndarray = None          # (P,) bool: initial value known
+    w_or: np.ndarray = None          # (S,) orientation unknowns
+    e_mm: np.ndarray = None          # (S, 2) nadir points in their photos
+
+    @property
+    def S(self) -> int:
+        return len(self.names)
+
+    @property
+    def P(self) -> int:
+        return len(self.pts)
+
+    @property
+    def index(self) -> dict:
+        return {p: j for j, p in enumerate(self.pts)}
+
+    def keep_directions(self, keep: np.ndarray) -> None:
+        for k in ("st", "tgt", "tid", "is_station_target", "t", "sigma", "xy"):
+            setattr(self, k, getattr(self, k)[keep])
+
+
+@dataclass
+class _Fit:
+    """The adjusted network's figures (last round of the robust re-weighting)."""
+
+    sol: lsq.ReducedSolution
+    cov_pts: np.ndarray              # (P, 2, 2)
+    res_dir: np.ndarray              # (n,) residual of each direction, rad
+    red_num: np.ndarray              # (n,) redundancy numbers
+    testable: np.ndarray             # (n,) bool
+    std_res: np.ndarray              # (n,) standardised residuals of the plain adjustment
+    sigma_eff: np.ndarray            # (n,) standard errors after re-weighting
+    omega: float
+    iterations: int
+    n_downweighted: int
+
+
+def _select_points(obs, ctrl_ids, notes) -> _Network:
+    """Points: non-station targets seen at least twice, or seen once and controlled;
+    the directions to them and to other stations, with their target unknowns."""
+    names = obs["names"]
+    S = len(names)
     tid = obs["target_id"]
-    pts_all, counts = np.unique(tid[~is_station_target], return_counts=True)
+    is_st = np.isin(tid, list(obs["station_of"]))
+    pts_all, counts = np.unique(tid[~is_st], return_counts=True)
     keep_pt = (counts >= 2) | np.isin(pts_all, list(ctrl_ids))
     dropped = pts_all[~keep_pt]
     if len(dropped):
         notes.append(f"{len(dropped)} points seen from one photo only are not adjusted "
                      f"(e.g. {dropped[:5].tolist()})")
     pts = pts_all[keep_pt]
-    P = len(pts)
-    pt_index = {p: j for j, p in enumerate(pts)}
-    use = is_station_target | np.isin(tid, pts)
-    for k in ("rows", "station", "target_id", "t", "sigma", "xy"):
-        obs[k] = obs[k][use]
-    is_station_target = is_station_target[use]
-    tid = obs["target_id"]
-    st = obs["station"]
-    # target unknown index: stations 0..S-1, points S..S+P-1
+    use = is_st | np.isin(tid, pts)
+    tid, is_st, st = tid[use], is_st[use], obs["station"][use]
     sid = np.array([NADIR_PREFIX + n for n in names])
     sorder = np.argsort(sid)
     st_pos = sorder[np.clip(np.searchsorted(sid[sorder], tid), 0, S - 1)]
-    pt_pos = np.clip(np.searchsorted(pts, tid), 0, max(P - 1, 0))
-    tgt = np.where(is_station_target, st_pos, S + pt_pos).astype(int)
-    self_obs = tgt == st
-    if self_obs.any():
+    pt_pos = np.clip(np.searchsorted(pts, tid), 0, max(len(pts) - 1, 0))
+    tgt = np.where(is_st, st_pos, S + pt_pos).astype(int)
+    if np.any(tgt == st):
         raise TriangulationError("a station observes its own nadir point away from the origin")
-    _check_connected(names, st, tgt, S, P)
-    used, check = _network_control(pts, control, local, notes, report_missing=True)
-    if initial is None:
-        initial, datum = sequential(vertical, control, control_sigma_m=control_sigma_m)
-        if datum.relative != local:
-            raise TriangulationError("the control points in the network and in the sequential strip "
-                                     "differ; pass initial values and their datum")
-    st_xy, pt_xy, have = _initial_values(obs, initial, list(pts), S)
-    # orientation unknowns from the initial positions, then points lacking initial values
-    xyall = np.vstack([st_xy, pt_xy])
-    known_t = np.concatenate([np.ones(S, bool), have])[tgt]
-    d = xyall[tgt] - xyall[st]
-    az = np.arctan2(d[:, 1], d[:, 0])
-    diff = np.where(known_t, _wrap(az - obs["t"]), 0.0)
-    w_or = np.arctan2(np.bincount(st, np.sin(diff) * known_t, S), np.bincount(st, np.cos(diff) * known_t, S))
-    # points whose rays cross at less than min_angle_deg (e.g. on the base line) are dropped
-    ang = obs["t"] + w_or[st]
+    return _Network(names, pts, st, tgt, tid, is_st, obs["t"][use], obs["sigma"][use], obs["xy"][use],
+                    obs["own_xy"], obs["own_cov"])
+
+
+def _initial_values(net: _Network, initial: Adjustment) -> None:
+    """Stations and points from ``initial``, the orientations from their azimuths."""
+    S = net.S
+    st_xy = np.asarray(initial.stations_XY_m, dtype=float).copy()
+    if st_xy.shape != (S, 2) or not np.all(np.isfinite(st_xy)):
+        raise TriangulationError("initial adjustment: stations_XY_m must be (n_images, 2) and finite")
+    known = {p: xy for p, xy in zip(initial.point_id, initial.XY_m)}
+    net.st_xy, net.pt_xy, net.have = st_xy, np.zeros((net.P, 2)), np.zeros(net.P, bool)
+    for j, p in enumerate(net.pts):
+        if p in known:
+            net.pt_xy[j], net.have[j] = known[p], True
+    xyall = np.vstack([net.st_xy, net.pt_xy])
+    known_t = np.concatenate([np.ones(S, bool), net.have])[net.tgt]
+    d = xyall[net.tgt] - xyall[net.st]
+    diff = np.where(known_t, _wrap(np.arctan2(d[:, 1], d[:, 0]) - net.t), 0.0)
+    net.w_or = np.arctan2(np.bincount(net.st, np.sin(diff) * known_t, S),
+                          np.bincount(net.st, np.cos(diff) * known_t, S))
+    net.e_mm = net.own_xy.copy()     # the nadir points in their photos (unknowns; observed: own rows)
+
+
+def _drop_weak_points(net: _Network, ctrl_ids, min_angle_deg, notes) -> bool:
+    """Leave out points whose rays cross at less than ``min_angle_deg`` (e.g. on the
+    base line); True when any were left out."""
+    S = net.S
+    ang = net.t + net.w_or[net.st]
     nrm = np.column_stack([-np.sin(ang), np.cos(ang)])
-    M = np.zeros((P, 2, 2))
-    pm = ~is_station_target
-    np.add.at(M, tgt[pm] - S, np.einsum("ni,nj->nij", nrm[pm], nrm[pm]))
+    M = np.zeros((net.P, 2, 2))
+    pm = ~net.is_station_target
+    np.add.at(M, net.tgt[pm] - S, np.einsum("ni,nj->nij", nrm[pm], nrm[pm]))
     ev = np.linalg.eigvalsh(M)
     weak = ev[:, 0] < np.tan(np.radians(min_angle_deg) / 2) ** 2 * ev[:, 1]
-    weak &= ~np.isin(pts, list(ctrl_ids))
-    if weak.any():
-        notes.append(f"{int(weak.sum())} points with rays crossing at less than {min_angle_deg} deg "
-                     f"are not adjusted (e.g. {pts[weak][:5].tolist()})")
-        keep_o = is_station_target | ~weak[np.maximum(tgt - S, 0)]
-        for k in ("rows", "station", "target_id", "t", "sigma", "xy"):
-            obs[k] = obs[k][keep_o]
-        is_station_target, st, tid = is_station_target[keep_o], st[keep_o], tid[keep_o]
-        newidx = np.cumsum(~weak) - 1
-        tgt = np.where(is_station_target, tgt[keep_o], S + newidx[np.maximum(tgt[keep_o] - S, 0)])
-        pts, pt_xy, have = pts[~weak], pt_xy[~weak], have[~weak]
-        P = len(pts)
-        pt_index = {p: j for j, p in enumerate(pts)}
-        used, check = _network_control(pts, control, local, notes)
-    for c in used:                       # controlled points: their given coordinates
-        j = pt_index[c.id]
-        if not have[j]:
-            pt_xy[j], have[j] = (c.X_m, c.Y_m), True
-    if (~have).any():
-        pt_xy[~have] = _intersect_rays(st_xy, w_or, st, tgt - S, obs["t"], np.flatnonzero(~have),
-                                       is_station_target)
-    ci = np.array([pt_index[c.id] for c in used], dtype=int)
+    weak &= ~np.isin(net.pts, list(ctrl_ids))
+    if not weak.any():
+        return False
+    notes.append(f"{int(weak.sum())} points with rays crossing at less than {min_angle_deg} deg "
+                 f"are not adjusted (e.g. {net.pts[weak][:5].tolist()})")
+    keep = net.is_station_target | ~weak[np.maximum(net.tgt - S, 0)]
+    net.keep_directions(keep)
+    newidx = np.cumsum(~weak) - 1
+    net.tgt = np.where(net.is_station_target, net.tgt, S + newidx[np.maximum(net.tgt - S, 0)])
+    net.pts, net.pt_xy, net.have = net.pts[~weak], net.pt_xy[~weak], net.have[~weak]
+    return True
+
+
+def _fill_initial_points(net: _Network, used) -> None:
+    """Controlled points without an initial value at their given coordinates, the
+    rest by intersecting their rays."""
+    index = net.index
+    for c in used:
+        j = index[c.id]
+        if not net.have[j]:
+            net.pt_xy[j], net.have[j] = (c.X_m, c.Y_m), True
+    if (~net.have).any():
+        net.pt_xy[~net.have] = _intersect_rays(net.st_xy, net.w_or, net.st, net.tgt - net.S, net.t,
+                                               np.flatnonzero(~net.have), net.is_station_target)
+
+
+def _adjust(net: _Network, used, control_sigma_m, held, max_iterations, tolerance_m, robust_rounds,
+            chunk_points) -> _Fit:
+    """Gauss-Newton to convergence, the covariances and the residual statistics; with
+    ``robust_rounds``, re-weighting on the standardised residuals (the weight falls
+    with the fourth power of ``w`` beyond :data:`BLUNDER_THRESHOLD`) until all fit."""
+    S, P = net.S, net.P
+    ci = np.array([net.index[c.id] for c in used], dtype=int)
     cxy = np.array([[c.X_m, c.Y_m] for c in used]).reshape(-1, 2)
     w_ctl = 1.0 / control_sigma_m ** 2
-    n_unk = _K * S + 2 * P
-    e_mm = obs["own_xy"].copy()      # the nadir points in their photos (unknowns; observed: own rows)
-    tiny = 1e-12 * max(float(np.max(np.einsum("nii->n", obs["own_cov"]))), 1e-6)
-    W_own = np.linalg.inv(obs["own_cov"] + tiny * np.eye(2))
-    # a local datum holds X, Y of the first station and of the second (see the docstring)
-    held = np.array([0, 1, _K, _K + 1]) if local else np.zeros(0, int)
-    sigma_eff = obs["sigma"].copy()
+    tiny = 1e-12 * max(float(np.max(np.einsum("nii->n", net.own_cov))), 1e-6)
+    W_own = np.linalg.inv(net.own_cov + tiny * np.eye(2))
+    sigma_eff = net.sigma.copy()
     first_std = None
-    for rnd in range(1 + (robust_rounds if robust else 0)):
+    for _ in range(1 + robust_rounds):
         w_dir = 1.0 / sigma_eff ** 2
-        it = 0
-        for it in range(1, max_iterations + 1):
-            A, v = _design(st_xy, w_or, e_mm, pt_xy, st, tgt, obs["xy"], S, P)
-            dx = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, e_mm - obs["own_xy"], W_own, held).dx
-            ds = dx[:_K * S].reshape(S, _K)
-            st_xy += ds[:, :2]
-            w_or += ds[:, 2]
-            e_mm += ds[:, 3:5]
-            pt_xy += dx[_K * S:].reshape(P, 2)
-            step = max(np.abs(ds[:, :2]).max(), np.abs(dx[_K * S:]).max(initial=0.0))
-            if step < tolerance_m:
-                break
-        else:
-            raise TriangulationError(f"network adjustment did not converge in {max_iterations} iterations "
-                                     f"(last correction {step:.3g} m)")
-        A, v = _design(st_xy, w_or, e_mm, pt_xy, st, tgt, obs["xy"], S, P)
-        sol = _solve(A, v, w_dir, ci, cxy, pt_xy, w_ctl, S, e_mm - obs["own_xy"], W_own, held, want_q=True)
-        cov_pts = lsq.point_covariances(sol, chunk_points)
-        qvv_dir = sigma_eff ** 2 - lsq.cofactor_diagonal(A, sol, chunk_points)
+        it = _gauss_newton(net, w_dir, ci, cxy, w_ctl, W_own, held, max_iterations, tolerance_m)
+        A, v = _design(net.st_xy, net.w_or, net.e_mm, net.pt_xy, net.st, net.tgt, net.xy, S, P)
+        sol = _solve(A, v, w_dir, ci, cxy, net.pt_xy, w_ctl, S, net.e_mm - net.own_xy, W_own, held,
+                     want_q=True)
+        qvv = sigma_eff ** 2 - lsq.cofactor_diagonal(A, sol, chunk_points)
         res_dir = -v            # v: computed minus observed = the residual of the observation
-        red_num = qvv_dir / sigma_eff ** 2
+        red_num = qvv / sigma_eff ** 2
         testable = red_num > 1e-3      # a direction without redundancy cannot be tested
-        std_res = np.where(testable, res_dir / np.sqrt(np.where(testable, qvv_dir, 1.0)), 0.0)
+        std_res = np.where(testable, res_dir / np.sqrt(np.where(testable, qvv, 1.0)), 0.0)
         if first_std is None:
             first_std = std_res
-        if not robust:
+        if robust_rounds == 0:
             break
-        # re-weighting on the standardised residual (redescending: the weight falls with
-        # the fourth power of w beyond the critical value): directions beyond the
-        # critical value get their standard error inflated until they fit
-        factor = np.maximum(1.0, np.abs(std_res) / BLUNDER_THRESHOLD) ** 2
+        factor = lsq.robust_sigma_factors(std_res, BLUNDER_THRESHOLD)
         if np.all(factor < 1.05):
             break
         sigma_eff = sigma_eff * factor
-    res_ctl = pt_xy[ci] - cxy
-    omega = float((w_dir * res_dir ** 2).sum() + w_ctl * (res_ctl ** 2).sum()
-                  + np.einsum("si,sij,sj->", e_mm - obs["own_xy"], W_own, e_mm - obs["own_xy"]))
-    n_obs = len(res_dir) + 2 * len(used) + 2 * S      # the nadir offsets' pseudo-observations
-    red = n_obs - (n_unk - len(held))
-    if red <= 0:
-        notes.append("no redundancy: sigma0 is the a-priori value 1")
-    sigma0 = float(np.sqrt(omega / red)) if red > 0 else 1.0
-    downweighted = np.flatnonzero(sigma_eff > obs["sigma"] * 1.0001)
-    if robust and len(downweighted):
-        notes.append(f"robust adjustment: {len(downweighted)} directions down-weighted "
-                     f"(standard errors inflated up to {np.max(sigma_eff / obs['sigma']):.1f} times)")
-    std_res = first_std         # the blunder report is that of the plain adjustment
+    de = net.e_mm - net.own_xy
+    omega = float((w_dir * res_dir ** 2).sum() + w_ctl * ((net.pt_xy[ci] - cxy) ** 2).sum()
+                  + np.einsum("si,sij,sj->", de, W_own, de))
+    return _Fit(sol, lsq.point_covariances(sol, chunk_points), res_dir, red_num, testable, first_std,
+                sigma_eff, omega, it, int(np.sum(sigma_eff > net.sigma * 1.0001)))
+
+
+def _gauss_newton(net: _Network, w_dir, ci, cxy, w_ctl, W_own, held, max_iterations, tolerance_m) -> int:
+    """Iterate to a largest coordinate correction below ``tolerance_m``; the iterations."""
+    S, P = net.S, net.P
+    for it in range(1, max_iterations + 1):
+        A, v = _design(net.st_xy, net.w_or, net.e_mm, net.pt_xy, net.st, net.tgt, net.xy, S, P)
+        dx = _solve(A, v, w_dir, ci, cxy, net.pt_xy, w_ctl, S, net.e_mm - net.own_xy, W_own, held).dx
+        ds = dx[:_K * S].reshape(S, _K)
+        net.st_xy += ds[:, :2]
+        net.w_or += ds[:, 2]
+        net.e_mm += ds[:, 3:5]
+        net.pt_xy += dx[_K * S:].reshape(P, 2)
+        step = max(np.abs(ds[:, :2]).max(), np.abs(dx[_K * S:]).max(initial=0.0))
+        if step < tolerance_m:
+            return it
+    raise TriangulationError(f"network adjustment did not converge in {max_iterations} iterations "
+                             f"(last correction {step:.3g} m)")
+
+
+def _blunder_report(net: _Network, fit: _Fit, notes):
+    """Directions with ``|w| > BLUNDER_THRESHOLD`` in the plain adjustment (50 largest)."""
+    std_res = fit.std_res
     order = np.argsort(-np.abs(std_res))
     flagged = order[np.abs(std_res[order]) > BLUNDER_THRESHOLD]
-    blunders = [{"image": names[st[k]], "id": str(tid[k]), "residual_rad": float(res_dir[k]),
+    blunders = [{"image": net.names[net.st[k]], "id": str(net.tid[k]), "residual_rad": float(fit.res_dir[k]),
                  "standardised": float(std_res[k])} for k in flagged[:50]]
     if len(flagged):
         notes.append(f"{len(flagged)} directions with |standardised residual| > {BLUNDER_THRESHOLD} "
                      f"(largest: {blunders[0]['id']} in {blunders[0]['image']}, "
                      f"w = {blunders[0]['standardised']:.1f})")
+    return blunders, int(len(flagged))
+
+
+def _to_local_datum(net: _Network, fit: _Fit, datum: Datum, notes):
+    """Free-network covariances (see :mod:`pipeline.stages.datum`) and the shift onto
+    the datum's one control point; returns the covariances, the control used and its
+    residual."""
+    sol = fit.sol
+    G = similarity_basis(net.pt_xy)
+    CG = (np.einsum("nij,njk->nik", sol.Npp_inv, G.reshape(-1, 2, 4)).reshape(-1, 4)
+          + sol.B @ (sol.Qss @ (sol.B.T @ G)))
+    cov_pts = free_network_blocks(net.pt_xy, fit.cov_pts, CG)
+    shift = anchor_shift(datum, net.pts, net.pt_xy)
+    net.pt_xy, net.st_xy = net.pt_xy + shift, net.st_xy + shift
+    notes.append("datum: " + datum.text)
+    if datum.anchor is not None and datum.anchor.id in net.index:
+        return cov_pts, [datum.anchor], np.zeros((1, 2))
+    return cov_pts, [], np.zeros((0, 2))
+
+
+def _assemble(net: _Network, fit: _Fit, control, used, check, res_ctl, cov_pts, sigma0, red, blunders,
+              n_flagged, notes, datum: Datum, robust, control_sigma_m) -> Adjustment:
+    S, P = net.S, net.P
+    index = net.index
     role = {c.id: c.role for c in control}
-    kind = np.array([role.get(p, "tie") for p in pts], dtype="<U7")
-    n_photos = np.bincount(tgt[~is_station_target] - S, minlength=P)
-    if local:
-        # standard errors of the free network (see pipeline.stages.datum)
-        G = similarity_basis(pt_xy)
-        CG = (np.einsum("nij,njk->nik", sol.Npp_inv, G.reshape(-1, 2, 4)).reshape(-1, 4)
-              + sol.B @ (sol.Qss @ (sol.B.T @ G)))
-        cov_pts = free_network_blocks(pt_xy, cov_pts, CG)
-        shift = anchor_shift(datum, pts, pt_xy)
-        pt_xy, st_xy = pt_xy + shift, st_xy + shift
-        if datum.anchor is not None and datum.anchor.id in pt_index:
-            used, res_ctl = [datum.anchor], np.zeros((1, 2))
-        notes.append("datum: " + datum.text)
-    chk = np.array([pt_xy[pt_index[c.id]] - (c.X_m, c.Y_m) for c in check]).reshape(-1, 2)
-    Qs = sol.Qss.reshape(S, _K, S, _K)
+    kind = np.array([role.get(p, "tie") for p in net.pts], dtype="<U7")
+    n_photos = np.bincount(net.tgt[~net.is_station_target] - S, minlength=P)
+    chk = np.array([net.pt_xy[index[c.id]] - (c.X_m, c.Y_m) for c in check]).reshape(-1, 2)
+    Qs = fit.sol.Qss.reshape(S, _K, S, _K)
     extra = {
         **check_summary(chk),
-        "station_images": list(names),
-        "orientation_rad": w_or.tolist(),
-        "nadir_in_photo_mm": e_mm.copy(),
+        "station_images": list(net.names),
+        "orientation_rad": net.w_or.tolist(),
+        "nadir_in_photo_mm": net.e_mm.copy(),
         "stations_cov_XY_m2": np.array([Qs[i, :2, i, :2] for i in range(S)]),
         # per direction (large: one entry per direction)
         "directions": {
-            "image": np.array(names)[st],
-            "id": tid,
-            "residual_rad": res_dir,
-            "sigma_rad": obs["sigma"],
-            "standardised_residual": std_res,
-            "redundancy": red_num,
-            "robust_sigma_factor": sigma_eff / obs["sigma"],
+            "image": np.array(net.names)[net.st],
+            "id": net.tid,
+            "residual_rad": fit.res_dir,
+            "sigma_rad": net.sigma,
+            "standardised_residual": fit.std_res,
+            "redundancy": fit.red_num,
+            "robust_sigma_factor": fit.sigma_eff / net.sigma,
         },
-        "n_untestable_directions": int((~testable).sum()),
+        "n_untestable_directions": int((~fit.testable).sum()),
         "robust": bool(robust),
-        "n_downweighted": int(len(downweighted)),
+        "n_downweighted": fit.n_downweighted,
         "blunders": blunders,
-        "n_blunders": int(len(flagged)),
-        "n_directions": int(len(res_dir)),
-        "iterations": it,
+        "n_blunders": n_flagged,
+        "n_directions": int(len(fit.res_dir)),
+        "iterations": fit.iterations,
         "control_sigma_m": control_sigma_m,
-        "omega": omega,
+        "omega": fit.omega,
     }
-    return Adjustment("network", pts.astype(str), kind, pt_xy.copy(), cov_pts, n_photos, sigma0, int(red),
-                      np.array([c.id for c in used], dtype=str), res_ctl,
-                      np.array([c.id for c in check], dtype=str), chk, st_xy.copy(), tuple(notes), extra,
-                      datum.text, datum.relative)
+    return Adjustment("network", net.pts.astype(str), kind, net.pt_xy.copy(), cov_pts, n_photos, sigma0,
+                      int(red), np.array([c.id for c in used], dtype=str), res_ctl,
+                      np.array([c.id for c in check], dtype=str), chk, net.st_xy.copy(), tuple(notes),
+                      extra, datum.text, datum.relative)
 
 
 def _network_control(pts, control, local: bool, notes: list, report_missing: bool = False):
