@@ -38,7 +38,7 @@ import scipy.sparse as sp
 from pipeline.geometry import block_diagonal
 
 __all__ = ["SingularSystem", "ReducedSolution", "normal_equations", "solve_reduced",
-           "point_covariances", "cofactor_diagonal", "redundancy_numbers", "sigma0",
+           "point_covariances", "cofactor_diagonal", "cofactors", "redundancy_numbers", "sigma0",
            "robust_sigma_factors", "MIN_PIVOT"]
 
 MIN_PIVOT = 1e-13
@@ -170,28 +170,77 @@ def _solve_groups(S: np.ndarray, bs: np.ndarray, want_q: bool):
 
 def point_covariances(sol: ReducedSolution, chunk: int = 4000) -> np.ndarray:
     """The ``k x k`` blocks of ``Qpp = Npp^-1 + B Qss B^T`` (cofactors of the points)."""
-    k, P = sol.k, len(sol.Npp_inv)
-    out = sol.Npp_inv.copy()
-    for p0 in range(0, P, chunk):
-        p1 = min(P, p0 + chunk)
-        Bc = sol.B[k * p0:k * p1]
-        BQ = np.asarray(Bc @ sol.Qss).reshape(p1 - p0, k, -1)
-        Bd = Bc.toarray().reshape(p1 - p0, k, -1)
-        out[p0:p1] += np.einsum("nis,njs->nij", BQ, Bd)
-    return out
+    return cofactors(None, sol, chunk)[0]
 
 
 def cofactor_diagonal(A: sp.spmatrix, sol: ReducedSolution, chunk: int = 4000) -> np.ndarray:
     """``a_i Q a_i^T`` of every row of ``A`` that touches at most one point."""
-    A = sp.csr_matrix(A)
-    As, Ap = A[:, :sol.n_s], A[:, sol.n_s:]
-    U = (As - Ap @ sol.B).tocsr()
-    Ninv = block_diagonal(sol.Npp_inv)
-    out = np.asarray((Ap @ Ninv).multiply(Ap).sum(axis=1)).ravel()
-    for r0 in range(0, A.shape[0], chunk):
-        Uc = U[r0:r0 + chunk]
-        out[r0:r0 + chunk] += np.asarray(Uc.multiply(Uc @ sol.Qss).sum(axis=1)).ravel()
-    return out
+    return cofactors(A, sol, chunk)[1]
+
+
+def cofactors(A: sp.spmatrix | None, sol: ReducedSolution, chunk: int = 4000):
+    """The point blocks of ``Q`` and ``a_i Q a_i^T`` of every row of ``A`` (None: none).
+
+    With ``a = (a_s, a_p)``, ``a_p`` in the block of point ``j``:
+    ``a Q a^T = a_s Qss a_s^T - 2 a_s (B_j Qss)^T a_p^T + a_p Qpp_j a_p^T``; the group
+    part of a row has few non-zeros (its photo or station, a second station), so
+    every term is a small gather; ``B Qss`` is formed for ``chunk`` points at a time.
+    """
+    k, n_s, P = sol.k, sol.n_s, len(sol.Npp_inv)
+    Qpp = sol.Npp_inv.copy()
+    rows = _RowParts(A, n_s, k) if A is not None else None
+    aQa = rows.group_term(sol.Qss) if rows is not None else np.zeros(0)
+    for p0 in range(0, P, chunk):
+        p1 = min(P, p0 + chunk)
+        Bc = sol.B[k * p0:k * p1]
+        BQ = np.asarray(Bc @ sol.Qss).reshape(p1 - p0, k, n_s)
+        Qpp[p0:p1] += np.einsum("nis,njs->nij", BQ, Bc.toarray().reshape(p1 - p0, k, n_s))
+        if rows is not None:
+            r, j = rows.in_points(p0, p1)
+            g = BQ[(j - p0)[:, None, None], np.arange(k)[None, :, None], rows.cols[r][:, None, :]]
+            aQa[r] -= 2.0 * np.einsum("rk,rkm,rm->r", rows.ap[r], g, rows.vals[r])
+    if rows is not None:
+        r = rows.has_point
+        aQa[r] += np.einsum("ni,nij,nj->n", rows.ap[r], Qpp[rows.point[r]], rows.ap[r])
+    return Qpp, aQa
+
+
+class _RowParts:
+    """The rows of a design matrix split into their group part (padded column
+    indices and values) and their point part (point index, ``k`` values)."""
+
+    def __init__(self, A, n_s: int, k: int):
+        A = sp.csr_matrix(A)
+        n = A.shape[0]
+        As, Ap = A[:, :n_s].tocsr(), A[:, n_s:].tocsr()
+        cnt = np.diff(As.indptr)
+        m = int(cnt.max()) if n and As.nnz else 1
+        self.cols, self.vals = np.zeros((n, m), int), np.zeros((n, m))
+        row = np.repeat(np.arange(n), cnt)
+        pos = np.arange(As.nnz) - np.repeat(As.indptr[:-1], cnt)
+        self.cols[row, pos], self.vals[row, pos] = As.indices, As.data
+        pc = np.diff(Ap.indptr)
+        prow = np.repeat(np.arange(n), pc)
+        self.point = np.full(n, -1)
+        self.point[prow] = Ap.indices // k
+        if np.any(self.point[prow] != Ap.indices // k):
+            raise ValueError("cofactors: a row touches more than one point")
+        self.ap = np.zeros((n, k))
+        self.ap[prow, Ap.indices % k] = Ap.data
+        self.has_point = self.point >= 0
+        order = np.argsort(np.where(self.has_point, self.point, -1), kind="stable")
+        self._order = order[self.has_point[order]]
+        self._sorted = self.point[self._order]
+
+    def group_term(self, Qss: np.ndarray) -> np.ndarray:
+        c = self.cols
+        return np.einsum("na,nab,nb->n", self.vals, Qss[c[:, :, None], c[:, None, :]], self.vals)
+
+    def in_points(self, p0: int, p1: int):
+        """Rows touching the points ``p0 .. p1 - 1`` and their points."""
+        lo, hi = np.searchsorted(self._sorted, [p0, p1])
+        r = self._order[lo:hi]
+        return r, self.point[r]
 
 
 def redundancy_numbers(A: sp.spmatrix, weights: np.ndarray, sol: ReducedSolution,

@@ -80,28 +80,12 @@ def main() -> None:
 
 
 def monte_carlo(n: int, nadir_sigma_mm: float) -> None:
-    from helpers import empirical_cov, noise_sample, strip_control as _control, with_xy
+    from helpers import network_monte_carlo
 
-    sim = simulate_strip(5, 150, seed=41, noise=False, own_nadir_sigma_mm=nadir_sigma_mm)
-    v = sim["vertical"]
-    ctrl = _control(sim, v, 4, 1)
-    ref = adjust_network(v, ctrl, control_sigma_m=0.05)
-    rng = np.random.default_rng(1)
-    out = []
     t0 = time.perf_counter()
-    for _ in range(n):
-        e = noise_sample(rng, v.cov_mm2, 1)[0]
-        c2 = [ControlPoint(c.id, c.X_m + rng.normal(0, 0.05), c.Y_m + rng.normal(0, 0.05), None, c.role)
-              for c in ctrl]
-        adj = adjust_network(with_xy(v, v.xy_mm + e), c2, initial=ref, control_sigma_m=0.05)
-        if not np.array_equal(adj.point_id, ref.point_id):
-            raise RuntimeError("a sample changed the set of adjusted points")
-        out.append(adj.XY_m)
-    emp = empirical_cov(np.array(out))
-    s = np.sqrt(np.einsum("nii->ni", ref.cov_XY_m2))
-    rel = np.abs(emp - ref.cov_XY_m2) / (s[:, :, None] * s[:, None, :])
+    rel = network_monte_carlo(n, nadir_sigma_mm)
     print(f"network Monte Carlo, {n} adjustments ({time.perf_counter() - t0:.0f} s), "
-          f"{len(ref.point_id)} points, nadir sigma {1000 * nadir_sigma_mm:.0f} um: relative element "
+          f"{len(rel)} points, nadir sigma {1000 * nadir_sigma_mm:.0f} um: relative element "
           f"difference median {np.median(rel):.3f}, 95th percentile {np.percentile(rel, 95):.3f}, "
           f"max {rel.max():.3f} (sampling error of a variance {np.sqrt(2 / n):.3f})")
 

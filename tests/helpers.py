@@ -306,3 +306,28 @@ def orient_rendered(case_dir, **kw):
 def true_photos(sim, sigma_rad=0.0):
     return [PhotoOrientation(io.image, w, p, k, sigma_rad, sigma_rad, sigma_rad, "control")
             for io, (w, p, k, _) in zip(sim.ios, sim.photos)]
+
+
+def network_monte_carlo(n: int, nadir_sigma_mm: float = 0.0, seed: int = 1):
+    """``n`` full network adjustments of a 5-photo strip with fresh image and control
+    noise: the relative differences of the empirical covariance of every point from
+    the propagated one (off-diagonals scaled by the standard errors), (P, 2, 2)."""
+    from pipeline.stages.network import adjust_network
+
+    sim = simulate_strip(5, 150, seed=41, noise=False, own_nadir_sigma_mm=nadir_sigma_mm)
+    v = sim["vertical"]
+    ctrl = strip_control(sim, v, 4, 1)
+    ref = adjust_network(v, ctrl, control_sigma_m=0.05)
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        e = noise_sample(rng, v.cov_mm2, 1)[0]
+        c2 = [ControlPoint(c.id, c.X_m + rng.normal(0, 0.05), c.Y_m + rng.normal(0, 0.05), None, c.role)
+              for c in ctrl]
+        adj = adjust_network(with_xy(v, v.xy_mm + e), c2, initial=ref, control_sigma_m=0.05)
+        if not np.array_equal(adj.point_id, ref.point_id):
+            raise RuntimeError("a sample changed the set of adjusted points")
+        out.append(adj.XY_m)
+    emp = empirical_cov(np.array(out))
+    s = np.sqrt(np.einsum("nii->ni", ref.cov_XY_m2))
+    return np.abs(emp - ref.cov_XY_m2) / (s[:, :, None] * s[:, None, :])

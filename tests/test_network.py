@@ -10,7 +10,7 @@ from pipeline.stages.network import adjust_network
 from pipeline.stages.radial import TriangulationError
 from pipeline.stages.adjustment import triangulate
 from pipeline.types import VerticalPhotoCoordinates
-from helpers import simulate_strip, strip_control as _control
+from helpers import network_monte_carlo, simulate_strip, strip_control as _control
 
 
 @pytest.mark.parametrize("n_photos,seed,own_mm", [(4, 31, 0.0), (7, 32, 0.0), (10, 33, 0.0),
@@ -149,3 +149,16 @@ def test_through_the_tilt_stage_exact_and_within_its_errors():
     print(f"through stage 4: RMS error {np.sqrt((d ** 2).sum(1).mean()):.3f} m, mean z^2/2 "
           f"{z.mean() / 2:.2f}, sigma0 {adj.sigma0:.2f}")
     assert np.sqrt(z.max()) < 5 and adj.sigma0 < 1.5
+
+
+@pytest.mark.parametrize("nadir_sigma_mm", [0.0, 0.008])
+def test_network_covariances_by_monte_carlo_through_the_engine(nadir_sigma_mm):
+    """300 adjustments with fresh image and control noise: the propagated covariance of
+    every point (from the least-squares engine) agrees with the empirical one within
+    the sampling error of a variance."""
+    n = 300
+    rel = network_monte_carlo(n, nadir_sigma_mm)
+    s = np.sqrt(2 / n)
+    print(f"\nnetwork Monte Carlo ({n}, nadir {nadir_sigma_mm * 1000:.0f} um): median {np.median(rel):.3f}, "
+          f"95th percentile {np.percentile(rel, 95):.3f} (sampling error {s:.3f})")
+    assert np.median(rel) < s and np.percentile(rel, 95) < 2.5 * s

@@ -305,3 +305,30 @@ def test_rendered_flat_strip_terrain_plane_levelling(render, tmp_path):
     for k, p in enumerate(so.photos):
         w, ph, _ = rotation_angles(Raz @ truth_rotation(truth, k))
         assert abs(p.omega_rad - w) < 1e-3 and abs(p.phi_rad - ph) < 1e-3, (k, p.omega_rad - w, p.phi_rad - ph)
+
+
+def test_strip_bundle_standard_errors_by_monte_carlo():
+    """40 noisy copies of a 3-photo strip (fresh image and control noise), each
+    oriented and levelled on its control: the scatter of every photo's omega, phi and
+    kappa agrees with the standard errors the bundle (through the least-squares
+    engine) reports."""
+    from pipeline.types import Observations
+
+    sim = SimStrip(n_photos=3, n_per_pair=150, noise_px=0.09, ctrl_noise_px=0.1, seed=7)
+    rng = np.random.default_rng(3)
+    sig = np.sqrt(sim.obs.cov_px[:, 0, 0])
+    est, rep = [], []
+    for _ in range(40):
+        px = sim.px_true + rng.normal(size=sim.px_true.shape) * sig[:, None]
+        obs = Observations(sim.obs.images, sim.obs.point_id, sim.obs.image_index, px, sim.obs.cov_px)
+        ctrl = [ControlPoint(c.id, c.X_m + rng.normal(0, 0.05), c.Y_m + rng.normal(0, 0.05),
+                             None if c.Z_m is None else c.Z_m + rng.normal(0, 0.05), c.role)
+                for c in sim.control]
+        coords = photo_coordinates(obs, sim.ios, sim.camera)
+        so = orient_strip(coords, [relative_orientation(coords, k, k + 1) for k in range(2)], ctrl)
+        assert so.levelling == "control"
+        est.append([[p.omega_rad, p.phi_rad, p.kappa_rad] for p in so.photos])
+        rep.append([[p.sigma_omega_rad, p.sigma_phi_rad, p.sigma_kappa_rad] for p in so.photos])
+    ratio = np.std(est, axis=0, ddof=1) / np.mean(rep, axis=0)
+    print(f"\nbundle Monte Carlo: empirical / reported standard errors {ratio.min():.2f} .. {ratio.max():.2f}")
+    assert np.all((ratio > 0.65) & (ratio < 1.45)), ratio

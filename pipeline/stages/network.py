@@ -244,7 +244,10 @@ class _Network:
 
     @property
     def index(self) -> dict:
-        return {p: j for j, p in enumerate(self.pts)}
+        """Point id -> its index (cached for the current ``pts``)."""
+        if getattr(self, "_index_of", None) is not self.pts:
+            self._index, self._index_of = {p: j for j, p in enumerate(self.pts)}, self.pts
+        return self._index
 
     def keep_directions(self, keep: np.ndarray) -> None:
         for k in ("st", "tgt", "tid", "is_station_target", "t", "sigma", "xy"):
@@ -370,7 +373,8 @@ def _adjust(net: _Network, used, control_sigma_m, held, max_iterations, toleranc
         A, v = _design(net.st_xy, net.w_or, net.e_mm, net.pt_xy, net.st, net.tgt, net.xy, S, P)
         sol = _solve(A, v, w_dir, ci, cxy, net.pt_xy, w_ctl, S, net.e_mm - net.own_xy, W_own, held,
                      want_q=True)
-        qvv = sigma_eff ** 2 - lsq.cofactor_diagonal(A, sol, chunk_points)
+        cov_pts, aQa = lsq.cofactors(A, sol, chunk_points)
+        qvv = sigma_eff ** 2 - aQa
         res_dir = -v            # v: computed minus observed = the residual of the observation
         red_num = qvv / sigma_eff ** 2
         testable = red_num > 1e-3      # a direction without redundancy cannot be tested
@@ -386,7 +390,7 @@ def _adjust(net: _Network, used, control_sigma_m, held, max_iterations, toleranc
     de = net.e_mm - net.own_xy
     omega = float((w_dir * res_dir ** 2).sum() + w_ctl * ((net.pt_xy[ci] - cxy) ** 2).sum()
                   + np.einsum("si,sij,sj->", de, W_own, de))
-    return _Fit(sol, lsq.point_covariances(sol, chunk_points), res_dir, red_num, testable, first_std,
+    return _Fit(sol, cov_pts, res_dir, red_num, testable, first_std,
                 sigma_eff, omega, it, int(np.sum(sigma_eff > net.sigma * 1.0001)))
 
 
