@@ -464,66 +464,10 @@ def orient_strip(coords: PhotoCoordinates, ros: list[RelativeOrientation],
             raise ValueError(f"orient_strip: relative orientation {k} is {ro.left}/{ro.right}, "
                              f"expected {images[k]}/{images[k + 1]}")
     notes: list[str] = []
-    # rows of blunders found in any pair are left out of the strip
-    rejected = set()
-    for ro in ros:
-        rejected.update(ro.point_id[~ro.inlier].tolist())
-    use = ~np.isin(coords.point_id, list(rejected)) if rejected else np.ones(len(coords), bool)
-    if rejected:
-        notes.append(f"{len(rejected)} points rejected as blunders in the relative orientations "
-                     "are left out of the strip")
-
-    # -- chain the relative orientations, scale through the triple overlaps
-    Rs = [np.eye(3)]
-    Cs = [np.zeros(3)]
-    scales = []
-    for k, ro in enumerate(ros):
-        b = Rs[k] @ ro.base_unit
-        if k == 0:
-            s = 1.0
-        else:
-            s = _triple_scale(coords, use, k, Rs, Cs, ro, images)
-        scales.append(s)
-        Rs.append(Rs[k] @ ro.rotation)
-        Cs.append(Cs[k] + s * b)
-    Rs, Cs = np.array(Rs), np.array(Cs)
-
-    # -- the strip model by forward intersection
-    pid, XYZ = _strip_points(coords, use, Rs, Cs)
-
-    # -- levelling
-    ctrl = {c.id: c for c in control if c.role == "control" and c.Z_m is not None}
-    have = [i for i, p in enumerate(pid) if p in ctrl]
-    spread = _planar_spread([[ctrl[pid[i]].X_m, ctrl[pid[i]].Y_m] for i in have])
-    if len(have) >= 3 and spread < _MIN_CONTROL_SPREAD:
-        notes.append(f"the {len(have)} control points with heights lie nearly on a line (spread "
-                     f"ratio {spread:.3f} < {_MIN_CONTROL_SPREAD}): the tilt about that line is not "
-                     "fixed by them, so they are not used for the levelling")
-        have = []
-    if len(have) >= 3:
-        levelling = "control"
-        src = XYZ[have]
-        dst = np.array([[ctrl[pid[i]].X_m, ctrl[pid[i]].Y_m, ctrl[pid[i]].Z_m] for i in have])
-        s, Rsim, t = _similarity_3d(src, dst)
-        res = dst - (s * src @ Rsim.T + t)
-        notes.append(f"levelled by a 3D similarity to {len(have)} control points with heights "
-                     f"(RMS {np.sqrt(np.mean(np.sum(res ** 2, 1))):.3f} m); kappa is relative to ground X")
-        Rs = np.einsum("ij,njk->nik", Rsim, Rs)
-        Cs = s * Cs @ Rsim.T + t
-        XYZ = s * XYZ @ Rsim.T + t
-        fixed = {pid[i]: dst[j] for j, i in enumerate(have)}
-    else:
-        levelling = "terrain-plane"
-        notes.append(f"only {len(have)} control points with heights are measured in two photos: "
-                     "levelled on the best-fitting plane of the terrain (phi and omega are "
-                     "relative to that plane, kappa relative to the strip's first photo)")
-        Rlev = _plane_levelling(XYZ)
-        Rs = np.einsum("ij,njk->nik", Rlev, Rs)
-        Cs = Cs @ Rlev.T
-        XYZ = XYZ @ Rlev.T
-        fixed = {}
-
-    # -- final joint adjustment of all rotations and centres
+    use = _rows_without_blunders(coords, ros, notes)
+    Rs, Cs, scales = _chain(coords, ros, use)
+    pid, XYZ = _strip_points(coords, use, Rs, Cs)          # the strip model by forward intersection
+    levelling, Rs, Cs, XYZ, fixed = _level(pid, XYZ, Rs, Cs, control, notes)
     try:
         ba = _bundle(coords, use, Rs, Cs, pid, XYZ, fixed, free_datum=(levelling != "control"),
                      control_sigma_m=control_sigma_m)
@@ -539,34 +483,9 @@ def orient_strip(coords: PhotoCoordinates, ros: list[RelativeOrientation],
     extra = {"bundle_sigma0": ba["sigma0"], "bundle_iterations": ba["iterations"],
              "bundle_rejected": ba["n_rejected"], "n_points": int(len(pid)),
              "n_observations": ba["n_obs"]}
+    vertical_cov = np.zeros((2, 2))
     if levelling == "terrain-plane":
-        Rlev = _plane_levelling(XYZ)
-        Rs = np.einsum("ij,njk->nik", Rlev, Rs)
-        Cs = Cs @ Rlev.T
-        XYZ = XYZ @ Rlev.T
-        # the turn about the vertical that gives the first photo kappa = 0 (iterated:
-        # with tilts, turning about the vertical is not quite turning about the camera axis)
-        Raz = np.eye(3)
-        for _ in range(6):
-            Raz = rot_z(-rotation_angles(Raz @ Rs[0])[2]) @ Raz
-        Rs = np.einsum("ij,njk->nik", Raz, Rs)
-        Cs = Cs @ Raz.T
-        XYZ = XYZ @ Raz.T
-        # uncertainty of the plane's slopes, taking the terrain's departures from the
-        # plane as random: an honest lower bound only, the terrain is what it is
-        sx, sy, rms = _plane_slope_sigma(XYZ)
-        angle_cov = angle_cov.copy()
-        angle_cov[:, 1, 1] += sx ** 2
-        angle_cov[:, 0, 0] += sy ** 2
-        notes.append(f"terrain departs from its plane by {rms:.4f} (RMS, units of the first base); "
-                     f"plane slope standard errors {sx:.1e}, {sy:.1e} rad added to phi, omega; "
-                     "a terrain that is not flat biases phi and omega by its mean slope: taken as "
-                     f"0 +- {TERRAIN_SLOPE_SIGMA_RAD} rad about each axis, common to all photos "
-                     "(not in their standard errors, which are relative to the plane)")
-        extra["terrain_plane_rms"] = rms
-        vertical_cov = TERRAIN_SLOPE_SIGMA_RAD ** 2 * np.eye(2)
-    else:
-        vertical_cov = np.zeros((2, 2))
+        Rs, Cs, XYZ, angle_cov, vertical_cov = _terrain_plane_frame(Rs, Cs, XYZ, angle_cov, notes, extra)
     photos = []
     for k in range(n):
         w, p, kap = rotation_angles(Rs[k])
@@ -581,6 +500,90 @@ def orient_strip(coords: PhotoCoordinates, ros: list[RelativeOrientation],
     if debug_dir is not None:
         _draw_strip(so, Path(debug_dir))
     return so
+
+
+def _rows_without_blunders(coords, ros, notes) -> np.ndarray:
+    """The observation rows of points that no relative orientation rejected."""
+    rejected = set()
+    for ro in ros:
+        rejected.update(ro.point_id[~ro.inlier].tolist())
+    if not rejected:
+        return np.ones(len(coords), bool)
+    notes.append(f"{len(rejected)} points rejected as blunders in the relative orientations "
+                 "are left out of the strip")
+    return ~np.isin(coords.point_id, list(rejected))
+
+
+def _chain(coords, ros, use):
+    """Rotations and centres of the photos in the first photo's frame, the first base
+    of unit length, each later base scaled through its triple overlap."""
+    Rs, Cs, scales = [np.eye(3)], [np.zeros(3)], []
+    for k, ro in enumerate(ros):
+        b = Rs[k] @ ro.base_unit
+        s = 1.0 if k == 0 else _triple_scale(coords, use, k, Rs, Cs, ro, coords.images)
+        scales.append(s)
+        Rs.append(Rs[k] @ ro.rotation)
+        Cs.append(Cs[k] + s * b)
+    return np.array(Rs), np.array(Cs), scales
+
+
+def _level(pid, XYZ, Rs, Cs, control, notes):
+    """A 3D similarity onto three or more control points with heights (not on a line),
+    else the best-fitting plane of the terrain; returns the levelling, the levelled
+    rotations, centres and points, and the control points held in the bundle."""
+    ctrl = {c.id: c for c in control if c.role == "control" and c.Z_m is not None}
+    have = [i for i, p in enumerate(pid) if p in ctrl]
+    spread = _planar_spread([[ctrl[pid[i]].X_m, ctrl[pid[i]].Y_m] for i in have])
+    if len(have) >= 3 and spread < _MIN_CONTROL_SPREAD:
+        notes.append(f"the {len(have)} control points with heights lie nearly on a line (spread "
+                     f"ratio {spread:.3f} < {_MIN_CONTROL_SPREAD}): the tilt about that line is not "
+                     "fixed by them, so they are not used for the levelling")
+        have = []
+    if len(have) >= 3:
+        src = XYZ[have]
+        dst = np.array([[ctrl[pid[i]].X_m, ctrl[pid[i]].Y_m, ctrl[pid[i]].Z_m] for i in have])
+        s, Rsim, t = _similarity_3d(src, dst)
+        res = dst - (s * src @ Rsim.T + t)
+        notes.append(f"levelled by a 3D similarity to {len(have)} control points with heights "
+                     f"(RMS {np.sqrt(np.mean(np.sum(res ** 2, 1))):.3f} m); kappa is relative to ground X")
+        return ("control", np.einsum("ij,njk->nik", Rsim, Rs), s * Cs @ Rsim.T + t, s * XYZ @ Rsim.T + t,
+                {pid[i]: dst[j] for j, i in enumerate(have)})
+    notes.append(f"only {len(have)} control points with heights are measured in two photos: "
+                 "levelled on the best-fitting plane of the terrain (phi and omega are "
+                 "relative to that plane, kappa relative to the strip's first photo)")
+    Rlev = _plane_levelling(XYZ)
+    return "terrain-plane", np.einsum("ij,njk->nik", Rlev, Rs), Cs @ Rlev.T, XYZ @ Rlev.T, {}
+
+
+def _terrain_plane_frame(Rs, Cs, XYZ, angle_cov, notes, extra):
+    """After the bundle: the terrain's plane horizontal again, the first photo's kappa
+    zero, the plane's slope errors added to phi and omega, and the prior of the
+    terrain's mean slope as the covariance of the vertical common to all photos."""
+    Rlev = _plane_levelling(XYZ)
+    Rs = np.einsum("ij,njk->nik", Rlev, Rs)
+    Cs = Cs @ Rlev.T
+    XYZ = XYZ @ Rlev.T
+    # the turn about the vertical that gives the first photo kappa = 0 (iterated:
+    # with tilts, turning about the vertical is not quite turning about the camera axis)
+    Raz = np.eye(3)
+    for _ in range(6):
+        Raz = rot_z(-rotation_angles(Raz @ Rs[0])[2]) @ Raz
+    Rs = np.einsum("ij,njk->nik", Raz, Rs)
+    Cs = Cs @ Raz.T
+    XYZ = XYZ @ Raz.T
+    # uncertainty of the plane's slopes, taking the terrain's departures from the
+    # plane as random: an honest lower bound only, the terrain is what it is
+    sx, sy, rms = _plane_slope_sigma(XYZ)
+    angle_cov = angle_cov.copy()
+    angle_cov[:, 1, 1] += sx ** 2
+    angle_cov[:, 0, 0] += sy ** 2
+    notes.append(f"terrain departs from its plane by {rms:.4f} (RMS, units of the first base); "
+                 f"plane slope standard errors {sx:.1e}, {sy:.1e} rad added to phi, omega; "
+                 "a terrain that is not flat biases phi and omega by its mean slope: taken as "
+                 f"0 +- {TERRAIN_SLOPE_SIGMA_RAD} rad about each axis, common to all photos "
+                 "(not in their standard errors, which are relative to the plane)")
+    extra["terrain_plane_rms"] = rms
+    return Rs, Cs, XYZ, angle_cov, TERRAIN_SLOPE_SIGMA_RAD ** 2 * np.eye(2)
 
 
 def _planar_spread(XY) -> float:
