@@ -22,13 +22,16 @@ direction is ``atan2(xy - e)``. So each station has five unknowns ``X, Y, w, e_x
 Control points enter as weighted observations of their coordinates
 (``control_sigma_m`` per coordinate). Radial directions are independent of the
 flying height, of relief and of radial image errors, so scale and position come
-from the control alone (at least two points).
+from the control alone (at least two points), or from a local datum
+(:mod:`pipeline.stages.datum`: the first two stations held, no control observed).
 
-The normal equations are reduced to the station unknowns (every point is linked to
-stations only, so its 2 x 2 block is inverted on its own, as in a bundle
-adjustment); the reduced 3S x 3S system is solved densely, the points are back-
-substituted. Covariances are a-priori (the weights are absolute); ``sigma0`` says
-how far the data agree with them.
+Each Gauss-Newton step goes through the least-squares engine (:mod:`pipeline.lsq`):
+every point is linked to stations only, so its 2 x 2 block is eliminated on its own
+(the Schur complement, as in a bundle adjustment); the reduced 5S x 5S system of
+the stations is factorised, the points are back-substituted, and the covariances
+of the points and the redundancy numbers of the directions come from its cofactors.
+Covariances are a-priori (the weights are absolute); ``sigma0`` says how far the
+data agree with them.
 """
 
 from __future__ import annotations
