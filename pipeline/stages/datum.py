@@ -38,10 +38,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.stages.radial import TriangulationError
-from pipeline.types import DEFAULT_CONTROL_SIGMA_M, ControlPoint
+from pipeline.types import ControlPoint
 
-__all__ = ["DEFAULT_CONTROL_SIGMA_M", "ControlSelection", "Datum", "select_control",
-           "choose_datum", "require_control"]
+__all__ = ["ControlSelection", "Datum", "select_control", "require_control", "choose_datum",
+           "anchor_shift", "similarity_basis", "free_network_blocks", "vertical_blocks"]
+
 
 @dataclass(frozen=True)
 class ControlSelection:

@@ -3,7 +3,7 @@
 The digital stand-in for the mirror stereoscope and the parallax bar.
 
 Conventions. Photo coordinates are ideal millimetres about the principal point
-(:func:`pipeline.stages.tilt.photo_coordinates`); the camera-frame ray of a point is
+(:func:`pipeline.stages.photo.photo_coordinates`); the camera-frame ray of a point is
 ``v = (x, y, -f)``. A photo rotation takes camera-frame vectors into the ground
 (or model) frame, ``R = Rx(omega) Ry(phi) Rz(kappa)`` (the contract's convention).
 
