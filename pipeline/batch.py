@@ -47,11 +47,12 @@ STAGE_CODE = {
                   "pipeline.geometry", "pipeline.camera", "pipeline.types"),
     "tiepoints": ("pipeline.stages.tiepoints", "pipeline.stages.lsm", "pipeline.scan",
                   "pipeline.types"),
-    "parallax": ("pipeline.stages.parallax", "pipeline.stages.photo", "pipeline.geometry",
+    "parallax": ("pipeline.stages.parallax", "pipeline.stages.photo", "pipeline.lsq", "pipeline.geometry",
                  "pipeline.camera", "pipeline.types"),
     "tilt": ("pipeline.stages.tilt", "pipeline.geometry", "pipeline.types"),
     "strip": ("pipeline.stages.adjustment", "pipeline.stages.strip", "pipeline.stages.network",
-              "pipeline.stages.datum", "pipeline.stages.radial", "pipeline.geometry", "pipeline.types"),
+              "pipeline.stages.datum", "pipeline.stages.radial", "pipeline.lsq", "pipeline.geometry",
+              "pipeline.types"),
 }
 
 
