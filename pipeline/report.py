@@ -3,8 +3,9 @@
 ``write_outputs(state)`` turns a run's :class:`~pipeline.batch.RunState` into
 files, each written atomically. ``report.json`` holds every figure the stages
 give; ``report.html`` is self-contained (inline CSS, pictures as base64 PNG,
-no script, a Content-Security-Policy that forbids any) and escapes every string
-that comes from the input, so a point id like ``<script>`` shows as text.
+no script, a Content-Security-Policy that forbids any), rendered from the Jinja2
+template ``pipeline/templates/report.html.j2`` with autoescaping on, so a point id
+like ``<script>`` shows as text.
 """
 
 from __future__ import annotations
@@ -12,7 +13,6 @@ from __future__ import annotations
 import base64
 import csv
 import datetime as _dt
-import html
 import io
 import json
 import math
@@ -436,43 +436,23 @@ def _vector_factor(vecs: np.ndarray, px_per_m: float) -> float:
 
 
 # ------------------------------------------------------------------ report.html
-_CSS = """
-body{font-family:system-ui,-apple-system,Segoe UI,sans-serif;margin:1.5em auto;max-width:1450px;
-color:#222;background:#fff;padding:0 1em}
-h1{font-size:1.5em;margin-bottom:.2em}h2{border-bottom:2px solid #ddd;padding-bottom:.2em;margin-top:1.6em}
-table{border-collapse:collapse;margin:.5em 0 1em;font-size:.88em}
-td,th{border:1px solid #ccc;padding:.25em .55em;text-align:right;vertical-align:top}
-th{background:#f2f2f2}td.t,th.t{text-align:left}
-.bad{background:#fde8e8}.ok{color:#176b17}.fail{color:#b00020;font-weight:bold}
-.box{display:inline-block;border:1px solid #ccc;border-radius:6px;padding:.5em 1em;margin:.3em;
-background:#fafafa}.box b{display:block;font-size:1.3em}
-img{max-width:100%;border:1px solid #ccc;margin:.3em 0}figure{margin:.8em 0}
-figcaption{font-size:.85em;color:#555}details{margin:.5em 0}summary{cursor:pointer;font-weight:bold}
-.muted{color:#777}code{background:#f4f4f4;padding:0 .2em}
-.grid{display:flex;flex-wrap:wrap;gap:.6em}.grid figure{margin:0;max-width:660px}
-"""
-
-
-def _e(v) -> str:
-    """Escape anything for HTML text and attributes."""
-    return html.escape("" if v is None else str(v), quote=True)
+# The page is the template pipeline/templates/report.html.j2, rendered by Jinja2 with
+# autoescaping on: every value from the input (ids, file names, the camera's name,
+# reasons) is escaped by the engine, none by hand. This module only shapes the
+# figures of report.json into rows for the template's tables.
+VERDICT_CLASS = {"ok": "ok", "unverified": "unverified", "failed": "failed", "relative": "unverified",
+                 "not triangulated": "unverified"}
+VON_GRUBER_COLUMNS = (("difference_to_least_squares_rad", "difference to least squares (rad)", "{:.2e}"),
+                      ("omega_rad", "omega (rad)", "{:.6f}"), ("phi_rad", "phi (rad)", "{:.6f}"),
+                      ("kappa_rad", "kappa (rad)", "{:.6f}"), ("by", "by", "{:.5f}"), ("bz", "bz", "{:.5f}"),
+                      ("max_residual_um", "max residual (um)", "{:.2f}"))
+DASH = "\u2013"
 
 
 def _num(v, fmt: str = "{:.3f}") -> str:
+    """A number as text, a dash where there is none (plain text: the engine escapes it)."""
     v = _f(v)
-    return "&ndash;" if v is None else _e(fmt.format(v))
-
-
-def _table(header: list[str], rows: list[list[str]], left: int = 1, cls: list[str] | None = None) -> str:
-    """Rows of already-escaped cells; the first ``left`` columns are text."""
-    th = "".join(f"<th class='t'>{_e(h)}</th>" if i < left else f"<th>{_e(h)}</th>"
-                 for i, h in enumerate(header))
-    body = []
-    for r, row in enumerate(rows):
-        c = f" class='{cls[r]}'" if cls and cls[r] else ""
-        tds = "".join(f"<td class='t'>{v}</td>" if i < left else f"<td>{v}</td>" for i, v in enumerate(row))
-        body.append(f"<tr{c}>{tds}</tr>")
-    return f"<table><tr>{th}</tr>{''.join(body)}</table>"
+    return DASH if v is None else fmt.format(v)
 
 
 def _png_data_uri(image: np.ndarray, max_side: int = 1600) -> str:
@@ -490,214 +470,193 @@ def _img_file_uri(path: Path, max_side: int = 1600) -> str | None:
     return _png_data_uri(img, max_side)
 
 
-def _fmt_rad(v) -> str:
-    return _num(v, "{:.6f}")
+def _texts(items) -> list[str]:
+    return [(it.get("reason") or json.dumps(it)) if isinstance(it, dict) else str(it) for it in items or ()]
+
+
+def _reasons(entry: dict) -> tuple[list[str], list[str]]:
+    """The failures and the warnings of a scan or pair entry, as plain texts."""
+    failures = _texts(entry.get("failures"))
+    warnings = _texts(entry.get("warnings")) + _texts((entry.get("interior") or {}).get("warnings"))
+    reason = entry.get("reason")
+    if reason:
+        (failures if entry.get("status") == "failed" else warnings).append(reason)
+    return list(dict.fromkeys(failures)), list(dict.fromkeys(warnings))
+
+
+def _marks(im: dict) -> list[dict]:
+    marks = [{"id": k, "col": _num(v.get("col")), "row": _num(v.get("row")), "status": v.get("status"),
+              "rx": _num(v.get("residual_x_um"), "{:.2f}"), "ry": _num(v.get("residual_y_um"), "{:.2f}"),
+              "score": _num(v.get("score")), "sigma": _num(v.get("sigma_px")), "reason": v.get("reason", "")}
+             for k, v in (im.get("fiducials") or {}).items()]
+    return marks + [{"id": k, "col": DASH, "row": DASH, "status": v.get("status"), "rx": "", "ry": "",
+                     "score": "", "sigma": "", "reason": v.get("reason", "")}
+                    for k, v in (im.get("fiducials_missing") or {}).items()]
+
+
+def _image_rows(rep: dict) -> list[dict]:
+    rows = []
+    for im in rep.get("images", []):
+        it = im.get("interior") or {}
+        ps = it.get("pixel_size_um") or [None, None]
+        failures, warnings = _reasons(im)
+        rows.append({
+            "name": im.get("name"), "status": im.get("status"),
+            "verdict": VERDICT_CLASS.get(im.get("status"), "unverified"),
+            "model": it.get("model"), "rms_um": _num(it.get("rms_um"), "{:.2f}"),
+            "n_marks": it.get("n_marks_used"), "redundancy": it.get("redundancy"),
+            "pixel_um": f"{_num(ps[0])} / {_num(ps[1])}", "rotation_deg": _num(it.get("rotation_deg")),
+            "angles": [f"{_num(im.get(k), '{:.6f}')} \u00b1 {_num(im.get('sigma_' + k), '{:.6f}')}"
+                       for k in ("phi", "omega", "kappa")],
+            "failures": failures, "warnings": warnings, "marks": _marks(im)})
+    return rows
+
+
+def _gruber_row(pair: str, vg: dict) -> dict:
+    """One pair's von Gruber cross-check: a column a figure, its six points as rows."""
+    ids = list(vg.get("point_id") or [])
+    n = len(ids)
+    std = list(vg.get("standard_positions_mm") or [[None, None]] * n)
+    dist = list(vg.get("distance_to_standard_mm") or [None] * n)
+    py = list(vg.get("y_parallax_um") or [None] * n)
+    points = [{"id": pid, "standard": " / ".join(_num(c, "{:.1f}") for c in std[i]),
+               "distance": _num(dist[i]), "py": _num(py[i], "{:.1f}")} for i, pid in enumerate(ids)]
+    return {"pair": pair, "cells": [_num(vg.get(k), fmt) for k, _, fmt in VON_GRUBER_COLUMNS],
+            "points": points}
+
+
+def _pair_rows(rep: dict) -> tuple[list[dict], list[dict]]:
+    rows, gruber = [], []
+    for p in rep.get("pairs", []):
+        failures, warnings = _reasons(p)
+        rows.append({"left": p.get("left"), "right": p.get("right"), "status": p.get("status"),
+                     "verdict": VERDICT_CLASS.get(p.get("status"), "unverified"),
+                     "n_tiepoints": p.get("n_tiepoints", ""), "sigma": _num(p.get("median_sigma_px")),
+                     "cells": p.get("cells_covered", ""),
+                     "before": _num(p.get("y_parallax_before_rms_um"), "{:.2f}"),
+                     "after": _num(p.get("y_parallax_rms_um"), "{:.2f}"),
+                     "sigma0": _num(p.get("ro_sigma0")), "outliers": p.get("n_outliers", ""),
+                     "failures": failures, "warnings": warnings,
+                     "ro": [{"name": k, "value": _num(v.get("value"), "{:.7f}"),
+                             "sigma": _num(v.get("sigma"), "{:.7f}")}
+                            for k, v in (p.get("ro_parameters") or {}).items()]})
+        vg = p.get("von_gruber")
+        if isinstance(vg, dict) and vg:
+            gruber.append(_gruber_row(f"{p.get('left')} {DASH} {p.get('right')}", vg))
+    return rows, gruber
+
+
+def _scalar_rows(d: dict) -> tuple[list[list[str]], dict]:
+    """A dict's scalar figures as (name, value) rows; the rest (lists, tables) apart."""
+    rows, rest = [], {}
+    for k, v in (d or {}).items():
+        if isinstance(v, bool) or v is None or isinstance(v, str):
+            rows.append([k, "" if v is None else str(v)])
+        elif isinstance(v, (int, float)):
+            rows.append([k, _num(v, "{:.6g}")])
+        else:
+            rest[k] = v
+    return rows, rest
+
+
+def _adjustment_view(adj: dict) -> dict | None:
+    if not adj:
+        return None
+    rows = [["method", adj.get("method")], ["sigma0", _num(adj.get("sigma0"))],
+            ["redundancy", adj.get("redundancy")], ["points", adj.get("n_points")]]
+    rows += [[f"\u2003{k}", v] for k, v in (adj.get("n_points_by_kind") or {}).items()]
+    for key, label in (("control_rmse_m", "control residual RMS"), ("check_rmse_m", "check error RMSE"),
+                       ("check_predicted_m", "check error predicted")):
+        if adj.get(key):
+            r = adj[key]
+            rows.append([f"{label} X / Y / planimetric (m)",
+                         f"{_num(r['X'])} / {_num(r['Y'])} / {_num(r['planimetric'])}"])
+    extra_rows, extra_rest = _scalar_rows(adj.get("extra"))
+    return {"rows": rows, "datum": adj.get("datum"),
+            "control": [[c["id"], _num(c.get("vX")), _num(c.get("vY"))] for c in adj.get("control") or ()],
+            "check": [[c["id"], _num(c.get("dX")), _num(c.get("dY")), _num(c.get("sX")), _num(c.get("sY"))]
+                      for c in adj.get("check") or ()],
+            "lost": [[c["id"], c.get("n_photos"), c.get("reason")] for c in adj.get("check_not_triangulated") or ()],
+            "notes": list(adj.get("notes") or ()), "extra_rows": extra_rows,
+            "extra_json": json.dumps(jsonable(extra_rest), indent=1) if extra_rest else ""}
+
+
+def _debug_figures(out_dir: Path, max_side: int, per_stage: int) -> list[dict]:
+    """Thumbnails of the debug images, stage by stage (the page stays a few MB), each
+    linked to its full-resolution file in the results folder."""
+    root = out_dir / "debug"
+    stages = []
+    if not root.is_dir():
+        return stages
+    for stage_dir in sorted(p for p in root.iterdir() if p.is_dir()):
+        pngs = [p for p in sorted(stage_dir.rglob("*.png"))
+                if p.resolve() != (out_dir / STRIP_PLOT).resolve()]
+        if not pngs:
+            continue
+        figs = []
+        for p in pngs[:per_stage]:
+            uri = _img_file_uri(p, max_side)
+            if uri:
+                figs.append({"uri": uri, "rel": p.relative_to(out_dir).as_posix(), "name": p.name})
+        stages.append({"name": stage_dir.name, "n": len(pngs), "figures": figs,
+                       "folder": stage_dir.relative_to(out_dir).as_posix(),
+                       "more": [p.name for p in pngs[per_stage:]]})
+    return stages
+
+
+def _template():
+    import jinja2
+
+    env = jinja2.Environment(loader=jinja2.PackageLoader("pipeline", "templates"),
+                             autoescape=True, undefined=jinja2.StrictUndefined,
+                             trim_blocks=True, lstrip_blocks=True)
+    return env.get_template("report.html.j2")
+
+
+def _boxes(rep: dict, adj: dict) -> list[tuple[str, str]]:
+    images, pairs = rep.get("images", []), rep.get("pairs", [])
+    chk, pred = adj.get("check_rmse_m"), adj.get("check_predicted_m")
+    return [("scans ok", f"{sum(1 for i in images if i.get('status') == 'ok')} / {len(images)}"),
+            ("pairs", f"{sum(1 for p in pairs if p.get('status') == 'ok')} / {len(pairs)}"),
+            ("points", str(adj.get("n_points", DASH))), ("sigma0", _num(adj.get("sigma0"))),
+            ("check RMSE (m)", _num(chk.get("planimetric") if chk else None)),
+            ("predicted (m)", _num(pred.get("planimetric") if pred else None)),
+            ("time (s)", _num(rep.get("total_s"), "{:.1f}"))]
 
 
 def render_html(rep: dict, out_dir: Path, strip_plot: np.ndarray | None, max_point_rows: int = 2000,
                 max_debug_side: int = 640, max_debug_per_stage: int = 24) -> str:
-    """The self-contained report page."""
-    parts: list[str] = []
+    """The self-contained report page (the sections are in the template)."""
+    out_dir = Path(out_dir)
     cam = rep.get("camera") or {}
     adj = rep.get("adjustment") or {}
-    title = f"radtri report: {Path(rep.get('scans_dir', '')).name}"
-    parts.append(f"<h1>{_e(title)}</h1>")
-    status = rep.get("status")
-    parts.append(f"<p>Scan folder <code>{_e(rep.get('scans_dir'))}</code> &middot; camera "
-                 f"<b>{_e(cam.get('name'))}</b> (f = {_num(cam.get('focal_length_mm'))} mm) &middot; "
-                 f"radtri {_e(rep.get('radtri_version'))} &middot; {_e(rep.get('created_utc'))} &middot; "
-                 f"status <span class='{'fail' if status != 'ok' else 'ok'}'>{_e(status)}</span></p>")
-    # Summary boxes
-    n_img = len(rep.get("images", []))
-    n_ok = sum(1 for i in rep.get("images", []) if i.get("status") == "ok")
-    n_pairs = sum(1 for p in rep.get("pairs", []) if p.get("status") == "ok")
-    chk, pred = adj.get("check_rmse_m"), adj.get("check_predicted_m")
-    boxes = [("scans", f"{n_ok} / {n_img}"), ("pairs", f"{n_pairs} / {len(rep.get('pairs', []))}"),
-             ("points", str(adj.get("n_points", "–"))), ("sigma0", _num(adj.get("sigma0"), "{:.3f}")),
-             ("check RMSE (m)", _num(chk.get("planimetric") if chk else None, "{:.3f}")),
-             ("predicted (m)", _num(pred.get("planimetric") if pred else None, "{:.3f}")),
-             ("time (s)", _num(rep.get("total_s"), "{:.1f}"))]
-    parts.append("<div>" + "".join(f"<div class='box'><span class='muted'>{_e(k)}</span><b>{v}</b></div>"
-                                   for k, v in boxes) + "</div>")
-    fails = rep.get("failures", [])
-    if fails:
-        parts.append("<h2 class='fail'>What failed</h2>")
-        parts.append(_table(["stage", "item", "reason"],
-                            [[_e(f["stage"]), _e(f["item"]), _e(f["reason"])] for f in fails], left=3,
-                            cls=["bad"] * len(fails)))
-    if rep.get("warnings"):
-        parts.append("<h2>Warnings</h2><ul>" + "".join(f"<li>{_e(w)}</li>" for w in rep["warnings"]) + "</ul>")
-    if rep.get("stopped_after"):
-        parts.append(f"<p class='muted'>Stopped after stage {_e(rep['stopped_after'])} (--only).</p>")
-
-    # The strip plot
-    if strip_plot is not None:
-        parts.append("<h2>The strip on the ground</h2>")
-        parts.append(f"<figure><img alt='strip plot' id='strip-plot' src='{_png_data_uri(strip_plot, 2000)}'>"
-                     "<figcaption>Every triangulated point with its standard-error ellipse; control points "
-                     "(triangles) with their residual vectors, check points (squares) with their errors, "
-                     "exaggerated by the factors in the legend; X east to the right, Y north up.</figcaption>"
-                     "</figure>")
-
-    # Adjustment
-    if adj:
-        parts.append("<h2>Adjustment</h2>")
-        rows = [["method", _e(adj.get("method"))], ["sigma0", _num(adj.get("sigma0"))],
-                ["redundancy", _e(adj.get("redundancy"))], ["points", _e(adj.get("n_points"))]]
-        for k, v in (adj.get("n_points_by_kind") or {}).items():
-            rows.append([f"&nbsp;&nbsp;{_e(k)}", _e(v)])
-        for key, label in (("control_rmse_m", "control residual RMS"), ("check_rmse_m", "check error RMSE"),
-                           ("check_predicted_m", "check error predicted")):
-            if adj.get(key):
-                r = adj[key]
-                rows.append([_e(label) + " X / Y / planimetric (m)",
-                             f"{_num(r['X'])} / {_num(r['Y'])} / {_num(r['planimetric'])}"])
-        parts.append(_table(["figure", "value"], rows))
-        if adj.get("control"):
-            parts.append("<h3>Control points: residuals (adjusted &minus; given), m</h3>")
-            parts.append(_table(["id", "vX", "vY"], [[_e(c["id"]), _num(c["vX"]), _num(c["vY"])]
-                                                     for c in adj["control"]]))
-        if adj.get("check"):
-            parts.append("<h3>Check points: errors (triangulated &minus; given), m</h3>")
-            parts.append(_table(["id", "dX", "dY", "sX", "sY"],
-                                [[_e(c["id"]), _num(c["dX"]), _num(c["dY"]), _num(c.get("sX")),
-                                  _num(c.get("sY"))] for c in adj["check"]]))
-        if adj.get("check_not_triangulated"):
-            parts.append("<h3>Check points not triangulated</h3>")
-            parts.append(_table(["id", "photos", "why"],
-                                [[_e(c["id"]), str(c["n_photos"]), _e(c["reason"])]
-                                 for c in adj["check_not_triangulated"]]))
-        if adj.get("notes"):
-            parts.append("<ul>" + "".join(f"<li>{_e(n)}</li>" for n in adj["notes"]) + "</ul>")
-        if adj.get("extra"):
-            parts.append("<details><summary>method details</summary><pre>"
-                         f"{_e(json.dumps(jsonable(adj['extra']), indent=1))}</pre></details>")
-
-    # Images
-    parts.append("<h2>Scans: interior orientation and tilts</h2>")
-    rows, cls = [], []
-    for im in rep.get("images", []):
-        it = im.get("interior") or {}
-        ps = it.get("pixel_size_um") or [None, None]
-        rows.append([_e(im["name"]), _e(im.get("status")), _e(it.get("model")), _num(it.get("rms_um"), "{:.2f}"),
-                     f"{_num(ps[0], '{:.3f}')} / {_num(ps[1], '{:.3f}')}", _num(it.get("rotation_deg"), "{:.3f}"),
-                     f"{_fmt_rad(im.get('phi'))} &plusmn; {_fmt_rad(im.get('sigma_phi'))}",
-                     f"{_fmt_rad(im.get('omega'))} &plusmn; {_fmt_rad(im.get('sigma_omega'))}",
-                     f"{_fmt_rad(im.get('kappa'))} &plusmn; {_fmt_rad(im.get('sigma_kappa'))}",
-                     _e(im.get("reason", ""))])
-        cls.append("bad" if im.get("status") == "failed" else "")
-    parts.append(_table(["scan", "status", "IO model", "IO rms (um)", "pixel size col/row (um)",
-                         "scan rotation (deg)", "phi (rad)", "omega (rad)", "kappa (rad)", "reason"],
-                        rows, left=3, cls=cls))
-    lev = (rep.get("strip") or {}).get("levelling")
-    if lev:
-        parts.append(f"<p>Levelling of the strip: <b>{_e(lev)}</b>.</p>")
-    for n in (rep.get("strip") or {}).get("notes", []):
-        parts.append(f"<p class='muted'>{_e(n)}</p>")
-    parts.append("<details><summary>Fiducial marks of every scan</summary>")
-    for im in rep.get("images", []):
-        fr = [[_e(k), _num(v.get("col")), _num(v.get("row")), _e(v.get("status")),
-               _num(v.get("residual_x_um"), "{:.2f}"), _num(v.get("residual_y_um"), "{:.2f}"),
-               _num(v.get("score"), "{:.3f}"), _num(v.get("sigma_px"), "{:.3f}"), _e(v.get("reason", ""))]
-              for k, v in (im.get("fiducials") or {}).items()]
-        fr += [[_e(k), "&ndash;", "&ndash;", _e(v.get("status")), "", "", "", "", _e(v.get("reason"))]
-               for k, v in (im.get("fiducials_missing") or {}).items()]
-        parts.append(f"<h3>{_e(im['name'])}</h3>")
-        parts.append(_table(["mark", "col (px)", "row (px)", "status", "residual x (um)", "residual y (um)",
-                             "score", "sigma (px)", "reason"], fr) if fr else "<p class='muted'>none found</p>")
-    parts.append("</details>")
-
-    # Pairs
-    parts.append("<h2>Pairs: tie points and relative orientation</h2>")
-    rows, cls = [], []
-    for p in rep.get("pairs", []):
-        vg = p.get("von_gruber") or {}
-        # Only the scalar figures here (the six points and their parallaxes are in report.json).
-        vg_txt = "<br>".join(f"{_e(k)} = {_e(_short(v))}" for k, v in vg.items()
-                             if isinstance(v, (int, float)) and not isinstance(v, bool)) \
-            if isinstance(vg, dict) else _e(vg)
-        rows.append([_e(p["left"]), _e(p["right"]), _e(p.get("status")), _e(p.get("n_tiepoints", "")),
-                     _num(p.get("median_sigma_px"), "{:.3f}"), _e(p.get("cells_covered", "")),
-                     _num(p.get("y_parallax_before_rms_um"), "{:.2f}"), _num(p.get("y_parallax_rms_um"), "{:.2f}"),
-                     _num(p.get("ro_sigma0"), "{:.3f}"), _e(p.get("n_outliers", "")), vg_txt,
-                     _e(p.get("reason", ""))])
-        cls.append("bad" if p.get("status") == "failed" else "")
-    parts.append(_table(["left", "right", "status", "tie points", "median sigma (px)", "cells of 9",
-                         "y-parallax before (um)", "y-parallax after (um)", "RO sigma0", "outliers",
-                         "von Gruber cross-check", "reason"], rows, left=3, cls=cls))
-    ro_rows = []
-    for p in rep.get("pairs", []):
-        for name, v in (p.get("ro_parameters") or {}).items():
-            ro_rows.append([_e(f"{p['left']}-{p['right']}"), _e(name), _num(v.get("value"), "{:.7f}"),
-                            _num(v.get("sigma"), "{:.7f}")])
-    if ro_rows:
-        parts.append("<details><summary>Relative orientation parameters</summary>"
-                     + _table(["pair", "parameter", "value", "sigma"], ro_rows, left=2) + "</details>")
-
-    # Points
+    pair_rows, gruber = _pair_rows(rep)
     pts = _read_points_for_html(out_dir, max_point_rows)
-    if pts is not None:
-        rows, total = pts
-        parts.append(f"<h2>Points</h2><p>{total} points in <code>points.csv</code>"
-                     + ("; control and check points and the first tie points shown" if total > len(rows) else "")
-                     + ".</p><details><summary>the table</summary>")
-        parts.append(_table(["id", "kind", "X (m)", "Y (m)", "sX (m)", "sY (m)", "photos"],
-                            [[_e(r[0]), _e(r[1]), _num(r[2]), _num(r[3]), _num(r[4], "{:.4f}"),
-                              _num(r[5], "{:.4f}"), _e(r[6])] for r in rows], left=2) + "</details>")
-
-    # Debug images: thumbnails inside the page (the page stays a few MB), each
-    # linked to its full-resolution file in the results folder.
-    dbg_root = out_dir / "debug"
-    figs = []
-    if dbg_root.is_dir():
-        for stage_dir in sorted(p for p in dbg_root.iterdir() if p.is_dir()):
-            pngs = sorted(stage_dir.rglob("*.png"))
-            pngs = [p for p in pngs if p.resolve() != (out_dir / STRIP_PLOT).resolve()]
-            if not pngs:
-                continue
-            figs.append(f"<details open><summary>{_e(stage_dir.name)} ({len(pngs)} images)</summary>"
-                        "<div class='grid'>")
-            for p in pngs[:max_debug_per_stage]:
-                uri = _img_file_uri(p, max_debug_side)
-                rel = p.relative_to(out_dir).as_posix()
-                if uri:
-                    figs.append(f"<figure><a href='{_e(rel)}'><img alt='{_e(p.name)}' src='{uri}'></a>"
-                                f"<figcaption>{_e(rel)}</figcaption></figure>")
-            figs.append("</div>")
-            if len(pngs) > max_debug_per_stage:
-                figs.append(f"<p class='muted'>{len(pngs) - max_debug_per_stage} more in "
-                            f"<code>{_e(stage_dir.relative_to(out_dir).as_posix())}/</code>: "
-                            + ", ".join(_e(p.name) for p in pngs[max_debug_per_stage:]) + "</p>")
-            figs.append("</details>")
-    parts.append("<h2>Debug images</h2>")
-    parts.append("<p class='muted'>Thumbnails; each links to its full-resolution file in the results "
-                 "folder. See the README, Reading the debug images.</p>" if figs else "")
-    parts.append("".join(figs) if figs else "<p class='muted'>None written (run with <code>--debug</code>).</p>")
-
-    # Time and cache
-    parts.append("<h2>Time and cache</h2>")
     cache = rep.get("cache") or {}
-    rows = [[_e(s), _num(t, "{:.2f}"), _e((cache.get(s) or {}).get("computed", "")),
-             _e((cache.get(s) or {}).get("cached", "")), _e((cache.get(s) or {}).get("failed", ""))]
-            for s, t in (rep.get("timings_s") or {}).items()]
-    parts.append(_table(["stage", "time (s)", "computed", "from cache", "failed"], rows))
-    opts = rep.get("options") or {}
-    parts.append("<p class='muted'>Options: " + _e(", ".join(f"{k}={v}" for k, v in opts.items())) + "</p>")
-    csp = ("default-src 'none'; img-src data:; style-src 'unsafe-inline'; script-src 'none'; "
-           "base-uri 'none'; form-action 'none'")
-    return ("<!DOCTYPE html>\n<html lang='en'><head><meta charset='utf-8'>"
-            f"<meta http-equiv='Content-Security-Policy' content=\"{csp}\">"
-            "<meta name='viewport' content='width=device-width, initial-scale=1'>"
-            f"<title>{_e(title)}</title><style>{_CSS}</style></head><body>\n"
-            + "\n".join(parts) + "\n</body></html>\n")
-
-
-def _short(v) -> str:
-    if isinstance(v, float):
-        return f"{v:.6g}"
-    if isinstance(v, (list, tuple)) and len(v) > 6:
-        return f"[{len(v)} values]"
-    return str(v)
+    strip = rep.get("strip") or {}
+    ctx = {
+        "title": f"radtri report: {Path(rep.get('scans_dir', '')).name}",
+        "scans_dir": rep.get("scans_dir"), "camera_name": cam.get("name"),
+        "focal_mm": _num(cam.get("focal_length_mm")), "version": rep.get("radtri_version"),
+        "created": rep.get("created_utc"), "status": rep.get("status"),
+        "run_verdict": VERDICT_CLASS.get(rep.get("status"), "failed"), "boxes": _boxes(rep, adj),
+        "failures": rep.get("failures", []), "warnings": rep.get("warnings", []),
+        "stopped_after": rep.get("stopped_after"),
+        "strip_plot": _png_data_uri(strip_plot, 2000) if strip_plot is not None else None,
+        "adjustment": _adjustment_view(adj),
+        "images": _image_rows(rep), "levelling": strip.get("levelling"), "strip_notes": strip.get("notes", []),
+        "pairs": pair_rows, "gruber": gruber, "gruber_header": [label for _, label, _ in VON_GRUBER_COLUMNS],
+        "points": None if pts is None else {
+            "total": pts[1],
+            "rows": [r[:2] + [_num(r[2]), _num(r[3]), _num(r[4], "{:.4f}"), _num(r[5], "{:.4f}"), r[6]]
+                     for r in pts[0]]},
+        "debug": _debug_figures(out_dir, max_debug_side, max_debug_per_stage),
+        "times": [[s, _num(t, "{:.2f}")] + [(cache.get(s) or {}).get(k, "") for k in ("computed", "cached", "failed")]
+                  for s, t in (rep.get("timings_s") or {}).items()],
+        "options": ", ".join(f"{k}={v}" for k, v in (rep.get("options") or {}).items()),
+        "exports": rep.get("exports") or {},
+    }
+    return _template().render(**ctx)
 
 
 def _read_points_for_html(out_dir: Path, max_rows: int):

@@ -13,6 +13,7 @@ import json
 import re
 import shutil
 import subprocess
+from html.parser import HTMLParser
 from pathlib import Path
 
 import cv2
@@ -22,7 +23,7 @@ import tifffile
 
 from pipeline.batch import RunOptions, RunState
 from pipeline.project import Problem, load_project
-from pipeline.report import draw_strip_plot, write_outputs
+from pipeline.report import draw_strip_plot, render_html, write_outputs
 from pipeline.types import Adjustment, Observations
 
 EVIL_ID = "<script>alert('x')</script>"
@@ -92,25 +93,74 @@ def test_result_files_hold_the_adjustment(tmp_path):
         assert r.returncode == 0, r.stdout
 
 
+class _Page(HTMLParser):
+    """Every element, attribute and text of a page, as a browser's parser sees them."""
+
+    def __init__(self, page: str):
+        super().__init__(convert_charrefs=True)
+        self.tags, self.attrs, self.text = [], [], []
+        self.feed(page)
+
+    def handle_starttag(self, tag, attrs):
+        self.tags.append(tag)
+        self.attrs += [(tag, k, v or "") for k, v in attrs]
+
+    def handle_data(self, data):
+        if not self.tags or self.tags[-1] != "style":    # the text shown, not the CSS
+            self.text.append(data)
+
+
+def _assert_inert(page: str, hostile: list[str]) -> None:
+    """No markup from the input: no script, no handler, no foreign source; each
+    hostile string is shown as text."""
+    parsed = _Page(page)
+    assert "script" not in parsed.tags and "iframe" not in parsed.tags
+    assert not [a for a in parsed.attrs if a[1].lower().startswith("on")]
+    srcs = [v for tag, k, v in parsed.attrs if k == "src"]
+    assert srcs and all(s.startswith("data:image/png;base64,") for s in srcs)
+    assert parsed.tags.count("img") == len(srcs)
+    text = "".join(parsed.text)
+    for s in hostile:
+        assert s in text, s
+    assert "Content-Security-Policy" in page
+    assert "http://" not in page and "https://" not in page
+
+
 def test_html_escapes_every_input_string(tmp_path):
     state = _state(tmp_path)
     write_outputs(state)
     page = (state.out_dir / "report.html").read_text()
-    assert "<script" not in page.lower()
-    assert "onerror=alert" not in page.replace("onerror=alert(1)&gt;", "")  # only escaped
-    assert "&lt;script&gt;alert(&#x27;x&#x27;)&lt;/script&gt;" in page
-    assert html_escaped(EVIL_CAMERA) in page and EVIL_CAMERA not in page
-    assert html_escaped(EVIL_SCAN) in page and EVIL_SCAN not in page
-    assert "Content-Security-Policy" in page
-    # self-contained: no reference to any file or URL, pictures inline
-    srcs = re.findall(r"src='([^']*)'", page)
-    assert srcs and all(s.startswith("data:image/png;base64,") for s in srcs)
-    assert "http://" not in page and "https://" not in page
+    _assert_inert(page, [EVIL_ID, EVIL_CAMERA, EVIL_SCAN])
+    assert EVIL_CAMERA not in page and EVIL_SCAN not in page and EVIL_ID not in page
 
 
-def html_escaped(s: str) -> str:
-    import html
-    return html.escape(s, quote=True)
+def test_verdicts_reasons_datum_and_von_gruber_columns(tmp_path):
+    """The fields issue 10 and 14 add (a scan's verdict with its reasons, the local
+    datum of a strip without control) shown with colour, hostile text inert."""
+    state = _state(tmp_path)
+    rep = write_outputs(state)
+    rep["status"] = "relative"
+    rep["images"][0].update(status="unverified", warnings=[f"only 3 marks: {EVIL_ID}"], failures=[])
+    rep["images"][2].update(status="failed", failures=[f"no marks {EVIL_CAMERA}"], warnings=[])
+    rep["adjustment"]["datum"] = f"first base = 1 {EVIL_ID}"
+    rep["pairs"] = [{"left": "1.tif", "right": EVIL_SCAN, "status": "ok", "n_tiepoints": 5,
+                     "von_gruber": {"difference_to_least_squares_rad": 1.8e-4, "omega_rad": 0.0017, "phi_rad": 0.0188,
+                                    "kappa_rad": -0.0052, "by": -0.0057, "bz": -0.0427, "max_residual_um": 1.73,
+                                    "point_id": [EVIL_ID, "b", "c", "d", "e", "f"],
+                                    "distance_to_standard_mm": [0, 1, 2, 3, 4, 5],
+                                    "y_parallax_um": [1, 2, 3, 4, 5, 6],
+                                    "standard_positions_mm": [[0, 0]] * 6}}]
+    page = render_html(rep, state.out_dir, draw_strip_plot(state.adjustment, state.segment))
+    _assert_inert(page, [EVIL_ID, EVIL_CAMERA, EVIL_SCAN, f"first base = 1 {EVIL_ID}"])
+    assert "{" not in "".join(_Page(page).text).split("Options:")[0]   # no raw dict anywhere
+    assert re.search(r'class="v unverified">unverified<', page)
+    assert re.search(r'class="v failed">failed<', page)
+    assert re.search(r'<li class="unverified">only 3 marks: &lt;script', page)
+    assert "local datum" in page
+    # the von Gruber cross-check as columns: its figures in cells of their own
+    row = re.search(r"<tr><td class=\"t\">1.tif [^<]*</td>((?:<td>[^<]*</td>)+)</tr>", page)
+    assert row and re.findall(r"<td>([^<]*)</td>", row.group(1)) == [
+        "1.80e-04", "0.001700", "0.018800", "-0.005200", "-0.00570", "-0.04270", "1.73"]
 
 
 def test_strip_plot_shows_points_vectors_and_ellipses(tmp_path):
