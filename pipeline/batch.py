@@ -72,6 +72,7 @@ class RunOptions:
     seed: int = 0
     progress: str = "auto"            # 'auto' | 'bar' | 'lines' | 'none'
     use_cache: bool = True
+    export: Any = None                # pipeline.export.ExportOptions
 
 
 @dataclass
@@ -100,6 +101,7 @@ class RunState:
     stopped_after: str | None = None
     keys: dict = field(default_factory=dict)             # stage -> cache key(s)
     total_s: float = 0.0
+    exports: dict = field(default_factory=dict)          # kind -> what was written
 
     @property
     def exit_code(self) -> int:
@@ -276,6 +278,9 @@ def run_project(scans_dir: str | Path, options: RunOptions) -> RunState:
         state.timings_s[name] = time.perf_counter() - t0
         if not ok:
             break
+    if options.export:
+        from pipeline.export import run_exports
+        run_exports(state)
     state.cache_counts = cache.counts
     state.total_s = time.perf_counter() - t_start
     report.write_outputs(state)

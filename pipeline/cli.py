@@ -44,6 +44,17 @@ def _workers(text: str) -> int:
     return n
 
 
+def _exports(text: str) -> tuple[str, ...]:
+    from pipeline.export import EXPORTS
+
+    kinds = tuple(k.strip() for k in text.split(",") if k.strip())
+    bad = [k for k in kinds if k not in EXPORTS]
+    if bad or not kinds:
+        raise argparse.ArgumentTypeError(f"unknown export {', '.join(bad) or text!r} "
+                                         f"(choose from {', '.join(EXPORTS)})")
+    return kinds
+
+
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--debug", action="store_true",
                    help="write each stage's debug images into OUT_DIR/debug/<stage>/")
@@ -60,6 +71,19 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--from", dest="from_stage", choices=STAGES, metavar="STAGE",
                    help="recompute STAGE and every later one even when cached")
     p.add_argument("--no-cache", action="store_true", help="ignore and do not write the cache")
+    p.add_argument("--export", metavar="KIND[,KIND]", type=_exports, action="append", default=[],
+                   help="also write OUT_DIR/export/KIND: frames (every scan resampled into its camera "
+                        "frame, with a sidecar of the ideal camera), colmap (a COLMAP text model of the "
+                        "strip in the frames' pixels), gis (points, nadir points and footprints as a "
+                        "GeoPackage); repeatable or comma-separated")
+    p.add_argument("--crs", metavar="EPSG:NNNN",
+                   help="the coordinate system of control.csv: the GIS layers get it, and GeoJSON "
+                        "copies in WGS 84 are written (default: local coordinates, said in the layers)")
+    p.add_argument("--frame-pixel-um", type=float, metavar="UM",
+                   help="pixel size of the resampled frames (default: the scans' median pixel size)")
+    p.add_argument("--frame-undistort", action="store_true",
+                   help="remove the certificate's radial distortion in the frames too (always done "
+                        "with --export colmap)")
     verb = p.add_mutually_exclusive_group()
     verb.add_argument("-q", "--quiet", action="store_true", help="print only what failed")
     verb.add_argument("-v", "--verbose", action="store_true", help="print details (tracebacks of failures)")
@@ -128,7 +152,18 @@ def _options(args):
 
     return RunOptions(out_dir=args.out_dir, debug=args.debug, workers=args.workers, device=args.device,
                       order_file=getattr(args, "order", None), only=args.only,
-                      from_stage=args.from_stage, method=args.method, use_cache=not args.no_cache)
+                      from_stage=args.from_stage, method=args.method, use_cache=not args.no_cache,
+                      export=_export_options(args))
+
+
+def _export_options(args):
+    from pipeline.export import ExportOptions
+
+    kinds = tuple(dict.fromkeys(k for group in args.export for k in group))
+    if not kinds:
+        return None
+    return ExportOptions(kinds=kinds, crs=args.crs, frame_pixel_um=args.frame_pixel_um,
+                         frame_undistort=args.frame_undistort)
 
 
 def _parse_overrides(items: list[str], parser) -> dict:

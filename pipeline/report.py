@@ -286,6 +286,7 @@ def build_report(state) -> dict:
         "cache": state.cache_counts,
         "timings_s": dict(state.timings_s),
         "total_s": state.total_s,
+        "exports": jsonable(getattr(state, "exports", {}) or {}),
     }
     if project:
         rep["control"] = [{"id": c.id, "X": c.X_m, "Y": c.Y_m, "Z": c.Z_m, "role": c.role}
