@@ -28,6 +28,7 @@ import math
 import os
 import struct
 import traceback
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -451,9 +452,12 @@ def write_gis(state, out_dir: Path, crs: str | None = None) -> dict:
         n = len(geoms)
         counts[name] = n
         fields = list(fields) + [np.array([crs or local] * n, dtype=object)]
-        pyogrio.raw.write(tmp, geoms, fields, names + ["crs"], layer=name, driver="GPKG", geometry_type=gtype,
-                          crs=crs, append=i > 0,
-                          layer_options={"DESCRIPTION": desc + (f"; coordinates in {crs}" if crs else f"; {local}")})
+        with warnings.catch_warnings():   # no CRS is what a local system is: said in the layer
+            warnings.filterwarnings("ignore", message=".*crs.* was not provided")
+            pyogrio.raw.write(tmp, geoms, fields, names + ["crs"], layer=name, driver="GPKG",
+                              geometry_type=gtype, crs=crs, append=i > 0,
+                              layer_options={"DESCRIPTION": desc + (f"; coordinates in {crs}" if crs
+                                                                    else f"; {local}")})
     os.replace(tmp, gpkg)
     files = [gpkg.name]
     if crs is not None:

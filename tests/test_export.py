@@ -17,6 +17,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pyogrio
+import pyogrio.raw
 import pytest
 
 from e2e_runs import radtri
@@ -80,6 +82,30 @@ def test_frames_fiducials_at_certificate_positions(exported):
     err = np.hypot(*np.array(err).T)
     assert len(err) == 4 * len(truth.images)
     assert err.max() <= 0.05, err
+
+
+@pytest.mark.slow
+def test_frame_with_the_distortion_kept(exported, tmp_path):
+    """Without --frame-undistort the marks lie exactly at the certificate's positions."""
+    from pipeline.camera import load_camera
+    from pipeline.export import frame_spec, resample_frame
+    from pipeline.scan import open_scan
+    from pipeline.stages.fiducials import interior_orientation
+
+    run, out, rep = exported
+    camera = load_camera(run.scans / "camera.json")
+    name = "002.tif"
+    scan = open_scan(run.scans / name)
+    io = interior_orientation(scan, camera)
+    spec = frame_spec(camera, [io], pixel_um=150.0)
+    assert not spec.undistort and (spec.cols, spec.rows) == (1534, 1534)     # 230 mm / 0.15 mm
+    frame = open_scan(resample_frame(scan, io, camera, spec, tmp_path / "f.tif"))
+    c0 = (spec.cols - 1) / 2
+    want = {k: (c0 + (x - camera.principal_point_mm[0]) / 0.15, c0 - (y - camera.principal_point_mm[1]) / 0.15)
+            for k, (x, y) in zip(camera.fiducial_ids, camera.fiducials_mm)}
+    found = interior_orientation(frame, camera)
+    err = [np.hypot(m.col_px - want[m.id][0], m.row_px - want[m.id][1]) for m in found.marks if m.status == "ok"]
+    assert len(err) == 4 and max(err) <= 0.05, err
 
 
 def _sample(image: np.ndarray, px: np.ndarray) -> np.ndarray:
@@ -206,8 +232,6 @@ def _wkb_xy(g: bytes) -> tuple[float, float]:
 
 @pytest.mark.slow
 def test_gis_layers_read_back_with_pyogrio(exported):
-    pyogrio = pytest.importorskip("pyogrio")
-    import pyogrio.raw
     from pyproj import Transformer
 
     run, out, rep = exported
@@ -260,9 +284,6 @@ def test_gis_layers_read_back_with_pyogrio(exported):
 
 
 def test_gis_without_crs_says_the_coordinates_are_local(tmp_path):
-    pyogrio = pytest.importorskip("pyogrio")
-    import pyogrio.raw
-
     from pipeline.export import write_gis
     from test_report_html import _state
 
