@@ -20,7 +20,8 @@ example:
   is the strip order unless --order names another), and optionally control.csv
   and measurements.csv. A folder of such folders is processed folder by folder
   into OUT_DIR/<folder>. OUT_DIR gets report.json, points.csv, tiepoints.csv,
-  report.html and debug/<stage>/. A rerun reuses every cached result whose inputs
+  report.html and debug/<stage>/ (and export/<kind>/ with --export). A rerun reuses
+  every cached result whose inputs
   did not change. Exit status 0 when everything was processed, 1 when any scan,
   pair or input row failed (the report says what and why), 2 for a usage error.
 """
@@ -185,6 +186,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    if getattr(args, "crs", None) and not any("gis" in group for group in args.export):
+        parser.error("--crs is the coordinate system of the GIS layers: give it with --export gis")
     _configure_logging(args)
     if args.command == "run":
         from pipeline.batch import run

@@ -281,6 +281,23 @@ def test_gis_layers_read_back_with_pyogrio(exported):
     lonlat = np.array([_wkb_xy(g) for g in geom])
     back = np.column_stack(Transformer.from_crs("EPSG:4326", CRS, always_xy=True).transform(*lonlat.T))
     assert np.abs(back - want).max() < 1e-3
+    page = (out / "report.html").read_text()
+    assert "export/gis" in page and "export/colmap" in page and "export/frames" in page
+
+
+def test_export_options_on_the_command_line():
+    from pipeline.cli import _options, build_parser, main
+
+    args = build_parser().parse_args(["run", "s", "--out", "o", "--export", "frames,gis", "--export", "colmap",
+                                      "--crs", "EPSG:25832", "--frame-pixel-um", "20", "--frame-undistort"])
+    opts = _options(args).export
+    assert (opts.kinds, opts.crs, opts.frame_pixel_um, opts.frame_undistort) == (
+        ("frames", "gis", "colmap"), "EPSG:25832", 20.0, True)
+    assert _options(build_parser().parse_args(["run", "s", "--out", "o"])).export is None
+    for bad in (["--export", "shapefile"], ["--crs", "EPSG:4326"]):
+        with pytest.raises(SystemExit) as exc:
+            main(["run", "s", "--out", "o", *bad])
+        assert exc.value.code == 2
 
 
 def test_gis_without_crs_says_the_coordinates_are_local(tmp_path):

@@ -76,3 +76,36 @@ def test_wheel_installs_and_runs_the_demo_from_an_empty_folder(tmp_path):
     assert [im["name"] for im in rep["images"]] == [f"00{i}.jpg" for i in range(1, 6)]
     assert all(len(im["fiducials"]) == 4 for im in rep["images"])
     assert (empty / "res" / "report.html").is_file()
+
+
+# import name -> distribution name, where they differ
+DISTRIBUTION = {"cv2": "opencv-contrib-python-headless", "skimage": "scikit-image"}
+# torch comes with kornia; their lines in pyproject.toml are the tie-point stage's
+# (issue 11), which makes kornia do the work it is declared for
+TIE_POINT_STAGE = {"torch", "kornia"}
+
+
+def _imported_distributions() -> set[str]:
+    import ast
+
+    names = set()
+    for path in (ROOT / "pipeline").rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                names |= {a.name.split(".")[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names.add(node.module.split(".")[0])
+    names -= set(sys.stdlib_module_names) | {"pipeline", "__future__"}
+    return {DISTRIBUTION.get(n, n) for n in names}
+
+
+def test_dependencies_are_exactly_what_is_imported():
+    import re
+    import tomllib
+
+    meta = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    declared = {re.split(r"[<>=!~\[ ;]", d, maxsplit=1)[0].lower() for d in meta["dependencies"]}
+    imported = _imported_distributions()
+    assert imported - TIE_POINT_STAGE == declared - TIE_POINT_STAGE, (imported, declared)
+    # the test-only packages are in the test extra, not in the dependencies
+    assert "pycolmap" in " ".join(meta["optional-dependencies"]["test"]) and "pycolmap" not in declared
