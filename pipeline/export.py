@@ -23,6 +23,7 @@ top-left pixel at ``(0.5, 0.5)``), so its principal point is ``(cols / 2, rows /
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import os
@@ -35,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.camera import Camera
-from pipeline.project import Problem, atomic_write_json, atomic_write_text
+from pipeline.project import Problem, atomic_write_json, atomic_write_text, jsonable, scan_fingerprint
 from pipeline.types import InteriorOrientation
 
 __all__ = ["EXPORTS", "ExportOptions", "FrameSpec", "frame_spec", "frame_to_scan_px", "scan_to_frame_px",
@@ -199,21 +200,30 @@ def write_frames(state, spec: FrameSpec, out_dir: Path) -> dict:
     project = state.project
     names = [n for n in (state.segment or project.images) if n in state.ios]
     frames = {}
+    reused = 0
     for name in names:
         io = state.ios[name]
-        scan = open_scan(project.scan_path(name))
-        path = resample_frame(scan, io, project.camera, spec, out_dir / f"{Path(name).stem}.tif")
-        side = {"image": name, "frame": path.name, "source_scan": str(project.scan_path(name)),
-                "sample_type": str(np.dtype(scan.dtype)), "interior_orientation": {
-                    "model": io.model, "rms_um": float(io.rms_um), "pixel_to_mm": np.asarray(io.pixel_to_mm).tolist()},
-                "camera": ideal_camera(project.camera, spec)}
-        atomic_write_json(out_dir / f"{Path(name).stem}.json", side)
+        src = project.scan_path(name)
+        path, side_path = out_dir / f"{Path(src).stem}.tif", out_dir / f"{Path(src).stem}.json"
+        scan = open_scan(src)
+        side = jsonable({"image": name, "frame": path.name, "source_scan": str(src),
+                         "source_fingerprint": scan_fingerprint(src), "sample_type": str(np.dtype(scan.dtype)),
+                         "interior_orientation": {"model": io.model, "rms_um": float(io.rms_um),
+                                                  "pixel_to_mm": np.asarray(io.pixel_to_mm).tolist()},
+                         "camera": ideal_camera(project.camera, spec)})
         frames[name] = path.name
+        # a rerun with the same scan, orientation and frame keeps the frame written before
+        if path.is_file() and side_path.is_file() and json.loads(side_path.read_text()) == side:
+            reused += 1
+            continue
+        resample_frame(scan, io, project.camera, spec, path)
+        atomic_write_json(side_path, side)
         log.info("export frames: %s -> %s (%d x %d px of %.2f um)", name, path.name, spec.cols, spec.rows,
                  spec.pixel_mm * 1e3)
-    return {"path": out_dir.name, "n": len(frames), "frames": frames,
+    return {"path": out_dir.name, "n": len(frames), "frames": frames, "n_reused": reused,
             "summary": f"{len(frames)} frames of {spec.cols} x {spec.rows} px at {spec.pixel_mm * 1e3:.2f} um"
-                       + (", radial distortion removed" if spec.undistort else "")}
+                       + (", radial distortion removed" if spec.undistort else "")
+                       + (f" ({reused} unchanged since the last run)" if reused else "")}
 
 
 # ------------------------------------------------------------------ COLMAP
