@@ -80,6 +80,8 @@ def test_frames_fiducials_at_certificate_positions(exported):
             assert m.status == "ok", (name, m)
             err.append(np.subtract([m.col_px, m.row_px], want[camera.fiducial_ids.index(m.id)]))
     err = np.hypot(*np.array(err).T)
+    print(f"\nframe fiducials vs certificate: {len(err)} marks, RMS {np.sqrt(np.mean(err ** 2)):.4f} px, "
+          f"max {err.max():.4f} px")
     assert len(err) == 4 * len(truth.images)
     assert err.max() <= 0.05, err
 
@@ -105,6 +107,7 @@ def test_frame_with_the_distortion_kept(exported, tmp_path):
             for k, (x, y) in zip(camera.fiducial_ids, camera.fiducials_mm)}
     found = interior_orientation(frame, camera)
     err = [np.hypot(m.col_px - want[m.id][0], m.row_px - want[m.id][1]) for m in found.marks if m.status == "ok"]
+    print(f"\nframe (distortion kept) fiducials vs certificate: max {max(err):.4f} px")
     assert len(err) == 4 and max(err) <= 0.05, err
 
 
@@ -164,6 +167,8 @@ def test_ground_points_project_into_the_frames_where_the_truth_says(exported):
             assert np.abs(got - want_at(np.zeros(2))).mean() < 0.1 * want_at(np.zeros(2)).std()
             shifts.append(np.hypot(*_shift_px(want_at, got)))
     shifts = np.array(shifts)
+    print(f"\nground points, frame picture vs truth: {len(shifts)} points, RMS {np.sqrt(np.mean(shifts ** 2)):.4f} px, "
+          f"max {shifts.max():.4f} px")
     assert len(shifts) == 36
     assert np.sqrt(np.mean(shifts ** 2)) <= 0.05 and shifts.max() <= 0.1, shifts
 
@@ -192,6 +197,7 @@ def test_frame_mapping_against_truth(exported):
         got = scan_to_frame_px(px[ok], io, camera, spec)
         want = _frame_px_of_film(truth, cam, truth.project_film(i, XYZ[ok]))
         err += list(np.hypot(*(got - want).T))
+    print(f"\nground points, export mapping vs truth: {len(err)} points, max {max(err):.4f} px")
     assert len(err) >= 20
     assert max(err) <= 0.1, max(err)
 
@@ -217,12 +223,15 @@ def test_colmap_model_reads_back_with_pycolmap(exported):
             if p.has_point3D():
                 uv = np.asarray(cam.img_from_cam(pose * rec.points3D[p.point3D_id].xyz)).ravel()[:2]
                 errors.append(np.linalg.norm(uv - p.xy))
+    print(f"\ncolmap: {len(rec.images)} images, {n_points} points, {len(errors)} observations, mean "
+          f"reprojection error {np.mean(errors):.4f} px, max {np.max(errors):.3f} px")
     assert len(errors) > 2 * n_points
     assert np.mean(errors) < 0.5, np.mean(errors)
     # the model is in ground metres (levelled on control): the projection centres
     # against the truth, to about the tilts' accuracy times the flying height
     for k, name in enumerate(truth.images):
         d = centres[Path(name).stem + ".tif"] - truth.photos[k].center_m
+        print(f"colmap centre {name} vs truth: {np.linalg.norm(d):.3f} m")
         assert np.linalg.norm(d) < 5.0, (name, d)
 
 
