@@ -325,3 +325,22 @@ def test_gis_without_crs_says_the_coordinates_are_local(tmp_path):
     _, _, geom, fields = pyogrio.raw.read(tmp_path / "gis" / "radtri.gpkg", layer="points")
     assert list(fields[0]) == list(state.adjustment.point_id)
     assert np.array_equal([_wkb_xy(g) for g in geom], state.adjustment.XY_m)
+
+
+def test_an_export_that_cannot_be_written_is_a_reported_failure(tmp_path):
+    """No adjustment (or a broken export) costs the export, never the results: the
+    failure is in the report and the exit status, the rest is written."""
+    from pipeline.batch import RunOptions
+    from pipeline.export import ExportOptions, run_exports
+    from pipeline.report import write_outputs
+    from test_report_html import _state
+
+    state = _state(tmp_path)
+    state.options = RunOptions(out_dir=state.out_dir, export=ExportOptions(kinds=("gis", "colmap")))
+    run_exports(state)          # gis works from the adjustment; colmap needs the oriented strip
+    assert set(state.exports) == {"gis"} and (state.out_dir / "export" / "gis" / "radtri.gpkg").is_file()
+    failed = [p for p in state.failures if p.stage == "export"]
+    assert [p.item for p in failed] == ["colmap"] and "no scan with an interior orientation" in failed[0].reason
+    rep = write_outputs(state)
+    assert rep["exports"]["gis"]["layers"]["points"] == 63 and state.exit_code == 1
+    assert {"stage": "export", "item": "colmap", "reason": failed[0].reason} in rep["failures"]
