@@ -215,7 +215,7 @@ def write_frames(state, spec: FrameSpec, out_dir: Path) -> dict:
     from pipeline.scan import open_scan
 
     project = state.project
-    names = [n for n in (state.segment or project.images) if n in state.ios]
+    names = _frame_images(state)
     frames = {}
     reused = 0
     for name in names:
@@ -503,6 +503,19 @@ def write_gis(state, out_dir: Path, crs: str | None = None) -> dict:
 
 
 # ------------------------------------------------------------------ from the run
+# what each export is made from: frames need only the interior orientations (so
+# ``--only fiducials --export frames`` resamples a folder of scans), COLMAP the
+# oriented strip, the GIS layers the triangulated points
+_NEEDS = {"frames": ("ios", "no scan has an interior orientation"),
+          "colmap": ("strip", "the strip is not oriented"),
+          "gis": ("adjustment", "the strip is not triangulated")}
+
+
+def _frame_images(state) -> list[str]:
+    """The scans to resample: the triangulated strip's, or every oriented scan."""
+    return [n for n in (state.segment or state.project.images) if n in state.ios]
+
+
 def run_exports(state) -> None:
     """The exports the options ask for, into ``OUT/export/<kind>/``; each failure is
     recorded for the report (the results files are written all the same)."""
@@ -512,20 +525,19 @@ def run_exports(state) -> None:
     state.exports = {}
     root = Path(state.out_dir) / "export"
     kinds = [k for k in EXPORTS if k in opts.kinds]
-    if state.adjustment is None:
-        for k in kinds:
-            state.failures.append(Problem("export", k, "not written: the strip was not triangulated"))
-        return
     project = state.project
     spec = None
     for kind in kinds:
+        attr, what = _NEEDS[kind]
+        if not getattr(state, attr, None):
+            state.failures.append(Problem("export", kind, f"not written: {what} (the run stopped before)"))
+            continue
         try:
             if kind in ("frames", "colmap") and spec is None:
-                ios = [state.ios[n] for n in state.segment if n in state.ios]
                 # COLMAP's camera models cannot hold a certificate's distortion table:
                 # with a COLMAP export the frames are made free of distortion.
-                spec = frame_spec(project.camera, ios, opts.frame_pixel_um,
-                                  undistort=opts.frame_undistort or "colmap" in kinds)
+                spec = frame_spec(project.camera, [state.ios[n] for n in _frame_images(state)],
+                                  opts.frame_pixel_um, undistort=opts.frame_undistort or "colmap" in kinds)
             if kind == "frames":
                 state.exports[kind] = write_frames(state, spec, root / "frames")
             elif kind == "colmap":

@@ -340,7 +340,24 @@ def test_an_export_that_cannot_be_written_is_a_reported_failure(tmp_path):
     run_exports(state)          # gis works from the adjustment; colmap needs the oriented strip
     assert set(state.exports) == {"gis"} and (state.out_dir / "export" / "gis" / "radtri.gpkg").is_file()
     failed = [p for p in state.failures if p.stage == "export"]
-    assert [p.item for p in failed] == ["colmap"] and "no scan with an interior orientation" in failed[0].reason
+    assert [p.item for p in failed] == ["colmap"] and "the strip is not oriented" in failed[0].reason
     rep = write_outputs(state)
     assert rep["exports"]["gis"]["layers"]["points"] == 63 and state.exit_code == 1
     assert {"stage": "export", "item": "colmap", "reason": failed[0].reason} in rep["failures"]
+
+
+@pytest.mark.slow
+def test_frames_after_the_fiducial_stage_only(nominal_run, tmp_path):
+    """``--only fiducials --export frames`` resamples the scans (all that frames need);
+    the GIS layers, which need the triangulation, are a reported failure."""
+    out = tmp_path / "out"
+    shutil.copytree(nominal_run.out, out, ignore=shutil.ignore_patterns("export"))
+    rc, so, se, sec = radtri("run", nominal_run.scans, "--out", out, "--only", "fiducials",
+                             "--export", "frames,gis", "--frame-pixel-um", "240")
+    assert rc == 1, se[-3000:]
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["exports"]["frames"]["n"] == 5 and "240.00 um" in rep["exports"]["frames"]["summary"]
+    assert [f["item"] for f in rep["failures"]] == ["gis"]
+    side = json.loads((out / "export" / "frames" / "001.json").read_text())
+    assert side["camera"]["width_px"] == 959 and not side["camera"]["radial_distortion_removed"]   # 230 / 0.24
+    assert not (out / "export" / "gis").exists()
