@@ -324,11 +324,13 @@ def write_colmap(state, spec: FrameSpec, out_dir: Path, frames: dict | None = No
         point2d_idx[sel] = np.arange(len(sel))
         lines.append(" ".join([str(k + 1)] + [_r(v) for v in (*q, *t)]
                               + ["1", frames.get(name, f"{Path(name).stem}.tif")]))
-        lines.append(" ".join(f"{_r(m['obs_px'][i, 0])} {_r(m['obs_px'][i, 1])} {m['obs_point'][i] + 1}" for i in sel))
+        lines.append(" ".join(f"{_r(m['obs_px'][i, 0])} {_r(m['obs_px'][i, 1])} {m['obs_point'][i] + 1}"
+                              for i in sel))
     atomic_write_text(out_dir / "images.txt", "\n".join(lines) + "\n")
     pts = ["# 3D point list with one line of data per point:",
            "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
-           f"# coordinates: {'ground metres (levelled on control)' if m['levelling'] == 'control' else 'the strip model: Z the normal of the terrain plane, unit the first base'}"]
+           "# coordinates: " + ("ground metres (levelled on control)" if m["levelling"] == "control" else
+                                "the strip model (Z the normal of the terrain plane, unit the first base)")]
     order = np.argsort(m["obs_point"], kind="stable")
     starts = np.searchsorted(m["obs_point"][order], np.arange(len(m["XYZ"]) + 1))
     n_points = 0
