@@ -20,9 +20,9 @@ example:
   is the strip order unless --order names another), and optionally control.csv
   and measurements.csv. A folder of such folders is processed folder by folder
   into OUT_DIR/<folder>. OUT_DIR gets report.json, points.csv, tiepoints.csv,
-  report.html and debug/<stage>/ (and export/<kind>/ with --export). A rerun reuses
-  every cached result whose inputs
-  did not change. Exit status 0 when everything was processed, 1 when any scan,
+  report.html and debug/<stage>/ (and export/<kind>/ with --export). A rerun
+  reuses every cached result whose inputs did not change. Exit status 0 when
+  everything was processed, 1 when any scan,
   pair or input row failed (the report says what and why), 2 for a usage error.
 """
 
@@ -56,6 +56,23 @@ def _exports(text: str) -> tuple[str, ...]:
     return kinds
 
 
+def _positive(text: str) -> float:
+    v = float(text)
+    if not v > 0:
+        raise argparse.ArgumentTypeError("must be positive")
+    return v
+
+
+def _crs(text: str) -> str:
+    from pyproj import CRS
+    from pyproj.exceptions import CRSError
+
+    try:
+        return CRS.from_user_input(text).to_string()
+    except CRSError as exc:
+        raise argparse.ArgumentTypeError(f"{text!r} is no coordinate system pyproj knows ({exc})") from None
+
+
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--debug", action="store_true",
                    help="write each stage's debug images into OUT_DIR/debug/<stage>/")
@@ -77,10 +94,10 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                         "frame, with a sidecar of the ideal camera), colmap (a COLMAP text model of the "
                         "strip in the frames' pixels), gis (points, nadir points and footprints as a "
                         "GeoPackage); repeatable or comma-separated")
-    p.add_argument("--crs", metavar="EPSG:NNNN",
+    p.add_argument("--crs", metavar="EPSG:NNNN", type=_crs,
                    help="the coordinate system of control.csv: the GIS layers get it, and GeoJSON "
                         "copies in WGS 84 are written (default: local coordinates, said in the layers)")
-    p.add_argument("--frame-pixel-um", type=float, metavar="UM",
+    p.add_argument("--frame-pixel-um", type=_positive, metavar="UM",
                    help="pixel size of the resampled frames (default: the scans' median pixel size)")
     p.add_argument("--frame-undistort", action="store_true",
                    help="remove the certificate's radial distortion in the frames too (always done "

@@ -303,7 +303,8 @@ def test_export_options_on_the_command_line():
     assert (opts.kinds, opts.crs, opts.frame_pixel_um, opts.frame_undistort) == (
         ("frames", "gis", "colmap"), "EPSG:25832", 20.0, True)
     assert _options(build_parser().parse_args(["run", "s", "--out", "o"])).export is None
-    for bad in (["--export", "shapefile"], ["--crs", "EPSG:4326"]):
+    for bad in (["--export", "shapefile"], ["--crs", "EPSG:4326"], ["--export", "gis", "--crs", "EPSG:0"],
+                ["--export", "frames", "--frame-pixel-um", "-5"]):
         with pytest.raises(SystemExit) as exc:
             main(["run", "s", "--out", "o", *bad])
         assert exc.value.code == 2
