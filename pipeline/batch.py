@@ -74,6 +74,7 @@ class RunOptions:
     seed: int = 0
     progress: str = "auto"            # 'auto' | 'bar' | 'lines' | 'none'
     use_cache: bool = True
+    export: Any = None                # pipeline.export.ExportOptions
 
 
 @dataclass
@@ -102,6 +103,7 @@ class RunState:
     stopped_after: str | None = None
     keys: dict = field(default_factory=dict)             # stage -> cache key(s)
     total_s: float = 0.0
+    exports: dict = field(default_factory=dict)          # kind -> what was written
 
     @property
     def exit_code(self) -> int:
@@ -278,6 +280,9 @@ def run_project(scans_dir: str | Path, options: RunOptions) -> RunState:
         state.timings_s[name] = time.perf_counter() - t0
         if not ok:
             break
+    if options.export:
+        from pipeline.export import run_exports
+        run_exports(state)
     state.cache_counts = cache.counts
     state.total_s = time.perf_counter() - t_start
     report.write_outputs(state)
@@ -613,14 +618,17 @@ def run(path: str | Path, options: RunOptions) -> int:
 
 
 # ------------------------------------------------------------------ demo and render
-FIXTURES = Path(__file__).resolve().parent.parent / "fixtures"
+# Installed from a wheel, the strip is the package data pipeline/fixtures/; in a
+# source checkout it is fixtures/ beside the package (pyproject.toml maps one to the other).
+FIXTURES = (Path(__file__).resolve().parent / "fixtures", Path(__file__).resolve().parent.parent / "fixtures")
 
 
 def bundled_strip() -> tuple[Path, Path | None]:
     """The bundled synthetic strip: its scan folder and its truth.json (or None)."""
-    found = sorted(FIXTURES.glob("*/scans/camera.json")) + sorted(FIXTURES.glob("*/camera.json"))
+    found = [p for d in FIXTURES for p in sorted(d.glob("*/scans/camera.json")) + sorted(d.glob("*/camera.json"))]
     if not found:
-        raise FileNotFoundError(f"no bundled strip under {FIXTURES} (a folder with scans/camera.json)")
+        raise FileNotFoundError(f"no bundled strip under {' or '.join(map(str, FIXTURES))} "
+                                "(a folder with scans/camera.json)")
     scans = found[0].parent
     truth = scans.parent / "truth.json"
     return scans, truth if truth.is_file() else None
