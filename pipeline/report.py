@@ -58,13 +58,19 @@ def _image_entry(state, name: str) -> dict:
     entry: dict[str, Any] = {"name": name}
     io_ = state.ios.get(name)
     failed = [p for p in state.failures if p.item == name]
+    # status: the verdict on the interior orientation (CONTRACT.md): ok / unverified / failed
     if failed:
         entry["status"] = "failed"
         entry["reason"] = "; ".join(p.reason for p in failed)
-    elif state.segment and name not in state.segment:
-        entry["status"] = "not triangulated"
+    elif io_ is not None:
+        entry["status"] = io_.status
     else:
-        entry["status"] = "ok"
+        entry["status"] = "unverified"
+    entry["failures"] = [p.reason for p in failed]
+    entry["warnings"] = list(io_.warnings) if io_ is not None else \
+        ([] if failed else ["no interior orientation was computed"])
+    if state.segment and name not in state.segment:
+        entry["triangulated"] = False
     if name in state.scan_shapes:
         entry["shape_px"] = list(state.scan_shapes[name])
     fids, excluded = {}, {}

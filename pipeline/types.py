@@ -75,6 +75,14 @@ class InteriorOrientation:
     rotation_deg: float = 0.0        # scan's rotation against the nominal frame
     warnings: tuple[str, ...] = ()
     redundancy: int = 0              # 2 * marks used - parameters of the model
+    doubts: tuple[str, ...] = ()     # why the orientation cannot be verified (status 'unverified')
+
+    @property
+    def status(self) -> str:
+        """The traffic-light verdict of the contract: ``'ok'`` (verified) or ``'unverified'``
+        (computed, but ``doubts`` say why it cannot be checked); a refused scan has no
+        InteriorOrientation (``FiducialError``), its status is ``'failed'``."""
+        return "unverified" if self.doubts else "ok"
 
     def px_to_mm(self, px: np.ndarray) -> np.ndarray:
         """Scan pixels ``(N, 2)`` as ``(col, row)`` to photo mm ``(N, 2)`` as ``(x, y)``."""

@@ -173,7 +173,8 @@ def test_scan_without_marks_pair_without_overlap_unreadable_scan(broken_strip_ru
     assert f["005.tif-006.tif"]["stage"] == "tiepoints"
     rep = run.report
     status = {i["name"]: i["status"] for i in rep["images"]}
-    assert status["006.tif"] == "not triangulated" and status["001.tif"] == "failed"
+    assert status["006.tif"] == "ok" and status["001.tif"] == "failed"
+    assert {i["name"]: i.get("triangulated", True) for i in rep["images"]}["006.tif"] is False
     assert rep["strip"]["images"] == ["002.tif", "003.tif", "004.tif", "005.tif"]
     assert all("phi" in i for i in rep["images"] if i["name"] in rep["strip"]["images"])
     assert rep["adjustment"]["sigma0"] > 0 and len(run.csv("points.csv")) > 300

@@ -48,7 +48,7 @@ from pipeline.stages.marks import (POINT_SYMMETRIC, MarkFitError, highpass, mark
 from pipeline.types import FiducialMark, InteriorOrientation
 
 __all__ = ["FiducialError", "interior_orientation", "detect_fiducials",
-           "fit_interior_orientation", "CoarseSolution"]
+           "fit_interior_orientation", "check_plausibility", "file_pixel_size_um", "CoarseSolution"]
 
 # Detection settings (scan-independent; in overview pixels, mm or fractions).
 MIN_SPAN_FRACTION = 0.5        # the mark pattern spans at least this much of the scan
@@ -69,7 +69,15 @@ NOMINAL_TOLERANCE_MM = TOLERANCES_MM[-1]
 MIN_FOUND_FRACTION = 0.6       # fewer marks found than this: wrong camera file, or no marks
 WARN_RMS_PX = 1.0
 MAX_PIXEL_ANISOTROPY = 0.03    # |size_col / size_row - 1| of a credible scan
+MAX_EXTENT_FORMAT = 1.5        # a whole-frame scan is at most this much larger than the format ...
+MIN_EXTENT_FORMAT = 0.9        # ... and covers at least this much of it
+FORMAT_SLACK = 0.03            # the format's corners may lie this far (of the format) off the scan
+MAX_TAG_DISAGREEMENT = 0.03    # pixel size from the marks vs. the file's resolution tag
+MIN_LOOK_ALIKE = 0.5           # correlation of a mark's window with its best look-alike
+MIN_TEMPLATE_SYMMETRY = 0.8    # a template this point-symmetric is centred by symmetry
 REJECT_PX = 3.0                # a mark predicted worse than this by the others is rejected
+# Without a shape hint: the point-symmetric designs, arms upright and diagonal (either polarity).
+NO_HINT_SHAPES = ("cross", "cross@45", "dot", "ring", "circle_cross", "circle_cross@45")
 
 
 class FiducialError(ValueError):
@@ -143,16 +151,24 @@ def interior_orientation(scan: Scan, camera: Camera, model: str = "affine",
         Naming the scan, when the marks cannot be found or identified, the scan is
         turned or mirrored, or the fit is not credible.
     """
-    marks, ctx = _detect(scan, camera)
+    try:
+        marks, ctx = _detect(scan, camera)
+    except FiducialError as exc:
+        if debug_dir is not None:
+            _draw_debug(Path(debug_dir), scan, camera, [], None, {"overview": _debug_overview(scan)},
+                        verdict=("failed", [str(exc)]))
+        raise
     try:
         io = fit_interior_orientation(scan.name, marks, camera, model=model)
-    except FiducialError:
+        io = dataclasses.replace(io, warnings=tuple(ctx.get("warnings", ())) + io.warnings)
+        io = check_plausibility(scan, camera, io, ctx.get("look_alike", {}))
+    except FiducialError as exc:
         if debug_dir is not None:
-            _draw_debug(Path(debug_dir), scan, camera, marks, None, ctx)
+            _draw_debug(Path(debug_dir), scan, camera, marks, None, ctx, verdict=("failed", [str(exc)]))
         raise
-    io = dataclasses.replace(io, warnings=tuple(ctx.get("warnings", ())) + io.warnings)
     if debug_dir is not None:
-        _draw_debug(Path(debug_dir), scan, camera, list(io.marks), io, ctx)
+        _draw_debug(Path(debug_dir), scan, camera, list(io.marks), io, ctx,
+                    verdict=(io.status, list(io.doubts)))
     return io
 
 
@@ -229,6 +245,7 @@ def fit_interior_orientation(image_name: str, marks: list[FiducialMark], camera:
         raise FiducialError(f"{image_name}: only {len(ok)} of {len(marks)} fiducial marks of camera "
                             f"{camera.name!r} found (missing: {', '.join(missing)}): wrong camera file, "
                             "or the marks are not visible")
+    doubts: list[str] = []
     used_model = _usable_model(model, len(ok))
     if used_model != model:
         warnings.append(f"{model} needs {PLANE_MODELS[model]} marks, {len(ok)} found: fitted {used_model}")
@@ -266,7 +283,8 @@ def fit_interior_orientation(image_name: str, marks: list[FiducialMark], camera:
         sigma0_um = float(np.sqrt((r_ok ** 2).sum() / redundancy))
     else:
         sigma0_um = float("nan")
-        warnings.append(f"{len(ok)} marks for a {used_model} fit: no redundancy, sigma0 undefined")
+        doubts.append(f"{len(ok)} marks for a {used_model} fit: no redundancy, the marks cannot "
+                      "check each other (sigma0 undefined)")
     centre = px[ok].mean(axis=0)
     pix_um = _pixel_sizes_um(H, centre)
     J = _linear_part(H, centre)
@@ -284,11 +302,12 @@ def fit_interior_orientation(image_name: str, marks: list[FiducialMark], camera:
                             f"{100 * aniso:+.1f} %: not a credible scan of camera {camera.name!r} "
                             "(wrong camera file?)")
     if rms_px > WARN_RMS_PX:
-        warnings.append(f"RMS residual {rms_um:.1f} um ({rms_px:.2f} px) is large: the certificate's "
-                        "mark positions may be nominal only, or marks are damaged")
+        doubts.append(f"RMS residual {rms_um:.1f} um ({rms_px:.2f} px) is large: the certificate's "
+                      "mark positions may be nominal only, or marks are damaged or not marks")
     for m in marks:
         if m.status != "ok":
-            warnings.append(f"mark {m.id} {m.status}: {m.reason}")
+            doubts.append(f"mark {m.id} {m.status}: {m.reason}")
+    warnings += doubts
     # Rotation of the film in the scan: mm -> px is diag(1,-1) R(theta) D / pixel.
     A = np.linalg.inv(J)
     M = np.diag([1.0, -1.0]) @ A
@@ -296,7 +315,8 @@ def fit_interior_orientation(image_name: str, marks: list[FiducialMark], camera:
     return InteriorOrientation(
         image=image_name, model=used_model, pixel_to_mm=H, marks=tuple(marks), rms_um=rms_um,
         sigma0_um=sigma0_um, pixel_size_um=(float(pix_um[0]), float(pix_um[1])),
-        rotation_deg=rotation_deg, warnings=tuple(warnings), redundancy=redundancy)
+        rotation_deg=rotation_deg, warnings=tuple(warnings), redundancy=redundancy,
+        doubts=tuple(doubts))
 
 
 def _usable_model(model: str, n: int) -> str:
@@ -329,6 +349,194 @@ def _pixel_sizes_um(H: np.ndarray, at_px: np.ndarray) -> np.ndarray:
     return 1e3 * np.hypot(J[0], J[1])
 
 
+# ------------------------------------------------------------------ plausibility (the verdict)
+def check_plausibility(scan: Scan, camera: Camera, io: InteriorOrientation,
+                       look_alike: dict | None = None) -> InteriorOrientation:
+    """The verdict on a fitted interior orientation: refuse it, doubt it, or let it stand.
+
+    A fit on the wrong points (scene detail taken for marks, the wrong camera file)
+    can have small residuals; what it cannot fake is the physical size of the scan
+    and the appearance of the marks. So:
+
+    * the scan shows the whole frame (the contract): the extent implied by the
+      pixel size must hold the format and not be absurdly larger
+      (:data:`MAX_EXTENT_FORMAT` times the format: refused); the format's corners
+      must lie on the scan (else a doubt);
+    * a resolution tag in the file (TIFF XResolution, JPEG JFIF density, PNG pHYs)
+      must agree with the pixel size within :data:`MAX_TAG_DISAGREEMENT`
+      (else a doubt; the common 72 and 96 dpi software defaults are ignored);
+    * the marks of one camera look alike: every mark used must have a look-alike
+      among the others (``look_alike``: mark id -> best correlation of its window
+      with another's, turned or mirrored, :func:`_look_alike`); when fewer than half
+      of them have one, the scan is refused.
+
+    Returns ``io`` with more ``doubts`` (and ``warnings``); raises
+    :class:`FiducialError` with the reason when the scan is refused.
+    """
+    doubts, notes = [], []
+    pix = np.asarray(io.pixel_size_um, float)
+    rows, cols = scan.shape
+    extent_mm = np.array([cols * pix[0], rows * pix[1]]) * 1e-3
+    fmt = np.asarray(camera.format_mm, float)
+    if extent_mm.max() > MAX_EXTENT_FORMAT * fmt.max():
+        raise FiducialError(
+            f"{scan.name}: refused: the marks imply {pix[0]:.1f} x {pix[1]:.1f} um pixels, so the scan of "
+            f"{cols} x {rows} px would be {extent_mm[0]:.0f} x {extent_mm[1]:.0f} mm for a format of "
+            f"{fmt[0]:.0f} x {fmt[1]:.0f} mm: the points found are not the marks of camera {camera.name!r} "
+            "(scene detail, or the wrong camera file)")
+    if extent_mm.min() < MIN_EXTENT_FORMAT * fmt.min():
+        raise FiducialError(
+            f"{scan.name}: refused: at {pix[0]:.1f} x {pix[1]:.1f} um per pixel the scan covers only "
+            f"{extent_mm[0]:.0f} x {extent_mm[1]:.0f} mm of a {fmt[0]:.0f} x {fmt[1]:.0f} mm format: not a "
+            "whole frame, or the points found are not the marks (wrong camera file?)")
+    half = 0.5 * fmt
+    corners_px = io.mm_to_px(np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * half)
+    slack = FORMAT_SLACK * fmt.max() * 1e3 / pix.mean()
+    outside = (corners_px < -slack).any(axis=1) | (corners_px[:, 0] > cols - 1 + slack) | \
+        (corners_px[:, 1] > rows - 1 + slack)
+    if outside.any():
+        doubts.append(f"{int(outside.sum())} corner(s) of the {fmt[0]:.0f} x {fmt[1]:.0f} mm format fall "
+                      "outside the scan: not the whole frame, or not the marks")
+    tag = file_pixel_size_um(scan.path)
+    if tag is not None:
+        tag_um, what = tag
+        dev = pix / np.asarray(tag_um) - 1.0
+        if what.endswith("(a software default)"):
+            notes.append(f"the file's resolution tag {what} is ignored")
+        elif np.abs(dev).max() > MAX_TAG_DISAGREEMENT:
+            doubts.append(f"the file says {tag_um[0]:.2f} x {tag_um[1]:.2f} um per pixel ({what}), the marks "
+                          f"{pix[0]:.2f} x {pix[1]:.2f} um ({100 * dev[np.argmax(np.abs(dev))]:+.1f} %): "
+                          "the file was resampled, or the points found are not the marks")
+        else:
+            notes.append(f"pixel size agrees with the file's resolution tag {what} ({100 * np.abs(dev).max():.2f} %)")
+    if look_alike:
+        used = [m.id for m in io.marks if m.status == "ok" and m.id in look_alike]
+        alike = [k for k in used if look_alike[k] >= MIN_LOOK_ALIKE]
+        if used and len(alike) < max(2, math.ceil(0.5 * len(used))):
+            best = max(look_alike[k] for k in used)
+            raise FiducialError(
+                f"{scan.name}: refused: the {len(used)} marks found do not look alike (best correlation of "
+                f"one mark's window with another's {best:.2f}, {MIN_LOOK_ALIKE} needed): they are not "
+                f"fiducial marks of camera {camera.name!r} (scene detail, no marks on this scan, "
+                "or the wrong camera file)")
+        for k in used:
+            if look_alike[k] < MIN_LOOK_ALIKE:
+                doubts.append(f"mark {k} does not look like any other mark (best correlation "
+                              f"{look_alike[k]:.2f}): damaged, or not a mark")
+    return dataclasses.replace(io, doubts=io.doubts + tuple(doubts),
+                               warnings=io.warnings + tuple(doubts) + tuple(notes))
+
+
+_DEFAULT_DPI = (72.0, 96.0)
+
+
+def file_pixel_size_um(path: Path) -> tuple[tuple[float, float], str] | None:
+    """The pixel size a scan file declares, ``((um_col, um_row), description)``, or None.
+
+    TIFF ``XResolution``/``YResolution`` with ``ResolutionUnit`` inch or cm; JPEG
+    JFIF density (units dots per inch or cm); PNG ``pHYs`` (pixels per metre). Tags
+    that give an aspect ratio only are None; 72 and 96 dpi, which software writes
+    when it knows nothing, are returned with ``'(a software default)'`` in the text.
+    """
+    path = Path(path)
+    try:
+        suffix = path.suffix.lower()
+        if suffix in (".tif", ".tiff"):
+            per_unit, unit = _tiff_resolution(path)
+        elif suffix in (".jpg", ".jpeg"):
+            per_unit, unit = _jfif_density(path)
+        elif suffix == ".png":
+            per_unit, unit = _png_phys(path)
+        else:
+            return None
+    except (OSError, ValueError, KeyError, IndexError):
+        return None
+    if per_unit is None or unit not in ("inch", "cm", "m") or min(per_unit) <= 0:
+        return None
+    mm = {"inch": 25.4, "cm": 10.0, "m": 1000.0}[unit]
+    um = (1e3 * mm / per_unit[0], 1e3 * mm / per_unit[1])
+    dpi = [25.4 / (u * 1e-3) for u in um]
+    text = f"{per_unit[0]:g} x {per_unit[1]:g} per {unit}"
+    if all(any(abs(d - k) < 0.5 for k in _DEFAULT_DPI) for d in dpi):
+        text += " (a software default)"
+    return um, text
+
+
+def _tiff_resolution(path: Path):
+    import tifffile
+    with tifffile.TiffFile(path) as tif:
+        tags = tif.pages[0].tags
+        if "XResolution" not in tags or "YResolution" not in tags:
+            return None, None
+        def value(tag):
+            v = tags[tag].value
+            return v[0] / v[1] if isinstance(v, tuple) else float(v)
+        unit = int(tags["ResolutionUnit"].value) if "ResolutionUnit" in tags else 2
+        return (value("XResolution"), value("YResolution")), {2: "inch", 3: "cm"}.get(unit)
+
+
+def _jfif_density(path: Path):
+    with open(path, "rb") as fh:
+        head = fh.read(64 * 1024)
+    at = head.find(b"JFIF\x00")
+    if head[:2] != b"\xff\xd8" or at < 0 or at + 12 > len(head):
+        return None, None
+    unit = head[at + 7]
+    x = int.from_bytes(head[at + 8:at + 10], "big")
+    y = int.from_bytes(head[at + 10:at + 12], "big")
+    return (float(x), float(y)), {1: "inch", 2: "cm"}.get(unit)
+
+
+def _png_phys(path: Path):
+    with open(path, "rb") as fh:
+        if fh.read(8) != b"\x89PNG\r\n\x1a\n":
+            return None, None
+        while True:
+            head = fh.read(8)
+            if len(head) < 8:
+                return None, None
+            n, kind = int.from_bytes(head[:4], "big"), head[4:]
+            if kind == b"pHYs":
+                d = fh.read(9)
+                return (float(int.from_bytes(d[:4], "big")), float(int.from_bytes(d[4:8], "big"))), \
+                    ("m" if d[8] == 1 else None)
+            if kind in (b"IDAT", b"IEND"):
+                return None, None
+            fh.seek(n + 4, 1)
+
+
+def _look_alike(scan: Scan, marks: list[FiducialMark], size_px: float) -> dict:
+    """Per found mark, the best correlation of its window with another mark's window.
+
+    The windows (about 1.5 mark sizes, centred on the fitted centres, high-passed so
+    that an exposure gradient does not count) are compared with every other one and
+    its seven turns and mirrorings: the marks of one camera are copies of one or two
+    designs, each turned to its own place (a notch points outwards, diagonal arms
+    point at the corner). Scene detail does not look like other scene detail.
+    """
+    half = int(math.ceil(0.75 * size_px)) + 2
+    found = [m for m in marks if m.status == "ok" and math.isfinite(m.col_px)]
+    if len(found) < 2:
+        return {}
+    yy, xx = np.mgrid[-half:half + 1, -half:half + 1]
+    disc = np.hypot(xx, yy) <= half
+    wins = []
+    for w in _mark_windows(scan, found, 2 * half):
+        hp = highpass(w, max(1.5, 0.5 * size_px))[half:3 * half + 1, half:3 * half + 1]
+        v = np.where(disc, hp - hp[disc].mean(), 0.0)
+        nrm = float(np.sqrt((v ** 2).sum()))
+        wins.append(v / nrm if nrm > 0 else v)
+    variants = [lambda w, k=k, f=f: np.rot90(w[:, ::-1] if f else w, k) for k in range(4) for f in (0, 1)]
+    out = {}
+    for i, m in enumerate(found):
+        best = -1.0
+        for j in range(len(found)):
+            if j != i:
+                best = max(best, max(float((wins[i] * T(wins[j])).sum()) for T in variants))
+        out[m.id] = best
+    return out
+
+
 # ------------------------------------------------------------------ detection
 def _detect(scan: Scan, camera: Camera) -> tuple[list[FiducialMark], dict]:
     ctx: dict = {"warnings": []}
@@ -345,16 +553,124 @@ def _detect(scan: Scan, camera: Camera) -> tuple[list[FiducialMark], dict]:
     elif camera.mark_shape:
         shapes = [camera.mark_shape]
     else:
-        shapes = ["template"] if camera.mark_template else list(POINT_SYMMETRIC)
-    best = None
+        shapes = ["template"] if camera.mark_template else list(NO_HINT_SHAPES)
+    coarse = []
     for shape in shapes:
         sol, per_orientation = _coarse(ov, camera, shape, mark_mm, s_lo / k, s_hi / k, level)
-        if sol is not None and (best is None or _better(sol, best)):
-            best, best_orient = sol, per_orientation
-    if best is None:
+        if sol is not None:
+            coarse.append((sol, per_orientation))
+    if not coarse:
         raise FiducialError(f"{scan.name}: no fiducial marks of camera {camera.name!r} found "
                             f"(no {len(camera.fiducial_ids)}-mark pattern of {'/'.join(map(str, shapes))} "
                             "marks at any plausible scale): no marks in this scan, or the wrong camera file")
+    # Each shape's consensus is measured at full resolution; the one whose marks are found,
+    # look alike and agree best wins (a dot template also fits a blob of the scene).
+    coarse.sort(key=lambda c: (len(c[0].found), c[0].score), reverse=True)
+    n_top = len(coarse[0][0].found)
+    best, first_error = None, None
+    for sol, per_orientation in coarse:
+        if len(sol.found) < n_top - 1:
+            continue
+        try:
+            warnings = _check_orientation(scan, camera, sol, per_orientation)
+        except FiducialError as exc:
+            first_error = first_error or exc
+            continue
+        predicted: dict = {}
+        marks = [_fine(scan, camera, sol, fid, mm_xy, mark_mm, predicted)
+                 for fid, mm_xy in zip(camera.fiducial_ids, camera.fiducials_mm)]
+        look = _look_alike(scan, marks, mark_mm * sol.px_per_mm)
+        marks = _relearn_missing(scan, camera, sol, marks, look, mark_mm, predicted)
+        look = _look_alike(scan, marks, mark_mm * sol.px_per_mm)
+        key = _fine_quality(marks, look)
+        if best is None or key > best[0]:
+            best = (key, sol, marks, look, predicted, warnings)
+    if best is None:
+        raise first_error
+    _, sol, marks, look, predicted, warnings = best
+    ctx["warnings"] += warnings
+    ctx.update(coarse=sol, mark_px=mark_mm * sol.px_per_mm, predicted_px=predicted, look_alike=look)
+    return marks, ctx
+
+
+def _relearn_missing(scan: Scan, camera: Camera, sol: CoarseSolution, marks: list[FiducialMark],
+                     look: dict, mark_mm: float, predicted: dict) -> list[FiducialMark]:
+    """Marks not found with the shape's template, searched again with a template learnt from
+    the marks that were found and look alike (the marks of one camera are copies of one design)."""
+    if all(m.status == "ok" for m in marks):
+        return marks
+    size_px = mark_mm * sol.px_per_mm
+    tpl = _learnt_template(scan, [m for m in marks if m.status == "ok" and look.get(m.id, 0) >= MIN_LOOK_ALIKE],
+                           size_px)
+    if tpl is None:
+        return marks
+    mm_of = dict(zip(camera.fiducial_ids, camera.fiducials_mm))
+    out = []
+    for m in marks:
+        if m.status != "ok":
+            again = _fine(scan, camera, sol, m.id, mm_of[m.id], mark_mm, predicted, learnt=tpl)
+            m = again if again.status == "ok" else m
+        out.append(m)
+    return out
+
+
+def _mark_windows(scan: Scan, marks: list[FiducialMark], half: int) -> list[np.ndarray]:
+    """Windows of ``2 half + 1`` pixels centred (sub-pixel) on each mark's fitted centre."""
+    out = []
+    for m in marks:
+        c, r = int(round(m.col_px)), int(round(m.row_px))
+        big = scan.read_window(r - 2 * half, c - 2 * half, 4 * half + 1, 4 * half + 1).astype(np.float32)
+        big = np.where(np.isfinite(big), big, np.nanmedian(big) if np.isfinite(big).any() else 0.0)
+        shift = np.float32([[1, 0, -(m.col_px - c)], [0, 1, -(m.row_px - r)]])
+        big = cv2.warpAffine(big, shift, big.shape[::-1], flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        out.append(big[half:3 * half + 1, half:3 * half + 1])
+    return out
+
+
+def _learnt_template(scan: Scan, marks: list[FiducialMark], size_px: float) -> np.ndarray | None:
+    """The mean of the found marks' windows (each scaled to 0..1, the mark's polarity kept),
+    about 1.7 mark sizes wide like a rendered template; None with fewer than two marks."""
+    if len(marks) < 2:
+        return None
+    half = int(math.ceil(0.85 * size_px)) + 1
+    wins = []
+    for w in _mark_windows(scan, marks, half):
+        lo, hi = np.percentile(w, [2, 98])
+        if hi <= lo:
+            continue
+        wins.append(np.clip((w - lo) / (hi - lo), 0, 1))
+    if len(wins) < 2:
+        return None
+    return np.mean(wins, axis=0).astype(np.float32)
+
+
+def _template_symmetry(tpl: np.ndarray) -> float:
+    """Correlation of a template with itself turned by 180 degrees about its central pixel."""
+    a = np.asarray(tpl, np.float64)
+    a = a - a.mean()
+    b = a[::-1, ::-1]
+    den = math.sqrt(float((a * a).sum() * (b * b).sum()))
+    return float((a * b).sum() / den) if den > 0 else 0.0
+
+
+def _template_cover(tpl: np.ndarray) -> np.ndarray:
+    """Where a template image shows the mark (0..1): far from its background level, either polarity."""
+    t = np.asarray(tpl, np.float32)
+    bg = float(np.median(t))
+    dev = np.abs(t - bg)
+    return np.clip(dev / max(float(np.percentile(dev, 99)), 1e-6) * 2.0 - 0.5, 0, 1).astype(np.float32)
+
+
+def _fine_quality(marks: list[FiducialMark], look: dict) -> tuple:
+    """How good a set of marks found at full resolution is: marks found that have a
+    look-alike, then marks found, then their mean look-alike correlation."""
+    ok = [m.id for m in marks if m.status == "ok"]
+    alike = [look.get(k, 0.0) for k in ok]
+    return (sum(a >= MIN_LOOK_ALIKE for a in alike), len(ok), float(np.mean(alike)) if alike else 0.0)
+
+
+def _check_orientation(scan: Scan, camera: Camera, best: CoarseSolution, best_orient: dict) -> list[str]:
+    """Refuse a scan that is turned or mirrored (when the pattern tells); warnings otherwise."""
     n_nominal = len(best.found)
     rival = [(name, len(s.found)) for name, s in best_orient.items()
              if name != "nominal" and s is not None and len(s.found) > n_nominal]
@@ -374,14 +690,9 @@ def _detect(scan: Scan, camera: Camera) -> tuple[list[FiducialMark], dict]:
     symmetric = [name for name, s in best_orient.items()
                  if name != "nominal" and s is not None and len(s.found) == n_nominal]
     if symmetric:
-        ctx["warnings"].append(f"the mark pattern looks the same turned or mirrored {len(symmetric)} ways: "
-                               "a turned or mirrored scan cannot be told; nominal orientation assumed")
-    ctx["coarse"] = best
-    ctx["mark_px"] = mark_mm * best.px_per_mm
-    ctx["predicted_px"] = {}
-    marks = [_fine(scan, camera, best, fid, mm_xy, mark_mm, ctx["predicted_px"])
-             for fid, mm_xy in zip(camera.fiducial_ids, camera.fiducials_mm)]
-    return marks, ctx
+        return [f"the mark pattern looks the same turned or mirrored {len(symmetric)} ways: "
+                "a turned or mirrored scan cannot be told; nominal orientation assumed"]
+    return []
 
 
 def _better(a: CoarseSolution, b: CoarseSolution) -> bool:
@@ -436,7 +747,7 @@ def _coarse_templates(shape: str, camera: Camera, size_px: float, line_px: float
         return [(*_render(shape, size_px, o), o, 0) for o in dirs]
     if shape == "template":
         return [(_template_image(camera, size_px), None, None, 0)]
-    return [(render_mark(shape, size_px, line_px=line_px), None, None, 0)]
+    return [(render_mark(_base(shape), size_px, line_px=line_px, angle_deg=_arms_deg(shape)), None, None, 0)]
 
 
 def _template_image(camera: Camera, size_px: float) -> np.ndarray:
@@ -456,7 +767,7 @@ def _candidates(ov_hp: np.ndarray, tpl: np.ndarray, hp_px: float, mask=None) -> 
     peak = (score >= cv2.dilate(score, np.ones((size, size), np.uint8))) & (score >= MIN_COARSE_SCORE)
     r, c = np.nonzero(peak)
     s = score[r, c]
-    order = np.argsort(-s)[:MAX_CANDIDATES]
+    order = np.argsort(-s)[:4 * MAX_CANDIDATES]   # scene detail can outscore a faint mark
     return np.column_stack([c[order], r[order], s[order]]).astype(float)
 
 
@@ -490,7 +801,7 @@ def _coarse(ov: np.ndarray, camera: Camera, shape: str, mark_mm: float, s_lo: fl
             found.append(np.column_stack([c, np.full(len(c), s), np.full(len(c), angle),
                                           np.full(len(c), variant)]))
         c = _nms(np.vstack(found), radius=0.4 * size_px)   # per orientation
-        if shape in POINT_SYMMETRIC:
+        if _base(shape) in POINT_SYMMETRIC:
             sym = np.array([_patch_symmetry(ov, v[0], v[1], 0.55 * size_px) for v in c])
             c = c[sym >= MIN_CANDIDATE_SYMMETRY] if len(c) else c
         # The best few where each mark can lie at this scale (the whole pattern inside the scan).
@@ -566,18 +877,32 @@ def _mark_regions(q: np.ndarray, s: float, shape: tuple[int, int], size_px: floa
 
 
 def _patch_symmetry(ov: np.ndarray, col: float, row: float, radius: float) -> float:
-    """Correlation of a patch with itself turned by 180 degrees (1 for a cross, -1 for an edge)."""
+    """Correlation of a patch with itself turned by 180 degrees (1 for a cross, -1 for an edge).
+
+    The best of the centres within half a pixel of ``(col, row)`` (a turn about a pixel
+    or about a pixel corner): a candidate's integer position may be half a pixel off,
+    which is a whole line width for the thin lines of a small mark.
+    """
     h = max(2, int(round(radius)))
-    c, r = int(col), int(row)
-    if r - h < 0 or c - h < 0 or r + h >= ov.shape[0] or c + h >= ov.shape[1]:
+    c, r = int(round(col)), int(round(row))
+    if r - h - 1 < 0 or c - h - 1 < 0 or r + h + 1 >= ov.shape[0] or c + h + 1 >= ov.shape[1]:
         return 0.0
-    p = ov[r - h:r + h + 1, c - h:c + h + 1].astype(np.float64)
-    if not np.isfinite(p).all():
+    big = ov[r - h - 1:r + h + 2, c - h - 1:c + h + 2].astype(np.float64)
+    if not np.isfinite(big).all():
         return 0.0
-    a = p - p.mean()
-    b = a[::-1, ::-1]
-    den = math.sqrt(float((a * a).sum() * (b * b).sum()))
-    return float((a * b).sum() / den) if den > 0 else 0.0
+    best = -1.0
+    n = 2 * h + 1
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            # centre at (h + 1 + dc / 2, h + 1 + dr / 2) of ``big``: a patch of n or n + 1 pixels
+            r0, c0 = 1 + min(dr, 0), 1 + min(dc, 0)
+            p = big[r0:r0 + n + abs(dr), c0:c0 + n + abs(dc)]
+            a = p - p.mean()
+            b = a[::-1, ::-1]
+            den = math.sqrt(float((a * a).sum() * (b * b).sum()))
+            if den > 0:
+                best = max(best, float((a * b).sum() / den))
+    return best if best > -1.0 else 0.0
 
 
 def _nms(c: np.ndarray, radius: float) -> np.ndarray:
@@ -697,8 +1022,11 @@ def _similarity(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 
 # ------------------------------------------------------------------ fine
 def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.ndarray,
-          mark_mm: float, predicted: dict) -> FiducialMark:
-    """One mark at full resolution, in a window around its coarse position."""
+          mark_mm: float, predicted: dict, learnt: np.ndarray | None = None) -> FiducialMark:
+    """One mark at full resolution, in a window around its coarse position.
+
+    ``learnt``: a template of the mark learnt from this scan's other marks
+    (:func:`_learnt_template`), used instead of the shape's."""
     k = 2 ** sol.level
     s_full = sol.px_per_mm
     size_px = mark_mm * s_full
@@ -716,10 +1044,16 @@ def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.n
     shape = sol.shape
     outward = _outward_px(xy_mm, A_full)
     mask = None
-    if shape == "notch_edge":
+    if shape == "notch_edge" and learnt is None:
         return _fine_edge_notch(scan, fid, start, outward, size_px, search, how)
-    if shape == "template":
+    symmetric = _base(shape) in POINT_SYMMETRIC
+    if learnt is not None:
+        tpl, how = learnt, how + " (template learnt from the other marks)"
+        symmetric = _template_symmetry(tpl) >= MIN_TEMPLATE_SYMMETRY
+    elif shape == "template":
         tpl = _template_image(camera, size_px)
+        # A point-symmetric template: the centre by symmetry, not where the template was cut.
+        symmetric = _template_symmetry(tpl) >= MIN_TEMPLATE_SYMMETRY
     else:
         tpl, mask = _render(shape, size_px, outward)
     half = tpl.shape[0] // 2
@@ -735,10 +1069,11 @@ def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.n
     if score < (MIN_FINE_SCORE_IDENTIFIED if fid in sol.found else MIN_FINE_SCORE):
         return _missing(fid, start, f"{how}: no mark there (correlation {score:.2f})")
     try:
-        if shape in POINT_SYMMETRIC:
+        if symmetric:
             radius = 0.5 * size_px * 1.15 + 2.0
-            support = mark_support(tpl, max(2.0, 0.08 * size_px))
-            loc = refine_point_symmetry(win, (col, row), radius, support=support, coverage=tpl)
+            cover = tpl if _base(shape) in POINT_SYMMETRIC and learnt is None else _template_cover(tpl)
+            support = mark_support(cover, max(2.0, 0.08 * size_px))
+            loc = refine_point_symmetry(win, (col, row), radius, support=support, coverage=cover)
             quality = loc.score
             if quality < MIN_SYMMETRY:
                 return _missing(fid, start, f"{how}: the mark is not symmetric (score {quality:.2f}): damaged?")
@@ -748,7 +1083,7 @@ def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.n
         return _missing(fid, start, f"{how}: sub-pixel fit failed ({exc})")
     moved = math.hypot(loc.col_px - col, loc.row_px - row)
     if moved > max(2.0, 0.25 * size_px):
-        if shape in POINT_SYMMETRIC:
+        if symmetric:
             return _missing(fid, start, f"{how}: sub-pixel fit moved {moved:.1f} px")
         # The mark is not quite the template's shape: keep the correlation peak.
         col, row, _ = _peak_subpixel(score_map)
@@ -769,7 +1104,16 @@ def _highpass_px(size_px: float, shape: str | None = None) -> float:
 
 def _render(shape: str, size_px: float, outward):
     """(template, mask or None) of a mark at full scale."""
-    return render_mark(shape, size_px, outward=outward), None
+    return render_mark(_base(shape), size_px, outward=outward, angle_deg=_arms_deg(shape)), None
+
+
+def _base(shape: str | None) -> str | None:
+    """``'cross@45'`` (a cross turned by 45 degrees) -> ``'cross'``."""
+    return shape.split("@")[0] if shape else shape
+
+
+def _arms_deg(shape: str | None) -> float:
+    return float(shape.split("@")[1]) if shape and "@" in shape else 0.0
 
 
 # ------------------------------------------------------------------ notches cut into the frame's edge
@@ -898,12 +1242,21 @@ def _missing(fid: str, at_px: np.ndarray, reason: str) -> FiducialMark:
 
 
 # ------------------------------------------------------------------ debug image
+def _debug_overview(scan: Scan) -> np.ndarray:
+    level = scan.level_for(1024)
+    return scan.overview(level) if level > 0 else scan.read_window(0, 0, scan.shape[0], scan.shape[1])
+
+
+_VERDICT_COLOURS = {"ok": (0, 200, 0), "unverified": (0, 190, 255), "failed": (0, 0, 255)}
+
+
 def _draw_debug(out_dir: Path, scan: Scan, camera: Camera, marks: list[FiducialMark],
-                io: InteriorOrientation | None, ctx: dict) -> Path:
-    """Overview with every mark (id, status) beside a chip of each mark with its residual vector."""
+                io: InteriorOrientation | None, ctx: dict, verdict: tuple[str, list] = ("ok", [])) -> Path:
+    """Overview with every mark (id, status) beside a chip of each mark with its residual vector;
+    a banner on top gives the verdict (green ok, amber unverified, red failed) and its reasons."""
     out_dir.mkdir(parents=True, exist_ok=True)
     ov = ctx["overview"]
-    k = 2 ** ctx["level"]
+    k = 2 ** ctx.get("level", round(math.log2(max(1.0, scan.shape[0] / ov.shape[0]))))
     view_scale = min(1.0, 900.0 / max(ov.shape))
     ov8 = cv2.resize(to_uint8(ov), None, fx=view_scale, fy=view_scale, interpolation=cv2.INTER_AREA)
     canvas = cv2.cvtColor(ov8, cv2.COLOR_GRAY2BGR)
@@ -939,9 +1292,30 @@ def _draw_debug(out_dir: Path, scan: Scan, camera: Camera, marks: list[FiducialM
         h = max(canvas.shape[0], strip.shape[0])
         pad = lambda im: np.vstack([im, np.zeros((h - im.shape[0], im.shape[1], 3), np.uint8)])
         canvas = np.hstack([pad(canvas), pad(strip)])
+    canvas = np.vstack([_verdict_banner(canvas.shape[1], *verdict), canvas])
     path = out_dir / f"{Path(scan.name).stem}_fiducials.png"
     cv2.imwrite(str(path), canvas)
     return path
+
+
+def _verdict_banner(width: int, status: str, reasons: list) -> np.ndarray:
+    """The verdict in its colour, then one line per reason (wrapped to the image's width)."""
+    width = max(width, 400)
+    per_line = max(20, (width - 16) // 7)
+    lines = []
+    for r in reasons:
+        r = str(r)
+        lines += [r[i:i + per_line] for i in range(0, len(r), per_line)] or [""]
+    lines = lines[:12]
+    banner = np.full((34 + 16 * len(lines), width, 3), 30, np.uint8)
+    colour = _VERDICT_COLOURS.get(status, (255, 255, 255))
+    word = {"ok": "VERIFIED (ok)", "unverified": "UNVERIFIED", "failed": "REFUSED (failed)"}.get(status, status)
+    cv2.rectangle(banner, (0, 0), (width - 1, 27), colour, -1)
+    cv2.putText(banner, f"interior orientation: {word}", (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.6,
+                (0, 0, 0), 2, cv2.LINE_AA)
+    for i, line in enumerate(lines):
+        cv2.putText(banner, line, (8, 44 + 16 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1, cv2.LINE_AA)
+    return banner
 
 
 def _residual_gain(marks, io, ctx, side: int = 220) -> float:

@@ -75,7 +75,7 @@ class MarkLocation:
 # ------------------------------------------------------------------ templates
 def render_mark(shape: str, size_px: float, line_px: float | None = None,
                 outward: tuple[float, float] = (0.0, -1.0), supersample: int = 5,
-                margin: float = 0.35, half: str = "both") -> np.ndarray:
+                margin: float = 0.35, half: str = "both", angle_deg: float = 0.0) -> np.ndarray:
     """An anti-aliased template of a mark, 1 on the mark and 0 on the background.
 
     Parameters
@@ -95,6 +95,8 @@ def render_mark(shape: str, size_px: float, line_px: float | None = None,
     half : {'both', 'left', 'right'}
         Notches only: an isosceles notch (sides at 1:2), or a right-angled one
         that has its square side on the left or the right (looking outwards).
+    angle_deg : float
+        The design turned about its centre (45: a cross with diagonal arms, an X).
 
     Returns
     -------
@@ -111,6 +113,9 @@ def render_mark(shape: str, size_px: float, line_px: float | None = None,
     # Sub-sample coordinates about the central pixel, in pixels.
     s = (np.arange(n * k) - (n * k - 1) / 2.0) / k
     x, y = np.meshgrid(s, s)          # x = col offset, y = row offset (down)
+    if angle_deg:
+        a = math.radians(angle_deg)
+        x, y = x * math.cos(a) + y * math.sin(a), -x * math.sin(a) + y * math.cos(a)
     w = max(1.0, line_px if line_px is not None else _LINE_FRACTION * size_px)
     r = np.hypot(x, y)
     R = size_px / 2.0

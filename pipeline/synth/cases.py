@@ -52,6 +52,15 @@ class StripCase:
     camera_fiducial_error_mm: float = 0.0    # >0: camera.json gets nominal positions only,
                                              # the true ones scatter by this much
     occluded_marks: tuple = ()               # ((photo index, mark id), ...) not rendered
+    # -- appearance of the marks and the frame (real cameras' looks) --------
+    mark_polarity: str = "bright"            # bright mark on a dark pad, or 'dark' on a clear one
+    mark_contrast: float = 1.0               # fraction of the full mark/pad contrast (0.1: faint)
+    mark_arms_deg: float = 0.0               # the mark turned about its centre (45: diagonal arms)
+    corner_chamfer_mm: float = 0.0           # >0: the format's corners are dark (unexposed) triangles
+                                             # cut off this far along each side; corner marks lie in them
+    side_bulge_mm: float = 0.0               # >0: dark half discs of this radius bulge into the format
+                                             # at the middle of each side (around the side marks)
+    turn_180: bool = False                   # the film lies on the scanner turned by 180 degrees
     # -- film and scanner --------------------------------------------------
     scan_size_px: int = 2000                 # square scan
     scan_film_mm: float = 250.0              # film width covered by the scan
@@ -167,5 +176,9 @@ def _validate(case: StripCase) -> None:
         raise ValueError(f"file_format {case.file_format!r}: use tif, png or jpg")
     if case.file_format == "jpg" and case.bit_depth != 8:
         raise ValueError("JPEG scans are 8-bit only")
+    if case.mark_polarity not in ("bright", "dark"):
+        raise ValueError(f"mark_polarity {case.mark_polarity!r}: use bright or dark")
+    if not 0 < case.mark_contrast <= 1:
+        raise ValueError(f"mark_contrast must be in (0, 1], got {case.mark_contrast}")
     if case.n_photos < 1:
         raise ValueError("n_photos must be at least 1")

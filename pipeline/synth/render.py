@@ -31,6 +31,7 @@ __all__ = ["render_case", "render_strip"]
 
 FRAME_T = 0.03      # transmission of the dark frame around the format and the mark pads
 MARK_T = 0.92       # transmission of a fiducial mark
+CLEAR_T = 0.85      # transmission of the clear pad under a dark mark (mark_polarity 'dark')
 GLASS_T = 0.97      # scanner glass beyond the film edge
 TARGET_WHITE, TARGET_BLACK = 0.95, 0.03
 
@@ -81,7 +82,8 @@ def _scanner(case: StripCase, rng) -> np.ndarray:
               (n - 1) / 2 + rng.uniform(-1, 1) * case.scan_offset_px)
     shrink = (case.film_shrink[0] + rng.uniform(-1, 1) * case.film_shrink_var,
               case.film_shrink[1] + rng.uniform(-1, 1) * case.film_shrink_var)
-    return film_to_pixel_matrix(case.pixel_mm, np.deg2rad(rng.uniform(-1, 1) * case.scan_rotation_deg),
+    turn = np.pi if case.turn_180 else 0.0
+    return film_to_pixel_matrix(case.pixel_mm, turn + np.deg2rad(rng.uniform(-1, 1) * case.scan_rotation_deg),
                                 centre, shrink, case.film_shear)
 
 
@@ -254,6 +256,9 @@ class _ScanRenderer:
             T = T * _ch(1 - case.vignetting + case.vignetting * cos4, T)
         fmt = _ch(mk.edge_coverage(x, half, sig_mm) * mk.edge_coverage(y, half, sig_mm), T)
         T = T * fmt + _ch(self._margin(x, y, sig_mm), T) * (1 - fmt)
+        if case.corner_chamfer_mm > 0 or case.side_bulge_mm > 0:
+            dark = _ch(self._dark_frame(x, y, sig_mm), T)
+            T = T * (1 - dark) + FRAME_T * dark
         self._marks(T, film, r0 - h)
         self._apply_defects(T, r0 - h)
         if case.scanner_blur_px > 0:
@@ -285,6 +290,22 @@ class _ScanRenderer:
                 T[sel] = np.maximum(T[sel], v * 0.9)
         return T
 
+    def _dark_frame(self, x, y, sig_mm):
+        """Coverage of the unexposed parts of the frame inside the format: corner triangles
+        and half discs at the middle of the sides (as on many Wild and Zeiss cameras)."""
+        case = self.case
+        half = case.format_mm / 2
+        cov = np.zeros_like(x)
+        if case.corner_chamfer_mm > 0:
+            # |x| + |y| beyond the chamfer line, measured across it
+            d = (np.abs(x) + np.abs(y) - (2 * half - case.corner_chamfer_mm)) / np.sqrt(2.0)
+            cov = np.maximum(cov, mk.ndtr(d / sig_mm))
+        if case.side_bulge_mm > 0:
+            for cx, cy in ((-half, 0.0), (half, 0.0), (0.0, -half), (0.0, half)):
+                r = np.hypot(x - cx, y - cy)
+                cov = np.maximum(cov, mk.ndtr((case.side_bulge_mm - r) / sig_mm))
+        return cov.astype(x.dtype)
+
     def _marks(self, T, film, row0):
         case = self.case
         size, line = case.mark_size_mm, case.mark_line_mm
@@ -302,11 +323,17 @@ class _ScanRenderer:
             v = film[ra:rb, ca:cb, 1] - my
             nrm = np.hypot(mx, my) or 1.0
             pad = mk.ndtr((pad_r - np.hypot(u, v)) / sig)
+            if case.mark_arms_deg:
+                # the mark's design turned about its centre (a turn keeps its point symmetry)
+                a = np.deg2rad(case.mark_arms_deg)
+                u, v = u * np.cos(a) + v * np.sin(a), -u * np.sin(a) + v * np.cos(a)
             cov = mk.mark_coverage(case.mark_shape, u, v, size, line, sig, (mx / nrm, my / nrm))
             win = T[ra:rb, ca:cb]
             pad, cov = _ch(pad, win), _ch(cov, win)
-            win[:] = win * (1 - pad) + FRAME_T * pad
-            win[:] = win * (1 - cov) + MARK_T * cov
+            pad_t = CLEAR_T if case.mark_polarity == "dark" else FRAME_T
+            full_t = FRAME_T if case.mark_polarity == "dark" else MARK_T
+            win[:] = win * (1 - pad) + pad_t * pad
+            win[:] = win * (1 - cov) + (pad_t + case.mark_contrast * (full_t - pad_t)) * cov
 
     def _targets(self, rho, Xg, Yg, row0):
         side = self.target_side_m
