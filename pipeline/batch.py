@@ -245,7 +245,8 @@ def run_project(scans_dir: str | Path, options: RunOptions) -> RunState:
     last = _stage_index(options.only, len(STAGES) - 1)
     force_from = _stage_index(options.from_stage, len(STAGES))
     try:
-        project = load_project(scans_dir, options.order_file)
+        # Stage 1 alone (the quick check of a camera file) works on a single scan.
+        project = load_project(scans_dir, options.order_file, min_scans=1 if last == 0 else 2)
     except ProjectError as exc:
         state.failures.append(Problem("input", scans_dir.name or str(scans_dir), str(exc)))
         log.error("%s", exc)
@@ -327,9 +328,9 @@ def _run_fiducials(state: RunState, cache: Cache, force: bool) -> bool:
     _map_units(todo, opts.workers, progress, done)
     progress.close()
     state.keys['fiducials'] = keys
-    if len(state.ios) < 2:
+    if len(state.ios) < (1 if _stage_index(opts.only, len(STAGES) - 1) == 0 else 2):
         state.failures.append(Problem("fiducials", "strip", f"{len(state.ios)} scan(s) with an interior "
-                                                            "orientation; a strip needs two"))
+                                                            "orientation; the later stages need two"))
         return False
     return True
 

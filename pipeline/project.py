@@ -337,7 +337,8 @@ def is_project_folder(path: Path) -> bool:
     return (Path(path) / "camera.json").is_file()
 
 
-def load_project(scans_dir: str | Path, order_file: str | Path | None = None) -> Project:
+def load_project(scans_dir: str | Path, order_file: str | Path | None = None,
+                 min_scans: int = 2) -> Project:
     """Read and validate a scan folder.
 
     Raises
@@ -355,11 +356,15 @@ def load_project(scans_dir: str | Path, order_file: str | Path | None = None) ->
     except CameraError as exc:
         raise ProjectError(str(exc)) from None
     names, problems = list_scans(scans_dir)
+    if camera.mark_template is not None:
+        # The mark's template image named in camera.json is not a scan of the strip.
+        names = [n for n in names if (scans_dir / n).resolve() != Path(camera.mark_template).resolve()]
     if order_file is not None:
         names, more = read_order(Path(order_file), scans_dir, names)
         problems += more
-    if len(names) < 2:
-        raise ProjectError(f"{scans_dir}: {len(names)} scan(s) to process; a strip needs at least two "
+    if len(names) < min_scans:
+        need = "a strip needs at least two" if min_scans >= 2 else "at least one is needed"
+        raise ProjectError(f"{scans_dir}: {len(names)} scan(s) to process; {need} "
                            f"({', '.join(SCAN_SUFFIXES)} files)")
     project = Project(scans_dir, camera, tuple(names), problems=problems)
     cpath, mpath = scans_dir / "control.csv", scans_dir / "measurements.csv"

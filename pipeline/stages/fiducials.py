@@ -574,7 +574,7 @@ def _detect(scan: Scan, camera: Camera) -> tuple[list[FiducialMark], dict]:
         try:
             warnings = _check_orientation(scan, camera, sol, per_orientation)
         except FiducialError as exc:
-            first_error = first_error or exc
+            first_error = first_error or (exc, len(sol.found))
             continue
         predicted: dict = {}
         marks = [_fine(scan, camera, sol, fid, mm_xy, mark_mm, predicted)
@@ -585,8 +585,9 @@ def _detect(scan: Scan, camera: Camera) -> tuple[list[FiducialMark], dict]:
         key = _fine_quality(marks, look)
         if best is None or key > best[0]:
             best = (key, sol, marks, look, predicted, warnings)
-    if best is None:
-        raise first_error
+    # A design whose marks tell that the scan is turned or mirrored outweighs one that sees fewer.
+    if first_error is not None and (best is None or first_error[1] >= len(best[1].found)):
+        raise first_error[0]
     _, sol, marks, look, predicted, warnings = best
     ctx["warnings"] += warnings
     ctx.update(coarse=sol, mark_px=mark_mm * sol.px_per_mm, predicted_px=predicted, look_alike=look)

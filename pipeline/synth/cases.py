@@ -56,6 +56,7 @@ class StripCase:
     mark_polarity: str = "bright"            # bright mark on a dark pad, or 'dark' on a clear one
     mark_contrast: float = 1.0               # fraction of the full mark/pad contrast (0.1: faint)
     mark_arms_deg: float = 0.0               # the mark turned about its centre (45: diagonal arms)
+    side_arms_deg: float | None = None       # the side marks' turn, when it differs (RC20: upright)
     corner_chamfer_mm: float = 0.0           # >0: the format's corners are dark (unexposed) triangles
                                              # cut off this far along each side; corner marks lie in them
     side_bulge_mm: float = 0.0               # >0: dark half discs of this radius bulge into the format

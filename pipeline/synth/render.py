@@ -311,6 +311,8 @@ class _ScanRenderer:
         size, line = case.mark_size_mm, case.mark_line_mm
         sig = 0.5 * case.pixel_mm
         pad_r = (1.25 if case.mark_shape == "notch" else 0.85) * size + 0.5
+        if case.mark_polarity == "dark":
+            pad_r = 1.6 * size + 0.5     # clear film around a dark mark (a positive), not a tight pad
         w = int(np.ceil(pad_r / case.pixel_mm / 0.99)) + 4
         for mid, (c, r, mx, my) in self.marks_px.items():
             ra, rb = int(np.floor(r)) - w - row0, int(np.ceil(r)) + w + 1 - row0
@@ -323,9 +325,11 @@ class _ScanRenderer:
             v = film[ra:rb, ca:cb, 1] - my
             nrm = np.hypot(mx, my) or 1.0
             pad = mk.ndtr((pad_r - np.hypot(u, v)) / sig)
-            if case.mark_arms_deg:
+            side = abs(mx) < 1e-3 * nrm or abs(my) < 1e-3 * nrm
+            arms = case.side_arms_deg if side and case.side_arms_deg is not None else case.mark_arms_deg
+            if arms:
                 # the mark's design turned about its centre (a turn keeps its point symmetry)
-                a = np.deg2rad(case.mark_arms_deg)
+                a = np.deg2rad(arms)
                 u, v = u * np.cos(a) + v * np.sin(a), -u * np.sin(a) + v * np.cos(a)
             cov = mk.mark_coverage(case.mark_shape, u, v, size, line, sig, (mx / nrm, my / nrm))
             win = T[ra:rb, ca:cb]

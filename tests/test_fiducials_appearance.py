@@ -1,0 +1,85 @@
+"""Real cameras' mark appearances, rendered with known truth, found with no shape hint.
+
+Each case is one 2,000 px scan (131 um per pixel, marks of 3 mm = 23 px) rendered by
+``pipeline.synth`` with one of the looks of real survey cameras' frames; camera.json
+has no ``fiducial_mark`` (the user gave no hint). Every mark must be found, under its
+own id, its centre within 0.05 px RMS of the renderer's true centre, and the verdict
+must be ``ok``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.camera import camera_from_dict, load_camera
+from pipeline.scan import open_scan
+from pipeline.stages.fiducials import FiducialError, interior_orientation
+from pipeline.synth import load_truth
+
+# The scanner bed shows around the film (262 mm scanned, film 246 mm wide), the data
+# strip (text, dials, blocks) lies left of the format: on by default.
+BASE = dict(n_photos=1, scan_size_px=2000, scan_film_mm=262.0, grain_dn=3.0)
+
+APPEARANCES = {
+    # Wild RC10-like: bright ring with diagonal arms on the black, unexposed frame corner.
+    "rc10-bright-diagonal-dark-corner": dict(seed=21, mark_shape="circle_cross", mark_arms_deg=45.0,
+                                             corner_chamfer_mm=30.0),
+    # Wild RC20-like: faint rings with diagonal arms (about 20 grey levels above the black)
+    # in dark corners; rings with upright arms inside dark half-disc bulges at the sides.
+    "rc20-faint-dark-corners-side-bulges": dict(seed=22, mark_shape="circle_cross", mark_layout="corner+side",
+                                                mark_arms_deg=45.0, side_arms_deg=0.0, mark_contrast=0.1,
+                                                corner_chamfer_mm=30.0, side_bulge_mm=9.0),
+    # A film positive: dark crosses on clear pads.
+    "dark-crosses-on-clear": dict(seed=23, mark_shape="cross", mark_polarity="dark"),
+    # Diagonal crosses (an X), dots at the sides: the no-hint search must try both designs.
+    "diagonal-crosses": dict(seed=24, mark_shape="cross", mark_arms_deg=45.0, mark_layout="corner+side"),
+    # Dark rings on clear pads, faint, with dust and scratches.
+    "faint-dark-rings-dust": dict(seed=25, mark_shape="ring", mark_polarity="dark", mark_contrast=0.3,
+                                  dust=60, scratches=6),
+}
+
+
+def _no_hint(camera):
+    d = camera.to_dict()
+    d.pop("fiducial_mark", None)
+    return camera_from_dict(d)
+
+
+def _errors_px(io, truth_px: dict) -> np.ndarray:
+    return np.array([np.hypot(m.col_px - truth_px[m.id][0], m.row_px - truth_px[m.id][1])
+                     for m in io.marks if m.status == "ok" and m.id in truth_px])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(APPEARANCES))
+def test_every_mark_found_without_a_hint(render, name, tmp_path):
+    case = render("nominal", **BASE, **APPEARANCES[name])
+    truth = load_truth(case)
+    camera = _no_hint(load_camera(case / "scans" / "camera.json"))
+    assert camera.mark_shape is None and camera.mark_template is None
+    io = interior_orientation(open_scan(case / "scans" / truth.images[0]), camera, debug_dir=tmp_path)
+    marks = {m.id: m for m in io.marks}
+    assert all(m.status == "ok" for m in marks.values()), [(m.id, m.reason) for m in io.marks]
+    assert set(marks) == set(truth.fiducials_px[0])
+    errs = _errors_px(io, truth.fiducials_px[0])      # ids right: each against its own true centre
+    assert len(errs) == len(truth.fiducials_px[0])
+    assert np.sqrt(np.mean(errs ** 2)) <= 0.05, errs
+    assert errs.max() <= 0.15
+    assert io.status == "ok", io.doubts
+    assert (tmp_path / "001_fiducials.png").is_file()
+
+
+@pytest.mark.slow
+def test_frame_turned_by_180_degrees_is_named(render):
+    """A pattern that tells a half turn (the corners and the left side mark only): a film laid on
+    the scanner turned by 180 degrees is refused, and the reason names the turn."""
+    case = render("nominal", **BASE, seed=26, mark_shape="circle_cross", mark_arms_deg=45.0,
+                  corner_chamfer_mm=30.0, mark_layout="corner+side", turn_180=True,
+                  occluded_marks=((0, "6"), (0, "7"), (0, "8")))
+    truth = load_truth(case)
+    cam = _no_hint(load_camera(case / "scans" / "camera.json")).to_dict()
+    cam["fiducials_mm"] = {k: v for k, v in cam["fiducials_mm"].items() if k in ("1", "2", "3", "4", "5")}
+    camera = camera_from_dict(cam)
+    with pytest.raises(FiducialError, match="turned 180 degrees"):
+        interior_orientation(open_scan(case / "scans" / truth.images[0]), camera)
