@@ -645,13 +645,34 @@ def _learnt_template(scan: Scan, marks: list[FiducialMark], size_px: float) -> n
     return np.mean(wins, axis=0).astype(np.float32)
 
 
-def _template_symmetry(tpl: np.ndarray) -> float:
-    """Correlation of a template with itself turned by 180 degrees about its central pixel."""
+def _template_symmetry(tpl: np.ndarray) -> tuple[float, tuple[float, float]]:
+    """How point-symmetric a template is, and about which point.
+
+    The autoconvolution of the zero-mean template peaks at twice the offset of its
+    centre of symmetry from the central pixel; its value there (normalised) is 1 for a
+    perfectly symmetric mark. Returns ``(score, (dcol, drow))``.
+    """
     a = np.asarray(tpl, np.float64)
     a = a - a.mean()
-    b = a[::-1, ::-1]
-    den = math.sqrt(float((a * a).sum() * (b * b).sum()))
-    return float((a * b).sum() / den) if den > 0 else 0.0
+    e = float((a * a).sum())
+    if e <= 0:
+        return 0.0, (0.0, 0.0)
+    from scipy.signal import fftconvolve
+    conv = fftconvolve(a, a, mode="full") / e        # lag (0, 0) at index (n - 1, m - 1)
+    n, m = a.shape
+    reach = max(2, min(n, m) // 3)
+    sub = conv[n - 1 - reach:n + reach, m - 1 - reach:m + reach]
+    r, c = np.unravel_index(int(np.argmax(sub)), sub.shape)
+    dr = _parabola(*sub[r - 1:r + 2, c]) if 0 < r < sub.shape[0] - 1 else 0.0
+    dc = _parabola(*sub[r, c - 1:c + 2]) if 0 < c < sub.shape[1] - 1 else 0.0
+    return float(sub[r, c]), (0.5 * (c + dc - reach), 0.5 * (r + dr - reach))
+
+
+def _centred(tpl: np.ndarray, offset: tuple[float, float]) -> np.ndarray:
+    """The template moved so that its centre of symmetry is its central pixel."""
+    shift = np.float32([[1, 0, -offset[0]], [0, 1, -offset[1]]])
+    return cv2.warpAffine(np.asarray(tpl, np.float32), shift, tpl.shape[::-1], flags=cv2.INTER_CUBIC,
+                          borderMode=cv2.BORDER_REPLICATE)
 
 
 def _template_cover(tpl: np.ndarray) -> np.ndarray:
@@ -1048,13 +1069,16 @@ def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.n
     if shape == "notch_edge" and learnt is None:
         return _fine_edge_notch(scan, fid, start, outward, size_px, search, how)
     symmetric = _base(shape) in POINT_SYMMETRIC
-    if learnt is not None:
-        tpl, how = learnt, how + " (template learnt from the other marks)"
-        symmetric = _template_symmetry(tpl) >= MIN_TEMPLATE_SYMMETRY
-    elif shape == "template":
-        tpl = _template_image(camera, size_px)
+    if learnt is not None or shape == "template":
+        if learnt is not None:
+            tpl, how = learnt, how + " (template learnt from the other marks)"
+        else:
+            tpl = _template_image(camera, size_px)
         # A point-symmetric template: the centre by symmetry, not where the template was cut.
-        symmetric = _template_symmetry(tpl) >= MIN_TEMPLATE_SYMMETRY
+        sym, offset = _template_symmetry(tpl)
+        symmetric = sym >= MIN_TEMPLATE_SYMMETRY
+        if symmetric:
+            tpl = _centred(tpl, offset)
     else:
         tpl, mask = _render(shape, size_px, outward)
     half = tpl.shape[0] // 2
