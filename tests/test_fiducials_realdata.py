@@ -93,3 +93,63 @@ def test_nagap_side_marks_stable_when_turned(realdata):
         if style in ("ee/block", "ee/notch", "nagap/block"):
             along = a.col_px / (w - 1) if w > h else a.row_px / (h - 1)
             assert abs(along - 0.5) < 0.05, f"{path}: centre at {along:.2f} of the side"
+
+
+def _at_their_sides(marks, rows, cols):
+    """Found marks lie at the middle of their side, at the image edge (as the Apollo notches do)."""
+    where = {"T": lambda m: m.row_px < 20 and abs(m.col_px - cols / 2) < 25,
+             "B": lambda m: m.row_px > rows - 20 and abs(m.col_px - cols / 2) < 25,
+             "L": lambda m: m.col_px < 30 and abs(m.row_px - rows / 2) < 25,
+             "R": lambda m: m.col_px > cols - 30 and abs(m.row_px - rows / 2) < 25}
+    return all(where[m.id](m) for m in marks if m.status == "ok")
+
+
+@pytest.mark.parametrize("frame", ["AS15-M-0114.png", "AS15-M-0115.png"])
+def test_apollo15_without_a_hint_is_never_a_wrong_ok(realdata, frame):
+    """No shape hint: the notches cut into the frame's edge are searched as well as the
+    point-symmetric designs; the craters (which look alike: one sun) are not taken for marks.
+    The certificate's positions are approximate (about 1 mm), so the verdict may be unverified,
+    but never a wrong pixel size or a mark away from its side."""
+    scan = open_scan(realdata / "apollo15-metric" / frame)
+    camera = camera_from_dict({k: v for k, v in APOLLO_CAMERA.items() if k != "fiducial_mark"})
+    io = interior_orientation(scan, camera)
+    rows, cols = scan.shape
+    found = [m for m in io.marks if m.status == "ok"]
+    assert len(found) >= 3 and _at_their_sides(io.marks, rows, cols), [(m.id, m.col_px, m.row_px) for m in found]
+    assert 200 < io.pixel_size_um[0] < 225 and 200 < io.pixel_size_um[1] < 225
+    if len(found) < 4:
+        assert io.status == "unverified" and any("missing" in d for d in io.doubts)
+
+
+@pytest.mark.parametrize("frame", ["AS15-M-0114.png", "AS15-M-0115.png"])
+def test_apollo15_verdict_with_the_hint(realdata, frame):
+    """With the hint all four notches are found; the verdict is ok or unverified with its reasons."""
+    scan = open_scan(realdata / "apollo15-metric" / frame)
+    io = interior_orientation(scan, camera_from_dict(APOLLO_CAMERA))
+    assert io.status in ("ok", "unverified")
+    assert (io.status == "ok") == (io.doubts == ())
+
+
+def test_nagap_side_marks_look_alike_and_not_like_a_scene(realdata):
+    """Appearance consensus on real marks: the four side marks of one frame (EarthExplorer block
+    and notch, NAGAP block), each window centred by :func:`locate_mark` and compared under the
+    8 turns and mirrorings, have look-alikes among each other (>= 0.55 for three of four at
+    least), and look much less like windows of a real scene (the Apollo frame: < 0.45)."""
+    from pipeline.stages.marks import dihedral_correlation
+    root = realdata / "nagap-fiducial-crops"
+    scene_img = _grey(realdata / "apollo15-metric" / "AS15-M-0114.png")
+    rng = np.random.default_rng(0)
+    scene = [cv2.getRectSubPix(scene_img, (81, 81), (float(c), float(r))) for c, r in rng.uniform(60, 480, (64, 2))]
+    for style in ("ee/block", "ee/notch", "nagap/block"):
+        imgs = [_grey(next((root / style).glob(f"{side}.*"))) for side in "TBLR"]
+        n = int(0.9 * min(min(im.shape) for im in imgs)) // 2 * 2 + 1   # one pixel size: one frame
+        wins = []
+        for im in imgs:
+            loc = locate_mark(im)
+            win = cv2.getRectSubPix(im, (n, n), (loc.col_px, loc.row_px))
+            wins.append(cv2.resize(win, (81, 81), interpolation=cv2.INTER_AREA))
+        alike = dihedral_correlation(wins, highpass_px=8).max(axis=1)
+        assert (alike >= 0.55).sum() >= 3, (style, alike)
+        like_scene = dihedral_correlation(wins, scene, highpass_px=8).max(axis=1)
+        assert like_scene.max() < 0.45, (style, like_scene)
+        assert np.median(alike) > like_scene.max() + 0.2

@@ -126,9 +126,10 @@ def test_scene_points_in_the_pattern_are_refused(case_a):
     look = fid._look_alike(scan, marks, 3.0 / truth.strip_case.pixel_mm)
     with pytest.raises(FiducialError, match="do not look alike"):
         check_plausibility(scan, camera, io, look)
-    # The true marks look alike.
+    # The true marks look alike, and much more like each other than like the scene.
     look = fid._look_alike(scan, _true_marks(truth, 0), 3.0 / truth.strip_case.pixel_mm)
-    assert min(look.values()) > 0.9
+    assert min(v[0] for v in look.values()) > 0.9
+    assert max(v[1] for v in look.values()) < 0.7
 
 
 def test_scans_without_marks_are_refused(case_a, tmp_path):

@@ -43,8 +43,8 @@ from scipy import ndimage
 from pipeline.camera import Camera
 from pipeline.geometry import PLANE_MODELS, apply_homogeneous, fit_plane_transform
 from pipeline.scan import Scan, to_uint8
-from pipeline.stages.marks import (POINT_SYMMETRIC, MarkFitError, highpass, mark_support, match_template,
-                                   refine_point_symmetry, refine_template, render_mark)
+from pipeline.stages.marks import (POINT_SYMMETRIC, MarkFitError, dihedral_correlation, highpass, mark_support,
+                                   match_template, refine_point_symmetry, refine_template, render_mark)
 from pipeline.types import FiducialMark, InteriorOrientation
 
 __all__ = ["FiducialError", "interior_orientation", "detect_fiducials",
@@ -74,10 +74,13 @@ MIN_EXTENT_FORMAT = 0.9        # ... and covers at least this much of it
 FORMAT_SLACK = 0.03            # the format's corners may lie this far (of the format) off the scan
 MAX_TAG_DISAGREEMENT = 0.03    # pixel size from the marks vs. the file's resolution tag
 MIN_LOOK_ALIKE = 0.5           # correlation of a mark's window with its best look-alike
+MIN_DISTINCT = 0.1             # ... and by how much more than with the scene's best window
+N_SCENE_WINDOWS = 64           # places of the scan a mark's window is compared with
 MIN_TEMPLATE_SYMMETRY = 0.8    # a template this point-symmetric is centred by symmetry
 REJECT_PX = 3.0                # a mark predicted worse than this by the others is rejected
-# Without a shape hint: the point-symmetric designs, arms upright and diagonal (either polarity).
-NO_HINT_SHAPES = ("cross", "cross@45", "dot", "ring", "circle_cross", "circle_cross@45")
+# Without a shape hint: the point-symmetric designs, arms upright and diagonal (either polarity),
+# and notches cut into the frame's edge.
+NO_HINT_SHAPES = ("cross", "cross@45", "dot", "ring", "circle_cross", "circle_cross@45", "notch_edge")
 
 
 class FiducialError(ValueError):
@@ -411,20 +414,28 @@ def check_plausibility(scan: Scan, camera: Camera, io: InteriorOrientation,
             notes.append(f"pixel size agrees with the file's resolution tag {what} ({100 * np.abs(dev).max():.2f} %)")
     if look_alike:
         used = [m.id for m in io.marks if m.status == "ok" and m.id in look_alike]
-        alike = [k for k in used if look_alike[k] >= MIN_LOOK_ALIKE]
+        alike = [k for k in used if _distinct(look_alike[k])]
         if used and len(alike) < max(2, math.ceil(0.5 * len(used))):
-            best = max(look_alike[k] for k in used)
+            best = max(look_alike[k][0] for k in used)
+            scene = max(look_alike[k][1] for k in used)
             raise FiducialError(
-                f"{scan.name}: refused: the {len(used)} marks found do not look alike (best correlation of "
-                f"one mark's window with another's {best:.2f}, {MIN_LOOK_ALIKE} needed): they are not "
-                f"fiducial marks of camera {camera.name!r} (scene detail, no marks on this scan, "
-                "or the wrong camera file)")
+                f"{scan.name}: refused: the {len(used)} marks found do not look alike, or look as much like "
+                f"the scene as like each other (best correlation of one mark's window with another's "
+                f"{best:.2f}, with the scene {scene:.2f}; {MIN_LOOK_ALIKE} and a margin of {MIN_DISTINCT} "
+                f"needed): they are not fiducial marks of camera {camera.name!r} (scene detail, no marks "
+                "on this scan, or the wrong camera file)")
         for k in used:
-            if look_alike[k] < MIN_LOOK_ALIKE:
-                doubts.append(f"mark {k} does not look like any other mark (best correlation "
-                              f"{look_alike[k]:.2f}): damaged, or not a mark")
+            if not _distinct(look_alike[k]):
+                doubts.append(f"mark {k} does not look like any other mark more than like the scene "
+                              f"(correlation {look_alike[k][0]:.2f} with the marks, {look_alike[k][1]:.2f} "
+                              "with the scene): damaged, or not a mark")
     return dataclasses.replace(io, doubts=io.doubts + tuple(doubts),
                                warnings=io.warnings + tuple(doubts) + tuple(notes))
+
+
+def _distinct(look: tuple[float, float]) -> bool:
+    """A mark that looks like another mark, and more so than like the scene."""
+    return look[0] >= MIN_LOOK_ALIKE and look[0] >= look[1] + MIN_DISTINCT
 
 
 _DEFAULT_DPI = (72.0, 96.0)
@@ -506,35 +517,37 @@ def _png_phys(path: Path):
 
 
 def _look_alike(scan: Scan, marks: list[FiducialMark], size_px: float) -> dict:
-    """Per found mark, the best correlation of its window with another mark's window.
+    """Per found mark, how much its window looks like another mark's, and like the scene.
 
     The windows (about 1.5 mark sizes, centred on the fitted centres, high-passed so
     that an exposure gradient does not count) are compared with every other one and
     its seven turns and mirrorings: the marks of one camera are copies of one or two
     designs, each turned to its own place (a notch points outwards, diagonal arms
-    point at the corner). Scene detail does not look like other scene detail.
+    point at the corner). Scene detail can look like other scene detail (craters lit
+    from one side, trees): so each mark is also compared with windows at
+    :data:`N_SCENE_WINDOWS` fixed (seeded) places of the scan. A mark must look more
+    like the other marks than like the scene.
+
+    Returns ``{id: (best correlation with another mark, best with the scene)}``.
     """
     half = int(math.ceil(0.75 * size_px)) + 2
     found = [m for m in marks if m.status == "ok" and math.isfinite(m.col_px)]
     if len(found) < 2:
         return {}
-    yy, xx = np.mgrid[-half:half + 1, -half:half + 1]
-    disc = np.hypot(xx, yy) <= half
-    wins = []
-    for w in _mark_windows(scan, found, 2 * half):
-        hp = highpass(w, max(1.5, 0.5 * size_px))[half:3 * half + 1, half:3 * half + 1]
-        v = np.where(disc, hp - hp[disc].mean(), 0.0)
-        nrm = float(np.sqrt((v ** 2).sum()))
-        wins.append(v / nrm if nrm > 0 else v)
-    variants = [lambda w, k=k, f=f: np.rot90(w[:, ::-1] if f else w, k) for k in range(4) for f in (0, 1)]
-    out = {}
-    for i, m in enumerate(found):
-        best = -1.0
-        for j in range(len(found)):
-            if j != i:
-                best = max(best, max(float((wins[i] * T(wins[j])).sum()) for T in variants))
-        out[m.id] = best
-    return out
+    hp = max(1.5, 0.5 * size_px)
+    # Windows twice as large, high-passed, then their middle: no border effects of the filter.
+    inner = lambda ws: [highpass(w, hp)[half:3 * half + 1, half:3 * half + 1] for w in ws]
+    wins = inner(_mark_windows(scan, found, 2 * half))
+    rows, cols = scan.shape
+    rng = np.random.default_rng(20261215)
+    lo = 4 * half
+    places = [FiducialMark(id="", col_px=float(c), row_px=float(r), status="ok")
+              for c, r in zip(rng.uniform(lo, max(lo + 1, cols - 1 - lo), N_SCENE_WINDOWS),
+                              rng.uniform(lo, max(lo + 1, rows - 1 - lo), N_SCENE_WINDOWS))]
+    scene = inner(_mark_windows(scan, places, 2 * half))
+    marks_vs = dihedral_correlation(wins)
+    scene_vs = dihedral_correlation(wins, scene).max(axis=1)
+    return {m.id: (float(marks_vs[i].max()), float(scene_vs[i])) for i, m in enumerate(found)}
 
 
 # ------------------------------------------------------------------ detection
@@ -601,9 +614,11 @@ def _relearn_missing(scan: Scan, camera: Camera, sol: CoarseSolution, marks: lis
     if all(m.status == "ok" for m in marks):
         return marks
     size_px = mark_mm * sol.px_per_mm
-    tpl = _learnt_template(scan, [m for m in marks if m.status == "ok" and look.get(m.id, 0) >= MIN_LOOK_ALIKE],
+    tpl = _learnt_template(scan, [m for m in marks if m.status == "ok" and _distinct(look.get(m.id, (0.0, 1.0)))],
                            size_px)
-    if tpl is None:
+    # Only a point-symmetric design is the same at every place: the marks of an oriented one
+    # (notches pointing outwards) would average into no mark at all.
+    if tpl is None or _template_symmetry(tpl)[0] < MIN_TEMPLATE_SYMMETRY:
         return marks
     mm_of = dict(zip(camera.fiducial_ids, camera.fiducials_mm))
     out = []
@@ -687,8 +702,9 @@ def _fine_quality(marks: list[FiducialMark], look: dict) -> tuple:
     """How good a set of marks found at full resolution is: marks found that have a
     look-alike, then marks found, then their mean look-alike correlation."""
     ok = [m.id for m in marks if m.status == "ok"]
-    alike = [look.get(k, 0.0) for k in ok]
-    return (sum(a >= MIN_LOOK_ALIKE for a in alike), len(ok), float(np.mean(alike)) if alike else 0.0)
+    alike = [look.get(k, (0.0, 1.0)) for k in ok]
+    margin = [a[0] - a[1] for a in alike]
+    return (sum(_distinct(a) for a in alike), len(ok), float(np.mean(margin)) if margin else 0.0)
 
 
 def _check_orientation(scan: Scan, camera: Camera, best: CoarseSolution, best_orient: dict) -> list[str]:
@@ -1384,6 +1400,11 @@ def _chip(scan, m, io, ctx, colours, gain: float, side: int = 220):
         cv2.arrowedLine(chip, p, tip, (255, 0, 255), 2, cv2.LINE_AA, tipLength=0.2)
         label += f" {np.hypot(*r_um):.1f}um x{gain:g}"
     cv2.putText(chip, label, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.42, col, 1, cv2.LINE_AA)
+    look = ctx.get("look_alike", {}).get(m.id)
+    if look is not None:
+        # Appearance consensus: like the other marks (high) and not like the scene (lower).
+        cv2.putText(chip, f"like marks {look[0]:.2f} scene {look[1]:.2f}", (4, 30), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.38, (0, 200, 0) if _distinct(look) else (0, 0, 255), 1, cv2.LINE_AA)
     if m.reason:
         cv2.putText(chip, m.reason[:34], (4, side - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.32, col, 1, cv2.LINE_AA)
     return chip

@@ -41,6 +41,7 @@ __all__ = [
     "refine_point_symmetry",
     "refine_template",
     "locate_mark",
+    "dihedral_correlation",
     "POINT_SYMMETRIC",
 ]
 
@@ -592,3 +593,53 @@ def _along_axis(img: np.ndarray, a: float) -> float:
     if w.sum() <= 0:
         return float((img.shape[0] - 1) / 2)
     return float((rows * w).sum() / w.sum())
+
+
+# ------------------------------------------------------------------ appearance consensus
+def _dihedral(w: np.ndarray) -> np.ndarray:
+    """The 8 turns and mirrorings of a square window, shape (8, n, n)."""
+    return np.array([np.rot90(w[:, ::-1] if f else w, k) for k in range(4) for f in (0, 1)])
+
+
+def dihedral_correlation(windows, others=None, highpass_px: float | None = None) -> np.ndarray:
+    """Normalised correlation of square windows with each other, the best over turns and mirrorings.
+
+    The marks of one camera are copies of one or two designs, each turned to its place
+    (a notch points outwards, diagonal arms point at their corner): two windows
+    centred on two marks correlate highly under one of the 8 turns and mirrorings.
+
+    Parameters
+    ----------
+    windows : sequence of ndarray, shape (n, n)
+        Equal-sized windows centred on the candidates (odd ``n``).
+    others : sequence of ndarray, shape (n, n), optional
+        Compare ``windows`` with these instead of with each other.
+    highpass_px : float, optional
+        Gaussian sigma of a high-pass applied first (an exposure gradient does not count).
+
+    Returns
+    -------
+    ndarray, shape (len(windows), len(others or windows))
+        -1..1; with ``others`` None the diagonal is -1 (a window is not its own look-alike).
+    """
+    def prepare(ws):
+        out = []
+        for w in ws:
+            w = np.asarray(w, np.float32)
+            if highpass_px is not None:
+                w = highpass(w, highpass_px)
+            n = w.shape[0]
+            yy, xx = np.mgrid[0:n, 0:n] - (n - 1) / 2.0
+            disc = np.hypot(xx, yy) <= (n - 1) / 2.0
+            v = np.where(disc, w - w[disc].mean(), 0.0)
+            nrm = float(np.sqrt((v ** 2).sum()))
+            out.append(v / nrm if nrm > 0 else v)
+        return np.array(out, np.float64)
+
+    a = prepare(windows)
+    b = a if others is None else prepare(others)
+    flat = np.array([_dihedral(w) for w in b]).reshape(len(b), 8, -1)
+    corr = np.einsum("id,jvd->ijv", a.reshape(len(a), -1), flat).max(axis=2)
+    if others is None:
+        np.fill_diagonal(corr, -1.0)
+    return corr

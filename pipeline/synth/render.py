@@ -209,7 +209,6 @@ class _ScanRenderer:
         rho = _remap(self.texture.image, tc.ravel(), tr.ravel(), cv2.BORDER_REFLECT)
         # detail below the raster (periodic tile, two scales so no period shows)
         ds = 0.6 * self.gsd_m
-        t = self.tile.shape[0]
         Xf, Yf = X.ravel(), Y.ravel()
         # BORDER_WRAP takes coordinates modulo the tile size
         d1 = _remap(self.tile, Xf / ds, Yf / ds, cv2.BORDER_WRAP)
