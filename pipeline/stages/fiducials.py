@@ -81,6 +81,7 @@ REJECT_PX = 3.0                # a mark predicted worse than this by the others 
 # Without a shape hint: the point-symmetric designs, arms upright and diagonal (either polarity),
 # and notches cut into the frame's edge.
 NO_HINT_SHAPES = ("cross", "cross@45", "dot", "ring", "circle_cross", "circle_cross@45", "notch_edge")
+NO_HINT_FALLBACK = ("notch",)  # searched too when those leave marks unfound (slower: 8 directions)
 
 
 class FiducialError(ValueError):
@@ -567,37 +568,19 @@ def _detect(scan: Scan, camera: Camera) -> tuple[list[FiducialMark], dict]:
         shapes = [camera.mark_shape]
     else:
         shapes = ["template"] if camera.mark_template else list(NO_HINT_SHAPES)
-    coarse = []
-    for shape in shapes:
-        sol, per_orientation = _coarse(ov, camera, shape, mark_mm, s_lo / k, s_hi / k, level)
-        if sol is not None:
-            coarse.append((sol, per_orientation))
-    if not coarse:
+    best, first_error = _best_design(scan, camera, ov, shapes, mark_mm, s_lo / k, s_hi / k, level)
+    if not camera.mark_shape and not camera.mark_template and \
+            (best is None or best[0][0] < len(camera.fiducial_ids)):
+        # Not every mark found and distinct: try the designs that cost more to search too.
+        more, more_error = _best_design(scan, camera, ov, NO_HINT_FALLBACK, mark_mm, s_lo / k, s_hi / k, level)
+        if more is not None and (best is None or more[0] > best[0]):
+            best = more
+        first_error = first_error or more_error
+        shapes = list(shapes) + list(NO_HINT_FALLBACK)
+    if best is None and first_error is None:
         raise FiducialError(f"{scan.name}: no fiducial marks of camera {camera.name!r} found "
                             f"(no {len(camera.fiducial_ids)}-mark pattern of {'/'.join(map(str, shapes))} "
                             "marks at any plausible scale): no marks in this scan, or the wrong camera file")
-    # Each shape's consensus is measured at full resolution; the one whose marks are found,
-    # look alike and agree best wins (a dot template also fits a blob of the scene).
-    coarse.sort(key=lambda c: (len(c[0].found), c[0].score), reverse=True)
-    n_top = len(coarse[0][0].found)
-    best, first_error = None, None
-    for sol, per_orientation in coarse:
-        if len(sol.found) < n_top - 1:
-            continue
-        try:
-            warnings = _check_orientation(scan, camera, sol, per_orientation)
-        except FiducialError as exc:
-            first_error = first_error or (exc, len(sol.found))
-            continue
-        predicted: dict = {}
-        marks = [_fine(scan, camera, sol, fid, mm_xy, mark_mm, predicted)
-                 for fid, mm_xy in zip(camera.fiducial_ids, camera.fiducials_mm)]
-        look = _look_alike(scan, marks, mark_mm * sol.px_per_mm)
-        marks = _relearn_missing(scan, camera, sol, marks, look, mark_mm, predicted)
-        look = _look_alike(scan, marks, mark_mm * sol.px_per_mm)
-        key = _fine_quality(marks, look)
-        if best is None or key > best[0]:
-            best = (key, sol, marks, look, predicted, warnings)
     # A design whose marks tell that the scan is turned or mirrored outweighs one that sees fewer.
     if first_error is not None and (best is None or first_error[1] >= len(best[1].found)):
         raise first_error[0]
@@ -696,6 +679,46 @@ def _template_cover(tpl: np.ndarray) -> np.ndarray:
     bg = float(np.median(t))
     dev = np.abs(t - bg)
     return np.clip(dev / max(float(np.percentile(dev, 99)), 1e-6) * 2.0 - 0.5, 0, 1).astype(np.float32)
+
+
+def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, shapes, mark_mm: float, s_lo: float,
+                 s_hi: float, level: int):
+    """The coarse consensus of each design, measured at full resolution; the best one.
+
+    Returns ``(best, first_error)``: ``best`` is ``(quality, solution, marks, look_alike,
+    predicted, warnings)`` or None; ``first_error`` is ``(FiducialError, n marks)`` of the
+    first design whose marks say the scan is turned or mirrored, or None.
+    """
+    coarse = []
+    for shape in shapes:
+        sol, per_orientation = _coarse(ov, camera, shape, mark_mm, s_lo, s_hi, level)
+        if sol is not None:
+            coarse.append((sol, per_orientation))
+    if not coarse:
+        return None, None
+    # Each design's consensus is measured at full resolution; the one whose marks are found,
+    # look alike and agree best wins (a dot template also fits a blob of the scene).
+    coarse.sort(key=lambda c: (len(c[0].found), c[0].score), reverse=True)
+    n_top = len(coarse[0][0].found)
+    best, first_error = None, None
+    for sol, per_orientation in coarse:
+        if len(sol.found) < n_top - 1:
+            continue
+        try:
+            warnings = _check_orientation(scan, camera, sol, per_orientation)
+        except FiducialError as exc:
+            first_error = first_error or (exc, len(sol.found))
+            continue
+        predicted: dict = {}
+        marks = [_fine(scan, camera, sol, fid, mm_xy, mark_mm, predicted)
+                 for fid, mm_xy in zip(camera.fiducial_ids, camera.fiducials_mm)]
+        look = _look_alike(scan, marks, mark_mm * sol.px_per_mm)
+        marks = _relearn_missing(scan, camera, sol, marks, look, mark_mm, predicted)
+        look = _look_alike(scan, marks, mark_mm * sol.px_per_mm)
+        key = _fine_quality(marks, look)
+        if best is None or key > best[0]:
+            best = (key, sol, marks, look, predicted, warnings)
+    return best, first_error
 
 
 def _fine_quality(marks: list[FiducialMark], look: dict) -> tuple:
