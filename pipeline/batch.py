@@ -22,6 +22,7 @@ makes the exit status non-zero.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import sys
@@ -202,6 +203,19 @@ def _guarded(fn: Callable, *args):
         return "error", {"reason": reason, "traceback": traceback.format_exc()}
 
 
+@contextlib.contextmanager
+def _no_cv2_threads():
+    """OpenCV's thread pool does not survive a fork: a worker forked while the parent's pool
+    threads exist hangs in its first cv2 call. Stop them while the workers are forked and run."""
+    import cv2
+    n = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(n)
+
+
 def _map_units(units: list[tuple[str, Callable, tuple]], workers: int, progress: Progress,
                on_done: Callable[[str, str, Any], str]) -> None:
     """Run ``(item, fn, args)`` units, serially or on worker processes; ``on_done``
@@ -212,7 +226,8 @@ def _map_units(units: list[tuple[str, Callable, tuple]], workers: int, progress:
             progress.step(item, on_done(item, status, value),
                           value.get("seconds") if status == "ok" else None)
         return
-    with ProcessPoolExecutor(max_workers=min(workers, len(units)), initializer=_init_worker) as pool:
+    with _no_cv2_threads(), ProcessPoolExecutor(max_workers=min(workers, len(units)),
+                                                initializer=_init_worker) as pool:
         futures = [(item, pool.submit(_guarded, fn, *args)) for item, fn, args in units]
         for item, fut in futures:
             try:
