@@ -83,3 +83,19 @@ def test_frame_turned_by_180_degrees_is_named(render):
     camera = camera_from_dict(cam)
     with pytest.raises(FiducialError, match="turned 180 degrees"):
         interior_orientation(open_scan(case / "scans" / truth.images[0]), camera)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["rc10-bright-diagonal-dark-corner", "diagonal-crosses"])
+def test_a_hint_of_the_wrong_design_does_not_hide_the_marks(render, name):
+    """camera.json says ``circle_cross`` or ``cross`` (arms upright) while the marks have diagonal
+    arms (the RC10 case: with that hint no mark was found). The hint narrows the search first;
+    when it leaves marks unfound, the other designs are tried too."""
+    case = render("nominal", **BASE, **APPEARANCES[name])
+    truth = load_truth(case)
+    camera = load_camera(case / "scans" / "camera.json")
+    assert camera.mark_shape in ("circle_cross", "cross")
+    io = interior_orientation(open_scan(case / "scans" / truth.images[0]), camera)
+    errs = _errors_px(io, truth.fiducials_px[0])
+    assert len(errs) == len(truth.fiducials_px[0]) and io.status == "ok"
+    assert np.sqrt(np.mean(errs ** 2)) <= 0.05

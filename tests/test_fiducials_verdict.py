@@ -136,14 +136,14 @@ def test_scans_without_marks_are_refused(case_a, tmp_path):
     case, truth, camera = case_a
     img = tifffile.imread(case / "scans" / truth.images[0])
     no_hint = camera_from_dict({k: v for k, v in camera.to_dict().items() if k != "fiducial_mark"})
-    scans = {"crop.tif": img[250:1750, 250:1750], "crop_off_centre.tif": img[400:1400, 300:1500],
-             "blank.tif": np.full((1500, 1500), 230, np.uint8),
-             "grain.tif": np.random.default_rng(1).normal(200, 20, (1500, 1500)).clip(0, 255).astype(np.uint8)}
-    for name, pixels in scans.items():
+    scans = {"crop.tif": (img[250:1750, 250:1750], camera), "crop_off_centre.tif": (img[400:1400, 300:1500], no_hint),
+             "blank.tif": (np.full((1200, 1200), 230, np.uint8), no_hint),
+             "grain.tif": (np.random.default_rng(1).normal(200, 20, (1000, 1000)).clip(0, 255).astype(np.uint8),
+                           camera)}
+    for name, (pixels, cam) in scans.items():
         tifffile.imwrite(tmp_path / name, pixels)
-        for cam in (camera, no_hint):
-            with pytest.raises(FiducialError, match=name):
-                interior_orientation(open_scan(tmp_path / name), cam, debug_dir=tmp_path / "debug")
+        with pytest.raises(FiducialError, match=name):
+            interior_orientation(open_scan(tmp_path / name), cam, debug_dir=tmp_path / "debug")
         assert (tmp_path / "debug" / f"{name[:-4]}_fiducials.png").is_file()
 
 

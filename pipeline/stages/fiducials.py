@@ -82,6 +82,7 @@ REJECT_PX = 3.0                # a mark predicted worse than this by the others 
 # and notches cut into the frame's edge.
 NO_HINT_SHAPES = ("cross", "cross@45", "dot", "ring", "circle_cross", "circle_cross@45", "notch_edge")
 NO_HINT_FALLBACK = ("notch",)  # searched too when those leave marks unfound (slower: 8 directions)
+ENOUGH_DISTINCT = 0.75         # fewer distinct marks than this fraction: other designs are tried too
 
 
 class FiducialError(ValueError):
@@ -569,14 +570,19 @@ def _detect(scan: Scan, camera: Camera) -> tuple[list[FiducialMark], dict]:
     else:
         shapes = ["template"] if camera.mark_template else list(NO_HINT_SHAPES)
     best, first_error = _best_design(scan, camera, ov, shapes, mark_mm, s_lo / k, s_hi / k, level)
-    if not camera.mark_shape and not camera.mark_template and \
-            (best is None or best[0][0] < len(camera.fiducial_ids)):
-        # Not every mark found and distinct: try the designs that cost more to search too.
-        more, more_error = _best_design(scan, camera, ov, NO_HINT_FALLBACK, mark_mm, s_lo / k, s_hi / k, level)
+    # Not every mark found and distinct: a hint narrows the search, it is not a condition (a
+    # "cross" may be an X); the other designs are tried too, the costly ones last.
+    n_enough = max(2, math.ceil(ENOUGH_DISTINCT * len(camera.fiducial_ids)))
+    for more_shapes in (NO_HINT_SHAPES, NO_HINT_FALLBACK):
+        more_shapes = [sh for sh in more_shapes if sh not in shapes]
+        enough = best is not None and best[0][0] >= n_enough
+        if not more_shapes or enough or (best is None and first_error is not None):
+            continue
+        more, more_error = _best_design(scan, camera, ov, more_shapes, mark_mm, s_lo / k, s_hi / k, level)
         if more is not None and (best is None or more[0] > best[0]):
             best = more
         first_error = first_error or more_error
-        shapes = list(shapes) + list(NO_HINT_FALLBACK)
+        shapes = list(shapes) + more_shapes
     if best is None and first_error is None:
         raise FiducialError(f"{scan.name}: no fiducial marks of camera {camera.name!r} found "
                             f"(no {len(camera.fiducial_ids)}-mark pattern of {'/'.join(map(str, shapes))} "
