@@ -85,7 +85,8 @@ def test_result_files_hold_the_adjustment(tmp_path):
     assert adj["check_rmse_m"]["planimetric"] == pytest.approx(0.5)
     assert adj["check_predicted_m"]["planimetric"] == pytest.approx(np.sqrt(0.13))
     assert j["failures"][0]["item"] == EVIL_SCAN
-    assert [i["status"] for i in j["images"]] == ["ok", "ok", "failed"]
+    # No interior orientation in this state: nothing verified (CONTRACT.md: only ok is a claim).
+    assert [i["status"] for i in j["images"]] == ["unverified", "unverified", "failed"]
     tool = Path("/work/shared/tools/check_contract.py")
     if tool.is_file():
         r = subprocess.run(["python", str(tool), "results", str(out)], capture_output=True, text=True)
