@@ -22,6 +22,7 @@ makes the exit status non-zero.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import sys
 import time
@@ -206,6 +207,19 @@ def _guarded(fn: Callable, *args):
         return "error", {"reason": reason, "traceback": traceback.format_exc()}
 
 
+@contextlib.contextmanager
+def _no_cv2_threads():
+    """OpenCV's thread pool does not survive a fork: a worker forked while the parent's pool
+    threads exist hangs in its first cv2 call. Stop them while the workers are forked and run."""
+    import cv2
+    n = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(n)
+
+
 def _map_units(units: list[tuple[str, Callable, tuple]], workers: int, progress: Progress,
                on_done: Callable[[str, str, Any], str]) -> None:
     """Run ``(item, fn, args)`` units, serially or on worker processes; ``on_done``
@@ -216,7 +230,8 @@ def _map_units(units: list[tuple[str, Callable, tuple]], workers: int, progress:
             progress.step(item, on_done(item, status, value),
                           value.get("seconds") if status == "ok" else None)
         return
-    with ProcessPoolExecutor(max_workers=min(workers, len(units)), initializer=_init_worker) as pool:
+    with _no_cv2_threads(), ProcessPoolExecutor(max_workers=min(workers, len(units)),
+                                                initializer=_init_worker) as pool:
         futures = [(item, pool.submit(_guarded, fn, *args)) for item, fn, args in units]
         for item, fut in futures:
             try:
@@ -249,7 +264,8 @@ def run_project(scans_dir: str | Path, options: RunOptions) -> RunState:
     last = _stage_index(options.only, len(STAGES) - 1)
     force_from = _stage_index(options.from_stage, len(STAGES))
     try:
-        project = load_project(scans_dir, options.order_file)
+        # Stage 1 alone (the quick check of a camera file) works on a single scan.
+        project = load_project(scans_dir, options.order_file, min_scans=1 if last == 0 else 2)
     except ProjectError as exc:
         state.failures.append(Problem("input", scans_dir.name or str(scans_dir), str(exc)))
         log.error("%s", exc)
@@ -334,9 +350,9 @@ def _run_fiducials(state: RunState, cache: Cache, force: bool) -> bool:
     _map_units(todo, opts.workers, progress, done)
     progress.close()
     state.keys['fiducials'] = keys
-    if len(state.ios) < 2:
+    if len(state.ios) < (1 if _stage_index(opts.only, len(STAGES) - 1) == 0 else 2):
         state.failures.append(Problem("fiducials", "strip", f"{len(state.ios)} scan(s) with an interior "
-                                                            "orientation; a strip needs two"))
+                                                            "orientation; the later stages need two"))
         return False
     return True
 
