@@ -1,17 +1,24 @@
-"""Benchmark: the plain OpenCV tie points a user would write vs. this matcher.
+"""Benchmark: the tie-point stage against plain OpenCV tie points, same pair, one process.
 
 Both run on the same rendered pair (photos 1 and 2 of a strip); accuracy is the
-error of each match against the renderer's exact geometry: for a match (p, q),
-``q - truth.project(1, truth.pixel_to_ground(0, p))``. Each method runs in its
-own process so that its peak memory (max RSS) is its own.
+error of each match against the renderer's exact geometry: for a match (p, q) with
+p in photo a, ``q - truth.project(b, truth.pixel_to_ground(a, p))``.
 
-    python scripts/bench_tiepoints.py --case nominal            # 2,000 px
-    python scripts/bench_tiepoints.py --case big                # 11,500 px
-    python scripts/bench_tiepoints.py --case-dir PATH           # an already rendered case
+    python scripts/bench_tiepoints.py --case nominal             # 2,000 px, 3 rounds
+    python scripts/bench_tiepoints.py --case big                 # 11,500 px, 16-bit BigTIFF
+    python scripts/bench_tiepoints.py --case-dir PATH            # an already rendered case
 
-The plain approach: full-resolution SIFT on both scans (8-bit stretch), FLANN
-matching with Lowe's ratio test (0.8), RANSAC fundamental matrix (1 px), the
-inliers as tie points.
+The plain approach (OpenCV's tutorial, with its most accurate robust estimator):
+full-resolution SIFT on both scans (8-bit stretch), FLANN matching with Lowe's ratio
+test (0.8), ``findFundamentalMat(USAC_ACCURATE, 1 px)``, the inliers as tie points.
+
+How it is timed. On the 2,000 px pair both methods run in this one process,
+alternating (O M M O O M ...), and the medians of wall-clock and CPU time are
+compared: the shared machine's load then inflates both alike, and the ratio is what
+to read. Both run with the same thread count (``--threads``, default 2: torch and
+OpenCV). On the 11,500 px pair each run is a fresh child process, so that its peak
+memory (max RSS) is its own; OpenCV's is capped (``--opencv-memory-gb``, its address
+space) because full-resolution SIFT on such a pair needs more than 20 GB.
 """
 
 from __future__ import annotations
@@ -20,6 +27,7 @@ import argparse
 import json
 import os
 import resource
+import statistics
 import subprocess
 import sys
 import time
@@ -31,22 +39,23 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 
-def _truth_errors(case: Path, p_left: np.ndarray, q_right: np.ndarray) -> np.ndarray:
-    from pipeline.synth import load_truth
+def _set_threads(n: int) -> None:
+    import cv2
+    import torch
 
-    truth = load_truth(case)
-    true = truth.project(1, truth.pixel_to_ground(0, p_left))
-    return q_right - true
+    cv2.setNumThreads(n)
+    torch.set_num_threads(n)
 
 
 def run_opencv(case: Path) -> dict:
+    """Full-resolution SIFT + FLANN ratio test + USAC_ACCURATE fundamental matrix."""
     import cv2
 
     from pipeline.synth import load_truth
 
     truth = load_truth(case)
     cv2.setRNGSeed(0)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     imgs = []
     for name in truth.images[:2]:
         img = cv2.imread(str(case / "scans" / name), cv2.IMREAD_UNCHANGED)
@@ -58,70 +67,115 @@ def run_opencv(case: Path) -> dict:
     sift = cv2.SIFT_create()
     k1, d1 = sift.detectAndCompute(imgs[0], None)
     k2, d2 = sift.detectAndCompute(imgs[1], None)
-    # FLANN as in OpenCV's tutorial (brute force on 10^5..10^6 descriptors of a big
-    # scan would take hours).
     flann = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 5}, {"checks": 50})
     knn = flann.knnMatch(d1, d2, k=2)
     good = [m[0] for m in knn if len(m) == 2 and m[0].distance < 0.8 * m[1].distance]
     p = np.float64([k1[m.queryIdx].pt for m in good])
     q = np.float64([k2[m.trainIdx].pt for m in good])
-    F, mask = cv2.findFundamentalMat(p, q, cv2.FM_RANSAC, 1.0, 0.999)
+    F, mask = cv2.findFundamentalMat(p, q, cv2.USAC_ACCURATE, 1.0, 0.999)
     inl = mask.ravel().astype(bool)
-    seconds = time.perf_counter() - t0
-    err = _truth_errors(case, p[inl], q[inl])
-    return _figures("opencv SIFT full-res + ratio + RANSAC", err, seconds, int(inl.sum()))
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+    err = q[inl] - truth.project(1, truth.pixel_to_ground(0, p[inl]))
+    return _figures("OpenCV SIFT full-res + FLANN + USAC_ACCURATE", err, None, seconds, cpu)
 
 
-def run_matcher(case: Path, grid_cells: int) -> dict:
-    import torch
-
+def run_matcher(case: Path, grid_cells: int, device: str = "cpu") -> dict:
+    """The pipeline's tie-point stage (``match_pair``) with the true interior orientation."""
     from pipeline.scan import open_scan
     from pipeline.stages.tiepoints import TiePointParams, match_pair
     from pipeline.synth import load_truth
     from pipeline.types import InteriorOrientation
 
-    torch.set_num_threads(int(os.environ.get("BENCH_THREADS", "2")))
     truth = load_truth(case)
     ios = [InteriorOrientation(truth.images[i], "projective", np.asarray(truth.pixel_to_film[i], float),
                                (), 0.0, 0.0, (0.0, 0.0)) for i in (0, 1)]
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     scans = [open_scan(case / "scans" / truth.images[i]) for i in (0, 1)]
-    pm = match_pair(scans[0], scans[1], ios[0], ios[1], truth.camera,
+    pm = match_pair(scans[0], scans[1], ios[0], ios[1], truth.camera, device=device,
                     params=TiePointParams(grid_cells=grid_cells))
-    seconds = time.perf_counter() - t0
-    # Points of either photo: error of the matched observation against truth.
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+    # The matched observation of each point (the other defines it) against truth.
     err = np.zeros((len(pm), 2))
+    cov = np.zeros((len(pm), 2, 2))
     for side, (src, dst) in enumerate(((0, 1), (1, 0))):
         m = pm.reference == side
         p, q = (pm.px_left[m], pm.px_right[m]) if side == 0 else (pm.px_right[m], pm.px_left[m])
         err[m] = q - truth.project(dst, truth.pixel_to_ground(src, p))
-    out = _figures(f"radtri coarse-to-fine LSM (grid {grid_cells})", err, seconds, len(pm))
-    out["median_predicted_sigma_px"] = float(np.median(pm.sigma_px))
+        cov[m] = pm.cov_right_px[m] if side == 0 else pm.cov_left_px[m]
+    out = _figures(f"radtri tie-point stage (grid {grid_cells})", err, cov, seconds, cpu)
+    out["model_sigma_px"] = float(getattr(pm, "model_sigma_px", float("nan")))
     return out
 
 
-def _figures(method: str, err: np.ndarray, seconds: float, n: int) -> dict:
+def _figures(method: str, err: np.ndarray, cov: np.ndarray | None, seconds: float, cpu: float) -> dict:
     ok = np.isfinite(err).all(axis=1)
     e = err[ok]
     d = np.linalg.norm(e, axis=1)
-    return {"method": method, "points": n, "seconds": round(seconds, 2),
-            "rms_px_per_axis": float(np.sqrt((e ** 2).mean())) if len(e) else float("nan"),
-            "median_px": float(np.median(d)) if len(d) else float("nan"),
-            "p99_px": float(np.quantile(d, 0.99)) if len(d) else float("nan"),
-            "over_0.5px": int((d > 0.5).sum()), "over_1px": int((d > 1.0).sum()),
-            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)}
+    out = {"method": method, "points": int(len(err)), "wall_s": round(seconds, 2), "cpu_s": round(cpu, 2),
+           "rms_px_per_axis": float(np.sqrt((e ** 2).mean())) if len(e) else float("nan"),
+           "median_px": float(np.median(d)) if len(d) else float("nan"),
+           "p99_px": float(np.quantile(d, 0.99)) if len(d) else float("nan"),
+           "over_0.5px": int((d > 0.5).sum()), "over_1px": int((d > 1.0).sum()),
+           "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)}
+    if cov is not None and len(e):
+        # Predicted / actual: RMS over points of the error whitened by its covariance
+        # (per axis); 1 when the covariances are honest.
+        z = np.linalg.solve(np.linalg.cholesky(cov[ok]), e[..., None])[..., 0]
+        out["error_over_sigma"] = float(np.sqrt((z ** 2).mean()))
+        out["predicted_px_per_axis"] = float(np.sqrt(np.trace(cov[ok], axis1=1, axis2=2).mean() / 2))
+    return out
+
+
+def _child(method: str, case: Path, grid: int, threads: int, device: str, memory_gb: float) -> dict:
+    cmd = [sys.executable, __file__, "--only", method, "--case-dir", str(case), "--grid", str(grid),
+           "--threads", str(threads), "--device", device]
+    if method == "opencv" and memory_gb > 0:
+        cmd += ["--memory-gb", str(memory_gb)]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        tail = proc.stderr.strip().splitlines()[-1:] or [f"exit status {proc.returncode}"]
+        return {"method": method, "error": tail[0][:200]}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _table(rows: list[dict]) -> None:
+    keys = ["points", "rms_px_per_axis", "median_px", "p99_px", "over_1px", "error_over_sigma",
+            "wall_s", "cpu_s", "peak_rss_mb"]
+    print(f"{'method':46s} " + " ".join(f"{k:>16s}" for k in keys))
+    for r in rows:
+        if "error" in r:
+            print(f"{r['method']:46s} failed: {r['error']}")
+            continue
+        cells = []
+        for k in keys:
+            v = r.get(k, float("nan"))
+            cells.append(f"{v:16.4f}" if isinstance(v, float) else f"{v:16d}")
+        print(f"{r['method']:46s} " + " ".join(cells))
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--case", default="nominal", help="renderer case (nominal: 2,000 px, big: 11,500 px)")
     ap.add_argument("--case-dir", type=Path, help="use this rendered case instead of rendering")
-    ap.add_argument("--cache", type=Path, default=ROOT / ".radtri-cache", help="where rendered cases are kept")
+    ap.add_argument("--cache", type=Path, default=ROOT / ".radtri-cache",
+                    help="where rendered cases are kept (RADTRI_TEST_CACHE wins)")
     ap.add_argument("--grid", type=int, default=48, help="reference grid cells (TiePointParams.grid_cells)")
+    ap.add_argument("--rounds", type=int, default=3, help="alternating rounds (in-process mode)")
+    ap.add_argument("--threads", type=int, default=2, help="torch and OpenCV threads, both methods")
+    ap.add_argument("--device", default="cpu", help="torch device of the stage's matching")
+    ap.add_argument("--subprocess", action="store_true",
+                    help="one fresh process per run (own peak memory); default for scans over 4,000 px")
+    ap.add_argument("--opencv-memory-gb", type=float, default=6.0,
+                    help="address-space cap of the OpenCV child (0: none)")
     ap.add_argument("--only", choices=["opencv", "matcher"], help=argparse.SUPPRESS)
+    ap.add_argument("--memory-gb", type=float, default=0.0, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.only:
-        res = run_opencv(args.case_dir) if args.only == "opencv" else run_matcher(args.case_dir, args.grid)
+        if args.memory_gb > 0:
+            cap = int(args.memory_gb * 2 ** 30)
+            resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
+        _set_threads(args.threads)
+        res = run_opencv(args.case_dir) if args.only == "opencv" else run_matcher(args.case_dir, args.grid, args.device)
         print(json.dumps(res))
         return 0
     case = args.case_dir
@@ -132,31 +186,41 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         case = render_cached(args.case, n_photos=2)
         print(f"case {args.case}: {case} ({time.perf_counter() - t0:.0f} s to render or find)")
-    rows = []
-    for method in ("opencv", "matcher"):
-        cmd = [sys.executable, __file__, "--only", method, "--case-dir", str(case), "--grid", str(args.grid)]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        if proc.returncode != 0:
-            print(proc.stderr[-2000:], file=sys.stderr)
-            why = proc.stderr.strip().splitlines()[-1:] or [
-                f"exit status {proc.returncode}" + (" (killed: out of memory?)" if proc.returncode in (-9, 137) else "")]
-            rows.append({"method": method, "error": why})
-            continue
-        rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
     from pipeline.scan import open_scan
     from pipeline.synth import load_truth
 
     shape = open_scan(case / "scans" / load_truth(case).images[0]).shape
-    print(f"pair: {case.name}, scans {shape[1]} x {shape[0]} px")
-    keys = ["points", "rms_px_per_axis", "median_px", "p99_px", "over_0.5px", "over_1px",
-            "seconds", "peak_rss_mb"]
-    print(f"{'method':48s} " + " ".join(f"{k:>15s}" for k in keys))
-    for r in rows:
-        if "error" in r:
-            print(f"{r['method']:48s} failed: {r['error']}")
+    print(f"pair: {case.name}, scans {shape[1]} x {shape[0]} px; load: {os.getloadavg()}; "
+          f"threads {args.threads}")
+    children = args.subprocess or max(shape) > 4000
+    runs: dict[str, list[dict]] = {"opencv": [], "matcher": []}
+    order = ["opencv", "matcher"]
+    for k in range(1 if children else args.rounds):
+        for method in (order if k % 2 == 0 else order[::-1]):
+            if children:
+                res = _child(method, case, args.grid, args.threads, args.device, args.opencv_memory_gb)
+            else:
+                _set_threads(args.threads)
+                res = run_opencv(case) if method == "opencv" else run_matcher(case, args.grid, args.device)
+            runs[method].append(res)
+            print(f"  round {k + 1} {method}: " + (res.get("error") or f"{res['wall_s']} s wall, {res['cpu_s']} s CPU"),
+                  flush=True)
+    rows = []
+    for method in order:
+        ok = [r for r in runs[method] if "error" not in r]
+        if not ok:
+            rows.append(runs[method][-1])
             continue
-        print(f"{r['method']:48s} " + " ".join(
-            f"{r[k]:15.4f}" if isinstance(r[k], float) else f"{r[k]:15d}" for k in keys))
+        row = dict(ok[-1])
+        row["wall_s"] = statistics.median(r["wall_s"] for r in ok)
+        row["cpu_s"] = statistics.median(r["cpu_s"] for r in ok)
+        rows.append(row)
+    _table(rows)
+    o, m = rows
+    if "error" not in o and "error" not in m:
+        print(f"time ratio stage / OpenCV (medians of {len(runs['matcher'])}): wall {m['wall_s'] / o['wall_s']:.3f}, "
+              f"CPU {m['cpu_s'] / o['cpu_s']:.3f}; accuracy ratio (RMS) {m['rms_px_per_axis'] / o['rms_px_per_axis']:.3f}")
+    print(f"load after: {os.getloadavg()}")
     print(json.dumps(rows))
     return 0
 

@@ -138,11 +138,13 @@ def ncc_search(templates: torch.Tensor, windows: torch.Tensor) -> tuple[torch.Te
     k = 2 * radius + 1
     # Cross-correlation of every template with its own window by batched FFT (a
     # grouped convolution with a different kernel per point is slow on the CPU).
-    box = F.avg_pool2d(windows[:, None], t, stride=1)[:, 0] * (t * t)     # window sums
-    box2 = F.avg_pool2d(windows[:, None].square(), t, stride=1)[:, 0] * (t * t)
     spec = torch.fft.rfft2(windows) * torch.conj(torch.fft.rfft2(tz, s=(size, size)))
     num = torch.fft.irfft2(spec, s=(size, size))[:, :k, :k]
-    var = (box2 - box.square() / (t * t)).clamp_min(1e-12)
+    # Grey variance under the template at every offset from integral images (float64,
+    # about each window's mean: no cancellation), far cheaper than box filters of side t.
+    wc = (windows - windows.mean(dim=(1, 2), keepdim=True)).double()
+    box, box2 = _box_sums(wc, t), _box_sums(wc.square(), t)
+    var = (box2 - box.square() / (t * t)).clamp_min(1e-12).float()
     ncc = num / var.sqrt()
     flat = ncc.reshape(n, -1)
     peak, idx = flat.max(dim=1)
@@ -161,21 +163,27 @@ def ncc_search(templates: torch.Tensor, windows: torch.Tensor) -> tuple[torch.Te
     return offset, peak
 
 
+def _box_sums(images: torch.Tensor, t: int) -> torch.Tensor:
+    """Sums over every ``t x t`` square of ``images`` (N, S, S): (N, S-t+1, S-t+1)."""
+    c = F.pad(images.cumsum(1).cumsum(2), (1, 0, 1, 0))
+    return c[:, t:, t:] - c[:, :-t, t:] - c[:, t:, :-t] + c[:, :-t, :-t]
+
+
 # ------------------------------------------------------------------ LSM
-def _sample(stack: torch.Tensor, col: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
-    """Bicubic samples of ``stack`` (N, C, S, S) at window pixels ``col``, ``row`` (N, T, T)."""
-    s = stack.shape[-1]
-    grid = torch.stack([2.0 * col / (s - 1) - 1.0, 2.0 * row / (s - 1) - 1.0], dim=-1)
-    return F.grid_sample(stack, grid, mode="bicubic", padding_mode="border", align_corners=True)
-
-
 def _gradients(windows: torch.Tensor) -> torch.Tensor:
-    """Stack of (image, d/dcol, d/drow) by central differences, shape (N, 3, S, S)."""
-    gx = torch.zeros_like(windows)
-    gy = torch.zeros_like(windows)
-    gx[:, :, 1:-1] = 0.5 * (windows[:, :, 2:] - windows[:, :, :-2])
-    gy[:, 1:-1, :] = 0.5 * (windows[:, 2:, :] - windows[:, :-2, :])
-    return torch.stack([windows, gx, gy], dim=1)
+    """Stack of (image, d/dcol, d/drow) by central differences, shape (N, 3, S, S).
+
+    Computed once per batch on the whole search windows, then resampled with the
+    image at every Gauss-Newton step. Two slices, not a convolution: on the CPU
+    ``kornia.filters.spatial_gradient`` (a 3 x 3 convolution) costs 12x as much here
+    for the same numbers away from the rim, and the rim is never sampled.
+    """
+    out = torch.zeros((windows.shape[0], 3) + windows.shape[1:], dtype=windows.dtype,
+                      device=windows.device)
+    out[:, 0] = windows
+    out[:, 1, :, 1:-1] = 0.5 * (windows[:, :, 2:] - windows[:, :, :-2])
+    out[:, 2, 1:-1, :] = 0.5 * (windows[:, 2:, :] - windows[:, :-2, :])
+    return out
 
 
 def _normalise(templates: torch.Tensor, windows: torch.Tensor):
@@ -190,7 +198,7 @@ def _normalise(templates: torch.Tensor, windows: torch.Tensor):
 def lsm_refine(templates: torch.Tensor, windows: torch.Tensor, affine0: np.ndarray,
                weights: np.ndarray, *, max_iterations: int = 30, tol_px: float = 0.002,
                max_step_px: float = 1.0, acf_radius_px: int = 3,
-               acf_kernel: np.ndarray | None = None) -> LSMResult:
+               acf_kernel: np.ndarray | None = None, covariance: bool = True) -> LSMResult:
     """Refine the affine + radiometric match of every template in its search window.
 
     Parameters
@@ -207,7 +215,8 @@ def lsm_refine(templates: torch.Tensor, windows: torch.Tensor, affine0: np.ndarr
     max_iterations : int
         Gauss-Newton iterations at most.
     tol_px : float
-        Converged when no template corner or centre moves by more than this in a step.
+        Converged when no template corner or centre moves by more than this in a step;
+        a converged point takes no further steps.
     max_step_px : float
         Clamp of one step's shift (keeps far-off starts from flying away).
     acf_radius_px : int
@@ -216,21 +225,32 @@ def lsm_refine(templates: torch.Tensor, windows: torch.Tensor, affine0: np.ndarr
         A known residual autocorrelation (e.g. pooled over a bigger batch of the same
         scans) instead of the one estimated from this batch; use it for batches too
         small to estimate their own.
+    covariance : bool
+        False skips the correlated-noise sandwich (``cov_theta`` is then NaN, the
+        kernel the white one): for matches whose precision is not used, such as the
+        backward half of the two-way check.
 
     Returns
     -------
     LSMResult
     """
+    with torch.inference_mode():
+        return _lsm_refine(templates, windows, affine0, weights, max_iterations, tol_px,
+                           max_step_px, acf_radius_px, acf_kernel, covariance)
+
+
+def _lsm_refine(templates, windows, affine0, weights, max_iterations, tol_px, max_step_px,
+                acf_radius_px, acf_kernel, covariance):
     device = templates.device
     n, t, _ = templates.shape
     s = windows.shape[-1]
     h = (t - 1) / 2.0
     tmpl, win = _normalise(templates, windows)
     stack = _gradients(win)
-    w = torch.as_tensor(weights, dtype=torch.float32, device=device)
-    off = torch.arange(t, dtype=torch.float32, device=device) - h
-    dy, dx = torch.meshgrid(off, off, indexing="ij")               # (T, T)
-    ux, uy = dx / h, dy / h                                         # scaled offsets (conditioning)
+    tmpl = tmpl.reshape(n, -1)
+    w = torch.as_tensor(weights, dtype=torch.float32, device=device).reshape(-1)
+    grid = _Template(t, s, device)
+    eye = 1e-9 * torch.eye(N_PARAMS, dtype=torch.float64, device=device)
 
     # Scaled parameters: (a0, a1 h, a2 h, b0, b1 h, b2 h, r0, r1), float64 for the solve.
     theta = torch.zeros(n, N_PARAMS, dtype=torch.float64, device=device)
@@ -244,18 +264,27 @@ def lsm_refine(templates: torch.Tensor, windows: torch.Tensor, affine0: np.ndarr
     corners = torch.tensor([[0.0, 0.0], [1, 1], [1, -1], [-1, 1], [-1, -1]],
                            dtype=torch.float64, device=device)       # scaled offsets
 
-    for it in range(max_iterations):
-        idx = torch.nonzero(active).squeeze(1)
-        if idx.numel() == 0:
+    # The still active points' windows, compacted only when enough have dropped out
+    # (gathering the window stacks every step would cost as much as the step).
+    held = torch.arange(n, device=device)
+    stack_h, tmpl_h = stack, tmpl
+    for _ in range(max_iterations):
+        keep = active[held]
+        if not bool(keep.any()):
             break
-        resid, J, _, inside = _linearise(theta[idx], stack[idx], tmpl[idx], ux, uy)
+        if int(keep.sum()) < 0.7 * held.numel():
+            held, stack_h, tmpl_h = held[keep], stack_h[keep], tmpl_h[keep]
+            keep = torch.ones_like(held, dtype=torch.bool)
+        sub = torch.nonzero(keep).squeeze(1)
+        idx = held[sub]
+        all_held = sub.numel() == held.numel()
+        resid, J, _, inside = _linearise(theta[idx], stack_h if all_held else stack_h[sub],
+                                         tmpl_h if all_held else tmpl_h[sub], grid)
         # Normal equations accumulated in float32 (grey values are normalised, the
         # parameters scaled), solved in float64.
-        Jw = (J * w).reshape(idx.numel(), N_PARAMS, -1)
-        Jf = J.reshape(idx.numel(), N_PARAMS, -1)
-        Nmat = (Jw @ Jf.transpose(1, 2)).double()
-        rhs = (Jw @ resid.reshape(idx.numel(), -1, 1)).double()
-        Nmat = Nmat + 1e-9 * torch.eye(N_PARAMS, dtype=torch.float64, device=device)
+        Jw = J * w
+        Nmat = torch.bmm(Jw, J.transpose(1, 2)).double() + eye
+        rhs = torch.bmm(Jw, resid[:, :, None]).double()
         step = torch.linalg.solve(Nmat, rhs)[..., 0]
         # Clamp the shift part of the step (far-off starts).
         shift = step[:, [0, 3]]
@@ -274,11 +303,11 @@ def lsm_refine(templates: torch.Tensor, windows: torch.Tensor, affine0: np.ndarr
         theta[idx[lost]] = torch.where(torch.isfinite(theta[idx[lost]]), theta[idx[lost]],
                                        torch.zeros_like(theta[idx[lost]]))
 
-    resid, J, g, inside = _linearise(theta, stack, tmpl, ux, uy)
+    resid, J, g, inside = _linearise(theta, stack, tmpl, grid)
     converged &= inside
     known = None if acf_kernel is None else torch.as_tensor(acf_kernel, dtype=torch.float32, device=device)
-    cov, cov_white, sigma0, corr, kernel, vif = _covariance(resid, J, g, tmpl, w, converged,
-                                                            acf_radius_px, known)
+    cov, cov_white, sigma0, corr, kernel, vif = _covariance(resid, J, g, tmpl, w, converged, t,
+                                                            acf_radius_px, known, covariance)
     # Unscale: theta_scaled = D theta with D = diag(1, h, h, 1, h, h, 1, 1).
     d = torch.tensor([1, h, h, 1, h, h, 1, 1], dtype=torch.float64, device=device)
     theta_u = theta / d
@@ -291,53 +320,107 @@ def lsm_refine(templates: torch.Tensor, windows: torch.Tensor, affine0: np.ndarr
                      shift_inflation=vif.cpu().numpy())
 
 
-def _linearise(theta: torch.Tensor, stack: torch.Tensor, tmpl: torch.Tensor,
-               ux: torch.Tensor, uy: torch.Tensor):
-    """Residuals, Jacobian images (N, 8, T, T), resampled patch and an in-window flag."""
-    s = stack.shape[-1]
+class _Template:
+    """Fixed per-batch quantities of the template grid (built once, not per step)."""
+
+    def __init__(self, t: int, s: int, device):
+        self.h = (t - 1) / 2.0
+        off = (torch.arange(t, dtype=torch.float32, device=device) - self.h) / self.h
+        uy, ux = torch.meshgrid(off, off, indexing="ij")         # scaled offsets (conditioning)
+        self.ux, self.uy = ux.reshape(-1), uy.reshape(-1)
+        self.base = torch.stack([torch.ones_like(self.ux), self.ux, self.uy], dim=1)   # (T^2, 3)
+        self.t, self.s = t, s
+
+
+def _linearise(theta: torch.Tensor, stack: torch.Tensor, tmpl: torch.Tensor, grid: _Template):
+    """Residuals (N, T^2), Jacobian (N, 8, T^2), resampled patch (N, T^2), in-window flag.
+
+    The sampling grid is one batched product of the template offsets with the affine
+    (normalised to grid_sample's [-1, 1] on the way); the affine maps the template
+    square to a parallelogram, so it is inside the window when its four corners are.
+    """
+    m, s, t = theta.shape[0], grid.s, grid.t
     f = theta.to(torch.float32)
-    col = f[:, 0, None, None] + f[:, 1, None, None] * ux + f[:, 2, None, None] * uy
-    row = f[:, 3, None, None] + f[:, 4, None, None] * ux + f[:, 5, None, None] * uy
-    smp = _sample(stack, col, row)
+    k = 2.0 / (s - 1)
+    aff = f[:, :6].reshape(m, 2, 3) * k
+    aff[:, :, 0] -= 1.0
+    norm = torch.matmul(grid.base, aff.transpose(1, 2))             # (m, T^2, 2) in [-1, 1]
+    smp = F.grid_sample(stack, norm.reshape(m, t, t, 2), mode="bicubic", padding_mode="border",
+                        align_corners=True).reshape(m, 3, -1)
     g, gx, gy = smp[:, 0], smp[:, 1], smp[:, 2]
-    r0, r1 = f[:, 6, None, None], f[:, 7, None, None]
-    resid = tmpl - (r0 + r1 * g)
-    rgx, rgy = r1 * gx, r1 * gy
-    J = torch.stack([rgx, rgx * ux, rgx * uy, rgy, rgy * ux, rgy * uy, torch.ones_like(g), g], dim=1)
-    inside = (col >= 1) & (col <= s - 2) & (row >= 1) & (row <= s - 2)
-    return resid, J, g, inside.all(dim=(1, 2))
+    r0, r1 = f[:, 6, None], f[:, 7, None]
+    resid = tmpl - r1 * g - r0
+    J = torch.empty(m, N_PARAMS, t * t, dtype=torch.float32, device=theta.device)
+    torch.mul(gx, r1, out=J[:, 0])
+    torch.mul(J[:, 0], grid.ux, out=J[:, 1])
+    torch.mul(J[:, 0], grid.uy, out=J[:, 2])
+    torch.mul(gy, r1, out=J[:, 3])
+    torch.mul(J[:, 3], grid.ux, out=J[:, 4])
+    torch.mul(J[:, 3], grid.uy, out=J[:, 5])
+    J[:, 6] = 1.0
+    J[:, 7] = g
+    # Corners of the template (scaled offsets +-1) in window pixels.
+    ac = f[:, 1:3].abs().sum(dim=1)
+    br = f[:, 4:6].abs().sum(dim=1)
+    inside = (f[:, 0] - ac >= 1) & (f[:, 0] + ac <= s - 2) & (f[:, 3] - br >= 1) & (f[:, 3] + br <= s - 2)
+    return resid, J, g, inside
 
 
-def _covariance(resid, J, g, tmpl, w, converged, radius, known=None):
-    """Sandwich covariance under stationary correlated noise (module docstring)."""
-    n, t, _ = resid.shape
+def _covariance(resid, J, g, tmpl, w, converged, t, radius, known=None, sandwich=True):
+    """Sandwich covariance under stationary correlated noise (module docstring).
+
+    Images are flattened: ``resid``, ``g``, ``tmpl`` (N, T^2), ``J`` (N, 8, T^2), ``w`` (T^2,).
+    """
+    n = resid.shape[0]
     sw = w.sum()
     n_eff = sw.square() / w.square().sum()
-    ms = (w * resid.square()).sum(dim=(1, 2)) / sw
+    ms = (w * resid.square()).sum(dim=1) / sw
     s2 = ms * n_eff / (n_eff - N_PARAMS)                          # per-point noise variance
     sigma0 = s2.sqrt()
-    kernel = residual_autocorrelation(resid, w, converged, radius) if known is None else known
-    Jw = J * w                                                     # (N, 8, T, T)
-    Nmat = (Jw.reshape(n, N_PARAMS, -1) @ J.reshape(n, N_PARAMS, -1).transpose(1, 2)).double()
+    Jw = J * w                                                     # (N, 8, T^2)
+    Nmat = torch.bmm(Jw, J.transpose(1, 2)).double()
     Nmat = Nmat + 1e-9 * torch.eye(N_PARAMS, dtype=torch.float64, device=J.device)
     Ninv = torch.linalg.inv(Nmat)
-    kw = F.conv2d(Jw.reshape(n * N_PARAMS, 1, t, t), kernel[None, None],
-                  padding=radius).reshape(n, N_PARAMS, -1)
-    M = (Jw.reshape(n, N_PARAMS, -1) @ kw.transpose(1, 2)).double()
-    M = 0.5 * (M + M.transpose(1, 2))
     s2d = s2.to(torch.float64)[:, None, None]
-    cov = s2d * (Ninv @ M @ Ninv)
+    if sandwich:
+        kernel = (residual_autocorrelation(resid.reshape(n, t, t), w.reshape(t, t), converged, radius)
+                  if known is None else known)
+        cov = s2d * (Ninv @ _sandwich_middle(Jw.reshape(n, N_PARAMS, t, t), kernel) @ Ninv)
+    else:
+        kernel = torch.zeros(2 * radius + 1, 2 * radius + 1, dtype=torch.float32, device=J.device)
+        kernel[radius, radius] = 1.0
+        cov = torch.full_like(Ninv, float("nan"))
     # White-noise figure with the weighted sigma0 (weights as if they were 1/variance).
     cov_white = s2d * Ninv
     # Weighted correlation of template and (radiometrically adjusted) resampled patch.
-    tm = (w * tmpl).sum(dim=(1, 2)) / sw
-    gm = (w * g).sum(dim=(1, 2)) / sw
-    a, b = tmpl - tm[:, None, None], g - gm[:, None, None]
-    corr = (w * a * b).sum(dim=(1, 2)) / ((w * a * a).sum(dim=(1, 2)) * (w * b * b).sum(dim=(1, 2))).sqrt().clamp_min(1e-12)
+    tm = (w * tmpl).sum(dim=1) / sw
+    gm = (w * g).sum(dim=1) / sw
+    a, b = tmpl - tm[:, None], g - gm[:, None]
+    corr = (w * a * b).sum(dim=1) / ((w * a * a).sum(dim=1) * (w * b * b).sum(dim=1)).sqrt().clamp_min(1e-12)
     shift = [0, 3]
     Nss_inv = torch.linalg.inv(Nmat[:, shift][:, :, shift])
     vif = (Ninv[:, 0, 0] + Ninv[:, 3, 3]) / (Nss_inv[:, 0, 0] + Nss_inv[:, 1, 1]).clamp_min(1e-30)
     return cov, cov_white, sigma0, corr, kernel, vif
+
+
+def _sandwich_middle(Jw: torch.Tensor, kernel: torch.Tensor) -> torch.Tensor:
+    """``J^T W K W J`` (N, 8, 8): each weighted Jacobian image convolved with ``K``
+    (zero outside the window) by FFT, then the inner products.
+
+    A zero-padded transform of side ``T + r`` holds the linear convolution over the
+    window without wrap-around (``K`` is even: convolution and correlation agree).
+    Several times cheaper than a direct 2-D convolution of the ``8 N`` small images.
+    """
+    n, p, t, _ = Jw.shape
+    r = kernel.shape[-1] // 2
+    size = t + r + (t + r) % 2
+    kpad = torch.zeros(size, size, dtype=torch.float32, device=Jw.device)
+    lags = torch.arange(-r, r + 1, device=Jw.device) % size
+    kpad[lags[:, None], lags[None, :]] = kernel
+    kw = torch.fft.irfft2(torch.fft.rfft2(Jw, s=(size, size)) * torch.fft.rfft2(kpad),
+                          s=(size, size))[..., :t, :t]
+    M = (Jw.reshape(n, p, -1) @ kw.reshape(n, p, -1).transpose(1, 2)).double()
+    return 0.5 * (M + M.transpose(1, 2))
 
 
 def residual_autocorrelation(resid: torch.Tensor, w: torch.Tensor, use: torch.Tensor,

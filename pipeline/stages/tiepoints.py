@@ -53,6 +53,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
+import kornia
 import numpy as np
 import torch
 from scipy import ndimage
@@ -82,7 +83,9 @@ class TiePointParams:
     scale_windows: bool = True           # windows grow with sqrt(scan side / 2,000 px):
                                          # a finer scan has smoother pixels, needs more
     taper_px: float = 4.0                # cosine taper of the window weights at the rim
-    overview_max_px: int = 1600          # coarse level: longer side at most this
+    overview_max_px: int = 1600          # coarse level (reference grid, coarse NCC): longer side
+    sift_max_px: int = 800               # SIFT on a coarser level still (a pyramid of the
+                                         # overview): only the pair's homography comes from it
     sift_features: int = 5000
     sift_ratio: float = 0.8
     coarse_ransac_px: float = 1.5        # MAGSAC threshold on the overview, overview px
@@ -92,7 +95,9 @@ class TiePointParams:
     min_coarse_ncc: float = 0.5
     max_iterations: int = 15             # slower convergence = an ill-posed valley: rejected
     max_shift_inflation: float = 3.0     # see lsm.LSMResult.shift_inflation
-    tol_px: float = 0.002
+    tol_px: float = 0.005                # a step below this at the centre and corners: done
+    two_way_tol_px: float = 0.02         # the same for the backward fit of the two-way check
+                                         # (it is compared with max_forward_backward_px only)
     min_correlation: float = 0.7
     max_sigma_px: float = 0.3            # predicted standard error, larger axis
     residual_factor: float = 3.0         # sigma0 above this times the median: rejected
@@ -186,10 +191,12 @@ def match_pair(scan_left: Scan, scan_right: Scan, io_left: InteriorOrientation |
     use_io = camera is not None and io_left is not None and io_right is not None
     lvl_l, lvl_r = scan_left.level_for(params.overview_max_px), scan_right.level_for(params.overview_max_px)
     ov_l, ov_r = scan_left.overview(lvl_l), scan_right.overview(lvl_r)
-    pl, pr = _sift_matches(ov_l, ov_r, lvl_l, lvl_r, params)
+    sift_l = max(lvl_l, scan_left.level_for(params.sift_max_px))
+    sift_r = max(lvl_r, scan_right.level_for(params.sift_max_px))
+    pl, pr = _sift_matches(ov_l, ov_r, lvl_l, lvl_r, sift_l, sift_r, params)
     if len(pl) < 12:
         raise MatchError(f"{pair}: only {len(pl)} coarse SIFT matches; do the scans overlap?")
-    H, inl = _coarse_consensus(pl, pr, lvl_l, lvl_r, params, pair)
+    H, inl = _coarse_consensus(pl, pr, sift_l, sift_r, params, pair)
     pl, pr = pl[inl], pr[inl]
     fwd = _Predictor(pl, pr, H)
     bwd = _Predictor(pr, pl, np.linalg.inv(H))
@@ -343,37 +350,57 @@ def reference_grid(scan: Scan, overview: np.ndarray, level: int,
     t, _ = window_sizes(params, scan.shape)
     block = max(3, int(round(t / k)) | 1)
     interest = cv2.cornerMinEigenVal(img, blockSize=block, ksize=3)
-    ovr, ovc = np.mgrid[0:overview.shape[0], 0:overview.shape[1]]
-    full_c = np.rint((ovc + 0.5) * k - 0.5)
-    full_r = np.rint((ovr + 0.5) * k - 0.5)
+    # Overview pixel centres at full resolution, per row and per column (the grid is
+    # separable, so nothing below needs a coordinate image per pixel).
+    full_c = np.rint((np.arange(overview.shape[1]) + 0.5) * k - 0.5)
+    full_r = np.rint((np.arange(overview.shape[0]) + 0.5) * k - 0.5)
     margin = t + 8
-    valid = (full_c >= margin) & (full_c < cols - margin) & (full_r >= margin) & (full_r < rows - margin)
-    valid &= np.isfinite(overview)
+    valid = np.isfinite(overview)
+    valid &= ((full_r >= margin) & (full_r < rows - margin))[:, None]
+    valid &= ((full_c >= margin) & (full_c < cols - margin))[None, :]
     if io is not None and camera is not None:
-        xy = io.px_to_mm(np.column_stack([full_c.ravel(), full_r.ravel()])).reshape(*full_c.shape, 2)
+        x_mm, y_mm = _px_to_mm_grid(io.pixel_to_mm, full_c, full_r)
         half = 0.5 * np.asarray(camera.format_mm, dtype=float) - params.border_mm
-        valid &= (np.abs(xy[..., 0]) < half[0]) & (np.abs(xy[..., 1]) < half[1])
+        valid &= (np.abs(x_mm) < half[0]) & (np.abs(y_mm) < half[1])
         keep_out = 2.0 * (camera.mark_size_mm or 3.0) + params.border_mm
         for f in np.asarray(camera.fiducials_mm, dtype=float):
-            valid &= np.hypot(xy[..., 0] - f[0], xy[..., 1] - f[1]) > keep_out
+            valid &= np.hypot(x_mm - f[0], y_mm - f[1]) > keep_out
     else:
         b = 0.02 * max(rows, cols)
-        valid &= (full_c >= b) & (full_c < cols - b) & (full_r >= b) & (full_r < rows - b)
+        valid &= ((full_r >= b) & (full_r < rows - b))[:, None]
+        valid &= ((full_c >= b) & (full_c < cols - b))[None, :]
     n_cr, n_cc = -(-rows // cell_px), -(-cols // cell_px)
     cell_r = np.clip(full_r // cell_px, 0, n_cr - 1).astype(int)
     cell_c = np.clip(full_c // cell_px, 0, n_cc - 1).astype(int)
-    labels = np.where(valid, cell_r * n_cc + cell_c + 1, 0)
-    present = np.unique(labels[labels > 0])
+    # Cells are rectangles of overview pixels (cell indices grow with row and column):
+    # the maximum per cell by two reductions, its position as the first pixel that
+    # reaches it.
+    score = np.where(valid, interest, -np.inf)
+    starts_r = np.flatnonzero(np.diff(cell_r, prepend=-1))
+    starts_c = np.flatnonzero(np.diff(cell_c, prepend=-1))
+    best_cell = np.maximum.reduceat(np.maximum.reduceat(score, starts_c, axis=1), starts_r, axis=0)
+    hit = valid & (score == best_cell[np.searchsorted(starts_r, np.arange(len(cell_r)), "right") - 1][
+        :, np.searchsorted(starts_c, np.arange(len(cell_c)), "right") - 1])
+    hr, hc = np.nonzero(hit)
+    labels = cell_r[hr] * n_cc + cell_c[hc]
+    present, first = np.unique(labels, return_index=True)
     if present.size == 0:
         return np.array([], dtype=str), np.zeros((0, 2))
-    best = np.array(ndimage.maximum(interest, labels, present))
-    pos = np.array(ndimage.maximum_position(interest, labels, present))
+    best = score[hr[first], hc[first]]
     keep = best >= params.min_interest_frac * np.median(best)
-    present, pos = present[keep], pos[keep]
-    cr, cc = (present - 1) // n_cc, (present - 1) % n_cc
-    px = np.column_stack([full_c[pos[:, 0], pos[:, 1]], full_r[pos[:, 0], pos[:, 1]]]).astype(float)
+    present, first = present[keep], first[keep]
+    cr, cc = present // n_cc, present % n_cc
+    px = np.column_stack([full_c[hc[first]], full_r[hr[first]]]).astype(float)
     ids = np.array([f"{scan.name}:r{r:02d}c{c:02d}" for r, c in zip(cr, cc)])
     return ids, px
+
+
+def _px_to_mm_grid(H: np.ndarray, cols: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Photo mm of every (row, col) of a pixel grid through the homogeneous ``H`` (IO)."""
+    u = H[0, 0] * cols[None, :] + H[0, 1] * rows[:, None] + H[0, 2]
+    v = H[1, 0] * cols[None, :] + H[1, 1] * rows[:, None] + H[1, 2]
+    w = H[2, 0] * cols[None, :] + H[2, 1] * rows[:, None] + H[2, 2]
+    return u / w, v / w
 
 
 def window_sizes(params: TiePointParams, shape: tuple[int, int]) -> tuple[int, int]:
@@ -422,18 +449,29 @@ def _to_overview(xy: np.ndarray, level: int) -> np.ndarray:
     return (xy + 0.5) / 2 ** level - 0.5
 
 
-def _sift_matches(ov_l, ov_r, lvl_l, lvl_r, params):
-    """SIFT with the ratio test on the two overviews; matches in full-res pixels."""
+def _pyramid_level(overview: np.ndarray, n_down: int) -> np.ndarray:
+    """The overview reduced ``n_down`` more octaves (kornia's Gaussian pyramid; pixel
+    centres map as in :meth:`Scan.overview`)."""
+    img = torch.as_tensor(np.nan_to_num(overview, nan=float(np.nanmean(overview))))[None, None]
+    for _ in range(max(0, n_down)):
+        img = kornia.geometry.transform.pyrdown(img)
+    return img[0, 0].numpy()
+
+
+def _sift_matches(ov_l, ov_r, lvl_l, lvl_r, sift_l, sift_r, params):
+    """SIFT with the ratio test on coarser levels of the two overviews; matches in
+    full-res pixels."""
+    img_l, img_r = _pyramid_level(ov_l, sift_l - lvl_l), _pyramid_level(ov_r, sift_r - lvl_r)
     sift = cv2.SIFT_create(nfeatures=params.sift_features)
-    kl, dl = sift.detectAndCompute(to_uint8(ov_l), None)
-    kr, dr = sift.detectAndCompute(to_uint8(ov_r), None)
+    kl, dl = sift.detectAndCompute(to_uint8(img_l), None)
+    kr, dr = sift.detectAndCompute(to_uint8(img_r), None)
     if dl is None or dr is None or len(kl) < 2 or len(kr) < 2:
         return np.zeros((0, 2)), np.zeros((0, 2))
     knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(dl, dr, k=2)
     good = [m[0] for m in knn if len(m) == 2 and m[0].distance < params.sift_ratio * m[1].distance]
     pl = np.array([kl[m.queryIdx].pt for m in good], dtype=float).reshape(-1, 2)
     pr = np.array([kr[m.trainIdx].pt for m in good], dtype=float).reshape(-1, 2)
-    return _to_full(pl, lvl_l), _to_full(pr, lvl_r)
+    return _to_full(pl, sift_l), _to_full(pr, sift_r)
 
 
 def _coarse_consensus(pl, pr, lvl_l, lvl_r, params, pair):
@@ -452,8 +490,12 @@ def _coarse_consensus(pl, pr, lvl_l, lvl_r, params, pair):
 
 
 class _Predictor:
-    """Position of a source point in the destination: homography plus the mean
-    residual of the nearest SIFT matches (which carries the relief parallax)."""
+    """Position of a source point in the destination: homography plus the median
+    residual of the nearest SIFT matches (which carries the relief parallax).
+
+    The median, not a mean: a SIFT match that passed the epipolar test but lies far
+    along its epipolar line has a huge residual, and one of them in a neighbourhood
+    would otherwise carry a whole group of predictions off."""
 
     def __init__(self, src, dst, H, k=8):
         self.H = H
@@ -464,10 +506,9 @@ class _Predictor:
 
     def __call__(self, p):
         q = _apply_h(self.H, p)
-        d, i = self.tree.query(p, k=self.k)
-        d, i = np.atleast_2d(d).reshape(len(p), -1), np.atleast_2d(i).reshape(len(p), -1)
-        w = 1.0 / (d + 10.0)
-        q = q + (w[..., None] * self.res[i]).sum(1) / w.sum(1)[:, None]
+        _, i = self.tree.query(p, k=self.k)
+        i = np.atleast_2d(i).reshape(len(p), -1)
+        q = q + np.median(self.res[i], axis=1)
         return q, _jacobian_h(self.H, p)
 
 
@@ -495,6 +536,7 @@ def _read_windows(scan: Scan, centres: np.ndarray, size: int, tile_px: int) -> n
     if n == 0:
         return out
     half = size // 2
+    ar = np.arange(size)
     c = centres.astype(np.int64)
     tiles = (c[:, 1] // tile_px) * 1_000_000 + c[:, 0] // tile_px
     for t in np.unique(tiles):
@@ -502,9 +544,9 @@ def _read_windows(scan: Scan, centres: np.ndarray, size: int, tile_px: int) -> n
         r0, c0 = c[idx, 1].min() - half, c[idx, 0].min() - half
         r1, c1 = c[idx, 1].max() + half + 1, c[idx, 0].max() + half + 1
         block = scan.read_window(int(r0), int(c0), int(r1 - r0), int(c1 - c0))
-        for i in idx:
-            rr, cc = c[i, 1] - half - r0, c[i, 0] - half - c0
-            out[i] = block[rr:rr + size, cc:cc + size]
+        rows = (c[idx, 1] - half - r0)[:, None, None] + ar[None, :, None]
+        cols = (c[idx, 0] - half - c0)[:, None, None] + ar[None, None, :]
+        out[idx] = block[rows, cols]
     return out
 
 
@@ -515,8 +557,9 @@ def _windows_from_array(image: np.ndarray, centres: np.ndarray, size: int) -> np
     c = centres.astype(np.int64) + half + 1
     out = np.full((len(c), size, size), np.nan, np.float32)
     ok = (c[:, 0] >= half) & (c[:, 1] >= half) & (c[:, 0] < pad.shape[1] - half) & (c[:, 1] < pad.shape[0] - half)
-    for i in np.nonzero(ok)[0]:
-        out[i] = pad[c[i, 1] - half:c[i, 1] + half + 1, c[i, 0] - half:c[i, 0] + half + 1]
+    ar = np.arange(-half, half + 1)
+    i = np.nonzero(ok)[0]
+    out[i] = pad[(c[i, 1, None] + ar)[:, :, None], (c[i, 0, None] + ar)[:, None, :]]
     return out
 
 
@@ -524,18 +567,19 @@ def _rectify(windows: torch.Tensor, centre_local: np.ndarray, A: np.ndarray, hal
     """Resample each window at ``centre + A u`` for integer ``u`` in ``[-half, half]^2``.
 
     Brings the search area into the template's geometry (rotation, scale, shear of
-    the prediction) for the NCC search; bilinear is enough there.
+    the prediction) for the NCC search; bilinear is enough there. One batched
+    ``kornia.geometry.transform.warp_affine`` (it wants the output-to-input map's
+    inverse, hence the 3 x 3 inversion).
     """
-    n, s, _ = windows.shape
-    u = torch.arange(-half, half + 1, dtype=torch.float32, device=windows.device)
-    uy, ux = torch.meshgrid(u, u, indexing="ij")
-    At = torch.as_tensor(A, dtype=torch.float32, device=windows.device)
-    cl = torch.as_tensor(centre_local, dtype=torch.float32, device=windows.device)
-    col = cl[:, 0, None, None] + At[:, 0, 0, None, None] * ux + At[:, 0, 1, None, None] * uy
-    row = cl[:, 1, None, None] + At[:, 1, 0, None, None] * ux + At[:, 1, 1, None, None] * uy
-    grid = torch.stack([2 * col / (s - 1) - 1, 2 * row / (s - 1) - 1], dim=-1)
-    return torch.nn.functional.grid_sample(windows[:, None], grid, mode="bilinear",
-                                           padding_mode="border", align_corners=True)[:, 0]
+    n = windows.shape[0]
+    out_to_in = np.zeros((n, 3, 3))
+    out_to_in[:, :2, :2] = A
+    out_to_in[:, :2, 2] = centre_local - A @ np.array([half, half], float)
+    out_to_in[:, 2, 2] = 1.0
+    M = torch.as_tensor(np.linalg.inv(out_to_in)[:, :2], dtype=torch.float32, device=windows.device)
+    side = 2 * half + 1
+    return kornia.geometry.transform.warp_affine(windows[:, None], M, (side, side), mode="bilinear",
+                                                 padding_mode="border", align_corners=True)[:, 0]
 
 
 # ======================================================================= one direction
@@ -564,7 +608,7 @@ def _match_direction(src: _Side, dst: _Side, ids, ref_px, predict, params, devic
     out = {"id": np.asarray(ids, dtype=object), "p": ref_px, "q": q,
            "cov": np.tile(np.eye(2), (n, 1, 1)), "corr": np.zeros(n), "sigma0": np.zeros(n),
            "iterations": np.zeros(n, int), "vif": np.zeros(n), "fb": np.full(n, np.nan),
-           "kernel": np.zeros((2 * acf_radius + 1,) * 2)}
+           "fb_vec": np.full((n, 2), np.nan), "kernel": np.zeros((2 * acf_radius + 1,) * 2)}
     idx = np.nonzero(inside)[0]
     # -- coarse: NCC on the overviews
     if idx.size:
@@ -573,7 +617,7 @@ def _match_direction(src: _Side, dst: _Side, ids, ref_px, predict, params, devic
         reason[idx[bad]] = "coarse"
         idx = idx[~bad]
     kernels = []
-    is_pp = np.array([str(i).startswith("pp:") for i in ids], dtype=bool)
+    is_pp = np.char.startswith(np.asarray(ids, dtype=str), "pp:") if n else np.zeros(0, bool)
     grid_idx, pp_idx = idx[~is_pp[idx]], idx[is_pp[idx]]
     per_chunk = max(64, int(params.chunk_points * (25.0 / t_grid) ** 2))   # memory
     chunks = [(c, t_grid) for c in np.array_split(grid_idx, max(1, -(-grid_idx.size // per_chunk)))]
@@ -583,26 +627,20 @@ def _match_direction(src: _Side, dst: _Side, ids, ref_px, predict, params, devic
             continue
         radius = params.fine_radius_px + 2 ** dst.level
         known = np.mean(kernels, axis=0) if size != t_grid and kernels else None
-        fr = _refine(src.scan, dst.scan, ref_px[chunk], q[chunk], A[chunk], radius, size, params,
-                     device, known, acf_radius)
+        fr = _refine_two_way(src.scan, dst.scan, ref_px[chunk], q[chunk], A[chunk], radius, size,
+                             params, device, known, acf_radius)
         q[chunk] = fr["q"]
         out["cov"][chunk] = fr["cov"]
         out["corr"][chunk] = fr["res"].correlation
         out["sigma0"][chunk] = fr["res"].sigma0
         out["iterations"][chunk] = fr["res"].iterations
         out["vif"][chunk] = fr["res"].shift_inflation
+        out["fb"][chunk] = fr["fb"]
+        out["fb_vec"][chunk] = fr["fb_vec"]
         if size == t_grid:
             kernels.append(fr["res"].acf_kernel)
         reason[chunk[~fr["valid"]]] = "border"
         reason[chunk[fr["valid"] & ~fr["res"].converged]] = "not converged"
-        # Two-way check: the matched point, matched back from its own window.
-        A_back = np.linalg.inv(np.where(np.abs(np.linalg.det(fr["A"]))[:, None, None] > 1e-3,
-                                        fr["A"], np.eye(2)))
-        back = _refine(dst.scan, src.scan, fr["q"], ref_px[chunk], A_back, 0, size, params, device,
-                       None, acf_radius)
-        fb = np.linalg.norm(back["q"] - ref_px[chunk], axis=1)
-        fb[~(back["valid"] & back["res"].converged)] = np.inf
-        out["fb"][chunk] = fb
     if kernels:
         out["kernel"] = np.mean(kernels, axis=0)
     todo = reason == ""
@@ -632,7 +670,7 @@ def _coarse_ncc(src: _Side, dst: _Side, p, q_pred, A, params, device):
     tmpl = _windows_from_array(src.overview, c, t)
     q_ov = _to_overview(q_pred, dst.level)
     qc = q_ov - np.einsum("nij,nj->ni", A_ov, delta)             # where the template centre lands
-    half_s = int(math.ceil(np.sqrt(2) * max(1.0, _max_sv(A_ov)) * (t // 2 + R))) + 3
+    half_s = _footprint_half(A_ov, t // 2 + R) + 3
     wc = np.rint(qc)
     win = _windows_from_array(dst.overview, wc, 2 * half_s + 1)
     bad = ~np.isfinite(tmpl).all(axis=(1, 2)) | ~np.isfinite(win).all(axis=(1, 2))
@@ -646,50 +684,97 @@ def _coarse_ncc(src: _Side, dst: _Side, p, q_pred, A, params, device):
     return _to_full(q_new_ov, dst.level), peak
 
 
-def _max_sv(A):
-    return float(np.linalg.svd(A, compute_uv=False).max()) if len(A) else 1.0
+def _footprint_half(A: np.ndarray, half_px: float) -> int:
+    """Half side (px) of the square that holds ``A [-half, half]^2`` for every affine of
+    the batch: the largest row sum of ``|A|`` times ``half``."""
+    if len(A) == 0:
+        return int(math.ceil(half_px))
+    return int(math.ceil(float(np.abs(A).sum(axis=2).max()) * half_px))
 
 
-def _refine(src_scan: Scan, dst_scan: Scan, p, q_pred, A, radius, t, params, device,
-            acf_kernel=None, acf_radius=3):
-    """Full-resolution NCC (when ``radius`` > 0) and least-squares matching.
+def _sane_affines(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A local affine far from a similarity of scale ~1 is a failed fit upstream: it
+    must not size the windows of the whole batch. Returns (A with the batch median in
+    place of the insane ones, sane flag)."""
+    if len(A) == 0:
+        return A, np.zeros(0, bool)
+    sv = np.linalg.svd(A, compute_uv=False)
+    sane = np.isfinite(sv).all(axis=1) & (sv.max(axis=1) < 2.0) & (sv.min(axis=1) > 0.5)
+    fallback = np.median(A[sane], axis=0) if sane.any() else np.eye(2)
+    return np.where(sane[:, None, None], A, fallback), sane
 
-    ``p`` (N, 2) are source positions (any sub-pixel value; the template is centred
-    on the nearest pixel and the result evaluated at the offset), ``q_pred`` their
-    predicted destination positions, ``A`` the local affines (N, 2, 2), ``t`` the
-    template side.
+
+def _crop(windows: np.ndarray, centre_local: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """``size`` x ``size`` crops of ``windows`` (N, S, S) centred on the integer pixels
+    ``centre_local`` (N, 2) col,row; False where a crop would leave its window."""
+    n, s, _ = windows.shape
+    half = size // 2
+    c = centre_local.astype(np.int64)
+    ok = (c >= half).all(axis=1) & (c <= s - 1 - half).all(axis=1)
+    c = np.where(ok[:, None], c, s // 2)
+    ar = np.arange(-half, half + 1)
+    rows = (c[:, 1, None] + ar)[:, :, None]
+    cols = (c[:, 0, None] + ar)[:, None, :]
+    return windows[np.arange(n)[:, None, None], rows, cols], ok
+
+
+def _refine_two_way(src_scan: Scan, dst_scan: Scan, p, q_pred, A, radius, t, params, device,
+                    acf_kernel=None, acf_radius=3):
+    """Full-resolution NCC and least-squares matching of ``p`` (src) into ``dst``, and the
+    two-way check: the matched point matched back into ``src``.
+
+    Each scan is read once per point: the source window is large enough to be the
+    backward search window (the template is its centre), and the backward template
+    is cut out of the forward search window. The backward fit starts from the
+    inverse of the forward one and skips the covariance (only its position is used).
     """
     h = t // 2
-    # A local affine far from a similarity of scale ~1 is a failed fit upstream: it
-    # must not size the windows of the whole batch.
-    sv = np.linalg.svd(A, compute_uv=False) if len(A) else np.ones((0, 2))
-    sane = np.isfinite(sv).all(axis=1) & (sv.max(axis=1, initial=0) < 2.0) & (sv.min(axis=1, initial=9) > 0.5)
-    if len(A):
-        fallback = np.median(A[sane], axis=0) if sane.any() else np.eye(2)
-        A = np.where(sane[:, None, None], A, fallback)
+    A, sane = _sane_affines(A)
+    # -- windows: source (template + backward search), destination (forward search)
     c = np.rint(p)
     delta = p - c
-    tmpl = _read_windows(src_scan, c, t, params.tile_px)
+    half_b = _footprint_half(np.linalg.inv(A) if len(A) else A, h + 2) + 4
+    src_win = _read_windows(src_scan, c, 2 * half_b + 1, params.tile_px)
+    tmpl = src_win[:, half_b - h:half_b + h + 1, half_b - h:half_b + h + 1]
     qc = q_pred - np.einsum("nij,nj->ni", A, delta)
-    half_s = int(math.ceil(np.sqrt(2) * max(1.0, _max_sv(A)) * (h + radius + 2))) + 4
+    half_f = _footprint_half(A, h + radius + 2) + 4
     wc = np.rint(qc)
-    win = _read_windows(dst_scan, wc, 2 * half_s + 1, params.tile_px)
-    valid = np.isfinite(tmpl).all(axis=(1, 2)) & np.isfinite(win).all(axis=(1, 2)) & sane
-    win_t = lsm.to_tensor(np.nan_to_num(win), device)
-    tmpl_t = lsm.to_tensor(np.nan_to_num(tmpl), device)
-    local = qc - wc + half_s                                      # template centre, window px
+    dst_win = _read_windows(dst_scan, wc, 2 * half_f + 1, params.tile_px)
+    valid = np.isfinite(tmpl).all(axis=(1, 2)) & np.isfinite(dst_win).all(axis=(1, 2)) & sane
+    src_win, dst_win = np.nan_to_num(src_win), np.nan_to_num(dst_win)
+    weights = lsm.window_weights(t, params.taper_px)
+    # -- forward
+    win_t = lsm.to_tensor(dst_win, device)
+    tmpl_t = lsm.to_tensor(src_win[:, half_b - h:half_b + h + 1, half_b - h:half_b + h + 1], device)
+    local = qc - wc + half_f                                      # template centre, window px
     if radius > 0:
         rect = _rectify(win_t, local, A, h + radius)
         shift, _ = lsm.ncc_search(tmpl_t, rect)
         local = local + np.einsum("nij,nj->ni", A, shift.cpu().numpy().astype(float))
     affine0 = np.concatenate([local[:, :, None], A], axis=2)     # (N, 2, 3)
-    res = lsm.lsm_refine(tmpl_t, win_t, affine0, lsm.window_weights(t, params.taper_px),
-                         max_iterations=params.max_iterations, tol_px=params.tol_px,
-                         acf_kernel=acf_kernel, acf_radius_px=acf_radius)
-    q = lsm.matched_position(res.theta, delta) + wc - half_s
+    res = lsm.lsm_refine(tmpl_t, win_t, affine0, weights, max_iterations=params.max_iterations,
+                         tol_px=params.tol_px, acf_kernel=acf_kernel, acf_radius_px=acf_radius)
+    q_local = lsm.matched_position(res.theta, delta)
+    q = q_local + wc - half_f
     cov = lsm.position_covariance(res.cov_theta, delta)
-    A_est = res.theta[:, [1, 2, 4, 5]].reshape(-1, 2, 2)
-    return {"q": q, "cov": cov, "A": A_est, "res": res, "valid": valid}
+    # -- backward: template at the matched point's pixel, searched in the source window
+    A_f = res.theta[:, [1, 2, 4, 5]].reshape(-1, 2, 2)
+    A_back, _ = _sane_affines(np.linalg.inv(np.where(np.abs(np.linalg.det(A_f))[:, None, None] > 1e-3,
+                                                     A_f, np.eye(2))))
+    cq = np.rint(np.where(np.isfinite(q_local), q_local, half_f))
+    delta_b = q_local - cq
+    tmpl_b, fits = _crop(dst_win, cq, t)
+    # The source position of that pixel: p moved back by the sub-pixel offset of q.
+    start = half_b + delta - np.einsum("nij,nj->ni", A_back, delta_b)
+    back = lsm.lsm_refine(lsm.to_tensor(tmpl_b, device), lsm.to_tensor(src_win, device),
+                          np.concatenate([start[:, :, None], A_back], axis=2), weights,
+                          max_iterations=params.max_iterations, tol_px=params.two_way_tol_px,
+                          covariance=False)
+    p_back = lsm.matched_position(back.theta, delta_b) - half_b + c
+    fb_vec = p_back - p
+    fb = np.linalg.norm(fb_vec, axis=1)
+    fb[~(fits & back.converged)] = np.inf
+    return {"q": q, "cov": cov, "res": res, "valid": valid, "fb": fb, "fb_vec": fb_vec}
 
 
 # ======================================================================= consensus
