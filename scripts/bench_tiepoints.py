@@ -167,6 +167,8 @@ def main(argv=None) -> int:
                     help="one fresh process per run (own peak memory); default for scans over 4,000 px")
     ap.add_argument("--opencv-memory-gb", type=float, default=6.0,
                     help="address-space cap of the OpenCV child (0: none)")
+    ap.add_argument("--profile", action="store_true",
+                    help="run the stage once under cProfile and print where its time goes")
     ap.add_argument("--only", choices=["opencv", "matcher"], help=argparse.SUPPRESS)
     ap.add_argument("--memory-gb", type=float, default=0.0, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -192,6 +194,18 @@ def main(argv=None) -> int:
     shape = open_scan(case / "scans" / load_truth(case).images[0]).shape
     print(f"pair: {case.name}, scans {shape[1]} x {shape[0]} px; load: {os.getloadavg()}; "
           f"threads {args.threads}")
+    if args.profile:
+        import cProfile
+        import pstats
+
+        _set_threads(args.threads)
+        prof = cProfile.Profile()
+        prof.enable()
+        res = run_matcher(case, args.grid, args.device)
+        prof.disable()
+        print(f"stage: {res['wall_s']} s wall, {res['cpu_s']} s CPU, {res['points']} points")
+        pstats.Stats(prof).sort_stats("cumulative").print_stats(r"pipeline|cv2|grid_sample|fft|bmm|linalg", 28)
+        return 0
     children = args.subprocess or max(shape) > 4000
     runs: dict[str, list[dict]] = {"opencv": [], "matcher": []}
     order = ["opencv", "matcher"]

@@ -118,3 +118,24 @@ def test_window_weights_shape():
     assert w.shape == (25, 25) and w[12, 12] == 1.0 and 0 < w[0, 0] < 0.05
     assert np.allclose(w, w.T) and np.allclose(w, w[::-1, ::-1])
     assert np.all(lsm.window_weights(9, 0) == 1)
+
+
+def test_sandwich_by_fft_equals_the_direct_convolution():
+    """The FFT form of J^T W K W J is the zero-padded 2-D convolution, not a circular one."""
+    rng = np.random.default_rng(4)
+    Jw = torch.as_tensor(rng.normal(size=(6, lsm.N_PARAMS, T, T)), dtype=torch.float32)
+    k = rng.uniform(0, 1, (7, 7))
+    k = torch.as_tensor(0.5 * (k + k[::-1, ::-1]), dtype=torch.float32)
+    direct = torch.nn.functional.conv2d(Jw.reshape(-1, 1, T, T), k[None, None], padding=3)
+    M = (Jw.reshape(6, lsm.N_PARAMS, -1) @ direct.reshape(6, lsm.N_PARAMS, -1).transpose(1, 2)).double()
+    M = 0.5 * (M + M.transpose(1, 2))
+    assert torch.allclose(lsm._sandwich_middle(Jw, k), M, rtol=1e-4, atol=1e-2)
+
+
+def test_backward_fit_without_covariance_gives_the_same_positions():
+    rng = np.random.default_rng(6)
+    tm, wi, a0, true = make_batch(rng, 40, 3.0, 0.6, AFFINE, start_error_px=0.3)
+    full = lsm.lsm_refine(tm, wi, a0, lsm.window_weights(T, 4.0))
+    cheap = lsm.lsm_refine(tm, wi, a0, lsm.window_weights(T, 4.0), covariance=False)
+    assert np.array_equal(full.theta, cheap.theta) and np.array_equal(full.converged, cheap.converged)
+    assert np.isnan(cheap.cov_theta).all() and np.isfinite(full.cov_theta).all()

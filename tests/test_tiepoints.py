@@ -60,6 +60,16 @@ def predicted_per_axis(cov):
     return float(np.sqrt(np.trace(cov, axis1=1, axis2=2).mean() / 2))
 
 
+def error_over_sigma(err, cov):
+    """RMS over points and axes of the error whitened by its own covariance: 1 when
+    the predicted precision is honest (the issue's predicted / actual figure)."""
+    z = np.linalg.solve(np.linalg.cholesky(cov), err[..., None])[..., 0]
+    return float(np.sqrt((z ** 2).mean()))
+
+
+HONEST = (0.8, 1.25)       # bounds of error_over_sigma asserted on every rendered strip
+
+
 # ------------------------------------------------------------------ nominal strip
 @pytest.fixture(scope="module")
 def nominal(render, tmp_path_factory):
@@ -76,10 +86,13 @@ def test_nominal_accuracy_and_honest_precision(nominal):
     _, pairs, _ = nominal
     for k, (truth, pm) in enumerate(pairs):
         err, cov = errors(truth, k, k + 1, pm)
-        rms, pred = rms_per_axis(err), predicted_per_axis(cov)
-        assert rms <= 0.09, (k, rms)
+        rms, ratio = rms_per_axis(err), error_over_sigma(err, cov)
+        assert rms <= 0.07, (k, rms)
         assert np.linalg.norm(err, axis=1).max() <= 0.5, k
-        assert 1 / 1.5 <= rms / pred <= 1.5, (k, rms, pred)
+        assert HONEST[0] <= ratio <= HONEST[1], (k, rms, predicted_per_axis(cov), ratio)
+        # The model-error component estimated from the pair's epipolar residuals is
+        # in every matched covariance, and of the size the grain-free strip shows.
+        assert 0.015 <= pm.model_sigma_px < 0.05, pm.model_sigma_px
 
 
 def test_nominal_many_points_over_the_whole_overlap(nominal):
@@ -166,9 +179,9 @@ def test_grain_free_strip(render, monkeypatch):
     assert max(r[0] * r[1] for r in windows) <= (256 + 150) ** 2
     assert all(r[0] <= 2048 for r in overview_bands)
     err, cov = errors(truth, 0, 1, pm)
-    rms, pred = rms_per_axis(err), predicted_per_axis(cov)
+    rms, ratio = rms_per_axis(err), error_over_sigma(err, cov)
     assert rms <= 0.03, rms
-    assert 1 / 1.5 <= rms / pred <= 1.5, (rms, pred)
+    assert HONEST[0] <= ratio <= HONEST[1], (rms, predicted_per_axis(cov), ratio)
     assert len(pm) >= 300
 
 
@@ -176,12 +189,51 @@ def test_hard_strip(render):
     case = render("hard")
     truth, pm = match_rendered(case, 0, 1, grid_cells=24)
     err, cov = errors(truth, 0, 1, pm)
-    assert rms_per_axis(err) <= 0.2, rms_per_axis(err)
+    rms, ratio = rms_per_axis(err), error_over_sigma(err, cov)
+    assert rms <= 0.15, rms
     assert np.linalg.norm(err, axis=1).max() <= 1.0
+    assert HONEST[0] <= ratio <= HONEST[1], (rms, predicted_per_axis(cov), ratio)
     assert len(pm) >= 200 and pm.stats.cells_covered == 9
+    # Without the pair's variance component the precision would be over-stated here
+    # (relief, 16-bit dust and a stronger grain): it is what makes the ratio honest.
+    assert pm.model_sigma_px > 0.02, pm.model_sigma_px
 
 
 # ------------------------------------------------------------------ units
+def _epipolar_pair(rng, n, sigma_matched, sigma_extra):
+    """Points of a pair of cameras with known F; the matched observation (right)
+    carries noise of std sqrt(sigma_matched^2 + sigma_extra^2) per axis."""
+    K = np.array([[1000.0, 0, 500], [0, 1000, 500], [0, 0, 1]])
+    X = np.column_stack([rng.uniform(-1, 1, (n, 2)), rng.uniform(4.5, 5.5, n)])
+    R = cv2.Rodrigues(np.array([0.01, -0.02, 0.015]))[0]
+    tvec = np.array([-0.6, 0.02, 0.01])
+    xl = X @ K.T
+    xr = (X @ R.T + tvec) @ K.T
+    pl, pr = xl[:, :2] / xl[:, 2:], xr[:, :2] / xr[:, 2:]
+    tx = np.array([[0, -tvec[2], tvec[1]], [tvec[2], 0, -tvec[0]], [-tvec[1], tvec[0], 0]])
+    Kinv = np.linalg.inv(K)
+    F_true = Kinv.T @ tx @ R @ Kinv
+    pr = pr + rng.normal(0, np.hypot(sigma_matched, sigma_extra), (n, 2))
+    F, _ = cv2.findFundamentalMat(pl, pr, cv2.FM_8POINT)
+    cov = np.tile(np.eye(2) * sigma_matched ** 2, (n, 1, 1))
+    return F, F_true, pl, pr, cov
+
+
+def test_epipolar_variance_component_recovers_the_missing_error():
+    from pipeline.stages.tiepoints import epipolar_variance_component
+
+    rng = np.random.default_rng(5)
+    ref = np.zeros(3000, int)
+    F, _, pl, pr, cov = _epipolar_pair(rng, 3000, 0.03, 0.04)
+    s = np.sqrt(epipolar_variance_component(F, pl, pr, cov, ref))
+    assert 0.036 < s < 0.044, s                     # 0.04 px missing from the covariances
+    # Covariances that already predict the residuals: nothing is added.
+    F, _, pl, pr, cov = _epipolar_pair(rng, 3000, 0.05, 0.0)
+    assert np.sqrt(epipolar_variance_component(F, pl, pr, cov, ref)) < 0.012
+    # Too few points for a variance: none.
+    assert epipolar_variance_component(F, pl[:10], pr[:10], cov[:10], ref[:10]) == 0.0
+
+
 def _pm(left, right, ids, ref, pl, pr, corr):
     n = len(ids)
     cov = np.tile(np.eye(2) * 0.01, (n, 1, 1))

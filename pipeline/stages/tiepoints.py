@@ -38,9 +38,15 @@ photo), so its own error is zero by definition; it is given the floor covariance
 weight matrices finite. The matched observation carries the whole measurement
 error of the pair (grain of both scans, relief inside the window) as the LSM
 covariance, with the correlated-grain correction of :mod:`pipeline.stages.lsm`,
-plus ``(model_sigma_px)^2 I`` (0.01 px): the error that remains on grain-free
-rendered strips (resampling, 8-bit quantisation, relief that is not affine over
-the window), which no residual-based figure sees.
+plus the model error ``s_m^2 I`` that the sandwich does not see (relief and
+texture inside the window that the affine model misses, resampling, lens
+distortion of a big scan). ``s_m^2 = floor^2 + s_pair^2``: ``s_pair^2`` is the
+pair's variance component estimated from its own epipolar residuals
+(:func:`epipolar_variance_component`: the Sampson distances of all accepted points,
+after the lens distortion is taken out, against what the covariances predict);
+the floor (``model_sigma_px`` = 0.015 px) is the part two photos cannot see
+(errors along the epipolar lines, chiefly relief), measured on the grain-free
+rendered strip. ``PairMatches.model_sigma_px`` is ``s_m``.
 Note that a photo's reference point matched into both neighbours gives two matched
 observations whose errors are slightly correlated (both contain the reference
 photo's grain); that correlation is not represented.
@@ -49,14 +55,13 @@ photo's grain); that correlation is not represented.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import kornia
 import numpy as np
 import torch
-from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from pipeline.camera import Camera
@@ -65,7 +70,7 @@ from pipeline.stages import lsm
 from pipeline.types import InteriorOrientation, Observations, PairTiePointStats, TiePoints
 
 __all__ = ["TiePointParams", "PairMatches", "MatchError", "match_pair", "merge_pairs",
-           "reference_grid", "sampson_distance_px", "window_sizes"]
+           "reference_grid", "sampson_distance_px", "epipolar_variance_component", "window_sizes"]
 
 
 class MatchError(RuntimeError):
@@ -95,9 +100,10 @@ class TiePointParams:
     min_coarse_ncc: float = 0.5
     max_iterations: int = 15             # slower convergence = an ill-posed valley: rejected
     max_shift_inflation: float = 3.0     # see lsm.LSMResult.shift_inflation
-    tol_px: float = 0.005                # a step below this at the centre and corners: done
-    two_way_tol_px: float = 0.02         # the same for the backward fit of the two-way check
-                                         # (it is compared with max_forward_backward_px only)
+    tol_px: float = 0.002                # a step below this at the centre and corners: done
+                                         # (with max_iterations a filter too: looser lets
+                                         # ill-posed fits through, 0.21 px RMS at 11,500 px)
+    two_way_tol_px: float = 0.002        # the same for the backward fit of the two-way check
     min_correlation: float = 0.7
     max_sigma_px: float = 0.3            # predicted standard error, larger axis
     residual_factor: float = 3.0         # sigma0 above this times the median: rejected
@@ -106,7 +112,9 @@ class TiePointParams:
     min_interest_frac: float = 0.02      # cells with texture below this x median: none
     border_mm: float = 3.0               # keep reference points this far inside the format
     reference_sigma_px: float = 0.02     # floor std of a reference observation
-    model_sigma_px: float = 0.01         # unmodelled error (interpolation, relief), added
+    model_sigma_px: float = 0.015        # floor of the model error: what the epipolar residuals
+                                         # cannot see (relief along the epipolar lines,
+                                         # resampling), measured on the grain-free strip
     tile_px: int = 1024                  # window reading: points grouped by tiles
     chunk_points: int = 2048             # LSM batch size (memory)
 
@@ -140,6 +148,8 @@ class PairMatches:
     stats: PairTiePointStats
     gruber_counts: tuple[int, ...] = ()  # points in the six von Gruber regions
     cell_counts: tuple[int, ...] = ()    # points in the 3 x 3 cells of the overlap (row-major)
+    model_sigma_px: float = 0.0          # the model error (std, px) in every matched covariance:
+                                         # the floor and the pair's estimated component
 
     def __len__(self) -> int:
         return len(self.point_id)
@@ -227,6 +237,10 @@ def match_pair(scan_left: Scan, scan_right: Scan, io_left: InteriorOrientation |
     floor = params.reference_sigma_px ** 2 * np.eye(2)
     cov_m = np.concatenate([a["cov"], b["cov"]]) + params.model_sigma_px ** 2 * np.eye(2)
     ref_side = np.concatenate([np.zeros(len(a["p"]), int), np.ones(len(b["p"]), int)])
+    # The pair's model-error variance component, from its own epipolar residuals.
+    model_var = _model_variance(px_left[ok], px_right[ok], cov_m[ok], ref_side[ok],
+                                ctx_l, ctx_r, camera if use_io else None, F)
+    cov_m = cov_m + model_var * np.eye(2)
     cov_left = np.where(ref_side[:, None, None] == 0, floor, cov_m)
     cov_right = np.where(ref_side[:, None, None] == 1, floor, cov_m)
     cat = lambda key: np.concatenate([a[key], b[key]])  # noqa: E731
@@ -261,7 +275,8 @@ def match_pair(scan_left: Scan, scan_right: Scan, io_left: InteriorOrientation |
         correlation=cat("corr")[sel], sigma0=cat("sigma0")[sel],
         iterations=cat("iterations")[sel], shift_inflation=cat("vif")[sel], forward_backward_px=cat("fb")[sel],
         sampson_px=sampson[sel], fundamental=F, acf_kernel=a["kernel"], stats=stats,
-        gruber_counts=tuple(int(c) for c in gruber), cell_counts=tuple(int(c) for c in cells))
+        gruber_counts=tuple(int(c) for c in gruber), cell_counts=tuple(int(c) for c in cells),
+        model_sigma_px=float(np.sqrt(params.model_sigma_px ** 2 + model_var)))
     if debug_dir is not None:
         _write_debug(Path(debug_dir), pm, ov_l, ov_r, lvl_l, lvl_r, ids_l, ref_l, ids_r, ref_r)
     return pm
@@ -418,6 +433,80 @@ def window_sizes(params: TiePointParams, shape: tuple[int, int]) -> tuple[int, i
         return int(round(v)) // 2 * 2 + 1
 
     return odd(params.template_px * f), min(odd(params.pp_template_px * f), 101)
+
+
+def _model_variance(px_left, px_right, cov_m, reference, left: _Side, right: _Side,
+                    camera: Camera | None, F: np.ndarray) -> float:
+    """:func:`epipolar_variance_component` of the accepted points. With the interior
+    orientation and a distortion table the points are first freed of the lens
+    distortion (0.1 px at the rim of a 20 um scan), which no fundamental matrix can
+    fit and would otherwise count as matching error."""
+    if camera is not None and camera.has_distortion and len(px_left) >= 8:
+        def ideal(side, px):
+            return side.io.mm_to_px(camera.undistort_mm(side.io.px_to_mm(px)))
+
+        px_left, px_right = ideal(left, px_left), ideal(right, px_right)
+        F_ideal, _ = cv2.findFundamentalMat(px_left, px_right, cv2.FM_8POINT)
+        if F_ideal is not None and F_ideal.shape == (3, 3):
+            F = F_ideal
+    return epipolar_variance_component(F, px_left, px_right, cov_m, reference)
+
+
+def epipolar_variance_component(F: np.ndarray, px_left: np.ndarray, px_right: np.ndarray,
+                                cov_matched_px: np.ndarray, reference: np.ndarray,
+                                dof: int = 7) -> float:
+    """Variance (px^2) of the model error that the matched covariances miss, per pair.
+
+    The Sampson distances ``d`` of the accepted points to a fundamental matrix fitted
+    to them are the across-epipolar components of the matching errors (the reference
+    observation is exact by definition). With ``g`` the unit normal of the epipolar
+    constraint at the matched observation (scaled as in the Sampson distance), the
+    predicted ``Var d = g^T (C + s^2 I) g``; ``s^2`` solves
+    ``sum d^2 / Var d = n - dof`` (the expected chi-square), and is 0 when the
+    matched covariances already predict the residuals (never negative: the stage does
+    not shrink the grain model on this evidence). Relief inside the window errs along
+    the epipolar lines, which two photos cannot see; the fixed ``model_sigma_px``
+    floor stands for it.
+
+    Parameters
+    ----------
+    F : ndarray, shape (3, 3)
+        ``x_r^T F x_l = 0`` fitted to these points.
+    px_left, px_right : ndarray, shape (M, 2)
+    cov_matched_px : ndarray, shape (M, 2, 2)
+        Covariance of each point's matched observation.
+    reference : ndarray of int, shape (M,)
+        0: the left observation defines the point (the right is matched), 1: the reverse.
+    dof : int
+        Parameters of the fit (7 for a fundamental matrix).
+
+    Returns
+    -------
+    float
+    """
+    n = len(px_left)
+    if n <= dof + 5:
+        return 0.0
+    xl = np.column_stack([px_left, np.ones(n)])
+    xr = np.column_stack([px_right, np.ones(n)])
+    g_r, g_l = (xl @ F.T)[:, :2], (xr @ F)[:, :2]
+    den = (g_l ** 2).sum(1) + (g_r ** 2).sum(1)
+    g = np.where(reference[:, None] == 0, g_r, g_l)
+    d2 = np.einsum("ij,ij->i", xr, xl @ F.T) ** 2 / np.maximum(den, 1e-300)
+    v = np.einsum("ni,nij,nj->n", g, cov_matched_px, g) / den
+    u = (g ** 2).sum(1) / den
+    target = n - dof
+
+    def excess(s2):
+        return float(np.sum(d2 / (v + u * s2))) - target
+
+    if excess(0.0) <= 0:
+        return 0.0
+    lo, hi = 0.0, float(np.max(d2 / np.maximum(u, 1e-12)))
+    for _ in range(60):                          # bisection: excess falls with s2
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if excess(mid) > 0 else (lo, mid)
+    return 0.5 * (lo + hi)
 
 
 def sampson_distance_px(F: np.ndarray, px_left: np.ndarray, px_right: np.ndarray) -> np.ndarray:
