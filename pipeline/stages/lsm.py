@@ -170,22 +170,6 @@ def _box_sums(images: torch.Tensor, t: int) -> torch.Tensor:
 
 
 # ------------------------------------------------------------------ LSM
-def _gradients(windows: torch.Tensor) -> torch.Tensor:
-    """Stack of (image, d/dcol, d/drow) by central differences, shape (N, 3, S, S).
-
-    Computed once per batch on the whole search windows, then resampled with the
-    image at every Gauss-Newton step. Two slices, not a convolution: on the CPU
-    ``kornia.filters.spatial_gradient`` (a 3 x 3 convolution) costs 12x as much here
-    for the same numbers away from the rim, and the rim is never sampled.
-    """
-    out = torch.zeros((windows.shape[0], 3) + windows.shape[1:], dtype=windows.dtype,
-                      device=windows.device)
-    out[:, 0] = windows
-    out[:, 1, :, 1:-1] = 0.5 * (windows[:, :, 2:] - windows[:, :, :-2])
-    out[:, 2, 1:-1, :] = 0.5 * (windows[:, 2:, :] - windows[:, :-2, :])
-    return out
-
-
 def _normalise(templates: torch.Tensor, windows: torch.Tensor):
     """Grey values to zero mean, unit std per point (radiometry then starts at r0=0, r1=1)."""
     tm = templates.mean(dim=(1, 2), keepdim=True)
@@ -246,10 +230,10 @@ def _lsm_refine(templates, windows, affine0, weights, max_iterations, tol_px, ma
     s = windows.shape[-1]
     h = (t - 1) / 2.0
     tmpl, win = _normalise(templates, windows)
-    stack = _gradients(win)
+    stack = win[:, None]
     tmpl = tmpl.reshape(n, -1)
     w = torch.as_tensor(weights, dtype=torch.float32, device=device).reshape(-1)
-    grid = _Template(t, s, device)
+    grid = _Template(t, s, device, w)
     eye = 1e-9 * torch.eye(N_PARAMS, dtype=torch.float64, device=device)
 
     # Scaled parameters: (a0, a1 h, a2 h, b0, b1 h, b2 h, r0, r1), float64 for the solve.
@@ -281,10 +265,9 @@ def _lsm_refine(templates, windows, affine0, weights, max_iterations, tol_px, ma
         resid, J, _, inside = _linearise(theta[idx], stack_h if all_held else stack_h[sub],
                                          tmpl_h if all_held else tmpl_h[sub], grid)
         # Normal equations accumulated in float32 (grey values are normalised, the
-        # parameters scaled), solved in float64.
-        Jw = J * w
-        Nmat = torch.bmm(Jw, J.transpose(1, 2)).double() + eye
-        rhs = torch.bmm(Jw, resid[:, :, None]).double()
+        # parameters scaled), solved in float64. J carries sqrt(w) already.
+        Nmat = torch.bmm(J, J.transpose(1, 2)).double() + eye
+        rhs = torch.bmm(J, (resid * grid.sqrt_w)[:, :, None]).double()
         step = torch.linalg.solve(Nmat, rhs)[..., 0]
         # Clamp the shift part of the step (far-off starts).
         shift = step[:, [0, 3]]
@@ -303,11 +286,20 @@ def _lsm_refine(templates, windows, affine0, weights, max_iterations, tol_px, ma
         theta[idx[lost]] = torch.where(torch.isfinite(theta[idx[lost]]), theta[idx[lost]],
                                        torch.zeros_like(theta[idx[lost]]))
 
-    resid, J, g, inside = _linearise(theta, stack, tmpl, grid)
-    converged &= inside
-    known = None if acf_kernel is None else torch.as_tensor(acf_kernel, dtype=torch.float32, device=device)
-    cov, cov_white, sigma0, corr, kernel, vif = _covariance(resid, J, g, tmpl, w, converged, t,
-                                                            acf_radius_px, known, covariance)
+    if covariance:
+        resid, J, g, inside = _linearise(theta, stack, tmpl, grid)
+        converged &= inside
+        known = None if acf_kernel is None else torch.as_tensor(acf_kernel, dtype=torch.float32, device=device)
+        cov, cov_white, sigma0, corr, kernel, vif = _covariance(resid, J, g, tmpl, w, converged, t,
+                                                                acf_radius_px, known)
+    else:
+        # Positions only: no final linearisation, no precision figures.
+        converged &= _inside(theta.to(torch.float32), s)
+        nan = torch.full((n,), float("nan"), dtype=torch.float64, device=device)
+        cov = torch.full((n, N_PARAMS, N_PARAMS), float("nan"), dtype=torch.float64, device=device)
+        cov_white, sigma0, corr, vif = cov.clone(), nan, nan.clone(), nan.clone()
+        kernel = torch.zeros(2 * acf_radius_px + 1, 2 * acf_radius_px + 1, device=device)
+        kernel[acf_radius_px, acf_radius_px] = 1.0
     # Unscale: theta_scaled = D theta with D = diag(1, h, h, 1, h, h, 1, 1).
     d = torch.tensor([1, h, h, 1, h, h, 1, 1], dtype=torch.float64, device=device)
     theta_u = theta / d
@@ -321,55 +313,75 @@ def _lsm_refine(templates, windows, affine0, weights, max_iterations, tol_px, ma
 
 
 class _Template:
-    """Fixed per-batch quantities of the template grid (built once, not per step)."""
+    """Fixed per-batch quantities of the template grid (built once, not per step).
 
-    def __init__(self, t: int, s: int, device):
+    The sampling grid has a one-pixel rim around the template: the resampled
+    patch's central differences on it are the template-space gradients.
+    """
+
+    def __init__(self, t: int, s: int, device, w: torch.Tensor):
+        self.sqrt_w = w.sqrt()
         self.h = (t - 1) / 2.0
-        off = (torch.arange(t, dtype=torch.float32, device=device) - self.h) / self.h
+        off = (torch.arange(t + 2, dtype=torch.float32, device=device) - (self.h + 1)) / self.h
         uy, ux = torch.meshgrid(off, off, indexing="ij")         # scaled offsets (conditioning)
-        self.ux, self.uy = ux.reshape(-1), uy.reshape(-1)
-        self.base = torch.stack([torch.ones_like(self.ux), self.ux, self.uy], dim=1)   # (T^2, 3)
+        self.base = torch.stack([torch.ones_like(ux), ux, uy], dim=-1).reshape(-1, 3)   # (P2, 3)
+        self.ux, self.uy = ux[1:-1, 1:-1].reshape(-1), uy[1:-1, 1:-1].reshape(-1)
         self.t, self.s = t, s
 
 
-def _linearise(theta: torch.Tensor, stack: torch.Tensor, tmpl: torch.Tensor, grid: _Template):
-    """Residuals (N, T^2), Jacobian (N, 8, T^2), resampled patch (N, T^2), in-window flag.
+def _linearise(theta: torch.Tensor, win: torch.Tensor, tmpl: torch.Tensor, grid: _Template):
+    """Residuals (N, T^2), Jacobian times sqrt(w) (N, 8, T^2), resampled patch (N, T^2),
+    in-window flag.
 
     The sampling grid is one batched product of the template offsets with the affine
-    (normalised to grid_sample's [-1, 1] on the way); the affine maps the template
-    square to a parallelogram, so it is inside the window when its four corners are.
+    (normalised to grid_sample's [-1, 1] on the way). Only the grey values are
+    resampled (bicubic), on the template grid and a one-pixel rim; their central
+    differences are the gradients along the template axes, ``A^T grad``, and the
+    2 x 2 inverse of the local affine ``A`` turns them into the search window's.
     """
     m, s, t = theta.shape[0], grid.s, grid.t
     f = theta.to(torch.float32)
     k = 2.0 / (s - 1)
     aff = f[:, :6].reshape(m, 2, 3) * k
     aff[:, :, 0] -= 1.0
-    norm = torch.matmul(grid.base, aff.transpose(1, 2))             # (m, T^2, 2) in [-1, 1]
-    smp = F.grid_sample(stack, norm.reshape(m, t, t, 2), mode="bicubic", padding_mode="border",
-                        align_corners=True).reshape(m, 3, -1)
-    g, gx, gy = smp[:, 0], smp[:, 1], smp[:, 2]
+    norm = torch.matmul(grid.base, aff.transpose(1, 2))             # (m, P2, 2) in [-1, 1]
+    smp = F.grid_sample(win, norm.reshape(m, t + 2, t + 2, 2), mode="bicubic", padding_mode="border",
+                        align_corners=True)[:, 0]
+    g = smp[:, 1:-1, 1:-1].reshape(m, -1)
+    gu = (0.5 * (smp[:, 1:-1, 2:] - smp[:, 1:-1, :-2])).reshape(m, -1)   # d/d(template col)
+    gv = (0.5 * (smp[:, 2:, 1:-1] - smp[:, :-2, 1:-1])).reshape(m, -1)   # d/d(template row)
+    a1, a2, b1, b2 = (f[:, i, None] / grid.h for i in (1, 2, 4, 5))
+    det = a1 * b2 - a2 * b1
+    det = torch.where(det.abs() > 1e-6, det, torch.full_like(det, 1e-6))
     r0, r1 = f[:, 6, None], f[:, 7, None]
     resid = tmpl - r1 * g - r0
+    # The weights' square root goes into the grey images, not the 8 Jacobian ones.
+    c = r1 * grid.sqrt_w / det
     J = torch.empty(m, N_PARAMS, t * t, dtype=torch.float32, device=theta.device)
-    torch.mul(gx, r1, out=J[:, 0])
+    torch.mul(b2 * gu - b1 * gv, c, out=J[:, 0])                   # d g / d col (window)
     torch.mul(J[:, 0], grid.ux, out=J[:, 1])
     torch.mul(J[:, 0], grid.uy, out=J[:, 2])
-    torch.mul(gy, r1, out=J[:, 3])
+    torch.mul(a1 * gv - a2 * gu, c, out=J[:, 3])                   # d g / d row (window)
     torch.mul(J[:, 3], grid.ux, out=J[:, 4])
     torch.mul(J[:, 3], grid.uy, out=J[:, 5])
-    J[:, 6] = 1.0
-    J[:, 7] = g
-    # Corners of the template (scaled offsets +-1) in window pixels.
+    J[:, 6] = grid.sqrt_w
+    torch.mul(g, grid.sqrt_w, out=J[:, 7])
+    return resid, J, g, _inside(f, s)
+
+
+def _inside(f: torch.Tensor, s: int) -> torch.Tensor:
+    """Whether the template's footprint (scaled corners +-1) lies inside the window
+    with a pixel to spare (the bicubic stencil)."""
     ac = f[:, 1:3].abs().sum(dim=1)
     br = f[:, 4:6].abs().sum(dim=1)
-    inside = (f[:, 0] - ac >= 1) & (f[:, 0] + ac <= s - 2) & (f[:, 3] - br >= 1) & (f[:, 3] + br <= s - 2)
-    return resid, J, g, inside
+    return (f[:, 0] - ac >= 1) & (f[:, 0] + ac <= s - 2) & (f[:, 3] - br >= 1) & (f[:, 3] + br <= s - 2)
 
 
-def _covariance(resid, J, g, tmpl, w, converged, t, radius, known=None, sandwich=True):
+def _covariance(resid, Js, g, tmpl, w, converged, t, radius, known=None):
     """Sandwich covariance under stationary correlated noise (module docstring).
 
-    Images are flattened: ``resid``, ``g``, ``tmpl`` (N, T^2), ``J`` (N, 8, T^2), ``w`` (T^2,).
+    Images are flattened: ``resid``, ``g``, ``tmpl`` (N, T^2), ``Js`` (N, 8, T^2) the
+    Jacobian times the weights' square root, ``w`` (T^2,).
     """
     n = resid.shape[0]
     sw = w.sum()
@@ -377,19 +389,14 @@ def _covariance(resid, J, g, tmpl, w, converged, t, radius, known=None, sandwich
     ms = (w * resid.square()).sum(dim=1) / sw
     s2 = ms * n_eff / (n_eff - N_PARAMS)                          # per-point noise variance
     sigma0 = s2.sqrt()
-    Jw = J * w                                                     # (N, 8, T^2)
-    Nmat = torch.bmm(Jw, J.transpose(1, 2)).double()
-    Nmat = Nmat + 1e-9 * torch.eye(N_PARAMS, dtype=torch.float64, device=J.device)
+    Jw = Js * w.sqrt()                                             # (N, 8, T^2) J times w
+    Nmat = torch.bmm(Js, Js.transpose(1, 2)).double()
+    Nmat = Nmat + 1e-9 * torch.eye(N_PARAMS, dtype=torch.float64, device=Js.device)
     Ninv = torch.linalg.inv(Nmat)
     s2d = s2.to(torch.float64)[:, None, None]
-    if sandwich:
-        kernel = (residual_autocorrelation(resid.reshape(n, t, t), w.reshape(t, t), converged, radius)
-                  if known is None else known)
-        cov = s2d * (Ninv @ _sandwich_middle(Jw.reshape(n, N_PARAMS, t, t), kernel) @ Ninv)
-    else:
-        kernel = torch.zeros(2 * radius + 1, 2 * radius + 1, dtype=torch.float32, device=J.device)
-        kernel[radius, radius] = 1.0
-        cov = torch.full_like(Ninv, float("nan"))
+    kernel = (residual_autocorrelation(resid.reshape(n, t, t), w.reshape(t, t), converged, radius)
+              if known is None else known)
+    cov = s2d * (Ninv @ _sandwich_middle(Jw.reshape(n, N_PARAMS, t, t), kernel) @ Ninv)
     # White-noise figure with the weighted sigma0 (weights as if they were 1/variance).
     cov_white = s2d * Ninv
     # Weighted correlation of template and (radiometrically adjusted) resampled patch.
@@ -404,12 +411,14 @@ def _covariance(resid, J, g, tmpl, w, converged, t, radius, known=None, sandwich
 
 
 def _sandwich_middle(Jw: torch.Tensor, kernel: torch.Tensor) -> torch.Tensor:
-    """``J^T W K W J`` (N, 8, 8): each weighted Jacobian image convolved with ``K``
-    (zero outside the window) by FFT, then the inner products.
+    """``J^T W K W J`` (N, 8, 8) with ``K`` the noise autocorrelation (zero beyond its
+    radius and outside the window), by Parseval: the weighted Jacobian images'
+    spectra, cross-multiplied under ``K``'s spectrum.
 
     A zero-padded transform of side ``T + r`` holds the linear convolution over the
-    window without wrap-around (``K`` is even: convolution and correlation agree).
-    Several times cheaper than a direct 2-D convolution of the ``8 N`` small images.
+    window without wrap-around (``K`` is even, so its spectrum is real). One forward
+    transform and one small complex product per point, instead of the ``8 N`` 2-D
+    convolutions (or their inverse transforms) of the direct form.
     """
     n, p, t, _ = Jw.shape
     r = kernel.shape[-1] // 2
@@ -417,9 +426,13 @@ def _sandwich_middle(Jw: torch.Tensor, kernel: torch.Tensor) -> torch.Tensor:
     kpad = torch.zeros(size, size, dtype=torch.float32, device=Jw.device)
     lags = torch.arange(-r, r + 1, device=Jw.device) % size
     kpad[lags[:, None], lags[None, :]] = kernel
-    kw = torch.fft.irfft2(torch.fft.rfft2(Jw, s=(size, size)) * torch.fft.rfft2(kpad),
-                          s=(size, size))[..., :t, :t]
-    M = (Jw.reshape(n, p, -1) @ kw.reshape(n, p, -1).transpose(1, 2)).double()
+    khat = torch.fft.rfft2(kpad).real                            # (size, size // 2 + 1)
+    # rfft keeps half the columns: the others are conjugates, so count them twice.
+    fold = torch.full((size // 2 + 1,), 2.0, device=Jw.device)
+    fold[0] = fold[-1] = 1.0
+    spec = torch.fft.rfft2(Jw, s=(size, size)).reshape(n, p, -1)
+    weighted = spec * (khat * fold).reshape(-1) / (size * size)
+    M = torch.bmm(spec.conj(), weighted.transpose(1, 2)).real.double()
     return 0.5 * (M + M.transpose(1, 2))
 
 

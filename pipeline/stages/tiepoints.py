@@ -98,7 +98,10 @@ class TiePointParams:
     coarse_radius_px: int = 6            # NCC search radius on the overview
     fine_radius_px: int = 1              # NCC search radius at full res (+ 2**level)
     min_coarse_ncc: float = 0.5
-    max_iterations: int = 15             # slower convergence = an ill-posed valley: rejected
+    max_iterations: int = 8              # slower convergence = an ill-posed valley: rejected
+                                         # (error grows with the iterations a fit needs; at
+                                         # 11,500 px a limit of 15 lets through 0.116 px RMS,
+                                         # 10 0.095, 8 0.084: docs/tiepoints.md)
     max_shift_inflation: float = 3.0     # see lsm.LSMResult.shift_inflation
     tol_px: float = 0.002                # a step below this at the centre and corners: done
                                          # (with max_iterations a filter too: looser lets
@@ -367,19 +370,19 @@ def reference_grid(scan: Scan, overview: np.ndarray, level: int,
     interest = cv2.cornerMinEigenVal(img, blockSize=block, ksize=3)
     # Overview pixel centres at full resolution, per row and per column (the grid is
     # separable, so nothing below needs a coordinate image per pixel).
-    full_c = np.rint((np.arange(overview.shape[1]) + 0.5) * k - 0.5)
-    full_r = np.rint((np.arange(overview.shape[0]) + 0.5) * k - 0.5)
+    full_c = np.rint((np.arange(overview.shape[1]) + 0.5) * k - 0.5).astype(np.float32)
+    full_r = np.rint((np.arange(overview.shape[0]) + 0.5) * k - 0.5).astype(np.float32)
     margin = t + 8
     valid = np.isfinite(overview)
     valid &= ((full_r >= margin) & (full_r < rows - margin))[:, None]
     valid &= ((full_c >= margin) & (full_c < cols - margin))[None, :]
     if io is not None and camera is not None:
         x_mm, y_mm = _px_to_mm_grid(io.pixel_to_mm, full_c, full_r)
-        half = 0.5 * np.asarray(camera.format_mm, dtype=float) - params.border_mm
+        half = (0.5 * np.asarray(camera.format_mm, dtype=float) - params.border_mm).tolist()
         valid &= (np.abs(x_mm) < half[0]) & (np.abs(y_mm) < half[1])
         keep_out = 2.0 * (camera.mark_size_mm or 3.0) + params.border_mm
-        for f in np.asarray(camera.fiducials_mm, dtype=float):
-            valid &= np.hypot(x_mm - f[0], y_mm - f[1]) > keep_out
+        for fx, fy in np.asarray(camera.fiducials_mm, dtype=float).tolist():
+            valid &= (x_mm - fx) ** 2 + (y_mm - fy) ** 2 > keep_out ** 2
     else:
         b = 0.02 * max(rows, cols)
         valid &= ((full_r >= b) & (full_r < rows - b))[:, None]
@@ -411,10 +414,12 @@ def reference_grid(scan: Scan, overview: np.ndarray, level: int,
 
 
 def _px_to_mm_grid(H: np.ndarray, cols: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Photo mm of every (row, col) of a pixel grid through the homogeneous ``H`` (IO)."""
-    u = H[0, 0] * cols[None, :] + H[0, 1] * rows[:, None] + H[0, 2]
-    v = H[1, 0] * cols[None, :] + H[1, 1] * rows[:, None] + H[1, 2]
-    w = H[2, 0] * cols[None, :] + H[2, 1] * rows[:, None] + H[2, 2]
+    """Photo mm of every (row, col) of a pixel grid through the homogeneous ``H`` (IO),
+    in the grid's dtype (float32 holds film mm to 1e-5 mm: ample for a border test)."""
+    h = [[float(v) for v in row] for row in H]     # Python floats keep the dtype
+    u = h[0][0] * cols[None, :] + h[0][1] * rows[:, None] + h[0][2]
+    v = h[1][0] * cols[None, :] + h[1][1] * rows[:, None] + h[1][2]
+    w = h[2][0] * cols[None, :] + h[2][1] * rows[:, None] + h[2][2]
     return u / w, v / w
 
 
@@ -539,12 +544,14 @@ def _to_overview(xy: np.ndarray, level: int) -> np.ndarray:
 
 
 def _pyramid_level(overview: np.ndarray, n_down: int) -> np.ndarray:
-    """The overview reduced ``n_down`` more octaves (kornia's Gaussian pyramid; pixel
-    centres map as in :meth:`Scan.overview`)."""
-    img = torch.as_tensor(np.nan_to_num(overview, nan=float(np.nanmean(overview))))[None, None]
+    """The overview reduced ``n_down`` more octaves by 2 x 2 area averaging, the
+    reduction of :meth:`Scan.overview` (pixel centres map alike). A reshape and a
+    mean: kornia's Gaussian ``pyrdown`` did the same job 30 times slower on the CPU."""
+    img = np.nan_to_num(overview, nan=float(np.nanmean(overview)))
     for _ in range(max(0, n_down)):
-        img = kornia.geometry.transform.pyrdown(img)
-    return img[0, 0].numpy()
+        r, c = img.shape[0] // 2, img.shape[1] // 2
+        img = img[:2 * r, :2 * c].reshape(r, 2, c, 2).mean(axis=(1, 3))
+    return img
 
 
 def _sift_matches(ov_l, ov_r, lvl_l, lvl_r, sift_l, sift_r, params):
