@@ -305,35 +305,35 @@ def merge_pairs(images: tuple[str, ...], pairs: list[PairMatches]) -> TiePoints:
         ``correlation`` is 1 for reference rows.
     """
     index = {name: i for i, name in enumerate(images)}
-    rows: dict[tuple[str, int], tuple] = {}
+    parts = []
     for pm in pairs:
         for name in (pm.left, pm.right):
             if name not in index:
                 raise ValueError(f"pair {pm.left} / {pm.right}: image {name} is not in the strip")
-        il, ir = index[pm.left], index[pm.right]
-        for k in range(len(pm)):
-            pid = str(pm.point_id[k])
-            ref_left = pm.reference[k] == 0
-            for img, px, cov, corr in (
-                    (il, pm.px_left[k], pm.cov_left_px[k], 1.0 if ref_left else pm.correlation[k]),
-                    (ir, pm.px_right[k], pm.cov_right_px[k], pm.correlation[k] if ref_left else 1.0)):
-                key = (pid, img)
-                old = rows.get(key)
-                if old is None or np.trace(cov) < np.trace(old[1]):
-                    rows[key] = (px, cov, corr)
-    keys = sorted(rows, key=lambda k: (k[0], k[1]))
-    if not keys:
+        ref_left = pm.reference == 0
+        n = len(pm)
+        # Each point's left and right rows, interleaved in the order of the pair.
+        parts.append((np.repeat(np.asarray(pm.point_id, dtype=str), 2),
+                      np.tile([index[pm.left], index[pm.right]], n),
+                      np.stack([pm.px_left, pm.px_right], axis=1).reshape(-1, 2),
+                      np.stack([pm.cov_left_px, pm.cov_right_px], axis=1).reshape(-1, 2, 2),
+                      np.column_stack([np.where(ref_left, 1.0, pm.correlation),
+                                       np.where(ref_left, pm.correlation, 1.0)]).reshape(-1)))
+    if not parts or sum(len(p[0]) for p in parts) == 0:
         obs = Observations(tuple(images), np.array([], dtype=str), np.zeros(0, int),
                            np.zeros((0, 2)), np.zeros((0, 2, 2)))
         return TiePoints(obs, tuple(pm.stats for pm in pairs), np.zeros(0))
-    obs = Observations(
-        images=tuple(images),
-        point_id=np.array([k[0] for k in keys]),
-        image_index=np.array([k[1] for k in keys], dtype=int),
-        px=np.array([rows[k][0] for k in keys], dtype=float),
-        cov_px=np.array([rows[k][1] for k in keys], dtype=float))
-    corr = np.array([rows[k][2] for k in keys], dtype=float)
-    return TiePoints(observations=obs, pairs=tuple(pm.stats for pm in pairs), correlation=corr)
+    pid, img, px, cov, corr = (np.concatenate([p[k] for p in parts]) for k in range(5))
+    trace = np.trace(cov, axis1=1, axis2=2)
+    # One row per (point, image): the most precise, the first of equals; sorted by both.
+    order = np.lexsort((np.arange(len(pid)), trace, img, pid))
+    pid_s, img_s = pid[order], img[order]
+    first = np.ones(len(order), bool)
+    first[1:] = (pid_s[1:] != pid_s[:-1]) | (img_s[1:] != img_s[:-1])
+    keep = order[first]
+    obs = Observations(images=tuple(images), point_id=pid[keep], image_index=img[keep].astype(int),
+                       px=px[keep].astype(float), cov_px=cov[keep].astype(float))
+    return TiePoints(observations=obs, pairs=tuple(pm.stats for pm in pairs), correlation=corr[keep])
 
 
 def reference_grid(scan: Scan, overview: np.ndarray, level: int,
