@@ -140,11 +140,12 @@ def ncc_search(templates: torch.Tensor, windows: torch.Tensor) -> tuple[torch.Te
     # grouped convolution with a different kernel per point is slow on the CPU).
     spec = torch.fft.rfft2(windows) * torch.conj(torch.fft.rfft2(tz, s=(size, size)))
     num = torch.fft.irfft2(spec, s=(size, size))[:, :k, :k]
-    # Grey variance under the template at every offset from integral images (float64,
-    # about each window's mean: no cancellation), far cheaper than box filters of side t.
-    wc = (windows - windows.mean(dim=(1, 2), keepdim=True)).double()
+    # Grey variance under the template at every offset from integral images (about
+    # each window's mean, so float32 loses nothing that matters), far cheaper than box
+    # filters of side t.
+    wc = windows - windows.mean(dim=(1, 2), keepdim=True)
     box, box2 = _box_sums(wc, t), _box_sums(wc.square(), t)
-    var = (box2 - box.square() / (t * t)).clamp_min(1e-12).float()
+    var = (box2 - box.square() / (t * t)).clamp_min(1e-12)
     ncc = num / var.sqrt()
     flat = ncc.reshape(n, -1)
     peak, idx = flat.max(dim=1)
@@ -263,11 +264,13 @@ def _lsm_refine(templates, windows, affine0, weights, max_iterations, tol_px, ma
         idx = held[sub]
         all_held = sub.numel() == held.numel()
         resid, J, _, inside = _linearise(theta[idx], stack_h if all_held else stack_h[sub],
-                                         tmpl_h if all_held else tmpl_h[sub], grid)
+                                         tmpl_h if all_held else tmpl_h[sub], grid, with_residual=True)
         # Normal equations accumulated in float32 (grey values are normalised, the
-        # parameters scaled), solved in float64. J carries sqrt(w) already.
-        Nmat = torch.bmm(J, J.transpose(1, 2)).double() + eye
-        rhs = torch.bmm(J, (resid * grid.sqrt_w)[:, :, None]).double()
+        # parameters scaled), solved in float64. J carries sqrt(w) already, and its
+        # last row is the weighted residual: one product gives N and J^T W r.
+        NR = torch.bmm(J, J.transpose(1, 2)).double()
+        Nmat = NR[:, :N_PARAMS, :N_PARAMS] + eye
+        rhs = NR[:, :N_PARAMS, N_PARAMS:]
         step = torch.linalg.solve(Nmat, rhs)[..., 0]
         # Clamp the shift part of the step (far-off starts).
         shift = step[:, [0, 3]]
@@ -329,7 +332,8 @@ class _Template:
         self.t, self.s = t, s
 
 
-def _linearise(theta: torch.Tensor, win: torch.Tensor, tmpl: torch.Tensor, grid: _Template):
+def _linearise(theta: torch.Tensor, win: torch.Tensor, tmpl: torch.Tensor, grid: _Template,
+               with_residual: bool = False):
     """Residuals (N, T^2), Jacobian times sqrt(w) (N, 8, T^2), resampled patch (N, T^2),
     in-window flag.
 
@@ -338,6 +342,7 @@ def _linearise(theta: torch.Tensor, win: torch.Tensor, tmpl: torch.Tensor, grid:
     resampled (bicubic), on the template grid and a one-pixel rim; their central
     differences are the gradients along the template axes, ``A^T grad``, and the
     2 x 2 inverse of the local affine ``A`` turns them into the search window's.
+    ``with_residual`` appends the weighted residual as a ninth row of the Jacobian.
     """
     m, s, t = theta.shape[0], grid.s, grid.t
     f = theta.to(torch.float32)
@@ -357,7 +362,7 @@ def _linearise(theta: torch.Tensor, win: torch.Tensor, tmpl: torch.Tensor, grid:
     resid = tmpl - r1 * g - r0
     # The weights' square root goes into the grey images, not the 8 Jacobian ones.
     c = r1 * grid.sqrt_w / det
-    J = torch.empty(m, N_PARAMS, t * t, dtype=torch.float32, device=theta.device)
+    J = torch.empty(m, N_PARAMS + int(with_residual), t * t, dtype=torch.float32, device=theta.device)
     torch.mul(b2 * gu - b1 * gv, c, out=J[:, 0])                   # d g / d col (window)
     torch.mul(J[:, 0], grid.ux, out=J[:, 1])
     torch.mul(J[:, 0], grid.uy, out=J[:, 2])
@@ -366,6 +371,8 @@ def _linearise(theta: torch.Tensor, win: torch.Tensor, tmpl: torch.Tensor, grid:
     torch.mul(J[:, 3], grid.uy, out=J[:, 5])
     J[:, 6] = grid.sqrt_w
     torch.mul(g, grid.sqrt_w, out=J[:, 7])
+    if with_residual:
+        torch.mul(resid, grid.sqrt_w, out=J[:, 8])
     return resid, J, g, _inside(f, s)
 
 
