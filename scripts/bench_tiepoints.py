@@ -15,8 +15,9 @@ test (0.8), ``findFundamentalMat(USAC_ACCURATE, 1 px)``, the inliers as tie poin
 How it is timed. On the 2,000 px pair both methods run in this one process,
 alternating (O M M O O M ...), and the medians of wall-clock and CPU time are
 compared: the shared machine's load then inflates both alike, and the ratio is what
-to read. Both run with the same thread count (``--threads``, default 2: torch and
-OpenCV). On the 11,500 px pair each run is a fresh child process, so that its peak
+to read. ``--threads`` (default 2) sets OpenCV's and torch's threads; the stage itself
+runs torch on ``TiePointParams.torch_threads`` (1) and OpenCV's SIFT of its
+overviews on OpenCV's setting. On the 11,500 px pair each run is a fresh child process, so that its peak
 memory (max RSS) is its own; OpenCV's is capped (``--opencv-memory-gb``, its address
 space) because full-resolution SIFT on such a pair needs more than 20 GB.
 """

@@ -34,8 +34,17 @@ where ``K`` is the normalised autocorrelation of the residuals at lags up to
 ``acf_radius_px`` pooled over all converged points of the batch (grain statistics
 are those of the film, the same all over a scan) and ``s^2`` each point's own
 weighted residual variance. ``Sigma W J`` is a 2-D convolution of the weighted
-Jacobian images with ``K`` (zero outside the window, where ``W = 0``), so the
-correction costs one small convolution, not an ``(n x n)`` matrix per point.
+Jacobian images with ``K`` (zero outside the window, where ``W = 0``); by Parseval
+``J^T W Sigma W J`` is one FFT of those images and a small product under ``K``'s
+spectrum per point, not an ``(n x n)`` matrix.
+
+Cost
+----
+Every Gauss-Newton step resamples only the grey values (bicubic, on the template
+grid and a one-pixel rim whose central differences give the gradients), and one
+batched product gives the normal equations and their right-hand side. Points that
+converged take no more steps. ``covariance=False`` (the backward fit of the two-way
+check) skips the final linearisation and the sandwich.
 """
 
 from __future__ import annotations

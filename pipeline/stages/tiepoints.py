@@ -55,6 +55,7 @@ photo's grain); that correlation is not represented.
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -119,6 +120,10 @@ class TiePointParams:
                                          # cannot see (relief along the epipolar lines,
                                          # resampling), measured on the grain-free strip
     tile_px: int = 1024                  # window reading: points grouped by tiles
+    torch_threads: int = 1               # torch threads inside the stage (0: torch's own).
+                                         # Its batched ops are small: a second thread cost
+                                         # 3-4x the CPU and more wall time on the shared
+                                         # 2-core machine; parallelism is per pair (--workers)
     chunk_points: int = 2048             # LSM batch size (memory)
 
 
@@ -199,6 +204,25 @@ def match_pair(scan_left: Scan, scan_right: Scan, io_left: InteriorOrientation |
         When the scans do not overlap or the coarse matching finds no consistent
         geometry (the message names both scans).
     """
+    with _torch_threads(params.torch_threads):
+        return _match_pair(scan_left, scan_right, io_left, io_right, camera, params, device,
+                           seed, debug_dir)
+
+
+@contextmanager
+def _torch_threads(n: int):
+    """Run with ``n`` torch intra-op threads (0: as set), and restore the setting."""
+    before = torch.get_num_threads()
+    if n > 0 and n != before:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != before:
+            torch.set_num_threads(before)
+
+
+def _match_pair(scan_left, scan_right, io_left, io_right, camera, params, device, seed, debug_dir):
     pair = f"{scan_left.name} / {scan_right.name}"
     cv2.setRNGSeed(int(seed))
     use_io = camera is not None and io_left is not None and io_right is not None
