@@ -34,8 +34,17 @@ where ``K`` is the normalised autocorrelation of the residuals at lags up to
 ``acf_radius_px`` pooled over all converged points of the batch (grain statistics
 are those of the film, the same all over a scan) and ``s^2`` each point's own
 weighted residual variance. ``Sigma W J`` is a 2-D convolution of the weighted
-Jacobian images with ``K`` (zero outside the window, where ``W = 0``), so the
-correction costs one small convolution, not an ``(n x n)`` matrix per point.
+Jacobian images with ``K`` (zero outside the window, where ``W = 0``); by Parseval
+``J^T W Sigma W J`` is one FFT of those images and a small product under ``K``'s
+spectrum per point, not an ``(n x n)`` matrix.
+
+Cost
+----
+Every Gauss-Newton step resamples only the grey values (bicubic, on the template
+grid and a one-pixel rim whose central differences give the gradients), and one
+batched product gives the normal equations and their right-hand side. Points that
+converged take no more steps. ``covariance=False`` (the backward fit of the two-way
+check) skips the final linearisation and the sandwich.
 """
 
 from __future__ import annotations
@@ -138,10 +147,13 @@ def ncc_search(templates: torch.Tensor, windows: torch.Tensor) -> tuple[torch.Te
     k = 2 * radius + 1
     # Cross-correlation of every template with its own window by batched FFT (a
     # grouped convolution with a different kernel per point is slow on the CPU).
-    box = F.avg_pool2d(windows[:, None], t, stride=1)[:, 0] * (t * t)     # window sums
-    box2 = F.avg_pool2d(windows[:, None].square(), t, stride=1)[:, 0] * (t * t)
     spec = torch.fft.rfft2(windows) * torch.conj(torch.fft.rfft2(tz, s=(size, size)))
     num = torch.fft.irfft2(spec, s=(size, size))[:, :k, :k]
+    # Grey variance under the template at every offset from integral images (about
+    # each window's mean, so float32 loses nothing that matters), far cheaper than box
+    # filters of side t.
+    wc = windows - windows.mean(dim=(1, 2), keepdim=True)
+    box, box2 = _box_sums(wc, t), _box_sums(wc.square(), t)
     var = (box2 - box.square() / (t * t)).clamp_min(1e-12)
     ncc = num / var.sqrt()
     flat = ncc.reshape(n, -1)
@@ -161,23 +173,13 @@ def ncc_search(templates: torch.Tensor, windows: torch.Tensor) -> tuple[torch.Te
     return offset, peak
 
 
+def _box_sums(images: torch.Tensor, t: int) -> torch.Tensor:
+    """Sums over every ``t x t`` square of ``images`` (N, S, S): (N, S-t+1, S-t+1)."""
+    c = F.pad(images.cumsum(1).cumsum(2), (1, 0, 1, 0))
+    return c[:, t:, t:] - c[:, :-t, t:] - c[:, t:, :-t] + c[:, :-t, :-t]
+
+
 # ------------------------------------------------------------------ LSM
-def _sample(stack: torch.Tensor, col: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
-    """Bicubic samples of ``stack`` (N, C, S, S) at window pixels ``col``, ``row`` (N, T, T)."""
-    s = stack.shape[-1]
-    grid = torch.stack([2.0 * col / (s - 1) - 1.0, 2.0 * row / (s - 1) - 1.0], dim=-1)
-    return F.grid_sample(stack, grid, mode="bicubic", padding_mode="border", align_corners=True)
-
-
-def _gradients(windows: torch.Tensor) -> torch.Tensor:
-    """Stack of (image, d/dcol, d/drow) by central differences, shape (N, 3, S, S)."""
-    gx = torch.zeros_like(windows)
-    gy = torch.zeros_like(windows)
-    gx[:, :, 1:-1] = 0.5 * (windows[:, :, 2:] - windows[:, :, :-2])
-    gy[:, 1:-1, :] = 0.5 * (windows[:, 2:, :] - windows[:, :-2, :])
-    return torch.stack([windows, gx, gy], dim=1)
-
-
 def _normalise(templates: torch.Tensor, windows: torch.Tensor):
     """Grey values to zero mean, unit std per point (radiometry then starts at r0=0, r1=1)."""
     tm = templates.mean(dim=(1, 2), keepdim=True)
@@ -190,7 +192,7 @@ def _normalise(templates: torch.Tensor, windows: torch.Tensor):
 def lsm_refine(templates: torch.Tensor, windows: torch.Tensor, affine0: np.ndarray,
                weights: np.ndarray, *, max_iterations: int = 30, tol_px: float = 0.002,
                max_step_px: float = 1.0, acf_radius_px: int = 3,
-               acf_kernel: np.ndarray | None = None) -> LSMResult:
+               acf_kernel: np.ndarray | None = None, covariance: bool = True) -> LSMResult:
     """Refine the affine + radiometric match of every template in its search window.
 
     Parameters
@@ -207,7 +209,8 @@ def lsm_refine(templates: torch.Tensor, windows: torch.Tensor, affine0: np.ndarr
     max_iterations : int
         Gauss-Newton iterations at most.
     tol_px : float
-        Converged when no template corner or centre moves by more than this in a step.
+        Converged when no template corner or centre moves by more than this in a step;
+        a converged point takes no further steps.
     max_step_px : float
         Clamp of one step's shift (keeps far-off starts from flying away).
     acf_radius_px : int
@@ -216,20 +219,32 @@ def lsm_refine(templates: torch.Tensor, windows: torch.Tensor, affine0: np.ndarr
         A known residual autocorrelation (e.g. pooled over a bigger batch of the same
         scans) instead of the one estimated from this batch; use it for batches too
         small to estimate their own.
+    covariance : bool
+        False skips the correlated-noise sandwich (``cov_theta`` is then NaN, the
+        kernel the white one): for matches whose precision is not used, such as the
+        backward half of the two-way check.
 
     Returns
     -------
     LSMResult
     """
+    with torch.inference_mode():
+        return _lsm_refine(templates, windows, affine0, weights, max_iterations, tol_px,
+                           max_step_px, acf_radius_px, acf_kernel, covariance)
+
+
+def _lsm_refine(templates, windows, affine0, weights, max_iterations, tol_px, max_step_px,
+                acf_radius_px, acf_kernel, covariance):
     device = templates.device
     n, t, _ = templates.shape
+    s = windows.shape[-1]
     h = (t - 1) / 2.0
     tmpl, win = _normalise(templates, windows)
-    stack = _gradients(win)
-    w = torch.as_tensor(weights, dtype=torch.float32, device=device)
-    off = torch.arange(t, dtype=torch.float32, device=device) - h
-    dy, dx = torch.meshgrid(off, off, indexing="ij")               # (T, T)
-    ux, uy = dx / h, dy / h                                         # scaled offsets (conditioning)
+    stack = win[:, None]
+    tmpl = tmpl.reshape(n, -1)
+    w = torch.as_tensor(weights, dtype=torch.float32, device=device).reshape(-1)
+    grid = _Template(t, s, device, w)
+    eye = 1e-9 * torch.eye(N_PARAMS, dtype=torch.float64, device=device)
 
     # Scaled parameters: (a0, a1 h, a2 h, b0, b1 h, b2 h, r0, r1), float64 for the solve.
     theta = torch.zeros(n, N_PARAMS, dtype=torch.float64, device=device)
@@ -243,18 +258,28 @@ def lsm_refine(templates: torch.Tensor, windows: torch.Tensor, affine0: np.ndarr
     corners = torch.tensor([[0.0, 0.0], [1, 1], [1, -1], [-1, 1], [-1, -1]],
                            dtype=torch.float64, device=device)       # scaled offsets
 
-    for it in range(max_iterations):
-        idx = torch.nonzero(active).squeeze(1)
-        if idx.numel() == 0:
+    # The still active points' windows, compacted only when enough have dropped out
+    # (gathering the window stacks every step would cost as much as the step).
+    held = torch.arange(n, device=device)
+    stack_h, tmpl_h = stack, tmpl
+    for _ in range(max_iterations):
+        keep = active[held]
+        if not bool(keep.any()):
             break
-        resid, J, _, inside = _linearise(theta[idx], stack[idx], tmpl[idx], ux, uy)
+        if int(keep.sum()) < 0.7 * held.numel():
+            held, stack_h, tmpl_h = held[keep], stack_h[keep], tmpl_h[keep]
+            keep = torch.ones_like(held, dtype=torch.bool)
+        sub = torch.nonzero(keep).squeeze(1)
+        idx = held[sub]
+        all_held = sub.numel() == held.numel()
+        resid, J, _, inside = _linearise(theta[idx], stack_h if all_held else stack_h[sub],
+                                         tmpl_h if all_held else tmpl_h[sub], grid, with_residual=True)
         # Normal equations accumulated in float32 (grey values are normalised, the
-        # parameters scaled), solved in float64.
-        Jw = (J * w).reshape(idx.numel(), N_PARAMS, -1)
-        Jf = J.reshape(idx.numel(), N_PARAMS, -1)
-        Nmat = (Jw @ Jf.transpose(1, 2)).double()
-        rhs = (Jw @ resid.reshape(idx.numel(), -1, 1)).double()
-        Nmat = Nmat + 1e-9 * torch.eye(N_PARAMS, dtype=torch.float64, device=device)
+        # parameters scaled), solved in float64. J carries sqrt(w) already, and its
+        # last row is the weighted residual: one product gives N and J^T W r.
+        NR = torch.bmm(J, J.transpose(1, 2)).double()
+        Nmat = NR[:, :N_PARAMS, :N_PARAMS] + eye
+        rhs = NR[:, :N_PARAMS, N_PARAMS:]
         step = torch.linalg.solve(Nmat, rhs)[..., 0]
         # Clamp the shift part of the step (far-off starts).
         shift = step[:, [0, 3]]
@@ -273,11 +298,20 @@ def lsm_refine(templates: torch.Tensor, windows: torch.Tensor, affine0: np.ndarr
         theta[idx[lost]] = torch.where(torch.isfinite(theta[idx[lost]]), theta[idx[lost]],
                                        torch.zeros_like(theta[idx[lost]]))
 
-    resid, J, g, inside = _linearise(theta, stack, tmpl, ux, uy)
-    converged &= inside
-    known = None if acf_kernel is None else torch.as_tensor(acf_kernel, dtype=torch.float32, device=device)
-    cov, cov_white, sigma0, corr, kernel, vif = _covariance(resid, J, g, tmpl, w, converged,
-                                                            acf_radius_px, known)
+    if covariance:
+        resid, J, g, inside = _linearise(theta, stack, tmpl, grid)
+        converged &= inside
+        known = None if acf_kernel is None else torch.as_tensor(acf_kernel, dtype=torch.float32, device=device)
+        cov, cov_white, sigma0, corr, kernel, vif = _covariance(resid, J, g, tmpl, w, converged, t,
+                                                                acf_radius_px, known)
+    else:
+        # Positions only: no final linearisation, no precision figures.
+        converged &= _inside(theta.to(torch.float32), s)
+        nan = torch.full((n,), float("nan"), dtype=torch.float64, device=device)
+        cov = torch.full((n, N_PARAMS, N_PARAMS), float("nan"), dtype=torch.float64, device=device)
+        cov_white, sigma0, corr, vif = cov.clone(), nan, nan.clone(), nan.clone()
+        kernel = torch.zeros(2 * acf_radius_px + 1, 2 * acf_radius_px + 1, device=device)
+        kernel[acf_radius_px, acf_radius_px] = 1.0
     # Unscale: theta_scaled = D theta with D = diag(1, h, h, 1, h, h, 1, 1).
     d = torch.tensor([1, h, h, 1, h, h, 1, 1], dtype=torch.float64, device=device)
     theta_u = theta / d
@@ -290,53 +324,132 @@ def lsm_refine(templates: torch.Tensor, windows: torch.Tensor, affine0: np.ndarr
                      shift_inflation=vif.cpu().numpy())
 
 
-def _linearise(theta: torch.Tensor, stack: torch.Tensor, tmpl: torch.Tensor,
-               ux: torch.Tensor, uy: torch.Tensor):
-    """Residuals, Jacobian images (N, 8, T, T), resampled patch and an in-window flag."""
-    s = stack.shape[-1]
+class _Template:
+    """Fixed per-batch quantities of the template grid (built once, not per step).
+
+    The sampling grid has a one-pixel rim around the template: the resampled
+    patch's central differences on it are the template-space gradients.
+    """
+
+    def __init__(self, t: int, s: int, device, w: torch.Tensor):
+        self.sqrt_w = w.sqrt()
+        self.h = (t - 1) / 2.0
+        off = (torch.arange(t + 2, dtype=torch.float32, device=device) - (self.h + 1)) / self.h
+        uy, ux = torch.meshgrid(off, off, indexing="ij")         # scaled offsets (conditioning)
+        self.base = torch.stack([torch.ones_like(ux), ux, uy], dim=-1).reshape(-1, 3)   # (P2, 3)
+        self.ux, self.uy = ux[1:-1, 1:-1].reshape(-1), uy[1:-1, 1:-1].reshape(-1)
+        self.t, self.s = t, s
+
+
+def _linearise(theta: torch.Tensor, win: torch.Tensor, tmpl: torch.Tensor, grid: _Template,
+               with_residual: bool = False):
+    """Residuals (N, T^2), Jacobian times sqrt(w) (N, 8, T^2), resampled patch (N, T^2),
+    in-window flag.
+
+    The sampling grid is one batched product of the template offsets with the affine
+    (normalised to grid_sample's [-1, 1] on the way). Only the grey values are
+    resampled (bicubic), on the template grid and a one-pixel rim; their central
+    differences are the gradients along the template axes, ``A^T grad``, and the
+    2 x 2 inverse of the local affine ``A`` turns them into the search window's.
+    ``with_residual`` appends the weighted residual as a ninth row of the Jacobian.
+    """
+    m, s, t = theta.shape[0], grid.s, grid.t
     f = theta.to(torch.float32)
-    col = f[:, 0, None, None] + f[:, 1, None, None] * ux + f[:, 2, None, None] * uy
-    row = f[:, 3, None, None] + f[:, 4, None, None] * ux + f[:, 5, None, None] * uy
-    smp = _sample(stack, col, row)
-    g, gx, gy = smp[:, 0], smp[:, 1], smp[:, 2]
-    r0, r1 = f[:, 6, None, None], f[:, 7, None, None]
-    resid = tmpl - (r0 + r1 * g)
-    rgx, rgy = r1 * gx, r1 * gy
-    J = torch.stack([rgx, rgx * ux, rgx * uy, rgy, rgy * ux, rgy * uy, torch.ones_like(g), g], dim=1)
-    inside = (col >= 1) & (col <= s - 2) & (row >= 1) & (row <= s - 2)
-    return resid, J, g, inside.all(dim=(1, 2))
+    k = 2.0 / (s - 1)
+    aff = f[:, :6].reshape(m, 2, 3) * k
+    aff[:, :, 0] -= 1.0
+    norm = torch.matmul(grid.base, aff.transpose(1, 2))             # (m, P2, 2) in [-1, 1]
+    smp = F.grid_sample(win, norm.reshape(m, t + 2, t + 2, 2), mode="bicubic", padding_mode="border",
+                        align_corners=True)[:, 0]
+    g = smp[:, 1:-1, 1:-1].reshape(m, -1)
+    gu = (0.5 * (smp[:, 1:-1, 2:] - smp[:, 1:-1, :-2])).reshape(m, -1)   # d/d(template col)
+    gv = (0.5 * (smp[:, 2:, 1:-1] - smp[:, :-2, 1:-1])).reshape(m, -1)   # d/d(template row)
+    a1, a2, b1, b2 = (f[:, i, None] / grid.h for i in (1, 2, 4, 5))
+    det = a1 * b2 - a2 * b1
+    det = torch.where(det.abs() > 1e-6, det, torch.full_like(det, 1e-6))
+    r0, r1 = f[:, 6, None], f[:, 7, None]
+    resid = tmpl - r1 * g - r0
+    # The weights' square root goes into the grey images, not the 8 Jacobian ones.
+    c = r1 * grid.sqrt_w / det
+    J = torch.empty(m, N_PARAMS + int(with_residual), t * t, dtype=torch.float32, device=theta.device)
+    torch.mul(b2 * gu - b1 * gv, c, out=J[:, 0])                   # d g / d col (window)
+    torch.mul(J[:, 0], grid.ux, out=J[:, 1])
+    torch.mul(J[:, 0], grid.uy, out=J[:, 2])
+    torch.mul(a1 * gv - a2 * gu, c, out=J[:, 3])                   # d g / d row (window)
+    torch.mul(J[:, 3], grid.ux, out=J[:, 4])
+    torch.mul(J[:, 3], grid.uy, out=J[:, 5])
+    J[:, 6] = grid.sqrt_w
+    torch.mul(g, grid.sqrt_w, out=J[:, 7])
+    if with_residual:
+        torch.mul(resid, grid.sqrt_w, out=J[:, 8])
+    return resid, J, g, _inside(f, s)
 
 
-def _covariance(resid, J, g, tmpl, w, converged, radius, known=None):
-    """Sandwich covariance under stationary correlated noise (module docstring)."""
-    n, t, _ = resid.shape
+def _inside(f: torch.Tensor, s: int) -> torch.Tensor:
+    """Whether the template's footprint (scaled corners +-1) lies inside the window
+    with a pixel to spare (the bicubic stencil)."""
+    ac = f[:, 1:3].abs().sum(dim=1)
+    br = f[:, 4:6].abs().sum(dim=1)
+    return (f[:, 0] - ac >= 1) & (f[:, 0] + ac <= s - 2) & (f[:, 3] - br >= 1) & (f[:, 3] + br <= s - 2)
+
+
+def _covariance(resid, Js, g, tmpl, w, converged, t, radius, known=None):
+    """Sandwich covariance under stationary correlated noise (module docstring).
+
+    Images are flattened: ``resid``, ``g``, ``tmpl`` (N, T^2), ``Js`` (N, 8, T^2) the
+    Jacobian times the weights' square root, ``w`` (T^2,).
+    """
+    n = resid.shape[0]
     sw = w.sum()
     n_eff = sw.square() / w.square().sum()
-    ms = (w * resid.square()).sum(dim=(1, 2)) / sw
+    ms = (w * resid.square()).sum(dim=1) / sw
     s2 = ms * n_eff / (n_eff - N_PARAMS)                          # per-point noise variance
     sigma0 = s2.sqrt()
-    kernel = residual_autocorrelation(resid, w, converged, radius) if known is None else known
-    Jw = J * w                                                     # (N, 8, T, T)
-    Nmat = (Jw.reshape(n, N_PARAMS, -1) @ J.reshape(n, N_PARAMS, -1).transpose(1, 2)).double()
-    Nmat = Nmat + 1e-9 * torch.eye(N_PARAMS, dtype=torch.float64, device=J.device)
+    Jw = Js * w.sqrt()                                             # (N, 8, T^2) J times w
+    Nmat = torch.bmm(Js, Js.transpose(1, 2)).double()
+    Nmat = Nmat + 1e-9 * torch.eye(N_PARAMS, dtype=torch.float64, device=Js.device)
     Ninv = torch.linalg.inv(Nmat)
-    kw = F.conv2d(Jw.reshape(n * N_PARAMS, 1, t, t), kernel[None, None],
-                  padding=radius).reshape(n, N_PARAMS, -1)
-    M = (Jw.reshape(n, N_PARAMS, -1) @ kw.transpose(1, 2)).double()
-    M = 0.5 * (M + M.transpose(1, 2))
     s2d = s2.to(torch.float64)[:, None, None]
-    cov = s2d * (Ninv @ M @ Ninv)
+    kernel = (residual_autocorrelation(resid.reshape(n, t, t), w.reshape(t, t), converged, radius)
+              if known is None else known)
+    cov = s2d * (Ninv @ _sandwich_middle(Jw.reshape(n, N_PARAMS, t, t), kernel) @ Ninv)
     # White-noise figure with the weighted sigma0 (weights as if they were 1/variance).
     cov_white = s2d * Ninv
     # Weighted correlation of template and (radiometrically adjusted) resampled patch.
-    tm = (w * tmpl).sum(dim=(1, 2)) / sw
-    gm = (w * g).sum(dim=(1, 2)) / sw
-    a, b = tmpl - tm[:, None, None], g - gm[:, None, None]
-    corr = (w * a * b).sum(dim=(1, 2)) / ((w * a * a).sum(dim=(1, 2)) * (w * b * b).sum(dim=(1, 2))).sqrt().clamp_min(1e-12)
+    tm = (w * tmpl).sum(dim=1) / sw
+    gm = (w * g).sum(dim=1) / sw
+    a, b = tmpl - tm[:, None], g - gm[:, None]
+    corr = (w * a * b).sum(dim=1) / ((w * a * a).sum(dim=1) * (w * b * b).sum(dim=1)).sqrt().clamp_min(1e-12)
     shift = [0, 3]
     Nss_inv = torch.linalg.inv(Nmat[:, shift][:, :, shift])
     vif = (Ninv[:, 0, 0] + Ninv[:, 3, 3]) / (Nss_inv[:, 0, 0] + Nss_inv[:, 1, 1]).clamp_min(1e-30)
     return cov, cov_white, sigma0, corr, kernel, vif
+
+
+def _sandwich_middle(Jw: torch.Tensor, kernel: torch.Tensor) -> torch.Tensor:
+    """``J^T W K W J`` (N, 8, 8) with ``K`` the noise autocorrelation (zero beyond its
+    radius and outside the window), by Parseval: the weighted Jacobian images'
+    spectra, cross-multiplied under ``K``'s spectrum.
+
+    A zero-padded transform of side ``T + r`` holds the linear convolution over the
+    window without wrap-around (``K`` is even, so its spectrum is real). One forward
+    transform and one small complex product per point, instead of the ``8 N`` 2-D
+    convolutions (or their inverse transforms) of the direct form.
+    """
+    n, p, t, _ = Jw.shape
+    r = kernel.shape[-1] // 2
+    size = t + r + (t + r) % 2
+    kpad = torch.zeros(size, size, dtype=torch.float32, device=Jw.device)
+    lags = torch.arange(-r, r + 1, device=Jw.device) % size
+    kpad[lags[:, None], lags[None, :]] = kernel
+    khat = torch.fft.rfft2(kpad).real                            # (size, size // 2 + 1)
+    # rfft keeps half the columns: the others are conjugates, so count them twice.
+    fold = torch.full((size // 2 + 1,), 2.0, device=Jw.device)
+    fold[0] = fold[-1] = 1.0
+    spec = torch.fft.rfft2(Jw, s=(size, size)).reshape(n, p, -1)
+    weighted = spec * (khat * fold).reshape(-1) / (size * size)
+    M = torch.bmm(spec.conj(), weighted.transpose(1, 2)).real.double()
+    return 0.5 * (M + M.transpose(1, 2))
 
 
 def residual_autocorrelation(resid: torch.Tensor, w: torch.Tensor, use: torch.Tensor,
