@@ -12,47 +12,93 @@ a results folder:
 5. ``strip``      the radial triangulation and the ground adjustment.
 
 Every unit of work (a scan, a pair, a global step) is cached in the results
-folder under a key of all its inputs, parameters and the code of its stage, so a
-rerun with nothing changed does no stage work, and a changed scan redoes only its
-scan, its two pairs and the global steps. A scan or a pair that fails is recorded
-with its reason and the batch goes on with the rest: the strip is cut at failed
-scans and pairs and its longest connected part is triangulated. Anything failed
-makes the exit status non-zero.
+folder under a key of all its inputs, parameters and the code of its stage (the
+import closure of the modules it uses and the versions of the numerical
+libraries, see :func:`stage_code`), so a rerun with nothing changed does no stage
+work, and a changed scan redoes only its scan, its two pairs and the global
+steps. Entries are written atomically when their unit is done: a run killed at
+any moment and started again reuses every finished unit and gives the same
+outputs. A scan or a pair that fails is recorded with its reason and the batch
+goes on with the rest: the strip is cut at failed scans and pairs and its
+longest connected part is triangulated. Anything failed makes the exit status
+non-zero.
+
+Where the units run: in this process (``--workers 1``), on N local processes
+(``--workers N``), or on a Dask distributed cluster (``--scheduler ADDRESS``),
+where a folder of strip folders is processed strip by strip in parallel: one
+task per scan, then one per pair, then one for the global steps of the strip.
+Every unit runs on one thread wherever it runs, so the results are the same
+byte for byte however the work is spread.
 """
 
 from __future__ import annotations
 
+import contextlib
+import functools
+import inspect
 import logging
-import os
 import sys
+import textwrap
 import time
 import traceback
-from concurrent.futures import ProcessPoolExecutor
+import types
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
 from pipeline.project import (Cache, Problem, Project, ProjectError, code_version, digest,
                               is_project_folder, load_project, measurements_to_observations,
-                              natural_key, scan_fingerprint)
+                              modules_imported_by, natural_key, remove_stale_temporaries,
+                              results_folder_lock, scan_fingerprint)
 
-__all__ = ["STAGES", "RunOptions", "RunState", "run", "run_project", "run_folder_of_folders"]
+__all__ = ["STAGES", "SCHEDULER_ENV", "RunOptions", "RunState", "run", "run_project",
+           "run_folder_of_folders", "stage_code"]
 
 log = logging.getLogger("radtri")
 
 STAGES = ("fiducials", "tiepoints", "parallax", "tilt", "strip")
 
-# The modules whose code a stage's cached results depend on.
-STAGE_CODE = {
-    "fiducials": ("pipeline.stages.fiducials", "pipeline.stages.marks", "pipeline.scan",
-                  "pipeline.geometry", "pipeline.camera", "pipeline.types"),
-    "tiepoints": ("pipeline.stages.tiepoints", "pipeline.stages.lsm", "pipeline.scan",
-                  "pipeline.types"),
-    "parallax": ("pipeline.stages.parallax", "pipeline.stages.tilt", "pipeline.geometry",
-                 "pipeline.camera", "pipeline.types"),
-    "tilt": ("pipeline.stages.tilt", "pipeline.geometry", "pipeline.types"),
-    "strip": ("pipeline.stages.strip", "pipeline.stages.radial", "pipeline.types"),
+SCHEDULER_ENV = "RADTRI_SCHEDULER"
+"""Environment variable with the Dask scheduler address (``--scheduler`` overrides it)."""
+
+# The functions of this module that compute each stage. The modules they import
+# or call, with those modules' own import closure, and their source make the
+# code part of the stage's cache keys (see :func:`stage_code`): nothing to list
+# by hand, nothing to forget.
+STAGE_FUNCTIONS = {
+    "fiducials": ("_fiducials_unit",),
+    "tiepoints": ("_tiepoints_unit",),
+    "parallax": ("_run_parallax", "_parallax_unit"),
+    "tilt": ("_run_tilt",),
+    "strip": ("_run_strip",),
 }
+# Names from pipeline.project that build keys or report problems, not numbers.
+_KEY_HELPERS = {"Cache", "Problem", "ProjectError", "code_version", "digest", "scan_fingerprint"}
+
+
+def _modules_used_by(fn: Callable) -> set[str]:
+    """Project modules ``fn`` imports (anywhere in its body) or calls by a global name."""
+    modules = set(modules_imported_by(textwrap.dedent(inspect.getsource(fn))))
+    codes = [fn.__code__]
+    while codes:
+        code = codes.pop()
+        codes += [c for c in code.co_consts if isinstance(c, types.CodeType)]
+        for name in code.co_names:
+            obj = fn.__globals__.get(name)
+            mod = obj.__name__ if isinstance(obj, types.ModuleType) else getattr(obj, "__module__", None)
+            if mod and mod.startswith("pipeline.") and mod != __name__ and name not in _KEY_HELPERS:
+                modules.add(mod)
+    return modules
+
+
+@functools.lru_cache(maxsize=None)
+def stage_code(stage: str) -> str:
+    """The code version of ``stage``: the import closure of every project module
+    its functions use, their own source, and the numerical libraries' versions."""
+    fns = [globals()[name] for name in STAGE_FUNCTIONS[stage]]
+    modules = set().union(*(_modules_used_by(fn) for fn in fns))
+    return code_version(*sorted(modules), extra="".join(inspect.getsource(fn) for fn in fns))
 
 
 @dataclass
@@ -72,6 +118,7 @@ class RunOptions:
     seed: int = 0
     progress: str = "auto"            # 'auto' | 'bar' | 'lines' | 'none'
     use_cache: bool = True
+    scheduler: str | None = None      # Dask scheduler address: run the units on that cluster
 
 
 @dataclass
@@ -195,6 +242,7 @@ def _log_failure(progress: Progress, stage: str, item: str, reason: str) -> None
 
 def _guarded(fn: Callable, *args):
     """Run a unit and turn any exception into a reason (the batch goes on)."""
+    _init_worker()
     try:
         return "ok", fn(*args)
     except Exception as exc:  # every stage has its own error types; all are reported
@@ -204,8 +252,22 @@ def _guarded(fn: Callable, *args):
 
 def _map_units(units: list[tuple[str, Callable, tuple]], workers: int, progress: Progress,
                on_done: Callable[[str, str, Any], str]) -> None:
-    """Run ``(item, fn, args)`` units, serially or on worker processes; ``on_done``
-    stores each result and returns the status word for the progress line."""
+    """Run ``(item, fn, args)`` units, serially, on worker processes or on the
+    cluster; ``on_done`` stores each result and returns the status word for the
+    progress line (called in the order of ``units`` whatever the order of completion,
+    so the report is the same however the work is spread)."""
+    client = _cluster_client()
+    if client is not None and units:
+        futures = [(item, client.submit(_guarded, fn, *args, pure=False)) for item, fn, args in units]
+        for item, fut in futures:
+            try:
+                status, value = fut.result()
+            except Exception as exc:  # a task whose workers kept dying (KilledWorker), a lost scheduler
+                status, value = "error", {"reason": f"cluster task failed: {type(exc).__name__}: {exc}",
+                                          "traceback": ""}
+            progress.step(item, on_done(item, status, value),
+                          value.get("seconds") if status == "ok" else None)
+        return
     if workers <= 1 or len(units) <= 1:
         for item, fn, args in units:
             status, value = _guarded(fn, *args)
@@ -223,6 +285,52 @@ def _map_units(units: list[tuple[str, Callable, tuple]], workers: int, progress:
                           value.get("seconds") if status == "ok" else None)
 
 
+# ------------------------------------------------------------------ the cluster
+_CLIENT: list = []          # the Dask client of the running ``run`` (at most one)
+
+
+def _cluster_client():
+    return _CLIENT[-1] if _CLIENT else None
+
+
+@contextlib.contextmanager
+def cluster(address: str | None):
+    """Connect to the Dask scheduler at ``address`` for the units of the runs
+    inside the block (nothing when ``address`` is None)."""
+    if not address:
+        yield None
+        return
+    try:
+        from distributed import Client
+    except ImportError:
+        raise ProjectError("--scheduler needs Dask distributed: pip install 'radtri[cluster]'") from None
+    try:
+        client = Client(address, timeout=30)
+    except (OSError, TimeoutError) as exc:
+        raise ProjectError(f"--scheduler {address}: cannot connect ({exc})") from None
+    log.info("cluster: %s, %d workers", address, len(client.scheduler_info().get("workers", {})))
+    _CLIENT.append(client)
+    try:
+        yield client
+    finally:
+        _CLIENT.remove(client)
+        client.close()
+
+
+def _remote(fn: Callable, *args, **kwargs):
+    """``fn(*args, **kwargs)`` as one task on the cluster when there is one, else here.
+    (A whole-strip step: its exception comes back and is reported as a local one.)"""
+    client = _cluster_client()
+    if client is None:
+        return fn(*args, **kwargs)
+    return client.submit(_on_one_thread, fn, *args, pure=False, **kwargs).result()
+
+
+def _on_one_thread(fn: Callable, *args, **kwargs):
+    _init_worker()
+    return fn(*args, **kwargs)
+
+
 # ------------------------------------------------------------------ the run
 def _stage_index(name: str | None, default: int) -> int:
     return STAGES.index(name) if name else default
@@ -235,12 +343,20 @@ def _io_digest(io) -> str:
 
 def run_project(scans_dir: str | Path, options: RunOptions) -> RunState:
     """Process one scan folder into ``options.out_dir``; see the module notes."""
+    scans_dir, out = Path(scans_dir), Path(options.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    with results_folder_lock(out):
+        # What a killed run was writing when it died: never renamed into place, removed.
+        for p in remove_stale_temporaries(out):
+            log.info("removed %s (left by a run that was stopped while writing it)", p)
+        return _run_project_locked(scans_dir, out, options)
+
+
+def _run_project_locked(scans_dir: Path, out: Path, options: RunOptions) -> RunState:
     from pipeline import report
 
-    scans_dir, out = Path(scans_dir), Path(options.out_dir)
     state = RunState(scans_dir, out, options)
     t_start = time.perf_counter()
-    out.mkdir(parents=True, exist_ok=True)
     cache = Cache(out / "cache", enabled=options.use_cache)
     last = _stage_index(options.only, len(STAGES) - 1)
     force_from = _stage_index(options.from_stage, len(STAGES))
@@ -297,7 +413,7 @@ def _camera_digest(project: Project) -> str:
 def _run_fiducials(state: RunState, cache: Cache, force: bool) -> bool:
     project, opts = state.project, state.options
     debug_dir = _debug_dir(state, "fiducials")
-    code = code_version(*STAGE_CODE["fiducials"])
+    code = stage_code("fiducials")
     progress = Progress("fiducials", len(project.images), opts.progress)
     keys, todo = {}, []
     for name in project.images:
@@ -342,7 +458,7 @@ def _pairs(state: RunState) -> list[tuple[str, str]]:
 def _run_tiepoints(state: RunState, cache: Cache, force: bool) -> bool:
     project, opts = state.project, state.options
     debug_dir = _debug_dir(state, "tiepoints")
-    code = code_version(*STAGE_CODE["tiepoints"])
+    code = stage_code("tiepoints")
     pairs = _pairs(state)
     progress = Progress("tiepoints", len(pairs), opts.progress)
     keys, todo = {}, []
@@ -413,12 +529,29 @@ def _choose_segment(state: RunState) -> bool:
 
 
 def _global_key(state: RunState, stage: str, upstream: str, **params) -> str:
-    return digest({"stage": stage, "code": code_version(*STAGE_CODE[stage]), "upstream": upstream,
+    return digest({"stage": stage, "code": stage_code(stage), "upstream": upstream,
                    **params})
 
 
-def _run_parallax(state: RunState, cache: Cache, force: bool) -> bool:
+def _parallax_unit(observations, ios: list, camera, control: list, debug_dir: Path | None):
+    """Photo coordinates, the relative orientation of every pair and the strip's
+    tilts (one task). Pairs whose relative orientation fails come back as
+    ``(index, reason, traceback)`` with no strip, so the caller can cut there."""
     from pipeline.stages import parallax, tilt
+
+    coords = tilt.photo_coordinates(observations, ios, camera)
+    ros, failed = [], []
+    for i in range(len(ios) - 1):
+        try:
+            ros.append(parallax.relative_orientation(coords, i, i + 1, debug_dir=debug_dir))
+        except Exception as exc:  # one pair's orientation failed: cut the strip there
+            failed.append((i, f"{type(exc).__name__}: {exc}", traceback.format_exc()))
+    if failed:
+        return coords, ros, failed, None
+    return coords, ros, [], parallax.orient_strip(coords, ros, control, debug_dir=debug_dir)
+
+
+def _run_parallax(state: RunState, cache: Cache, force: bool) -> bool:
     from pipeline.stages.tiepoints import merge_pairs
     from pipeline.types import Observations
 
@@ -446,21 +579,15 @@ def _run_parallax(state: RunState, cache: Cache, force: bool) -> bool:
     debug_dir = _debug_dir(state, "parallax")
     ios = [state.ios[n] for n in seg]
     try:
-        state.coords = tilt.photo_coordinates(state.observations, ios, project.camera)
-        ros, failed = [], []
-        for i in range(len(seg) - 1):
-            try:
-                ros.append(parallax.relative_orientation(state.coords, i, i + 1, debug_dir=debug_dir))
-            except Exception as exc:  # one pair's orientation failed: cut the strip there
-                failed.append(((seg[i], seg[i + 1]), exc))
-        if failed:
-            progress.close()
-            return _cut_at_failed_orientations(state, cache, force, failed)
-        state.ros = ros
-        state.strip = parallax.orient_strip(state.coords, state.ros, list(project.control),
-                                            debug_dir=debug_dir)
+        state.coords, ros, failed, strip = _remote(_parallax_unit, state.observations, ios,
+                                                   project.camera, list(project.control), debug_dir)
     except Exception as exc:
         return _global_failure(state, cache, "parallax", exc, progress)
+    if failed:
+        progress.close()
+        return _cut_at_failed_orientations(
+            state, cache, force, [((seg[i], seg[i + 1]), why, tb) for i, why, tb in failed])
+    state.ros, state.strip = ros, strip
     cache.put("parallax", key, (state.coords, state.ros, state.strip), debug=debug_dir is not None)
     cache.count("parallax", "computed")
     progress.step("strip", "computed")
@@ -471,12 +598,11 @@ def _run_parallax(state: RunState, cache: Cache, force: bool) -> bool:
 def _cut_at_failed_orientations(state: RunState, cache: Cache, force: bool, failed) -> bool:
     """Report each pair whose relative orientation failed, cut the strip there and
     orient the longest part that is left (the other parts are reported)."""
-    for (left, right), exc in failed:
-        reason = (f"relative orientation failed ({type(exc).__name__}: {exc}); "
-                  "the strip is cut at this pair")
+    for (left, right), why, tb in failed:
+        reason = f"relative orientation failed ({why}); the strip is cut at this pair"
         state.failures.append(Problem("parallax", f"{left}-{right}", reason))
         log.error("parallax: %s-%s: %s", left, right, reason)
-        log.debug("%s", traceback.format_exception(exc))
+        log.debug("%s", tb)
         cache.count("parallax", "failed")
         state.pair_matches.pop((left, right), None)
     if not _choose_segment(state):
@@ -507,7 +633,7 @@ def _global_step(state: RunState, cache: Cache, stage: str, key: str, force: boo
         progress.close()
         return hit["value"]
     try:
-        value = compute()
+        value = _remote(compute)
     except Exception as exc:
         _global_failure(state, cache, stage, exc, progress)
         return None
@@ -548,11 +674,31 @@ def run_folder_of_folders(parent: Path, options: RunOptions) -> list[tuple[str, 
     subs = sorted((p for p in Path(parent).iterdir() if p.is_dir() and is_project_folder(p)),
                   key=lambda p: natural_key(p.name))
     results = []
+    if _cluster_client() is not None and len(subs) > 1:
+        # On a cluster many strips at once: each strip's driver (a thread here)
+        # feeds its scan, pair and strip tasks to the scheduler.
+        progress = "lines" if options.progress in ("auto", "bar") else options.progress
+        with ThreadPoolExecutor(max_workers=min(len(subs), 32)) as pool:
+            futures = [(sub.name, pool.submit(_guarded_project, sub, RunOptions(**{
+                **options.__dict__, "out_dir": Path(options.out_dir) / sub.name, "progress": progress})))
+                       for sub in subs]
+            return [(name, fut.result()) for name, fut in futures]
     for sub in subs:
         log.info("== %s", sub.name)
         opts = RunOptions(**{**options.__dict__, "out_dir": Path(options.out_dir) / sub.name})
-        results.append((sub.name, run_project(sub, opts)))
+        results.append((sub.name, _guarded_project(sub, opts)))
     return results
+
+
+def _guarded_project(scans_dir: Path, options: RunOptions) -> RunState:
+    """:func:`run_project`, with a results folder in use reported as that project's failure."""
+    try:
+        return run_project(scans_dir, options)
+    except ProjectError as exc:
+        log.error("%s", exc)
+        state = RunState(scans_dir, Path(options.out_dir), options)
+        state.failures.append(Problem("input", scans_dir.name, str(exc)))
+        return state
 
 
 def device_problem(device: str) -> str | None:
@@ -572,13 +718,22 @@ def device_problem(device: str) -> str | None:
 
 def run(path: str | Path, options: RunOptions) -> int:
     """Process a scan folder or a folder of them; print the summary; return the exit status."""
-    from pipeline import report
-
     path = Path(path)
     why = device_problem(options.device)
     if why:
         log.error("%s", why)
         return 2
+    try:
+        with cluster(options.scheduler):
+            return _run(path, options)
+    except ProjectError as exc:  # no cluster to connect to, a results folder in use
+        log.error("%s", exc)
+        return 2
+
+
+def _run(path: Path, options: RunOptions) -> int:
+    from pipeline import report
+
     if path.is_dir() and not is_project_folder(path) and any(
             p.is_dir() and is_project_folder(p) for p in path.iterdir()):
         results = run_folder_of_folders(path, options)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -15,6 +16,7 @@ STAGES = ("fiducials", "tiepoints", "parallax", "tilt", "strip")
 EPILOG_RUN = """\
 example:
   radtri run flight_1957/scans --out flight_1957/results --debug --workers 2
+  radtri run archive/ --out results/ --scheduler tcp://head-node:8786
 
   SCANS_DIR holds camera.json, the scans (001.tif 002.tif ...; natural sort order
   is the strip order unless --order names another), and optionally control.csv
@@ -49,6 +51,10 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help="write each stage's debug images into OUT_DIR/debug/<stage>/")
     p.add_argument("--workers", type=_workers, default=1, metavar="N",
                    help="process scans and pairs on N local processes (default 1)")
+    p.add_argument("--scheduler", metavar="ADDRESS", default=os.environ.get("RADTRI_SCHEDULER") or None,
+                   help="run the scans, pairs and strips as tasks on the Dask distributed cluster "
+                        "of this scheduler (tcp://HOST:PORT; default $RADTRI_SCHEDULER); a folder of "
+                        "strip folders is processed many strips at once")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
                    help="where the least-squares matching runs (default cpu)")
     p.add_argument("--method", choices=("network", "sequential"), default="network",
@@ -128,7 +134,8 @@ def _options(args):
 
     return RunOptions(out_dir=args.out_dir, debug=args.debug, workers=args.workers, device=args.device,
                       order_file=getattr(args, "order", None), only=args.only,
-                      from_stage=args.from_stage, method=args.method, use_cache=not args.no_cache)
+                      from_stage=args.from_stage, method=args.method, use_cache=not args.no_cache,
+                      scheduler=args.scheduler)
 
 
 def _parse_overrides(items: list[str], parser) -> dict:

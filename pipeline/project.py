@@ -26,13 +26,16 @@ are better and should carry their own ``sigma_px``.
 
 from __future__ import annotations
 
+import ast
 import csv
+import dataclasses
+import functools
 import hashlib
 import io
 import json
+import logging
 import math
 import os
-import pickle
 import re
 import tempfile
 from dataclasses import dataclass, field
@@ -44,6 +47,8 @@ import numpy as np
 from pipeline.camera import Camera, CameraError, load_camera
 from pipeline.scan import SCAN_SUFFIXES
 from pipeline.types import ControlPoint, Observations
+
+log = logging.getLogger("radtri")
 
 __all__ = [
     "DEFAULT_MEASUREMENT_SIGMA_PX",
@@ -63,8 +68,16 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_text",
     "atomic_write_json",
+    "remove_stale_temporaries",
+    "results_folder_lock",
     "Cache",
+    "CacheEntryError",
+    "encode_entry",
+    "decode_entry",
     "scan_fingerprint",
+    "import_closure",
+    "modules_imported_by",
+    "library_versions",
     "code_version",
     "digest",
 ]
@@ -380,6 +393,8 @@ def load_project(scans_dir: str | Path, order_file: str | Path | None = None) ->
 
 
 # ------------------------------------------------------------------ atomic writes
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     """Write ``data`` to ``path`` so that readers see the old file or the whole new one.
 
@@ -390,6 +405,7 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.chmod(tmp, 0o666 & ~_UMASK)      # mkstemp makes 0600; results are shared like any file
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
@@ -402,6 +418,56 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
             pass
         raise
     return path
+
+
+TEMPORARY_PATTERN = re.compile(r"^\..+\.[A-Za-z0-9_]{6,}\.tmp$")
+"""Names :func:`atomic_write_bytes` gives its temporary files (``.<name>.<random>.tmp``)."""
+
+
+def remove_stale_temporaries(out_dir: str | Path) -> list[Path]:
+    """Delete the temporary files a killed run left in ``out_dir`` (a write cut
+    off before its rename); call it while holding :func:`results_folder_lock`."""
+    removed = []
+    for p in Path(out_dir).rglob(".*.tmp"):
+        if p.is_file() and TEMPORARY_PATTERN.match(p.name):
+            try:
+                p.unlink()
+                removed.append(p)
+            except OSError:
+                pass
+    return removed
+
+
+class results_folder_lock:
+    """Exclusive use of a results folder for one run (``OUT/.radtri.lock``).
+
+    The lock is the operating system's (``flock``), so a run killed with -9 or a
+    power loss leaves no stale lock; a second run on the same folder at the same
+    time is refused with a :class:`ProjectError`.
+    """
+
+    def __init__(self, out_dir: str | Path):
+        self.path = Path(out_dir) / ".radtri.lock"
+        self._fh = None
+
+    def __enter__(self):
+        import fcntl
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = open(self.path, "a+")
+        try:
+            fcntl.flock(self._fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self._fh.close()
+            self._fh = None
+            raise ProjectError(f"{self.path.parent}: in use by another radtri run "
+                               "(one run per results folder at a time)") from None
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._fh is not None:
+            self._fh.close()          # closing releases the lock
+            self._fh = None
 
 
 def atomic_write_text(path: str | Path, text: str) -> Path:
@@ -455,36 +521,253 @@ def scan_fingerprint(path: Path) -> dict:
     return {"name": path.name, "size": st.st_size, "mtime_ns": st.st_mtime_ns}
 
 
-def code_version(*modules: str) -> str:
-    """Digest of the source of the named modules (a change of a stage's code
-    invalidates its cached results). Modules that cannot be found count as absent."""
+def _module_file(name: str) -> str | None:
     import importlib.util
 
-    h = hashlib.sha256()
-    for name in modules:
-        try:
-            spec = importlib.util.find_spec(name)
-        except (ImportError, ValueError):
-            spec = None
-        if spec is None or not spec.origin or not os.path.isfile(spec.origin):
-            h.update(f"{name}:absent".encode())
+    try:
+        spec = importlib.util.find_spec(name)
+    except (ImportError, ValueError):
+        return None
+    if spec is None or not spec.origin or not os.path.isfile(spec.origin):
+        return None
+    return spec.origin
+
+
+def _imported_names(tree: ast.AST, package: str) -> set[str]:
+    """Every module an AST imports (at the top or inside functions), absolute names."""
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parts = package.split(".")
+                parts = parts[:len(parts) - node.level + 1]
+                base = ".".join(parts + ([base] if base else []))
+            names.add(base)
+            # ``from pipeline.stages import tilt`` imports the module pipeline.stages.tilt
+            names.update(f"{base}.{a.name}" for a in node.names)
+    return names
+
+
+def modules_imported_by(source: str, package: str = "pipeline") -> tuple[str, ...]:
+    """Every module the Python ``source`` imports (relative imports resolved in ``package``)."""
+    return tuple(sorted(_imported_names(ast.parse(source), package)))
+
+
+@functools.lru_cache(maxsize=None)
+def _module_imports(name: str) -> tuple[str, ...]:
+    path = _module_file(name)
+    if path is None:
+        return ()
+    tree = ast.parse(Path(path).read_bytes(), filename=path)
+    package = name if path.endswith("__init__.py") else name.rpartition(".")[0]
+    return tuple(sorted(_imported_names(tree, package)))
+
+
+def import_closure(roots: Iterable[str], prefix: str = "pipeline") -> tuple[str, ...]:
+    """The project modules (names under ``prefix``) that ``roots`` import, directly
+    or through each other, found by reading their source (nothing is executed).
+
+    A package counts with each of its modules (its ``__init__`` runs on import).
+    """
+    todo, seen = list(roots), set()
+    while todo:
+        name = todo.pop()
+        if name in seen or not (name == prefix or name.startswith(prefix + ".")):
             continue
-        h.update(name.encode())
-        h.update(Path(spec.origin).read_bytes())
+        if _module_file(name) is None:          # ``from pkg import function``: not a module
+            continue
+        seen.add(name)
+        parts = name.split(".")
+        todo += [".".join(parts[:i]) for i in range(1, len(parts))]
+        todo += list(_module_imports(name))
+    return tuple(sorted(seen))
+
+
+# The libraries whose versions shape the numbers (distribution names; the first
+# one installed of each group counts).
+LIBRARIES = {
+    "numpy": ("numpy",),
+    "scipy": ("scipy",),
+    "opencv": ("opencv-contrib-python-headless", "opencv-python-headless",
+               "opencv-contrib-python", "opencv-python"),
+    "torch": ("torch",),
+    "kornia": ("kornia",),
+    "scikit-image": ("scikit-image",),
+    "tifffile": ("tifffile",),
+}
+
+
+@functools.lru_cache(maxsize=None)
+def library_versions() -> dict[str, str]:
+    """Installed version of each library of :data:`LIBRARIES` (``'absent'`` if none)."""
+    from importlib import metadata
+
+    out = {}
+    for lib, dists in LIBRARIES.items():
+        out[lib] = "absent"
+        for dist in dists:
+            try:
+                out[lib] = metadata.version(dist)
+                break
+            except metadata.PackageNotFoundError:
+                continue
+    return out
+
+
+def code_version(*modules: str, extra: str = "", prefix: str = "pipeline") -> str:
+    """Digest of everything code-side a cached result depends on: the source of
+    the named modules and of every project module they import (their import
+    closure), the versions of the numerical libraries, and ``extra`` (e.g. the
+    source of the calling function). Modules that cannot be found count as absent."""
+    h = hashlib.sha256()
+    for name in sorted(set(modules) | set(import_closure(modules, prefix))):
+        path = _module_file(name)
+        h.update(name.encode() + b"\0")
+        h.update(Path(path).read_bytes() if path else b"absent")
+    h.update(json.dumps(library_versions(), sort_keys=True).encode())
+    h.update(extra.encode())
     return h.hexdigest()[:16]
+
+
+# ------------------------------------------------------------------ cache entries
+CACHE_FORMAT = "radtri-cache-2"
+"""Version of the entry layout; an entry of another layout is ignored."""
+
+
+class CacheEntryError(ValueError):
+    """A cache entry that cannot be used (damaged, foreign, of another layout)."""
+
+
+def _encode(obj: Any, arrays: dict[str, np.ndarray]) -> Any:
+    """``obj`` as a JSON tree; its arrays go into ``arrays`` (saved as .npz).
+
+    Floats stay floats (JSON text of a Python float reads back bit for bit);
+    dataclasses of the project are stored by field with their class name.
+    """
+    if obj is None or isinstance(obj, (bool, str)):
+        return obj
+    if isinstance(obj, (int, float)) and type(obj) in (int, float):
+        return obj
+    if isinstance(obj, (np.ndarray, np.generic)):
+        arr = np.asarray(obj)
+        if arr.dtype == object:
+            if not all(isinstance(v, str) for v in arr.ravel()):
+                raise TypeError("an object array of non-strings cannot be cached")
+            arr = arr.astype(str)
+        name = f"a{len(arrays)}"
+        arrays[name] = arr
+        return {"$array": name, "scalar": isinstance(obj, np.generic)}
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        cls = type(obj)
+        return {"$dataclass": f"{cls.__module__}:{cls.__qualname__}",
+                "fields": {f.name: _encode(getattr(obj, f.name), arrays)
+                           for f in dataclasses.fields(obj)}}
+    if isinstance(obj, tuple):
+        return {"$tuple": [_encode(v, arrays) for v in obj]}
+    if isinstance(obj, list):
+        return [_encode(v, arrays) for v in obj]
+    if isinstance(obj, dict):
+        return {"$dict": [[_encode(k, arrays), _encode(v, arrays)] for k, v in obj.items()]}
+    if isinstance(obj, Path):
+        return {"$path": str(obj)}
+    raise TypeError(f"a {type(obj).__name__} cannot be cached")
+
+
+def _dataclass_type(name: str) -> type:
+    """A dataclass of the project by its name; anything else is refused (an entry
+    names no code to run: only field values of our own plain dataclasses)."""
+    module, _, qual = name.partition(":")
+    if not (module == "pipeline" or module.startswith("pipeline.")) or _module_file(module) is None:
+        raise CacheEntryError(f"names a class outside the project: {name!r}")
+    import importlib
+
+    obj: Any = importlib.import_module(module)
+    for part in qual.split("."):
+        obj = getattr(obj, part, None)
+    if not (isinstance(obj, type) and dataclasses.is_dataclass(obj)):
+        raise CacheEntryError(f"{name!r} is no dataclass of the project")
+    return obj
+
+
+def _decode(tree: Any, arrays) -> Any:
+    if isinstance(tree, list):
+        return [_decode(v, arrays) for v in tree]
+    if not isinstance(tree, dict):
+        return tree
+    if "$array" in tree:
+        arr = arrays[tree["$array"]]
+        return arr[()] if tree.get("scalar") else arr
+    if "$tuple" in tree:
+        return tuple(_decode(v, arrays) for v in tree["$tuple"])
+    if "$dict" in tree:
+        return {_decode(k, arrays): _decode(v, arrays) for k, v in tree["$dict"]}
+    if "$path" in tree:
+        return Path(tree["$path"])
+    if "$dataclass" in tree:
+        cls = _dataclass_type(tree["$dataclass"])
+        values = {k: _decode(v, arrays) for k, v in tree["fields"].items()}
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        if set(values) != set(fields):
+            raise CacheEntryError(f"fields of {tree['$dataclass']} differ from the code's")
+        obj = cls(**{k: v for k, v in values.items() if fields[k].init})
+        for k, v in values.items():
+            if not fields[k].init:
+                object.__setattr__(obj, k, v)
+        return obj
+    raise CacheEntryError(f"unknown node {sorted(tree)[:3]}")
+
+
+def encode_entry(meta: dict, value: Any) -> bytes:
+    """One cache entry as the bytes of an .npz file: the arrays, and the rest as
+    JSON text in the member ``entry`` (no pickles: reading runs no code)."""
+    arrays: dict[str, np.ndarray] = {}
+    tree = _encode(value, arrays)
+    text = json.dumps({**meta, "value": tree}, sort_keys=True, allow_nan=True)
+    arrays["entry"] = np.frombuffer(text.encode("utf-8"), dtype=np.uint8)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def decode_entry(data: bytes | Path) -> tuple[dict, Any]:
+    """``(meta, value)`` of an entry made by :func:`encode_entry`.
+
+    Raises
+    ------
+    CacheEntryError
+        For anything that is not such an entry (never runs code from the file).
+    """
+    try:
+        src = io.BytesIO(data) if isinstance(data, bytes) else data
+        with np.load(src, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        meta = json.loads(arrays.pop("entry").tobytes().decode("utf-8"))
+        if not isinstance(meta, dict):
+            raise CacheEntryError("not an entry")
+        value = _decode(meta.pop("value"), arrays)
+    except CacheEntryError:
+        raise
+    except Exception as exc:  # zip, npz, JSON or field errors: all mean "not usable"
+        raise CacheEntryError(f"{type(exc).__name__}: {exc}") from None
+    return meta, value
 
 
 class Cache:
     """Per-stage results of units of work (a scan, a pair, a global step) in
-    ``OUT_DIR/cache/<stage>/<key>.pkl``.
+    ``OUT_DIR/cache/<stage>/<key>.npz``.
 
     The key is the digest of everything a result depends on (the caller builds
-    it: scan fingerprints, the certificate, parameters, code version). Entries
-    are written atomically. The cache lives in the results folder, which belongs
-    to the user who runs the command (entries are pickles: do not copy a cache
-    from someone you do not trust).
+    it: scan fingerprints, the certificate, parameters, :func:`code_version`).
+    Entries are written atomically, as .npz files read with
+    ``allow_pickle=False`` whose non-array part is JSON (a cache received from
+    someone else cannot run code). An entry that is damaged, of another layout,
+    or made for another key (copied or renamed) is ignored with a log line, and
+    the unit is recomputed.
 
-    ``counts[stage]`` counts ``'computed'`` and ``'cached'`` units for the report.
+    ``counts[stage]`` counts ``'computed'``, ``'cached'`` and ``'failed'`` units for the report.
     """
 
     def __init__(self, root: Path, enabled: bool = True):
@@ -493,31 +776,45 @@ class Cache:
         self.counts: dict[str, dict[str, int]] = {}
 
     def _path(self, stage: str, key: str) -> Path:
-        return self.root / stage / f"{key}.pkl"
+        return self.root / stage / f"{key}.npz"
 
     def get(self, stage: str, key: str, need_debug: bool = False):
-        """The cached value, or None. With ``need_debug`` an entry made without
-        debug images does not count (it is recomputed so the images get drawn)."""
+        """The cached entry (``entry["value"]``), or None. With ``need_debug`` an
+        entry made without debug images does not count (it is recomputed so the
+        images get drawn)."""
         if not self.enabled:
             return None
         p = self._path(stage, key)
         try:
-            with open(p, "rb") as fh:
-                entry = pickle.load(fh)
+            data = p.read_bytes()
         except FileNotFoundError:
             return None
-        except Exception:  # a damaged entry is recomputed, never trusted
+        except OSError as exc:
+            log.warning("cache: %s: cannot be read (%s); recomputed", p, exc)
             return None
-        if need_debug and not entry.get("debug"):
+        try:
+            meta, value = decode_entry(data)
+            if meta.get("format") != CACHE_FORMAT:
+                raise CacheEntryError(f"layout {meta.get('format')!r}, not {CACHE_FORMAT!r}")
+            if (meta.get("stage"), meta.get("key")) != (stage, key):
+                raise CacheEntryError(f"made for {meta.get('stage')}/{meta.get('key')}, not this key")
+        except CacheEntryError as exc:  # a damaged or foreign entry is recomputed, never trusted
+            log.warning("cache: %s: ignored (%s); recomputed", p, exc)
             return None
-        return entry
+        if need_debug and not meta.get("debug"):
+            return None
+        return {**meta, "value": value}
 
     def put(self, stage: str, key: str, value: Any, debug: bool = False, **meta) -> None:
         if not self.enabled:
             return
-        atomic_write_bytes(self._path(stage, key),
-                           pickle.dumps({"value": value, "debug": debug, **meta},
-                                        protocol=pickle.HIGHEST_PROTOCOL))
+        try:
+            data = encode_entry({"format": CACHE_FORMAT, "stage": stage, "key": key,
+                                 "debug": bool(debug), **meta}, value)
+        except TypeError as exc:  # a result the format cannot hold is not cached, the run goes on
+            log.warning("cache: %s %s not cached: %s", stage, key, exc)
+            return
+        atomic_write_bytes(self._path(stage, key), data)
 
     def count(self, stage: str, what: str) -> None:
         c = self.counts.setdefault(stage, {"computed": 0, "cached": 0, "failed": 0})

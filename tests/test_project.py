@@ -258,5 +258,5 @@ def test_cache_keys_follow_inputs(tmp_path):
     cache.put("fiducials", "k", {"v": np.arange(3)}, debug=False)
     assert cache.get("fiducials", "k")["value"]["v"].tolist() == [0, 1, 2]
     assert cache.get("fiducials", "k", need_debug=True) is None   # debug images wanted: redo
-    (tmp_path / "cache" / "fiducials" / "k.pkl").write_bytes(b"garbage")
+    (tmp_path / "cache" / "fiducials" / "k.npz").write_bytes(b"garbage")
     assert cache.get("fiducials", "k") is None                    # damaged: redo, never trust
