@@ -39,6 +39,7 @@ import inspect
 import logging
 import sys
 import textwrap
+import threading
 import time
 import traceback
 import types
@@ -92,10 +93,18 @@ def _modules_used_by(fn: Callable) -> set[str]:
     return modules
 
 
-@functools.lru_cache(maxsize=None)
+_STAGE_CODE_LOCK = threading.Lock()
+
+
 def stage_code(stage: str) -> str:
     """The code version of ``stage``: the import closure of every project module
     its functions use, their own source, and the numerical libraries' versions."""
+    with _STAGE_CODE_LOCK:          # strips may be driven by several threads
+        return _stage_code(stage)
+
+
+@functools.lru_cache(maxsize=None)
+def _stage_code(stage: str) -> str:
     fns = [globals()[name] for name in STAGE_FUNCTIONS[stage]]
     modules = set().union(*(_modules_used_by(fn) for fn in fns))
     return code_version(*sorted(modules), extra="".join(inspect.getsource(fn) for fn in fns))
@@ -305,7 +314,7 @@ def cluster(address: str | None):
     except ImportError:
         raise ProjectError("--scheduler needs Dask distributed: pip install 'radtri[cluster]'") from None
     try:
-        client = Client(address, timeout=30)
+        client = Client(address)       # waits distributed.comm.timeouts.connect (30 s)
     except (OSError, TimeoutError) as exc:
         raise ProjectError(f"--scheduler {address}: cannot connect ({exc})") from None
     log.info("cluster: %s, %d workers", address, len(client.scheduler_info().get("workers", {})))

@@ -38,6 +38,7 @@ import math
 import os
 import re
 import tempfile
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
@@ -551,9 +552,15 @@ def _imported_names(tree: ast.AST, package: str) -> set[str]:
     return names
 
 
+# CPython 3.11's parser is not safe to run from two threads at once (strips are
+# driven by threads on a cluster): parse one source at a time.
+_AST_LOCK = threading.RLock()
+
+
 def modules_imported_by(source: str, package: str = "pipeline") -> tuple[str, ...]:
     """Every module the Python ``source`` imports (relative imports resolved in ``package``)."""
-    return tuple(sorted(_imported_names(ast.parse(source), package)))
+    with _AST_LOCK:
+        return tuple(sorted(_imported_names(ast.parse(source), package)))
 
 
 @functools.lru_cache(maxsize=None)
@@ -561,7 +568,8 @@ def _module_imports(name: str) -> tuple[str, ...]:
     path = _module_file(name)
     if path is None:
         return ()
-    tree = ast.parse(Path(path).read_bytes(), filename=path)
+    with _AST_LOCK:
+        tree = ast.parse(Path(path).read_bytes(), filename=path)
     package = name if path.endswith("__init__.py") else name.rpartition(".")[0]
     return tuple(sorted(_imported_names(tree, package)))
 

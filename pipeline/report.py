@@ -271,7 +271,9 @@ def build_report(state) -> dict:
         "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "scans_dir": str(state.scans_dir),
         "status": "failed" if state.failures else "ok",
-        "options": {"debug": opts.debug, "workers": opts.workers, "device": opts.device,
+        # what shapes the results; not how the work was spread (--workers, --scheduler),
+        # so that a rerun elsewhere gives the same report apart from times and dates
+        "options": {"debug": opts.debug, "device": opts.device,
                     "order_file": str(opts.order_file) if opts.order_file else None,
                     "only": opts.only, "from": opts.from_stage, "method": opts.method,
                     "polynomial": opts.polynomial, "io_model": opts.io_model, "seed": opts.seed},
