@@ -728,11 +728,23 @@ def _decode(tree: Any, arrays) -> Any:
     raise CacheEntryError(f"unknown node {sorted(tree)[:3]}")
 
 
+def _checksum(meta: dict, tree: Any, arrays: dict[str, np.ndarray]) -> str:
+    """Digest of an entry's content: an entry edited by hand (or damaged where the
+    zip format does not notice) no longer matches it and is recomputed."""
+    h = hashlib.sha256(json.dumps([meta, tree], sort_keys=True, allow_nan=True).encode())
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
 def encode_entry(meta: dict, value: Any) -> bytes:
     """One cache entry as the bytes of an .npz file: the arrays, and the rest as
     JSON text in the member ``entry`` (no pickles: reading runs no code)."""
     arrays: dict[str, np.ndarray] = {}
     tree = _encode(value, arrays)
+    meta = {**meta, "checksum": _checksum(meta, tree, arrays)}
     text = json.dumps({**meta, "value": tree}, sort_keys=True, allow_nan=True)
     arrays["entry"] = np.frombuffer(text.encode("utf-8"), dtype=np.uint8)
     buf = io.BytesIO()
@@ -755,7 +767,11 @@ def decode_entry(data: bytes | Path) -> tuple[dict, Any]:
         meta = json.loads(arrays.pop("entry").tobytes().decode("utf-8"))
         if not isinstance(meta, dict):
             raise CacheEntryError("not an entry")
-        value = _decode(meta.pop("value"), arrays)
+        tree = meta.pop("value")
+        given = meta.pop("checksum", None)
+        if given != _checksum(meta, tree, arrays):
+            raise CacheEntryError("checksum mismatch (edited or damaged)")
+        value = _decode(tree, arrays)
     except CacheEntryError:
         raise
     except Exception as exc:  # zip, npz, JSON or field errors: all mean "not usable"

@@ -167,9 +167,9 @@ def test_scheduler_from_the_environment_and_unreachable(archive, tmp_path):
 
 
 def test_a_killed_worker_has_its_tasks_redone(archive, serial, local_cluster, tmp_path):
-    """One worker process is killed (SIGKILL) while the pairs are being matched; the
-    scheduler gives its tasks to the other (and to the nanny's new worker) and the
-    run completes with the serial results."""
+    """One worker process is killed (SIGKILL) while the pairs of a strip are being
+    matched; the scheduler gives its tasks to the other (and to the nanny's new
+    worker) and the run completes with the serial results."""
     from distributed import Client
 
     from pipeline import batch
@@ -180,16 +180,36 @@ def test_a_killed_worker_has_its_tasks_redone(archive, serial, local_cluster, tm
     assert len(pids) == 2
     result = {}
     opts = batch.RunOptions(out_dir=out, scheduler=local_cluster.scheduler_address, progress="none")
-    t = threading.Thread(target=lambda: result.setdefault("rc", batch.run(archive, opts)))
+    t = threading.Thread(target=lambda: result.setdefault("rc", batch.run(archive / "strip_a", opts)))
     t.start()
     try:
-        _wait_for(lambda: any(out.glob("*/cache/fiducials/*.npz")), 600)
+        _wait_for(lambda: len(list(out.glob("cache/fiducials/*.npz"))) == 3, 600)
         os.kill(pids[0], signal.SIGKILL)
     finally:
         t.join(900)
     assert result.get("rc") == 0
-    for s in STRIPS:
-        rep = json.loads((out / s / "report.json").read_text())
-        assert rep["failures"] == [] and rep["cache"]["tiepoints"]["computed"] == 2
-        assert_same_results(out / s, serial / s)
-    shutil.rmtree(out)
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["failures"] == [] and rep["cache"]["tiepoints"]["computed"] == 2
+    assert_same_results(out, serial / "strip_a")
+    with Client(local_cluster.scheduler_address) as client:
+        assert pids[0] not in client.run(os.getpid).values()      # it was killed and replaced
+
+
+def test_a_scan_failing_on_a_worker_is_reported_like_a_local_failure(local_cluster, tmp_path):
+    from pipeline.batch import FIXTURES
+
+    src = FIXTURES / "nominal" / "scans"
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    for name in ("camera.json", "001.jpg", "002.jpg"):
+        shutil.copy2(src / name, scans / name)
+    (scans / "003.jpg").write_bytes(b"")
+    reports = []
+    for extra in ((), ("--scheduler", local_cluster.scheduler_address)):
+        out = tmp_path / f"out{len(reports)}"
+        rc, so, se, _ = radtri("run", scans, "--out", out, "--only", "fiducials", *extra)
+        assert rc == 1 and "003.jpg" in se and "Traceback" not in se
+        reports.append(_stable_report(out))
+    assert reports[0] == reports[1]
+    (failure,) = reports[1]["failures"]
+    assert failure["stage"] == "fiducials" and failure["item"] == "003.jpg" and "ScanError" in failure["reason"]

@@ -88,10 +88,20 @@ def test_damaged_foreign_and_outside_class_entries_are_recomputed(tmp_path, capl
             assert cache.get("fiducials", "b") is None, what
         assert "ignored" in caplog.text, what
     assert "made for fiducials/a" in _reason(cache, good)
-    # a hand-edited entry naming a class outside the project is refused
-    meta = encode_entry({"format": CACHE_FORMAT}, {"$x": 1})
+    # a hand-edited entry naming a class outside the project is refused, checksum or not
+    entry = encode_entry({"format": CACHE_FORMAT}, {"x": 1})
+    with pytest.raises(CacheEntryError, match="outside the project"):
+        decode_entry(_edit_entry(entry, '{"$dataclass": "subprocess:Popen", "fields": {"args": "ls"}}'))
+    # a number edited by hand: the checksum no longer matches
+    with pytest.raises(CacheEntryError, match="checksum"):
+        decode_entry(_edit_entry(entry, '{"$dict": [["x", 2]]}', fix_checksum=False))
+    assert decode_entry(_edit_entry(entry, '{"$dict": [["x", 2]]}'))[1] == {"x": 2}
+    # an array edited in place (same length, so the file is still a valid .npz)
+    good_io = cache._path("fiducials", "a").read_bytes()
+    arr = _io().pixel_to_mm.tobytes()
+    assert good_io.count(arr) == 1
     with pytest.raises(CacheEntryError):
-        decode_entry(_edit_entry(meta, '{"$dataclass": "subprocess:Popen", "fields": {"args": "ls"}}'))
+        decode_entry(good_io.replace(arr, (_io().pixel_to_mm * 1.001).tobytes()))
 
 
 def _reason(cache, data) -> str:
@@ -107,13 +117,19 @@ def _reason(cache, data) -> str:
     return stream.getvalue()
 
 
-def _edit_entry(data: bytes, value_json: str) -> bytes:
-    """The entry with its JSON value replaced by hand (as an attacker would)."""
+def _edit_entry(data: bytes, value_json: str, fix_checksum: bool = True) -> bytes:
+    """The entry with its JSON value replaced by hand; with ``fix_checksum`` as an
+    attacker would, with a checksum made to match."""
+    import json
+
     with np.load(io.BytesIO(data), allow_pickle=False) as z:
         arrays = {k: z[k] for k in z.files}
-    text = arrays["entry"].tobytes().decode()
-    head = text[: text.index('"value":') + len('"value":')]
-    arrays["entry"] = np.frombuffer((head + " " + value_json + "}").encode(), np.uint8)
+    entry = json.loads(arrays.pop("entry").tobytes().decode())
+    entry["value"] = json.loads(value_json)
+    if fix_checksum:
+        meta = {k: v for k, v in entry.items() if k not in ("value", "checksum")}
+        entry["checksum"] = project._checksum(meta, entry["value"], arrays)
+    arrays["entry"] = np.frombuffer(json.dumps(entry).encode(), np.uint8)
     buf = io.BytesIO()
     np.savez(buf, **arrays)
     return buf.getvalue()
