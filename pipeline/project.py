@@ -522,16 +522,31 @@ def scan_fingerprint(path: Path) -> dict:
     return {"name": path.name, "size": st.st_size, "mtime_ns": st.st_mtime_ns}
 
 
-def _module_file(name: str) -> str | None:
+@functools.lru_cache(maxsize=None)
+def _package_dir(top: str) -> Path | None:
     import importlib.util
 
     try:
-        spec = importlib.util.find_spec(name)
+        spec = importlib.util.find_spec(top)
     except (ImportError, ValueError):
         return None
-    if spec is None or not spec.origin or not os.path.isfile(spec.origin):
+    if spec is None or not spec.origin or not spec.origin.endswith("__init__.py"):
         return None
-    return spec.origin
+    return Path(spec.origin).parent
+
+
+def _module_file(name: str) -> str | None:
+    """The source file of module ``name`` of a package, found without importing
+    it (importing a stage would load torch just to compute a key)."""
+    top, *rest = name.split(".")
+    base = _package_dir(top)
+    if base is None or not all(part.isidentifier() for part in rest):
+        return None
+    for path in (base.joinpath(*rest).with_suffix(".py") if rest else None,
+                 base.joinpath(*rest, "__init__.py")):
+        if path is not None and path.is_file():
+            return str(path)
+    return None
 
 
 def _imported_names(tree: ast.AST, package: str) -> set[str]:

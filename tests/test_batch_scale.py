@@ -175,24 +175,29 @@ def test_a_killed_worker_has_its_tasks_redone(archive, serial, local_cluster, tm
     from pipeline import batch
 
     out = tmp_path / "out"
-    with Client(local_cluster.scheduler_address) as client:
-        pids = sorted(client.run(os.getpid).values())
-    assert len(pids) == 2
     result = {}
     opts = batch.RunOptions(out_dir=out, scheduler=local_cluster.scheduler_address, progress="none")
-    t = threading.Thread(target=lambda: result.setdefault("rc", batch.run(archive / "strip_a", opts)))
-    t.start()
-    try:
-        _wait_for(lambda: len(list(out.glob("cache/fiducials/*.npz"))) == 3, 600)
-        os.kill(pids[0], signal.SIGKILL)
-    finally:
-        t.join(900)
+    with Client(local_cluster.scheduler_address) as client:
+        def busy() -> list[str]:
+            """Workers running a task of the pairs (all three scans are done)."""
+            if len(list(out.glob("cache/fiducials/*.npz"))) < 3:
+                return []
+            return [w for w, keys in client.processing().items() if keys]
+
+        t = threading.Thread(target=lambda: result.setdefault("rc", batch.run(archive / "strip_a", opts)))
+        t.start()
+        try:
+            _wait_for(lambda: bool(busy()), 600)
+            victim = busy()[0]
+            pid = client.run(os.getpid, workers=[victim])[victim]
+            os.kill(pid, signal.SIGKILL)
+        finally:
+            t.join(900)
+        assert pid not in client.run(os.getpid).values()      # it was killed and replaced
     assert result.get("rc") == 0
     rep = json.loads((out / "report.json").read_text())
     assert rep["failures"] == [] and rep["cache"]["tiepoints"]["computed"] == 2
     assert_same_results(out, serial / "strip_a")
-    with Client(local_cluster.scheduler_address) as client:
-        assert pids[0] not in client.run(os.getpid).values()      # it was killed and replaced
 
 
 def test_a_scan_failing_on_a_worker_is_reported_like_a_local_failure(local_cluster, tmp_path):

@@ -79,15 +79,21 @@ def _lines(text: str) -> int:
     return max(len(text.splitlines()), 1)
 
 
+def _write_csv(tmp_path_factory, name: str, header: str, body) -> tuple[Path, int]:
+    """``name`` with ``header`` and the rows ``body``; its path and number of lines."""
+    path = tmp_path_factory.mktemp("csv") / name
+    text = _csv(header, body)
+    path.write_text(text, encoding="utf-8")
+    return path, _lines(text)
+
+
 # ------------------------------------------------------------------ control.csv
 @SETTINGS
 @given(body=rows)
 def test_control_rows_are_read_or_refused_by_line(folder, tmp_path_factory, body):
-    path = tmp_path_factory.mktemp("c") / "control.csv"
-    text = _csv("id,X,Y,Z,role", body)
-    path.write_text(text, encoding="utf-8")
+    path, n_lines = _write_csv(tmp_path_factory, "control.csv", "id,X,Y,Z,role", body)
     points, problems = read_control(path)
-    _assert_named(problems, "control.csv", _lines(text))
+    _assert_named(problems, "control.csv", n_lines)
     for p in points:
         assert p.id and p.role in ("control", "check")
         assert all(math.isfinite(v) for v in (p.X_m, p.Y_m)) and (p.Z_m is None or math.isfinite(p.Z_m))
@@ -126,11 +132,9 @@ def test_control_file_of_any_bytes(tmp_path_factory, data):
 @SETTINGS
 @given(body=rows)
 def test_measurement_rows_are_read_or_refused_by_line(folder, tmp_path_factory, body):
-    path = tmp_path_factory.mktemp("m") / "measurements.csv"
-    text = _csv("image,id,col,row,sigma_px", body)
-    path.write_text(text, encoding="utf-8")
+    path, n_lines = _write_csv(tmp_path_factory, "measurements.csv", "image,id,col,row,sigma_px", body)
     ms, problems = read_measurements(path, folder, SCANS)
-    _assert_named(problems, "measurements.csv", _lines(text))
+    _assert_named(problems, "measurements.csv", n_lines)
     for m in ms:
         assert m.image in SCANS and m.id and not m.id.startswith(("pp:", "nadir:"))
         assert math.isfinite(m.col_px) and math.isfinite(m.row_px) and m.sigma_px > 0
@@ -187,13 +191,18 @@ def _camera_variants():
     )
 
 
-@SETTINGS
-@given(camera=_camera_variants())
-def test_camera_json_of_any_shape_is_read_or_named(folder, tmp_path_factory, camera):
+def _two_scans(folder: Path, tmp_path_factory) -> Path:
     d = tmp_path_factory.mktemp("cam") / "scans"
     d.mkdir()
     for n in SCANS[:2]:
         (d / n).write_bytes((folder / n).read_bytes())
+    return d
+
+
+@SETTINGS
+@given(camera=_camera_variants())
+def test_camera_json_of_any_shape_is_read_or_named(folder, tmp_path_factory, camera):
+    d = _two_scans(folder, tmp_path_factory)
     (d / "camera.json").write_text(json.dumps(camera))
     try:
         load_project(d)
@@ -204,10 +213,7 @@ def test_camera_json_of_any_shape_is_read_or_named(folder, tmp_path_factory, cam
 @SETTINGS
 @given(data=st.binary(max_size=120))
 def test_camera_json_of_any_bytes(folder, tmp_path_factory, data):
-    d = tmp_path_factory.mktemp("cam") / "scans"
-    d.mkdir()
-    for n in SCANS[:2]:
-        (d / n).write_bytes((folder / n).read_bytes())
+    d = _two_scans(folder, tmp_path_factory)
     (d / "camera.json").write_bytes(data)
     with pytest.raises(ProjectError, match="camera.json"):
         load_project(d)
