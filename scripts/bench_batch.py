@@ -62,20 +62,19 @@ def run_one(archive: Path, out: Path, mode: str, workers: int) -> dict:
     t0 = time.perf_counter()
     rc = batch.run(archive, opts)
     wall = time.perf_counter() - t0
-    worker_peak_mb, worker_cpu_s = 0.0, 0.0
+    worker_peak_mb = 0.0
     if cluster is not None:
         from distributed import Client
 
         with Client(cluster.scheduler_address) as client:
             usage = client.run(lambda: resource.getrusage(resource.RUSAGE_SELF))
         worker_peak_mb = max(_peak_mb(u) for u in usage.values())
-        worker_cpu_s = sum(u.ru_utime + u.ru_stime for u in usage.values())
-        cluster.close()
+        cluster.close()                  # the worker processes are children: counted below
     me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     if mode == "local" and workers > 1:
         worker_peak_mb = _peak_mb(kids)
     return {"rc": rc, "wall_s": wall, "driver_peak_mb": _peak_mb(me), "worker_peak_mb": worker_peak_mb,
-            "cpu_s": me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime + worker_cpu_s}
+            "cpu_s": me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime}
 
 
 def main() -> int:
