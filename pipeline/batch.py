@@ -315,8 +315,8 @@ def cluster(address: str | None):
         raise ProjectError("--scheduler needs Dask distributed: pip install 'radtri[cluster]'") from None
     try:
         client = Client(address)       # waits distributed.comm.timeouts.connect (30 s)
-    except (OSError, TimeoutError) as exc:
-        raise ProjectError(f"--scheduler {address}: cannot connect ({exc})") from None
+    except Exception as exc:  # refused, timed out, a malformed address: all "cannot connect"
+        raise ProjectError(f"--scheduler {address}: cannot connect ({type(exc).__name__}: {exc})") from None
     log.info("cluster: %s, %d workers", address, len(client.scheduler_info().get("workers", {})))
     _CLIENT.append(client)
     try:
@@ -786,7 +786,12 @@ def run_demo(options: RunOptions) -> int:
         log.error("%s", exc)
         return 1
     log.info("demo: the bundled strip %s", scans)
-    state = run_project(scans, options)
+    try:
+        with cluster(options.scheduler):
+            state = run_project(scans, options)
+    except ProjectError as exc:  # no cluster to connect to, a results folder in use
+        log.error("%s", exc)
+        return 2
     report.print_summary(state)
     if truth is not None and state.adjustment is not None:
         try:

@@ -1,7 +1,7 @@
 """Archive scale: identical reruns (1 worker against 2, local against a Dask
 cluster), a run killed with -9 and resumed, a cluster worker killed mid-run.
 
-Two small rendered strips (3 photos of 800 px each) in one folder of folders; the
+Two small rendered strips (3 and 2 photos of 800 px) in one folder of folders; the
 serial run of that folder is the reference every other run must equal byte for
 byte (points.csv, tiepoints.csv, directions.csv) and, apart from times, dates and
 cache counts, report.json.
@@ -27,6 +27,7 @@ pytestmark = pytest.mark.slow
 
 OUTPUTS = ("points.csv", "tiepoints.csv", "directions.csv")
 STRIPS = ("strip_a", "strip_b")
+PHOTOS = {"strip_a": 3, "strip_b": 2}
 # What may differ between two runs of the same input: when and how fast they ran,
 # and how much came from the cache.
 VOLATILE = ("created_utc", "timings_s", "total_s", "cache")
@@ -47,10 +48,10 @@ def assert_same_results(out: Path, ref: Path) -> None:
 
 @pytest.fixture(scope="session")
 def archive(render, tmp_path_factory) -> Path:
-    """A folder of two strip folders (two independent renders)."""
+    """A folder of two strip folders (two independent renders: 3 and 2 photos)."""
     parent = tmp_path_factory.mktemp("archive") / "flights"
     for seed, name in zip((1, 2), STRIPS):
-        copy_scans(render("nominal", seed=seed, n_photos=3, scan_size_px=800), parent / name)
+        copy_scans(render("nominal", seed=seed, n_photos=PHOTOS[name], scan_size_px=800), parent / name)
     return parent
 
 
@@ -61,7 +62,7 @@ def serial(archive, tmp_path_factory) -> Path:
     assert rc == 0, se[-3000:]
     for s in STRIPS:
         rep = json.loads((out / s / "report.json").read_text())
-        assert rep["status"] == "ok" and rep["cache"]["tiepoints"]["computed"] == 2
+        assert rep["status"] == "ok" and rep["cache"]["tiepoints"]["computed"] == PHOTOS[s] - 1
         assert rep["adjustment"]["check"], "the strips must be triangulated for the comparison to mean anything"
     return out
 

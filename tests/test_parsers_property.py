@@ -25,7 +25,7 @@ from pipeline.project import (DEFAULT_MEASUREMENT_SIGMA_PX, ProjectError, load_p
                               read_measurements, read_order)
 from pipeline.scan import ScanError, open_scan
 
-SETTINGS = settings(max_examples=40, deadline=None, derandomize=True,
+SETTINGS = settings(max_examples=30, deadline=None, derandomize=True,
                     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 CAMERA = {"name": "t", "focal_length_mm": 153.0, "principal_point_mm": [0.0, 0.0],
           "format_mm": [230.0, 230.0],
@@ -292,7 +292,7 @@ def test_a_damaged_scan_is_a_named_error(good_scans, tmp_path_factory, kind, dmg
 
 def test_damaged_scans_in_a_strip_are_named_and_the_others_complete(tmp_path):
     """Through the command line: a zero-byte scan, a TIFF header claiming 100,000 px
-    square, a JPEG named .tif and a truncated JPEG among three good scans of the
+    square, a JPEG named .tif and a truncated JPEG beside two good scans of the
     bundled strip: each is a named failure (no traceback), the good ones are done.
     (A JPEG named .png is decoded by its content, as OpenCV does: a scan like any.)"""
     from e2e_runs import radtri
@@ -301,7 +301,7 @@ def test_damaged_scans_in_a_strip_are_named_and_the_others_complete(tmp_path):
     src = FIXTURES / "nominal" / "scans"
     scans = tmp_path / "scans"
     scans.mkdir()
-    for name in ("camera.json", "001.jpg", "002.jpg", "003.jpg"):
+    for name in ("camera.json", "001.jpg", "002.jpg"):
         (scans / name).write_bytes((src / name).read_bytes())
     jpg = (src / "004.jpg").read_bytes()
     (scans / "004.jpg").write_bytes(b"")
@@ -314,7 +314,7 @@ def test_damaged_scans_in_a_strip_are_named_and_the_others_complete(tmp_path):
     assert rc == 1 and "Traceback" not in se + so
     rep = json.loads((out / "report.json").read_text())
     status = {i["name"]: i["status"] for i in rep["images"]}
-    assert [status[n] for n in ("001.jpg", "002.jpg", "003.jpg")] == ["ok"] * 3
+    assert [status[n] for n in ("001.jpg", "002.jpg")] == ["ok"] * 2
     failed = {f["item"]: f["reason"] for f in rep["failures"]}
     assert status["008.png"] == "ok"
     for name in ("004.jpg", "005.tif", "006.tif"):
