@@ -143,8 +143,9 @@ def test_a_result_the_format_cannot_hold_is_not_cached(tmp_path, caplog):
 
 
 def test_stage_keys_follow_the_import_closure():
-    # the network adjustment is computed by the strip stage: its module is in the key
-    strip_modules = import_closure(["pipeline.stages.strip"])
+    # the network adjustment is computed by the strip stage (through its entry point,
+    # pipeline.stages.adjustment): its module is in the key
+    strip_modules = import_closure(["pipeline.stages.adjustment"])
     assert "pipeline.stages.network" in strip_modules and "pipeline.stages.radial" in strip_modules
     used = set().union(*(batch._modules_used_by(getattr(batch, f)) for f in batch.STAGE_FUNCTIONS["strip"]))
     assert "pipeline.stages.network" in import_closure(used)

@@ -105,7 +105,11 @@ def test_dependencies_are_exactly_what_is_imported():
 
     meta = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     declared = {re.split(r"[<>=!~\[ ;]", d, maxsplit=1)[0].lower() for d in meta["dependencies"]}
+    # an optional extra (the Dask cluster) is imported only where it is used
+    extras = {re.split(r"[<>=!~\[ ;]", d, maxsplit=1)[0].lower()
+              for name, deps in meta["optional-dependencies"].items() if name != "test" for d in deps}
     imported = _imported_distributions()
-    assert imported - TIE_POINT_STAGE == declared - TIE_POINT_STAGE, (imported, declared)
+    assert imported - TIE_POINT_STAGE - extras == declared - TIE_POINT_STAGE, (imported, declared)
+    assert extras <= imported | {"dask"}, extras      # distributed is dask's; both are declared
     # the test-only packages are in the test extra, not in the dependencies
     assert "pycolmap" in " ".join(meta["optional-dependencies"]["test"]) and "pycolmap" not in declared
