@@ -148,6 +148,15 @@ def form_strip(models: list[PairModel], covariance: str = "auto") -> StripModel:
         No models, or a model shares fewer than two points with the strip before it
         (a disconnected strip); the message names the pair and the common points.
     """
+    covariance = _covariance_mode(models, covariance)
+    placed = _Placed(models[0])
+    for m in models[1:]:
+        placed.add(m, *_join(placed, m, covariance))
+    return _average_placed(models, placed, covariance)
+
+
+def _covariance_mode(models, covariance: str) -> str:
+    """Check the models; 'auto' becomes 'exact' unless its Jacobian would be too dense."""
     if not models:
         raise TriangulationError("form_strip: no pair models")
     if covariance not in ("auto", "exact", "approximate"):
@@ -155,119 +164,137 @@ def form_strip(models: list[PairModel], covariance: str = "auto") -> StripModel:
     nobs = models[0].jacobian.shape[1]
     if any(m.jacobian.shape[1] != nobs for m in models):
         raise TriangulationError("form_strip: the pair models come from different observation sets")
-    if covariance == "auto":
-        est = sum(2 * len(m.point_id) * (2 * sum(len(mm.point_id) for mm in models[:k + 1]) * 3)
-                  for k, m in enumerate(models) if k > 0)
-        covariance = "exact" if est < _EXACT_NNZ_BUDGET else "approximate"
-    src = _Sources(_source_cov_of(models[0]))
-    m0 = models[0]
-    placed_xy = [m0.xy]
-    placed_J = [m0.jacobian]
-    placed_ids = [m0.point_id]
-    placed_cov = [m0.cov_xy]
-    transforms = [np.array([1.0, 0.0, 0.0, 0.0])]
-    tcov = [np.zeros((4, 4))]
-    common_ids = [np.array([], dtype=str)]
-    common_res = [np.zeros((0, 2))]
-    link_s0 = [1.0]
-    plan = [None]
-    where: dict[str, list[int]] = {}          # point id -> its rows in the placed models
-    for i, p in enumerate(m0.point_id):
-        where.setdefault(p, []).append(i)
-    offsets = [0]
-    total = len(m0.point_id)
-    for k in range(1, len(models)):
-        m = models[k]
-        allxy = np.vstack(placed_xy)
-        in_m = {p: i for i, p in enumerate(m.point_id)}
-        com = sorted(p for p in m.point_id if p in where)
-        name = f"pair {m.left!r}-{m.right!r}"
-        if len(com) < 2:
-            raise TriangulationError(
-                f"{name} shares {len(com)} point(s) with the strip before it "
-                f"({', '.join(com) if com else 'none'}); at least two are needed to carry "
-                "scale and azimuth (the strip is disconnected here)")
-        # averaging operator: strip estimate of each common point = mean of its placed estimates
-        lists = [where[p] for p in com]
-        counts_c = np.array([len(r) for r in lists])
-        rows_sel = np.concatenate(lists)
-        col = np.repeat(np.arange(len(com)), counts_c)
-        model_of = np.searchsorted(offsets, rows_sel, side="right") - 1
-        order = np.argsort(model_of, kind="stable")
-        rows_sel, col, model_of = rows_sel[order], col[order], model_of[order]
-        local_of = rows_sel - np.asarray(offsets)[model_of]
-        wts = 1.0 / counts_c[col]
-        Avg = sp.csr_matrix((wts, (col, rows_sel)), shape=(len(com), total))
-        Avg_sel = sp.csr_matrix((wts, (col, np.arange(len(rows_sel)))), shape=(len(com), len(rows_sel)))
-        q = Avg @ allxy
-        # only the rows of the placed points that are common enter (not the whole strip)
-        Jsel = sp.vstack([_pad(_rows(placed_J[j], local_of[model_of == j]), src.n)
-                          for j in np.unique(model_of)]).tocsr()
-        Jq = (sp.kron(Avg_sel, sp.eye(2)) @ Jsel).tocsr()
-        mi = np.array([in_m[p] for p in com])
-        p_xy = m.xy[mi]
-        Jp = _pad(_rows(m.jacobian, mi), src.n)
-        # weights only (constants of the estimator; the propagation below stays rigorous):
-        # the model's own covariances, and the placed estimates' as if independent
-        Cp = m.cov_xy[mi]
-        Csel = np.concatenate([placed_cov[j][local_of[model_of == j]] for j in np.unique(model_of)]
-                              ).reshape(-1, 4)
-        Cq = (Avg_sel.power(2) @ Csel).reshape(-1, 2, 2)
-        pre = _fit(p_xy, q, "similarity", what=name)
-        Tp = pre.jacobian_xy(p_xy)
-        Csum = np.einsum("nij,njk,nlk->nil", Tp, Cp, Tp) + Cq
-        W = _inverse_with_floor(Csum)
-        fit = _fit(p_xy, q, "similarity", W, what=name)
-        Dp, Dq = transform_derivatives(fit, p_xy, W)
-        Jth = _param_jacobian(Dp, Dq, Jp, Jq)
-        Cth = src.dense(Jth)
-        if covariance == "approximate":
-            # Keep exactly the dependence of the transformation on this model's four
-            # nadir rows (the base direction, shared by all its points: the largest
-            # correlation); the rest of its error becomes an independent source.
-            cols = np.concatenate([2 * np.array([m.plan.o_l, m.plan.t_l, m.plan.o_r, m.plan.t_r])[:, None]
-                                   + np.arange(2)]).ravel()
-            keep = np.zeros(src.n)
-            keep[cols] = 1.0
-            JthS = (Jth @ sp.diags(keep)).tocsr()
-            JthS.eliminate_zeros()
-            src.add(src.dense(Jth - JthS))
-            Jth = (_pad(JthS, src.n)
-                   + sp.csr_matrix((np.ones(4), (np.arange(4), np.arange(src.n - 4, src.n))),
-                                   shape=(4, src.n))).tocsr()
-        Jm = _transform_jacobian(fit, m.xy, _pad(m.jacobian, src.n), Jth)
-        placed_xy.append(fit.apply(m.xy))
-        placed_J.append(Jm)
+    if covariance != "auto":
+        return covariance
+    est = sum(2 * len(m.point_id) * (2 * sum(len(mm.point_id) for mm in models[:k + 1]) * 3)
+              for k, m in enumerate(models) if k > 0)
+    return "exact" if est < _EXACT_NNZ_BUDGET else "approximate"
+
+
+class _Placed:
+    """The models placed in the strip so far: their transformed points, Jacobians and
+    covariances, and per model the transformation and the figures of its join."""
+
+    def __init__(self, m0: PairModel):
+        self.src = _Sources(_source_cov_of(m0))
+        self.xy, self.J, self.ids, self.cov = [m0.xy], [m0.jacobian], [m0.point_id], [m0.cov_xy]
+        self.transforms, self.tcov = [np.array([1.0, 0.0, 0.0, 0.0])], [np.zeros((4, 4))]
+        self.common_ids, self.common_res = [np.array([], dtype=str)], [np.zeros((0, 2))]
+        self.link_s0, self.plan = [1.0], [None]
+        self.where: dict[str, list[int]] = {}          # point id -> its rows in the placed models
+        for i, p in enumerate(m0.point_id):
+            self.where.setdefault(p, []).append(i)
+        self.offsets, self.total = [0], len(m0.point_id)
+
+    def add(self, m: PairModel, fit: TransformFit, Jth, Cth, com, plan) -> None:
+        self.xy.append(fit.apply(m.xy))
+        self.J.append(_transform_jacobian(fit, m.xy, _pad(m.jacobian, self.src.n), Jth))
         Tm = fit.jacobian_xy(m.xy)
-        placed_cov.append(np.einsum("nij,njk,nlk->nil", Tm, m.cov_xy, Tm))
-        placed_ids.append(m.point_id)
-        offsets.append(total)
+        self.cov.append(np.einsum("nij,njk,nlk->nil", Tm, m.cov_xy, Tm))
+        self.ids.append(m.point_id)
+        self.offsets.append(self.total)
         for i, p in enumerate(m.point_id):
-            where.setdefault(p, []).append(total + i)
-        total += len(m.point_id)
-        transforms.append(np.array(fit.similarity_params))
-        tcov.append(Cth)
-        common_ids.append(np.array(com, dtype=str))
-        common_res.append(fit.residual)
-        link_s0.append(fit.sigma0)
-        plan.append((mi, Avg, W, fit.centre, fit.scale))
-    allid = np.concatenate(placed_ids)
+            self.where.setdefault(p, []).append(self.total + i)
+        self.total += len(m.point_id)
+        self.transforms.append(np.array(fit.similarity_params))
+        self.tcov.append(Cth)
+        self.common_ids.append(np.array(com, dtype=str))
+        self.common_res.append(fit.residual)
+        self.link_s0.append(fit.sigma0)
+        self.plan.append(plan)
+
+
+def _join(placed: _Placed, m: PairModel, covariance: str):
+    """Fit model ``m`` onto the strip through the points they share; returns the fit,
+    the Jacobian and covariance of its parameters, the common ids and its plan."""
+    src = placed.src
+    in_m = {p: i for i, p in enumerate(m.point_id)}
+    com = sorted(p for p in m.point_id if p in placed.where)
+    name = f"pair {m.left!r}-{m.right!r}"
+    if len(com) < 2:
+        raise TriangulationError(
+            f"{name} shares {len(com)} point(s) with the strip before it "
+            f"({', '.join(com) if com else 'none'}); at least two are needed to carry "
+            "scale and azimuth (the strip is disconnected here)")
+    Avg, Jq, q, Cq = _common_estimates(placed, com)
+    mi = np.array([in_m[p] for p in com])
+    p_xy = m.xy[mi]
+    Jp = _pad(_rows(m.jacobian, mi), src.n)
+    # weights only (constants of the estimator; the propagation below stays rigorous):
+    # the model's own covariances, and the placed estimates' as if independent
+    Tp = _fit(p_xy, q, "similarity", what=name).jacobian_xy(p_xy)
+    W = _inverse_with_floor(np.einsum("nij,njk,nlk->nil", Tp, m.cov_xy[mi], Tp) + Cq)
+    fit = _fit(p_xy, q, "similarity", W, what=name)
+    Dp, Dq = transform_derivatives(fit, p_xy, W)
+    Jth = _param_jacobian(Dp, Dq, Jp, Jq)
+    Cth = src.dense(Jth)
+    if covariance == "approximate":
+        Jth = _approximate(src, m, Jth)
+    return fit, Jth, Cth, com, (mi, Avg, W, fit.centre, fit.scale)
+
+
+def _common_estimates(placed: _Placed, com):
+    """The strip estimate of each common point (the mean of its placed estimates):
+    the averaging operator, its Jacobian, values and covariances (as if independent)."""
+    lists = [placed.where[p] for p in com]
+    counts_c = np.array([len(r) for r in lists])
+    rows_sel = np.concatenate(lists)
+    col = np.repeat(np.arange(len(com)), counts_c)
+    model_of = np.searchsorted(placed.offsets, rows_sel, side="right") - 1
+    order = np.argsort(model_of, kind="stable")
+    rows_sel, col, model_of = rows_sel[order], col[order], model_of[order]
+    local_of = rows_sel - np.asarray(placed.offsets)[model_of]
+    wts = 1.0 / counts_c[col]
+    Avg = sp.csr_matrix((wts, (col, rows_sel)), shape=(len(com), placed.total))
+    Avg_sel = sp.csr_matrix((wts, (col, np.arange(len(rows_sel)))), shape=(len(com), len(rows_sel)))
+    q = Avg @ np.vstack(placed.xy)
+    # only the rows of the placed points that are common enter (not the whole strip)
+    models = np.unique(model_of)
+    Jsel = sp.vstack([_pad(_rows(placed.J[j], local_of[model_of == j]), placed.src.n)
+                      for j in models]).tocsr()
+    Jq = (sp.kron(Avg_sel, sp.eye(2)) @ Jsel).tocsr()
+    Csel = np.concatenate([placed.cov[j][local_of[model_of == j]] for j in models]).reshape(-1, 4)
+    Cq = (Avg_sel.power(2) @ Csel).reshape(-1, 2, 2)
+    return Avg, Jq, q, Cq
+
+
+def _approximate(src: _Sources, m: PairModel, Jth):
+    """Keep exactly the dependence of the transformation on this model's four nadir
+    rows (the base direction, shared by all its points: the largest correlation); the
+    rest of its error becomes an independent source."""
+    cols = np.concatenate([2 * np.array([m.plan.o_l, m.plan.t_l, m.plan.o_r, m.plan.t_r])[:, None]
+                           + np.arange(2)]).ravel()
+    keep = np.zeros(src.n)
+    keep[cols] = 1.0
+    JthS = (Jth @ sp.diags(keep)).tocsr()
+    JthS.eliminate_zeros()
+    src.add(src.dense(Jth - JthS))
+    return (_pad(JthS, src.n)
+            + sp.csr_matrix((np.ones(4), (np.arange(4), np.arange(src.n - 4, src.n))),
+                            shape=(4, src.n))).tocsr()
+
+
+def _average_placed(models, placed: _Placed, covariance: str) -> StripModel:
+    """One strip position per point: the mean of its placed estimates, with the
+    Jacobian and the covariance blocks of that mean."""
+    allid = np.concatenate(placed.ids)
     uniq, inv = np.unique(allid, return_inverse=True)
     counts = np.bincount(inv)
     Avg = sp.csr_matrix((1.0 / counts[inv], (inv, np.arange(len(allid)))), shape=(len(uniq), len(allid)))
-    xy = Avg @ np.vstack(placed_xy)
-    J = (sp.kron(Avg, sp.eye(2)) @ sp.vstack([_pad(Jk, src.n) for Jk in placed_J])).tocsr()
+    xy = Avg @ np.vstack(placed.xy)
+    src = placed.src
+    J = (sp.kron(Avg, sp.eye(2)) @ sp.vstack([_pad(Jk, src.n) for Jk in placed.J])).tocsr()
     S = src.matrix()
-    n_photos = _count_photos(models, uniq)
     notes = []
     if covariance == "approximate":
         notes.append("strip covariances: approximate mode (each similarity transformation keeps "
                      "its exact dependence on its own model's nadir rows; the correlation of the rest "
                      "of its error with the other errors is neglected)")
     return StripModel(models[0].images or _images(models),
-                      uniq, xy, point_covariance_blocks(J, S), counts, n_photos, tuple(models),
-                      np.array(transforms), np.array(tcov), tuple(common_ids), tuple(common_res),
-                      np.array(link_s0), J, S, covariance, tuple(notes), (tuple(plan), Avg))
+                      uniq, xy, point_covariance_blocks(J, S), counts, _count_photos(models, uniq),
+                      tuple(models), np.array(placed.transforms), np.array(placed.tcov),
+                      tuple(placed.common_ids), tuple(placed.common_res), np.array(placed.link_s0), J, S,
+                      covariance, tuple(notes), (tuple(placed.plan), Avg))
 
 
 class _Sources:
