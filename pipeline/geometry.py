@@ -35,6 +35,8 @@ __all__ = [
     "transform_derivatives",
     "transform_design",
     "solve_transform",
+    "parabolic_peak_offset",
+    "subpixel_peak",
 ]
 
 
@@ -398,3 +400,36 @@ def transform_derivatives(fit: TransformFit, src, W):
     Dp = np.einsum("pq,nqk->pnk", Ninv, dp)
     Dq = np.einsum("pq,nqk->pnk", Ninv, AtW)
     return Dp, Dq
+
+
+# ---------------------------------------------------------------- sub-pixel peaks
+def parabolic_peak_offset(minus, centre, plus, eps: float = 0.0):
+    """Offset (-0.5 .. 0.5) of the vertex of the parabola through three samples at
+    -1, 0, +1 from ``centre`` (a maximum); 0 where they do not bend down by more than
+    ``eps``. Floats, numpy arrays or torch tensors (element-wise, no torch import).
+
+    Examples
+    --------
+    >>> float(parabolic_peak_offset(0.0, 1.0, 0.5))
+    0.16666666666666666
+    """
+    den = minus - 2 * centre + plus
+    if hasattr(den, "clamp"):                       # a torch tensor
+        ok = den < -eps
+        safe = den.where(ok, den.new_full((), -1.0))
+        return (0.5 * (minus - plus) / safe * ok).clamp(-0.5, 0.5)
+    den = np.asarray(den, dtype=float)
+    ok = den < -eps
+    out = np.clip(np.where(ok, 0.5 * (np.asarray(minus) - np.asarray(plus)) / np.where(ok, den, -1.0), 0.0),
+                  -0.5, 0.5)
+    return float(out) if out.ndim == 0 else out
+
+
+def subpixel_peak(score: np.ndarray) -> tuple[float, float, float]:
+    """Position ``(col, row)`` and value of the maximum of a 2D score, refined by a
+    parabola per axis (:func:`parabolic_peak_offset`)."""
+    r, c = np.unravel_index(int(np.argmax(score)), score.shape)
+    best = float(score[r, c])
+    dc = parabolic_peak_offset(score[r, c - 1], best, score[r, c + 1]) if 0 < c < score.shape[1] - 1 else 0.0
+    dr = parabolic_peak_offset(score[r - 1, c], best, score[r + 1, c]) if 0 < r < score.shape[0] - 1 else 0.0
+    return float(c) + dc, float(r) + dr, best

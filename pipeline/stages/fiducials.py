@@ -41,7 +41,7 @@ import numpy as np
 from scipy import ndimage
 
 from pipeline.camera import Camera
-from pipeline.geometry import PLANE_MODELS, apply_homogeneous, fit_plane_transform
+from pipeline.geometry import PLANE_MODELS, apply_homogeneous, fit_plane_transform, subpixel_peak
 from pipeline.scan import Scan, to_uint8
 from pipeline.stages.marks import (POINT_SYMMETRIC, MarkFitError, highpass, mark_support, match_template,
                                    refine_point_symmetry, refine_template, render_mark)
@@ -751,7 +751,7 @@ def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.n
         if shape in POINT_SYMMETRIC:
             return _missing(fid, start, f"{how}: sub-pixel fit moved {moved:.1f} px")
         # The mark is not quite the template's shape: keep the correlation peak.
-        col, row, _ = _peak_subpixel(score_map)
+        col, row, _ = subpixel_peak(score_map)
         loc = dataclasses.replace(loc, col_px=col, row_px=row, sigma_px=0.5, method="correlation-peak")
     return FiducialMark(id=fid, col_px=col0 + loc.col_px, row_px=row0 + loc.row_px, status="ok",
                         score=float(score), contrast=float(loc.contrast), sigma_px=float(loc.sigma_px))
@@ -872,19 +872,6 @@ def _fine_edge_notch(scan: Scan, fid: str, start: np.ndarray, outward, size_px: 
         return _missing(fid, start, f"{how}: the nearest notch is {math.hypot(col - start[0], row - start[1]):.0f} px away")
     return FiducialMark(id=fid, col_px=float(col), row_px=float(row), status="ok", score=float(c[2]),
                         contrast=float("nan"), sigma_px=0.5)
-
-
-def _peak_subpixel(score: np.ndarray) -> tuple[float, float, float]:
-    c, r, best = _peak(score)
-    ci, ri = int(c), int(r)
-    dc = _parabola(*score[ri, ci - 1:ci + 2]) if 0 < ci < score.shape[1] - 1 else 0.0
-    dr = _parabola(*score[ri - 1:ri + 2, ci]) if 0 < ri < score.shape[0] - 1 else 0.0
-    return c + dc, r + dr, best
-
-
-def _parabola(a: float, b: float, c: float) -> float:
-    den = a - 2 * b + c
-    return 0.0 if den >= 0 else float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
 
 
 def _peak(score: np.ndarray) -> tuple[float, float, float]:

@@ -46,6 +46,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from pipeline.geometry import parabolic_peak_offset
+
 __all__ = ["LSMResult", "window_weights", "ncc_search", "lsm_refine", "position_covariance",
            "to_tensor", "matched_position", "residual_autocorrelation"]
 
@@ -148,15 +150,11 @@ def ncc_search(templates: torch.Tensor, windows: torch.Tensor) -> tuple[torch.Te
     peak, idx = flat.max(dim=1)
     r, c = idx // k, idx % k
 
-    def parabola(center, minus, plus):
-        denom = minus - 2 * center + plus
-        return torch.where(denom < -1e-9, 0.5 * (minus - plus) / denom, torch.zeros_like(denom))
-
     rows = torch.arange(n, device=windows.device)
     rm, rp = (r - 1).clamp(0, k - 1), (r + 1).clamp(0, k - 1)
     cm, cp = (c - 1).clamp(0, k - 1), (c + 1).clamp(0, k - 1)
-    dr = parabola(peak, ncc[rows, rm, c], ncc[rows, rp, c]).clamp(-0.5, 0.5)
-    dc = parabola(peak, ncc[rows, r, cm], ncc[rows, r, cp]).clamp(-0.5, 0.5)
+    dr = parabolic_peak_offset(ncc[rows, rm, c], peak, ncc[rows, rp, c], eps=1e-9)
+    dc = parabolic_peak_offset(ncc[rows, r, cm], peak, ncc[rows, r, cp], eps=1e-9)
     offset = torch.stack([c.to(ncc.dtype) + dc - radius, r.to(ncc.dtype) + dr - radius], dim=1)
     return offset, peak
 

@@ -31,6 +31,8 @@ import numpy as np
 from scipy import ndimage
 from scipy.fft import irfft, next_fast_len, rfft
 
+from pipeline.geometry import parabolic_peak_offset, subpixel_peak
+
 __all__ = [
     "MarkLocation",
     "MarkFitError",
@@ -220,23 +222,6 @@ def match_template(image: np.ndarray, template: np.ndarray, polarity: str = "bot
     elif polarity == "dark":
         ncc = -ncc
     return ncc
-
-
-def _peak_subpixel(score: np.ndarray) -> tuple[float, float, float]:
-    """Position ``(col, row)`` and value of the maximum, refined by a parabola per axis."""
-    r, c = np.unravel_index(int(np.argmax(score)), score.shape)
-    best = float(score[r, c])
-    dc = dr = 0.0
-    if 0 < c < score.shape[1] - 1:
-        dc = _parabola(score[r, c - 1], best, score[r, c + 1])
-    if 0 < r < score.shape[0] - 1:
-        dr = _parabola(score[r - 1, c], best, score[r + 1, c])
-    return c + dc, r + dr, best
-
-
-def _parabola(a: float, b: float, c: float) -> float:
-    den = a - 2 * b + c
-    return 0.0 if den >= 0 else float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
 
 
 # ------------------------------------------------------------------ sub-pixel fits
@@ -505,7 +490,7 @@ def locate_mark(window: np.ndarray, shape: str | np.ndarray | None = None,
         tpl = render_mark(shape, size, outward=outward)
         kind = shape
     score = match_template(win, tpl)
-    col, row, _ = _peak_subpixel(score)
+    col, row, _ = subpixel_peak(score)
     if kind in POINT_SYMMETRIC:
         radius = 0.5 * (tpl.shape[0] - 1) * 0.95
         return refine_point_symmetry(win, (col, row), radius)
@@ -542,7 +527,7 @@ def _locate_by_mirror(win: np.ndarray) -> MarkLocation:
     for axis in (0, 1):
         t, sc = _mirror_profile(edges, axis)
         i = int(np.argmax(sc))
-        dt = _parabola(sc[i - 1], sc[i], sc[i + 1]) if 0 < i < len(sc) - 1 else 0.0
+        dt = parabolic_peak_offset(sc[i - 1], sc[i], sc[i + 1]) if 0 < i < len(sc) - 1 else 0.0
         best.append(((t[i] + dt) / 2.0, float(sc[i])))
     (a_col, s_col), (a_row, s_row) = best
     H, W = win.shape
