@@ -46,7 +46,7 @@ STAGE_CODE = {
     "fiducials": ("pipeline.stages.fiducials", "pipeline.stages.marks", "pipeline.scan",
                   "pipeline.geometry", "pipeline.camera", "pipeline.types"),
     "tiepoints": ("pipeline.stages.tiepoints", "pipeline.stages.lsm", "pipeline.scan",
-                  "pipeline.geometry", "pipeline.types"),
+                  "pipeline.types"),
     "parallax": ("pipeline.stages.parallax", "pipeline.stages.photo", "pipeline.lsq", "pipeline.geometry",
                  "pipeline.camera", "pipeline.types"),
     "tilt": ("pipeline.stages.tilt", "pipeline.geometry", "pipeline.types"),
