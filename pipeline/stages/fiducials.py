@@ -41,7 +41,8 @@ import numpy as np
 from scipy import ndimage
 
 from pipeline.camera import Camera
-from pipeline.geometry import PLANE_MODELS, apply_homogeneous, fit_plane_transform, subpixel_peak
+from pipeline.geometry import (PLANE_MODELS, apply_homogeneous, fit_plane_transform,
+                               parabolic_peak_offset, subpixel_peak)
 from pipeline.scan import Scan, to_uint8
 from pipeline.stages.marks import (POINT_SYMMETRIC, MarkFitError, highpass, mark_support, match_template,
                                    refine_point_symmetry, refine_template, render_mark)
@@ -872,6 +873,11 @@ def _fine_edge_notch(scan: Scan, fid: str, start: np.ndarray, outward, size_px: 
         return _missing(fid, start, f"{how}: the nearest notch is {math.hypot(col - start[0], row - start[1]):.0f} px away")
     return FiducialMark(id=fid, col_px=float(col), row_px=float(row), status="ok", score=float(c[2]),
                         contrast=float("nan"), sigma_px=0.5)
+
+
+def _parabola(a: float, b: float, c: float) -> float:
+    """The sub-pixel offset of a peak from three samples (the project's one helper)."""
+    return parabolic_peak_offset(a, b, c)
 
 
 def _peak(score: np.ndarray) -> tuple[float, float, float]:
