@@ -90,8 +90,9 @@ class TiePointParams:
                                          # a finer scan has smoother pixels, needs more
     taper_px: float = 4.0                # cosine taper of the window weights at the rim
     overview_max_px: int = 1600          # coarse level (reference grid, coarse NCC): longer side
-    sift_max_px: int = 800               # SIFT on a coarser level still (a pyramid of the
+    sift_max_px: int = 400               # SIFT on a coarser level still (a pyramid of the
                                          # overview): only the pair's homography comes from it
+    min_sift_inliers: int = 60           # fewer there: SIFT again on the overview itself
     sift_features: int = 5000
     sift_ratio: float = 0.8
     coarse_ransac_px: float = 1.5        # MAGSAC threshold on the overview, overview px
@@ -228,13 +229,9 @@ def _match_pair(scan_left, scan_right, io_left, io_right, camera, params, device
     use_io = camera is not None and io_left is not None and io_right is not None
     lvl_l, lvl_r = scan_left.level_for(params.overview_max_px), scan_right.level_for(params.overview_max_px)
     ov_l, ov_r = scan_left.overview(lvl_l), scan_right.overview(lvl_r)
-    sift_l = max(lvl_l, scan_left.level_for(params.sift_max_px))
-    sift_r = max(lvl_r, scan_right.level_for(params.sift_max_px))
-    pl, pr = _sift_matches(ov_l, ov_r, lvl_l, lvl_r, sift_l, sift_r, params)
-    if len(pl) < 12:
-        raise MatchError(f"{pair}: only {len(pl)} coarse SIFT matches; do the scans overlap?")
-    H, inl = _coarse_consensus(pl, pr, sift_l, sift_r, params, pair)
-    pl, pr = pl[inl], pr[inl]
+    H, pl, pr = _coarse_geometry(ov_l, ov_r, lvl_l, lvl_r,
+                                 max(lvl_l, scan_left.level_for(params.sift_max_px)),
+                                 max(lvl_r, scan_right.level_for(params.sift_max_px)), params, pair)
     fwd = _Predictor(pl, pr, H)
     bwd = _Predictor(pr, pl, np.linalg.inv(H))
 
@@ -592,6 +589,29 @@ def _sift_matches(ov_l, ov_r, lvl_l, lvl_r, sift_l, sift_r, params):
     pl = np.array([kl[m.queryIdx].pt for m in good], dtype=float).reshape(-1, 2)
     pr = np.array([kr[m.trainIdx].pt for m in good], dtype=float).reshape(-1, 2)
     return _to_full(pl, sift_l), _to_full(pr, sift_r)
+
+
+def _coarse_geometry(ov_l, ov_r, lvl_l, lvl_r, sift_l, sift_r, params, pair):
+    """Homography and its consistent SIFT matches (full-res px). SIFT runs on the coarse
+    pyramid level first; where that finds fewer than ``min_sift_inliers`` consistent
+    matches (little texture, small scans) it runs again on the overview itself."""
+    levels = [(sift_l, sift_r)] + ([(lvl_l, lvl_r)] if (sift_l, sift_r) != (lvl_l, lvl_r) else [])
+    for k, (sl, sr) in enumerate(levels):
+        last = k == len(levels) - 1
+        pl, pr = _sift_matches(ov_l, ov_r, lvl_l, lvl_r, sl, sr, params)
+        if len(pl) < 12:
+            if last:
+                raise MatchError(f"{pair}: only {len(pl)} coarse SIFT matches; do the scans overlap?")
+            continue
+        try:
+            H, inl = _coarse_consensus(pl, pr, sl, sr, params, pair)
+        except MatchError:
+            if last:
+                raise
+            continue
+        if inl.sum() >= params.min_sift_inliers or last:
+            return H, pl[inl], pr[inl]
+    raise AssertionError("unreachable")
 
 
 def _coarse_consensus(pl, pr, lvl_l, lvl_r, params, pair):
