@@ -202,9 +202,9 @@ def test_a_killed_worker_has_its_tasks_redone(archive, serial, local_cluster, tm
 
 
 def test_a_scan_failing_on_a_worker_is_reported_like_a_local_failure(local_cluster, tmp_path):
-    from pipeline.batch import FIXTURES
+    from pipeline.batch import bundled_strip
 
-    src = FIXTURES / "nominal" / "scans"
+    src = bundled_strip()[0]          # the bundled strip's scan folder
     scans = tmp_path / "scans"
     scans.mkdir()
     for name in ("camera.json", "001.jpg", "002.jpg"):

@@ -296,9 +296,9 @@ def test_damaged_scans_in_a_strip_are_named_and_the_others_complete(tmp_path):
     bundled strip: each is a named failure (no traceback), the good ones are done.
     (A JPEG named .png is decoded by its content, as OpenCV does: a scan like any.)"""
     from e2e_runs import radtri
-    from pipeline.batch import FIXTURES
+    from pipeline.batch import bundled_strip
 
-    src = FIXTURES / "nominal" / "scans"
+    src = bundled_strip()[0]          # the bundled strip's scan folder
     scans = tmp_path / "scans"
     scans.mkdir()
     for name in ("camera.json", "001.jpg", "002.jpg"):
