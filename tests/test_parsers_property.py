@@ -298,7 +298,7 @@ def test_damaged_scans_in_a_strip_are_named_and_the_others_complete(tmp_path):
     from e2e_runs import radtri
     from pipeline.batch import bundled_strip
 
-    src, _ = bundled_strip()
+    src = bundled_strip()[0]          # the bundled strip's scan folder
     scans = tmp_path / "scans"
     scans.mkdir()
     for name in ("camera.json", "001.jpg", "002.jpg"):
