@@ -80,9 +80,6 @@ def test_wheel_installs_and_runs_the_demo_from_an_empty_folder(tmp_path):
 
 # import name -> distribution name, where they differ
 DISTRIBUTION = {"cv2": "opencv-contrib-python-headless", "skimage": "scikit-image"}
-# torch comes with kornia; their lines in pyproject.toml are the tie-point stage's
-# (issue 11), which makes kornia do the work it is declared for
-TIE_POINT_STAGE = {"torch", "kornia"}
 
 
 def _imported_distributions() -> set[str]:
@@ -99,13 +96,22 @@ def _imported_distributions() -> set[str]:
     return {DISTRIBUTION.get(n, n) for n in names}
 
 
-def test_dependencies_are_exactly_what_is_imported():
+def _names(requirements) -> set[str]:
     import re
+    return {re.split(r"[<>=!~\[ ;]", d, maxsplit=1)[0].lower() for d in requirements}
+
+
+def test_dependencies_are_exactly_what_is_imported():
     import tomllib
 
     meta = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
-    declared = {re.split(r"[<>=!~\[ ;]", d, maxsplit=1)[0].lower() for d in meta["dependencies"]}
+    declared = _names(meta["dependencies"])
+    extras = {k: _names(v) for k, v in meta.get("optional-dependencies", {}).items()}
+    optional = set().union(*(v for k, v in extras.items() if k != "test"))
     imported = _imported_distributions()
-    assert imported - TIE_POINT_STAGE == declared - TIE_POINT_STAGE, (imported, declared)
+    # every runtime dependency does work in the package, and everything the package
+    # imports is declared (as a dependency, or in the extra of an optional feature)
+    assert declared <= imported, declared - imported
+    assert imported - optional == declared, (imported - optional) ^ declared
     # the test-only packages are in the test extra, not in the dependencies
-    assert "pycolmap" in " ".join(meta["optional-dependencies"]["test"]) and "pycolmap" not in declared
+    assert "pycolmap" in extras["test"] and "pycolmap" not in declared
