@@ -519,6 +519,8 @@ def _image_rows(rep: dict) -> list[dict]:
         it = im.get("interior") or {}
         ps = it.get("pixel_size_um") or [None, None]
         failures, warnings = _reasons(im)
+        if im.get("triangulated") is False:
+            warnings.append("not in the triangulated part of the strip")
         rows.append({
             "name": im.get("name"), "status": im.get("status"),
             "verdict": VERDICT_CLASS.get(im.get("status"), "unverified"),
