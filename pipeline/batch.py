@@ -798,15 +798,16 @@ def _run(path: Path, options: RunOptions) -> int:
 # ------------------------------------------------------------------ demo and render
 # Installed from a wheel, the strip is the package data pipeline/fixtures/; in a
 # source checkout it is fixtures/ beside the package (pyproject.toml maps one to the other).
-FIXTURES = (Path(__file__).resolve().parent / "fixtures", Path(__file__).resolve().parent.parent / "fixtures")
+_PACKAGE = Path(__file__).resolve().parent
+FIXTURES = next((d for d in (_PACKAGE / "fixtures", _PACKAGE.parent / "fixtures") if d.is_dir()),
+                _PACKAGE.parent / "fixtures")
 
 
 def bundled_strip() -> tuple[Path, Path | None]:
     """The bundled synthetic strip: its scan folder and its truth.json (or None)."""
-    found = [p for d in FIXTURES for p in sorted(d.glob("*/scans/camera.json")) + sorted(d.glob("*/camera.json"))]
+    found = sorted(FIXTURES.glob("*/scans/camera.json")) + sorted(FIXTURES.glob("*/camera.json"))
     if not found:
-        raise FileNotFoundError(f"no bundled strip under {' or '.join(map(str, FIXTURES))} "
-                                "(a folder with scans/camera.json)")
+        raise FileNotFoundError(f"no bundled strip under {FIXTURES} (a folder with scans/camera.json)")
     scans = found[0].parent
     truth = scans.parent / "truth.json"
     return scans, truth if truth.is_file() else None
