@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
 from conftest import render_cached  # noqa: E402
-from test_fiducials_appearance import APPEARANCES, BASE, _no_hint  # noqa: E402
+from test_fiducials_appearance import APPEARANCES, BASE, U_NOTCHES, _no_hint  # noqa: E402
 
 from pipeline.camera import load_camera  # noqa: E402
 from pipeline.scan import open_scan  # noqa: E402
@@ -31,8 +31,9 @@ from pipeline.synth import load_truth  # noqa: E402
 
 
 def main() -> None:
-    print(f"{'look':40s} found  rms px  max px  status      cpu s (no hint / hint)")
-    for name, overrides in APPEARANCES.items():
+    print(f"{'look':44s} found  rms px  max px  status      cpu s (no hint / hint)")
+    # U notches: a known defect (xfail in the tests), measured here so the figure stays visible
+    for name, overrides in {**APPEARANCES, "u-notches (known defect)": U_NOTCHES}.items():
         case = render_cached("nominal", **BASE, **overrides)
         truth = load_truth(case)
         hinted = load_camera(case / "scans" / "camera.json")
@@ -45,7 +46,7 @@ def main() -> None:
         true_px = truth.fiducials_px[0]
         errs = np.array([np.hypot(m.col_px - true_px[m.id][0], m.row_px - true_px[m.id][1])
                          for m in io.marks if m.status == "ok"])
-        print(f"{name:40s} {len(errs)}/{len(true_px)}   {np.sqrt(np.mean(errs ** 2)):.4f}  {errs.max():.4f}  "
+        print(f"{name:44s} {len(errs)}/{len(true_px)}   {np.sqrt(np.mean(errs ** 2)):.4f}  {errs.max():.4f}  "
               f"{io.status:10s}  {t1 - t0:.2f} / {t2 - t1:.2f}")
 
 

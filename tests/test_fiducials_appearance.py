@@ -37,7 +37,16 @@ APPEARANCES = {
     # Dark rings on clear pads, faint, with dust and scratches.
     "faint-dark-rings-dust": dict(seed=25, mark_shape="ring", mark_polarity="dark", mark_contrast=0.3,
                                   dust=60, scratches=6),
+    # Wild RC10 as scanned: the RC10 marks, a second data strip printed upside down below the
+    # format (its text near the bottom corner marks), the film shifted 10 mm on the scanner so
+    # that the white bed shows at two edges (left and bottom) and the film is cut at the others.
+    "rc10-upside-down-bottom-strip-bed-two-edges": dict(seed=27, mark_shape="circle_cross", mark_arms_deg=45.0,
+                                                        corner_chamfer_mm=30.0, data_strip_bottom=True,
+                                                        scan_shift_mm=(10.0, 10.0)),
 }
+
+# U notches (a half-round bottom, as on some Zeiss and Fairchild cameras) at the four sides.
+U_NOTCHES = dict(seed=28, mark_shape="notch", mark_layout="side", mark_size_mm=4.0, notch_round_mm=1.0)
 
 
 def _no_hint(camera):
@@ -99,3 +108,22 @@ def test_a_hint_of_the_wrong_design_does_not_hide_the_marks(render, name):
     errs = _errors_px(io, truth.fiducials_px[0])
     assert len(errs) == len(truth.fiducials_px[0]) and io.status == "ok"
     assert np.sqrt(np.mean(errs ** 2)) <= 0.05
+
+
+@pytest.mark.xfail(strict=True, reason="known defect: with no hint, U notches are centred on the middle of "
+                   "the notch (~16 px = 2 mm outward of the apex at every mark, a 1.9 % scale error) and the "
+                   "verdict is still ok; see /work/notes/issue10.md, Follow-up")
+def test_u_notches_found_without_a_hint_or_not_ok(render):
+    """U notches with no hint: every mark within 0.05 px RMS under its id, or a verdict that is not
+    ``ok`` with its reason. A common radial offset of all marks is a scale the fit absorbs (no
+    residual), so only the mark's design can tell where its reference point is."""
+    case = render("nominal", **BASE, **U_NOTCHES)
+    truth = load_truth(case)
+    camera = _no_hint(load_camera(case / "scans" / "camera.json"))
+    io = interior_orientation(open_scan(case / "scans" / truth.images[0]), camera)
+    errs = _errors_px(io, truth.fiducials_px[0])
+    if io.status != "ok":
+        assert io.doubts
+        return
+    assert {m.id for m in io.marks if m.status == "ok"} == set(truth.fiducials_px[0])
+    assert np.sqrt(np.mean(errs ** 2)) <= 0.05, errs

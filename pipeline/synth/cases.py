@@ -57,6 +57,7 @@ class StripCase:
     mark_contrast: float = 1.0               # fraction of the full mark/pad contrast (0.1: faint)
     mark_arms_deg: float = 0.0               # the mark turned about its centre (45: diagonal arms)
     side_arms_deg: float | None = None       # the side marks' turn, when it differs (RC20: upright)
+    notch_round_mm: float = 0.0              # >0: a U notch (half-round bottom of this radius), not a V
     corner_chamfer_mm: float = 0.0           # >0: the format's corners are dark (unexposed) triangles
                                              # cut off this far along each side; corner marks lie in them
     side_bulge_mm: float = 0.0               # >0: dark half discs of this radius bulge into the format
@@ -68,6 +69,7 @@ class StripCase:
     scan_pixel_um: float | None = None       # given: overrides scan_film_mm
     scan_rotation_deg: float = 0.5           # +- per scan
     scan_offset_px: float = 12.0             # +- per scan, each axis
+    scan_shift_mm: tuple[float, float] = (0.0, 0.0)   # fixed shift of the film on the scanner (x, y up)
     film_shrink: tuple[float, float] = (-4e-4, -1.5e-4)   # relative scale change x, y (mean)
     film_shrink_var: float = 5e-5            # per scan +-
     film_shear: float = 1e-4
@@ -92,6 +94,7 @@ class StripCase:
     dust: int = 0                            # number of dust specks per scan
     scratches: int = 0                       # number of scratches per scan
     data_strip: bool = True                  # text and blocks outside the format
+    data_strip_bottom: bool = False          # a second strip below the format, printed upside down (RC10)
     # -- points ------------------------------------------------------------
     n_control: int = 8
     n_check: int = 4
@@ -155,7 +158,7 @@ def make_case(name: str, **overrides) -> StripCase:
     unknown = sorted(set(overrides) - names)
     if unknown:
         raise TypeError(f"unknown StripCase field(s) {', '.join(unknown)} for case {name!r}")
-    for k in ("principal_point_mm", "film_shrink", "distortion_r_mm", "distortion_dr_um"):
+    for k in ("principal_point_mm", "film_shrink", "scan_shift_mm", "distortion_r_mm", "distortion_dr_um"):
         if k in overrides and overrides[k] is not None:
             overrides[k] = tuple(overrides[k])
     if "occluded_marks" in overrides:

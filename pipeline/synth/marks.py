@@ -37,11 +37,13 @@ def _cross(u, v, size, line, sigma):
 
 
 def mark_coverage(shape: str, u, v, size: float, line: float, sigma: float,
-                  outward=(1.0, 0.0)):
+                  outward=(1.0, 0.0), notch_round: float = 0.0):
     """Coverage (0..1) of a fiducial mark centred at ``u = v = 0`` (mm).
 
     ``outward`` (unit vector from the format centre to the mark) orients a notch,
-    whose apex is the mark's centre and which opens outwards.
+    whose apex is the mark's centre and which opens outwards. ``notch_round > 0``
+    makes it a U notch: parallel sides ``2 * notch_round`` apart and a half-round
+    bottom whose innermost point is the mark's centre.
     """
     r = np.hypot(u, v)
     R = size / 2
@@ -58,6 +60,11 @@ def mark_coverage(shape: str, u, v, size: float, line: float, sigma: float,
     if shape == "notch":
         a = u * outward[0] + v * outward[1]
         b = -u * outward[1] + v * outward[0]
+        if notch_round > 0:
+            # signed distance to the U's boundary (exact for this convex shape), then blurred
+            rc = notch_round
+            d = np.where(a >= rc, np.abs(b) - rc, np.hypot(a - rc, b) - rc)
+            return ndtr(-d / sigma) * ndtr((size - a) / sigma)
         k = 1 / np.sqrt(1.25)
         return (ndtr(((0.5 * a - b) * k) / sigma) * ndtr(((0.5 * a + b) * k) / sigma)
                 * ndtr((size - a) / sigma))

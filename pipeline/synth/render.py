@@ -78,8 +78,9 @@ def _photos(case: StripCase, rng) -> list[Photo]:
 
 def _scanner(case: StripCase, rng) -> np.ndarray:
     n = case.scan_size_px
-    centre = ((n - 1) / 2 + rng.uniform(-1, 1) * case.scan_offset_px,
-              (n - 1) / 2 + rng.uniform(-1, 1) * case.scan_offset_px)
+    # a fixed shift of the film (mm, film axes: y up) moves the scanner bed to two edges
+    centre = ((n - 1) / 2 + rng.uniform(-1, 1) * case.scan_offset_px + case.scan_shift_mm[0] / case.pixel_mm,
+              (n - 1) / 2 + rng.uniform(-1, 1) * case.scan_offset_px - case.scan_shift_mm[1] / case.pixel_mm)
     shrink = (case.film_shrink[0] + rng.uniform(-1, 1) * case.film_shrink_var,
               case.film_shrink[1] + rng.uniform(-1, 1) * case.film_shrink_var)
     turn = np.pi if case.turn_180 else 0.0
@@ -142,9 +143,11 @@ class _ScanRenderer:
         scale[1:] = (ideal[1:, 0] - pp[0]) / r_rec[1:]
         self._scale_tab = np.append(scale, scale[-1])
         self._scale_tab32 = self._scale_tab.astype(np.float32)
-        self.strip = (mk.data_strip_raster(_rng(seed, index, 7), index + 1, case.format_mm,
-                                           0.8 * (case.film_width_mm - case.format_mm) / 2)
+        strip_mm = 0.8 * (case.film_width_mm - case.format_mm) / 2
+        self.strip = (mk.data_strip_raster(_rng(seed, index, 7), index + 1, case.format_mm, strip_mm)
                       if case.data_strip else None)
+        self.strip_bottom = (mk.data_strip_raster(_rng(seed, index, 8), index + 1, case.format_mm, strip_mm)
+                             if case.data_strip_bottom else None)
         self.lens_r = int(np.ceil(4 * case.lens_blur_px)) + 1 if case.lens_blur_px > 0 else 0
         self.scan_r = int(np.ceil(4 * case.scanner_blur_px)) + 1 if case.scanner_blur_px > 0 else 0
         self.grain_r = int(np.ceil(4 * case.grain_blur_px)) + 1 if case.grain_blur_px > 0 else 0
@@ -256,7 +259,8 @@ class _ScanRenderer:
         fmt = _ch(mk.edge_coverage(x, half, sig_mm) * mk.edge_coverage(y, half, sig_mm), T)
         T = T * fmt + _ch(self._margin(x, y, sig_mm), T) * (1 - fmt)
         if case.corner_chamfer_mm > 0 or case.side_bulge_mm > 0:
-            dark = _ch(self._dark_frame(x, y, sig_mm), T)
+            # unexposed film inside the format only: beyond it the margin (strip, bed) shows
+            dark = _ch(self._dark_frame(x, y, sig_mm), T) * fmt
             T = T * (1 - dark) + FRAME_T * dark
         self._marks(T, film, r0 - h)
         self._apply_defects(T, r0 - h)
@@ -276,18 +280,28 @@ class _ScanRenderer:
         fw = case.film_width_mm / 2
         film_cov = mk.edge_coverage(x, fw, sig_mm) * mk.edge_coverage(y, fw, sig_mm)
         T = FRAME_T * film_cov + GLASS_T * (1 - film_cov)
+        half = case.format_mm / 2
         if self.strip is not None:
             # the strip lies left of the format, text running along y
-            half = case.format_mm / 2
-            width = self.strip.shape[0] * 0.02
-            rr = ((-half - 0.1 * (fw - half) - x) / width) * (self.strip.shape[0] - 1)
-            rr = self.strip.shape[0] - 1 - rr
-            cc = (y + half) / 0.02
-            sel = (rr > -2) & (rr < self.strip.shape[0] + 1) & (cc > -2) & (cc < self.strip.shape[1] + 1)
-            if sel.any():
-                v = _remap(self.strip, cc[sel], rr[sel], cv2.BORDER_CONSTANT, 0.0)
-                T[sel] = np.maximum(T[sel], v * 0.9)
+            self._print_strip(T, self.strip, x, y + half)
+        if self.strip_bottom is not None:
+            # below the format, text running along -x: printed upside down (Wild RC10)
+            self._print_strip(T, self.strip_bottom, y, half - x)
         return T
+
+    def _print_strip(self, T, strip, across, along):
+        """A data strip raster into ``T`` (in place) outside the format's side at ``across = -half``;
+        ``along`` (mm from the strip's start) runs along its columns, row 0 is its outer edge."""
+        case = self.case
+        half, fw = case.format_mm / 2, case.film_width_mm / 2
+        width = strip.shape[0] * 0.02
+        rr = ((-half - 0.1 * (fw - half) - across) / width) * (strip.shape[0] - 1)
+        rr = strip.shape[0] - 1 - rr
+        cc = along / 0.02
+        sel = (rr > -2) & (rr < strip.shape[0] + 1) & (cc > -2) & (cc < strip.shape[1] + 1)
+        if sel.any():
+            v = _remap(strip, cc[sel], rr[sel], cv2.BORDER_CONSTANT, 0.0)
+            T[sel] = np.maximum(T[sel], v * 0.9)
 
     def _dark_frame(self, x, y, sig_mm):
         """Coverage of the unexposed parts of the frame inside the format: corner triangles
@@ -330,7 +344,8 @@ class _ScanRenderer:
                 # the mark's design turned about its centre (a turn keeps its point symmetry)
                 a = np.deg2rad(arms)
                 u, v = u * np.cos(a) + v * np.sin(a), -u * np.sin(a) + v * np.cos(a)
-            cov = mk.mark_coverage(case.mark_shape, u, v, size, line, sig, (mx / nrm, my / nrm))
+            cov = mk.mark_coverage(case.mark_shape, u, v, size, line, sig, (mx / nrm, my / nrm),
+                                   case.notch_round_mm)
             win = T[ra:rb, ca:cb]
             pad, cov = _ch(pad, win), _ch(cov, win)
             pad_t = CLEAR_T if case.mark_polarity == "dark" else FRAME_T
