@@ -32,8 +32,9 @@ from pipeline.synth import load_truth  # noqa: E402
 
 def main() -> None:
     print(f"{'look':44s} found  rms px  max px  status      cpu s (no hint / hint)")
-    # U notches: a known defect (xfail in the tests), measured here so the figure stays visible
-    for name, overrides in {**APPEARANCES, "u-notches (known defect)": U_NOTCHES}.items():
+    # U notches with no hint: centred off their apex, so the verdict must not be ok (the
+    # centres are printed as they are, to keep the size of the problem visible)
+    for name, overrides in {**APPEARANCES, "u-notches (no hint: must not be ok)": U_NOTCHES}.items():
         case = render_cached("nominal", **BASE, **overrides)
         truth = load_truth(case)
         hinted = load_camera(case / "scans" / "camera.json")

@@ -110,20 +110,19 @@ def test_a_hint_of_the_wrong_design_does_not_hide_the_marks(render, name):
     assert np.sqrt(np.mean(errs ** 2)) <= 0.05
 
 
-@pytest.mark.xfail(strict=True, reason="known defect: with no hint, U notches are centred on the middle of "
-                   "the notch (~16 px = 2 mm outward of the apex at every mark, a 1.9 % scale error) and the "
-                   "verdict is still ok; see /work/notes/issue10.md, Follow-up")
 def test_u_notches_found_without_a_hint_or_not_ok(render):
     """U notches with no hint: every mark within 0.05 px RMS under its id, or a verdict that is not
     ``ok`` with its reason. A common radial offset of all marks is a scale the fit absorbs (no
-    residual), so only the mark's design can tell where its reference point is."""
+    residual), so only the mark's design can tell where its reference point is: a point-symmetric
+    design centres a U on its middle (about 2 mm off the apex), the notch design near the apex,
+    and their disagreement makes the scan unverified."""
     case = render("nominal", **BASE, **U_NOTCHES)
     truth = load_truth(case)
     camera = _no_hint(load_camera(case / "scans" / "camera.json"))
     io = interior_orientation(open_scan(case / "scans" / truth.images[0]), camera)
     errs = _errors_px(io, truth.fiducials_px[0])
     if io.status != "ok":
-        assert io.doubts
+        assert any("two designs" in d for d in io.doubts), io.doubts
         return
     assert {m.id for m in io.marks if m.status == "ok"} == set(truth.fiducials_px[0])
     assert np.sqrt(np.mean(errs ** 2)) <= 0.05, errs

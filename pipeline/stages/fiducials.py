@@ -84,6 +84,8 @@ REJECT_PX = 3.0                # a mark predicted worse than this by the others 
 NO_HINT_SHAPES = ("cross", "cross@45", "dot", "ring", "circle_cross", "circle_cross@45", "notch_edge")
 NO_HINT_FALLBACK = ("notch",)  # searched too when those leave marks unfound (slower: 8 directions)
 ENOUGH_DISTINCT = 0.75         # fewer distinct marks than this fraction: other designs are tried too
+BLOB_DESIGNS = ("dot",)        # designs that fit any compact blob: cross-checked as notches
+DESIGN_DISAGREEMENT_PX = 1.0   # two designs that both fit the marks centre them this far apart: a doubt
 
 
 class FiducialError(ValueError):
@@ -166,7 +168,9 @@ def interior_orientation(scan: Scan, camera: Camera, model: str = "affine",
         raise
     try:
         io = fit_interior_orientation(scan.name, marks, camera, model=model)
-        io = dataclasses.replace(io, warnings=tuple(ctx.get("warnings", ())) + io.warnings)
+        design_doubts = tuple(ctx.get("doubts", ()))
+        io = dataclasses.replace(io, warnings=tuple(ctx.get("warnings", ())) + design_doubts + io.warnings,
+                                 doubts=design_doubts + io.doubts)
         io = check_plausibility(scan, camera, io, ctx.get("look_alike", {}))
     except FiducialError as exc:
         if debug_dir is not None:
@@ -570,19 +574,29 @@ def _detect(scan: Scan, camera: Camera) -> tuple[list[FiducialMark], dict]:
         shapes = [camera.mark_shape]
     else:
         shapes = ["template"] if camera.mark_template else list(NO_HINT_SHAPES)
-    best, first_error = _best_design(scan, camera, ov, shapes, mark_mm, s_lo / k, s_hi / k, level)
+    best, first_error, evaluated = _best_design(scan, camera, ov, shapes, mark_mm, s_lo / k, s_hi / k, level)
     # Not every mark found and distinct: a hint narrows the search, it is not a condition (a
     # "cross" may be an X); the other designs are tried too, the costly ones last.
     n_enough = max(2, math.ceil(ENOUGH_DISTINCT * len(camera.fiducial_ids)))
-    for more_shapes in (NO_HINT_SHAPES, NO_HINT_FALLBACK):
-        more_shapes = [sh for sh in more_shapes if sh not in shapes]
+    hinted = bool(camera.mark_shape or camera.mark_template)
+    for extra in (NO_HINT_SHAPES, NO_HINT_FALLBACK):
+        more_shapes = [sh for sh in extra if sh not in shapes]
         enough = best is not None and best[0][0] >= n_enough
-        if not more_shapes or enough or (best is None and first_error is not None):
+        # With no hint, marks taken for dots are tried as notches too: a dot fits any compact
+        # blob, a U notch's body among them, and centres it on its middle, millimetres off the
+        # apex and by the same amount at every mark, which the fit takes for scale (no residual
+        # shows it). Only a second design that fits the marks too can tell (_design_doubts).
+        # (Not for the other designs: a dark frame corner fits a notch too, next to the mark.)
+        cross_check = enough and not hinted and extra is NO_HINT_FALLBACK and best[1].shape in BLOB_DESIGNS
+        if not more_shapes or (enough and not cross_check) or (best is None and first_error is not None):
             continue
-        more, more_error = _best_design(scan, camera, ov, more_shapes, mark_mm, s_lo / k, s_hi / k, level)
+        more, more_error, more_evaluated = _best_design(scan, camera, ov, more_shapes, mark_mm,
+                                                        s_lo / k, s_hi / k, level)
+        evaluated += more_evaluated
         if more is not None and (best is None or more[0] > best[0]):
             best = more
-        first_error = first_error or more_error
+        if not cross_check:   # a cross-check only doubts the marks found, it does not refuse the scan
+            first_error = first_error or more_error
         shapes = list(shapes) + more_shapes
     if best is None and first_error is None:
         raise FiducialError(f"{scan.name}: no fiducial marks of camera {camera.name!r} found "
@@ -593,8 +607,31 @@ def _detect(scan: Scan, camera: Camera) -> tuple[list[FiducialMark], dict]:
         raise first_error[0]
     _, sol, marks, look, predicted, warnings = best
     ctx["warnings"] += warnings
+    ctx["doubts"] = _design_doubts(marks, sol.shape, evaluated, n_enough)
     ctx.update(coarse=sol, mark_px=mark_mm * sol.px_per_mm, predicted_px=predicted, look_alike=look)
     return marks, ctx
+
+
+def _design_doubts(marks: list[FiducialMark], shape: str | None, evaluated: list, n_enough: int) -> list[str]:
+    """A doubt when another design fits the marks as well but centres them elsewhere.
+
+    Both designs found enough distinct marks, so both are the camera's marks; their centres
+    should agree to a fraction of a pixel for a point-symmetric mark. When they do not, the
+    mark's reference point is uncertain (a U notch centred on its middle by a symmetric design,
+    on its apex by the notch design): an offset common to every mark shows in no residual.
+    """
+    ok = {m.id: (m.col_px, m.row_px) for m in marks if m.status == "ok"}
+    for key, other_shape, other in evaluated:
+        if other_shape == shape or key[0] < n_enough:
+            continue
+        apart = [math.hypot(m.col_px - ok[m.id][0], m.row_px - ok[m.id][1])
+                 for m in other if m.status == "ok" and m.id in ok]
+        if len(apart) >= n_enough and float(np.median(apart)) > DESIGN_DISAGREEMENT_PX:
+            return [f"the marks fit two designs, {shape} and {other_shape}, whose centres lie "
+                    f"{float(np.median(apart)):.1f} px apart (median of {len(apart)} marks): the marks' "
+                    "reference point is uncertain (a notch centred on its middle, not its apex?); give "
+                    "camera.json a fiducial_mark hint or a template"]
+    return []
 
 
 def _relearn_missing(scan: Scan, camera: Camera, sol: CoarseSolution, marks: list[FiducialMark],
@@ -692,9 +729,10 @@ def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, shapes, mark_mm: fl
                  s_hi: float, level: int):
     """The coarse consensus of each design, measured at full resolution; the best one.
 
-    Returns ``(best, first_error)``: ``best`` is ``(quality, solution, marks, look_alike,
-    predicted, warnings)`` or None; ``first_error`` is ``(FiducialError, n marks)`` of the
-    first design whose marks say the scan is turned or mirrored, or None.
+    Returns ``(best, first_error, evaluated)``: ``best`` is ``(quality, solution, marks,
+    look_alike, predicted, warnings)`` or None; ``first_error`` is ``(FiducialError, n marks)``
+    of the first design whose marks say the scan is turned or mirrored, or None;
+    ``evaluated`` lists ``(quality, shape, marks)`` of every design measured at full resolution.
     """
     coarse = []
     for shape in shapes:
@@ -702,12 +740,12 @@ def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, shapes, mark_mm: fl
         if sol is not None:
             coarse.append((sol, per_orientation))
     if not coarse:
-        return None, None
+        return None, None, []
     # Each design's consensus is measured at full resolution; the one whose marks are found,
     # look alike and agree best wins (a dot template also fits a blob of the scene).
     coarse.sort(key=lambda c: (len(c[0].found), c[0].score), reverse=True)
     n_top = len(coarse[0][0].found)
-    best, first_error = None, None
+    best, first_error, evaluated = None, None, []
     for sol, per_orientation in coarse:
         if len(sol.found) < n_top - 1:
             continue
@@ -723,9 +761,10 @@ def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, shapes, mark_mm: fl
         marks = _relearn_missing(scan, camera, sol, marks, look, mark_mm, predicted)
         look = _look_alike(scan, marks, mark_mm * sol.px_per_mm)
         key = _fine_quality(marks, look)
+        evaluated.append((key, sol.shape, marks))
         if best is None or key > best[0]:
             best = (key, sol, marks, look, predicted, warnings)
-    return best, first_error
+    return best, first_error, evaluated
 
 
 def _fine_quality(marks: list[FiducialMark], look: dict) -> tuple:
