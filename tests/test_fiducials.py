@@ -396,3 +396,55 @@ def test_turned_or_mirrored_scan_is_named(render, tmp_path, how, expected):
     # The same certificate on the scan as it is: every mark found.
     io = interior_orientation(open_scan(tmp_path / "as_is" / name), camera)
     assert all(m.status == "ok" for m in io.marks)
+
+
+# ------------------------------------------------------------------ drawn notches
+def _draw_notch(design: str, apex, theta_deg: float, n=91, depth=26.0, round_px=6.0, half_angle_deg=26.57,
+                sigma=0.8, bright=True, noise_dn=0.0, rng=None, supersample=8) -> np.ndarray:
+    """A V or U notch opening towards ``theta_deg``, its reference point (the V's apex, the U's
+    innermost point) at ``apex``: the exact indicator area-sampled (8 x 8 per pixel), then a
+    Gaussian blur. Independent of the detector's analytic edge model."""
+    k = supersample
+    s = (np.arange(n * k) + 0.5) / k - 0.5
+    x, y = np.meshgrid(s - apex[0], s - apex[1])
+    t = math.radians(theta_deg)
+    a = x * math.cos(t) + y * math.sin(t)
+    b = -x * math.sin(t) + y * math.cos(t)
+    if design == "V":
+        inside = (a >= 0) & (np.abs(b) <= a * math.tan(math.radians(half_angle_deg))) & (a <= depth)
+    else:
+        inside = np.where(a >= round_px, np.abs(b) <= round_px, np.hypot(a - round_px, b) <= round_px) & (a <= depth)
+    cov = inside.reshape(n, k, n, k).mean(axis=(1, 3)).astype(np.float32)
+    cov = cv2.GaussianBlur(cov, (0, 0), sigma)
+    img = 30.0 + 180.0 * (cov if bright else 1 - cov)
+    if noise_dn:
+        img = img + rng.normal(0, noise_dn, img.shape)
+    return img.astype(np.float32)
+
+
+@pytest.mark.parametrize("design", ["V", "U"])
+def test_refine_notch_apex_and_design_on_drawn_notches(design):
+    """V and U notches, either polarity, turned by up to 12 degrees, 3 DN noise, the start a
+    third of the notch off along its axis: the reference point within 0.04 px RMS, the design
+    told. (Noise-free the bias is below 0.025 px; 3 DN on 180 give the V's apex a standard error
+    of 0.015 px per coordinate.) The V template's fit centred a U about a pixel off."""
+    from pipeline.stages.marks import refine_notch
+    rng = np.random.default_rng(RNG_SEED)
+    errs = []
+    for k in range(6):
+        apex = (45 + rng.uniform(-1, 1), 45 + rng.uniform(-1, 1))
+        theta = -90.0 + rng.uniform(-12, 12) + 90.0 * (k % 4)
+        img = _draw_notch(design, apex, theta, bright=bool(k % 2), noise_dn=3.0, rng=rng)
+        o = (math.cos(math.radians(theta)), math.sin(math.radians(theta)))
+        off = 0.3 * 26.0 * (1 if k % 3 else -1)
+        start = (apex[0] + off * o[0], apex[1] + off * o[1])
+        nominal_out = (round(o[0]), round(o[1]))     # the side's direction, not the notch's exact axis
+        loc, found = refine_notch(img, start, nominal_out, 26.0)
+        assert found.design == design and loc.method == f"notch-{design}"
+        truth_shape = math.radians(26.57) if design == "V" else 6.0
+        assert abs(found.shape / truth_shape - 1) < 0.03
+        assert abs(math.degrees(math.remainder(found.theta_rad - math.radians(theta), 2 * math.pi))) < 0.5
+        assert loc.score > 0.99 and 0 < loc.sigma_px < 0.05
+        errs.append(math.hypot(loc.col_px - apex[0], loc.row_px - apex[1]))
+    assert np.sqrt(np.mean(np.square(errs))) < 0.04, errs
+    assert max(errs) < 0.08

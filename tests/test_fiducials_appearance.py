@@ -47,6 +47,14 @@ APPEARANCES = {
 
 # U notches (a half-round bottom, as on some Zeiss and Fairchild cameras) at the four sides.
 U_NOTCHES = dict(seed=28, mark_shape="notch", mark_layout="side", mark_size_mm=4.0, notch_round_mm=1.0)
+# V notches at the four sides, the top one's base merging into the frame's edge.
+V_NOTCHES = dict(seed=28, mark_shape="notch", mark_layout="side", mark_size_mm=4.0)
+
+# A notch's reference point is defined by its edges, and the scanner's tone curve moves an
+# edge's half level: the renderer's DN = T ** (1 / 0.9) moves each side by about 0.03 px and
+# so a V's apex by 0.03 / sin(26.6 deg) = 0.06 px outwards (the same renders with DN linear in
+# T: -0.03 px). Point-symmetric marks are immune; notches are held to 0.1 px RMS.
+NOTCH_RMS_PX = 0.1
 
 
 def _no_hint(camera):
@@ -126,3 +134,24 @@ def test_u_notches_found_without_a_hint_or_not_ok(render):
         return
     assert {m.id for m in io.marks if m.status == "ok"} == set(truth.fiducials_px[0])
     assert np.sqrt(np.mean(errs ** 2)) <= 0.05, errs
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("look, hint", [("V", None), ("V", "notch"), ("U", "notch")])
+def test_notches_found_under_their_ids(render, look, hint):
+    """V notches with no hint, and V and U notches with the hint ``notch``: every mark under its
+    id, within NOTCH_RMS_PX of the true apex (the U's innermost point), verdict ok. The notch
+    is located by its own edge model, which tells a V from a U: the V template had centred a U
+    about 1.1 px off its bottom, with the verdict ok."""
+    case = render("nominal", **BASE, **(V_NOTCHES if look == "V" else U_NOTCHES))
+    truth = load_truth(case)
+    d = load_camera(case / "scans" / "camera.json").to_dict()
+    d.pop("fiducial_mark", None)
+    if hint:
+        d["fiducial_mark"] = {"shape": hint, "size_mm": 4.0}
+    io = interior_orientation(open_scan(case / "scans" / truth.images[0]), camera_from_dict(d))
+    assert {m.id for m in io.marks if m.status == "ok"} == set(truth.fiducials_px[0])
+    errs = _errors_px(io, truth.fiducials_px[0])
+    assert np.sqrt(np.mean(errs ** 2)) <= NOTCH_RMS_PX, errs
+    assert errs.max() <= 1.5 * NOTCH_RMS_PX
+    assert io.status == "ok", io.doubts

@@ -45,7 +45,8 @@ from pipeline.geometry import (PLANE_MODELS, apply_homogeneous, fit_plane_transf
                                parabolic_peak_offset, subpixel_peak)
 from pipeline.scan import Scan, to_uint8
 from pipeline.stages.marks import (POINT_SYMMETRIC, MarkFitError, dihedral_correlation, highpass, mark_support,
-                                   match_template, refine_point_symmetry, refine_template, render_mark)
+                                   match_template, refine_notch, refine_point_symmetry, refine_template,
+                                   render_mark)
 from pipeline.types import FiducialMark, InteriorOrientation
 
 __all__ = ["FiducialError", "interior_orientation", "detect_fiducials",
@@ -85,6 +86,10 @@ NO_HINT_SHAPES = ("cross", "cross@45", "dot", "ring", "circle_cross", "circle_cr
 NO_HINT_FALLBACK = ("notch",)  # searched too when those leave marks unfound (slower: 8 directions)
 ENOUGH_DISTINCT = 0.75         # fewer distinct marks than this fraction: other designs are tried too
 BLOB_DESIGNS = ("dot",)        # designs that fit any compact blob: cross-checked as notches
+MIN_NOTCH_FIT = 0.9             # correlation of a notch's edge model with its window, to trust it
+NOTCH_SHAPE_TOLERANCE = 0.15   # a notch's half angle or radius this far off the others': not one of them
+NOTCH_BLUR_RATIO = 1.5         # ... its edges' blur this many times the others' (or less)
+NOTCH_TURN_TOLERANCE_DEG = 3.0  # ... or it points this far off the others' common turn
 DESIGN_DISAGREEMENT_PX = 1.0   # two designs that both fit the marks centre them this far apart: a doubt
 
 
@@ -755,8 +760,10 @@ def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, shapes, mark_mm: fl
             first_error = first_error or (exc, len(sol.found))
             continue
         predicted: dict = {}
-        marks = [_fine(scan, camera, sol, fid, mm_xy, mark_mm, predicted)
+        notch_shapes: dict = {}
+        marks = [_fine(scan, camera, sol, fid, mm_xy, mark_mm, predicted, notch_shapes=notch_shapes)
                  for fid, mm_xy in zip(camera.fiducial_ids, camera.fiducials_mm)]
+        marks = _notch_consensus(marks, notch_shapes)
         look = _look_alike(scan, marks, mark_mm * sol.px_per_mm)
         marks = _relearn_missing(scan, camera, sol, marks, look, mark_mm, predicted)
         look = _look_alike(scan, marks, mark_mm * sol.px_per_mm)
@@ -765,6 +772,50 @@ def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, shapes, mark_mm: fl
         if best is None or key > best[0]:
             best = (key, sol, marks, look, predicted, warnings)
     return best, first_error, evaluated
+
+
+def _notch_consensus(marks: list[FiducialMark], fits: dict) -> list[FiducialMark]:
+    """Notches unlike the others are not the camera's: its notches are copies of one design,
+    cut to point at the format's centre, and so agree in design, size and blur, and each opens
+    where the pattern says it does, up to one common turn. Scene details taken for notches (a
+    tree crown's edge fits a U) agree in none of these.
+
+    ``fits``: mark id -> (NotchShape, the direction in which the pattern says it opens).
+    """
+    ok = {m.id for m in marks if m.status == "ok"}
+    fits = {fid: f for fid, f in fits.items() if fid in ok}
+    if len(fits) < 3:
+        return marks
+    designs = [sh.design for sh, _ in fits.values()]
+    design = max(sorted(set(designs)), key=designs.count)
+    same = {fid: f for fid, f in fits.items() if f[0].design == design}
+    size = float(np.median([sh.shape for sh, _ in same.values()]))
+    blur = float(np.median([sh.blur_px for sh, _ in same.values()]))
+    turn = {fid: math.degrees(math.remainder(sh.theta_rad - expected, 2 * math.pi))
+            for fid, (sh, expected) in same.items()}
+    common = float(np.median(list(turn.values())))
+    out = []
+    for m in marks:
+        why = _unlike(fits[m.id][0], design, size, blur, turn.get(m.id, 0.0) - common) if m.id in fits else None
+        if why:
+            m = _missing(m.id, np.array([m.col_px, m.row_px]), f"unlike the other notches: {why}")
+        out.append(m)
+    return out
+
+
+def _unlike(sh, design: str, size: float, blur: float, turn_deg: float) -> str | None:
+    """Why a notch's fitted shape is not the others' (None when it is)."""
+    if sh.design != design:
+        return f"a {sh.design} notch where the others are {design}s"
+    if abs(sh.shape / size - 1) > NOTCH_SHAPE_TOLERANCE:
+        if design == "V":
+            return f"its half angle is {math.degrees(sh.shape):.1f} deg, the others' {math.degrees(size):.1f} deg"
+        return f"its round's radius is {sh.shape:.1f} px, the others' {size:.1f} px"
+    if not 1 / NOTCH_BLUR_RATIO <= sh.blur_px / blur <= NOTCH_BLUR_RATIO:
+        return f"its edges are blurred {sh.blur_px:.2f} px, the others' {blur:.2f} px"
+    if abs(turn_deg) > NOTCH_TURN_TOLERANCE_DEG:
+        return f"it opens {turn_deg:+.1f} deg off the direction of the others"
+    return None
 
 
 def _fine_quality(marks: list[FiducialMark], look: dict) -> tuple:
@@ -1129,11 +1180,13 @@ def _similarity(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 
 # ------------------------------------------------------------------ fine
 def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.ndarray,
-          mark_mm: float, predicted: dict, learnt: np.ndarray | None = None) -> FiducialMark:
+          mark_mm: float, predicted: dict, learnt: np.ndarray | None = None,
+          notch_shapes: dict | None = None) -> FiducialMark:
     """One mark at full resolution, in a window around its coarse position.
 
     ``learnt``: a template of the mark learnt from this scan's other marks
-    (:func:`_learnt_template`), used instead of the shape's."""
+    (:func:`_learnt_template`), used instead of the shape's. ``notch_shapes``: where a
+    notch's fitted :class:`NotchShape` is put, by mark id."""
     k = 2 ** sol.level
     s_full = sol.px_per_mm
     size_px = mark_mm * s_full
@@ -1187,12 +1240,20 @@ def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.n
             quality = loc.score
             if quality < MIN_SYMMETRY:
                 return _missing(fid, start, f"{how}: the mark is not symmetric (score {quality:.2f}): damaged?")
+        elif _base(shape) == "notch" and learnt is None:
+            # The notch's own edge model, V or U: the V template's best fit on a U is a pixel off.
+            loc, notch = refine_notch(win, (col, row), outward, size_px)
+            if notch_shapes is not None:   # with the direction the pattern says it opens in
+                notch_shapes[fid] = (notch, math.atan2(outward[1], outward[0]))
         else:
             loc = refine_template(win, tpl, (col, row), mask=None if mask is None else mask > 0)
     except MarkFitError as exc:
         return _missing(fid, start, f"{how}: sub-pixel fit failed ({exc})")
     moved = math.hypot(loc.col_px - col, loc.row_px - row)
-    if moved > max(2.0, 0.25 * size_px):
+    # The notch model searches its axis itself: the template's peak on a notch whose base
+    # merges into the frame's edge can lie a third of the notch off.
+    notch_fit = loc.method.startswith("notch-") and loc.score >= MIN_NOTCH_FIT
+    if moved > max(2.0, 0.25 * size_px) and not notch_fit:
         if symmetric:
             return _missing(fid, start, f"{how}: sub-pixel fit moved {moved:.1f} px")
         # The mark is not quite the template's shape: keep the correlation peak.

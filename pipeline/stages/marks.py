@@ -12,8 +12,11 @@ Three ways to fix a mark's centre to a fraction of a pixel:
   the centre ``c`` minimises ``sum_d w(d) (I(c + d) - I(c - d) - 2 g.d)^2``. It needs
   no model of the mark's line width or polarity, and the plane ``g`` absorbs an
   exposure gradient across the window;
+* **notch edge model** (:func:`refine_notch`) for V and U notches: a least-squares fit
+  of the notch's blurred sides (the V exact, a bivariate normal probability), which
+  also tells a V from a U;
 * **least-squares template fit** (:func:`refine_template`) ``I(p) = a + b T(p - c)``
-  for marks without point symmetry (the notch) or a given template image;
+  for a given template image without point symmetry;
 * **mirror symmetry** (:func:`locate_mark` with ``shape=None``) for unknown marks:
   the best mirror axis, and along it the strongest edge.
 
@@ -30,6 +33,8 @@ import cv2
 import numpy as np
 from scipy import ndimage
 from scipy.fft import irfft, next_fast_len, rfft
+from scipy.optimize import least_squares
+from scipy.special import ndtr, owens_t
 
 from pipeline.geometry import parabolic_peak_offset, subpixel_peak
 
@@ -42,6 +47,9 @@ __all__ = [
     "match_template",
     "refine_point_symmetry",
     "refine_template",
+    "refine_notch",
+    "NotchShape",
+    "notch_coverage",
     "locate_mark",
     "dihedral_correlation",
     "POINT_SYMMETRIC",
@@ -442,6 +450,211 @@ def refine_template(image: np.ndarray, template: np.ndarray, start: tuple[float,
     return MarkLocation(float(c[0]), float(c[1]), score, float(b), sigma, "template-lsq")
 
 
+# ------------------------------------------------------------------ notches: an edge model fit
+_V_HALF_ANGLE_RAD = math.atan(0.5)   # render_mark's V: sides at 1:2
+
+
+def _bivariate_normal_cdf(h: np.ndarray, k: np.ndarray, rho: float) -> np.ndarray:
+    """``P(X <= h, Y <= k)`` for standard normals of correlation ``rho`` (Owen's T function)."""
+    h = np.where(np.abs(h) < 1e-9, 1e-9, h)
+    k = np.where(np.abs(k) < 1e-9, 1e-9, k)
+    q = math.sqrt(max(1.0 - rho * rho, 1e-12))
+    beta = np.where(h * k > 0, 0.0, 0.5)
+    return (0.5 * ndtr(h) + 0.5 * ndtr(k) - owens_t(h, (k - rho * h) / (h * q))
+            - owens_t(k, (h - rho * k) / (k * q)) - beta)
+
+
+def notch_coverage(design: str, d: np.ndarray, theta_rad: float, shape_param: float,
+                   sigma_px: float) -> np.ndarray:
+    """Blurred coverage (0..1) of a notch with its reference point at ``d = 0``.
+
+    Parameters
+    ----------
+    design : {'V', 'U'}
+        ``'V'``: a wedge of half angle ``shape_param`` (radians), the reference point its
+        apex. ``'U'``: parallel sides ``2 * shape_param`` (px) apart and a half-round
+        bottom, the reference point the innermost point of the round.
+    d : ndarray, shape (N, 2)
+        Offsets ``(dcol, drow)`` from the reference point.
+    theta_rad : float
+        Direction in which the notch opens (from its reference point towards the film
+        edge), ``atan2(drow, dcol)``.
+    sigma_px : float
+        The edge's blur (Gaussian standard deviation).
+
+    Notes
+    -----
+    The V is exact: the Gaussian's mass inside the wedge, a bivariate normal probability
+    of the two sides' signed distances. The U is the blurred signed distance to its
+    boundary: exact along the sides, and at the round bottom off by about
+    ``sigma**2 / (2 * radius)`` (the blur pulls a convex curve's half-level inwards).
+    """
+    c, s = math.cos(theta_rad), math.sin(theta_rad)
+    a = d[:, 0] * c + d[:, 1] * s          # along the notch, outwards
+    b = -d[:, 0] * s + d[:, 1] * c         # across it
+    sig = max(float(sigma_px), 0.05)
+    if design == "V":
+        # The Gaussian's mass inside both sides: a bivariate normal probability.
+        ca, sa = math.cos(shape_param), math.sin(shape_param)
+        return _bivariate_normal_cdf((a * sa - b * ca) / sig, (a * sa + b * ca) / sig,
+                                     sa * sa - ca * ca)
+    if design == "U":
+        rc = max(float(shape_param), 0.05)
+        dist = np.where(a >= rc, np.abs(b) - rc, np.hypot(a - rc, b) - rc)
+        # A blur pulls a convex round's half level in by sigma^2 / (2 radius) (a blurred
+        # disc's 0.5 contour), along the round only: in full below the round's centre.
+        dist = dist + sig * sig / (2.0 * rc) * ndtr((rc - a) / sig)
+        return ndtr(-dist / sig)
+    raise ValueError(f"unknown notch design {design!r}")
+
+
+@dataclass(frozen=True)
+class NotchShape:
+    """The fitted shape of a notch (:func:`refine_notch`): the notches of one camera are copies,
+    so these agree between its marks and not between scene details taken for notches.
+
+    ``design`` 'V' or 'U'; ``shape`` the V's half angle (radians) or the U's radius (px);
+    ``theta_rad`` the direction it opens in; ``blur_px`` the edge's Gaussian blur.
+    """
+
+    design: str
+    shape: float
+    theta_rad: float
+    blur_px: float
+
+
+def refine_notch(image: np.ndarray, start: tuple[float, float], outward: tuple[float, float],
+                 size_px: float, designs: tuple[str, ...] = ("V", "U")) -> tuple[MarkLocation, NotchShape]:
+    """Sub-pixel reference point of a V or U notch: a least-squares fit of a blurred edge model.
+
+    ``I(p) = a + b C(p - c; theta, shape, sigma)`` with ``C`` from :func:`notch_coverage`,
+    fitted on the disc of radius ``0.8 * size_px`` about the notch's bottom, where only its two
+    sides show (not the film edge or a pad beyond it). Each design is fitted and the one with
+    the smaller residual kept: a U fitted as a V (or the reverse) is off by a pixel or more,
+    the same at every mark, which no interior-orientation residual would show.
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W)
+    start : (col, row)
+        The notch's reference point within about a fifth of ``size_px``.
+    outward : (dcol, drow)
+        Roughly the direction in which the notch opens (to the film edge).
+    size_px : float
+        The notch's depth (about its width).
+    designs : tuple of {'V', 'U'}
+
+    Returns
+    -------
+    (MarkLocation, NotchShape)
+        ``score`` is the correlation of the fitted model with the window, ``contrast`` the
+        fitted ``b``, ``sigma_px`` from the residuals and the Jacobian.
+
+    Raises
+    ------
+    MarkFitError
+        When no design converges inside the window or the window is flat.
+    """
+    img = _fill_nan(np.asarray(image, dtype=np.float64))
+    H, W = img.shape
+    size = float(size_px)
+    radius = 0.8 * size
+    o = np.asarray(outward, dtype=float)
+    o = o / max(float(np.hypot(*o)), 1e-12)
+    theta0 = math.atan2(o[1], o[0])
+    shape0 = {"V": _V_HALF_ANGLE_RAD, "U": 0.25 * size}
+    best = None
+    for design in designs:
+        # Where along the notch's axis the bottom lies, on a grid: a start a third of the notch
+        # off (a coarse position on the frame's edge) is outside the fit's reach.
+        tries = [np.asarray(start, float) + t * size * o for t in np.linspace(-0.35, 0.35, 15)]
+        costs = [_notch_cost(img, c, radius, design, theta0, shape0[design], 1.0) for c in tries]
+        if not np.isfinite(costs).any():
+            continue
+        c_start = tries[int(np.nanargmin(np.where(np.isfinite(costs), costs, np.nan)))]
+        pts, vals, w = _disc_samples(img, c_start, radius)
+        if pts is None:
+            continue
+
+        def residual(q, design=design, pts=pts, vals=vals, w=w):
+            m = notch_coverage(design, pts - q[:2], q[2], math.exp(q[3]), math.exp(q[4]))
+            return _linear_residual(m, vals, w)[0]
+
+        q0 = np.array([c_start[0], c_start[1], theta0, math.log(shape0[design]), 0.0])
+        try:
+            fit = least_squares(residual, q0, method="lm", x_scale=np.array([1, 1, 0.1, 0.1, 0.1]),
+                                xtol=1e-7, ftol=1e-9, max_nfev=300)
+        except (ValueError, np.linalg.LinAlgError):
+            continue
+        q = fit.x
+        lo, hi = _NOTCH_SHAPE_LIMITS[design](size)
+        credible = (np.hypot(*(q[:2] - c_start)) <= 0.4 * size and abs(math.remainder(q[2] - theta0, 2 * math.pi)) <= 0.6
+                    and lo <= math.exp(q[3]) <= hi and 0.1 <= math.exp(q[4]) <= 0.6 * size)
+        if not credible:
+            continue
+        m = notch_coverage(design, pts - q[:2], q[2], math.exp(q[3]), math.exp(q[4]))
+        r, ab = _linear_residual(m, vals, w)
+        cost = _unexplained(r, vals, w)
+        if best is None or cost < best[0]:
+            best = (cost, design, fit, r, ab, vals, w)
+    if best is None:
+        raise MarkFitError("no notch model fits the window")
+    cost, design, fit, r, ab, vals, w = best
+    if abs(ab[1]) < 1e-9:
+        raise MarkFitError("notch fit is flat (no contrast)")
+    s2 = float((r ** 2).sum() / max(1.0, float((w > 0).sum()) - 7))
+    try:
+        cov = s2 * np.linalg.inv(fit.jac.T @ fit.jac)[:2, :2]
+        sigma = float(math.sqrt(max(0.0, 0.5 * (cov[0, 0] + cov[1, 1]))))
+    except np.linalg.LinAlgError:
+        sigma = float("inf")
+    score = math.sqrt(max(0.0, 1.0 - cost))
+    loc = MarkLocation(float(fit.x[0]), float(fit.x[1]), score, float(ab[1]), sigma, f"notch-{design}")
+    return loc, NotchShape(design, float(math.exp(fit.x[3])), float(fit.x[2]), float(math.exp(fit.x[4])))
+
+
+_NOTCH_SHAPE_LIMITS = {"V": lambda size: (math.radians(5), math.radians(70)),   # half angle
+                       "U": lambda size: (0.05 * size, 0.6 * size)}             # radius of the bottom
+
+
+def _disc_samples(img: np.ndarray, centre: np.ndarray, radius: float):
+    """Pixel positions, values and tapered weights (square roots) of the disc about ``centre``."""
+    H, W = img.shape
+    R = int(math.ceil(radius)) + 1
+    ic, ir = int(round(centre[0])), int(round(centre[1]))
+    if not (R <= ic < W - R and R <= ir < H - R):
+        return None, None, None
+    rr, cc = np.mgrid[ir - R:ir + R + 1, ic - R:ic + R + 1]
+    pts = np.column_stack([cc.ravel(), rr.ravel()]).astype(float)
+    keep = np.hypot(*(pts - centre).T) < radius
+    pts = pts[keep]
+    return pts, img[rr.ravel()[keep], cc.ravel()[keep]], np.sqrt(_taper(pts - centre, radius))
+
+
+def _linear_residual(m: np.ndarray, vals: np.ndarray, w: np.ndarray):
+    """Weighted residual of ``vals = a + b m`` at the least-squares ``(a, b)``, and ``(a, b)``."""
+    A = np.column_stack([np.ones_like(m), m]) * w[:, None]
+    ab, *_ = np.linalg.lstsq(A, vals * w, rcond=None)
+    return vals * w - A @ ab, ab
+
+
+def _notch_cost(img, centre, radius, design, theta, shape_param, sigma) -> float:
+    pts, vals, w = _disc_samples(img, centre, radius)
+    if pts is None:
+        return float("nan")
+    r, _ = _linear_residual(notch_coverage(design, pts - centre, theta, shape_param, sigma), vals, w)
+    return _unexplained(r, vals, w)
+
+
+def _unexplained(r: np.ndarray, vals: np.ndarray, w: np.ndarray) -> float:
+    """The fraction of the window's (weighted) variance a fit leaves: comparable between
+    places and designs, where the bare residual would favour a flat place."""
+    wts = w ** 2
+    mean = float((wts * vals).sum() / wts.sum())
+    sst = float((wts * (vals - mean) ** 2).sum())
+    return float((r ** 2).sum()) / sst if sst > 0 else float("inf")
+
+
 # ------------------------------------------------------------------ window-level locator
 def locate_mark(window: np.ndarray, shape: str | np.ndarray | None = None,
                 size_px: float | None = None,
@@ -500,6 +713,8 @@ def locate_mark(window: np.ndarray, shape: str | np.ndarray | None = None,
     if kind in POINT_SYMMETRIC:
         radius = 0.5 * (tpl.shape[0] - 1) * 0.95
         return refine_point_symmetry(win, (col, row), radius)
+    if kind == "notch":
+        return refine_notch(win, (col, row), outward, size)[0]
     return refine_template(win, tpl, (col, row))
 
 
