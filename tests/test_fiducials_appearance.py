@@ -122,8 +122,9 @@ def test_u_notches_found_without_a_hint_or_not_ok(render):
     """U notches with no hint: every mark within 0.05 px RMS under its id, or a verdict that is not
     ``ok`` with its reason. A common radial offset of all marks is a scale the fit absorbs (no
     residual), so only the mark's design can tell where its reference point is: a point-symmetric
-    design centres a U on its middle (about 2 mm off the apex), the notch design near the apex,
-    and their disagreement makes the scan unverified."""
+    design centres a U on its middle (about 2 mm off its bottom), the notch design at its bottom.
+    The notch template fits these marks clearly better than the dot's (median correlation 0.69
+    against 0.37), so the notch is kept; were the two as good, the scan would be unverified."""
     case = render("nominal", **BASE, **U_NOTCHES)
     truth = load_truth(case)
     camera = _no_hint(load_camera(case / "scans" / "camera.json"))
@@ -154,4 +155,24 @@ def test_notches_found_under_their_ids(render, look, hint):
     errs = _errors_px(io, truth.fiducials_px[0])
     assert np.sqrt(np.mean(errs ** 2)) <= NOTCH_RMS_PX, errs
     assert errs.max() <= 1.5 * NOTCH_RMS_PX
+    assert io.status == "ok", io.doubts
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["rc10-bright-diagonal-dark-corner", "dark-crosses-on-clear"])
+def test_marks_half_the_default_size_found_without_a_hint(render, name):
+    """1.5 mm marks, half the size the search assumes with no hint (3 mm on a 230 mm format).
+    They were taken for notches or scene detail beside them, 2-3.6 mm off at every mark (15.7
+    and 27 px), which the fit takes for scale: no residual showed it and the verdict was ok.
+    Now smaller point-symmetric marks are searched too when the default size gives no clear
+    answer, and of two designs that centre the marks apart the one that fits them clearly
+    better is kept: every mark under its id within 0.05 px RMS, verdict ok."""
+    case = render("nominal", **BASE, **{**APPEARANCES[name], "mark_size_mm": 1.5})
+    truth = load_truth(case)
+    camera = _no_hint(load_camera(case / "scans" / "camera.json"))
+    io = interior_orientation(open_scan(case / "scans" / truth.images[0]), camera)
+    errs = _errors_px(io, truth.fiducials_px[0])
+    assert len(errs) == len(truth.fiducials_px[0])
+    assert np.sqrt(np.mean(errs ** 2)) <= 0.05, errs
+    assert errs.max() <= 0.15
     assert io.status == "ok", io.doubts

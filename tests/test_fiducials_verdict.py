@@ -9,6 +9,7 @@ resolution tags (TIFF, JPEG JFIF, PNG pHYs) are read and compared.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import struct
 import zlib
@@ -180,3 +181,24 @@ def test_one_scan_folder_and_template_image(case_a, tmp_path):
     rc, *_ = radtri("run", scans, "--out", tmp_path / "out2")
     rep = json.loads((tmp_path / "out2" / "report.json").read_text())
     assert rc != 0 and "at least two" in json.dumps(rep["failures"])
+
+
+def test_marks_of_both_polarities(case_a):
+    """A camera's marks are all bright or all dark. Two bright and two dark "marks" (scene blobs:
+    a crop of the picture area had four in the pattern, at a plausible scale) are refused; one
+    odd mark among bright ones is a doubt that names it."""
+    case, truth, camera = case_a
+    scan = open_scan(case / "scans" / truth.images[0])
+    marks = _true_marks(truth, 0)
+    for signs, refused in (((1, 1, -1, -1), True), ((1, 1, 1, -1), False), ((1, 1, 1, 1), False)):
+        signed = [dataclasses.replace(m, contrast=30.0 * s) for m, s in zip(marks, signs)]
+        io = fit_interior_orientation(scan.name, signed, camera)
+        if refused:
+            with pytest.raises(FiducialError, match="both polarities"):
+                check_plausibility(scan, camera, io)
+            continue
+        io = check_plausibility(scan, camera, io)
+        odd = [d for d in io.doubts if "where the others are bright" in d]
+        assert len(odd) == (1 if -1 in signs else 0)
+        if odd:
+            assert f"mark {marks[3].id} is dark" in odd[0]

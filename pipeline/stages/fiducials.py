@@ -86,6 +86,11 @@ NO_HINT_SHAPES = ("cross", "cross@45", "dot", "ring", "circle_cross", "circle_cr
 NO_HINT_FALLBACK = ("notch",)  # searched too when those leave marks unfound (slower: 8 directions)
 ENOUGH_DISTINCT = 0.75         # fewer distinct marks than this fraction: other designs are tried too
 BLOB_DESIGNS = ("dot",)        # designs that fit any compact blob: cross-checked as notches
+SYMMETRIC_NO_HINT = tuple(sh for sh in NO_HINT_SHAPES if sh.split("@")[0] in POINT_SYMMETRIC)
+NO_HINT_SIZE_FACTORS = (0.5,)  # marks this much smaller than the default searched too (no clear answer)
+DESIGN_SCORE_MARGIN = 0.1      # a design's template fits the marks this much better: it is theirs
+SECOND_CHANCE_MAX_RMS_MM = 0.1  # marks of the smaller-size search fit the certificate this well (affine)
+RIVAL_REACH = 2.0              # designs whose marks lie further apart (mark sizes) found different things
 MIN_NOTCH_FIT = 0.9             # correlation of a notch's edge model with its window, to trust it
 NOTCH_SHAPE_TOLERANCE = 0.15   # a notch's half angle or radius this far off the others': not one of them
 NOTCH_BLUR_RATIO = 1.5         # ... its edges' blur this many times the others' (or less)
@@ -424,6 +429,7 @@ def check_plausibility(scan: Scan, camera: Camera, io: InteriorOrientation,
                           "the file was resampled, or the points found are not the marks")
         else:
             notes.append(f"pixel size agrees with the file's resolution tag {what} ({100 * np.abs(dev).max():.2f} %)")
+    doubts += _polarity_doubts(scan, camera, io)
     if look_alike:
         used = [m.id for m in io.marks if m.status == "ok" and m.id in look_alike]
         alike = [k for k in used if _distinct(look_alike[k])]
@@ -443,6 +449,25 @@ def check_plausibility(scan: Scan, camera: Camera, io: InteriorOrientation,
                               "with the scene): damaged, or not a mark")
     return dataclasses.replace(io, doubts=io.doubts + tuple(doubts),
                                warnings=io.warnings + tuple(doubts) + tuple(notes))
+
+
+def _polarity_doubts(scan: Scan, camera: Camera, io: InteriorOrientation) -> list[str]:
+    """The marks of one camera are all bright (a negative) or all dark (a positive): marks of
+    both polarities in equal numbers are scene detail (dark and bright blobs), a single odd
+    one is a doubt. Marks whose contrast is unknown (edge notches) do not count."""
+    signed = [(m.id, m.contrast) for m in io.marks if m.status == "ok" and np.isfinite(m.contrast) and m.contrast]
+    bright = [k for k, c in signed if c > 0]
+    dark = [k for k, c in signed if c < 0]
+    if not bright or not dark:
+        return []
+    odd, usual = (bright, "dark") if len(bright) < len(dark) else (dark, "bright")
+    if len(bright) == len(dark) or len(odd) > 1:
+        raise FiducialError(
+            f"{scan.name}: refused: the points found are of both polarities ({len(bright)} bright, "
+            f"{len(dark)} dark): the marks of a camera are not; they are not the marks of camera "
+            f"{camera.name!r} (scene detail, no marks on this scan, or the wrong camera file)")
+    return [f"mark {odd[0]} is {'dark' if usual == 'bright' else 'bright'} where the others are {usual}: "
+            "damaged, or not a mark"]
 
 
 def _distinct(look: tuple[float, float]) -> bool:
@@ -580,6 +605,7 @@ def _detect(scan: Scan, camera: Camera) -> tuple[list[FiducialMark], dict]:
     else:
         shapes = ["template"] if camera.mark_template else list(NO_HINT_SHAPES)
     best, first_error, evaluated = _best_design(scan, camera, ov, shapes, mark_mm, s_lo / k, s_hi / k, level)
+    size_of = {id(c): (mark_mm, level, ov) for c in evaluated}   # the mark size and overview of each
     # Not every mark found and distinct: a hint narrows the search, it is not a condition (a
     # "cross" may be an X); the other designs are tried too, the costly ones last.
     n_enough = max(2, math.ceil(ENOUGH_DISTINCT * len(camera.fiducial_ids)))
@@ -598,11 +624,37 @@ def _detect(scan: Scan, camera: Camera) -> tuple[list[FiducialMark], dict]:
         more, more_error, more_evaluated = _best_design(scan, camera, ov, more_shapes, mark_mm,
                                                         s_lo / k, s_hi / k, level)
         evaluated += more_evaluated
+        size_of.update({id(c): (mark_mm, level, ov) for c in more_evaluated})
         if more is not None and (best is None or more[0] > best[0]):
             best = more
         if not cross_check:   # a cross-check only doubts the marks found, it does not refuse the scan
             first_error = first_error or more_error
         shapes = list(shapes) + more_shapes
+    # The mark's size is not known without a hint: marks smaller than the default are searched
+    # too where the default size gave no clear answer. A 1.5 mm ring was otherwise taken for a
+    # notch beside it (2 mm off at every mark, so no residual showed it) with the verdict ok.
+    if not camera.mark_size_mm and not camera.mark_template and _smaller_marks_needed(scan, best, camera, mark_mm):
+        for factor in NO_HINT_SIZE_FACTORS:
+            small_mm = mark_mm * factor
+            lvl = _overview_level(scan, small_mm * s_lo)
+            ov_small = ov if lvl == level else scan.overview(lvl, band_rows=max(2 ** lvl, 512)) if lvl > 0 else \
+                scan.read_window(0, 0, scan.shape[0], scan.shape[1])
+            more, more_error, more_evaluated = _best_design(scan, camera, ov_small, SYMMETRIC_NO_HINT, small_mm,
+                                                            s_lo / 2 ** lvl, s_hi / 2 ** lvl, lvl)
+            evaluated += more_evaluated
+            size_of.update({id(c): (small_mm, lvl, ov_small) for c in more_evaluated})
+            # A second chance, so only a whole answer replaces the first: every mark distinct,
+            # at a scale that fits a whole frame (small craters lit by one sun look alike too).
+            if more is not None and more[0][0] == len(camera.fiducial_ids) and _whole_frame(scan, camera, more[1]) \
+                    and _affine_rms_mm(more[2], camera) <= SECOND_CHANCE_MAX_RMS_MM \
+                    and (best is None or more[0][:2] > best[0][:2]):
+                best = more
+            if best is None:
+                first_error = first_error or more_error
+    if best is not None:
+        best = _resolve_designs(best, evaluated, size_of[id(best)][0] * best[1].px_per_mm)
+        mark_mm, level, ov = size_of[id(best)]
+        ctx.update(level=level, overview=ov)
     if best is None and first_error is None:
         raise FiducialError(f"{scan.name}: no fiducial marks of camera {camera.name!r} found "
                             f"(no {len(camera.fiducial_ids)}-mark pattern of {'/'.join(map(str, shapes))} "
@@ -612,12 +664,95 @@ def _detect(scan: Scan, camera: Camera) -> tuple[list[FiducialMark], dict]:
         raise first_error[0]
     _, sol, marks, look, predicted, warnings = best
     ctx["warnings"] += warnings
-    ctx["doubts"] = _design_doubts(marks, sol.shape, evaluated, n_enough)
+    ctx["doubts"] = _design_doubts(marks, sol.shape, evaluated, n_enough, mark_mm * sol.px_per_mm)
     ctx.update(coarse=sol, mark_px=mark_mm * sol.px_per_mm, predicted_px=predicted, look_alike=look)
     return marks, ctx
 
 
-def _design_doubts(marks: list[FiducialMark], shape: str | None, evaluated: list, n_enough: int) -> list[str]:
+def _smaller_marks_needed(scan: Scan, best, camera: Camera, mark_mm: float) -> bool:
+    """No design at the default size found every mark distinct; or the one that did is not
+    point-symmetric (not the hint's either) and a smaller point-symmetric mark lies beside
+    the marks it found (its centre then rests on the design being the marks')."""
+    if best is None or best[0][0] < len(camera.fiducial_ids):
+        return True
+    shape = best[1].shape
+    if _base(shape) in POINT_SYMMETRIC or (camera.mark_shape and shape.startswith(camera.mark_shape)):
+        return False
+    return _small_marks_beside(scan, best[2], mark_mm * best[1].px_per_mm, _median_score(best[2]))
+
+
+def _small_marks_beside(scan: Scan, marks: list[FiducialMark], size_px: float, score: float) -> bool:
+    """Whether a point-symmetric design of a smaller size fits the window of most of the
+    marks clearly better (DESIGN_SCORE_MARGIN) than their own design: cheap, on windows only."""
+    ok = [m for m in marks if m.status == "ok"]
+    better = 0
+    for m in ok:
+        r = int(math.ceil(1.5 * size_px))
+        win = scan.read_window(int(round(m.row_px)) - r, int(round(m.col_px)) - r, 2 * r + 1, 2 * r + 1)
+        fits = []
+        for factor in NO_HINT_SIZE_FACTORS:
+            small = factor * size_px
+            for shape in SYMMETRIC_NO_HINT:
+                tpl, _ = _render(shape, small, None)
+                fits.append(float(match_template(win, tpl, highpass_px=_highpass_px(small, shape)).max()))
+        better += max(fits) >= score + DESIGN_SCORE_MARGIN
+    return better >= max(2, math.ceil(ENOUGH_DISTINCT * len(ok)))
+
+
+def _whole_frame(scan: Scan, camera: Camera, sol: CoarseSolution) -> bool:
+    """The scale of a coarse solution makes the scan a whole frame (as check_plausibility asks)."""
+    extent = np.array(scan.shape[::-1], float) / sol.px_per_mm / np.asarray(camera.format_mm, float)
+    return bool(np.all(extent <= MAX_EXTENT_FORMAT) and np.all(extent >= MIN_EXTENT_FORMAT))
+
+
+def _affine_rms_mm(marks: list[FiducialMark], camera: Camera) -> float:
+    """RMS residual (mm, on the film) of an affine from the marks found to the certificate;
+    infinite with fewer than four (no redundancy)."""
+    mm_of = dict(zip(camera.fiducial_ids, camera.fiducials_mm))
+    ok = [m for m in marks if m.status == "ok" and m.id in mm_of]
+    if len(ok) < 4:
+        return float("inf")
+    px = np.array([[m.col_px, m.row_px, 1.0] for m in ok])
+    mm = np.array([mm_of[m.id] for m in ok], float)
+    coef, *_ = np.linalg.lstsq(px, mm, rcond=None)
+    r = px @ coef - mm
+    return float(np.sqrt((r ** 2).sum() / max(1, 2 * len(ok) - 6)))
+
+
+def _median_score(marks: list[FiducialMark]) -> float:
+    """Median full-resolution correlation of the marks found with their design's template."""
+    scores = [m.score for m in marks if m.status == "ok" and np.isfinite(m.score)]
+    return float(np.median(scores)) if scores else 0.0
+
+
+def _apart_px(a: list[FiducialMark], b: list[FiducialMark]) -> tuple[float, int]:
+    """Median distance between the centres two designs give the same marks, and how many."""
+    at = {m.id: (m.col_px, m.row_px) for m in a if m.status == "ok"}
+    d = [math.hypot(m.col_px - at[m.id][0], m.row_px - at[m.id][1]) for m in b if m.status == "ok" and m.id in at]
+    return (float(np.median(d)) if d else 0.0), len(d)
+
+
+def _rival(a: list[FiducialMark], b: list[FiducialMark], mark_px: float) -> tuple[float, int] | None:
+    """``(median distance, n)`` when designs ``a`` and ``b`` put the same marks apart (more than
+    DESIGN_DISAGREEMENT_PX, within RIVAL_REACH mark sizes: further off, ``b`` found other things)."""
+    apart, n = _apart_px(a, b)
+    return (apart, n) if DESIGN_DISAGREEMENT_PX < apart <= RIVAL_REACH * mark_px else None
+
+
+def _resolve_designs(best, evaluated, mark_px: float):
+    """Between designs that find as many marks but centre them apart, the one whose template
+    fits the marks clearly better (DESIGN_SCORE_MARGIN): a 3 mm notch beside a 1.5 mm ring
+    fits it worse than a 1.5 mm ring does, a dot on a U notch worse than a notch."""
+    rivals = [c for c in evaluated if c is not best and c[0][:2] == best[0][:2]
+              and _rival(best[2], c[2], mark_px) is not None]
+    if not rivals:
+        return best
+    top = max(rivals, key=lambda c: _median_score(c[2]))
+    return top if _median_score(top[2]) >= _median_score(best[2]) + DESIGN_SCORE_MARGIN else best
+
+
+def _design_doubts(marks: list[FiducialMark], shape: str | None, evaluated: list, n_enough: int,
+                   mark_px: float) -> list[str]:
     """A doubt when another design fits the marks as well but centres them elsewhere.
 
     Both designs found enough distinct marks, so both are the camera's marks; their centres
@@ -625,15 +760,17 @@ def _design_doubts(marks: list[FiducialMark], shape: str | None, evaluated: list
     mark's reference point is uncertain (a U notch centred on its middle by a symmetric design,
     on its apex by the notch design): an offset common to every mark shows in no residual.
     """
-    ok = {m.id: (m.col_px, m.row_px) for m in marks if m.status == "ok"}
-    for key, other_shape, other in evaluated:
-        if other_shape == shape or key[0] < n_enough:
+    for cand in evaluated:
+        key, other_shape, other = cand[0], cand[1].shape, cand[2]
+        if other is marks or key[0] < n_enough:
             continue
-        apart = [math.hypot(m.col_px - ok[m.id][0], m.row_px - ok[m.id][1])
-                 for m in other if m.status == "ok" and m.id in ok]
-        if len(apart) >= n_enough and float(np.median(apart)) > DESIGN_DISAGREEMENT_PX:
+        if _median_score(other) <= _median_score(marks) - DESIGN_SCORE_MARGIN:
+            continue      # its template fits the marks clearly worse: not their design
+        rival = _rival(marks, other, mark_px)
+        if rival is not None and rival[1] >= n_enough:
+            apart, n = rival
             return [f"the marks fit two designs, {shape} and {other_shape}, whose centres lie "
-                    f"{float(np.median(apart)):.1f} px apart (median of {len(apart)} marks): the marks' "
+                    f"{apart:.1f} px apart (median of {n} marks): the marks' "
                     "reference point is uncertain (a notch centred on its middle, not its apex?); give "
                     "camera.json a fiducial_mark hint or a template"]
     return []
@@ -737,7 +874,7 @@ def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, shapes, mark_mm: fl
     Returns ``(best, first_error, evaluated)``: ``best`` is ``(quality, solution, marks,
     look_alike, predicted, warnings)`` or None; ``first_error`` is ``(FiducialError, n marks)``
     of the first design whose marks say the scan is turned or mirrored, or None;
-    ``evaluated`` lists ``(quality, shape, marks)`` of every design measured at full resolution.
+    ``evaluated`` lists every design measured at full resolution, in the form of ``best``.
     """
     coarse = []
     for shape in shapes:
@@ -768,9 +905,9 @@ def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, shapes, mark_mm: fl
         marks = _relearn_missing(scan, camera, sol, marks, look, mark_mm, predicted)
         look = _look_alike(scan, marks, mark_mm * sol.px_per_mm)
         key = _fine_quality(marks, look)
-        evaluated.append((key, sol.shape, marks))
+        evaluated.append((key, sol, marks, look, predicted, warnings))
         if best is None or key > best[0]:
-            best = (key, sol, marks, look, predicted, warnings)
+            best = evaluated[-1]
     return best, first_error, evaluated
 
 
