@@ -93,6 +93,7 @@ SECOND_CHANCE_MAX_RMS_MM = 0.1  # marks of the smaller-size search fit the certi
 RIVAL_REACH = 2.0              # designs whose marks lie further apart (mark sizes) found different things
 MIN_NOTCH_FIT = 0.9             # correlation of a notch's edge model with its window, to trust it
 NOTCH_SHAPE_TOLERANCE = 0.15   # a notch's half angle or radius this far off the others': not one of them
+NOTCH_SHAPE_TOLERANCE_PX = 2.0  # ... or, for small notches, this many px over their size
 NOTCH_BLUR_RATIO = 1.5         # ... its edges' blur this many times the others' (or less)
 NOTCH_TURN_TOLERANCE_DEG = 3.0  # ... or it points this far off the others' common turn
 DESIGN_DISAGREEMENT_PX = 1.0   # two designs that both fit the marks centre them this far apart: a doubt
@@ -900,7 +901,7 @@ def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, shapes, mark_mm: fl
         notch_shapes: dict = {}
         marks = [_fine(scan, camera, sol, fid, mm_xy, mark_mm, predicted, notch_shapes=notch_shapes)
                  for fid, mm_xy in zip(camera.fiducial_ids, camera.fiducials_mm)]
-        marks = _notch_consensus(marks, notch_shapes)
+        marks = _notch_consensus(marks, notch_shapes, mark_mm * sol.px_per_mm)
         look = _look_alike(scan, marks, mark_mm * sol.px_per_mm)
         marks = _relearn_missing(scan, camera, sol, marks, look, mark_mm, predicted)
         look = _look_alike(scan, marks, mark_mm * sol.px_per_mm)
@@ -911,13 +912,14 @@ def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, shapes, mark_mm: fl
     return best, first_error, evaluated
 
 
-def _notch_consensus(marks: list[FiducialMark], fits: dict) -> list[FiducialMark]:
+def _notch_consensus(marks: list[FiducialMark], fits: dict, size_px: float) -> list[FiducialMark]:
     """Notches unlike the others are not the camera's: its notches are copies of one design,
     cut to point at the format's centre, and so agree in design, size and blur, and each opens
     where the pattern says it does, up to one common turn. Scene details taken for notches (a
     tree crown's edge fits a U) agree in none of these.
 
-    ``fits``: mark id -> (NotchShape, the direction in which the pattern says it opens).
+    ``fits``: mark id -> (NotchShape, the direction in which the pattern says it opens);
+    ``size_px`` the notches' size: the shape's tolerance grows for small ones.
     """
     ok = {m.id for m in marks if m.status == "ok"}
     fits = {fid: f for fid, f in fits.items() if fid in ok}
@@ -928,30 +930,34 @@ def _notch_consensus(marks: list[FiducialMark], fits: dict) -> list[FiducialMark
     same = {fid: f for fid, f in fits.items() if f[0].design == design}
     size = float(np.median([sh.shape for sh, _ in same.values()]))
     blur = float(np.median([sh.blur_px for sh, _ in same.values()]))
-    turn = {fid: math.degrees(math.remainder(sh.theta_rad - expected, 2 * math.pi))
+    # How far each opens off where the pattern says (the scan's turn is in that already): 0 for
+    # a symmetric notch, +-t for right-angled ones, which may be mirrored copies of each other.
+    turn = {fid: abs(math.degrees(math.remainder(sh.theta_rad - expected, 2 * math.pi)))
             for fid, (sh, expected) in same.items()}
     common = float(np.median(list(turn.values())))
+    tolerance = max(NOTCH_SHAPE_TOLERANCE, NOTCH_SHAPE_TOLERANCE_PX / max(1.0, size_px))
     out = []
     for m in marks:
-        why = _unlike(fits[m.id][0], design, size, blur, turn.get(m.id, 0.0) - common) if m.id in fits else None
+        why = _unlike(fits[m.id][0], design, size, blur, turn.get(m.id, 0.0) - common, tolerance) \
+            if m.id in fits else None
         if why:
             m = _missing(m.id, np.array([m.col_px, m.row_px]), f"unlike the other notches: {why}")
         out.append(m)
     return out
 
 
-def _unlike(sh, design: str, size: float, blur: float, turn_deg: float) -> str | None:
+def _unlike(sh, design: str, size: float, blur: float, turn_deg: float, tolerance: float) -> str | None:
     """Why a notch's fitted shape is not the others' (None when it is)."""
     if sh.design != design:
         return f"a {sh.design} notch where the others are {design}s"
-    if abs(sh.shape / size - 1) > NOTCH_SHAPE_TOLERANCE:
+    if abs(sh.shape / size - 1) > tolerance:
         if design == "V":
             return f"its half angle is {math.degrees(sh.shape):.1f} deg, the others' {math.degrees(size):.1f} deg"
         return f"its round's radius is {sh.shape:.1f} px, the others' {size:.1f} px"
     if not 1 / NOTCH_BLUR_RATIO <= sh.blur_px / blur <= NOTCH_BLUR_RATIO:
         return f"its edges are blurred {sh.blur_px:.2f} px, the others' {blur:.2f} px"
     if abs(turn_deg) > NOTCH_TURN_TOLERANCE_DEG:
-        return f"it opens {turn_deg:+.1f} deg off the direction of the others"
+        return f"it opens {turn_deg:+.1f} deg further off the pattern's direction than the others"
     return None
 
 

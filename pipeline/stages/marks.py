@@ -485,9 +485,10 @@ def notch_coverage(design: str, d: np.ndarray, theta_rad: float, shape_param: fl
     Notes
     -----
     The V is exact: the Gaussian's mass inside the wedge, a bivariate normal probability
-    of the two sides' signed distances. The U is the blurred signed distance to its
-    boundary: exact along the sides, and at the round bottom off by about
-    ``sigma**2 / (2 * radius)`` (the blur pulls a convex curve's half-level inwards).
+    of the two sides' signed distances; ``theta_rad`` is its bisector, so a V turned off
+    the outward direction is a right-angled or skewed notch. The U is the blurred signed
+    distance to its boundary, its round corrected to first order for the blur's pull on
+    a curve (``sigma**2 / (2 * radius)``, the 0.5 contour of a blurred disc).
     """
     c, s = math.cos(theta_rad), math.sin(theta_rad)
     a = d[:, 0] * c + d[:, 1] * s          # along the notch, outwards
@@ -555,8 +556,9 @@ def refine_notch(image: np.ndarray, start: tuple[float, float], outward: tuple[f
     MarkFitError
         When no design converges inside the window or the window is flat.
     """
-    img = _fill_nan(np.asarray(image, dtype=np.float64))
-    H, W = img.shape
+    raw = np.asarray(image, dtype=np.float64)
+    valid = np.isfinite(raw)          # pixels off the scan (a notch at its edge) do not count
+    img = _fill_nan(raw)
     size = float(size_px)
     radius = 0.8 * size
     o = np.asarray(outward, dtype=float)
@@ -568,11 +570,11 @@ def refine_notch(image: np.ndarray, start: tuple[float, float], outward: tuple[f
         # Where along the notch's axis the bottom lies, on a grid: a start a third of the notch
         # off (a coarse position on the frame's edge) is outside the fit's reach.
         tries = [np.asarray(start, float) + t * size * o for t in np.linspace(-0.35, 0.35, 15)]
-        costs = [_notch_cost(img, c, radius, design, theta0, shape0[design], 1.0) for c in tries]
+        costs = [_notch_cost(img, c, radius, design, theta0, shape0[design], 1.0, valid) for c in tries]
         if not np.isfinite(costs).any():
             continue
         c_start = tries[int(np.nanargmin(np.where(np.isfinite(costs), costs, np.nan)))]
-        pts, vals, w = _disc_samples(img, c_start, radius)
+        pts, vals, w = _disc_samples(img, c_start, radius, valid)
         if pts is None:
             continue
 
@@ -617,8 +619,9 @@ _NOTCH_SHAPE_LIMITS = {"V": lambda size: (math.radians(5), math.radians(70)),   
                        "U": lambda size: (0.05 * size, 0.6 * size)}             # radius of the bottom
 
 
-def _disc_samples(img: np.ndarray, centre: np.ndarray, radius: float):
-    """Pixel positions, values and tapered weights (square roots) of the disc about ``centre``."""
+def _disc_samples(img: np.ndarray, centre: np.ndarray, radius: float, valid: np.ndarray | None = None):
+    """Pixel positions, values and tapered weights (square roots) of the disc about ``centre``
+    (only ``valid`` pixels, where given; None when the disc is not inside the window)."""
     H, W = img.shape
     R = int(math.ceil(radius)) + 1
     ic, ir = int(round(centre[0])), int(round(centre[1]))
@@ -627,6 +630,10 @@ def _disc_samples(img: np.ndarray, centre: np.ndarray, radius: float):
     rr, cc = np.mgrid[ir - R:ir + R + 1, ic - R:ic + R + 1]
     pts = np.column_stack([cc.ravel(), rr.ravel()]).astype(float)
     keep = np.hypot(*(pts - centre).T) < radius
+    if valid is not None:
+        keep &= valid[rr.ravel(), cc.ravel()]
+    if keep.sum() < 12:
+        return None, None, None
     pts = pts[keep]
     return pts, img[rr.ravel()[keep], cc.ravel()[keep]], np.sqrt(_taper(pts - centre, radius))
 
@@ -638,8 +645,8 @@ def _linear_residual(m: np.ndarray, vals: np.ndarray, w: np.ndarray):
     return vals * w - A @ ab, ab
 
 
-def _notch_cost(img, centre, radius, design, theta, shape_param, sigma) -> float:
-    pts, vals, w = _disc_samples(img, centre, radius)
+def _notch_cost(img, centre, radius, design, theta, shape_param, sigma, valid=None) -> float:
+    pts, vals, w = _disc_samples(img, centre, radius, valid)
     if pts is None:
         return float("nan")
     r, _ = _linear_residual(notch_coverage(design, pts - centre, theta, shape_param, sigma), vals, w)
