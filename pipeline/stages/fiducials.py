@@ -740,11 +740,19 @@ def _rival(a: list[FiducialMark], b: list[FiducialMark], mark_px: float) -> tupl
     return (apart, n) if DESIGN_DISAGREEMENT_PX < apart <= RIVAL_REACH * mark_px else None
 
 
+def _template_scored(shape: str | None) -> bool:
+    """A design whose marks' ``score`` is a template correlation (an edge notch's is the depth
+    of its bump in the frame's edge, which no template's correlation can be weighed against)."""
+    return shape != "notch_edge"
+
+
 def _resolve_designs(best, evaluated, mark_px: float):
     """Between designs that find as many marks but centre them apart, the one whose template
     fits the marks clearly better (DESIGN_SCORE_MARGIN): a 3 mm notch beside a 1.5 mm ring
     fits it worse than a 1.5 mm ring does, a dot on a U notch worse than a notch."""
-    rivals = [c for c in evaluated if c is not best and c[0][:2] == best[0][:2]
+    if not _template_scored(best[1].shape):
+        return best
+    rivals = [c for c in evaluated if c is not best and c[0][:2] == best[0][:2] and _template_scored(c[1].shape)
               and _rival(best[2], c[2], mark_px) is not None]
     if not rivals:
         return best
@@ -765,7 +773,8 @@ def _design_doubts(marks: list[FiducialMark], shape: str | None, evaluated: list
         key, other_shape, other = cand[0], cand[1].shape, cand[2]
         if other is marks or key[0] < n_enough:
             continue
-        if _median_score(other) <= _median_score(marks) - DESIGN_SCORE_MARGIN:
+        if _template_scored(shape) and _template_scored(other_shape) and \
+                _median_score(other) <= _median_score(marks) - DESIGN_SCORE_MARGIN:
             continue      # its template fits the marks clearly worse: not their design
         rival = _rival(marks, other, mark_px)
         if rival is not None and rival[1] >= n_enough:
