@@ -448,3 +448,16 @@ def test_refine_notch_apex_and_design_on_drawn_notches(design):
         errs.append(math.hypot(loc.col_px - apex[0], loc.row_px - apex[1]))
     assert np.sqrt(np.mean(np.square(errs))) < 0.04, errs
     assert max(errs) < 0.08
+
+
+def test_patch_symmetry_batch_is_the_same_numbers():
+    """The coarse search scores thousands of candidates at once; the batch gives exactly the
+    one-by-one numbers, at the scan's border and beside NaN (off the scan) too."""
+    from pipeline.stages.fiducials import _patch_symmetries, _patch_symmetry
+    rng = np.random.default_rng(RNG_SEED)
+    ov = rng.normal(100, 20, (300, 340)).astype(np.float32)
+    ov[100:120, 200:220] = np.nan
+    cols, rows = rng.uniform(-5, 345, 500), rng.uniform(-5, 305, 500)
+    for radius in (2.0, 6.7, 12.1):
+        one = np.array([_patch_symmetry(ov, c, r, radius) for c, r in zip(cols, rows)])
+        assert np.array_equal(_patch_symmetries(ov, cols, rows, radius), one)

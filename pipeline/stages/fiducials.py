@@ -1112,7 +1112,7 @@ def _coarse(ov: np.ndarray, camera: Camera, shape: str, mark_mm: float, s_lo: fl
                                           np.full(len(c), variant)]))
         c = _nms(np.vstack(found), radius=0.4 * size_px)   # per orientation
         if _base(shape) in POINT_SYMMETRIC:
-            sym = np.array([_patch_symmetry(ov, v[0], v[1], 0.55 * size_px) for v in c])
+            sym = _patch_symmetries(ov, c[:, 0], c[:, 1], 0.55 * size_px)
             c = c[sym >= MIN_CANDIDATE_SYMMETRY] if len(c) else c
         # The best few where each mark can lie at this scale (the whole pattern inside the scan).
         for k, region in enumerate(_mark_regions(q, s, ov.shape, size_px, NOMINAL_TOLERANCE_MM * s + 3)):
@@ -1184,6 +1184,41 @@ def _mark_regions(q: np.ndarray, s: float, shape: tuple[int, int], size_px: floa
         hi = np.max([v[1] for v in b], axis=0)
         out.append(((lo[0], hi[0]), (lo[1], hi[1])))
     return out
+
+
+def _patch_symmetries(ov: np.ndarray, cols: np.ndarray, rows: np.ndarray, radius: float) -> np.ndarray:
+    """:func:`_patch_symmetry` of many candidates at once (the same numbers, one array pass:
+    the coarse search asks it of thousands of candidates per scan)."""
+    out = np.zeros(len(cols))
+    h = max(2, int(round(radius)))
+    c = np.round(np.asarray(cols, float)).astype(int)
+    r = np.round(np.asarray(rows, float)).astype(int)
+    inside = (r - h - 1 >= 0) & (c - h - 1 >= 0) & (r + h + 1 < ov.shape[0]) & (c + h + 1 < ov.shape[1])
+    if not inside.any():
+        return out
+    off = np.arange(-h - 1, h + 2)
+    for idx in np.array_split(np.nonzero(inside)[0], max(1, int(inside.sum()) // 128)):
+        out[idx] = _symmetry_block(ov, r[idx], c[idx], off, h)
+    return out
+
+
+def _symmetry_block(ov, r, c, off, h) -> np.ndarray:
+    """The symmetry scores of candidates at integer ``(r, c)``, all inside ``ov``."""
+    big = ov[(r[:, None, None] + off[None, :, None]), (c[:, None, None] + off[None, None, :])].astype(np.float64)
+    finite = np.isfinite(big).all(axis=(1, 2))
+    n = 2 * h + 1
+    best = np.full(len(r), -1.0)
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            r0, c0 = 1 + min(dr, 0), 1 + min(dc, 0)
+            p = big[:, r0:r0 + n + abs(dr), c0:c0 + n + abs(dc)]
+            a = p - p.mean(axis=(1, 2), keepdims=True)
+            b = a[:, ::-1, ::-1]
+            den = np.sqrt((a * a).sum(axis=(1, 2)) * (b * b).sum(axis=(1, 2)))
+            with np.errstate(invalid="ignore", divide="ignore"):
+                v = np.where(den > 0, (a * b).sum(axis=(1, 2)) / np.where(den > 0, den, 1.0), -1.0)
+            best = np.maximum(best, v)
+    return np.where(finite & (best > -1.0), best, 0.0)
 
 
 def _patch_symmetry(ov: np.ndarray, col: float, row: float, radius: float) -> float:
