@@ -269,25 +269,12 @@ def _renamed(pm, left: str, right: str):
     in the pair and in its point ids (``s2/003.tif:r04c17``, ``pp:s2/003.tif``), so the
     ids are unique in the block and the tracks join across strips. (Done when a pair is
     loaded, not cached: a pair's entry is the same in a block, in its strips one by one
-    and in a block whose strip folders were renamed.)"""
-    import numpy as np
+    and in a block whose strip folders were renamed.) Each id is renamed by the side
+    that defines it (:func:`pipeline.stages.tiepoints.rename_pair`): a side pair of one
+    file name in two strips (``s1/002.tif``, ``s2/002.tif``) keeps its points apart."""
+    from pipeline.stages.tiepoints import rename_pair
 
-    if (pm.left, pm.right) == (left, right):
-        return pm
-
-    old = {pm.left: left, pm.right: right}
-
-    def new_id(pid: str) -> str:
-        if pid.startswith("pp:"):
-            return "pp:" + old.get(pid[3:], pid[3:])
-        image, sep, cell = pid.rpartition(":")
-        return f"{old.get(image, image)}{sep}{cell}" if sep else pid
-
-    stats = dataclasses.replace(pm.stats, left=left, right=right, principal_point_transfer_px={
-        new_id(k.split(" -> ")[0]) + " -> " + old.get(k.split(" -> ")[-1], k.split(" -> ")[-1]): v
-        for k, v in pm.stats.principal_point_transfer_px.items()})
-    return dataclasses.replace(pm, left=left, right=right, stats=stats,
-                               point_id=np.array([new_id(p) for p in pm.point_id.tolist()], dtype=str))
+    return rename_pair(pm, left, right)
 
 
 def _overlap_unit(path_l: str, path_r: str, io_l, io_r, camera, seed: int):

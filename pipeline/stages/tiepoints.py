@@ -59,6 +59,7 @@ photo's grain); that correlation is not represented.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import threading
@@ -77,7 +78,7 @@ from pipeline.types import InteriorOrientation, Observations, PairTiePointStats,
 
 __all__ = ["TiePointParams", "PairMatches", "MatchError", "match_pair", "merge_pairs", "coarse_overlap",
            "reference_grid", "sampson_distance_px", "epipolar_variance_component", "window_sizes",
-           "epipolar_directions", "relief_variance_component"]
+           "epipolar_directions", "relief_variance_component", "rename_pair"]
 
 
 OVERVIEW_BAND_ROWS = 512
@@ -282,8 +283,16 @@ class _Both:
             return fa.result(), fb.result()
 
 
+def _pair_label(scan_left: Scan, scan_right: Scan) -> str:
+    """``"<left> / <right>"`` for messages; with their folders where the two scans share a
+    file name (the same frame number in two strips of a block)."""
+    if scan_left.name != scan_right.name:
+        return f"{scan_left.name} / {scan_right.name}"
+    return " / ".join(f"{s.path.parent.name}/{s.name}" for s in (scan_left, scan_right))
+
+
 def _match_pair(scan_left, scan_right, io_left, io_right, camera, params, device, seed, debug_dir):
-    pair = f"{scan_left.name} / {scan_right.name}"
+    pair = _pair_label(scan_left, scan_right)
     cv2.setRNGSeed(int(seed))
     use_io = camera is not None and io_left is not None and io_right is not None
     lvl_l, lvl_r = scan_left.level_for(params.overview_max_px), scan_right.level_for(params.overview_max_px)
@@ -349,17 +358,9 @@ def _match_pair(scan_left, scan_right, io_left, io_right, camera, params, device
     sel = np.nonzero(ok)[0]
     sig = np.sqrt(np.linalg.eigvalsh(cov_m[sel])[:, -1]) if sel.size else np.array([np.nan])
     cells, gruber = _distribution(px_left[sel], ctx_l, ctx_r, H, camera if use_io else None)
-    pp_transfer = {}
-    for i in sel:
-        if str(ids[i]).startswith("pp:"):
-            other = scan_right.name if ref_side[i] == 0 else scan_left.name
-            q = px_right[i] if ref_side[i] == 0 else px_left[i]
-            pp_transfer[f"{ids[i]} -> {other}"] = [float(q[0]), float(q[1])]
-    for i in np.nonzero(~ok)[0]:
-        if str(ids[i]).startswith("pp:"):
-            other = scan_right.name if ref_side[i] == 0 else scan_left.name
-            counts.setdefault(f"pp not transferred into {other}", 0)
-            counts[f"pp not transferred into {other}"] += 1
+    pp_transfer, pp_missing = _pp_stats(ids[sel].astype(str), ref_side[sel], px_left[sel], px_right[sel],
+                                        scan_left.name, scan_right.name, use_io)
+    counts.update(pp_missing)
     stats = PairTiePointStats(
         left=scan_left.name, right=scan_right.name,
         n_candidates=int(len(ids)), n_tiepoints=int(sel.size),
@@ -403,7 +404,7 @@ def coarse_overlap(scan_left: Scan, scan_right: Scan, io_left: InteriorOrientati
     MatchError
         When the coarse matching finds no consistent geometry (no overlap).
     """
-    pair = f"{scan_left.name} / {scan_right.name}"
+    pair = _pair_label(scan_left, scan_right)
     cv2.setRNGSeed(int(seed))
     lvl_l, lvl_r = scan_left.level_for(params.sift_max_px), scan_right.level_for(params.sift_max_px)
     ov_l = _format_only(scan_left.overview(lvl_l, band_rows=OVERVIEW_BAND_ROWS), lvl_l, io_left, camera)
@@ -456,6 +457,11 @@ def merge_pairs(images: tuple[str, ...], pairs: list[PairMatches]) -> TiePoints:
     index = {name: i for i, name in enumerate(images)}
     parts = []
     for pm in pairs:
+        if pm.left == pm.right:
+            # Two scans of one file name (the same frame number in two strips): the ids
+            # cannot say which photo defines a point; rename_pair gives them their names.
+            raise ValueError(f"pair {pm.left} / {pm.right}: both scans have one name; give them "
+                             "their names in the block first (rename_pair)")
         for name in (pm.left, pm.right):
             if name not in index:
                 raise ValueError(f"pair {pm.left} / {pm.right}: image {name} is not in the strip")
@@ -483,6 +489,75 @@ def merge_pairs(images: tuple[str, ...], pairs: list[PairMatches]) -> TiePoints:
     obs = Observations(images=tuple(images), point_id=pid[keep], image_index=img[keep].astype(int),
                        px=px[keep].astype(float), cov_px=cov[keep].astype(float))
     return TiePoints(observations=obs, pairs=tuple(pm.stats for pm in pairs), correlation=corr[keep])
+
+
+def rename_pair(pm: PairMatches, left: str, right: str) -> PairMatches:
+    """The pair's matches under other image names (a block's ``STRIP/SCAN``).
+
+    A point id names the photo that defines the point (``"<image>:r<row>c<col>"``,
+    ``"pp:<image>"``), and ``reference`` says which of the two that is, so each id is
+    renamed by its row's side, never by its name: two scans of one file name (the same
+    frame number in two strips, ``s1/002.tif`` and ``s2/002.tif``) keep their points
+    apart. Renamed by name, every point of such a pair took one photo's name and joined
+    that photo's own points of the same cells in the merge: wrong tracks, 78 % of them
+    off by hundreds of pixels on a 2 x 3 block (docs/tiepoints.md). The principal
+    point transfers are rebuilt from the rows for the same reason.
+
+    Parameters
+    ----------
+    pm : PairMatches
+    left, right : str
+        The new names of ``pm.left`` and ``pm.right``.
+
+    Returns
+    -------
+    PairMatches
+    """
+    if (pm.left, pm.right) == (left, right):
+        return pm
+    if left == right:
+        raise ValueError(f"pair {pm.left} / {pm.right}: cannot give both scans one name ({left})")
+    old = (pm.left, pm.right)
+    new = (left, right)
+    ids = np.asarray(pm.point_id, dtype=str)
+    renamed = []
+    for pid, side in zip(ids.tolist(), np.asarray(pm.reference).tolist()):
+        if pid.startswith("pp:") and pid[3:] == old[side]:
+            renamed.append("pp:" + new[side])
+            continue
+        image, sep, cell = pid.rpartition(":")
+        if not sep or image != old[side]:
+            raise ValueError(f"pair {pm.left} / {pm.right}: point {pid} is not a point of the "
+                             f"{'left' if side == 0 else 'right'} scan that defines it")
+        renamed.append(f"{new[side]}:{cell}")
+    ids = np.array(renamed, dtype=str)
+    n_pp = sum(int(v) for k, v in pm.stats.n_rejected.items() if k.startswith("pp not transferred into "))
+    with_pp = n_pp > 0 or bool(np.char.startswith(ids, "pp:").any())
+    transfer, missing = _pp_stats(ids, pm.reference, pm.px_left, pm.px_right, left, right, with_pp)
+    rejected = {k: v for k, v in pm.stats.n_rejected.items() if not k.startswith("pp not transferred into ")}
+    stats = dataclasses.replace(pm.stats, left=left, right=right, n_rejected={**rejected, **missing},
+                                principal_point_transfer_px=transfer)
+    return dataclasses.replace(pm, left=left, right=right, point_id=ids, stats=stats)
+
+
+def _pp_stats(ids: np.ndarray, reference: np.ndarray, px_left: np.ndarray, px_right: np.ndarray,
+              left: str, right: str, with_pp: bool) -> tuple[dict, dict]:
+    """From a pair's accepted rows: where each principal point was transferred
+    (``"pp:<a> -> <b>": [col, row]``) and, when the pair had principal points to
+    transfer (``with_pp``), ``"pp not transferred into <b>": count`` for those that
+    were not. (Of two scans of one name one key holds both.)"""
+    names = (left, right)
+    transfer, missing = {}, {}
+    for side in (0, 1):
+        rows = np.nonzero((np.asarray(reference) == side) & (ids == f"pp:{names[side]}"))[0]
+        other = names[1 - side]
+        if rows.size:
+            q = (px_right if side == 0 else px_left)[rows[0]]
+            transfer[f"pp:{names[side]} -> {other}"] = [float(q[0]), float(q[1])]
+        elif with_pp:
+            key = f"pp not transferred into {other}"
+            missing[key] = missing.get(key, 0) + 1
+    return transfer, missing
 
 
 def reference_grid(scan: Scan, overview: np.ndarray, level: int,
