@@ -16,7 +16,7 @@ import torch
 
 from pipeline.scan import Scan, open_scan
 from pipeline.stages.tiepoints import (MatchError, PairMatches, TiePointParams, match_pair,
-                                       merge_pairs)
+                                       merge_pairs, rename_pair)
 from pipeline.types import InteriorOrientation, PairTiePointStats
 
 from pipeline import synth
@@ -239,6 +239,72 @@ def test_hard_strip(render):
 
 
 # ------------------------------------------------------------------ units
+# ------------------------------------------------------------------ a block's side pair
+@pytest.fixture(scope="module")
+def block_2x3():
+    """The 2 x 3 block of 800 px scans (test_block_small's render, 30 % side lap, the
+    second strip flown back): the side pair s1/002-s2/002 joins two scans of one file
+    name, 002.tif. Its pair and the forward pairs of both its photos, matched with the
+    true interior orientations, as the block names them (``rename_pair``)."""
+    from conftest import render_block_cached
+
+    case = render_block_cached("block-2x3-800", n_strips=2, n_photos=3, n_control=10, n_check=6,
+                               scan_size_px=800)
+    truth = synth.load_truth(case)
+    out = {}
+    for a, b in (("s1/002.tif", "s2/002.tif"), ("s1/001.tif", "s1/002.tif"), ("s2/002.tif", "s2/003.tif")):
+        i, j = truth.images.index(a), truth.images.index(b)
+        pm = match_pair(open_scan(case / "block" / a), open_scan(case / "block" / b),
+                        io_from_truth(truth, i), io_from_truth(truth, j), truth.camera)
+        out[a, b] = pm
+    return truth, out
+
+
+def test_side_pair_of_one_file_name_matched_right_and_kept_apart(block_2x3):
+    """A side pair of two scans of one file name: the matcher's matches lie within their
+    stated errors of the truth, and named for the block each photo keeps its points.
+    (Renamed by name, every point took s2/002's name and joined s2/002's own points of
+    the same cells: 353 of the block's 451 s1/002-s2/002 tracks were hundreds of pixels
+    wrong, the pair's relative orientation sigma0 254.9; docs/tiepoints.md.)"""
+    truth, pairs = block_2x3
+    side = pairs["s1/002.tif", "s2/002.tif"]
+    i, j = truth.images.index("s1/002.tif"), truth.images.index("s2/002.tif")
+    assert (side.left, side.right) == ("002.tif", "002.tif") and len(side) > 300
+    err, cov = errors(truth, i, j, side)
+    assert np.abs(err).max() < 0.5, np.abs(err).max()
+    assert HONEST[0] <= error_over_sigma(err, cov) <= HONEST[1], error_over_sigma(err, cov)
+    with pytest.raises(ValueError, match="both scans have one name"):
+        merge_pairs(tuple(truth.images), [side])
+
+    named = [rename_pair(pm, a, b) for (a, b), pm in pairs.items()]
+    assert named[0].stats.n_rejected.get("pp not transferred into s1/002.tif", 0) + \
+        len([k for k in named[0].stats.principal_point_transfer_px if k.endswith("-> s1/002.tif")]) == 1
+    assert set(np.char.partition(named[0].point_id.astype(str), ":")[:, 0]) == {"s1/002.tif", "s2/002.tif"}
+    obs = merge_pairs(tuple(truth.images), named).observations
+    ids = obs.point_id.astype(str)
+    # Every matched observation of a track against the truth of its defining photo's
+    # pixel (the photo its id names: the track's reference observation).
+    defining = np.array([truth.images.index(p[3:] if p.startswith("pp:") else p.rpartition(":")[0])
+                         for p in ids])
+    is_ref = obs.image_index == defining
+    ref = dict(zip(ids[is_ref], obs.px[is_ref]))
+    assert set(ids) == set(ref)                       # every track holds its defining photo
+    e = np.full((len(ids), 2), np.nan)
+    for src in np.unique(defining):
+        for dst in np.unique(obs.image_index):
+            m = ~is_ref & (defining == src) & (obs.image_index == dst)
+            if m.any():
+                p = np.array([ref[k] for k in ids[m]])
+                e[m] = obs.px[m] - truth.project(dst, truth.pixel_to_ground(src, p))
+    m = ~is_ref & np.isfinite(e).all(axis=1)
+    assert m.sum() > 0.99 * (~is_ref).sum()
+    z = np.linalg.solve(np.linalg.cholesky(obs.cov_px[m]), e[m][..., None])[..., 0]
+    in_s1, in_s2 = (set(ids[obs.image_index == truth.images.index(n)]) for n in ("s1/002.tif", "s2/002.tif"))
+    assert len(in_s1 & in_s2) == len(side)            # the side pair's points, none lost or joined
+    assert np.abs(e[m]).max() < 0.5, np.abs(e[m]).max()
+    assert HONEST[0] <= float(np.sqrt((z ** 2).mean())) <= HONEST[1], float(np.sqrt((z ** 2).mean()))
+
+
 def _epipolar_pair(rng, n, sigma_matched, sigma_extra):
     """Points of a pair of cameras with known F; the matched observation (right)
     carries noise of std sqrt(sigma_matched^2 + sigma_extra^2) per axis."""
