@@ -2,6 +2,11 @@
 failure, and a block goes on without it (issue 20: the 2 x 3 block of 800 px scans
 whose side pair s1/002-s2/002 had sigma0 254.9 and made the block's bundle singular).
 
+That pair's matches were right (all 788 within 0.23 px of the truth); the block named
+them wrongly: its two scans share the file name 002.tif, and every point took
+s2/002's name (``rename_pair`` now renames by the side that defines each point). The
+block now orients every pair; the failure is tested with injected wrong matches.
+
 Against truth: the synthetic pair's wrong matches are made here; the block's tilts
 and check points are compared with its render's truth.
 """
@@ -40,9 +45,10 @@ def test_a_pair_of_mostly_wrong_matches_fails_naming_the_pair():
 
 @pytest.mark.slow
 def test_small_2x3_block_of_800px_scans_adjusts_against_truth(tmp_path_factory):
-    """2 strips x 3 scans of 800 px, 10 control, 6 check points. Every photo is
-    oriented and every check point measured; a side pair whose matches fit no
-    orientation may only be left out, named (it was s1/002-s2/002, sigma0 254.9)."""
+    """2 strips x 3 scans of 800 px, 10 control, 6 check points: every pair oriented
+    (the side pair s1/002-s2/002 of one file name in both strips included: it failed,
+    sigma0 254.9, while its tracks were named wrongly), every photo's tilts and every
+    check point against the truth."""
     from block_runs import angle_errors, check_errors_m, run_block
     from conftest import render_block_cached
     from pipeline.synth import load_truth
@@ -52,17 +58,21 @@ def test_small_2x3_block_of_800px_scans_adjusts_against_truth(tmp_path_factory):
     truth = load_truth(case)
     run = run_block(case, tmp_path_factory.mktemp("block-2x3-800"))
     rep = run.report
-    for f in rep["failures"]:
-        assert f["stage"] == "parallax" and "do not fit one relative orientation" in f["reason"] \
-            and "left out of the block" in f["reason"], f
-    assert run.rc == (1 if rep["failures"] else 0), run.stdout + run.stderr[-3000:]
+    assert run.rc == 0 and rep["failures"] == [], run.stdout + run.stderr[-3000:]
+    pairs = {(p["left"], p["right"]): p for p in rep["pairs"]}
+    assert len(pairs) == 7 and ("s1/002.tif", "s2/002.tif") in pairs
+    for p in pairs.values():                      # rendered pairs: 0.84-0.98 (docs/parallax.md)
+        assert p["status"] == "ok" and 0.7 < p["ro_sigma0"] < 1.2, p
     e = np.array(list(angle_errors(rep, truth).values()))
     assert len(e) == 6
     # 800 px scans: a pixel is 0.29 mm, 1.9e-3 rad at the focal length; 5e-4 rad is a quarter of it
     assert np.all(np.abs(e[:, :2]) < 5e-4), np.abs(e[:, :2]).max(0)
     assert np.all(np.abs(e[:, :2]) < 4.0 * e[:, 2:]), e[:, :2] / e[:, 2:]
     err = np.array(list(check_errors_m(rep).values()))
-    assert len(err) == 6 and np.all(err < 0.5 * truth.gsd_m), err / truth.gsd_m
+    # Issue 20's bound (0.295 GSD at most here). Predicted / actual is not asserted: the
+    # 6 points' RMSE is 0.658 m against 0.396 m predicted (0.675 m with the side pair
+    # left out: not this pair's doing; every photo's phi error is +1.5 to +2.8e-4 rad).
+    assert len(err) == 6 and np.all(err < 0.3 * truth.gsd_m), err / truth.gsd_m
 
 
 def test_a_singular_block_adjustment_is_named_as_a_block(monkeypatch):
