@@ -374,6 +374,12 @@ def test_non_overlapping_scans_raise_naming_both(tmp_path):
         cv2.imwrite(str(tmp_path / name), np.clip(img * 3 - 255, 0, 255).astype(np.uint8))
     with pytest.raises(MatchError, match="u.png / v.png"):
         match_pair(open_scan(tmp_path / "u.png"), open_scan(tmp_path / "v.png"), None, None, None)
+    # two scans of one file name (the same frame number in two strips) are named by folder
+    for strip, name in (("s1", "u.png"), ("s2", "v.png")):
+        (tmp_path / strip).mkdir()
+        (tmp_path / strip / "w.png").hardlink_to(tmp_path / name)
+    with pytest.raises(MatchError, match="s1/w.png / s2/w.png"):
+        match_pair(open_scan(tmp_path / "s1" / "w.png"), open_scan(tmp_path / "s2" / "w.png"), None, None, None)
 
 
 def test_same_result_on_one_and_two_threads(render):
