@@ -277,17 +277,22 @@ def _renamed(pm, left: str, right: str):
 
     old = {pm.left: left, pm.right: right}
 
-    def new_id(pid: str) -> str:
+    def new_id(pid: str, to: dict = old) -> str:
         if pid.startswith("pp:"):
-            return "pp:" + old.get(pid[3:], pid[3:])
+            return "pp:" + to.get(pid[3:], pid[3:])
         image, sep, cell = pid.rpartition(":")
-        return f"{old.get(image, image)}{sep}{cell}" if sep else pid
+        return f"{to.get(image, image)}{sep}{cell}" if sep else pid
 
+    # A point's id names the scan that defines it (``reference``: 0 left, 1 right): by
+    # that side, not by the file name, which two strips' scans may share (s1/002.tif
+    # and s2/002.tif are both 002.tif: renamed by name, the left scan's points took
+    # the right's name, and the pair's tracks were joined wrongly).
+    by_side = ({pm.left: left}, {pm.right: right})
+    ids = [new_id(p, by_side[int(r)]) for p, r in zip(pm.point_id.tolist(), np.asarray(pm.reference).tolist())]
     stats = dataclasses.replace(pm.stats, left=left, right=right, principal_point_transfer_px={
         new_id(k.split(" -> ")[0]) + " -> " + old.get(k.split(" -> ")[-1], k.split(" -> ")[-1]): v
         for k, v in pm.stats.principal_point_transfer_px.items()})
-    return dataclasses.replace(pm, left=left, right=right, stats=stats,
-                               point_id=np.array([new_id(p) for p in pm.point_id.tolist()], dtype=str))
+    return dataclasses.replace(pm, left=left, right=right, stats=stats, point_id=np.array(ids, dtype=str))
 
 
 def _overlap_unit(path_l: str, path_r: str, io_l, io_r, camera, seed: int):
@@ -499,8 +504,19 @@ def _debug_dir(state: RunState, stage: str) -> Path | None:
     return d
 
 
-def _camera_digest(project: Project) -> str:
-    return digest(project.camera.to_dict())
+def _camera_of(project: Project, *names: str):
+    """The camera of images ``names``: the one Camera where they share it (a strip, a
+    block of one camera), else a tuple of one per name (a block whose strip folders
+    hold cameras of their own, :meth:`Project.camera_of`)."""
+    cams = [project.camera_of(n) for n in names] or [project.camera]
+    return cams[0] if all(c is cams[0] for c in cams) else tuple(cams)
+
+
+def _camera_digest(project: Project, *names: str) -> str | list[str]:
+    """The camera part of a unit's key: of the images' own cameras (one digest where
+    they share one, as the key of a strip has always been)."""
+    cam = _camera_of(project, *names)
+    return [digest(c.to_dict()) for c in cam] if isinstance(cam, tuple) else digest(cam.to_dict())
 
 
 @dataclass(frozen=True)
@@ -597,9 +613,9 @@ def _run_fiducials(state: RunState, cache: Cache, force: bool) -> bool:
 
     spec = UnitStage(
         "fiducials",
-        key=lambda name: {"scan": scan_fingerprint(project.scan_path(name)), "camera": _camera_digest(project),
+        key=lambda name: {"scan": scan_fingerprint(project.scan_path(name)), "camera": _camera_digest(project, name),
                           "model": opts.io_model},
-        unit=lambda name: (_fiducials_unit, (str(project.scan_path(name)), project.camera, opts.io_model,
+        unit=lambda name: (_fiducials_unit, (str(project.scan_path(name)), project.camera_of(name), opts.io_model,
                                              _unit_debug_dir(debug_dir, name))),
         store=lambda value: {"io": value["io"], "shape": value["shape"]}, load=load)
     state.keys['fiducials'] = _run_units(state, cache, force, spec, list(project.images))
@@ -632,7 +648,7 @@ def _pair_key(state: RunState, left: str, right: str) -> dict:
     project = state.project
     return {"left": scan_fingerprint(project.scan_path(left)), "right": scan_fingerprint(project.scan_path(right)),
             "io_left": _io_digest(state.ios[left]), "io_right": _io_digest(state.ios[right]),
-            "camera": _camera_digest(project)}
+            "camera": _camera_digest(project, left, right)}
 
 
 def _run_tiepoints(state: RunState, cache: Cache, force: bool) -> bool:
@@ -645,7 +661,7 @@ def _run_tiepoints(state: RunState, cache: Cache, force: bool) -> bool:
         "tiepoints",
         key=lambda p: {**_pair_key(state, *p), "device": opts.device, "seed": opts.seed},
         unit=lambda p: (_tiepoints_unit, (str(project.scan_path(p[0])), str(project.scan_path(p[1])),
-                                          state.ios[p[0]], state.ios[p[1]], project.camera, opts.device,
+                                          state.ios[p[0]], state.ios[p[1]], _camera_of(project, *p), opts.device,
                                           opts.seed, _unit_debug_dir(debug_dir, *p))),
         store=lambda value: value["matches"],
         load=lambda p, matches: state.pair_matches.__setitem__(p, _renamed(matches, *p)))
@@ -717,7 +733,7 @@ def _overlap_stage(state: RunState, found: dict) -> UnitStage:
     return UnitStage(
         "overlap", key=lambda p: {**_pair_key(state, *p), "seed": opts.seed},
         unit=lambda p: (_overlap_unit, (str(project.scan_path(p[0])), str(project.scan_path(p[1])),
-                                        state.ios[p[0]], state.ios[p[1]], project.camera, opts.seed)),
+                                        state.ios[p[0]], state.ios[p[1]], _camera_of(project, *p), opts.seed)),
         store=lambda value: {"fraction": value["fraction"], "n_matches": value["n_matches"]},
         load=found.__setitem__, debug=False)
 
@@ -884,7 +900,7 @@ def _run_parallax(state: RunState, cache: Cache, force: bool) -> bool:
     index = {n: i for i, n in enumerate(seg)}
     value = _run_global(state, cache, force, UnitStage(
         "parallax", key=lambda _: {"upstream": upstream},
-        unit=lambda _: (_parallax_unit, (state.observations, [state.ios[n] for n in seg], project.camera,
+        unit=lambda _: (_parallax_unit, (state.observations, [state.ios[n] for n in seg], _camera_of(project, *seg),
                                          list(project.control), _debug_dir(state, "parallax"),
                                          [(index[a], index[b]) for a, b in pairs] if project.is_block else None))))
     if value is None:
@@ -935,7 +951,7 @@ def _tilt_unit(coords, photos, camera, pairs, debug_dir: Path | None):
 def _run_tilt(state: RunState, cache: Cache, force: bool) -> bool:
     state.vertical = _run_global(state, cache, force, UnitStage(
         "tilt", key=lambda _: {"upstream": state.keys['parallax']},
-        unit=lambda _: (_tilt_unit, (state.coords, state.strip.photos, state.project.camera,
+        unit=lambda _: (_tilt_unit, (state.coords, state.strip.photos, _camera_of(state.project, *state.segment),
                                      _forward_pairs(state), _debug_dir(state, "tilt")))))
     return state.vertical is not None
 

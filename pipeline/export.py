@@ -86,10 +86,13 @@ class FrameSpec:
         return np.column_stack([(px[:, 0] - c0) * self.pixel_mm, (r0 - px[:, 1]) * self.pixel_mm])
 
 
-def frame_spec(camera: Camera, ios: list[InteriorOrientation], pixel_um: float | None = None,
+def frame_spec(camera: Camera | list[Camera], ios: list[InteriorOrientation], pixel_um: float | None = None,
                undistort: bool = False) -> FrameSpec:
     """The frame of ``camera``'s format at ``pixel_um`` (default: the median pixel
-    size of the scans, so the frames keep their resolution)."""
+    size of the scans, so the frames keep their resolution). ``camera`` may be a
+    list (a block whose strips have cameras of their own): the frame holds the
+    largest format, and distortion is removed where any camera has a table."""
+    cams = [camera] if isinstance(camera, Camera) else list(camera)
     if pixel_um is None:
         sizes = [float(np.mean(io.pixel_size_um)) for io in ios]
         if not sizes:
@@ -98,8 +101,10 @@ def frame_spec(camera: Camera, ios: list[InteriorOrientation], pixel_um: float |
     if not (pixel_um > 0 and math.isfinite(pixel_um)):
         raise ValueError(f"frame pixel size must be positive, got {pixel_um}")
     p = pixel_um * 1e-3
-    cols, rows = (int(math.ceil(float(s) / p)) for s in camera.format_mm)
-    return FrameSpec(pixel_mm=p, cols=cols, rows=rows, undistort=bool(undistort and camera.has_distortion))
+    fmt = np.max([np.asarray(c.format_mm, float) for c in cams], axis=0)
+    cols, rows = (int(math.ceil(float(s) / p)) for s in fmt)
+    return FrameSpec(pixel_mm=p, cols=cols, rows=rows,
+                     undistort=bool(undistort and any(c.has_distortion for c in cams)))
 
 
 def frame_to_scan_px(frame_px: np.ndarray, io: InteriorOrientation, camera: Camera,
@@ -234,13 +239,13 @@ def write_frames(state, spec: FrameSpec, out_dir: Path) -> dict:
                          "source_fingerprint": scan_fingerprint(src), "sample_type": str(np.dtype(scan.dtype)),
                          "interior_orientation": {"model": io.model, "rms_um": float(io.rms_um),
                                                   "pixel_to_mm": np.asarray(io.pixel_to_mm).tolist()},
-                         "camera": ideal_camera(project.camera, spec)})
+                         "camera": ideal_camera(project.camera_of(name), spec)})
         frames[name] = path.name
         # a rerun with the same scan, orientation and frame keeps the frame written before
         if path.is_file() and side_path.is_file() and json.loads(side_path.read_text()) == side:
             reused += 1
             continue
-        resample_frame(scan, io, project.camera, spec, path)
+        resample_frame(scan, io, project.camera_of(name), spec, path)
         atomic_write_json(side_path, side)
         log.info("export frames: %s -> %s (%d x %d px of %.2f um)", name, path.name, spec.cols, spec.rows,
                  spec.pixel_mm * 1e3)
@@ -279,7 +284,9 @@ def colmap_model(state, spec: FrameSpec, max_error_px: float = 4.0) -> dict:
     if strip is None or coords is None:
         raise ValueError("no oriented strip (the parallax stage did not run)")
     images = list(coords.images)
-    f_px = float(state.project.camera.focal_mm / spec.pixel_mm)
+    # each image's camera (a block's strips may have their own): its focal length in frame pixels
+    cams, camera_id = _colmap_cameras(state.project, images)
+    f_img = np.array([float(cams[camera_id[k]].focal_mm / spec.pixel_mm) for k in range(len(images))])
     cx, cy = spec.centre_px + 0.5                 # COLMAP counts from the pixel's corner
     poses = []
     for k, photo in enumerate(strip.photos):
@@ -296,28 +303,46 @@ def colmap_model(state, spec: FrameSpec, max_error_px: float = 4.0) -> dict:
     for k, (R, t) in enumerate(poses):
         m = img == k
         q = XYZ[pj[m]] @ R.T + t
+        f_px = f_img[k]
         proj = np.column_stack([f_px * q[:, 0] / q[:, 2] + cx, f_px * q[:, 1] / q[:, 2] + cy])
         err[m] = np.where(q[:, 2] > 0, np.hypot(*(proj - px[m]).T), np.inf)
     keep = err <= max_error_px
     n_obs = np.bincount(pj[keep], minlength=len(XYZ))
     keep &= n_obs[pj] >= 2
-    return {"images": images, "poses": poses, "f_px": f_px, "c_px": (cx, cy), "XYZ": XYZ,
+    return {"images": images, "poses": poses, "f_px": float(cams[0].focal_mm / spec.pixel_mm), "c_px": (cx, cy),
+            "camera_f_px": [float(c.focal_mm / spec.pixel_mm) for c in cams], "camera_id": camera_id,
+            "camera_names": [c.name for c in cams], "XYZ": XYZ,
             "point_id": np.asarray(strip.point_id).astype(str), "obs_image": img[keep], "obs_point": pj[keep],
             "obs_px": px[keep], "obs_error": err[keep], "n_dropped": int((~keep).sum()),
             "levelling": strip.levelling}
 
 
+def _colmap_cameras(project, images: list[str]) -> tuple[list[Camera], list[int]]:
+    """The distinct cameras of ``images`` (in order of first use) and each image's
+    index among them (one camera for a strip)."""
+    cams: list[Camera] = []
+    ids = []
+    for name in images:
+        cam = project.camera_of(name)
+        if not any(c is cam for c in cams):
+            cams.append(cam)
+        ids.append(next(k for k, c in enumerate(cams) if c is cam))
+    return cams or [project.camera], ids
+
+
 def write_colmap(state, spec: FrameSpec, out_dir: Path, frames: dict | None = None) -> dict:
     """``cameras.txt``, ``images.txt`` and ``points3D.txt`` of the strip (COLMAP's text
-    model), one camera shared by all frames (PINHOLE: the frames are ideal)."""
+    model), one camera shared by all frames (PINHOLE: the frames are ideal); a block
+    whose strips have cameras of their own gets one camera each, in order of first
+    use, and each image names its own."""
     m = colmap_model(state, spec)
     out_dir.mkdir(parents=True, exist_ok=True)
     frames = frames or {}
     atomic_write_text(out_dir / "cameras.txt",
                       "# Camera list with one line of data per camera:\n"
-                      "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n# Number of cameras: 1\n"
-                      f"1 PINHOLE {spec.cols} {spec.rows} {_r(m['f_px'])} {_r(m['f_px'])} "
-                      f"{_r(m['c_px'][0])} {_r(m['c_px'][1])}\n")
+                      f"#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n# Number of cameras: {len(m['camera_f_px'])}\n"
+                      + "".join(f"{j + 1} PINHOLE {spec.cols} {spec.rows} {_r(f)} {_r(f)} "
+                                f"{_r(m['c_px'][0])} {_r(m['c_px'][1])}\n" for j, f in enumerate(m["camera_f_px"])))
     # each measurement's index among its image's POINTS2D, for the tracks
     point2d_idx = np.zeros(len(m["obs_image"]), int)
     lines = ["# Image list with two lines of data per image:",
@@ -330,7 +355,7 @@ def write_colmap(state, spec: FrameSpec, out_dir: Path, frames: dict | None = No
         sel = np.flatnonzero(m["obs_image"] == k)
         point2d_idx[sel] = np.arange(len(sel))
         lines.append(" ".join([str(k + 1)] + [_r(v) for v in (*q, *t)]
-                              + ["1", frames.get(name, f"{frame_stem(name)}.tif")]))
+                              + [str(m["camera_id"][k] + 1), frames.get(name, f"{frame_stem(name)}.tif")]))
         lines.append(" ".join(f"{_r(m['obs_px'][i, 0])} {_r(m['obs_px'][i, 1])} {m['obs_point'][i] + 1}"
                               for i in sel))
     atomic_write_text(out_dir / "images.txt", "\n".join(lines) + "\n")
@@ -382,11 +407,12 @@ def footprints(state) -> dict[str, np.ndarray]:
     if coords is None:
         return {}
     ground = {p: xy for p, xy in zip(np.asarray(adj.point_id).astype(str), np.asarray(adj.XY_m, float))}
-    half = 0.5 * np.asarray(state.project.camera.format_mm, float)
-    corners = np.array([[-1, 1], [1, 1], [1, -1], [-1, -1]]) * half - state.project.camera.principal_point_mm
     out = {}
     ids = np.asarray(coords.point_id).astype(str)
     for k, name in enumerate(coords.images):
+        cam = state.project.camera_of(name)       # a block's strips may have cameras of their own
+        half = 0.5 * np.asarray(cam.format_mm, float)
+        corners = np.array([[-1, 1], [1, 1], [1, -1], [-1, -1]]) * half - cam.principal_point_mm
         rows = [i for i in np.flatnonzero(np.asarray(coords.image_index) == k) if ids[i] in ground]
         if len(rows) < 8:
             continue
@@ -545,7 +571,7 @@ def run_exports(state) -> None:
             if kind in ("frames", "colmap") and spec is None:
                 # COLMAP's camera models cannot hold a certificate's distortion table:
                 # with a COLMAP export the frames are made free of distortion.
-                spec = frame_spec(project.camera, [state.ios[n] for n in _frame_images(state)],
+                spec = frame_spec([c for c, _ in project.cameras()], [state.ios[n] for n in _frame_images(state)],
                                   opts.frame_pixel_um, undistort=opts.frame_undistort or "colmap" in kinds)
             if kind == "frames":
                 state.exports[kind] = write_frames(state, spec, root / "frames")

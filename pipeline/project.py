@@ -148,6 +148,25 @@ class Project:
     warnings: list[str] = field(default_factory=list)
     strips: tuple[tuple[str, ...], ...] = ()   # a block: the images of each strip (``STRIP/SCAN``)
     flying_height_m: float | None = None       # camera.json's optional ``flying_height_m``
+    strip_cameras: dict[str, Camera] = field(default_factory=dict)  # a block: strip folder -> its own camera
+
+    def camera_of(self, name: str) -> Camera:
+        """The camera of image ``name``: its strip folder's own ``camera.json`` where
+        the folder holds one, else the project's (the block's top-level one)."""
+        if self.strip_cameras:
+            own = self.strip_cameras.get(name.split("/", 1)[0])
+            if own is not None:
+                return own
+        return self.camera
+
+    def cameras(self) -> list[tuple[Camera, tuple[str, ...]]]:
+        """Each camera of the project with the images it applies to, in image order
+        (one entry for a strip or a one-camera block)."""
+        out: dict[int, tuple[Camera, list[str]]] = {}
+        for name in self.images:
+            cam = self.camera_of(name)
+            out.setdefault(id(cam), (cam, []))[1].append(name)
+        return [(cam, tuple(names)) for cam, names in out.values()] or [(self.camera, ())]
 
     @property
     def is_block(self) -> bool:
@@ -449,35 +468,41 @@ def load_block(block_dir: str | Path, min_scans: int = 2) -> Project:
     """Read and validate a block (the contract's "Input: a block of several strips").
 
     The strips are the sub-folders with scans, in natural sort order; the images
-    are named ``STRIP/SCAN``. ``camera.json`` is the block's (a strip folder may
-    hold its own, which must be the same camera: one certificate per block is
-    what the stages handle); ``control.csv`` and ``measurements.csv`` (``image`` =
-    ``STRIP/SCAN``) are the block's.
+    are named ``STRIP/SCAN``. ``camera.json`` at the top is the block's camera; a
+    strip folder may hold its own, which then applies to that strip's scans (a
+    strip flown with another camera, or another certificate of the same type;
+    ``Project.strip_cameras``, ``Project.camera_of``). Without a top-level file the
+    first strip folder's camera.json that can be read is the block's (a warning
+    names the strips that take it). A strip folder's camera.json that cannot be
+    read is a problem of that strip, which is left out of the block (the message
+    names the file and what is wrong). ``control.csv`` and ``measurements.csv``
+    (``image`` = ``STRIP/SCAN``) are the block's.
 
     Raises
     ------
     ProjectError
-        No such folder, no camera, fewer than two strips, different cameras.
+        No such folder, no camera at all, an unreadable top-level camera.json,
+        fewer than two strips left.
     """
     block_dir = Path(block_dir)
     if not block_dir.is_dir():
         raise ProjectError(f"{block_dir}: no such folder")
     folders = strip_folders(block_dir)
     top = block_dir / "camera.json"
-    own = [f / "camera.json" for f in folders if (f / "camera.json").is_file()]
-    if not top.is_file() and not own:
+    if not top.is_file() and not any((f / "camera.json").is_file() for f in folders):
         raise ProjectError(f"{block_dir}: no camera.json (at the top of the block or in a strip folder)")
-    try:
-        first = top if top.is_file() else own[0]
-        camera, height_m = _read_camera(first)
-        others = [(p, load_camera(p)) for p in own if p != first]
-    except CameraError as exc:
-        raise ProjectError(str(exc)) from None
-    for path, cam in others:
-        if cam.to_dict() != camera.to_dict():
-            raise ProjectError(f"{path}: a camera other than the block's; a block is adjusted with "
-                               "one certificate (process that strip on its own)")
-    strips, problems = [], []
+    camera = height_m = None
+    if top.is_file():
+        try:
+            camera, height_m = _read_camera(top)
+        except CameraError as exc:
+            raise ProjectError(str(exc)) from None
+    else:   # no top-level file: the first strip folder's that can be read is the block's camera
+        for f in folders:
+            camera, height_m, why = _strip_camera(f, None)
+            if camera is not None:
+                break
+    strips, problems, own_cameras, borrowed = [], [], {}, []
     for f in folders:
         names, more = list_scans(f)
         problems += [Problem(p.stage, f"{f.name}/{p.item}", p.reason) for p in more]
@@ -485,15 +510,48 @@ def load_block(block_dir: str | Path, min_scans: int = 2) -> Project:
             problems.append(Problem("input", f.name, f"{len(names)} scan(s): a strip needs at least {min_scans}; "
                                                      "left out of the block"))
             continue
+        own, own_height_m, why = _strip_camera(f, camera)
+        if why:
+            problems.append(Problem("input", f.name, f"{why}; the strip is left out of the block"))
+            continue
+        if own is not None:
+            own_cameras[f.name] = own
+        elif not top.is_file():
+            borrowed.append(f.name)
+        names = [n for n in names if own is None or own.mark_template is None
+                 or (f / n).resolve() != Path(own.mark_template).resolve()]
         strips.append(tuple(f"{f.name}/{n}" for n in names))
     if len(strips) < 2:
+        left_out = "; ".join(f"{q.item}: {q.reason}" for q in problems if q.item in {f.name for f in folders})
         raise ProjectError(f"{block_dir}: {len(strips)} strip folder(s) with scans; a block needs at "
-                           "least two (without --block a folder of strip folders is a batch of strips)")
+                           "least two (without --block a folder of strip folders is a batch of strips)"
+                           + (f"; left out: {left_out}" if left_out else ""))
     images = tuple(n for s in strips for n in s)
+    # a strip's file that holds the block's camera is the block's camera, not one of its own
+    own_cameras = {k: c for k, c in own_cameras.items() if c is not camera and c.to_dict() != camera.to_dict()}
     project = Project(block_dir, camera, images, problems=problems, strips=tuple(strips),
-                      flying_height_m=height_m)
+                      flying_height_m=height_m, strip_cameras=own_cameras)
+    if borrowed:
+        project.warnings.append(f"no camera.json at the top of the block: strip(s) {', '.join(borrowed)} "
+                                f"without their own take the block's camera {camera.name!r} (the first strip "
+                                "folder's camera.json)")
     _read_points(project, images)
     return project
+
+
+def _strip_camera(folder: Path, block_camera: Camera | None) -> tuple[Camera | None, float | None, str]:
+    """A strip folder's own camera (None: it has none, the block's applies), its file's
+    ``flying_height_m``, and why the strip has no usable camera ('' when it has
+    one): its camera.json cannot be read (the message names the file and what is
+    wrong), or there is neither that file nor a top-level one."""
+    path = folder / "camera.json"
+    if not path.is_file():
+        return None, None, "" if block_camera is not None else (
+            f"{path}: no camera.json in the strip folder nor at the top of the block")
+    try:
+        return (*_read_camera(path), "")
+    except CameraError as exc:
+        return None, None, str(exc)
 
 
 # ------------------------------------------------------------------ atomic writes

@@ -54,8 +54,22 @@ def sigma_px_of(cov_px: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------ report.json
-def _image_entry(state, name: str) -> dict:
+def _camera_index(project) -> dict:
+    """Image name -> the index of its camera in report.json's ``cameras``."""
+    return {n: k for k, (_, names) in enumerate(project.cameras()) for n in names} if project else {}
+
+
+def _camera_entries(project) -> list[dict]:
+    """Every camera of the run with the images it applies to (a block whose strip
+    folders hold cameras of their own has several; a strip one)."""
+    return [{**cam.to_dict(), "images": list(names)} for cam, names in project.cameras()]
+
+
+def _image_entry(state, name: str, camera_index: dict | None = None) -> dict:
     entry: dict[str, Any] = {"name": name}
+    if state.project is not None:        # each image's camera, named (and its index in "cameras")
+        entry["camera"] = state.project.camera_of(name).name
+        entry["camera_index"] = (camera_index or {}).get(name, 0)
     io_ = state.ios.get(name)
     failed = [p for p in state.failures if p.item == name]
     # status: the verdict on the interior orientation (CONTRACT.md): ok / unverified / failed
@@ -294,6 +308,7 @@ def build_report(state) -> dict:
     project = state.project
     opts = state.options
     images = list(project.images) if project else []
+    cam_index = _camera_index(project)
     rep: dict[str, Any] = {
         "radtri_version": __version__,
         "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
@@ -306,7 +321,8 @@ def build_report(state) -> dict:
                     "only": opts.only, "from": opts.from_stage, "method": opts.method,
                     "polynomial": opts.polynomial, "io_model": opts.io_model, "seed": opts.seed},
         "camera": (dict(project.camera.to_dict()) if project else None),
-        "images": [_image_entry(state, n) for n in images],
+        "cameras": _camera_entries(project) if project else [],
+        "images": [_image_entry(state, n, cam_index) for n in images],
         "pairs": _pair_entries(state) if project else [],
         "strip": _strip_entry(state),
         "adjustment": _adjustment_entry(state),
@@ -616,6 +632,24 @@ def _marks(im: dict) -> list[dict]:
                     for k, v in (im.get("fiducials_missing") or {}).items()]
 
 
+def _camera_rows(rep: dict) -> list[dict]:
+    """The cameras of a run with several (a block whose strips have their own): name,
+    focal length, principal point and the images each applies to; empty for one."""
+    cams = rep.get("cameras") or []
+    if len(cams) < 2:
+        return []
+    rows = []
+    for k, c in enumerate(cams):
+        ims = c.get("images") or []
+        strips = sorted({n.split("/", 1)[0] for n in ims if "/" in n})
+        rows.append({"index": k, "name": c.get("name"), "focal_mm": _num(c.get("focal_length_mm")),
+                     "pp_mm": " / ".join(_num(v, "{:.4f}") for v in c.get("principal_point_mm") or []),
+                     "distortion": "yes" if c.get("radial_distortion") else "no",
+                     "layout": _layout_line(c) or "", "n_images": len(ims),
+                     "strips": ", ".join(strips) if strips else ", ".join(ims)})
+    return rows
+
+
 def _image_rows(rep: dict) -> list[dict]:
     rows = []
     for im in rep.get("images", []):
@@ -625,7 +659,7 @@ def _image_rows(rep: dict) -> list[dict]:
         if im.get("triangulated") is False:
             warnings.append("not in the triangulated part of the strip")
         rows.append({
-            "name": im.get("name"), "status": im.get("status"),
+            "name": im.get("name"), "status": im.get("status"), "camera": im.get("camera"),
             "verdict": VERDICT_CLASS.get(im.get("status"), "unverified"),
             "model": it.get("model"), "rms_um": _num(it.get("rms_um"), "{:.2f}"),
             "n_marks": it.get("n_marks_used"), "redundancy": it.get("redundancy"),
@@ -772,6 +806,7 @@ def render_html(rep: dict, out_dir: Path, strip_plot: np.ndarray | None, max_poi
     ctx = {
         "title": f"radtri report: {Path(rep.get('scans_dir', '')).name}",
         "scans_dir": rep.get("scans_dir"), "camera_name": cam.get("name"),
+        "cameras": _camera_rows(rep),
         "camera_layout": _layout_line(cam),
         "focal_mm": _num(cam.get("focal_length_mm")), "version": rep.get("radtri_version"),
         "created": rep.get("created_utc"), "status": rep.get("status"),

@@ -179,7 +179,11 @@ class PhotoCoordinates:
     relative orientation (stage 3) and of the tilt correction (stage 4). Rows are
     those of the :class:`Observations` they came from, in the same order. ``xy_mm``
     is reduced to the principal point and free of the certificate's radial
-    distortion; ``cov_mm2`` is its 2 x 2 covariance.
+    distortion (each image's own camera's); ``cov_mm2`` is its 2 x 2 covariance.
+    ``focal_mm`` is the first image's focal length; ``image_focal_mm`` holds every
+    image's where the images were taken with different cameras (a block whose
+    strips have cameras of their own), else it is None and ``focal_mm`` is every
+    image's: use :meth:`focal_of` and :meth:`row_focal_mm`.
     """
 
     images: tuple[str, ...]
@@ -191,16 +195,28 @@ class PhotoCoordinates:
     focal_mm: float
     format_mm: np.ndarray            # (2,) the photo format, for drawing and standard positions
     ios: tuple[InteriorOrientation, ...]  # per image, in strip order
+    image_focal_mm: np.ndarray | None = None   # (n_images,) where the images' focal lengths differ
 
     def __len__(self) -> int:
         return len(self.point_id)
+
+    def focal_of(self, index: int) -> float:
+        """The focal length (mm) of image ``index``."""
+        return self.focal_mm if self.image_focal_mm is None else float(self.image_focal_mm[index])
+
+    def row_focal_mm(self, rows=None) -> np.ndarray:
+        """The focal length (mm) of the image of each row (``rows``: indices or a mask; all)."""
+        idx = self.image_index if rows is None else self.image_index[rows]
+        if self.image_focal_mm is None:
+            return np.full(len(idx), float(self.focal_mm))
+        return np.asarray(self.image_focal_mm, float)[idx]
 
     def in_image(self, index: int) -> "PhotoCoordinates":
         """The rows observed in image ``index``."""
         m = self.image_index == index
         return PhotoCoordinates(self.images, self.point_id[m], self.image_index[m],
                                 self.xy_mm[m], self.cov_mm2[m], self.px[m], self.focal_mm,
-                                self.format_mm, self.ios)
+                                self.format_mm, self.ios, self.image_focal_mm)
 
 
 # ---------------------------------------------------------------- stage 3

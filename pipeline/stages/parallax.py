@@ -277,7 +277,7 @@ def relative_orientation(coords: PhotoCoordinates, left: int, right: int, *,
         With fewer than 12 common points, when the adjustment does not converge, or
         when its sigma0 exceeds :data:`RO_MAX_SIGMA0` (the tie points fit no orientation).
     """
-    f = coords.focal_mm
+    f = coords.focal_of(left)
     names = coords.images
     ids, il, ir = _pair_rows(coords, left, right)
     if len(ids) < 12:
@@ -285,6 +285,12 @@ def relative_orientation(coords: PhotoCoordinates, left: int, right: int, *,
                          f"{len(ids)} points (at least 12 are needed)")
     xl, xr = coords.xy_mm[il], coords.xy_mm[ir]
     cl, cr = coords.cov_mm2[il], coords.cov_mm2[ir]
+    if coords.focal_of(right) != f:
+        # photos of two cameras: the right photo's points scaled to the left's focal length
+        # are the same rays (x'', y'', -f'') ~ (x'' f / f'', y'' f / f'', -f), so the
+        # orientation is solved at one focal length (its y-parallaxes are the left's)
+        k = f / coords.focal_of(right)
+        xr, cr = k * xr, k * k * cr
     det = np.minimum(np.linalg.det(cl), np.linalg.det(cr))
     if np.any(~(det > 0)):
         i = int(np.flatnonzero(~(det > 0))[0])
@@ -453,7 +459,7 @@ def _intersect(centers: np.ndarray, dirs: np.ndarray, groups: np.ndarray, n_grou
 
 
 def _rays(coords: PhotoCoordinates, rows: np.ndarray, R: np.ndarray) -> np.ndarray:
-    v = np.column_stack([coords.xy_mm[rows], np.full(len(rows), -coords.focal_mm)])
+    v = np.column_stack([coords.xy_mm[rows], -coords.row_focal_mm(rows)])
     return v @ R.T
 
 
@@ -909,7 +915,7 @@ def _bundle_problem(coords, use, pid, XYZ, fixed, control_sigma_m, own_sigma=Non
         X0[idx[p]] = xyz
     return {"rows": rows, "pt": np.array([idx[p] for p in coords.point_id[rows]], dtype=int),
             "cam": coords.image_index[rows], "obs": coords.xy_mm[rows],
-            "Wt": np.linalg.inv(coords.cov_mm2[rows]), "f": coords.focal_mm, "pid": pid,
+            "Wt": np.linalg.inv(coords.cov_mm2[rows]), "f": coords.row_focal_mm(rows), "pid": pid,
             "X": X, "X0": X0, "is_fixed": is_fixed, "has_prior": has_prior,
             "w_prior": _prior_weights(pid, has_prior, control_sigma_m, own_sigma or {})}
 
@@ -928,7 +934,7 @@ def _bundle_residuals(bp, ang, C, X):
     R = np.array([rotation_matrix(*a) for a in ang])
     d = X[bp["pt"]] - C[bp["cam"]]
     q = np.einsum("nji,nj->ni", R[bp["cam"]], d)          # R^T d
-    pred = -bp["f"] * q[:, :2] / q[:, 2:3]
+    pred = -bp["f"][:, None] * q[:, :2] / q[:, 2:3]
     return R, d, q, bp["obs"] - pred
 
 
@@ -941,7 +947,7 @@ def _bundle_design(bp, ang, C, X):
     Jq = np.zeros((len(q), 2, 3))                   # d pred / d q
     Jq[:, 0, 0] = -f / qz
     Jq[:, 1, 1] = -f / qz
-    Jq[:, :, 2] = f * q[:, :2] / qz[:, None] ** 2
+    Jq[:, :, 2] = f[:, None] * q[:, :2] / qz[:, None] ** 2
     Jp = Jq @ np.swapaxes(R[cam], 1, 2)             # d pred / d X
     Jc = np.empty((len(q), 2, 6))
     for j in range(3):

@@ -217,7 +217,10 @@ def match_pair(scan_left: Scan, scan_right: Scan, io_left: InteriorOrientation |
         Pixel to photo-mm of each scan. With ``camera`` they restrict reference
         points to the photo format (away from fiducial marks) and give the
         principal points to transfer; without them the work is in pixels only.
-    camera : Camera or None
+    camera : Camera, (Camera, Camera) or None
+        The certificate; a pair ``(left's, right's)`` where the scans were taken
+        with different cameras (a side-lap pair of a block whose strips have
+        cameras of their own).
     params : TiePointParams
     device : str
         Torch device of the least-squares matching (``"cpu"``, ``"cuda"``).
@@ -282,10 +285,17 @@ class _Both:
             return fa.result(), fb.result()
 
 
+def _pair_cameras(camera) -> tuple:
+    """``(left camera, right camera)`` of :func:`match_pair`'s ``camera`` argument."""
+    return tuple(camera) if isinstance(camera, (tuple, list)) else (camera, camera)
+
+
 def _match_pair(scan_left, scan_right, io_left, io_right, camera, params, device, seed, debug_dir):
     pair = f"{scan_left.name} / {scan_right.name}"
     cv2.setRNGSeed(int(seed))
-    use_io = camera is not None and io_left is not None and io_right is not None
+    cam_l, cam_r = _pair_cameras(camera)
+    camera = cam_l if cam_l is cam_r else camera
+    use_io = cam_l is not None and cam_r is not None and io_left is not None and io_right is not None
     lvl_l, lvl_r = scan_left.level_for(params.overview_max_px), scan_right.level_for(params.overview_max_px)
     both = _Both(params.threads)
     # Bands of OVERVIEW_BAND_ROWS: the two overviews are built at once, each holding one
@@ -299,16 +309,16 @@ def _match_pair(scan_left, scan_right, io_left, io_right, camera, params, device
     bwd = _Predictor(pr, pl, np.linalg.inv(H))
 
     (ids_l, ref_l), (ids_r, ref_r) = both(
-        lambda: reference_grid(scan_left, ov_l, lvl_l, io_left if use_io else None, camera, params),
-        lambda: reference_grid(scan_right, ov_r, lvl_r, io_right if use_io else None, camera, params))
+        lambda: reference_grid(scan_left, ov_l, lvl_l, io_left if use_io else None, cam_l, params),
+        lambda: reference_grid(scan_right, ov_r, lvl_r, io_right if use_io else None, cam_r, params))
     if use_io:
         ids_l = np.append(ids_l, f"pp:{scan_left.name}")
-        ref_l = np.vstack([ref_l, io_left.mm_to_px(camera.principal_point_mm[None])])
+        ref_l = np.vstack([ref_l, io_left.mm_to_px(cam_l.principal_point_mm[None])])
         ids_r = np.append(ids_r, f"pp:{scan_right.name}")
-        ref_r = np.vstack([ref_r, io_right.mm_to_px(camera.principal_point_mm[None])])
+        ref_r = np.vstack([ref_r, io_right.mm_to_px(cam_r.principal_point_mm[None])])
 
-    ctx_l = _Side(scan_left, ov_l, lvl_l, io_left if use_io else None, camera)
-    ctx_r = _Side(scan_right, ov_r, lvl_r, io_right if use_io else None, camera)
+    ctx_l = _Side(scan_left, ov_l, lvl_l, io_left if use_io else None, cam_l)
+    ctx_r = _Side(scan_right, ov_r, lvl_r, io_right if use_io else None, cam_r)
     a, b = both(lambda: _match_direction(ctx_l, ctx_r, ids_l, ref_l, fwd, params, device),
                 lambda: _match_direction(ctx_r, ctx_l, ids_r, ref_r, bwd, params, device))
 
@@ -388,9 +398,10 @@ def coarse_overlap(scan_left: Scan, scan_right: Scan, io_left: InteriorOrientati
     The coarse step of :func:`match_pair` (SIFT on the overviews, MAGSAC, a
     homography over the inliers), then the footprint of each scan in the other.
     Cheap (SIFT once, on overviews of ``params.sift_max_px``): the pair list of a
-    block is found with it. With the interior orientations and the camera, only
-    the photo format is matched: every scan shows the same frame, marks and data
-    strip at the same place, which would otherwise match as an overlap.
+    block is found with it. With the interior orientations and the camera (or a
+    pair ``(left's, right's)``, see :func:`match_pair`), only the photo format is
+    matched: every scan shows the same frame, marks and data strip at the same
+    place, which would otherwise match as an overlap.
 
     Returns
     -------
@@ -405,9 +416,10 @@ def coarse_overlap(scan_left: Scan, scan_right: Scan, io_left: InteriorOrientati
     """
     pair = f"{scan_left.name} / {scan_right.name}"
     cv2.setRNGSeed(int(seed))
+    cam_l, cam_r = _pair_cameras(camera)
     lvl_l, lvl_r = scan_left.level_for(params.sift_max_px), scan_right.level_for(params.sift_max_px)
-    ov_l = _format_only(scan_left.overview(lvl_l, band_rows=OVERVIEW_BAND_ROWS), lvl_l, io_left, camera)
-    ov_r = _format_only(scan_right.overview(lvl_r, band_rows=OVERVIEW_BAND_ROWS), lvl_r, io_right, camera)
+    ov_l = _format_only(scan_left.overview(lvl_l, band_rows=OVERVIEW_BAND_ROWS), lvl_l, io_left, cam_l)
+    ov_r = _format_only(scan_right.overview(lvl_r, band_rows=OVERVIEW_BAND_ROWS), lvl_r, io_right, cam_r)
     H, pl, _ = _coarse_geometry(ov_l, ov_r, lvl_l, lvl_r, lvl_l, lvl_r, params, pair)
     rl, cl = scan_left.shape[:2]
     rr, cr = scan_right.shape[:2]
@@ -595,9 +607,11 @@ def _model_variance(px_left, px_right, cov_m, reference, left: _Side, right: _Si
     orientation and a distortion table the points are first freed of the lens
     distortion (0.1 px at the rim of a 20 um scan), which no fundamental matrix can
     fit and would otherwise count as matching error."""
-    if camera is not None and camera.has_distortion and len(px_left) >= 8:
+    cams = _pair_cameras(camera)
+    if camera is not None and any(c.has_distortion for c in cams) and len(px_left) >= 8:
         def ideal(side, px):
-            return side.io.mm_to_px(camera.undistort_mm(side.io.px_to_mm(px)))
+            cam = cams[0] if side is left else cams[1]
+            return side.io.mm_to_px(cam.undistort_mm(side.io.px_to_mm(px)))
 
         px_left, px_right = ideal(left, px_left), ideal(right, px_right)
         F_ideal, _ = cv2.findFundamentalMat(px_left, px_right, cv2.FM_8POINT)
@@ -1165,8 +1179,9 @@ def _distribution(px_left, left: _Side, right: _Side, H, camera):
     ij = np.clip(np.floor(rel * 3), 0, 2).astype(int)
     cells = np.zeros(9, int)
     np.add.at(cells, ij[:, 1] * 3 + ij[:, 0], 1)
-    pp_l = _principal_px(left, camera)
-    pp_r = _apply_h(np.linalg.inv(H), _principal_px(right, camera)[None])[0]
+    cam_l, cam_r = _pair_cameras(camera)
+    pp_l = _principal_px(left, cam_l)
+    pp_r = _apply_h(np.linalg.inv(H), _principal_px(right, cam_r)[None])[0]
     base = pp_r - pp_l
     base /= max(np.linalg.norm(base), 1e-9)
     perp = np.array([-base[1], base[0]])

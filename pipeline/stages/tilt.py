@@ -13,6 +13,13 @@ Conventions (those of the contract): a camera-frame ray of an ideal photo point
 Z up). The equivalent vertical photo has the rotation ``Rz(kappa)``, so a ray ``v``
 of the tilted photo is ``q = Rz(kappa)^T R v`` in the vertical photo's frame and
 its vertical coordinates are ``(-f q_x / q_z, -f q_y / q_z)``.
+
+Photos of different cameras (a block whose strips were flown with cameras of
+their own): each photo's ray is ``(x, y, -f_k)`` with its own focal length, and
+every equivalent vertical photo has the first photo's focal length ``f``
+(``VerticalPhotoCoordinates.focal_mm``): the radial triangulation uses only
+directions about the nadir points, which do not depend on the principal distance,
+and one principal distance keeps the image bases of all photos in one scale.
 """
 
 from __future__ import annotations
@@ -21,8 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
+from collections.abc import Sequence
+
 from pipeline.camera import Camera
 from pipeline.geometry import rot_x, rot_y, rot_z
+from pipeline.stages.photo import cameras_per_image
 from pipeline.types import (NADIR_PREFIX, InteriorOrientation, PhotoCoordinates,
                             VerticalPhotoCoordinates)
 
@@ -30,9 +40,10 @@ __all__ = ["correct_tilts"]
 
 
 # ---------------------------------------------------------------- tilt correction
-def _to_vertical(T: np.ndarray, xy: np.ndarray, f: float):
-    """Vertical coordinates of tilted ``xy`` under ``q = T v``; with d(xv)/d(xy) and d(xv)/dq."""
-    v = np.column_stack([xy, np.full(len(xy), -f)])
+def _to_vertical(T: np.ndarray, xy: np.ndarray, f: float, f_photo: float | None = None):
+    """Vertical coordinates (at focal length ``f``) of tilted ``xy`` (of a photo of focal
+    length ``f_photo``, default ``f``) under ``q = T v``; with d(xv)/d(xy) and d(xv)/dq."""
+    v = np.column_stack([xy, np.full(len(xy), -(f if f_photo is None else f_photo))])
     q = v @ T.T
     qz = q[:, 2]
     xv = -f * q[:, :2] / qz[:, None]
@@ -50,7 +61,7 @@ def _drot(angle: float, axis: str) -> np.ndarray:
     return np.array([[-s, 0, c], [0, 0, 0], [-c, 0, -s]])
 
 
-def correct_tilts(coords: PhotoCoordinates, photos, camera: Camera, *,
+def correct_tilts(coords: PhotoCoordinates, photos, camera: Camera | Sequence[Camera], *,
                   include_orientation_uncertainty: bool = False,
                   pairs: list[tuple[int, int]] | None = None,
                   debug_dir: Path | None = None) -> VerticalPhotoCoordinates:
@@ -62,8 +73,10 @@ def correct_tilts(coords: PhotoCoordinates, photos, camera: Camera, *,
         Ideal photo coordinates of every observation (:func:`photo_coordinates`).
     photos : sequence of PhotoOrientation
         The absolute orientation of every image (same order as ``coords.images``).
-    camera : Camera
-        The certificate (its focal length is the vertical photo's).
+    camera : Camera or sequence of Camera
+        The certificate (its focal length is the vertical photo's), or one per
+        image (photos of different cameras: the first one's focal length is every
+        vertical photo's).
     include_orientation_uncertainty : bool
         Also add the effect of the standard errors of phi and omega to every row's
         covariance, as a marginal. Off by default: that error is common to all rows
@@ -106,8 +119,9 @@ def correct_tilts(coords: PhotoCoordinates, photos, camera: Camera, *,
         vals = (p.omega_rad, p.phi_rad, p.kappa_rad, p.sigma_omega_rad, p.sigma_phi_rad)
         if not all(np.isfinite(vals)):
             raise ValueError(f"correct_tilts: the orientation of {p.image} is not finite: {vals}")
-    f = float(camera.focal_mm)
     n_img = len(photos)
+    cams = cameras_per_image(camera, n_img)
+    f = float(cams[0].focal_mm) if cams else float(coords.focal_mm)
     T = [rot_z(p.kappa_rad).T @ p.rotation() for p in photos]
     xy_v = np.empty_like(coords.xy_mm)
     cov_v = np.empty_like(coords.cov_mm2)
@@ -115,7 +129,7 @@ def correct_tilts(coords: PhotoCoordinates, photos, camera: Camera, *,
         m = coords.image_index == k
         if not np.any(m):
             continue
-        xv, J, dxv_dq, v = _to_vertical(T[k], coords.xy_mm[m], f)
+        xv, J, dxv_dq, v = _to_vertical(T[k], coords.xy_mm[m], f, float(cams[k].focal_mm))
         xy_v[m] = xv
         cov = J @ coords.cov_mm2[m] @ np.swapaxes(J, 1, 2)
         if include_orientation_uncertainty:
@@ -137,12 +151,13 @@ def correct_tilts(coords: PhotoCoordinates, photos, camera: Camera, *,
         nadir_xy.append(np.zeros(2))
         nadir_cov.append(c)
     for a, b in (pairs if pairs is not None else [(k, k + 1) for k in range(n_img - 1)]):
-        for src, dst, xy, cov in _nadirs_of_pair(coords, xy_v, cov_v, photos, a, b, f, camera):
+        for src, dst, xy, cov in _nadirs_of_pair(coords, xy_v, cov_v, photos, a, b, f):
             nadir_ids.append(NADIR_PREFIX + photos[src].image)
             nadir_img.append(dst)
             nadir_xy.append(xy)
             nadir_cov.append(cov)
-    nadir_px = np.array([_nadir_pixel(coords.ios[k], T[k], f, camera) for k in range(n_img)])
+    nadir_px = np.array([_nadir_pixel(coords.ios[k], T[k], float(cams[k].focal_mm), cams[k])
+                         for k in range(n_img)])
     out = VerticalPhotoCoordinates(
         images=tuple(coords.images),
         point_id=np.concatenate([coords.point_id.astype(object), np.array(nadir_ids, dtype=object)]).astype(str),
@@ -156,14 +171,15 @@ def correct_tilts(coords: PhotoCoordinates, photos, camera: Camera, *,
 
 
 def _nadir_pixel(io: InteriorOrientation, T: np.ndarray, f: float, camera: Camera) -> np.ndarray:
-    """The nadir point (vertical origin) in the scan: the tilted image of the ray (0, 0, -f)."""
+    """The nadir point (vertical origin) in the scan: the tilted image (focal length ``f``,
+    the photo's) of the vertical ray."""
     v = T.T @ np.array([0.0, 0.0, -f])
     xy = -f * v[:2] / v[2]
     rec = camera.distort_mm((xy + camera.principal_point_mm)[None])
     return io.mm_to_px(rec)[0]
 
 
-def _nadirs_of_pair(coords, xy_v, cov_v, photos, a, b, f, camera):
+def _nadirs_of_pair(coords, xy_v, cov_v, photos, a, b, f):
     """Place the nadir of photo a in photo b and that of b in a.
 
     The base direction is the one vector perpendicular to the normals of all

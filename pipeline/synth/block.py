@@ -12,6 +12,13 @@ places the photos of several strips over one terrain and the control over the
 whole block. Strips flown back have their photos turned by about 180 degrees on
 the ground (kappa near pi, flight towards -X): each scan still shows the camera
 frame in its nominal orientation, as a real block's scans do.
+
+A strip may be flown with a camera of its own (``BlockCase.strip_cameras``: the
+strip case's camera fields it changes, e.g. another focal length and principal
+point): its scans are drawn with it, its certificate is written to the strip
+folder's ``camera.json`` and the truth holds it (``Truth.cameras``). It flies at
+the height that keeps the block's photo scale (``H f_strip / f``), as a mission
+with a longer lens does, so the side lap and the bases stay those of the block.
 """
 
 from __future__ import annotations
@@ -47,9 +54,34 @@ class BlockCase:
     flown_back: str = "alternate"          # 'alternate' (every other strip) or 'none'
     n_control: int = 20
     n_check: int = 12
+    strip_cameras: tuple = ()              # per strip: StripCase camera fields of its own camera ({}: the block's)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+def _strip_case(case: BlockCase, j: int) -> StripCase:
+    """Strip ``j``'s case: the block's with its own camera's fields
+    (``case.strip_cameras[j]``), flown at the height that keeps the block's photo
+    scale (unless the fields give ``flying_height_m``)."""
+    own = dict(case.strip_cameras[j]) if j < len(case.strip_cameras) else {}
+    if not own:
+        return case.strip
+    own.setdefault("flying_height_m", case.strip.flying_height_m * own.get("focal_mm", case.strip.focal_mm)
+                   / case.strip.focal_mm)
+    return dataclasses.replace(case.strip, **{k: tuple(v) if isinstance(v, list) else v for k, v in own.items()})
+
+
+def _strip_cameras(case: BlockCase, seed: int, true_cam, written_cam) -> list[tuple]:
+    """Per strip ``(case, true certificate, written certificate)``: the block's, or the
+    strip's own camera drawn from a stream of its own (the block's draws stay as
+    they are)."""
+    out = []
+    for j in range(case.n_strips):
+        sc = _strip_case(case, j)
+        out.append((sc, true_cam, written_cam) if sc is case.strip
+                   else (sc, *rd._cameras(sc, rd._rng(seed, 1000 + j))))
+    return out
 
 
 def _strip_photos(case: BlockCase, rng) -> list[list[Photo]]:
@@ -61,7 +93,7 @@ def _strip_photos(case: BlockCase, rng) -> list[list[Photo]]:
     y_strip = np.concatenate([[0.0], np.cumsum([(1.0 - laps[j]) * width_m for j in range(case.n_strips - 1)])])
     strips = []
     for j in range(case.n_strips):
-        photos = rd._photos(sc, rng)            # a strip along +X from 0
+        photos = rd._photos(_strip_case(case, j), rng)   # a strip along +X from 0
         back = case.flown_back == "alternate" and j % 2 == 1
         x_end = photos[-1].center_m[0]
         out = []
@@ -107,7 +139,7 @@ def _visible(truth: Truth, i: int, H_f2p, XYZ, pids, sc: StripCase):
     for pid, f, p, xyz in zip(pids, film, px, XYZ):
         if not np.all(np.isfinite(f)) or np.max(np.abs(f)) >= inner:
             continue
-        if any(np.hypot(*(f - m)) < 2 * sc.mark_size_mm for m in truth.camera.fiducials_mm):
+        if any(np.hypot(*(f - m)) < 2 * sc.mark_size_mm for m in truth.camera_of(i).fiducials_mm):
             continue
         out[pid] = (float(p[0]), float(p[1]), xyz[0], xyz[1])
     return out
@@ -126,9 +158,11 @@ def _block_ground(case: BlockCase, seed: int, texture: bool = True):
     rng = rd._rng(seed, 0)
     true_cam, written_cam = rd._cameras(sc, rng)
     strips = _strip_photos(case, rng)
+    cams = _strip_cameras(case, seed, true_cam, written_cam)
     photos = [p for s in strips for p in s]
+    photo_cams = [cams[j][1] for j, s in enumerate(strips) for _ in s]
     zmin = sc.terrain_base_m - sc.relief_m / 2 - 1.0
-    feet = [rd._footprint(true_cam, p, zmin, sc.format_mm / 2 * 1.08) for p in photos]
+    feet = [rd._footprint(c, p, zmin, sc.format_mm / 2 * 1.08) for c, p in zip(photo_cams, photos)]
     allf = np.concatenate(feet)
     extent = (allf[:, 0].min(), allf[:, 0].max(), allf[:, 1].min(), allf[:, 1].max())
     foot_w = float(np.ptp(feet[0][:, 1]))
@@ -141,7 +175,7 @@ def _block_ground(case: BlockCase, seed: int, texture: bool = True):
                   max(extent[1] - extent[0], extent[3] - extent[2]) / 30000.0)
         tex = make_texture(rd._rng(seed, 2), extent, res, sc.texture_contrast, heights, sc.hillshade,
                            classes=sc.rgb)
-    return rd.GroundModel(true_cam, written_cam, photos, feet, extent, heights, gsd, tex), strips
+    return rd.GroundModel(true_cam, written_cam, photos, feet, extent, heights, gsd, tex), strips, cams
 
 
 def render_block(case: BlockCase, out_dir: Path, seed: int = 0) -> Truth:
@@ -151,7 +185,7 @@ def render_block(case: BlockCase, out_dir: Path, seed: int = 0) -> Truth:
     block.mkdir(parents=True, exist_ok=True)
     sc = case.strip
     cv2.setRNGSeed(int(seed))
-    g, strips = _block_ground(case, seed)
+    g, strips, cams = _block_ground(case, seed)
     true_cam, written_cam, photos, heights, gsd, texture = (
         g.true_camera, g.written_camera, g.photos, g.heights, g.gsd_m, g.texture)
     tile = detail_tile(rd._rng(seed, 3))
@@ -161,17 +195,20 @@ def render_block(case: BlockCase, out_dir: Path, seed: int = 0) -> Truth:
     points = _block_points(case, core, heights, rd._rng(seed, 4), ys,
                            sc.format_mm / sc.focal_mm * sc.flying_height_m)
     names = [f"s{j + 1}/{k + 1:03d}.{sc.file_format}" for j, s in enumerate(strips) for k in range(len(s))]
+    strip_of = [j for j, s in enumerate(strips) for _ in s]
     truth = Truth(images=tuple(names), camera=true_cam, photos=photos, pixel_to_film=[], fiducials_px=[],
-                  points=points, gsd_m=gsd, case=sc.to_dict(), heights=heights)
+                  points=points, gsd_m=gsd, case=sc.to_dict(), heights=heights,
+                  cameras={n: cams[j][1] for n, j in zip(names, strip_of) if cams[j][1] is not true_cam})
     XYZ = np.array([[p["X"], p["Y"], p["Z"]] for p in points.values()]).reshape(-1, 3)
     pids = list(points)
     noise_rng = rd._rng(seed, 5)
     meas, meas_true = [], {}
     for i, (name, photo) in enumerate(zip(names, photos)):
-        H_f2p = rd._scanner(sc, rd._rng(seed, 10 + i))
+        sc_i, cam_i = cams[strip_of[i]][:2]
+        H_f2p = rd._scanner(sc_i, rd._rng(seed, 10 + i))
         truth.pixel_to_film.append(np.linalg.inv(H_f2p))
         marks_px = {}
-        for k, xy in zip(true_cam.fiducial_ids, true_cam.fiducials_mm):
+        for k, xy in zip(cam_i.fiducial_ids, cam_i.fiducials_mm):
             c, r = apply_homogeneous(H_f2p, xy[None])[0]
             marks_px[k] = (c, r, xy[0], xy[1])
         truth.fiducials_px.append({k: (float(v[0]), float(v[1])) for k, v in marks_px.items()})
@@ -180,7 +217,7 @@ def render_block(case: BlockCase, out_dir: Path, seed: int = 0) -> Truth:
             meas_true[(name, pid)] = (c, r)
             noisy = np.array([c, r]) + noise_rng.normal(0, sc.measurement_noise_px, 2)
             meas.append((name, pid, float(noisy[0]), float(noisy[1])))
-        sr = rd._ScanRenderer(sc, seed, i, true_cam, photo, H_f2p, heights, texture, tile, gsd,
+        sr = rd._ScanRenderer(sc_i, seed, i, cam_i, photo, H_f2p, heights, texture, tile, gsd,
                               marks_px, vis, sc.target_size_px * gsd)
         n, step = sc.scan_size_px, sc.block_rows
         (block / name).parent.mkdir(exist_ok=True)
@@ -188,6 +225,9 @@ def render_block(case: BlockCase, out_dir: Path, seed: int = 0) -> Truth:
                                       for r0 in range(0, n, step)), sc)
     truth.measurements_true_px = meas_true
     rd.write_inputs(block, written_cam, points, meas, sc)
+    for j, (_, cam_j, written_j) in enumerate(cams):
+        if cam_j is not true_cam:     # the strip's own certificate, in its folder
+            (block / f"s{j + 1}" / "camera.json").write_text(json.dumps(written_j.to_dict(), indent=1))
     truth.save(out_dir)
     (out_dir / "block_case.json").write_text(json.dumps(case.to_dict(), indent=1, default=list))
     return truth
@@ -195,12 +235,14 @@ def render_block(case: BlockCase, out_dir: Path, seed: int = 0) -> Truth:
 
 def render_block_case(out_dir, seed: int = 0, n_strips: int = 3, side_lap: float | tuple = 0.3,
                       flown_back: str = "alternate", n_control: int = 20, n_check: int = 12,
-                      **strip_overrides) -> Path:
+                      strip_cameras: tuple = (), **strip_overrides) -> Path:
     """Render the default block (3 strips of 4 photos, 1,400 px scans, 30 % side lap,
     every other strip flown back) with some fields replaced; returns ``out_dir``
-    (the block is ``out_dir/block``, its truth ``out_dir/truth.json``)."""
+    (the block is ``out_dir/block``, its truth ``out_dir/truth.json``).
+    ``strip_cameras``: per strip the camera fields of its own camera ({}: the
+    block's), see :class:`BlockCase`."""
     strip = make_case("nominal", **{**BLOCK_STRIP, **strip_overrides})
     case = BlockCase(strip, n_strips, tuple(side_lap) if isinstance(side_lap, list) else side_lap,
-                     flown_back, n_control, n_check)
+                     flown_back, n_control, n_check, tuple(dict(c) for c in strip_cameras))
     render_block(case, Path(out_dir), seed)
     return Path(out_dir)

@@ -44,6 +44,9 @@ class Truth:
         Mean ground sampling distance of a scan pixel.
     case : dict
         The StripCase fields used.
+    cameras : dict
+        Image name to its true certificate where it is not ``camera`` (a block
+        whose strips were flown with other cameras); empty otherwise.
     """
 
     images: tuple
@@ -56,6 +59,11 @@ class Truth:
     case: dict
     heights: HeightGrid
     measurements_true_px: dict = field(default_factory=dict)  # (image, id) -> (col, row)
+    cameras: dict = field(default_factory=dict)               # image -> Camera, where not ``camera``
+
+    def camera_of(self, i: int) -> Camera:
+        """The true certificate of photo ``i``."""
+        return self.cameras.get(self.images[i], self.camera) if self.cameras else self.camera
 
     @property
     def strip_case(self):
@@ -75,8 +83,9 @@ class Truth:
 
     def project_film(self, i: int, XYZ) -> np.ndarray:
         """Ground points (N, 3) to recorded film mm (N, 2) of photo ``i``; NaN outside the format."""
-        xy = project_to_film(self.camera, self.photos[i], np.asarray(XYZ, float).reshape(-1, 3))
-        half = 0.5 * self.camera.format_mm
+        camera = self.camera_of(i)
+        xy = project_to_film(camera, self.photos[i], np.asarray(XYZ, float).reshape(-1, 3))
+        half = 0.5 * camera.format_mm
         out = (np.abs(xy[:, 0]) > half[0]) | (np.abs(xy[:, 1]) > half[1]) | ~np.isfinite(xy).all(1)
         xy[out] = np.nan
         return xy
@@ -92,10 +101,11 @@ class Truth:
     def pixel_to_ground(self, i: int, px) -> np.ndarray:
         """Ground points (N, 3) seen at scan pixels (N, 2) of scan ``i`` (ray cast on the terrain)."""
         film = apply_homogeneous(self.pixel_to_film[i], np.asarray(px, float).reshape(-1, 2))
-        dirs = photo_rays(self.camera, self.photos[i], film)
+        dirs = photo_rays(self.camera_of(i), self.photos[i], film)
         return cast_rays(self.heights, self.photos[i].center_m, dirs, tol_m=1e-10)
 
     def to_json(self) -> dict:
+        more = {"cameras": {im: c.to_dict() for im, c in self.cameras.items()}} if self.cameras else {}
         return {
             "images": list(self.images),
             "camera": self.camera.to_dict(),
@@ -108,6 +118,7 @@ class Truth:
             "measurements_true_px": [{"image": im, "id": pid, "col": c, "row": r}
                                      for (im, pid), (c, r) in self.measurements_true_px.items()],
             "heights_file": HEIGHTS_FILE,
+            **more,
         }
 
     def save(self, case_dir: Path) -> None:
@@ -145,4 +156,5 @@ def load_truth(case_dir) -> Truth:
         heights=heights,
         measurements_true_px={(m["image"], m["id"]): (m["col"], m["row"])
                               for m in d.get("measurements_true_px", [])},
+        cameras={im: camera_from_dict(c, source=str(path)) for im, c in d.get("cameras", {}).items()},
     )
