@@ -5,16 +5,15 @@ scans, the top-level one to the others, through every stage.
 Against truth: a rendered 2 x 3 block whose second strip was flown with a 213.74 mm
 cone (another principal point, distortion table and fiducial certificate) beside
 the block's 153.012 mm one; its check points and tilts are compared with the
-render's truth, with the right cameras and with the top-level camera for both
-strips (measurably worse: the test can fail).
+render's truth: end to end with the right cameras, and on observations cast from
+the truth with the right cameras and with the top-level camera for both strips
+(measurably worse: the test can fail).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import shutil
 
 import numpy as np
 import pytest
@@ -25,7 +24,8 @@ from pipeline.synth.cases import RC10_DR_UM
 # so that the photo scale stays the block's (pipeline.synth.block.BlockCase.strip_cameras)
 OTHER_CAMERA = {"camera_name": "RC10 21/4 NAg synthetic", "focal_mm": 213.74, "principal_point_mm": (-0.015, 0.012),
                 "distortion_dr_um": tuple(round(-0.6 * v, 3) for v in RC10_DR_UM)}
-CASE = dict(n_strips=2, n_photos=3, n_control=10, n_check=8, scan_size_px=1000, strip_cameras=({}, OTHER_CAMERA))
+CASE = dict(n_strips=2, n_photos=3, n_control=20, n_check=8, scan_size_px=1000, measurement_noise_px=0.05,
+            strip_cameras=({}, OTHER_CAMERA))
 
 CAMERA = {"name": "block camera", "focal_length_mm": 153.0, "principal_point_mm": [0.0, 0.0],
           "format_mm": [230.0, 230.0],
@@ -148,61 +148,133 @@ def test_side_pair_of_scans_of_the_same_file_name_keeps_each_scans_ids():
 
 
 # ------------------------------------------------------------------ the rendered block against truth
-def _link_block(src, dst, drop=()):
-    shutil.copytree(src, dst, copy_function=os.link)
-    for rel in drop:
-        (dst / rel).unlink()
-    return dst
+@pytest.fixture(scope="module")
+def two_camera_case():
+    from conftest import render_block_cached
+
+    return render_block_cached("block-2cams", **CASE)
+
+
+def _truth_observations(truth, project, seed=3):
+    """Tie points cast from the truth (a grid of film positions of every photo onto the
+    terrain, into every photo that sees them, 0.05 px) and the control/check points
+    at their true pixels (0.02 px): the image stages left out."""
+    from pipeline.geometry import apply_homogeneous
+    from pipeline.project import measurements_to_observations
+    from pipeline.types import Observations
+
+    rng = np.random.default_rng(seed)
+    half = 0.5 * float(truth.camera.format_mm[0]) - 3.0
+    g = np.linspace(-half, half, 20)
+    film = np.array(np.meshgrid(g, g)).reshape(2, -1).T
+    n = len(truth.images)
+    P = np.concatenate([truth.pixel_to_ground(k, apply_homogeneous(truth.film_to_pixel[k], film)) for k in range(n)])
+    ids_all = np.array([f"t{i}" for i in range(len(P))])
+    parts = []
+    for k in range(n):
+        px = truth.project(k, P)
+        ok = np.isfinite(px).all(1)
+        parts.append(Observations(truth.images, ids_all[ok], np.full(ok.sum(), k),
+                                  px[ok] + rng.normal(0, 0.05, (ok.sum(), 2)),
+                                  np.tile(np.eye(2) * 0.05 ** 2, (ok.sum(), 1, 1))))
+    meas = measurements_to_observations(project.measurements, truth.images)
+    true_px = np.array([truth.measurements_true_px[(truth.images[i], p)] for i, p in zip(meas.image_index, meas.point_id)])
+    parts.append(Observations(truth.images, meas.point_id, meas.image_index,
+                              true_px + rng.normal(0, 0.02, true_px.shape), np.tile(np.eye(2) * 0.02 ** 2, (len(true_px), 1, 1))))
+    return Observations.concatenate(parts)
+
+
+def _stages_3_to_5(truth, project, obs, cameras):
+    """Photo coordinates through ``cameras`` (one per image, or one for all), the
+    relative orientation of every forward and side pair, the block's orientation,
+    tilts and direction network (the stages' functions, as the orchestrator calls them)."""
+    from pipeline.stages import adjustment, tilt
+    from pipeline.stages.parallax import orient_block, relative_orientation
+    from pipeline.stages.photo import photo_coordinates
+    from pipeline.types import InteriorOrientation
+
+    ios = [InteriorOrientation(im, "affine", truth.pixel_to_film[i], (), 0.0, 0.0, (0.0, 0.0))
+           for i, im in enumerate(truth.images)]
+    coords = photo_coordinates(obs, ios, cameras)
+    n, strip = len(truth.images), [project.strip_of(im) for im in truth.images]
+    forward = [(i, i + 1) for i in range(n - 1) if strip[i] == strip[i + 1]]
+    X = np.array([p.center_m[0] for p in truth.photos])
+    side = [(i, j) for i in range(n) for j in range(n) if strip[j] == strip[i] + 1 and abs(X[i] - X[j]) < 300]
+    ros = [relative_orientation(coords, i, j) for i, j in forward + side]
+    so = orient_block(coords, ros, list(project.control), control_sigma_m=0.02)
+    vertical = tilt.correct_tilts(coords, so.photos, cameras, pairs=forward)
+    return coords, so, adjustment.triangulate_block(vertical, list(project.control), so, control_sigma_m=0.02)
+
+
+def test_stages_3_to_5_with_each_photos_camera_against_truth(two_camera_case):
+    """The block's stages 3-5 on observations cast from the truth, each photo through its
+    own camera: phi and omega within 6e-5 rad (and 3.5 sigma), check points within
+    0.1 GSD. The same observations through the top-level camera for both strips (a
+    40 % wrong focal length, another principal point and distortion for strip 2): the
+    block's bundle fails, or its tilts are more than 10 times as far off (measured:
+    2.7e-3 / 6.6e-3 rad, 50-85 sigma, against 4.4e-5; the check points stay as good,
+    0.03 GSD: the radial triangulation uses only directions about the nadir points,
+    which the wrong tilts of a wrong focal length nearly keep)."""
+    from pipeline.project import load_block
+    from pipeline.synth import load_truth
+
+    truth, project = load_truth(two_camera_case), load_block(two_camera_case / "block")
+    obs = _truth_observations(truth, project)
+    cams = [project.camera_of(im) for im in truth.images]
+    assert [c.focal_mm for c in cams] == [153.012] * 3 + [213.74] * 3
+    coords, so, adj = _stages_3_to_5(truth, project, obs, cams)
+    assert coords.focal_of(4) == 213.74 and coords.focal_of(0) == 153.012
+    err = np.array([[o.phi_rad - t.phi_rad, o.omega_rad - t.omega_rad] for o, t in zip(so.photos, truth.photos)])
+    sig = np.array([[o.sigma_phi_rad, o.sigma_omega_rad] for o in so.photos])
+    assert np.all(np.abs(err) < 6e-5), np.abs(err).max(0)
+    assert np.all(np.abs(err) < 3.5 * sig), (np.abs(err) / sig).max(0)
+    d = np.hypot(*adj.check_difference_m.T)
+    assert len(d) == 8 and np.all(d < 0.1 * truth.gsd_m), d / truth.gsd_m
+
+    try:
+        _, wso, wadj = _stages_3_to_5(truth, project, obs, project.camera)
+    except ValueError as exc:             # the block's bundle cannot fit photos of the wrong camera
+        assert "orient_block" in str(exc) or "relative_orientation" in str(exc), exc
+        return
+    werr = np.array([[o.phi_rad - t.phi_rad, o.omega_rad - t.omega_rad] for o, t in zip(wso.photos, truth.photos)])
+    wd = np.hypot(*wadj.check_difference_m.T) / truth.gsd_m
+    assert np.abs(werr).max() > 10 * np.abs(err).max(), (np.abs(werr).max(), np.abs(err).max(), wd)
 
 
 @pytest.mark.slow
-def test_a_block_of_two_cameras_adjusts_against_truth_and_the_wrong_camera_is_worse(tmp_path_factory):
-    """2 strips x 3 scans of 1,000 px; strip 2 flown with its own 213.74 mm camera
-    (s2/camera.json). With the right cameras: every check point within 0.3 GSD, phi
-    and omega within 1.2e-4 rad, each image's camera named in report.json and
-    report.html, the COLMAP export with one camera each. With the top-level camera
-    for both strips (s2/camera.json removed): the check points and the tilts of
-    strip 2 measurably worse."""
+def test_a_block_of_two_cameras_end_to_end_against_truth(two_camera_case, tmp_path_factory):
+    """``radtri run --block`` on the 2 x 3 block of 1,000 px scans whose strip 2 has its
+    own 213.74 mm camera (s2/camera.json): exit 0, every check point within 0.3 GSD,
+    phi and omega within 2.5e-4 rad and 4 sigma (the block's common levelling error:
+    20 control points measured at 0.05 px, 12.5 um at 1,000 px; 1.2e-4 is shown on
+    the truth's observations above), each image's camera named in report.json and
+    report.html, and the COLMAP export with one camera each."""
     from block_runs import angle_errors, check_errors_m, run_block
-    from conftest import render_block_cached
     from pipeline.synth import load_truth
 
-    case = render_block_cached("block-2cams", **CASE)
-    truth = load_truth(case)
+    truth = load_truth(two_camera_case)
     assert truth.camera_of(3).focal_mm == 213.74 and truth.camera_of(0).focal_mm == 153.012
-    work = tmp_path_factory.mktemp("block-2cams")
-    run = run_block(case, work / "right", "--export", "colmap")
+    run = run_block(two_camera_case, tmp_path_factory.mktemp("block-2cams"), "--export", "colmap")
     rep = run.report
     assert run.rc == 0, run.stdout + run.stderr[-3000:]
     assert [im["camera"] for im in rep["images"]] == ["RC10 15/4 UAG synthetic"] * 3 + ["RC10 21/4 NAg synthetic"] * 3
+    assert [im["camera_index"] for im in rep["images"]] == [0, 0, 0, 1, 1, 1]
     assert [c["focal_length_mm"] for c in rep["cameras"]] == [153.012, 213.74]
     assert rep["cameras"][1]["images"] == ["s2/001.tif", "s2/002.tif", "s2/003.tif"]
     html = (run.out / "report.html").read_text()
     assert "RC10 21/4 NAg synthetic" in html and "213.74" in html
-    cams = (run.out / "export" / "colmap" / "cameras.txt").read_text().splitlines()
-    assert [line.split()[0] for line in cams if not line.startswith("#")] == ["1", "2"]
-    images = [line.split() for line in (run.out / "export" / "colmap" / "images.txt").read_text().splitlines()
-              if line and not line.startswith("#")][::2]
+    colmap = run.out / "export" / "colmap"
+    cams = [line.split() for line in (colmap / "cameras.txt").read_text().splitlines() if not line.startswith("#")]
+    assert [c[0] for c in cams] == ["1", "2"] and float(cams[1][4]) / float(cams[0][4]) == pytest.approx(213.74 / 153.012)
+    images = [line.split() for line in (colmap / "images.txt").read_text().splitlines()
+              if line and not line.startswith("#") and len(line.split()) == 10]
     assert [r[8] for r in images] == ["1", "1", "1", "2", "2", "2"]
 
     err = check_errors_m(rep)
     e = np.array(list(angle_errors(rep, truth).values()))
+    print(f"\ncheck points: max {max(err.values()) / truth.gsd_m:.3f} GSD ({len(err)}); "
+          f"phi/omega: max {np.abs(e[:, :2]).max():.2e} rad, max/sigma {(np.abs(e[:, :2]) / e[:, 2:]).max():.2f}")
     assert len(err) == 8 and len(e) == 6
     assert max(err.values()) < 0.3 * truth.gsd_m, {k: v / truth.gsd_m for k, v in err.items()}
-    assert np.all(np.abs(e[:, :2]) < 1.2e-4), np.abs(e[:, :2]).max(0)
-
-    # the top-level camera for both strips: the same scans, s2/camera.json left out
-    wrong_block = _link_block(run.block, work / "wrong-block", drop=["s2/camera.json"])
-    wrong = run_block(case, work / "wrong", block=wrong_block, cache_from=run.out)
-    wrep = wrong.report
-    assert {im["camera"] for im in wrep["images"]} == {"RC10 15/4 UAG synthetic"}
-    werr = check_errors_m(wrep)
-    we = np.array(list(angle_errors(wrep, truth).values()))
-    rms = lambda v: float(np.sqrt(np.mean(np.square(v))))  # noqa: E731
-    print(f"\ncheck points RMS: right cameras {rms(list(err.values())) / truth.gsd_m:.3f} GSD, "
-          f"top-level camera for both {rms(list(werr.values())) / truth.gsd_m:.3f} GSD "
-          f"({len(werr)} points); phi/omega RMS {rms(e[:, :2]):.2e} / {rms(we[:, :2]) if len(we) else float('nan'):.2e} rad")
-    # measurably worse: the check points at least twice the error, or the tilts, or the run fails
-    worse = (wrong.rc != 0 or len(werr) < len(err) or rms(list(werr.values())) > 2.0 * rms(list(err.values()))
-             or rms(we[:, :2]) > 2.0 * rms(e[:, :2]))
-    assert worse, (werr, we[:, :2])
+    assert np.all(np.abs(e[:, :2]) < 2.5e-4), np.abs(e[:, :2]).max(0)
+    assert np.all(np.abs(e[:, :2]) < 4.0 * e[:, 2:]), (np.abs(e[:, :2]) / e[:, 2:]).max(0)
