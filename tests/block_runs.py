@@ -95,3 +95,33 @@ def memo(name: str, make) -> Run:
     if name not in _RUNS:
         _RUNS[name] = make()
     return _RUNS[name]
+
+
+def truth_observations(truth, project, n_grid: int = 24, seed: int = 3):
+    """Observations of a rendered block cast from its truth (the image stages left out):
+    tie points on an ``n_grid`` x ``n_grid`` grid of film positions of every photo,
+    cast onto the terrain and into every photo that sees them (0.05 px noise), and the
+    control/check points of measurements.csv at their true pixels (0.02 px)."""
+    from pipeline.geometry import apply_homogeneous
+    from pipeline.project import measurements_to_observations
+    from pipeline.types import Observations
+
+    rng = np.random.default_rng(seed)
+    half = 0.5 * float(truth.camera.format_mm[0]) - 3.0
+    g = np.linspace(-half, half, n_grid)
+    film = np.array(np.meshgrid(g, g)).reshape(2, -1).T
+    n = len(truth.images)
+    P = np.concatenate([truth.pixel_to_ground(k, apply_homogeneous(truth.film_to_pixel[k], film)) for k in range(n)])
+    ids_all = np.array([f"t{i}" for i in range(len(P))])
+    parts = []
+    for k in range(n):
+        px = truth.project(k, P)
+        ok = np.isfinite(px).all(1)
+        parts.append(Observations(truth.images, ids_all[ok], np.full(ok.sum(), k),
+                                  px[ok] + rng.normal(0, 0.05, (ok.sum(), 2)),
+                                  np.tile(np.eye(2) * 0.05 ** 2, (ok.sum(), 1, 1))))
+    meas = measurements_to_observations(project.measurements, truth.images)
+    true_px = np.array([truth.measurements_true_px[(truth.images[i], p)] for i, p in zip(meas.image_index, meas.point_id)])
+    parts.append(Observations(truth.images, meas.point_id, meas.image_index,
+                              true_px + rng.normal(0, 0.02, true_px.shape), np.tile(np.eye(2) * 0.02 ** 2, (len(true_px), 1, 1))))
+    return Observations.concatenate(parts)

@@ -300,32 +300,14 @@ def test_coarse_overlap_finds_the_side_lap_and_not_the_frame(block_case, block_t
 def test_orient_block_on_the_truth(block_case, block_truth):
     """orient_block on observations cast from the truth (the image stages left out):
     forward and side pairs, one bundle of the block, phi and omega against truth."""
-    from pipeline.geometry import apply_homogeneous
-    from pipeline.project import load_block, measurements_to_observations
+    from block_runs import truth_observations
+    from pipeline.project import load_block
     from pipeline.stages.parallax import orient_block, relative_orientation
     from pipeline.stages.photo import photo_coordinates
-    from pipeline.types import Observations
 
     truth, project = block_truth, load_block(block_case / "block")
-    rng = np.random.default_rng(3)
-    half = 0.5 * float(truth.camera.format_mm[0]) - 3.0
-    g = np.linspace(-half, half, 24)
-    film = np.array(np.meshgrid(g, g)).reshape(2, -1).T
     n = len(truth.images)
-    P = np.concatenate([truth.pixel_to_ground(k, apply_homogeneous(truth.film_to_pixel[k], film)) for k in range(n)])
-    ids_all = np.array([f"t{i}" for i in range(len(P))])
-    parts = []
-    for k in range(n):
-        px = truth.project(k, P)
-        ok = np.isfinite(px).all(1)
-        parts.append(Observations(truth.images, ids_all[ok], np.full(ok.sum(), k),
-                                  px[ok] + rng.normal(0, 0.05, (ok.sum(), 2)),
-                                  np.tile(np.eye(2) * 0.05 ** 2, (ok.sum(), 1, 1))))
-    meas = measurements_to_observations(project.measurements, truth.images)
-    true_px = np.array([truth.measurements_true_px[(truth.images[i], p)] for i, p in zip(meas.image_index, meas.point_id)])
-    parts.append(Observations(truth.images, meas.point_id, meas.image_index,
-                              true_px + rng.normal(0, 0.02, true_px.shape), np.tile(np.eye(2) * 0.02 ** 2, (len(true_px), 1, 1))))
-    coords = photo_coordinates(Observations.concatenate(parts), _truth_ios(truth), project.camera)
+    coords = photo_coordinates(truth_observations(truth, project), _truth_ios(truth), project.camera)
     strip = [project.strip_of(im) for im in truth.images]
     pairs = [(i, i + 1) for i in range(n - 1) if strip[i] == strip[i + 1]]
     X = np.array([p.center_m[0] for p in truth.photos])

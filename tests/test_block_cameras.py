@@ -155,35 +155,6 @@ def two_camera_case():
     return render_block_cached("block-2cams", **CASE)
 
 
-def _truth_observations(truth, project, seed=3):
-    """Tie points cast from the truth (a grid of film positions of every photo onto the
-    terrain, into every photo that sees them, 0.05 px) and the control/check points
-    at their true pixels (0.02 px): the image stages left out."""
-    from pipeline.geometry import apply_homogeneous
-    from pipeline.project import measurements_to_observations
-    from pipeline.types import Observations
-
-    rng = np.random.default_rng(seed)
-    half = 0.5 * float(truth.camera.format_mm[0]) - 3.0
-    g = np.linspace(-half, half, 20)
-    film = np.array(np.meshgrid(g, g)).reshape(2, -1).T
-    n = len(truth.images)
-    P = np.concatenate([truth.pixel_to_ground(k, apply_homogeneous(truth.film_to_pixel[k], film)) for k in range(n)])
-    ids_all = np.array([f"t{i}" for i in range(len(P))])
-    parts = []
-    for k in range(n):
-        px = truth.project(k, P)
-        ok = np.isfinite(px).all(1)
-        parts.append(Observations(truth.images, ids_all[ok], np.full(ok.sum(), k),
-                                  px[ok] + rng.normal(0, 0.05, (ok.sum(), 2)),
-                                  np.tile(np.eye(2) * 0.05 ** 2, (ok.sum(), 1, 1))))
-    meas = measurements_to_observations(project.measurements, truth.images)
-    true_px = np.array([truth.measurements_true_px[(truth.images[i], p)] for i, p in zip(meas.image_index, meas.point_id)])
-    parts.append(Observations(truth.images, meas.point_id, meas.image_index,
-                              true_px + rng.normal(0, 0.02, true_px.shape), np.tile(np.eye(2) * 0.02 ** 2, (len(true_px), 1, 1))))
-    return Observations.concatenate(parts)
-
-
 def _stages_3_to_5(truth, project, obs, cameras):
     """Photo coordinates through ``cameras`` (one per image, or one for all), the
     relative orientation of every forward and side pair, the block's orientation,
@@ -215,11 +186,12 @@ def test_stages_3_to_5_with_each_photos_camera_against_truth(two_camera_case):
     2.7e-3 / 6.6e-3 rad, 50-85 sigma, against 4.4e-5; the check points stay as good,
     0.03 GSD: the radial triangulation uses only directions about the nadir points,
     which the wrong tilts of a wrong focal length nearly keep)."""
+    from block_runs import truth_observations
     from pipeline.project import load_block
     from pipeline.synth import load_truth
 
     truth, project = load_truth(two_camera_case), load_block(two_camera_case / "block")
-    obs = _truth_observations(truth, project)
+    obs = truth_observations(truth, project, n_grid=20)
     cams = [project.camera_of(im) for im in truth.images]
     assert [c.focal_mm for c in cams] == [153.012] * 3 + [213.74] * 3
     coords, so, adj = _stages_3_to_5(truth, project, obs, cams)
