@@ -201,7 +201,7 @@ def _adjustment_entry(state) -> dict | None:
         check.append({"id": i, "dX": _f(d[0]), "dY": _f(d[1]),
                       "sX": _f(sx[j]) if j is not None else None, "sY": _f(sy[j]) if j is not None else None})
     e: dict[str, Any] = {
-        "method": adj.method, "datum": getattr(adj, "datum", ""),
+        "method": adj.method, "datum": getattr(adj, "datum", ""), "relative": bool(getattr(adj, "relative", False)),
         "sigma0": _f(adj.sigma0), "redundancy": int(adj.redundancy),
         "n_points": int(len(ids)), "n_points_by_kind": {k: int((kind == k).sum()) for k in np.unique(kind)},
         "control": control, "check": check, "notes": list(adj.notes),
@@ -732,7 +732,7 @@ def _adjustment_view(adj: dict) -> dict | None:
             rows.append([f"{label} X / Y / planimetric (m)",
                          f"{_num(r['X'])} / {_num(r['Y'])} / {_num(r['planimetric'])}"])
     extra_rows, extra_rest = _scalar_rows(adj.get("extra"))
-    return {"rows": rows, "datum": adj.get("datum"),
+    return {"rows": rows, "datum": adj.get("datum"), "relative": bool(adj.get("relative")),
             "control": [[c["id"], _num(c.get("vX")), _num(c.get("vY"))] for c in adj.get("control") or ()],
             "check": [[c["id"], _num(c.get("dX")), _num(c.get("dY")), _num(c.get("sX")), _num(c.get("sY"))]
                       for c in adj.get("check") or ()],

@@ -235,6 +235,9 @@ def test_a_block_of_two_cameras_end_to_end_against_truth(two_camera_case, tmp_pa
     assert rep["cameras"][1]["images"] == ["s2/001.tif", "s2/002.tif", "s2/003.tif"]
     html = (run.out / "report.html").read_text()
     assert "RC10 21/4 NAg synthetic" in html and "213.74" in html
+    # adjusted on control: the page does not say it was not (it said "No ground control: ... in a
+    # local datum, ground control (20 points)" whenever the datum had a text)
+    assert "No ground control" not in html and rep["adjustment"]["datum"].startswith("ground control")
     colmap = run.out / "export" / "colmap"
     cams = [line.split() for line in (colmap / "cameras.txt").read_text().splitlines() if not line.startswith("#")]
     assert [c[0] for c in cams] == ["1", "2"] and float(cams[1][4]) / float(cams[0][4]) == pytest.approx(213.74 / 153.012)
