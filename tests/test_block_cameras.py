@@ -61,6 +61,17 @@ def test_a_strip_folders_camera_applies_to_its_strip_the_top_level_one_to_the_ot
         ("block camera", ("s1/001.tif", "s1/002.tif", "s3/001.tif", "s3/002.tif")),
         ("strip 2 camera", ("s2/001.tif", "s2/002.tif"))]
     assert not p.problems
+    # the cache keys: a scan's interior orientation depends on its own camera, a pair's on both
+    from pipeline.batch import _camera_digest, _camera_of
+    from pipeline.project import digest
+
+    block_digest = digest(p.camera.to_dict())
+    assert _camera_digest(p, "s1/001.tif") == _camera_digest(p, "s3/001.tif") == block_digest
+    assert _camera_digest(p, "s2/001.tif") == digest(p.camera_of("s2/001.tif").to_dict()) != block_digest
+    assert _camera_digest(p, "s1/001.tif", "s3/002.tif") == block_digest
+    assert _camera_digest(p, "s1/001.tif", "s2/002.tif") == [block_digest, _camera_digest(p, "s2/001.tif")]
+    pair = _camera_of(p, "s1/001.tif", "s2/002.tif")
+    assert pair[0] is p.camera and pair[1] is p.camera_of("s2/002.tif") and _camera_of(p, "s1/001.tif") is p.camera
 
 
 def test_a_strip_camera_that_cannot_be_read_is_that_strips_named_error(tmp_path):
