@@ -21,11 +21,12 @@ scikit-image transform (:meth:`TransformFit.to_skimage`). Degenerate input raise
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.optimize import least_squares
-from skimage.transform import AffineTransform, ProjectiveTransform, SimilarityTransform
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp       # imported where used: scipy.sparse/optimize cost 0.5-1 s at start-up
 
 __all__ = [
     "rot_x",
@@ -148,6 +149,8 @@ def block_diagonal(blocks: np.ndarray) -> sp.csr_matrix:
     >>> block_diagonal(np.ones((2, 2, 2))).toarray().sum()
     8.0
     """
+    import scipy.sparse as sp
+
     B = np.asarray(blocks, dtype=float)
     n, k = B.shape[0], B.shape[-1]
     base = k * np.arange(n)[:, None, None]
@@ -215,6 +218,8 @@ def fit_similarity_3d(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarr
     sv = np.linalg.svd(src - src.mean(axis=0), compute_uv=False)
     if not sv[0] > 0 or sv[1] < 1e-9 * sv[0]:
         raise DegenerateTransformError(what, "the points are coincident or on a line")
+    from skimage.transform import SimilarityTransform
+
     tf = SimilarityTransform.from_estimate(src, dst)
     if not tf:
         raise DegenerateTransformError(what, str(tf))
@@ -354,6 +359,8 @@ class TransformFit:
     def to_skimage(self):
         """The transformation as scikit-image's ``SimilarityTransform``, ``AffineTransform``
         or ``ProjectiveTransform`` (for ``skimage.transform.warp`` and friends)."""
+        from skimage.transform import AffineTransform, ProjectiveTransform, SimilarityTransform
+
         cls = {"similarity": SimilarityTransform, "affine": AffineTransform,
                "projective": ProjectiveTransform}.get(self.model)
         if cls is None:
@@ -506,6 +513,9 @@ def fit_transform(src, dst, model: str = "similarity", weights=None,
 
 def _solve_projective(z, dst, W, weighted: bool, what: str):
     """Projective parameters on ``z`` and the normal matrix ``J^T W J`` at them."""
+    from scipy.optimize import least_squares     # here: scipy.optimize costs 0.5 s of a start-up
+    from skimage.transform import ProjectiveTransform
+
     sw = np.trace(W, axis1=1, axis2=2) / 2 if weighted else None
     start = ProjectiveTransform.from_estimate(z, dst, weights=sw)
     H0 = start.params if start else None

@@ -33,7 +33,6 @@ import cv2
 import numpy as np
 from scipy import ndimage
 from scipy.fft import irfft, next_fast_len, rfft
-from scipy.optimize import least_squares
 from scipy.special import ndtr, owens_t
 
 from pipeline.geometry import parabolic_peak_offset, subpixel_peak
@@ -584,6 +583,8 @@ def refine_notch(image: np.ndarray, start: tuple[float, float], outward: tuple[f
 
         q0 = np.array([c_start[0], c_start[1], theta0, math.log(shape0[design]), 0.0])
         try:
+            from scipy.optimize import least_squares   # here, not at the top: 0.5 s of a start-up
+
             fit = least_squares(residual, q0, method="lm", x_scale=np.array([1, 1, 0.1, 0.1, 0.1]),
                                 xtol=1e-7, ftol=1e-9, max_nfev=300)
         except (ValueError, np.linalg.LinAlgError):

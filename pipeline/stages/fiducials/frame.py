@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy import ndimage, signal
+from scipy import ndimage
 from skimage.feature import peak_local_max
 
 from pipeline.camera import Camera
@@ -104,10 +104,12 @@ class Candidate:
 # ------------------------------------------------------------------ picture area
 def _sides(profile: np.ndarray, p: FrameParams) -> list[tuple[int, float]]:
     """Peaks of a signed projection: ``(index, signed value)``, strongest first."""
+    from scipy.signal import find_peaks   # here: scipy.signal pulls in scipy.stats, 0.6-1 s of a start-up
+
     a = np.abs(profile)
     if not np.isfinite(a).all() or a.max() <= 0:
         return []
-    idx, props = signal.find_peaks(a, height=p.edge_fraction * a.max(), distance=2)
+    idx, props = find_peaks(a, height=p.edge_fraction * a.max(), distance=2)
     order = np.argsort(-props["peak_heights"])[:p.max_edges]
     return [(int(idx[i]), float(profile[idx[i]])) for i in order]
 

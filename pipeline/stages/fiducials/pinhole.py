@@ -36,9 +36,6 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from scipy import ndimage
-from scipy.optimize import least_squares
-from scipy.special import ndtr
-from skimage.measure import points_in_poly
 
 from pipeline.camera import Camera
 from pipeline.geometry import parabolic_peak_offset
@@ -131,6 +128,8 @@ def _signed_distance(a: np.ndarray, b: np.ndarray, design: TabDesign) -> np.ndar
         pq = q - p
         t = np.clip(((pts - p) @ pq) / max(float(pq @ pq), 1e-12), 0.0, 1.0)
         d = np.minimum(d, np.hypot(*(pts - p - t[:, None] * pq).T))
+    from skimage.measure import points_in_poly
+
     inside = points_in_poly(pts, poly)
     return np.where(inside, -d, d).reshape(a.shape)
 
@@ -238,6 +237,9 @@ def _gaussian_fit(win: np.ndarray, start: tuple[float, float], sigma0: float):
     background) in ``win``: a dot of a pixel or two is no sampled Gaussian, and the pixel
     integral keeps a narrow one well-posed. Returns the centre ``(col, row)``, its standard
     error (px), the peak contrast and the width; None when it does not converge."""
+    from scipy.optimize import least_squares    # here, not at the top: 0.5 s of every start-up
+    from scipy.special import ndtr
+
     rows, cols = np.arange(win.shape[0], dtype=float), np.arange(win.shape[1], dtype=float)
     v = win.astype(float)
     bg0 = float(np.median(v))
