@@ -168,6 +168,86 @@ def _figures(method: str, err: np.ndarray, cov: np.ndarray | None, seconds: floa
     return out
 
 
+def phases_process(case: Path, out: Path) -> int:
+    """``--only phases``: one ``radtri run --only tiepoints --no-cache`` in this fresh
+    process, its CPU and wall time split into phases (printed as JSON): the
+    interpreter's start, the run's modules, the stages' modules, loading the project,
+    stage 1, torch and kornia, the tie-point stage, writing the outputs. The imports
+    are taken ahead of the code that would import them, which changes no total."""
+    start = resource.getrusage(resource.RUSAGE_SELF)
+    marks = [("interpreter start, numpy (this script's own import)", start.ru_utime + start.ru_stime, None)]
+    t = [time.perf_counter(), time.process_time()]
+
+    def mark(name):
+        now = time.perf_counter(), time.process_time()
+        marks.append((name, now[1] - t[1], now[0] - t[0]))
+        t[:] = now
+
+    import pipeline.batch as batch
+    import pipeline.cli as cli
+    import pipeline.report as report
+    mark("import pipeline.cli, pipeline.batch, pipeline.report")
+    import pipeline.scan  # noqa: F401
+    import pipeline.stages.fiducials  # noqa: F401
+    import pipeline.stages.tiepoints  # noqa: F401
+    mark("import the stages' modules (fiducials, tiepoints, scan)")
+
+    def timed(name, fn, before=None):
+        def wrapper(*a, **k):
+            mark("(between)")
+            if before:
+                before()
+            out = fn(*a, **k)
+            mark(name)
+            return out
+        return wrapper
+
+    def torch_first():
+        import kornia  # noqa: F401
+        import torch  # noqa: F401
+        import pipeline.stages.lsm  # noqa: F401
+        mark("import torch, kornia, lsm (the matcher's)")
+
+    batch.load_project = timed("load the project (camera.json, scans, points)", batch.load_project)
+    batch._run_fiducials = timed("stage 1: fiducials, both scans", batch._run_fiducials)
+    batch._run_tiepoints = timed("tie-point stage (the pair)", batch._run_tiepoints, torch_first)
+    report.write_outputs = timed("write the outputs (report.json, csv, html)", report.write_outputs)
+    rc = cli.main(["run", str(case / "scans"), "--out", str(out), "--only", "tiepoints", "--no-cache", "-q"])
+    mark("the rest")
+    end = resource.getrusage(resource.RUSAGE_SELF)
+    phases = {}
+    for name, cpu, wall in marks:
+        c, w = phases.get(name, (0.0, 0.0))
+        phases[name] = (c + cpu, w + (wall or 0.0))
+    print(json.dumps({"rc": rc, "cpu_total_s": end.ru_utime + end.ru_stime,
+                      "phases": {k: [round(c, 3), round(w, 3)] for k, (c, w) in phases.items()}}))
+    return rc
+
+
+def phases(case: Path, rounds: int, threads: int) -> None:
+    """Where a whole ``radtri run --only tiepoints --no-cache`` process spends its time:
+    ``rounds`` fresh ``--only phases`` processes, medians per phase."""
+    import tempfile
+
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+    got = []
+    for _ in range(rounds):
+        out = tempfile.mkdtemp(prefix="bench-phases-")
+        proc = subprocess.run([sys.executable, __file__, "--only", "phases", "--case-dir", str(case), "--out", out],
+                              capture_output=True, text=True, cwd=ROOT, env=env)
+        if proc.returncode != 0:
+            print("  phases: " + (proc.stderr.strip().splitlines() or ["failed"])[-1][:200])
+            return
+        got.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    total = statistics.median(g["cpu_total_s"] for g in got)
+    print(f"whole process by phase (medians of {rounds} fresh processes; CPU s, wall s; "
+          f"total CPU {total:.2f} s):")
+    for name in got[0]["phases"]:
+        cpu = statistics.median(g["phases"][name][0] for g in got)
+        wall = statistics.median(g["phases"][name][1] for g in got)
+        print(f"  {cpu:6.2f} {wall:6.2f}  {cpu / total:5.1%}  {name}")
+
+
 def _whole_process(method: str, case: Path, threads: int) -> dict:
     """One whole process, from the interpreter's start to its exit: OpenCV's tie points
     (the ``--only opencv-process`` child: cv2 and numpy, its matches written to a
@@ -282,10 +362,15 @@ def main(argv=None) -> int:
     ap.add_argument("--strips", action="store_true",
                     help="only print error / sigma along and across the epipolar lines on the "
                          "nominal, grain-free, hard and 11,500 px strips")
-    ap.add_argument("--only", choices=["opencv", "matcher", "opencv-process"], help=argparse.SUPPRESS)
+    ap.add_argument("--phases", action="store_true",
+                    help="only print where a whole `radtri run --only tiepoints --no-cache` process "
+                         "spends its CPU and wall time (imports, stage 1, torch, the stage, writing)")
+    ap.add_argument("--only", choices=["opencv", "matcher", "opencv-process", "phases"], help=argparse.SUPPRESS)
     ap.add_argument("--memory-gb", type=float, default=0.0, help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.only == "phases":
+        return phases_process(args.case_dir, args.out)
     if args.only == "opencv-process":
         _set_threads(args.threads, torch_too=False)
         return opencv_process(args.case_dir, args.out)
@@ -315,6 +400,9 @@ def main(argv=None) -> int:
     shape = open_scan(case / "scans" / load_truth(case).images[0]).shape
     print(f"pair: {case.name}, scans {shape[1]} x {shape[0]} px; load: {os.getloadavg()}; "
           f"threads {args.threads}")
+    if args.phases:
+        phases(case, args.rounds, args.threads)
+        return 0
     if args.profile:
         import cProfile
         import pstats
