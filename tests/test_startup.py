@@ -47,3 +47,67 @@ def test_a_valid_bytecode_cache_is_read_and_a_stale_one_is_not(tmp_path):
     st = src.stat()
     os.utime(src, ns=(st.st_atime_ns, st.st_mtime_ns + 5 * 10 ** 9))   # the source changed
     assert project._cached_bytecode(str(src)) is None
+
+
+# ------------------------------------------------------------------ what a process imports
+# Heavy modules that only some work needs (docs/tiepoints.md, "Start-up (issue 21d)", has
+# their cost): torch and kornia only where a pair is matched; scipy.signal (it pulls in
+# scipy.stats), scipy.optimize and skimage.transform only in the functions that use them.
+# (scipy.sparse stays: scipy.spatial's cKDTree imports it.)
+MATCHER_ONLY = ("torch", "kornia")
+ON_DEMAND = ("scipy.signal", "scipy.stats", "scipy.optimize", "skimage.transform")
+
+
+def _imported(args: list[str], cwd: Path | None = None) -> set[str]:
+    """The modules a fresh ``python -X importtime ARGS`` process imports (every one,
+    however deep, from importtime's lines on stderr)."""
+    import subprocess
+    import sys
+
+    root = Path(pipeline.__file__).parent.parent
+    env = dict(__import__("os").environ, PYTHONPATH=str(root))
+    proc = subprocess.run([sys.executable, "-X", "importtime", *args], capture_output=True, text=True,
+                          cwd=cwd or root, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    names = {line.rpartition("|")[2].strip() for line in proc.stderr.splitlines() if line.startswith("import time:")}
+    assert "pipeline.cli" in names or "pipeline" in names, proc.stderr[-2000:]
+    return names
+
+
+def _heavy(names: set[str], roots) -> list[str]:
+    return sorted(n for n in names if any(n == r or n.startswith(r + ".") for r in roots))
+
+
+def test_help_imports_no_numerical_library():
+    """``radtri --help`` (and every usage error) answers without numpy, scipy or torch."""
+    names = _imported(["-m", "pipeline", "--help"])
+    assert not _heavy(names, ("numpy", "scipy", "torch", "cv2", "skimage", "kornia")), \
+        _heavy(names, ("numpy", "scipy", "torch", "cv2", "skimage", "kornia"))
+
+
+def test_the_modules_of_a_run_import_neither_torch_nor_unused_scipy():
+    """Importing what a run imports before it matches a pair (the command line, the
+    batch, the report, stage 1 and the tie-point module with ``merge_pairs``) loads no
+    torch or kornia (only a process that matches a pair does) and none of the scipy
+    and scikit-image packages that only some functions need (imported in them)."""
+    names = _imported(["-c", "import pipeline.cli, pipeline.batch, pipeline.report, pipeline.scan, "
+                             "pipeline.stages.fiducials, pipeline.stages.tiepoints, pipeline.geometry, "
+                             "pipeline.types, pipeline.camera"])
+    assert not _heavy(names, MATCHER_ONLY + ON_DEMAND), _heavy(names, MATCHER_ONLY + ON_DEMAND)
+
+
+def test_stage_one_alone_imports_no_torch(render, tmp_path):
+    """``radtri run --only fiducials`` (the quick check of a camera file, one scan) is
+    a process that matches no pair: it never imports torch or kornia."""
+    import shutil
+
+    case = render("nominal", n_photos=2)
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    for name in ("camera.json", "001.tif"):
+        shutil.copy(case / "scans" / name, scans / name)
+    names = _imported(["-m", "pipeline", "run", str(scans), "--out", str(tmp_path / "out"),
+                       "--only", "fiducials", "--no-cache", "-q"])
+    assert "pipeline.stages.fiducials" in names
+    assert not _heavy(names, MATCHER_ONLY), _heavy(names, MATCHER_ONLY)
+    assert (tmp_path / "out" / "report.json").is_file()
