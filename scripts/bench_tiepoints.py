@@ -248,6 +248,77 @@ def phases(case: Path, rounds: int, threads: int) -> None:
         print(f"  {cpu:6.2f} {wall:6.2f}  {cpu / total:5.1%}  {name}")
 
 
+def _keys_weights(x: np.ndarray, a: float = -0.75) -> np.ndarray:
+    """Keys' cubic convolution kernel (torch's bicubic, a = -0.75)."""
+    x = np.abs(x)
+    return np.where(x <= 1, ((a + 2) * x - (a + 3)) * x * x + 1,
+                    np.where(x < 2, ((a * x - 5 * a) * x + 8 * a) * x - 4 * a, 0.0)).astype(np.float32)
+
+
+def _numpy_bicubic(win: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    """torch's ``grid_sample(mode="bicubic", align_corners=True)`` in numpy, for samples
+    at least a pixel inside their windows: a 16-tap gather per sample."""
+    m, s = win.shape[0], win.shape[-1]
+    c, r = pos[..., 0], pos[..., 1]
+    c0, r0 = np.floor(c).astype(np.int64), np.floor(r).astype(np.int64)
+    wc = [_keys_weights(c - c0 + 1 - j) for j in range(4)]
+    wr = [_keys_weights(r - r0 + 1 - i) for i in range(4)]
+    flat, n = win.reshape(m, -1), np.arange(m)[:, None, None]
+    out = np.zeros(c.shape, np.float32)
+    for i in range(4):
+        rows = (r0 - 1 + i) * s
+        out += wr[i] * sum(wc[j] * flat[n, rows + c0 - 1 + j] for j in range(4))
+    return out
+
+
+def kernels(rounds: int) -> None:
+    """Could the matcher run without torch (its import is 1.5-2 s of a process)? Its
+    Gauss-Newton step at the 2,000 px pair's sizes (1,000 points, 27 x 27 samples with
+    the rim from 41 x 41 windows), one thread, CPU time, medians of ``rounds``: the
+    bicubic resampling in torch against the same interpolation in numpy (OpenCV's
+    ``remap`` is no substitute: it rounds sample positions to 1/32 px), and the normal
+    equations with the batched 8 x 8 solve."""
+    import torch
+    import torch.nn.functional as F
+
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(0)
+    m, s, t = 1000, 41, 27
+    win = rng.random((m, 1, s, s), dtype=np.float32)
+    grid = np.stack(np.meshgrid(np.arange(t), np.arange(t), indexing="xy"), -1).astype(np.float32) + 7.0
+    pos = grid[None] + rng.uniform(-0.5, 0.5, (m, 1, 1, 2)).astype(np.float32)
+    wt, nt = torch.from_numpy(win), torch.from_numpy(pos * (2.0 / (s - 1)) - 1.0)
+    J = torch.from_numpy(rng.random((m, 9, 625), dtype=np.float32))
+    Jn = J.numpy()
+
+    def cpu(fn):
+        out = []
+        for _ in range(rounds):
+            c = time.process_time()
+            fn()
+            out.append(time.process_time() - c)
+        return statistics.median(out)
+
+    def torch_sample():
+        return F.grid_sample(wt, nt, mode="bicubic", padding_mode="border", align_corners=True)[:, 0]
+
+    def torch_solve():
+        NR = torch.bmm(J, J.transpose(1, 2)).double()
+        return torch.linalg.solve(NR[:, :8, :8], NR[:, :8, 8:])
+
+    def numpy_solve():
+        NR = np.matmul(Jn, Jn.transpose(0, 2, 1)).astype(np.float64)
+        return np.linalg.solve(NR[:, :8, :8], NR[:, :8, 8:])
+
+    diff = float(np.abs(_numpy_bicubic(win, pos) - torch_sample().numpy()).max())
+    a, b = cpu(torch_sample), cpu(lambda: _numpy_bicubic(win, pos))
+    print(f"one Gauss-Newton step's kernels, {m} points, one thread, CPU, medians of {rounds}:")
+    print(f"  bicubic resampling: torch {a * 1e3:.1f} ms, numpy {b * 1e3:.1f} ms ({b / a:.1f}x; "
+          f"largest difference {diff:.1e})")
+    a, b = cpu(torch_solve), cpu(numpy_solve)
+    print(f"  normal equations + (N, 8, 8) solve: torch {a * 1e3:.1f} ms, numpy {b * 1e3:.1f} ms ({b / a:.1f}x)")
+
+
 def _whole_process(method: str, case: Path, threads: int) -> dict:
     """One whole process, from the interpreter's start to its exit: OpenCV's tie points
     (the ``--only opencv-process`` child: cv2 and numpy, its matches written to a
@@ -365,6 +436,9 @@ def main(argv=None) -> int:
     ap.add_argument("--phases", action="store_true",
                     help="only print where a whole `radtri run --only tiepoints --no-cache` process "
                          "spends its CPU and wall time (imports, stage 1, torch, the stage, writing)")
+    ap.add_argument("--kernels", action="store_true",
+                    help="only time one Gauss-Newton step's kernels in torch and in numpy (could "
+                         "the matcher do without torch's import?)")
     ap.add_argument("--only", choices=["opencv", "matcher", "opencv-process", "phases"], help=argparse.SUPPRESS)
     ap.add_argument("--memory-gb", type=float, default=0.0, help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, help=argparse.SUPPRESS)
@@ -382,6 +456,9 @@ def main(argv=None) -> int:
         res = (run_opencv(args.case_dir) if args.only == "opencv"
                else run_matcher(args.case_dir, args.grid, args.device, args.threads))
         print(json.dumps(res))
+        return 0
+    if args.kernels:
+        kernels(max(args.rounds, 5))
         return 0
     if args.strips:
         strips(args.grid, Path(os.environ.get("RADTRI_TEST_CACHE", args.cache)))
