@@ -9,6 +9,7 @@ p in photo a, ``q - truth.project(b, truth.pixel_to_ground(a, p))``.
     python scripts/bench_tiepoints.py --case-dir PATH            # an already rendered case
     python scripts/bench_tiepoints.py --case nominal --whole-process   # also whole processes
     python scripts/bench_tiepoints.py --strips                   # error / sigma along, across
+    python scripts/bench_tiepoints.py --case nominal --phases    # where a whole run's time goes
 
 The plain approach (OpenCV's tutorial, with its most accurate robust estimator):
 full-resolution SIFT on both scans (8-bit stretch), FLANN matching with Lowe's ratio
@@ -29,6 +30,13 @@ process that imports cv2 and numpy only, computes OpenCV's tie points of the sam
 scans and writes them to a file (``--only opencv-process``; before issue 21b that
 child also imported torch and the renderer, 2-3 s of CPU that made OpenCV's side
 slower), and a process that only imports the run's modules (the radtri run's floor).
+
+``--phases`` splits one such run into its phases (imports, stage 1, torch, the stage,
+writing), medians of fresh processes; ``--kernels`` times a Gauss-Newton step's kernels
+in torch and in numpy (is torch's import worth it for a small pair?).
+
+    python scripts/bench_tiepoints.py --case nominal --phases
+    python scripts/bench_tiepoints.py --kernels
 """
 
 from __future__ import annotations
@@ -333,8 +341,11 @@ def _whole_process(method: str, case: Path, threads: int) -> dict:
         cmd = [sys.executable, __file__, "--only", "opencv-process", "--case-dir", str(case),
                "--threads", str(threads), "--out", out]
     elif method == "imports":
-        cmd = [sys.executable, "-c", "import pipeline.cli, pipeline.batch, pipeline.report, "
-               "pipeline.stages.fiducials, pipeline.stages.tiepoints, pipeline.stages.lsm"]
+        # What such a run imports (issue 21d: kornia, and scipy.interpolate for the
+        # camera's distortion spline, which it also imports, are counted too).
+        cmd = [sys.executable, "-c", "import pipeline.cli, pipeline.batch, pipeline.report, pipeline.scan, "
+               "pipeline.stages.fiducials, pipeline.stages.tiepoints, pipeline.stages.lsm, kornia, "
+               "scipy.interpolate"]
     else:
         cmd = [sys.executable, "-m", "pipeline", "run", str(case / "scans"), "--out", out,
                "--only", "tiepoints", "--no-cache", "-q"]
