@@ -441,15 +441,13 @@ def main(argv=None) -> int:
     ap.add_argument("--whole-process", action="store_true",
                     help="also time whole processes, alternating: OpenCV's child against "
                          "`python -m pipeline run --only tiepoints --no-cache`")
-    ap.add_argument("--strips", action="store_true",
-                    help="only print error / sigma along and across the epipolar lines on the "
-                         "nominal, grain-free, hard and 11,500 px strips")
-    ap.add_argument("--phases", action="store_true",
-                    help="only print where a whole `radtri run --only tiepoints --no-cache` process "
-                         "spends its CPU and wall time (imports, stage 1, torch, the stage, writing)")
-    ap.add_argument("--kernels", action="store_true",
-                    help="only time one Gauss-Newton step's kernels in torch and in numpy (could "
-                         "the matcher do without torch's import?)")
+    for flag, what in (("--strips", "print error / sigma along and across the epipolar lines on the "
+                                    "nominal, grain-free, hard and 11,500 px strips"),
+                       ("--phases", "print where a whole `radtri run --only tiepoints --no-cache` process "
+                                    "spends its CPU and wall time (imports, stage 1, torch, the stage, writing)"),
+                       ("--kernels", "time one Gauss-Newton step's kernels in torch and in numpy (could "
+                                     "the matcher do without torch's import?)")):
+        ap.add_argument(flag, action="store_true", help="only " + what)
     ap.add_argument("--only", choices=["opencv", "matcher", "opencv-process", "phases"], help=argparse.SUPPRESS)
     ap.add_argument("--memory-gb", type=float, default=0.0, help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, help=argparse.SUPPRESS)
