@@ -318,5 +318,39 @@ def main(argv: list[str] | None = None) -> int:
     return 2
 
 
+def entry() -> None:
+    """The ``radtri`` command and ``python -m pipeline``: :func:`main` in this process,
+    then :func:`exit_now` with its status."""
+    exit_now(main())
+
+
+def exit_now(status: int | None) -> None:
+    """End the process with ``status`` without the interpreter's teardown.
+
+    Once torch is loaded, the teardown (every module's objects freed one by one,
+    where the system frees the whole process at once) costs 0.4-0.6 s of CPU,
+    about a tenth of a whole run on a 2,000 px pair (issue 21d, ``python
+    scripts/bench_tiepoints.py --exit``). Every output is written and closed when
+    :func:`main` returns; the atexit handlers (logging's flush, the libraries' own)
+    still run and stdout and stderr are flushed. While another thread is alive (its
+    threads are joined), or under a profiler or tracer (``python -m cProfile -m
+    pipeline`` writes its profile after this returns), the process exits the
+    ordinary way.
+    """
+    import atexit
+    import threading
+
+    code = int(status or 0)
+    if threading.active_count() > 1 or sys.getprofile() is not None or sys.gettrace() is not None:
+        sys.exit(code)
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):       # closed or a broken pipe: nothing left to say
+            pass
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -37,6 +37,7 @@ in torch and in numpy (is torch's import worth it for a small pair?).
 
     python scripts/bench_tiepoints.py --case nominal --phases
     python scripts/bench_tiepoints.py --kernels
+    python scripts/bench_tiepoints.py --exit        # the interpreter's teardown, with torch loaded
 """
 
 from __future__ import annotations
@@ -327,6 +328,34 @@ def kernels(rounds: int) -> None:
     print(f"  normal equations + (N, 8, 8) solve: torch {a * 1e3:.1f} ms, numpy {b * 1e3:.1f} ms ({b / a:.1f}x)")
 
 
+RUN_IMPORTS = ("import pipeline.cli, pipeline.batch, pipeline.report, pipeline.scan, pipeline.stages.fiducials, "
+               "pipeline.stages.tiepoints, pipeline.stages.lsm, kornia, scipy.interpolate")
+
+
+def _child_cpu(cmd: list[str], env=None) -> tuple[float, float]:
+    """Wall and CPU seconds (user + system, the exit included) of one fresh process."""
+    t0, before = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
+    subprocess.run(cmd, check=True, cwd=ROOT, env=env)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return (time.perf_counter() - t0,
+            after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime)
+
+
+def exit_cost(rounds: int) -> None:
+    """What the interpreter's teardown costs once a run's modules (torch among them)
+    are loaded: alternating fresh processes that import them and exit the ordinary
+    way, or by ``pipeline.cli.exit_now`` (what ``radtri`` and ``python -m pipeline`` do)."""
+    ways = {"ordinary exit": RUN_IMPORTS, "exit_now": RUN_IMPORTS + "; pipeline.cli.exit_now(0)"}
+    got = {k: [] for k in ways}
+    for k in range(rounds):
+        for way in (list(ways) if k % 2 == 0 else list(ways)[::-1]):
+            got[way].append(_child_cpu([sys.executable, "-c", ways[way]]))
+    print(f"a process importing a run's modules, medians of {rounds}, alternating:")
+    for way, v in got.items():
+        print(f"  {way}: {statistics.median(x[0] for x in v):.2f} s wall, "
+              f"{statistics.median(x[1] for x in v):.2f} s CPU")
+
+
 def _whole_process(method: str, case: Path, threads: int) -> dict:
     """One whole process, from the interpreter's start to its exit: OpenCV's tie points
     (the ``--only opencv-process`` child: cv2 and numpy, its matches written to a
@@ -343,9 +372,7 @@ def _whole_process(method: str, case: Path, threads: int) -> dict:
     elif method == "imports":
         # What such a run imports (issue 21d: kornia, and scipy.interpolate for the
         # camera's distortion spline, which it also imports, are counted too).
-        cmd = [sys.executable, "-c", "import pipeline.cli, pipeline.batch, pipeline.report, pipeline.scan, "
-               "pipeline.stages.fiducials, pipeline.stages.tiepoints, pipeline.stages.lsm, kornia, "
-               "scipy.interpolate"]
+        cmd = [sys.executable, "-c", RUN_IMPORTS]
     else:
         cmd = [sys.executable, "-m", "pipeline", "run", str(case / "scans"), "--out", out,
                "--only", "tiepoints", "--no-cache", "-q"]
@@ -446,7 +473,9 @@ def main(argv=None) -> int:
                        ("--phases", "print where a whole `radtri run --only tiepoints --no-cache` process "
                                     "spends its CPU and wall time (imports, stage 1, torch, the stage, writing)"),
                        ("--kernels", "time one Gauss-Newton step's kernels in torch and in numpy (could "
-                                     "the matcher do without torch's import?)")):
+                                     "the matcher do without torch's import?)"),
+                       ("--exit", "time the interpreter's teardown once a run's modules are loaded "
+                                  "(ordinary exit against pipeline.cli.exit_now)")):
         ap.add_argument(flag, action="store_true", help="only " + what)
     ap.add_argument("--only", choices=["opencv", "matcher", "opencv-process", "phases"], help=argparse.SUPPRESS)
     ap.add_argument("--memory-gb", type=float, default=0.0, help=argparse.SUPPRESS)
@@ -468,6 +497,9 @@ def main(argv=None) -> int:
         return 0
     if args.kernels:
         kernels(max(args.rounds, 5))
+        return 0
+    if args.exit:
+        exit_cost(args.rounds)
         return 0
     if args.strips:
         strips(args.grid, Path(os.environ.get("RADTRI_TEST_CACHE", args.cache)))

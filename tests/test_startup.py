@@ -111,3 +111,28 @@ def test_stage_one_alone_imports_no_torch(render, tmp_path):
     assert "pipeline.stages.fiducials" in names
     assert not _heavy(names, MATCHER_ONLY), _heavy(names, MATCHER_ONLY)
     assert (tmp_path / "out" / "report.json").is_file()
+
+
+def test_the_command_exits_at_once_with_its_status_its_output_and_atexit(tmp_path):
+    """``radtri`` ends through ``cli.exit_now``: the run's status (1: no camera.json
+    here), its report and its printed summary, the atexit handlers run, and no
+    interpreter teardown (an object of ``__main__`` is never finalised: with torch
+    loaded the teardown costs 0.4-0.6 s of CPU, ``bench_tiepoints.py --exit``)."""
+    import subprocess
+    import sys
+
+    (tmp_path / "scans").mkdir()
+    code = ("import atexit, sys\n"
+            "class Late:\n    def __del__(self):\n        print('torn down', flush=True)\n"
+            "late = Late()\n"
+            "atexit.register(lambda: print('atexit ran'))\n"
+            f"sys.argv = ['radtri', 'run', {str(tmp_path / 'scans')!r}, '--out', {str(tmp_path / 'out')!r}]\n"
+            "from pipeline.cli import entry\nentry()\n")
+    root = Path(pipeline.__file__).parent.parent
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, timeout=120,
+                          env=dict(__import__("os").environ, PYTHONPATH=str(root)))
+    assert proc.returncode == 1, proc.stderr[-2000:]
+    assert "FAILED" in proc.stdout and "camera.json" in proc.stdout
+    assert "atexit ran" in proc.stdout
+    assert "torn down" not in proc.stdout
+    assert (tmp_path / "out" / "report.json").is_file()
