@@ -328,8 +328,10 @@ def kernels(rounds: int) -> None:
     print(f"  normal equations + (N, 8, 8) solve: torch {a * 1e3:.1f} ms, numpy {b * 1e3:.1f} ms ({b / a:.1f}x)")
 
 
-RUN_IMPORTS = ("import pipeline.cli, pipeline.batch, pipeline.report, pipeline.scan, pipeline.stages.fiducials, "
-               "pipeline.stages.tiepoints, pipeline.stages.lsm, kornia, scipy.interpolate")
+RUN_MODULES = ("import pipeline.cli, pipeline.batch, pipeline.report, pipeline.scan, pipeline.stages.fiducials, "
+               "pipeline.stages.tiepoints, scipy.interpolate")
+MATCHER = "from pipeline.stages.tiepoints import _import_torch; _import_torch(); import pipeline.stages.lsm"
+RUN_IMPORTS = f"{RUN_MODULES}; {MATCHER}; pipeline.cli.exit_now(0)"     # what a run imports, in its order
 
 
 def _child_cpu(cmd: list[str], env=None) -> tuple[float, float]:
@@ -344,8 +346,12 @@ def _child_cpu(cmd: list[str], env=None) -> tuple[float, float]:
 def exit_cost(rounds: int) -> None:
     """What the interpreter's teardown costs once a run's modules (torch among them)
     are loaded: alternating fresh processes that import them and exit the ordinary
-    way, or by ``pipeline.cli.exit_now`` (what ``radtri`` and ``python -m pipeline`` do)."""
-    ways = {"ordinary exit": RUN_IMPORTS, "exit_now": RUN_IMPORTS + "; pipeline.cli.exit_now(0)"}
+    way, or by ``pipeline.cli.exit_now`` (what ``radtri`` and ``python -m pipeline`` do),
+    and the same with torch and kornia imported with the garbage collector paused
+    (``tiepoints._import_torch``, what a matching process does after stage 1)."""
+    plain = f"{RUN_MODULES}; import torch, kornia, pipeline.stages.lsm"
+    ways = {"ordinary exit": plain, "exit_now": plain + "; pipeline.cli.exit_now(0)",
+            "torch with the collector paused, exit_now (a run)": RUN_IMPORTS}
     got = {k: [] for k in ways}
     for k in range(rounds):
         for way in (list(ways) if k % 2 == 0 else list(ways)[::-1]):
@@ -475,7 +481,8 @@ def main(argv=None) -> int:
                        ("--kernels", "time one Gauss-Newton step's kernels in torch and in numpy (could "
                                      "the matcher do without torch's import?)"),
                        ("--exit", "time the interpreter's teardown once a run's modules are loaded "
-                                  "(ordinary exit against pipeline.cli.exit_now)")):
+                                  "(ordinary exit against pipeline.cli.exit_now) and torch's import "
+                                  "with the garbage collector paused")):
         ap.add_argument(flag, action="store_true", help="only " + what)
     ap.add_argument("--only", choices=["opencv", "matcher", "opencv-process", "phases"], help=argparse.SUPPRESS)
     ap.add_argument("--memory-gb", type=float, default=0.0, help=argparse.SUPPRESS)

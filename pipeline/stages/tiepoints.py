@@ -242,10 +242,32 @@ def match_pair(scan_left: Scan, scan_right: Scan, io_left: InteriorOrientation |
                            seed, debug_dir)
 
 
+def _import_torch():
+    """torch and kornia, imported once per matching process with the cyclic garbage
+    collector paused: their import allocates objects by the hundred thousand, and
+    the collections that sets off cost 0.2 s of its 2 s of CPU (issue 21d,
+    ``python scripts/bench_tiepoints.py --exit``)."""
+    import gc
+    import sys
+
+    if "kornia" not in sys.modules:
+        paused = gc.isenabled()
+        gc.disable()
+        try:
+            import kornia  # noqa: F401
+            import torch  # noqa: F401
+        finally:
+            if paused:
+                gc.enable()
+    import torch
+
+    return torch
+
+
 @contextmanager
 def _torch_threads(n: int):
     """Run with ``n`` torch intra-op threads (0: as set), and restore the setting."""
-    import torch
+    torch = _import_torch()
 
     before = torch.get_num_threads()
     if n > 0 and n != before:
