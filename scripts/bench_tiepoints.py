@@ -182,7 +182,8 @@ def phases_process(case: Path, out: Path) -> int:
     process, its CPU and wall time split into phases (printed as JSON): the
     interpreter's start, the run's modules, the stages' modules, loading the project,
     stage 1, torch and kornia, the tie-point stage, writing the outputs. The imports
-    are taken ahead of the code that would import them, which changes no total."""
+    are taken ahead of the code that would import them, which changes no total. The
+    process's exit is not in it (the ``--whole-process`` race counts it)."""
     start = resource.getrusage(resource.RUSAGE_SELF)
     marks = [("interpreter start, numpy (this script's own import)", start.ru_utime + start.ru_stime, None)]
     t = [time.perf_counter(), time.process_time()]
@@ -212,8 +213,13 @@ def phases_process(case: Path, out: Path) -> int:
         return wrapper
 
     def torch_first():
-        import kornia  # noqa: F401
-        import torch  # noqa: F401
+        try:                            # as the stage imports them (issue 21d: the collector paused)
+            from pipeline.stages.tiepoints import _import_torch
+        except ImportError:             # an older tree
+            def _import_torch():
+                import kornia  # noqa: F401
+                import torch  # noqa: F401
+        _import_torch()
         import pipeline.stages.lsm  # noqa: F401
         mark("import torch, kornia, lsm (the matcher's)")
 
