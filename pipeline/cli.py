@@ -328,7 +328,7 @@ def exit_now(status: int | None) -> None:
     """End the process with ``status`` without the interpreter's teardown.
 
     Once torch is loaded, the teardown (every module's objects freed one by one,
-    where the system frees the whole process at once) costs 0.4-0.6 s of CPU,
+    where the system frees the whole process at once) costs 0.6-0.7 s of CPU,
     about a tenth of a whole run on a 2,000 px pair (issue 21d, ``python
     scripts/bench_tiepoints.py --exit``). Every output is written and closed when
     :func:`main` returns; the atexit handlers (logging's flush, the libraries' own)

@@ -117,7 +117,7 @@ def test_the_command_exits_at_once_with_its_status_its_output_and_atexit(tmp_pat
     """``radtri`` ends through ``cli.exit_now``: the run's status (1: no camera.json
     here), its report and its printed summary, the atexit handlers run, and no
     interpreter teardown (an object of ``__main__`` is never finalised: with torch
-    loaded the teardown costs 0.4-0.6 s of CPU, ``bench_tiepoints.py --exit``)."""
+    loaded the teardown costs 0.6-0.7 s of CPU, ``bench_tiepoints.py --exit``)."""
     import subprocess
     import sys
 

@@ -245,7 +245,7 @@ def match_pair(scan_left: Scan, scan_right: Scan, io_left: InteriorOrientation |
 def _import_torch():
     """torch and kornia, imported once per matching process with the cyclic garbage
     collector paused: their import leaves 171,000 more objects tracked by it, and
-    the collections that sets off cost 0.2 s of its 1.5-2 s of CPU (issue 21d,
+    the collections that sets off cost 0.1-0.2 s of its 1.5-2 s of CPU (issue 21d,
     ``python scripts/bench_tiepoints.py --exit``)."""
     import gc
     import sys
