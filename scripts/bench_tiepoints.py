@@ -9,6 +9,7 @@ p in photo a, ``q - truth.project(b, truth.pixel_to_ground(a, p))``.
     python scripts/bench_tiepoints.py --case-dir PATH            # an already rendered case
     python scripts/bench_tiepoints.py --case nominal --whole-process   # also whole processes
     python scripts/bench_tiepoints.py --strips                   # error / sigma along, across
+    python scripts/bench_tiepoints.py --case nominal --phases    # where a whole run's time goes
 
 The plain approach (OpenCV's tutorial, with its most accurate robust estimator):
 full-resolution SIFT on both scans (8-bit stretch), FLANN matching with Lowe's ratio
@@ -29,6 +30,14 @@ process that imports cv2 and numpy only, computes OpenCV's tie points of the sam
 scans and writes them to a file (``--only opencv-process``; before issue 21b that
 child also imported torch and the renderer, 2-3 s of CPU that made OpenCV's side
 slower), and a process that only imports the run's modules (the radtri run's floor).
+
+``--phases`` splits one such run into its phases (imports, stage 1, torch, the stage,
+writing), medians of fresh processes; ``--kernels`` times a Gauss-Newton step's kernels
+in torch and in numpy (is torch's import worth it for a small pair?).
+
+    python scripts/bench_tiepoints.py --case nominal --phases
+    python scripts/bench_tiepoints.py --kernels
+    python scripts/bench_tiepoints.py --exit        # the interpreter's teardown, with torch loaded
 """
 
 from __future__ import annotations
@@ -168,6 +177,197 @@ def _figures(method: str, err: np.ndarray, cov: np.ndarray | None, seconds: floa
     return out
 
 
+def phases_process(case: Path, out: Path) -> int:
+    """``--only phases``: one ``radtri run --only tiepoints --no-cache`` in this fresh
+    process, its CPU and wall time split into phases (printed as JSON): the
+    interpreter's start, the run's modules, the stages' modules, loading the project,
+    stage 1, torch and kornia, the tie-point stage, writing the outputs. The imports
+    are taken ahead of the code that would import them, which changes no total. The
+    process's exit is not in it (the ``--whole-process`` race counts it)."""
+    start = resource.getrusage(resource.RUSAGE_SELF)
+    marks = [("interpreter start, numpy (this script's own import)", start.ru_utime + start.ru_stime, None)]
+    t = [time.perf_counter(), time.process_time()]
+
+    def mark(name):
+        now = time.perf_counter(), time.process_time()
+        marks.append((name, now[1] - t[1], now[0] - t[0]))
+        t[:] = now
+
+    import pipeline.batch as batch
+    import pipeline.cli as cli
+    import pipeline.report as report
+    mark("import pipeline.cli, pipeline.batch, pipeline.report")
+    import pipeline.scan  # noqa: F401
+    import pipeline.stages.fiducials  # noqa: F401
+    import pipeline.stages.tiepoints  # noqa: F401
+    mark("import the stages' modules (fiducials, tiepoints, scan)")
+
+    def timed(name, fn, before=None):
+        def wrapper(*a, **k):
+            mark("(between)")
+            if before:
+                before()
+            out = fn(*a, **k)
+            mark(name)
+            return out
+        return wrapper
+
+    def torch_first():
+        try:                            # as the stage imports them (issue 21d: the collector paused)
+            from pipeline.stages.tiepoints import _import_torch
+        except ImportError:             # an older tree
+            def _import_torch():
+                import kornia  # noqa: F401
+                import torch  # noqa: F401
+        _import_torch()
+        import pipeline.stages.lsm  # noqa: F401
+        mark("import torch, kornia, lsm (the matcher's)")
+
+    batch.load_project = timed("load the project (camera.json, scans, points)", batch.load_project)
+    batch._run_fiducials = timed("stage 1: fiducials, both scans", batch._run_fiducials)
+    batch._run_tiepoints = timed("tie-point stage (the pair)", batch._run_tiepoints, torch_first)
+    report.write_outputs = timed("write the outputs (report.json, csv, html)", report.write_outputs)
+    rc = cli.main(["run", str(case / "scans"), "--out", str(out), "--only", "tiepoints", "--no-cache", "-q"])
+    mark("the rest")
+    end = resource.getrusage(resource.RUSAGE_SELF)
+    phases = {}
+    for name, cpu, wall in marks:
+        c, w = phases.get(name, (0.0, 0.0))
+        phases[name] = (c + cpu, w + (wall or 0.0))
+    print(json.dumps({"rc": rc, "cpu_total_s": end.ru_utime + end.ru_stime,
+                      "phases": {k: [round(c, 3), round(w, 3)] for k, (c, w) in phases.items()}}))
+    return rc
+
+
+def phases(case: Path, rounds: int, threads: int) -> None:
+    """Where a whole ``radtri run --only tiepoints --no-cache`` process spends its time:
+    ``rounds`` fresh ``--only phases`` processes, medians per phase."""
+    import tempfile
+
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+    got = []
+    for _ in range(rounds):
+        out = tempfile.mkdtemp(prefix="bench-phases-")
+        proc = subprocess.run([sys.executable, __file__, "--only", "phases", "--case-dir", str(case), "--out", out],
+                              capture_output=True, text=True, cwd=ROOT, env=env)
+        if proc.returncode != 0:
+            print("  phases: " + (proc.stderr.strip().splitlines() or ["failed"])[-1][:200])
+            return
+        got.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    total = statistics.median(g["cpu_total_s"] for g in got)
+    print(f"whole process by phase (medians of {rounds} fresh processes; CPU s, wall s; "
+          f"total CPU {total:.2f} s):")
+    for name in got[0]["phases"]:
+        cpu = statistics.median(g["phases"][name][0] for g in got)
+        wall = statistics.median(g["phases"][name][1] for g in got)
+        print(f"  {cpu:6.2f} {wall:6.2f}  {cpu / total:5.1%}  {name}")
+
+
+def _keys_weights(x: np.ndarray, a: float = -0.75) -> np.ndarray:
+    """Keys' cubic convolution kernel (torch's bicubic, a = -0.75)."""
+    x = np.abs(x)
+    return np.where(x <= 1, ((a + 2) * x - (a + 3)) * x * x + 1,
+                    np.where(x < 2, ((a * x - 5 * a) * x + 8 * a) * x - 4 * a, 0.0)).astype(np.float32)
+
+
+def _numpy_bicubic(win: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    """torch's ``grid_sample(mode="bicubic", align_corners=True)`` in numpy, for samples
+    at least a pixel inside their windows: a 16-tap gather per sample."""
+    m, s = win.shape[0], win.shape[-1]
+    c, r = pos[..., 0], pos[..., 1]
+    c0, r0 = np.floor(c).astype(np.int64), np.floor(r).astype(np.int64)
+    wc = [_keys_weights(c - c0 + 1 - j) for j in range(4)]
+    wr = [_keys_weights(r - r0 + 1 - i) for i in range(4)]
+    flat, n = win.reshape(m, -1), np.arange(m)[:, None, None]
+    out = np.zeros(c.shape, np.float32)
+    for i in range(4):
+        rows = (r0 - 1 + i) * s
+        out += wr[i] * sum(wc[j] * flat[n, rows + c0 - 1 + j] for j in range(4))
+    return out
+
+
+def kernels(rounds: int) -> None:
+    """Could the matcher run without torch (its import is 1.5-2 s of a process)? Its
+    Gauss-Newton step at the 2,000 px pair's sizes (1,000 points, 27 x 27 samples with
+    the rim from 41 x 41 windows), one thread, CPU time, medians of ``rounds``: the
+    bicubic resampling in torch against the same interpolation in numpy (OpenCV's
+    ``remap`` is no substitute: it rounds sample positions to 1/32 px), and the normal
+    equations with the batched 8 x 8 solve."""
+    import torch
+    import torch.nn.functional as F
+
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(0)
+    m, s, t = 1000, 41, 27
+    win = rng.random((m, 1, s, s), dtype=np.float32)
+    grid = np.stack(np.meshgrid(np.arange(t), np.arange(t), indexing="xy"), -1).astype(np.float32) + 7.0
+    pos = grid[None] + rng.uniform(-0.5, 0.5, (m, 1, 1, 2)).astype(np.float32)
+    wt, nt = torch.from_numpy(win), torch.from_numpy(pos * (2.0 / (s - 1)) - 1.0)
+    J = torch.from_numpy(rng.random((m, 9, 625), dtype=np.float32))
+    Jn = J.numpy()
+
+    def cpu(fn):
+        out = []
+        for _ in range(rounds):
+            c = time.process_time()
+            fn()
+            out.append(time.process_time() - c)
+        return statistics.median(out)
+
+    def torch_sample():
+        return F.grid_sample(wt, nt, mode="bicubic", padding_mode="border", align_corners=True)[:, 0]
+
+    def torch_solve():
+        NR = torch.bmm(J, J.transpose(1, 2)).double()
+        return torch.linalg.solve(NR[:, :8, :8], NR[:, :8, 8:])
+
+    def numpy_solve():
+        NR = np.matmul(Jn, Jn.transpose(0, 2, 1)).astype(np.float64)
+        return np.linalg.solve(NR[:, :8, :8], NR[:, :8, 8:])
+
+    diff = float(np.abs(_numpy_bicubic(win, pos) - torch_sample().numpy()).max())
+    a, b = cpu(torch_sample), cpu(lambda: _numpy_bicubic(win, pos))
+    print(f"one Gauss-Newton step's kernels, {m} points, one thread, CPU, medians of {rounds}:")
+    print(f"  bicubic resampling: torch {a * 1e3:.1f} ms, numpy {b * 1e3:.1f} ms ({b / a:.1f}x; "
+          f"largest difference {diff:.1e})")
+    a, b = cpu(torch_solve), cpu(numpy_solve)
+    print(f"  normal equations + (N, 8, 8) solve: torch {a * 1e3:.1f} ms, numpy {b * 1e3:.1f} ms ({b / a:.1f}x)")
+
+
+RUN_MODULES = ("import pipeline.cli, pipeline.batch, pipeline.report, pipeline.scan, pipeline.stages.fiducials, "
+               "pipeline.stages.tiepoints, scipy.interpolate")
+MATCHER = "from pipeline.stages.tiepoints import _import_torch; _import_torch(); import pipeline.stages.lsm"
+RUN_IMPORTS = f"{RUN_MODULES}; {MATCHER}; pipeline.cli.exit_now(0)"     # what a run imports, in its order
+
+
+def _child_cpu(cmd: list[str], env=None) -> tuple[float, float]:
+    """Wall and CPU seconds (user + system, the exit included) of one fresh process."""
+    t0, before = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
+    subprocess.run(cmd, check=True, cwd=ROOT, env=env)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return (time.perf_counter() - t0,
+            after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime)
+
+
+def exit_cost(rounds: int) -> None:
+    """What the interpreter's teardown costs once a run's modules (torch among them)
+    are loaded: alternating fresh processes that import them and exit the ordinary
+    way, or by ``pipeline.cli.exit_now`` (what ``radtri`` and ``python -m pipeline`` do),
+    and the same with torch and kornia imported with the garbage collector paused
+    (``tiepoints._import_torch``, what a matching process does after stage 1)."""
+    plain = f"{RUN_MODULES}; import torch, kornia, pipeline.stages.lsm"
+    ways = {"ordinary exit": plain, "exit_now": plain + "; pipeline.cli.exit_now(0)",
+            "torch with the collector paused, exit_now (a run)": RUN_IMPORTS}
+    got = {k: [] for k in ways}
+    for k in range(rounds):
+        for way in (list(ways) if k % 2 == 0 else list(ways)[::-1]):
+            got[way].append(_child_cpu([sys.executable, "-c", ways[way]]))
+    print(f"a process importing a run's modules, medians of {rounds}, alternating:")
+    for way, v in got.items():
+        print(f"  {way}: {statistics.median(x[0] for x in v):.2f} s wall, "
+              f"{statistics.median(x[1] for x in v):.2f} s CPU")
+
+
 def _whole_process(method: str, case: Path, threads: int) -> dict:
     """One whole process, from the interpreter's start to its exit: OpenCV's tie points
     (the ``--only opencv-process`` child: cv2 and numpy, its matches written to a
@@ -182,8 +382,9 @@ def _whole_process(method: str, case: Path, threads: int) -> dict:
         cmd = [sys.executable, __file__, "--only", "opencv-process", "--case-dir", str(case),
                "--threads", str(threads), "--out", out]
     elif method == "imports":
-        cmd = [sys.executable, "-c", "import pipeline.cli, pipeline.batch, pipeline.report, "
-               "pipeline.stages.fiducials, pipeline.stages.tiepoints, pipeline.stages.lsm"]
+        # What such a run imports (issue 21d: kornia, and scipy.interpolate for the
+        # camera's distortion spline, which it also imports, are counted too).
+        cmd = [sys.executable, "-c", RUN_IMPORTS]
     else:
         cmd = [sys.executable, "-m", "pipeline", "run", str(case / "scans"), "--out", out,
                "--only", "tiepoints", "--no-cache", "-q"]
@@ -279,13 +480,22 @@ def main(argv=None) -> int:
     ap.add_argument("--whole-process", action="store_true",
                     help="also time whole processes, alternating: OpenCV's child against "
                          "`python -m pipeline run --only tiepoints --no-cache`")
-    ap.add_argument("--strips", action="store_true",
-                    help="only print error / sigma along and across the epipolar lines on the "
-                         "nominal, grain-free, hard and 11,500 px strips")
-    ap.add_argument("--only", choices=["opencv", "matcher", "opencv-process"], help=argparse.SUPPRESS)
+    for flag, what in (("--strips", "print error / sigma along and across the epipolar lines on the "
+                                    "nominal, grain-free, hard and 11,500 px strips"),
+                       ("--phases", "print where a whole `radtri run --only tiepoints --no-cache` process "
+                                    "spends its CPU and wall time (imports, stage 1, torch, the stage, writing)"),
+                       ("--kernels", "time one Gauss-Newton step's kernels in torch and in numpy (could "
+                                     "the matcher do without torch's import?)"),
+                       ("--exit", "time the interpreter's teardown once a run's modules are loaded "
+                                  "(ordinary exit against pipeline.cli.exit_now) and torch's import "
+                                  "with the garbage collector paused")):
+        ap.add_argument(flag, action="store_true", help="only " + what)
+    ap.add_argument("--only", choices=["opencv", "matcher", "opencv-process", "phases"], help=argparse.SUPPRESS)
     ap.add_argument("--memory-gb", type=float, default=0.0, help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.only == "phases":
+        return phases_process(args.case_dir, args.out)
     if args.only == "opencv-process":
         _set_threads(args.threads, torch_too=False)
         return opencv_process(args.case_dir, args.out)
@@ -297,6 +507,12 @@ def main(argv=None) -> int:
         res = (run_opencv(args.case_dir) if args.only == "opencv"
                else run_matcher(args.case_dir, args.grid, args.device, args.threads))
         print(json.dumps(res))
+        return 0
+    if args.kernels:
+        kernels(max(args.rounds, 5))
+        return 0
+    if args.exit:
+        exit_cost(args.rounds)
         return 0
     if args.strips:
         strips(args.grid, Path(os.environ.get("RADTRI_TEST_CACHE", args.cache)))
@@ -315,6 +531,9 @@ def main(argv=None) -> int:
     shape = open_scan(case / "scans" / load_truth(case).images[0]).shape
     print(f"pair: {case.name}, scans {shape[1]} x {shape[0]} px; load: {os.getloadavg()}; "
           f"threads {args.threads}")
+    if args.phases:
+        phases(case, args.rounds, args.threads)
+        return 0
     if args.profile:
         import cProfile
         import pstats
