@@ -19,7 +19,7 @@ import numpy as np
 
 from .truth import load_truth
 
-__all__ = ["first_scans", "add_grid_check_points", "check_point_errors"]
+__all__ = ["first_scans", "add_grid_check_points", "add_block_grid_check_points", "check_point_errors"]
 
 
 def first_scans(case: Path, dst: Path, camera: dict, n: int) -> Path:
@@ -74,6 +74,44 @@ def add_grid_check_points(case: Path, scans: Path, n: int, noise_px: float = 0.1
     with open(scans / "measurements.csv", "a") as fh:
         fh.writelines(meas)
     return true_xy
+
+
+def add_block_grid_check_points(case: Path, block: Path, noise_px: float = 0.1, seed: int = 3) -> dict:
+    """Check points on a grid of a third of the base over a rendered block, appended to
+    ``block``'s control.csv and measurements.csv (images named ``STRIP/SCAN``).
+
+    The block's version of :func:`add_grid_check_points`: the grid spans every strip and
+    the side laps, stays off each flight line, and each point is measured (projected from
+    the truth plus ``noise_px`` of Gaussian noise) in every photo that sees it, two at
+    least. Returns the true ``(X, Y, Z)`` of each new point by id (``Q1``, ``Q2``, ...).
+    """
+    truth = load_truth(case)
+    rng = np.random.default_rng(seed)
+    centres = np.array([p.center_m for p in truth.photos], float)
+    strips = [name.split("/")[0] for name in truth.images]
+    lines_y = np.array([centres[[s == t for s in strips], 1].mean() for t in dict.fromkeys(strips)])
+    same = np.array([a == b for a, b in zip(strips, strips[1:])])
+    base = float(np.median(np.abs(np.diff(centres[:, 0]))[same]))
+    step = base / 3.0
+    xs = np.arange(centres[:, 0].min() - step, centres[:, 0].max() + step + 1.0, step)
+    ys = np.arange(lines_y.min() - 3 * step, lines_y.max() + 3 * step + 1.0, step)
+    true_xyz, control, meas = {}, [], []
+    for X in xs:
+        for Y in ys[np.abs(ys[:, None] - lines_y[None]).min(1) > 0.2 * base]:
+            Z = float(np.asarray(truth.height(np.array([X]), np.array([Y]))).ravel()[0])
+            rows = [(name, truth.project(i, np.array([[X, Y, Z]]))[0]) for i, name in enumerate(truth.images)]
+            rows = [(name, px + rng.normal(0.0, noise_px, 2)) for name, px in rows if np.all(np.isfinite(px))]
+            if len(rows) < 2:
+                continue
+            pid = f"Q{len(true_xyz) + 1}"
+            true_xyz[pid] = (float(X), float(Y), Z)
+            control.append(f"{pid},{X:.4f},{Y:.4f},{Z:.4f},check\n")
+            meas += [f"{name},{pid},{px[0]:.4f},{px[1]:.4f},{noise_px}\n" for name, px in rows]
+    with open(block / "control.csv", "a") as fh:
+        fh.writelines(control)
+    with open(block / "measurements.csv", "a") as fh:
+        fh.writelines(meas)
+    return true_xyz
 
 
 def check_point_errors(out: Path, truth_xy: dict):
