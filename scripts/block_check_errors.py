@@ -16,7 +16,8 @@ its standard error RMS/sqrt(n)) and mean z^2 (z^2/2 for the plane, with each poi
 The blocks are those of the tests (``tests/conftest.py::render_block_cached``):
 ``2x3-800`` (2 strips x 3 scans of 800 px, 10 control, 6 check, the second strip
 flown back), ``2x3-800-straight`` (the same flown the same way), ``3x4`` (the
-default 3 x 4 block of 1,400 px; slow). A rerun reuses ``--work``'s results cache.
+default 3 x 4 block of 1,400 px; slow). A rerun reuses ``--work``'s results cache;
+``--cache-from OUT`` copies the stage 1-2 entries of another run of the same render.
 """
 
 from __future__ import annotations
@@ -95,13 +96,16 @@ def _line(label: str, s: dict) -> str:
     return " | ".join(parts)
 
 
-def run_case(block: str, seed: int, work: Path, workers: int) -> dict | None:
+def run_case(block: str, seed: int, work: Path, workers: int, cache_from: Path | None = None) -> dict | None:
     from block_runs import angle_errors
 
     case = render(block, seed)
     work = work / f"{block}-s{seed}"
     blk, truth_xy = prepare(case, work)
     out = work / "out"
+    for stage in ("fiducials", "overlap", "tiepoints") if cache_from else ():
+        if (cache_from / "cache" / stage).is_dir() and not (out / "cache" / stage).exists():
+            shutil.copytree(cache_from / "cache" / stage, out / "cache" / stage)
     r = subprocess.run([sys.executable, "-m", "pipeline", "run", str(blk), "--block", "--out", str(out),
                         "--workers", str(workers), "-q"], capture_output=True, text=True, cwd=ROOT)
     if r.returncode != 0:
@@ -128,8 +132,10 @@ def main(argv=None) -> int:
     ap.add_argument("--work", type=Path, default=Path("/tmp/block_check_errors"))
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", type=Path, help="write the figures here")
+    ap.add_argument("--cache-from", type=Path, help="a results folder of the same render whose scans' and pairs' "
+                    "cache entries are copied first (keyed by content: stale ones are recomputed)")
     args = ap.parse_args(argv)
-    results = [run_case(b, s, args.work, args.workers) for b in args.blocks for s in args.seeds]
+    results = [run_case(b, s, args.work, args.workers, args.cache_from) for b in args.blocks for s in args.seeds]
     if args.json:
         args.json.write_text(json.dumps([r for r in results if r], indent=1))
     return 0 if all(results) else 1
