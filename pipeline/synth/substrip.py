@@ -50,30 +50,15 @@ def add_grid_check_points(case: Path, scans: Path, n: int, noise_px: float = 0.1
     ``(X, Y)`` of each new point by id (``Q1``, ``Q2``, ...).
     """
     truth = load_truth(case)
-    rng = np.random.default_rng(seed)
     centres = np.array([p.center_m for p in truth.photos], float)[:n]
     base = float(np.median(np.diff(centres[:, 0])))
     line_y = float(centres[:, 1].mean())
     step = base / 3.0
     xs = np.arange(centres[0, 0] - base / 3.0, centres[-1, 0] + base / 3.0 + 1.0, step)
     ys = line_y + np.arange(-3, 4) * step
-    true_xy, control, meas = {}, [], []
-    for X in xs:
-        for Y in ys[np.abs(ys - line_y) > 0.2 * base]:
-            Z = float(np.asarray(truth.height(np.array([X]), np.array([Y]))).ravel()[0])
-            rows = [(name, truth.project(i, np.array([[X, Y, Z]]))[0]) for i, name in enumerate(truth.images[:n])]
-            rows = [(name, px + rng.normal(0.0, noise_px, 2)) for name, px in rows if np.all(np.isfinite(px))]
-            if len(rows) < 2:
-                continue
-            pid = f"Q{len(true_xy) + 1}"
-            true_xy[pid] = (X, Y)
-            control.append(f"{pid},{X:.4f},{Y:.4f},{Z:.4f},check\n")
-            meas += [f"{name},{pid},{px[0]:.4f},{px[1]:.4f},{noise_px}\n" for name, px in rows]
-    with open(scans / "control.csv", "a") as fh:
-        fh.writelines(control)
-    with open(scans / "measurements.csv", "a") as fh:
-        fh.writelines(meas)
-    return true_xy
+    grid = [(X, Y) for X in xs for Y in ys[np.abs(ys - line_y) > 0.2 * base]]
+    true_xyz = _append_measured(truth, scans, grid, n, noise_px, np.random.default_rng(seed))
+    return {pid: (X, Y) for pid, (X, Y, _) in true_xyz.items()}
 
 
 def add_block_grid_check_points(case: Path, block: Path, noise_px: float = 0.1, seed: int = 3) -> dict:
@@ -95,21 +80,28 @@ def add_block_grid_check_points(case: Path, block: Path, noise_px: float = 0.1, 
     step = base / 3.0
     xs = np.arange(centres[:, 0].min() - step, centres[:, 0].max() + step + 1.0, step)
     ys = np.arange(lines_y.min() - 3 * step, lines_y.max() + 3 * step + 1.0, step)
+    grid = [(X, Y) for X in xs for Y in ys[np.abs(ys[:, None] - lines_y[None]).min(1) > 0.2 * base]]
+    return _append_measured(truth, block, grid, len(truth.images), noise_px, rng)
+
+
+def _append_measured(truth, folder: Path, grid, n: int, noise_px: float, rng) -> dict:
+    """Each grid point ``(X, Y)`` on the terrain, projected into the first ``n`` photos
+    with ``noise_px`` of noise, kept where two or more see it: appended to ``folder``'s
+    control.csv (role check) and measurements.csv; the true ``(X, Y, Z)`` by id."""
     true_xyz, control, meas = {}, [], []
-    for X in xs:
-        for Y in ys[np.abs(ys[:, None] - lines_y[None]).min(1) > 0.2 * base]:
-            Z = float(np.asarray(truth.height(np.array([X]), np.array([Y]))).ravel()[0])
-            rows = [(name, truth.project(i, np.array([[X, Y, Z]]))[0]) for i, name in enumerate(truth.images)]
-            rows = [(name, px + rng.normal(0.0, noise_px, 2)) for name, px in rows if np.all(np.isfinite(px))]
-            if len(rows) < 2:
-                continue
-            pid = f"Q{len(true_xyz) + 1}"
-            true_xyz[pid] = (float(X), float(Y), Z)
-            control.append(f"{pid},{X:.4f},{Y:.4f},{Z:.4f},check\n")
-            meas += [f"{name},{pid},{px[0]:.4f},{px[1]:.4f},{noise_px}\n" for name, px in rows]
-    with open(block / "control.csv", "a") as fh:
+    for X, Y in grid:
+        Z = float(np.asarray(truth.height(np.array([X]), np.array([Y]))).ravel()[0])
+        rows = [(name, truth.project(i, np.array([[X, Y, Z]]))[0]) for i, name in enumerate(truth.images[:n])]
+        rows = [(name, px + rng.normal(0.0, noise_px, 2)) for name, px in rows if np.all(np.isfinite(px))]
+        if len(rows) < 2:
+            continue
+        pid = f"Q{len(true_xyz) + 1}"
+        true_xyz[pid] = (float(X), float(Y), Z)
+        control.append(f"{pid},{X:.4f},{Y:.4f},{Z:.4f},check\n")
+        meas += [f"{name},{pid},{px[0]:.4f},{px[1]:.4f},{noise_px}\n" for name, px in rows]
+    with open(folder / "control.csv", "a") as fh:
         fh.writelines(control)
-    with open(block / "measurements.csv", "a") as fh:
+    with open(folder / "measurements.csv", "a") as fh:
         fh.writelines(meas)
     return true_xyz
 
