@@ -17,7 +17,8 @@ The blocks are those of the tests (``tests/conftest.py::render_block_cached``):
 ``2x3-800`` (2 strips x 3 scans of 800 px, 10 control, 6 check, the second strip
 flown back), ``2x3-800-straight`` (the same flown the same way), ``3x4`` (the
 default 3 x 4 block of 1,400 px; slow). A rerun reuses ``--work``'s results cache;
-``--cache-from OUT`` copies the stage 1-2 entries of another run of the same render.
+``--cache-from OUT`` copies the stage 1-2 entries of another run of the same render (or,
+given an earlier ``--work`` folder, those of each case's run there).
 """
 
 from __future__ import annotations
@@ -53,7 +54,7 @@ def render(block: str, seed: int) -> Path:
     return render_block_cached(kw.pop("name"), seed=seed, **kw)
 
 
-def prepare(case: Path, work: Path) -> tuple[Path, dict]:
+def prepare(case: Path, work: Path, grid_seed: int = 3) -> tuple[Path, dict]:
     """The case's block folder (scans hard-linked) with the grid added; the true
     coordinates of every check point."""
     block = work / "block"
@@ -67,7 +68,7 @@ def prepare(case: Path, work: Path) -> tuple[Path, dict]:
                 os.link(f, block / p.name / f.name)
         else:
             shutil.copy2(p, block / p.name)
-    grid = add_block_grid_check_points(case, block)
+    grid = add_block_grid_check_points(case, block, seed=grid_seed)
     pts = json.loads((case / "truth.json").read_text())["points"]
     return block, {**{k: (v["X"], v["Y"]) for k, v in pts.items()}, **{k: v[:2] for k, v in grid.items()}}
 
@@ -96,13 +97,16 @@ def _line(label: str, s: dict) -> str:
     return " | ".join(parts)
 
 
-def run_case(block: str, seed: int, work: Path, workers: int, cache_from: Path | None = None) -> dict | None:
+def run_case(block: str, seed: int, work: Path, workers: int, cache_from: Path | None = None,
+             grid_seed: int = 3) -> dict | None:
     from block_runs import angle_errors
 
     case = render(block, seed)
     work = work / f"{block}-s{seed}"
-    blk, truth_xy = prepare(case, work)
+    blk, truth_xy = prepare(case, work, grid_seed)
     out = work / "out"
+    if cache_from is not None and (cache_from / work.name / "out").is_dir():
+        cache_from = cache_from / work.name / "out"       # a --work folder of an earlier run
     for stage in ("fiducials", "overlap", "tiepoints") if cache_from else ():
         if (cache_from / "cache" / stage).is_dir() and not (out / "cache" / stage).exists():
             shutil.copytree(cache_from / "cache" / stage, out / "cache" / stage)
@@ -115,11 +119,13 @@ def run_case(block: str, seed: int, work: Path, workers: int, cache_from: Path |
     grid = np.array([p.startswith("Q") for p in ids])
     rep = json.loads((out / "report.json").read_text())
     e = np.array(list(angle_errors(rep, load_truth(case)).values()))
-    res = {"block": block, "seed": seed, "grid": stats(d[grid], cov[grid]), "rendered": stats(d[~grid], cov[~grid]),
+    res = {"block": block, "seed": seed, "grid_seed": grid_seed,
+           "grid": stats(d[grid], cov[grid]), "rendered": stats(d[~grid], cov[~grid]),
            "phi_mean": float(e[:, 0].mean()), "omega_mean": float(e[:, 1].mean()),
            "phi_sigma": float(np.sqrt((e[:, 2] ** 2).mean())), "omega_sigma": float(np.sqrt((e[:, 3] ** 2).mean())),
            "sigma0": rep["adjustment"].get("sigma0")}
-    print(f"{block} seed {seed} ({case.name}): network sigma0 {res['sigma0']:.3f}; mean phi error "
+    print(f"{block} seed {seed} ({case.name}, grid noise seed {grid_seed}): network sigma0 {res['sigma0']:.3f}; "
+          f"mean phi error "
           f"{res['phi_mean']:+.2e} rad, omega {res['omega_mean']:+.2e} (sigma per photo {res['phi_sigma']:.1e}, "
           f"{res['omega_sigma']:.1e})\n{_line('grid', res['grid'])}\n{_line('rendered', res['rendered'])}", flush=True)
     return res
@@ -131,11 +137,13 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--work", type=Path, default=Path("/tmp/block_check_errors"))
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--grid-seed", type=int, default=3, help="the seed of the grid's measuring noise")
     ap.add_argument("--json", type=Path, help="write the figures here")
     ap.add_argument("--cache-from", type=Path, help="a results folder of the same render whose scans' and pairs' "
                     "cache entries are copied first (keyed by content: stale ones are recomputed)")
     args = ap.parse_args(argv)
-    results = [run_case(b, s, args.work, args.workers, args.cache_from) for b in args.blocks for s in args.seeds]
+    results = [run_case(b, s, args.work, args.workers, args.cache_from, args.grid_seed)
+               for b in args.blocks for s in args.seeds]
     if args.json:
         args.json.write_text(json.dumps([r for r in results if r], indent=1))
     return 0 if all(results) else 1

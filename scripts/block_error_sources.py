@@ -149,14 +149,18 @@ def main(argv=None) -> int:
                    r.adjust(coords=r.coords_with(r.px_drawn(rng, 0.0, 0.0, control_as_run=True))))
     if args.draws < 2:
         return 0
-    pooled, means = [], []
+    pooled, stated = [], None
     for _ in range(args.draws):
         grid, d, cov = r.checks(r.adjust(coords=r.coords_with(r.px_drawn(rng, 0.1, 0.1))))
-        pooled.append((d[grid] ** 2).mean())
-        stated = np.trace(cov[grid], axis1=1, axis2=2).mean() / 2
+        pooled.append((d[grid] ** 2).mean(0))
+        stated = cov[grid][:, [0, 1], [0, 1]].mean(0)
+    act = np.mean(pooled, 0)
     print(f"Monte Carlo, {args.draws} draws of 0.1 px on control and check points: grid RMS "
-          f"{np.sqrt(np.mean(pooled)):.3f} m against {np.sqrt(stated):.3f} m stated "
-          f"(ratio {np.sqrt(stated / np.mean(pooled)):.2f})", flush=True)
+          f"{np.sqrt(act.mean()):.3f} m against {np.sqrt(stated.mean()):.3f} m stated (ratio "
+          f"{np.sqrt(stated.mean() / act.mean()):.2f}); X {np.sqrt(act[0]):.3f} against {np.sqrt(stated[0]):.3f} "
+          f"({np.sqrt(stated[0] / act[0]):.2f}), Y {np.sqrt(act[1]):.3f} against {np.sqrt(stated[1]):.3f} "
+          f"({np.sqrt(stated[1] / act[1]):.2f})", flush=True)
+    means = []
     for _ in range(args.draws):
         grid, d, _ = r.checks(r.adjust(coords=r.coords_with(r.px_drawn(rng, 0.1, 0.0))))
         means.append(d[grid].mean(0))
