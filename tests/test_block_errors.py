@@ -47,7 +47,7 @@ def test_block_stated_check_point_errors_against_a_grid_of_true_check_points(tmp
     # with a shift of the whole block against its control of (+0.21, -0.15) m, which its
     # control's measuring noise gives (control and grid measured exactly: 0.056 m RMS);
     # every photo's common phi/omega error does not enter (tested by swapping in the
-    # true tilts: the same to 1 mm). Seeds 1, 2 and the block flown the same way:
+    # true tilts: the same to 2 mm). Other seeds and the block flown the same way:
     # docs/block.md.
     assert 0.8 <= predicted / actual <= 1.25, (actual, predicted)
     assert 0.5 <= z2 <= 1.6, z2
