@@ -482,7 +482,7 @@ def _patch_symmetry(ov: np.ndarray, col: float, row: float, radius: float) -> fl
 def test_patch_symmetry_batch_is_the_same_numbers():
     """The coarse search scores thousands of candidates at once; the batch gives exactly the
     one-by-one numbers, at the scan's border and beside NaN (off the scan) too."""
-    from pipeline.stages.fiducials import _patch_symmetries
+    from pipeline.stages.fiducials.coarse import _patch_symmetries
     rng = np.random.default_rng(RNG_SEED)
     ov = rng.normal(100, 20, (300, 340)).astype(np.float32)
     ov[100:120, 200:220] = np.nan
@@ -496,7 +496,7 @@ def test_patch_symmetry_batch_is_the_same_numbers():
 def test_nms_keeps_the_best_within_the_radius():
     """The k-d tree NMS keeps exactly what the greedy rule keeps: a candidate goes when a
     better one that was kept lies within the radius (of its orientation only)."""
-    from pipeline.stages import fiducials as fid
+    from pipeline.stages.fiducials import coarse as fid
     rng = np.random.default_rng(7)
     for _ in range(10):
         n = int(rng.integers(2, 400))
@@ -532,7 +532,7 @@ def test_symmetry_maps_of_several_radii_are_each_disc_s_point_symmetry():
 def test_look_alike_windows_on_a_pyramid_level_stay_centred():
     """A big mark's look-alike window, taken on a reduced level, is centred on the mark's
     sub-pixel centre: a point-symmetric mark stays point-symmetric in it."""
-    from pipeline.stages import fiducials as fid
+    from pipeline.stages.fiducials import lookalike as fid
     from pipeline.stages.marks import render_mark
 
     class Windows:   # a scan of one big cross, off the pixel grid

@@ -120,7 +120,7 @@ def test_scene_points_in_the_pattern_are_refused(case_a):
     not look alike, so the scan is refused although the fit is perfect."""
     case, truth, camera = case_a
     scan = open_scan(case / "scans" / truth.images[0])
-    from pipeline.stages import fiducials as fid
+    from pipeline.stages.fiducials import lookalike as fid
     marks = _true_marks(truth, 0, scale=0.8)
     io = fit_interior_orientation(scan.name, marks, camera)
     assert io.rms_um < 1.0          # a perfect fit: the geometry alone cannot tell

@@ -1,0 +1,427 @@
+"""The coarse search on an overview: candidates by correlation, then the consensus with the certificate."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pipeline.camera import Camera
+from pipeline.geometry import (fit_transform)
+from pipeline.scan import Scan
+from pipeline.stages.marks import (POINT_SYMMETRIC, highpass, match_template)
+
+from .designs import _DIHEDRAL, _base, _coarse_templates, _highpass_px
+from .notches import _edge_notch_candidates
+from .params import MAX_CANDIDATES, MAX_ROTATION_DEG, MIN_CANDIDATE_SYMMETRY, MIN_COARSE_SCORE, NOMINAL_TOLERANCE_MM, PER_MARK_CANDIDATES, SCALE_STEP, TOLERANCES_MM
+
+
+@dataclass(frozen=True)
+class CoarseSolution:
+    """The marks identified on an overview.
+
+    ``mm_to_overview`` is the similarity (3 x 3) from certificate mm to overview
+    pixels fitted on the identified candidates; ``found`` maps mark ids to their
+    candidate's overview position ``(col, row)``.
+    """
+
+    level: int
+    shape: str | None
+    mm_to_overview: np.ndarray
+    found: dict
+    n_candidates: int
+    orientation: str = "nominal"
+    score: float = 0.0          # summed correlation of the identified candidates
+    tolerance_mm: float = NOMINAL_TOLERANCE_MM   # of the consensus: certificate vs. scan
+
+    @property
+    def px_per_mm(self) -> float:
+        """Full-resolution scale implied by the similarity."""
+        return float(math.hypot(*self.mm_to_overview[:2, 0])) * 2 ** self.level
+
+
+def _overview(scan: Scan, level: int, cache: dict | None = None) -> np.ndarray:
+    """The scan's overview at ``level`` (the whole scan at level 0); with ``cache``, each
+    level is made once per plan, a coarser one from a finer one already made."""
+    key = ("overview", level)
+    if cache is not None and key in cache:
+        return cache[key]
+    finer = [key[1] for key in (cache or {}) if isinstance(key, tuple) and key[0] == "overview" and key[1] < level]
+    if level == 0:
+        ov = scan.read_window(0, 0, scan.shape[0], scan.shape[1])
+    elif finer:
+        base = cache[("overview", max(finer))]
+        f = 2 ** (level - max(finer))
+        rows, cols = scan.shape[0] // 2 ** level, scan.shape[1] // 2 ** level
+        ov = base[:rows * f, :cols * f].reshape(rows, f, cols, f).mean(axis=(1, 3), dtype=np.float64) \
+            .astype(np.float32)
+    else:
+        ov = scan.overview(level, band_rows=max(2 ** level, 512))
+    if cache is not None:
+        cache[key] = ov
+    return ov
+
+
+def _mark_size_mm(camera: Camera) -> float:
+    if camera.mark_size_mm:
+        return float(camera.mark_size_mm)
+    return 0.013 * float(max(camera.format_mm))   # 3 mm on a 230 mm format
+
+
+def _max_px_per_mm(scan: Scan, camera: Camera, mark_mm: float) -> float:
+    """The largest scale at which the certificate's marks (turned by up to 12 degrees) fit the scan."""
+    xy = camera.fiducials_mm
+    best = 0.0
+    for deg in (-MAX_ROTATION_DEG, 0.0, MAX_ROTATION_DEG):
+        a = math.radians(deg)
+        R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+        q = xy @ R.T
+        span = np.ptp(q, axis=0) + mark_mm
+        best = max(best, min(scan.shape[1] / max(span[0], mark_mm), scan.shape[0] / max(span[1], mark_mm)))
+    return best
+
+
+def _overview_level(scan: Scan, mark_px_min: float) -> int:
+    """The coarsest overview where the smallest possible mark still spans about 6 pixels."""
+    level = 0
+    while mark_px_min / 2 ** (level + 1) >= 6.0 and max(scan.shape) / 2 ** (level + 1) >= 256:
+        level += 1
+    return level
+
+
+def _candidates(ov_hp: np.ndarray, tpl: np.ndarray, hp_px: float) -> np.ndarray:
+    """Local maxima of the correlation: rows of (col, row, score), best first."""
+    score = match_template(ov_hp, highpass(tpl, hp_px))
+    size = max(3, tpl.shape[0] // 2) | 1
+    peak = (score >= cv2.dilate(score, np.ones((size, size), np.uint8))) & (score >= MIN_COARSE_SCORE)
+    r, c = np.nonzero(peak)
+    s = score[r, c]
+    order = np.argsort(-s)[:4 * MAX_CANDIDATES]   # scene detail can outscore a faint mark
+    return np.column_stack([c[order], r[order], s[order]]).astype(float)
+
+
+def _window_candidates(windows, tpl: np.ndarray, hp_px: float) -> np.ndarray:
+    """:func:`_candidates` in each window ``((col0, row0), high-passed image, region)``, in
+    overview pixels; a window's candidates only inside its region (its margin holds the
+    filters' reach, where a window's border would make peaks of its own)."""
+    out = []
+    for (c0, r0), img, region in windows:
+        if img.shape[0] < tpl.shape[0] or img.shape[1] < tpl.shape[1]:
+            continue
+        c = _candidates(img, tpl, hp_px)
+        c[:, 0] += c0
+        c[:, 1] += r0
+        if region is not None:
+            (a0, a1), (b0, b1) = region
+            c = c[(c[:, 0] >= a0) & (c[:, 0] <= a1) & (c[:, 1] >= b0) & (c[:, 1] <= b1)]
+        out.append(c)
+    c = np.vstack(out) if out else np.zeros((0, 3))
+    return c[np.argsort(-c[:, 2], kind="stable")]
+
+
+def _first_of_clusters(points: np.ndarray, reach: float) -> np.ndarray:
+    """Indices of points, each farther than ``reach`` from every earlier one kept."""
+    keep: list[int] = []
+    for i, p in enumerate(points):
+        if all(np.hypot(*(p - points[j])) > reach for j in keep):
+            keep.append(i)
+    return np.array(keep, int)
+
+
+def _area_windows(ov: np.ndarray, q: np.ndarray, at_ov: np.ndarray, scales: tuple[float, float], size_px: float,
+                  hp_px: float, window_mm: float):
+    """Per place ``q`` (mm, pixel frame) a mark can have about the pattern's centre ``at_ov``
+    at a scale within ``scales`` (overview px per mm): ``((col0, row0), high-passed window,
+    region)``. The region reaches ``window_mm`` and the scales' spread about the place; the
+    window adds the template's and the high-pass's reach."""
+    s_lo, s_hi = scales
+    s = math.sqrt(s_lo * s_hi)
+    margin = int(math.ceil(0.9 * size_px + 3 * hp_px)) + 2
+    H, W = ov.shape
+    out = []
+    for p in q:
+        reach = window_mm * s + (math.sqrt(s_hi / s_lo) - 1.0) * s * float(np.hypot(*p))
+        cc, rr = at_ov + s * p
+        region = ((cc - reach, cc + reach), (rr - reach, rr + reach))
+        c0, c1 = max(0, int(math.floor(cc - reach)) - margin), min(W, int(math.ceil(cc + reach)) + margin + 1)
+        r0, r1 = max(0, int(math.floor(rr - reach)) - margin), min(H, int(math.ceil(rr + reach)) + margin + 1)
+        if c1 - c0 < 8 or r1 - r0 < 8:
+            out.append(((c0, r0), np.zeros((0, 0), np.float32), None))
+            continue
+        out.append(((c0, r0), highpass(ov[r0:r1, c0:c1], hp_px), region))
+    return out
+
+
+def _coarse(ov: np.ndarray, camera: Camera, shape: str, mark_mm: float, s_lo: float, s_hi: float,
+            level: int, at_ov: tuple | None = None):
+    """Candidates at every plausible scale, then the consensus with the certificate.
+
+    With ``at_ov`` (``(the pattern's centre on the overview, window half size in mm)``;
+    ``s_lo..s_hi`` its scale) the candidates are searched only in windows about the places
+    the marks have about that centre, nominal, turned or mirrored (:func:`_area_windows`).
+
+    Returns the nominal-orientation solution (or None) and the best solution per
+    orientation (for the turned/mirrored check).
+    """
+    n_scales = max(1, int(math.ceil(math.log(s_hi / s_lo) / math.log(SCALE_STEP))) + 1)
+    scales = np.geomspace(s_lo, s_hi, n_scales)
+    hp_px = _highpass_px(mark_mm * math.sqrt(s_lo * s_hi), shape)
+    xy = camera.fiducials_mm
+    q0 = np.column_stack([xy[:, 0], -xy[:, 1]])
+    # Where the marks can lie if the scan is as it should be, or turned or mirrored.
+    q = np.unique(np.round(np.vstack([q0 @ G.T for G in _DIHEDRAL.values()]), 6), axis=0)
+    if at_ov is not None:   # one window for places within a millimetre (certificates scatter about nominal)
+        q = q[_first_of_clusters(q, 1.0)]
+    pool = []
+    if shape == "notch_edge":
+        cand = _edge_notch_candidates(ov, mark_mm * s_lo, mark_mm * s_hi)
+        if len(cand) < 2:
+            return None, {n: None for n in _DIHEDRAL}
+        return _consensus_all(cand, camera, s_lo, s_hi, mark_mm, level, shape)
+    if at_ov is None:
+        ov_hp = highpass(ov, hp_px)
+        windows = [((0, 0), ov_hp, None)]
+    else:
+        windows = _area_windows(ov, q, at_ov[0], (s_lo, s_hi), mark_mm * s_hi, hp_px, at_ov[1])
+    for s in scales:
+        size_px = mark_mm * s
+        found = []
+        for tpl, outward in _coarse_templates(shape, camera, size_px, None):
+            c = _window_candidates(windows, tpl, hp_px)
+            angle = math.atan2(outward[1], outward[0]) if outward is not None else np.nan
+            found.append(np.column_stack([c, np.full(len(c), s), np.full(len(c), angle)]))
+        c = _nms(np.vstack(found), radius=0.4 * size_px)   # per orientation
+        if _base(shape) in POINT_SYMMETRIC:
+            sym = _patch_symmetries(ov, c[:, 0], c[:, 1], 0.55 * size_px)
+            c = c[sym >= MIN_CANDIDATE_SYMMETRY] if len(c) else c
+        # The best few where each mark can lie at this scale (the whole pattern inside the scan).
+        regions = _mark_regions(q, s, ov.shape, size_px, NOMINAL_TOLERANCE_MM * s + 3) if at_ov is None else \
+            [w[2] for w in windows]
+        for k, region in enumerate(regions):
+            if region is None:
+                continue
+            (c0, c1), (r0, r1) = region
+            sel = (c[:, 0] >= c0) & (c[:, 0] <= c1) & (c[:, 1] >= r0) & (c[:, 1] <= r1)
+            if shape in ("notch", "notch_edge"):
+                mark_angle = math.atan2(q[k, 1], q[k, 0])
+                sel &= np.abs(np.angle(np.exp(1j * (c[:, 4] - mark_angle)))) <= math.radians(30.0)
+            pool.append(c[sel][:PER_MARK_CANDIDATES])
+    pool = [p for p in pool if len(p)]
+    if not pool:
+        return None, {name: None for name in _DIHEDRAL}
+    cand = _nms(np.vstack(pool), radius=0.3 * mark_mm * s_lo)[:MAX_CANDIDATES]
+    return _consensus_all(cand, camera, s_lo, s_hi, mark_mm, level, shape)
+
+
+def _consensus_all(cand, camera, s_lo, s_hi, mark_mm, level, shape):
+    """The consensus in every orientation, with the tight tolerance unless the loose one finds more."""
+    best = None
+    xy = camera.fiducials_mm
+    q = np.column_stack([xy[:, 0], -xy[:, 1]])
+    def maps_onto_itself(G):   # within a millimetre: certificates scatter about the nominal pattern
+        d = np.abs((q @ G.T)[:, None, :] - q[None, :, :]).max(axis=2)
+        return bool(np.all(d.min(axis=1) < 1.0))
+
+    for tol_mm in TOLERANCES_MM:
+        per = {"nominal": _consensus(cand, camera, _DIHEDRAL["nominal"], s_lo, s_hi, mark_mm, level,
+                                     shape, "nominal", tol_mm)}
+        for name, G in _DIHEDRAL.items():
+            if name == "nominal":
+                continue
+            # A turn or mirroring that maps the pattern onto itself finds what the nominal one does.
+            per[name] = per["nominal"] if maps_onto_itself(G) else \
+                _consensus(cand, camera, G, s_lo, s_hi, mark_mm, level, shape, name, tol_mm)
+        n = len(per["nominal"].found) if per["nominal"] is not None else 0
+        if best is None or n > best[0]:
+            best = (n, per)
+        if n == len(camera.fiducial_ids):
+            break
+    return best[1]["nominal"], best[1]
+
+
+def _mark_regions(q: np.ndarray, s: float, shape: tuple[int, int], size_px: float, margin: float):
+    """Per mark, the rectangle ``((col0, col1), (row0, row1))`` where it can lie at scale ``s``.
+
+    The whole pattern (``q``: certificate positions in the pixel frame, mm), turned
+    by up to the largest rotation, must lie inside the image; None where it cannot.
+    """
+    out = []
+    H, W = shape
+    boxes = [[] for _ in range(len(q))]
+    for deg in (-MAX_ROTATION_DEG, 0.0, MAX_ROTATION_DEG):
+        a = math.radians(deg)
+        R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+        P = s * q @ R.T
+        lo, hi = P.min(axis=0) - size_px / 2, P.max(axis=0) + size_px / 2
+        c_lo, c_hi = -lo, np.array([W - 1.0, H - 1.0]) - hi   # range of the pattern's origin
+        if np.any(c_lo > c_hi + 2 * margin):
+            continue
+        for k in range(len(q)):
+            boxes[k].append((c_lo + P[k] - margin, c_hi + P[k] + margin))
+    for b in boxes:
+        if not b:
+            out.append(None)
+            continue
+        lo = np.min([v[0] for v in b], axis=0)
+        hi = np.max([v[1] for v in b], axis=0)
+        out.append(((lo[0], hi[0]), (lo[1], hi[1])))
+    return out
+
+
+def _patch_symmetries(ov: np.ndarray, cols: np.ndarray, rows: np.ndarray, radius: float) -> np.ndarray:
+    """Correlation of each candidate's patch with itself turned by 180 degrees (1 for a
+    cross, -1 for an edge), the best of the centres within half a pixel of ``(col, row)``
+    (a turn about a pixel or about a pixel corner: a candidate's integer position may be half
+    a pixel off, a whole line width for the thin lines of a small mark); 0 off the overview
+    or beside NaN. One array pass: the coarse search asks it of thousands of candidates."""
+    out = np.zeros(len(cols))
+    h = max(2, int(round(radius)))
+    c = np.round(np.asarray(cols, float)).astype(int)
+    r = np.round(np.asarray(rows, float)).astype(int)
+    inside = (r - h - 1 >= 0) & (c - h - 1 >= 0) & (r + h + 1 < ov.shape[0]) & (c + h + 1 < ov.shape[1])
+    if not inside.any():
+        return out
+    off = np.arange(-h - 1, h + 2)
+    for idx in np.array_split(np.nonzero(inside)[0], max(1, int(inside.sum()) // 128)):
+        out[idx] = _symmetry_block(ov, r[idx], c[idx], off, h)
+    return out
+
+
+def _symmetry_block(ov, r, c, off, h) -> np.ndarray:
+    """The symmetry scores of candidates at integer ``(r, c)``, all inside ``ov``."""
+    big = ov[(r[:, None, None] + off[None, :, None]), (c[:, None, None] + off[None, None, :])].astype(np.float64)
+    finite = np.isfinite(big).all(axis=(1, 2))
+    n = 2 * h + 1
+    best = np.full(len(r), -1.0)
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            r0, c0 = 1 + min(dr, 0), 1 + min(dc, 0)
+            p = big[:, r0:r0 + n + abs(dr), c0:c0 + n + abs(dc)]
+            a = p - p.mean(axis=(1, 2), keepdims=True)
+            b = a[:, ::-1, ::-1]
+            den = np.sqrt((a * a).sum(axis=(1, 2)) * (b * b).sum(axis=(1, 2)))
+            with np.errstate(invalid="ignore", divide="ignore"):
+                v = np.where(den > 0, (a * b).sum(axis=(1, 2)) / np.where(den > 0, den, 1.0), -1.0)
+            best = np.maximum(best, v)
+    return np.where(finite & (best > -1.0), best, 0.0)
+
+
+def _nms(c: np.ndarray, radius: float) -> np.ndarray:
+    """Keep the best candidate within ``radius`` of each other (rows sorted by score).
+
+    Oriented candidates (column 4, notches) only suppress others of their orientation.
+    Greedy in the order of the scores, the neighbours from a k-d tree: a candidate is
+    dropped when a better one that was kept lies within ``radius``.
+    """
+    if len(c) == 0:
+        return c
+    c = c[np.argsort(-c[:, 2], kind="stable")]
+    angle = np.nan_to_num(c[:, 4], nan=99.0) if c.shape[1] > 4 else np.zeros(len(c))
+    keep = np.zeros(len(c), bool)
+    for a in np.unique(angle):
+        idx = np.nonzero(angle == a)[0]          # ascending: best first
+        pairs = cKDTree(c[idx, :2]).query_pairs(radius, output_type="ndarray")
+        gone = np.zeros(len(idx), bool)
+        if len(pairs):
+            pairs = np.sort(pairs, axis=1)
+            pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+            starts = np.searchsorted(pairs[:, 0], np.arange(len(idx) + 1))
+            for i in range(len(idx)):
+                if not gone[i]:
+                    gone[pairs[starts[i]:starts[i + 1], 1]] = True
+        keep[idx[~gone]] = True
+    return c[keep]
+
+
+def _consensus(cand: np.ndarray, camera: Camera, G: np.ndarray, s_lo: float, s_hi: float,
+               mark_mm: float, level: int, shape: str, name: str,
+               tol_mm: float = NOMINAL_TOLERANCE_MM) -> CoarseSolution | None:
+    """Similarity hypotheses from pairs of candidates and pairs of marks; the best-supported wins.
+
+    Complex numbers stand for 2-D points: ``z_px = m * q + t`` with ``q`` the
+    certificate position in the pixel frame (``x``, ``-y``), turned by ``G``.
+    """
+    if len(cand) < 2:
+        return None
+    xy = camera.fiducials_mm
+    qv = np.column_stack([xy[:, 0], -xy[:, 1]]) @ G.T
+    q = qv[:, 0] + 1j * qv[:, 1]
+    z = cand[:, 0] + 1j * cand[:, 1]
+    M, K = len(q), len(z)
+    a, b = np.nonzero(~np.eye(M, dtype=bool))
+    i, j = np.nonzero(~np.eye(K, dtype=bool))
+    # All (mark pair) x (candidate pair) hypotheses.
+    dq = (q[b] - q[a])[:, None]
+    m = (z[j] - z[i])[None, :] / dq
+    mag = np.abs(m)
+    ang = np.degrees(np.abs(np.angle(m)))
+    # Candidates found with a template much smaller or larger than the hypothesis' scale are unlikely.
+    ratio = np.nan_to_num(np.maximum(cand[i, 3], cand[j, 3]) / np.minimum(cand[i, 3], cand[j, 3]), nan=1.0)[None, :]
+    # ... and so is a candidate found at a scale far from the hypothesis' own.
+    with np.errstate(invalid="ignore"):
+        near = ((np.abs(np.log(mag / cand[i, 3][None, :])) <= math.log(1.45)) | np.isnan(cand[i, 3])[None, :]) & \
+            ((np.abs(np.log(mag / cand[j, 3][None, :])) <= math.log(1.45)) | np.isnan(cand[j, 3])[None, :])
+    ok = (mag >= s_lo / 1.1) & (mag <= s_hi * 1.1) & (ang <= MAX_ROTATION_DEG) & (ratio <= 1.6) & near
+    ha, hc = np.nonzero(ok)
+    if len(ha) == 0:
+        return None
+    mm_ = m[ha, hc]
+    t = z[i[hc]] - mm_ * q[a[ha]]
+    # Tolerance: nominal positions (0.6 mm), film shrinkage and scan scale differences, 3 px.
+    tol = np.maximum(3.0, np.abs(mm_) * (tol_mm + 0.004 * np.abs(q).max()))
+    # Oriented marks (notches): a candidate found pointing one way cannot be a mark pointing another.
+    mark_angle = np.angle(q)
+    diff = np.abs(np.angle(np.exp(1j * (mark_angle[:, None] - cand[None, :, 4]))))
+    incompatible = np.where(np.isnan(cand[None, :, 4]), False, diff > math.radians(30.0))
+    best = None
+    # Unoriented candidates: the nearest one to each predicted mark from a k-d tree; oriented
+    # ones (notches) through the whole (H, M, K) distance array, masked by orientation.
+    tree = cKDTree(cand[:, :2]) if not incompatible.any() else None
+    chunk = 1024 if tree is None else 16384   # hypotheses at a time: bounds the arrays
+    for s0 in range(0, len(mm_), chunk):
+        sl = slice(s0, s0 + chunk)
+        pred = mm_[sl, None] * q[None, :] + t[sl, None]            # (H, M)
+        if tree is None:
+            d = np.abs(pred[:, :, None] - z[None, None, :])         # (H, M, K)
+            d[:, incompatible] = np.inf
+            nearest = d.argmin(axis=2)
+            dmin = np.take_along_axis(d, nearest[:, :, None], axis=2)[:, :, 0]
+        else:
+            dmin, nearest = tree.query(np.column_stack([pred.real.ravel(), pred.imag.ravel()]))
+            dmin, nearest = dmin.reshape(pred.shape), nearest.reshape(pred.shape)
+        inl = dmin <= tol[sl, None]
+        n_in = inl.sum(axis=1)
+        # Rank: most marks found, then closest fit (relative to the tolerance), then scores.
+        n_safe = np.maximum(n_in, 1)
+        quality = n_in - 0.5 * np.where(inl, dmin / tol[sl, None], 0).sum(axis=1) / n_safe \
+            + np.where(inl, cand[nearest, 2], 0).sum(axis=1) / n_safe
+        h = int(np.argmax(quality))
+        if best is None or quality[h] > best[0]:
+            best = (float(quality[h]), s0 + h, nearest[h], inl[h])
+    _, h, nearest, inl = best
+    if inl.sum() < 2:
+        return None
+    # Each candidate may stand for one mark only.
+    used = nearest[inl]
+    if len(set(used.tolist())) < len(used):
+        inl = inl.copy()
+        seen = set()
+        for k in np.nonzero(inl)[0]:
+            if nearest[k] in seen:
+                inl[k] = False
+            seen.add(nearest[k])
+    ids = [camera.fiducial_ids[k] for k in np.nonzero(inl)[0]]
+    src = qv[inl]
+    dst = cand[nearest[inl], :2]
+    H = fit_transform(src, dst, "similarity").matrix if len(ids) >= 2 else None
+    # Express as mm -> overview px (undo the pixel-frame flip and G).
+    T = np.eye(3)
+    T[:2, :2] = G @ np.diag([1.0, -1.0])
+    Hmm = H @ T
+    found = {fid: (float(dst[n, 0]), float(dst[n, 1])) for n, fid in enumerate(ids)}
+    return CoarseSolution(level=level, shape=shape, mm_to_overview=Hmm, found=found,
+                          n_candidates=len(cand), orientation=name,
+                          score=float(cand[nearest[inl], 2].sum()), tolerance_mm=tol_mm)

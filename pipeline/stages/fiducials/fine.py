@@ -1,0 +1,143 @@
+"""One mark at full resolution, in a window around its coarse position."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from pipeline.camera import Camera
+from pipeline.geometry import (apply_homogeneous, subpixel_peak)
+from pipeline.scan import Scan
+from pipeline.stages.marks import (POINT_SYMMETRIC, MarkFitError, mark_support,
+                                   match_template, refine_notch, refine_point_symmetry, refine_template)
+from pipeline.types import FiducialMark
+
+from .coarse import CoarseSolution
+from .designs import _base, _centred, _highpass_px, _outward_px, _render, _template_cover, _template_image, _template_symmetry
+from .notches import _SIDES, _edge_notch_candidates
+from .params import MIN_FINE_SCORE, MIN_FINE_SCORE_IDENTIFIED, MIN_NOTCH_FIT, MIN_SYMMETRY, MIN_TEMPLATE_SYMMETRY
+
+
+# ------------------------------------------------------------------ fine
+def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.ndarray,
+          mark_mm: float, predicted: dict, learnt: np.ndarray | None = None,
+          notch_shapes: dict | None = None) -> FiducialMark:
+    """One mark at full resolution, in a window around its coarse position.
+
+    ``learnt``: a template of the mark learnt from this scan's other marks
+    (:func:`_learnt_template`), used instead of the shape's. ``notch_shapes``: where a
+    notch's fitted :class:`NotchShape` is put, by mark id."""
+    k = 2 ** sol.level
+    s_full = sol.px_per_mm
+    size_px = mark_mm * s_full
+    A_full = sol.mm_to_overview[:2, :2] * k
+    if fid in sol.found:
+        c_ov = np.array(sol.found[fid])
+        search = 2.0 * k + 3.0
+        how = "identified on the overview"
+    else:
+        c_ov = apply_homogeneous(sol.mm_to_overview, xy_mm[None])[0]
+        search = sol.tolerance_mm * s_full + 6.0 * k    # certificate errors, deformation, coarse error
+        how = "predicted from the other marks"
+    start = (c_ov + 0.5) * k - 0.5
+    predicted[fid] = (float(start[0]), float(start[1]))
+    shape = sol.shape
+    outward = _outward_px(xy_mm, A_full)
+    if shape == "notch_edge" and learnt is None:
+        return _fine_edge_notch(scan, fid, start, outward, size_px, search, how)
+    symmetric = _base(shape) in POINT_SYMMETRIC
+    if learnt is not None or shape == "template":
+        if learnt is not None:
+            tpl, how = learnt, how + " (template learnt from the other marks)"
+        else:
+            tpl = _template_image(camera, size_px)
+        # A point-symmetric template: the centre by symmetry, not where the template was cut.
+        sym, offset = _template_symmetry(tpl)
+        symmetric = sym >= MIN_TEMPLATE_SYMMETRY
+        if symmetric:
+            tpl = _centred(tpl, offset)
+    else:
+        tpl = _render(shape, size_px, outward)
+    half = tpl.shape[0] // 2
+    r_win = int(math.ceil(half + search + 3))
+    row0, col0 = int(round(start[1])) - r_win, int(round(start[0])) - r_win
+    win = scan.read_window(row0, col0, 2 * r_win + 1, 2 * r_win + 1)
+    if np.isnan(win).mean() > 0.6:
+        return _missing(fid, start, f"{how}: the mark's window lies outside the scan")
+    score_map = match_template(win, tpl, highpass_px=_highpass_px(size_px, shape))
+    yy, xx = np.mgrid[0:win.shape[0], 0:win.shape[1]]
+    score_map[np.hypot(xx - r_win, yy - r_win) > search] = 0.0
+    col, row, score = _peak(score_map)
+    if score < (MIN_FINE_SCORE_IDENTIFIED if fid in sol.found else MIN_FINE_SCORE):
+        return _missing(fid, start, f"{how}: no mark there (correlation {score:.2f})")
+    try:
+        if symmetric:
+            radius = 0.5 * size_px * 1.15 + 2.0
+            cover = tpl if _base(shape) in POINT_SYMMETRIC and learnt is None else _template_cover(tpl)
+            support = mark_support(cover, max(2.0, 0.08 * size_px))
+            loc = refine_point_symmetry(win, (col, row), radius, support=support, coverage=cover)
+            quality = loc.score
+            if quality < MIN_SYMMETRY:
+                return _missing(fid, start, f"{how}: the mark is not symmetric (score {quality:.2f}): damaged?")
+        elif _base(shape) == "notch" and learnt is None:
+            # The notch's own edge model, V or U: the V template's best fit on a U is a pixel off.
+            loc, notch = refine_notch(win, (col, row), outward, size_px)
+            if notch_shapes is not None:   # with the direction the pattern says it opens in
+                notch_shapes[fid] = (notch, math.atan2(outward[1], outward[0]))
+        else:
+            loc = refine_template(win, tpl, (col, row))
+    except MarkFitError as exc:
+        return _missing(fid, start, f"{how}: sub-pixel fit failed ({exc})")
+    moved = math.hypot(loc.col_px - col, loc.row_px - row)
+    # The notch model searches its axis itself: the template's peak on a notch whose base
+    # merges into the frame's edge can lie a third of the notch off.
+    notch_fit = loc.method.startswith("notch-") and loc.score >= MIN_NOTCH_FIT
+    if moved > max(2.0, 0.25 * size_px) and not notch_fit:
+        if symmetric:
+            return _missing(fid, start, f"{how}: sub-pixel fit moved {moved:.1f} px")
+        # The mark is not quite the template's shape: keep the correlation peak.
+        col, row, _ = subpixel_peak(score_map)
+        loc = dataclasses.replace(loc, col_px=col, row_px=row, sigma_px=0.5, method="correlation-peak")
+    return FiducialMark(id=fid, col_px=col0 + loc.col_px, row_px=row0 + loc.row_px, status="ok",
+                        score=float(score), contrast=float(loc.contrast), sigma_px=float(loc.sigma_px))
+
+
+def _fine_edge_notch(scan: Scan, fid: str, start: np.ndarray, outward, size_px: float,
+                     search: float, how: str) -> FiducialMark:
+    """A notch in the frame's edge at full resolution: its apex from the edge's depth profile."""
+    side = max(_SIDES, key=lambda k: _SIDES[k][0] * outward[0] + _SIDES[k][1] * outward[1])
+    H, W = scan.shape
+    reach = int(math.ceil(search + 2 * size_px)) + 2
+    if side in ("top", "bottom"):
+        depth_px = int(min(H, (start[1] if side == "top" else H - 1 - start[1]) + 2 * size_px + search + 3))
+        row0 = 0 if side == "top" else H - depth_px
+        col0 = int(round(start[0])) - reach
+        win = scan.read_window(row0, col0, depth_px, 2 * reach + 1)
+    else:
+        depth_px = int(min(W, (start[0] if side == "left" else W - 1 - start[0]) + 2 * size_px + search + 3))
+        col0 = 0 if side == "left" else W - depth_px
+        row0 = int(round(start[1])) - reach
+        win = scan.read_window(row0, col0, 2 * reach + 1, depth_px)
+    cand = [c for c in _edge_notch_candidates(win, 0.7 * size_px, 1.4 * size_px,
+                                              max_depth=int(depth_px - size_px))
+            if abs(c[4] - math.atan2(*_SIDES[side][::-1])) < 1e-6]
+    if not cand:
+        return _missing(fid, start, f"{how}: no notch in the frame's edge there")
+    c = min(cand, key=lambda c: math.hypot(c[0] + col0 - start[0], c[1] + row0 - start[1]))
+    col, row = c[0] + col0, c[1] + row0
+    if math.hypot(col - start[0], row - start[1]) > search + 2:
+        return _missing(fid, start, f"{how}: the nearest notch is {math.hypot(col - start[0], row - start[1]):.0f} px away")
+    return FiducialMark(id=fid, col_px=float(col), row_px=float(row), status="ok", score=float(c[2]),
+                        contrast=float("nan"), sigma_px=0.5)
+
+
+def _peak(score: np.ndarray) -> tuple[float, float, float]:
+    r, c = np.unravel_index(int(np.argmax(score)), score.shape)
+    return float(c), float(r), float(score[r, c])
+
+
+def _missing(fid: str, at_px: np.ndarray, reason: str) -> FiducialMark:
+    del at_px  # the prediction is kept in the detection context for the debug image
+    return FiducialMark(id=fid, col_px=float("nan"), row_px=float("nan"), status="missing", reason=reason)

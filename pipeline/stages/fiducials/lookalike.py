@@ -1,0 +1,97 @@
+"""How much each mark's window looks like the other marks', and like the scene."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from pipeline.scan import Scan
+from pipeline.stages.marks import (dihedral_correlation, highpass)
+from pipeline.types import FiducialMark
+
+from . import frame
+from .params import LOOK_ALIKE_MARK_PX, N_SCENE_WINDOWS
+
+
+def _look_alike(scan: Scan, marks: list[FiducialMark], size_px: float, cache: dict | None = None) -> dict:
+    """Per found mark, how much its window looks like another mark's, and like the scene.
+
+    The windows (about 1.5 mark sizes, centred on the fitted centres, high-passed so
+    that an exposure gradient does not count) are compared with every other one and
+    its seven turns and mirrorings: the marks of one camera are copies of one or two
+    designs, each turned to its own place (a notch points outwards, diagonal arms
+    point at the corner). Scene detail can look like other scene detail (craters lit
+    from one side, trees): so each mark is also compared with windows at
+    :data:`N_SCENE_WINDOWS` fixed (seeded) places of the scan. A mark must look more
+    like the other marks than like the scene.
+
+    Big marks are compared on a pyramid level where they span about
+    :data:`LOOK_ALIKE_MARK_PX` pixels (a mark of 150 px at full resolution is the same
+    design at 37 px; its full-resolution windows and their high-pass cost seconds).
+    ``cache`` (a dict the caller keeps for one scan) holds the scene's windows, which
+    are the same for every design of one size.
+
+    Returns ``{id: (best correlation with another mark, best with the scene)}``.
+    """
+    found = [m for m in marks if m.status == "ok" and math.isfinite(m.col_px)]
+    if len(found) < 2:
+        return {}
+    factor = _look_alike_factor(size_px)
+    size = size_px / factor
+    half = int(math.ceil(0.75 * size)) + 2
+    hp = max(1.5, 0.5 * size)
+    # Windows twice as large, high-passed, then their middle: no border effects of the filter.
+    inner = lambda ws: [highpass(w, hp)[half:3 * half + 1, half:3 * half + 1] for w in ws]
+    wins = inner(_mark_windows(scan, found, 2 * half, factor))
+    key = ("scene", half, factor)
+    if cache is None or key not in cache:
+        rows, cols = scan.shape
+        rng = np.random.default_rng(20261215)
+        lo = 4 * half * factor
+        places = [FiducialMark(id="", col_px=float(c), row_px=float(r), status="ok")
+                  for c, r in zip(rng.uniform(lo, max(lo + 1, cols - 1 - lo), N_SCENE_WINDOWS),
+                                  rng.uniform(lo, max(lo + 1, rows - 1 - lo), N_SCENE_WINDOWS))]
+        scene = inner(_mark_windows(scan, places, 2 * half, factor))
+        if cache is not None:
+            cache[key] = scene
+    else:
+        scene = cache[key]
+    marks_vs = dihedral_correlation(wins)
+    scene_vs = dihedral_correlation(wins, scene).max(axis=1)
+    return {m.id: (float(marks_vs[i].max()), float(scene_vs[i])) for i, m in enumerate(found)}
+
+
+def _look_alike_factor(size_px: float) -> int:
+    """The reduction (a power of two) at which a mark of ``size_px`` spans at least
+    :data:`LOOK_ALIKE_MARK_PX` pixels (1 for marks up to twice that)."""
+    return 2 ** max(0, int(math.floor(math.log2(max(size_px / LOOK_ALIKE_MARK_PX, 1.0)))))
+
+
+def _mark_windows(scan: Scan, marks: list[FiducialMark], half: int, factor: int = 1) -> list[np.ndarray]:
+    """Windows of ``2 half + 1`` pixels centred (sub-pixel) on each mark's fitted centre;
+    with ``factor`` > 1 on the pyramid level reduced by it (area averaging, as an overview)."""
+    out = []
+    f = int(factor)
+    reach = 2 * half * f + f      # full-resolution pixels read on each side of the mark
+    for m in marks:
+        c, r = int(round(m.col_px)), int(round(m.row_px))
+        big = scan.read_window(r - reach, c - reach, 2 * reach + f, 2 * reach + f).astype(np.float32) if f > 1 \
+            else scan.read_window(r - 2 * half, c - 2 * half, 4 * half + 1, 4 * half + 1).astype(np.float32)
+        big = frame.fill_nan_median(big)
+        if f > 1:
+            n = big.shape[0] // f
+            big = big[:n * f, :n * f].reshape(n, f, n, f).mean(axis=(1, 3))
+            # the mark's centre in the reduced window's pixels; the window's middle pixel is ``mid``
+            mid = (n - 1) // 2
+            du = (m.col_px - (c - reach) + 0.5) / f - 0.5 - mid
+            dv = (m.row_px - (r - reach) + 0.5) / f - 0.5 - mid
+            lo = mid - 2 * half
+        else:
+            du, dv, lo = m.col_px - c, m.row_px - r, 0
+        shift = np.float32([[1, 0, -du], [0, 1, -dv]])
+        big = cv2.warpAffine(big, shift, big.shape[::-1], flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        big = big[lo:lo + 4 * half + 1, lo:lo + 4 * half + 1]
+        out.append(big[half:3 * half + 1, half:3 * half + 1])
+    return out

@@ -1,0 +1,276 @@
+"""The search plan: the searches of one scan, cheapest first, until the verdict is clear."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from pipeline.camera import Camera
+from pipeline.geometry import (fit_transform)
+from pipeline.scan import Scan
+from pipeline.stages.marks import (POINT_SYMMETRIC)
+from pipeline.types import FiducialMark, InteriorOrientation
+
+from . import faint, frame, pinhole
+from .coarse import _mark_size_mm, _max_px_per_mm, _overview, _overview_level
+from .designs import _base
+from .fit import fit_interior_orientation
+from .lookalike import _look_alike
+from .params import FRAME_SCALE_SLACK, FRAME_WINDOW_MM, MIN_FOUND_FRACTION, MIN_SPAN_FRACTION
+from .search import _detect, _rival
+from .verdict import FiducialError, check_plausibility
+
+
+def _verdict(scan: Scan, camera: Camera, marks: list[FiducialMark], ctx: dict, model: str) -> InteriorOrientation:
+    """Fit the marks found and judge the fit (raises FiducialError when refused)."""
+    io = fit_interior_orientation(scan.name, marks, camera, model=model)
+    design_doubts = tuple(ctx.get("doubts", ()))
+    io = dataclasses.replace(io, warnings=tuple(ctx.get("warnings", ())) + design_doubts + io.warnings,
+                             doubts=design_doubts + io.doubts)
+    return check_plausibility(scan, camera, io, ctx.get("look_alike", {}), picture_seen=ctx.get("picture_seen", False))
+
+
+def _detect_in_frame(scan: Scan, camera: Camera, areas: list | None = None,
+                     cache: dict | None = None) -> tuple[list[FiducialMark], dict]:
+    """The marks where the picture area's border predicts them (:mod:`.frame`): each
+    hypothesis of the picture area (``areas``, found when None) and turn of an asymmetric
+    layout in turn, until one gives enough marks; FiducialError when none does. ``cache``:
+    the plan's overviews and look-alike windows."""
+    n_needed = max(2, math.ceil(MIN_FOUND_FRACTION * len(camera.fiducial_ids)))
+    areas = frame.picture_areas(scan, camera) if areas is None else areas
+    best = None
+    for area in areas:
+        for turn_name, turn in frame._turns(camera):
+            marks, predicted = frame.marks_in_frame(scan, camera, area, turn)
+            marks, predicted, design = _designs_or(scan, camera, area, turn, marks, predicted)   # 18e hook
+            n_found = sum(m.status == "ok" for m in marks)
+            if n_found >= n_needed and (best is None or n_found > best[0]):
+                best = (n_found, area, turn_name, marks, predicted, design)
+            if n_found == len(marks):
+                break
+        if best is not None and best[0] == len(camera.fiducial_ids):
+            break
+    if best is not None:
+        _, area, turn_name, marks, predicted, design = best
+        tab = isinstance(design, pinhole.TabDesign)
+        size_px = (design.look_mm if tab else 2.0 * frame.PARAMS.alike_mm) * float(np.mean(area.px_per_mm))
+        level = scan.level_for(1024)
+        ctx = {"warnings": [], "overview": _overview(scan, level, cache), "level": level, "mark_px": size_px,
+               "predicted_px": predicted,
+               "look_alike": (faint.look_alike(scan, marks, design, float(np.mean(area.px_per_mm)))
+                              if design and not tab else _look_alike(scan, marks, size_px, cache)),
+               "doubts": [] if tab else
+                         [f"faint marks matched by the design '{design}' where the picture area's border puts "
+                          "them (each the best match in its window of the other marks' mean): too faint to "
+                          "identify their design for sure"] if design else
+                         ["marks found by the frame search (point symmetry where the picture area's border "
+                          "puts them), their design not identified: a point of every mark that is symmetric "
+                          "but not its centre (a U notch's body, where a ring meets an arm) would fit as well"],
+               "picture_seen": True}
+        if tab:
+            ctx["warnings"].append(f"marks found as the design '{design.name}' where the picture area's "
+                                   "border puts them")
+        if turn_name != "nominal":   # the contract: the film as the certificate has it (as _check_orientation)
+            raise FiducialError(f"{scan.name}: the scan is {turn_name}: {best[0]} marks of camera "
+                                f"{camera.name!r} lie where the picture area puts them that way")
+        return marks, ctx
+    raise FiducialError(f"{scan.name}: no fiducial marks of camera {camera.name!r} where the picture area's "
+                        f"border ({len(areas)} hypotheses) puts them")
+
+
+def _designs_or(scan: Scan, camera: Camera, area, turn, marks: list[FiducialMark], predicted: dict):
+    """The frame search's marks, or those of a design of their own where the point symmetry
+    leaves marks unfound: ``(marks, predicted, design)``, the design None for the former.
+
+    The pinholes of the oriented tab design (:mod:`.pinhole`, a ``pinhole.TabDesign``)
+    where they are at least as many, for a camera whose design is not given or is a dot;
+    else faint crosses matched by a design (:mod:`.faint`, its name) where they are more,
+    for a camera whose design is not given or is a cross.
+    """
+    n_ok = lambda ms: sum(m.status == "ok" for m in ms)
+    if n_ok(marks) == len(marks) or camera.mark_template is not None:
+        return marks, predicted, None
+    if camera.mark_shape in (None, "dot"):
+        tabs = pinhole.marks_in_tabs(scan, camera, area, turn)
+        if tabs is not None and n_ok(tabs[0]) >= n_ok(marks):
+            return tabs[0], tabs[1], pinhole.W_TAB
+    if camera.mark_shape in (None, "cross"):
+        crosses = faint.marks_by_design(scan, camera, area, turn)
+        if crosses is not None and n_ok(crosses[0]) > n_ok(marks):
+            return crosses
+    return marks, predicted, None
+
+
+@dataclass(frozen=True)
+class SearchStep:
+    """One search of the plan: ``run(scan, camera, shared)`` returns ``(marks, ctx)`` or raises
+    FiducialError; ``shared`` holds what the searches of one scan share (overviews, the picture
+    areas, look-alike windows, the marks each search had accepted).
+
+    ``after``: the step runs only when the step of that name was accepted, and then its
+    marks, when accepted, replace that step's (it measures them better); a step without
+    ``after`` runs only while nothing has been accepted.
+    """
+
+    name: str
+    run: Callable
+    after: str | None = None
+    refusal: bool = False       # its refusal (and its marks) are the scan's when nothing is accepted
+
+
+def _frame_search(scan: Scan, camera: Camera, shared: dict):
+    """The frame search (:func:`_detect_in_frame`) on the plan's picture areas."""
+    return _detect_in_frame(scan, camera, _picture_areas(scan, camera, shared), shared)
+
+
+def _global_at_marks(after: str) -> Callable:
+    """The search that runs the global search at the scale of step ``after``'s marks and where
+    they lie."""
+    return functools.partial(_global_at_marks_of, after=after)
+
+
+def _global_at_marks_of(scan: Scan, camera: Camera, shared: dict, after: str):
+    """The global search at the scale of the marks step ``after`` accepted and where they lie:
+    it identifies their design (every design's templates, the consensus, the full-resolution
+    centres, the look-alike and design checks, as everywhere) at the scale they show (a
+    picture area's scale may be the film edge's, 7 % off the format's: a template 7 % too
+    large fits a ring worse than a dot does)."""
+    marks, _, _ = shared["accepted"][after]
+    area = _area_of_marks(marks, camera)
+    found, ctx = _detect(scan, camera, area=area, cache=shared, slack=FRAME_SCALE_SLACK,
+                         window_mm=FRAME_WINDOW_MM)
+    ctx["doubts"] = list(ctx.get("doubts", ())) + _frame_disagreement(marks, found, ctx)
+    return found, ctx
+
+
+def _global_everywhere(scan: Scan, camera: Camera, shared: dict):
+    """The global search at every plausible scale, over the whole overview."""
+    return _detect(scan, camera, cache=shared)
+
+
+# The search plan: cheapest first; it stops as soon as the verdict accepts a search's marks.
+# The frame's own evidence first: the picture area's border predicts the marks and point
+# symmetry finds them (cheap: windows only), but it does not know their design. So the global
+# search then runs at those marks' scale and places only, and identifies the design; when it
+# is refused there, the frame search's marks stand (unverified: design not identified). No
+# picture area, or nothing found in it (crops, windows, notched frames whose border is the
+# film's edge): the global search everywhere, whose refusal is the scan's.
+PLAN = (SearchStep("frame search", _frame_search),
+        SearchStep("global search at the frame search's marks", _global_at_marks("frame search"),
+                   after="frame search"),
+        SearchStep("global search at every scale", _global_everywhere, refusal=True))
+# With a hint (the mark's design, or a template) the global search everywhere searches one
+# design and is cheaper than the frame search; it runs first, the frame search after it.
+PLAN_HINTED = (SearchStep("global search at every scale", _global_everywhere, refusal=True),
+               SearchStep("frame search", _frame_search),
+               SearchStep("global search at the frame search's marks", _global_at_marks("frame search"),
+                          after="frame search"))
+
+
+def _plan_for(camera: Camera) -> tuple:
+    """The search plan for a camera file: :data:`PLAN_HINTED` with a hint, else :data:`PLAN`."""
+    return PLAN_HINTED if (camera.mark_shape or camera.mark_template) else PLAN
+
+
+def _run_plan(scan: Scan, camera: Camera, model: str, plan=None):
+    """Run the searches of ``plan`` (see :class:`SearchStep`; :func:`_plan_for` the camera
+    when None) until the verdict is clear.
+
+    Returns ``(marks, ctx, io, error)``: with ``io`` None, every search was refused and
+    ``marks, ctx`` are those of the search whose refusal is the scan's (when it found
+    marks), ``error`` that refusal.
+    """
+    plan = _plan_for(camera) if plan is None else plan
+    shared: dict = {"accepted": {}}
+    kept = None
+    marks, ctx, error = [], {}, None
+    refused = None
+    seconds: dict = {}
+    for step in plan:
+        if (step.after is None and kept is not None) or (step.after is not None and step.after not in
+                                                          shared["accepted"]):
+            continue
+        marks, ctx = [], {}
+        t0 = time.perf_counter()
+        try:
+            marks, ctx = step.run(scan, camera, shared)
+            io = _verdict(scan, camera, marks, ctx, model)
+        except FiducialError as exc:
+            error = exc
+            if step.refusal or refused is None:
+                refused = (marks, ctx, exc)
+            continue
+        finally:
+            seconds[step.name] = time.perf_counter() - t0
+        ctx["search"] = step.name
+        shared["accepted"][step.name] = (marks, ctx, io)
+        kept = step.name
+    if kept is not None:
+        marks, ctx, io = shared["accepted"][kept]
+    elif refused is not None:
+        marks, ctx, error = refused
+    ctx["seconds"] = seconds      # per search that ran (the benchmark prints them)
+    return marks, ctx, (io if kept is not None else None), (None if kept is not None else error)
+
+
+def _area_of_marks(marks: list[FiducialMark], camera: Camera) -> frame.PictureArea:
+    """The place and scale (per axis) of the certificate's pattern as the marks found show it."""
+    mm_of = dict(zip(camera.fiducial_ids, camera.fiducials_mm))
+    ok = [m for m in marks if m.status == "ok" and m.id in mm_of]
+    px = np.array([[m.col_px, m.row_px] for m in ok])
+    mm = np.array([mm_of[m.id] for m in ok], float)
+    fit = fit_transform(mm, px, "affine" if len(ok) >= 3 else "similarity")
+    J = fit.jacobian_xy(np.zeros((1, 2)))[0]          # d(col, row) / d(x, y)
+    centre = fit.apply(np.zeros((1, 2)))[0]
+    return frame.PictureArea((float(centre[0]), float(centre[1])),
+                             (float(np.hypot(*J[:, 0])), float(np.hypot(*J[:, 1]))), 1.0)
+
+
+def _frame_disagreement(frame_marks: list[FiducialMark], marks: list[FiducialMark], ctx: dict) -> list[str]:
+    """A doubt when the global search centres point-symmetric marks away from the frame
+    search's centres of symmetry (both found the same marks: their centres should agree)."""
+    sol = ctx.get("coarse")
+    if sol is None or _base(sol.shape) not in POINT_SYMMETRIC:
+        return []
+    # further apart than RIVAL_REACH mark sizes the frame search had found other things (dust,
+    # scene spots): the global search's marks stand on their own verdict, as everywhere
+    rival = _rival(frame_marks, marks, ctx["mark_px"])
+    if rival is not None:
+        return [f"the frame search and the global search ({sol.shape}) centre the marks {rival[0]:.1f} px apart "
+                f"(median of {rival[1]}): the marks' reference point is uncertain"]
+    return []
+
+
+def _picture_areas(scan: Scan, camera: Camera, shared: dict) -> list:
+    """The picture areas (:func:`.frame.picture_areas`), found once per plan."""
+    if "areas" not in shared:
+        level = scan.level_for(frame.PARAMS.overview_side_px)
+        # the global search everywhere needs a finer level on big scans: made first, so that
+        # the scan is decoded once and this level averaged from it
+        mark_mm = _mark_size_mm(camera)
+        finest = _overview_level(scan, mark_mm * MIN_SPAN_FRACTION * _max_px_per_mm(scan, camera, mark_mm))
+        if 0 < finest < level:
+            _overview(scan, finest, shared)
+        shared["areas"] = frame.picture_areas(scan, camera, overview=_overview(scan, level, shared))
+    return shared["areas"]
+
+
+def _detect_in_plan(scan: Scan, camera: Camera) -> tuple[list[FiducialMark], dict]:
+    """The marks by interior_orientation's search plan, for detect_fiducials (no fit is returned).
+
+    The marks of the first search whose (affine) verdict accepts them; else the last
+    search's (the global search everywhere) marks as they are (a layout off the nominal
+    one, for ``radtri camera``, is for the caller to judge), or its refusal.
+    """
+    marks, ctx, io, error = _run_plan(scan, camera, "affine")
+    if io is not None:   # the frame search's marks as the verdict has them (as before the plan)
+        return (list(io.marks) if ctx["search"] == "frame search" else marks), ctx
+    if marks:
+        return marks, ctx
+    raise error

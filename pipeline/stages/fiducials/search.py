@@ -1,0 +1,407 @@
+"""The global search: the marks of every design at every plausible scale, the design chosen."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from pipeline.camera import Camera
+from pipeline.scan import Scan
+from pipeline.stages.marks import (POINT_SYMMETRIC, match_template)
+from pipeline.types import FiducialMark
+
+from . import frame
+from .coarse import CoarseSolution, _coarse, _mark_size_mm, _max_px_per_mm, _overview, _overview_level
+from .designs import _base, _highpass_px, _render, _template_symmetry
+from .fine import _fine, _missing
+from .lookalike import _look_alike, _mark_windows
+from .params import AREA_MARK_MARGIN, BLOB_DESIGNS, DESIGN_DISAGREEMENT_PX, DESIGN_SCORE_MARGIN, ENOUGH_DISTINCT, FRAME_SCALE_SLACK, FRAME_WINDOW_MM, MAX_EXTENT_FORMAT, MIN_EXTENT_FORMAT, MIN_SPAN_FRACTION, MIN_TEMPLATE_SYMMETRY, NOTCH_BLUR_RATIO, NOTCH_SHAPE_TOLERANCE, NOTCH_SHAPE_TOLERANCE_PX, NOTCH_TURN_TOLERANCE_DEG, NO_HINT_FALLBACK, NO_HINT_SHAPES, NO_HINT_SIZE_FACTORS, RIVAL_REACH, SECOND_CHANCE_MAX_RMS_MM, SYMMETRIC_NO_HINT
+from .verdict import FiducialError, _distinct
+
+
+# ------------------------------------------------------------------ detection
+def _detect(scan: Scan, camera: Camera, area: frame.PictureArea | None = None, cache: dict | None = None,
+            slack: float = FRAME_SCALE_SLACK, window_mm: float = FRAME_WINDOW_MM) -> tuple[list[FiducialMark], dict]:
+    """The global search: the marks of every design at every plausible scale; with ``area``
+    (the pattern's centre and scale), at that scale within the factor ``slack`` and within
+    ``window_mm`` of where it puts the marks. ``cache`` holds the scan's overviews and
+    look-alike windows between the searches of one plan."""
+    ctx: dict = {"warnings": []}
+    cache = {} if cache is None else cache
+    mark_mm = _mark_size_mm(camera)
+    if area is None:
+        s_hi = _max_px_per_mm(scan, camera, mark_mm)
+        s_lo = MIN_SPAN_FRACTION * s_hi
+        level = _overview_level(scan, mark_mm * s_lo)
+    else:
+        s_lo, s_hi = min(area.px_per_mm) / slack, max(area.px_per_mm) * slack
+        level = _overview_level(scan, mark_mm * s_lo * AREA_MARK_MARGIN)
+    ov = _overview(scan, level, cache)
+    ctx.update(level=level, overview=ov)
+    k = 2 ** level
+    # the picture area's centre on the overview: the marks are searched where it puts them
+    at_ov = None if area is None else ((np.asarray(area.centre_px) + 0.5) / k - 0.5, window_mm)
+    if camera.mark_shape == "notch":
+        shapes = ["notch", "notch_edge"]   # inside the format, or cut into the film's edge
+    elif camera.mark_shape:
+        shapes = [camera.mark_shape]
+    else:
+        shapes = ["template"] if camera.mark_template else list(NO_HINT_SHAPES)
+    best, first_error, evaluated = _best_design(scan, camera, ov, shapes, mark_mm, s_lo / k, s_hi / k, level,
+                                                cache, at_ov)
+    size_of = {id(c): (mark_mm, level, ov) for c in evaluated}   # the mark size and overview of each
+    # Not every mark found and distinct: a hint narrows the search, it is not a condition (a
+    # "cross" may be an X); the other designs are tried too, the costly ones last.
+    n_enough = max(2, math.ceil(ENOUGH_DISTINCT * len(camera.fiducial_ids)))
+    hinted = bool(camera.mark_shape or camera.mark_template)
+    for extra in (NO_HINT_SHAPES, NO_HINT_FALLBACK):
+        more_shapes = [sh for sh in extra if sh not in shapes]
+        enough = best is not None and best[0][0] >= n_enough
+        # With no hint, marks taken for dots are tried as notches too: a dot fits any compact
+        # blob, a U notch's body among them, and centres it on its middle, millimetres off the
+        # apex and by the same amount at every mark, which the fit takes for scale (no residual
+        # shows it). Only a second design that fits the marks too can tell (_design_doubts).
+        # (Not for the other designs: a dark frame corner fits a notch too, next to the mark.)
+        cross_check = enough and not hinted and extra is NO_HINT_FALLBACK and best[1].shape in BLOB_DESIGNS
+        if not more_shapes or (enough and not cross_check) or (best is None and first_error is not None):
+            continue
+        more, more_error, more_evaluated = _best_design(scan, camera, ov, more_shapes, mark_mm,
+                                                        s_lo / k, s_hi / k, level, cache, at_ov)
+        evaluated += more_evaluated
+        size_of.update({id(c): (mark_mm, level, ov) for c in more_evaluated})
+        if more is not None and (best is None or more[0] > best[0]):
+            best = more
+        if not cross_check:   # a cross-check only doubts the marks found, it does not refuse the scan
+            first_error = first_error or more_error
+        shapes = list(shapes) + more_shapes
+    # The mark's size is not known without a hint: marks smaller than the default are searched
+    # too where the default size gave no clear answer. A 1.5 mm ring was otherwise taken for a
+    # notch beside it (2 mm off at every mark, so no residual showed it) with the verdict ok.
+    if not camera.mark_size_mm and not camera.mark_template and _smaller_marks_needed(scan, best, camera, mark_mm):
+        for factor in NO_HINT_SIZE_FACTORS:
+            small_mm = mark_mm * factor
+            lvl = _overview_level(scan, small_mm * s_lo * (1.0 if area is None else AREA_MARK_MARGIN))
+            ov_small = _overview(scan, lvl, cache)
+            at_small = None if area is None else ((np.asarray(area.centre_px) + 0.5) / 2 ** lvl - 0.5, window_mm)
+            more, more_error, more_evaluated = _best_design(scan, camera, ov_small, SYMMETRIC_NO_HINT, small_mm,
+                                                            s_lo / 2 ** lvl, s_hi / 2 ** lvl, lvl, cache, at_small)
+            evaluated += more_evaluated
+            size_of.update({id(c): (small_mm, lvl, ov_small) for c in more_evaluated})
+            # A second chance, so only a whole answer replaces the first: every mark distinct,
+            # at a scale that fits a whole frame (small craters lit by one sun look alike too).
+            if more is not None and more[0][0] == len(camera.fiducial_ids) and _whole_frame(scan, camera, more[1]) \
+                    and _affine_rms_mm(more[2], camera) <= SECOND_CHANCE_MAX_RMS_MM \
+                    and (best is None or more[0][:2] > best[0][:2]):
+                best = more
+            if best is None:
+                first_error = first_error or more_error
+    if best is not None:
+        best = _resolve_designs(best, evaluated, size_of[id(best)][0] * best[1].px_per_mm)
+        mark_mm, level, ov = size_of[id(best)]
+        ctx.update(level=level, overview=ov)
+    if best is None and first_error is None:
+        raise FiducialError(f"{scan.name}: no fiducial marks of camera {camera.name!r} found "
+                            f"(no {len(camera.fiducial_ids)}-mark pattern of {'/'.join(map(str, shapes))} "
+                            "marks at any plausible scale): no marks in this scan, or the wrong camera file")
+    # A design whose marks tell that the scan is turned or mirrored outweighs one that sees fewer.
+    if first_error is not None and (best is None or first_error[1] >= len(best[1].found)):
+        raise first_error[0]
+    _, sol, marks, look, predicted, warnings = best
+    ctx["warnings"] += warnings
+    ctx["doubts"] = _design_doubts(marks, sol.shape, evaluated, n_enough, mark_mm * sol.px_per_mm)
+    ctx.update(coarse=sol, mark_px=mark_mm * sol.px_per_mm, predicted_px=predicted, look_alike=look)
+    return marks, ctx
+
+
+def _smaller_marks_needed(scan: Scan, best, camera: Camera, mark_mm: float) -> bool:
+    """No design at the default size found every mark distinct; or the one that did is not
+    point-symmetric (not the hint's either) and a smaller point-symmetric mark lies beside
+    the marks it found (its centre then rests on the design being the marks')."""
+    if best is None or best[0][0] < len(camera.fiducial_ids):
+        return True
+    shape = best[1].shape
+    if _base(shape) in POINT_SYMMETRIC or (camera.mark_shape and shape.startswith(camera.mark_shape)):
+        return False
+    return _small_marks_beside(scan, best[2], mark_mm * best[1].px_per_mm, _median_score(best[2]))
+
+
+def _small_marks_beside(scan: Scan, marks: list[FiducialMark], size_px: float, score: float) -> bool:
+    """Whether a point-symmetric design of a smaller size fits the window of most of the
+    marks clearly better (DESIGN_SCORE_MARGIN) than their own design: cheap, on windows only."""
+    ok = [m for m in marks if m.status == "ok"]
+    better = 0
+    for m in ok:
+        r = int(math.ceil(1.5 * size_px))
+        win = scan.read_window(int(round(m.row_px)) - r, int(round(m.col_px)) - r, 2 * r + 1, 2 * r + 1)
+        fits = []
+        for factor in NO_HINT_SIZE_FACTORS:
+            small = factor * size_px
+            for shape in SYMMETRIC_NO_HINT:
+                tpl = _render(shape, small, None)
+                fits.append(float(match_template(win, tpl, highpass_px=_highpass_px(small, shape)).max()))
+        better += max(fits) >= score + DESIGN_SCORE_MARGIN
+    return better >= max(2, math.ceil(ENOUGH_DISTINCT * len(ok)))
+
+
+def _whole_frame(scan: Scan, camera: Camera, sol: CoarseSolution) -> bool:
+    """The scale of a coarse solution makes the scan a whole frame (as check_plausibility asks)."""
+    extent = np.array(scan.shape[::-1], float) / sol.px_per_mm / np.asarray(camera.format_mm, float)
+    return bool(np.all(extent <= MAX_EXTENT_FORMAT) and np.all(extent >= MIN_EXTENT_FORMAT))
+
+
+def _affine_rms_mm(marks: list[FiducialMark], camera: Camera) -> float:
+    """RMS residual (mm, on the film) of an affine from the marks found to the certificate;
+    infinite with fewer than four (no redundancy)."""
+    mm_of = dict(zip(camera.fiducial_ids, camera.fiducials_mm))
+    ok = [m for m in marks if m.status == "ok" and m.id in mm_of]
+    if len(ok) < 4:
+        return float("inf")
+    px = np.array([[m.col_px, m.row_px, 1.0] for m in ok])
+    mm = np.array([mm_of[m.id] for m in ok], float)
+    coef, *_ = np.linalg.lstsq(px, mm, rcond=None)
+    r = px @ coef - mm
+    return float(np.sqrt((r ** 2).sum() / max(1, 2 * len(ok) - 6)))
+
+
+def _median_score(marks: list[FiducialMark]) -> float:
+    """Median full-resolution correlation of the marks found with their design's template."""
+    scores = [m.score for m in marks if m.status == "ok" and np.isfinite(m.score)]
+    return float(np.median(scores)) if scores else 0.0
+
+
+def _apart_px(a: list[FiducialMark], b: list[FiducialMark]) -> tuple[float, int]:
+    """Median distance between the centres two designs give the same marks, and how many."""
+    at = {m.id: (m.col_px, m.row_px) for m in a if m.status == "ok"}
+    d = [math.hypot(m.col_px - at[m.id][0], m.row_px - at[m.id][1]) for m in b if m.status == "ok" and m.id in at]
+    return (float(np.median(d)) if d else 0.0), len(d)
+
+
+def _rival(a: list[FiducialMark], b: list[FiducialMark], mark_px: float) -> tuple[float, int] | None:
+    """``(median distance, n)`` when designs ``a`` and ``b`` put the same marks apart (more than
+    DESIGN_DISAGREEMENT_PX, within RIVAL_REACH mark sizes: further off, ``b`` found other things)."""
+    apart, n = _apart_px(a, b)
+    return (apart, n) if DESIGN_DISAGREEMENT_PX < apart <= RIVAL_REACH * mark_px else None
+
+
+def _template_scored(shape: str | None) -> bool:
+    """A design whose marks' ``score`` is a template correlation (an edge notch's is the depth
+    of its bump in the frame's edge, which no template's correlation can be weighed against)."""
+    return shape != "notch_edge"
+
+
+def _resolve_designs(best, evaluated, mark_px: float):
+    """Between designs that find as many marks but centre them apart, the one whose template
+    fits the marks clearly better (DESIGN_SCORE_MARGIN): a 3 mm notch beside a 1.5 mm ring
+    fits it worse than a 1.5 mm ring does, a dot on a U notch worse than a notch."""
+    if not _template_scored(best[1].shape):
+        return best
+    rivals = [c for c in evaluated if c is not best and c[0][:2] == best[0][:2] and _template_scored(c[1].shape)
+              and _rival(best[2], c[2], mark_px) is not None]
+    if not rivals:
+        return best
+    top = max(rivals, key=lambda c: _median_score(c[2]))
+    return top if _median_score(top[2]) >= _median_score(best[2]) + DESIGN_SCORE_MARGIN else best
+
+
+def _design_doubts(marks: list[FiducialMark], shape: str | None, evaluated: list, n_enough: int,
+                   mark_px: float) -> list[str]:
+    """A doubt when another design fits the marks as well but centres them elsewhere.
+
+    Both designs found enough distinct marks, so both are the camera's marks; their centres
+    should agree to a fraction of a pixel for a point-symmetric mark. When they do not, the
+    mark's reference point is uncertain (a U notch centred on its middle by a symmetric design,
+    on its apex by the notch design): an offset common to every mark shows in no residual.
+    """
+    for cand in evaluated:
+        key, other_shape, other = cand[0], cand[1].shape, cand[2]
+        if other is marks or key[0] < n_enough:
+            continue
+        if _template_scored(shape) and _template_scored(other_shape) and \
+                _median_score(other) <= _median_score(marks) - DESIGN_SCORE_MARGIN:
+            continue      # its template fits the marks clearly worse: not their design
+        rival = _rival(marks, other, mark_px)
+        if rival is not None and rival[1] >= n_enough:
+            apart, n = rival
+            return [f"the marks fit two designs, {shape} and {other_shape}, whose centres lie "
+                    f"{apart:.1f} px apart (median of {n} marks): the marks' "
+                    "reference point is uncertain (a notch centred on its middle, not its apex?); give "
+                    "camera.json a fiducial_mark hint or a template"]
+    return []
+
+
+def _relearn_missing(scan: Scan, camera: Camera, sol: CoarseSolution, marks: list[FiducialMark],
+                     look: dict, mark_mm: float, predicted: dict) -> list[FiducialMark]:
+    """Marks not found with the shape's template, searched again with a template learnt from
+    the marks that were found and look alike (the marks of one camera are copies of one design)."""
+    if all(m.status == "ok" for m in marks):
+        return marks
+    size_px = mark_mm * sol.px_per_mm
+    tpl = _learnt_template(scan, [m for m in marks if m.status == "ok" and _distinct(look.get(m.id, (0.0, 1.0)))],
+                           size_px)
+    # Only a point-symmetric design is the same at every place: the marks of an oriented one
+    # (notches pointing outwards) would average into no mark at all.
+    if tpl is None or _template_symmetry(tpl)[0] < MIN_TEMPLATE_SYMMETRY:
+        return marks
+    mm_of = dict(zip(camera.fiducial_ids, camera.fiducials_mm))
+    out = []
+    for m in marks:
+        if m.status != "ok":
+            again = _fine(scan, camera, sol, m.id, mm_of[m.id], mark_mm, predicted, learnt=tpl)
+            m = again if again.status == "ok" else m
+        out.append(m)
+    return out
+
+
+def _learnt_template(scan: Scan, marks: list[FiducialMark], size_px: float) -> np.ndarray | None:
+    """The mean of the found marks' windows (each scaled to 0..1, the mark's polarity kept),
+    about 1.7 mark sizes wide like a rendered template; None with fewer than two marks."""
+    if len(marks) < 2:
+        return None
+    half = int(math.ceil(0.85 * size_px)) + 1
+    wins = []
+    for w in _mark_windows(scan, marks, half):
+        lo, hi = np.percentile(w, [2, 98])
+        if hi <= lo:
+            continue
+        wins.append(np.clip((w - lo) / (hi - lo), 0, 1))
+    if len(wins) < 2:
+        return None
+    return np.mean(wins, axis=0).astype(np.float32)
+
+
+def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, shapes, mark_mm: float, s_lo: float,
+                 s_hi: float, level: int, cache: dict | None = None, at_ov: tuple | None = None):
+    """The coarse consensus of each design, measured at full resolution; the best one.
+
+    Returns ``(best, first_error, evaluated)``: ``best`` is ``(quality, solution, marks,
+    look_alike, predicted, warnings)`` or None; ``first_error`` is ``(FiducialError, n marks)``
+    of the first design whose marks say the scan is turned or mirrored, or None;
+    ``evaluated`` lists every design measured at full resolution, in the form of ``best``.
+    ``cache``: the scan's look-alike windows (:func:`_look_alike`); ``at_ov``: ``(the pattern's
+    centre on the overview, window half size in mm)``, where the candidates are searched
+    (:func:`_coarse`).
+    """
+    coarse = []
+    for shape in shapes:
+        sol, per_orientation = _coarse(ov, camera, shape, mark_mm, s_lo, s_hi, level, at_ov)
+        if sol is not None:
+            coarse.append((sol, per_orientation))
+    if not coarse:
+        return None, None, []
+    # Each design's consensus is measured at full resolution; the one whose marks are found,
+    # look alike and agree best wins (a dot template also fits a blob of the scene).
+    coarse.sort(key=lambda c: (len(c[0].found), c[0].score), reverse=True)
+    n_top = len(coarse[0][0].found)
+    best, first_error, evaluated = None, None, []
+    for sol, per_orientation in coarse:
+        if len(sol.found) < n_top - 1:
+            continue
+        try:
+            warnings = _check_orientation(scan, camera, sol, per_orientation)
+        except FiducialError as exc:
+            first_error = first_error or (exc, len(sol.found))
+            continue
+        predicted: dict = {}
+        notch_shapes: dict = {}
+        marks = [_fine(scan, camera, sol, fid, mm_xy, mark_mm, predicted, notch_shapes=notch_shapes)
+                 for fid, mm_xy in zip(camera.fiducial_ids, camera.fiducials_mm)]
+        marks = _notch_consensus(marks, notch_shapes, mark_mm * sol.px_per_mm)
+        look = _look_alike(scan, marks, mark_mm * sol.px_per_mm, cache)
+        marks = _relearn_missing(scan, camera, sol, marks, look, mark_mm, predicted)
+        look = _look_alike(scan, marks, mark_mm * sol.px_per_mm, cache)
+        key = _fine_quality(marks, look)
+        evaluated.append((key, sol, marks, look, predicted, warnings))
+        if best is None or key > best[0]:
+            best = evaluated[-1]
+    return best, first_error, evaluated
+
+
+def _notch_consensus(marks: list[FiducialMark], fits: dict, size_px: float) -> list[FiducialMark]:
+    """Notches unlike the others are not the camera's: its notches are copies of one design,
+    cut to point at the format's centre, and so agree in design, size and blur, and each opens
+    where the pattern says it does, up to one common turn. Scene details taken for notches (a
+    tree crown's edge fits a U) agree in none of these.
+
+    ``fits``: mark id -> (NotchShape, the direction in which the pattern says it opens);
+    ``size_px`` the notches' size: the shape's tolerance grows for small ones.
+    """
+    ok = {m.id for m in marks if m.status == "ok"}
+    fits = {fid: f for fid, f in fits.items() if fid in ok}
+    if len(fits) < 3:
+        return marks
+    designs = [sh.design for sh, _ in fits.values()]
+    design = max(sorted(set(designs)), key=designs.count)
+    same = {fid: f for fid, f in fits.items() if f[0].design == design}
+    size = float(np.median([sh.shape for sh, _ in same.values()]))
+    blur = float(np.median([sh.blur_px for sh, _ in same.values()]))
+    # How far each opens off where the pattern says (the scan's turn is in that already): 0 for
+    # a symmetric notch, +-t for right-angled ones, which may be mirrored copies of each other.
+    turn = {fid: abs(math.degrees(math.remainder(sh.theta_rad - expected, 2 * math.pi)))
+            for fid, (sh, expected) in same.items()}
+    common = float(np.median(list(turn.values())))
+    tolerance = max(NOTCH_SHAPE_TOLERANCE, NOTCH_SHAPE_TOLERANCE_PX / max(1.0, size_px))
+    out = []
+    for m in marks:
+        why = _unlike(fits[m.id][0], design, size, blur, turn.get(m.id, 0.0) - common, tolerance) \
+            if m.id in fits else None
+        if why:
+            m = _missing(m.id, np.array([m.col_px, m.row_px]), f"unlike the other notches: {why}")
+        out.append(m)
+    return out
+
+
+def _unlike(sh, design: str, size: float, blur: float, turn_deg: float, tolerance: float) -> str | None:
+    """Why a notch's fitted shape is not the others' (None when it is)."""
+    if sh.design != design:
+        return f"a {sh.design} notch where the others are {design}s"
+    if abs(sh.shape / size - 1) > tolerance:
+        if design == "V":
+            return f"its half angle is {math.degrees(sh.shape):.1f} deg, the others' {math.degrees(size):.1f} deg"
+        return f"its round's radius is {sh.shape:.1f} px, the others' {size:.1f} px"
+    if not 1 / NOTCH_BLUR_RATIO <= sh.blur_px / blur <= NOTCH_BLUR_RATIO:
+        return f"its edges are blurred {sh.blur_px:.2f} px, the others' {blur:.2f} px"
+    if abs(turn_deg) > NOTCH_TURN_TOLERANCE_DEG:
+        return f"it opens {turn_deg:+.1f} deg further off the pattern's direction than the others"
+    return None
+
+
+def _fine_quality(marks: list[FiducialMark], look: dict) -> tuple:
+    """How good a set of marks found at full resolution is: marks found that have a
+    look-alike, then marks found, then their mean look-alike correlation."""
+    ok = [m.id for m in marks if m.status == "ok"]
+    alike = [look.get(k, (0.0, 1.0)) for k in ok]
+    margin = [a[0] - a[1] for a in alike]
+    return (sum(_distinct(a) for a in alike), len(ok), float(np.mean(margin)) if margin else 0.0)
+
+
+def _check_orientation(scan: Scan, camera: Camera, best: CoarseSolution, best_orient: dict) -> list[str]:
+    """Refuse a scan that is turned or mirrored (when the pattern tells); warnings otherwise."""
+    n_nominal = len(best.found)
+    rival = [(name, len(s.found)) for name, s in best_orient.items()
+             if name != "nominal" and s is not None and len(s.found) > n_nominal]
+    if rival:
+        n = max(r[1] for r in rival)
+        # A pattern with a mirror symmetry cannot tell some turns from mirrorings: name them all.
+        names = " or ".join(name for name, k in rival if k == n)
+        raise FiducialError(f"{scan.name}: the scan is {names}: {n} marks of camera {camera.name!r} "
+                            f"agree with the certificate that way, {n_nominal} in the nominal orientation")
+    if best.orientation != "nominal":
+        raise FiducialError(f"{scan.name}: the scan is {best.orientation}")
+    min_found = min(3, len(camera.fiducial_ids))
+    if len(best.found) < min_found:
+        raise FiducialError(f"{scan.name}: only {len(best.found)} of {len(camera.fiducial_ids)} marks of "
+                            f"camera {camera.name!r} agree with the certificate (wrong camera file, "
+                            "or marks not visible)")
+    symmetric = [name for name, s in best_orient.items()
+                 if name != "nominal" and s is not None and len(s.found) == n_nominal]
+    if symmetric:
+        return [f"the mark pattern looks the same turned or mirrored {len(symmetric)} ways: "
+                "a turned or mirrored scan cannot be told; nominal orientation assumed"]
+    return []
+
+
+def _better(a: CoarseSolution, b: CoarseSolution) -> bool:
+    """More marks identified wins; on a tie the higher summed score (correlation, or an
+    edge notch's relative depth)."""
+    return (len(a.found), a.score) > (len(b.found), b.score)

@@ -1,0 +1,132 @@
+"""The verdict on a fitted interior orientation: refuse it, doubt it, or let it stand."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from pipeline.camera import Camera
+from pipeline.scan import Scan
+from pipeline.types import InteriorOrientation
+
+from .params import FORMAT_SLACK, MAX_EXTENT_FORMAT, MAX_TAG_DISAGREEMENT, MIN_DISTINCT, MIN_EXTENT_FORMAT, MIN_LOOK_ALIKE
+
+
+class FiducialError(ValueError):
+    """The interior orientation of a scan cannot be fixed; the message names the scan."""
+
+
+# ------------------------------------------------------------------ plausibility (the verdict)
+def check_plausibility(scan: Scan, camera: Camera, io: InteriorOrientation,
+                       look_alike: dict | None = None, picture_seen: bool = False) -> InteriorOrientation:
+    """The verdict on a fitted interior orientation: refuse it, doubt it, or let it stand.
+
+    A fit on the wrong points (scene detail taken for marks, the wrong camera file)
+    can have small residuals; what it cannot fake is the physical size of the scan
+    and the appearance of the marks. So:
+
+    * the scan shows the whole frame (the contract): the extent implied by the
+      pixel size must hold the format and not be absurdly larger
+      (:data:`MAX_EXTENT_FORMAT` times the format: refused); the format's corners
+      must lie on the scan (else a doubt);
+    * a resolution tag in the file (TIFF XResolution, JPEG JFIF density, PNG pHYs)
+      must agree with the pixel size within :data:`MAX_TAG_DISAGREEMENT`
+      (else a doubt; the common 72 and 96 dpi software defaults are ignored);
+    * the marks of one camera look alike: every mark used must have a look-alike
+      among the others (``look_alike``: mark id -> best correlation of its window
+      with another's, turned or mirrored, :func:`_look_alike`); when fewer than half
+      of them have one, the scan is refused.
+
+    With ``picture_seen`` (the marks were found where the picture area's own border, at
+    the marks' scale, puts them: :mod:`.frame`), a scan larger than
+    :data:`MAX_EXTENT_FORMAT` times the format is a print on a scanner bed, not a
+    misread scale: a note, not a refusal.
+
+    Returns ``io`` with more ``doubts`` (and ``warnings``); raises
+    :class:`FiducialError` with the reason when the scan is refused.
+    """
+    doubts, notes = [], []
+    pix = np.asarray(io.pixel_size_um, float)
+    rows, cols = scan.shape
+    extent_mm = np.array([cols * pix[0], rows * pix[1]]) * 1e-3
+    fmt = np.asarray(camera.format_mm, float)
+    if extent_mm.max() > MAX_EXTENT_FORMAT * fmt.max() and picture_seen:
+        notes.append(f"the scan is {extent_mm[0]:.0f} x {extent_mm[1]:.0f} mm: the frame lies on a larger "
+                     "scanner bed (its picture area seen at the marks' scale)")
+    elif extent_mm.max() > MAX_EXTENT_FORMAT * fmt.max():
+        raise FiducialError(
+            f"{scan.name}: refused: the marks imply {pix[0]:.1f} x {pix[1]:.1f} um pixels, so the scan of "
+            f"{cols} x {rows} px would be {extent_mm[0]:.0f} x {extent_mm[1]:.0f} mm for a format of "
+            f"{fmt[0]:.0f} x {fmt[1]:.0f} mm: the points found are not the marks of camera {camera.name!r} "
+            "(scene detail, or the wrong camera file)")
+    if extent_mm.min() < MIN_EXTENT_FORMAT * fmt.min():
+        raise FiducialError(
+            f"{scan.name}: refused: at {pix[0]:.1f} x {pix[1]:.1f} um per pixel the scan covers only "
+            f"{extent_mm[0]:.0f} x {extent_mm[1]:.0f} mm of a {fmt[0]:.0f} x {fmt[1]:.0f} mm format: not a "
+            "whole frame, or the points found are not the marks (wrong camera file?)")
+    half = 0.5 * fmt
+    corners_px = io.mm_to_px(np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * half)
+    slack = FORMAT_SLACK * fmt.max() * 1e3 / pix.mean()
+    outside = (corners_px < -slack).any(axis=1) | (corners_px[:, 0] > cols - 1 + slack) | \
+        (corners_px[:, 1] > rows - 1 + slack)
+    if outside.any():
+        doubts.append(f"{int(outside.sum())} corner(s) of the {fmt[0]:.0f} x {fmt[1]:.0f} mm format fall "
+                      "outside the scan: not the whole frame, or not the marks")
+    tag = scan.file_pixel_size_um   # read on opening (pipeline.scan); no second decode
+    if tag is not None:
+        tag_um, what = tag
+        dev = pix / np.asarray(tag_um) - 1.0
+        if what.endswith("(a software default)"):
+            notes.append(f"the file's resolution tag {what} is ignored")
+        elif np.abs(dev).max() > MAX_TAG_DISAGREEMENT:
+            doubts.append(f"the file says {tag_um[0]:.2f} x {tag_um[1]:.2f} um per pixel ({what}), the marks "
+                          f"{pix[0]:.2f} x {pix[1]:.2f} um ({100 * dev[np.argmax(np.abs(dev))]:+.1f} %): "
+                          "the file was resampled, or the points found are not the marks")
+        else:
+            notes.append(f"pixel size agrees with the file's resolution tag {what} ({100 * np.abs(dev).max():.2f} %)")
+    doubts += _polarity_doubts(scan, camera, io)
+    if look_alike:
+        used = [m.id for m in io.marks if m.status == "ok" and m.id in look_alike]
+        alike = [k for k in used if _distinct(look_alike[k])]
+        if used and len(alike) < max(2, math.ceil(0.5 * len(used))):
+            best = max(look_alike[k][0] for k in used)
+            scene = max(look_alike[k][1] for k in used)
+            raise FiducialError(
+                f"{scan.name}: refused: the {len(used)} marks found do not look alike, or look as much like "
+                f"the scene as like each other (best correlation of one mark's window with another's "
+                f"{best:.2f}, with the scene {scene:.2f}; {MIN_LOOK_ALIKE} and a margin of {MIN_DISTINCT} "
+                f"needed): they are not fiducial marks of camera {camera.name!r} (scene detail, no marks "
+                "on this scan, or the wrong camera file)")
+        for k in used:
+            if not _distinct(look_alike[k]):
+                doubts.append(f"mark {k} does not look like any other mark more than like the scene "
+                              f"(correlation {look_alike[k][0]:.2f} with the marks, {look_alike[k][1]:.2f} "
+                              "with the scene): damaged, or not a mark")
+    return dataclasses.replace(io, doubts=io.doubts + tuple(doubts),
+                               warnings=io.warnings + tuple(doubts) + tuple(notes))
+
+
+def _polarity_doubts(scan: Scan, camera: Camera, io: InteriorOrientation) -> list[str]:
+    """The marks of one camera are all bright (a negative) or all dark (a positive): marks of
+    both polarities in equal numbers are scene detail (dark and bright blobs), a single odd
+    one is a doubt. Marks whose contrast is unknown (edge notches) do not count."""
+    signed = [(m.id, m.contrast) for m in io.marks if m.status == "ok" and np.isfinite(m.contrast) and m.contrast]
+    bright = [k for k, c in signed if c > 0]
+    dark = [k for k, c in signed if c < 0]
+    if not bright or not dark:
+        return []
+    odd, usual = (bright, "dark") if len(bright) < len(dark) else (dark, "bright")
+    if len(bright) == len(dark) or len(odd) > 1:
+        raise FiducialError(
+            f"{scan.name}: refused: the points found are of both polarities ({len(bright)} bright, "
+            f"{len(dark)} dark): the marks of a camera are not; they are not the marks of camera "
+            f"{camera.name!r} (scene detail, no marks on this scan, or the wrong camera file)")
+    return [f"mark {odd[0]} is {'dark' if usual == 'bright' else 'bright'} where the others are {usual}: "
+            "damaged, or not a mark"]
+
+
+def _distinct(look: tuple[float, float]) -> bool:
+    """A mark that looks like another mark, and more so than like the scene."""
+    return look[0] >= MIN_LOOK_ALIKE and look[0] >= look[1] + MIN_DISTINCT
