@@ -10,13 +10,13 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from pipeline.camera import Camera
-from pipeline.geometry import (fit_transform)
+from pipeline.geometry import fit_transform
 from pipeline.scan import Scan
-from pipeline.stages.marks import (POINT_SYMMETRIC, highpass, match_template)
+from pipeline.stages.marks import POINT_SYMMETRIC, highpass, match_template
 
 from .designs import _DIHEDRAL, _base, _coarse_templates, _highpass_px
 from .notches import _edge_notch_candidates
-from .params import MAX_CANDIDATES, MAX_ROTATION_DEG, MIN_CANDIDATE_SYMMETRY, MIN_COARSE_SCORE, NOMINAL_TOLERANCE_MM, PER_MARK_CANDIDATES, SCALE_STEP, TOLERANCES_MM
+from .params import PARAMS
 
 
 @dataclass(frozen=True)
@@ -35,7 +35,7 @@ class CoarseSolution:
     n_candidates: int
     orientation: str = "nominal"
     score: float = 0.0          # summed correlation of the identified candidates
-    tolerance_mm: float = NOMINAL_TOLERANCE_MM   # of the consensus: certificate vs. scan
+    tolerance_mm: float = PARAMS.nominal_tolerance_mm   # of the consensus: certificate vs. scan
 
     @property
     def px_per_mm(self) -> float:
@@ -75,7 +75,7 @@ def _max_px_per_mm(scan: Scan, camera: Camera, mark_mm: float) -> float:
     """The largest scale at which the certificate's marks (turned by up to 12 degrees) fit the scan."""
     xy = camera.fiducials_mm
     best = 0.0
-    for deg in (-MAX_ROTATION_DEG, 0.0, MAX_ROTATION_DEG):
+    for deg in (-PARAMS.max_rotation_deg, 0.0, PARAMS.max_rotation_deg):
         a = math.radians(deg)
         R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
         q = xy @ R.T
@@ -96,10 +96,10 @@ def _candidates(ov_hp: np.ndarray, tpl: np.ndarray, hp_px: float) -> np.ndarray:
     """Local maxima of the correlation: rows of (col, row, score), best first."""
     score = match_template(ov_hp, highpass(tpl, hp_px))
     size = max(3, tpl.shape[0] // 2) | 1
-    peak = (score >= cv2.dilate(score, np.ones((size, size), np.uint8))) & (score >= MIN_COARSE_SCORE)
+    peak = (score >= cv2.dilate(score, np.ones((size, size), np.uint8))) & (score >= PARAMS.min_coarse_score)
     r, c = np.nonzero(peak)
     s = score[r, c]
-    order = np.argsort(-s)[:4 * MAX_CANDIDATES]   # scene detail can outscore a faint mark
+    order = np.argsort(-s)[:4 * PARAMS.max_candidates]   # scene detail can outscore a faint mark
     return np.column_stack([c[order], r[order], s[order]]).astype(float)
 
 
@@ -166,7 +166,7 @@ def _coarse(ov: np.ndarray, camera: Camera, shape: str, mark_mm: float, s_lo: fl
     Returns the nominal-orientation solution (or None) and the best solution per
     orientation (for the turned/mirrored check).
     """
-    n_scales = max(1, int(math.ceil(math.log(s_hi / s_lo) / math.log(SCALE_STEP))) + 1)
+    n_scales = max(1, int(math.ceil(math.log(s_hi / s_lo) / math.log(PARAMS.scale_step))) + 1)
     scales = np.geomspace(s_lo, s_hi, n_scales)
     hp_px = _highpass_px(mark_mm * math.sqrt(s_lo * s_hi), shape)
     xy = camera.fiducials_mm
@@ -196,9 +196,9 @@ def _coarse(ov: np.ndarray, camera: Camera, shape: str, mark_mm: float, s_lo: fl
         c = _nms(np.vstack(found), radius=0.4 * size_px)   # per orientation
         if _base(shape) in POINT_SYMMETRIC:
             sym = _patch_symmetries(ov, c[:, 0], c[:, 1], 0.55 * size_px)
-            c = c[sym >= MIN_CANDIDATE_SYMMETRY] if len(c) else c
+            c = c[sym >= PARAMS.min_candidate_symmetry] if len(c) else c
         # The best few where each mark can lie at this scale (the whole pattern inside the scan).
-        regions = _mark_regions(q, s, ov.shape, size_px, NOMINAL_TOLERANCE_MM * s + 3) if at_ov is None else \
+        regions = _mark_regions(q, s, ov.shape, size_px, PARAMS.nominal_tolerance_mm * s + 3) if at_ov is None else \
             [w[2] for w in windows]
         for k, region in enumerate(regions):
             if region is None:
@@ -208,11 +208,11 @@ def _coarse(ov: np.ndarray, camera: Camera, shape: str, mark_mm: float, s_lo: fl
             if shape in ("notch", "notch_edge"):
                 mark_angle = math.atan2(q[k, 1], q[k, 0])
                 sel &= np.abs(np.angle(np.exp(1j * (c[:, 4] - mark_angle)))) <= math.radians(30.0)
-            pool.append(c[sel][:PER_MARK_CANDIDATES])
+            pool.append(c[sel][:PARAMS.per_mark_candidates])
     pool = [p for p in pool if len(p)]
     if not pool:
         return None, {name: None for name in _DIHEDRAL}
-    cand = _nms(np.vstack(pool), radius=0.3 * mark_mm * s_lo)[:MAX_CANDIDATES]
+    cand = _nms(np.vstack(pool), radius=0.3 * mark_mm * s_lo)[:PARAMS.max_candidates]
     return _consensus_all(cand, camera, s_lo, s_hi, mark_mm, level, shape)
 
 
@@ -225,7 +225,7 @@ def _consensus_all(cand, camera, s_lo, s_hi, mark_mm, level, shape):
         d = np.abs((q @ G.T)[:, None, :] - q[None, :, :]).max(axis=2)
         return bool(np.all(d.min(axis=1) < 1.0))
 
-    for tol_mm in TOLERANCES_MM:
+    for tol_mm in PARAMS.tolerances_mm:
         per = {"nominal": _consensus(cand, camera, _DIHEDRAL["nominal"], s_lo, s_hi, mark_mm, level,
                                      shape, "nominal", tol_mm)}
         for name, G in _DIHEDRAL.items():
@@ -251,7 +251,7 @@ def _mark_regions(q: np.ndarray, s: float, shape: tuple[int, int], size_px: floa
     out = []
     H, W = shape
     boxes = [[] for _ in range(len(q))]
-    for deg in (-MAX_ROTATION_DEG, 0.0, MAX_ROTATION_DEG):
+    for deg in (-PARAMS.max_rotation_deg, 0.0, PARAMS.max_rotation_deg):
         a = math.radians(deg)
         R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
         P = s * q @ R.T
@@ -338,7 +338,7 @@ def _nms(c: np.ndarray, radius: float) -> np.ndarray:
 
 def _consensus(cand: np.ndarray, camera: Camera, G: np.ndarray, s_lo: float, s_hi: float,
                mark_mm: float, level: int, shape: str, name: str,
-               tol_mm: float = NOMINAL_TOLERANCE_MM) -> CoarseSolution | None:
+               tol_mm: float = PARAMS.nominal_tolerance_mm) -> CoarseSolution | None:
     """Similarity hypotheses from pairs of candidates and pairs of marks; the best-supported wins.
 
     Complex numbers stand for 2-D points: ``z_px = m * q + t`` with ``q`` the
@@ -364,7 +364,7 @@ def _consensus(cand: np.ndarray, camera: Camera, G: np.ndarray, s_lo: float, s_h
     with np.errstate(invalid="ignore"):
         near = ((np.abs(np.log(mag / cand[i, 3][None, :])) <= math.log(1.45)) | np.isnan(cand[i, 3])[None, :]) & \
             ((np.abs(np.log(mag / cand[j, 3][None, :])) <= math.log(1.45)) | np.isnan(cand[j, 3])[None, :])
-    ok = (mag >= s_lo / 1.1) & (mag <= s_hi * 1.1) & (ang <= MAX_ROTATION_DEG) & (ratio <= 1.6) & near
+    ok = (mag >= s_lo / 1.1) & (mag <= s_hi * 1.1) & (ang <= PARAMS.max_rotation_deg) & (ratio <= 1.6) & near
     ha, hc = np.nonzero(ok)
     if len(ha) == 0:
         return None

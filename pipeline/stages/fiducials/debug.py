@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from pipeline.camera import Camera
-from pipeline.geometry import (apply_homogeneous)
+from pipeline.geometry import apply_homogeneous
 from pipeline.scan import Scan, to_uint8
 from pipeline.types import FiducialMark, InteriorOrientation
 

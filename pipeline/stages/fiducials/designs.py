@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 
 from pipeline.camera import Camera
-from pipeline.geometry import (parabolic_peak_offset)
-from pipeline.stages.marks import (render_mark)
+from pipeline.geometry import parabolic_peak_offset
+from pipeline.stages.marks import POINT_SYMMETRIC, render_mark
 
 from .verdict import FiducialError
 
@@ -125,3 +125,11 @@ def _arms_deg(shape: str | None) -> float:
 def _parabola(a: float, b: float, c: float) -> float:
     """The sub-pixel offset of a peak from three samples (the project's one helper)."""
     return parabolic_peak_offset(a, b, c)
+
+
+# Without a shape hint: the point-symmetric designs, arms upright and diagonal (either polarity),
+# and notches cut into the frame's edge.
+NO_HINT_SHAPES = ("cross", "cross@45", "dot", "ring", "circle_cross", "circle_cross@45", "notch_edge")
+NO_HINT_FALLBACK = ("notch",)  # searched too when those leave marks unfound (slower: 8 directions)
+BLOB_DESIGNS = ("dot",)        # designs that fit any compact blob: cross-checked as notches
+SYMMETRIC_NO_HINT = tuple(sh for sh in NO_HINT_SHAPES if sh.split("@")[0] in POINT_SYMMETRIC)

@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 from pipeline.camera import Camera
-from pipeline.geometry import (apply_homogeneous, subpixel_peak)
+from pipeline.geometry import apply_homogeneous, subpixel_peak
 from pipeline.scan import Scan
 from pipeline.stages.marks import (POINT_SYMMETRIC, MarkFitError, mark_support,
                                    match_template, refine_notch, refine_point_symmetry, refine_template)
@@ -17,7 +17,7 @@ from pipeline.types import FiducialMark
 from .coarse import CoarseSolution
 from .designs import _base, _centred, _highpass_px, _outward_px, _render, _template_cover, _template_image, _template_symmetry
 from .notches import _SIDES, _edge_notch_candidates
-from .params import MIN_FINE_SCORE, MIN_FINE_SCORE_IDENTIFIED, MIN_NOTCH_FIT, MIN_SYMMETRY, MIN_TEMPLATE_SYMMETRY
+from .params import PARAMS
 
 
 # ------------------------------------------------------------------ fine
@@ -55,7 +55,7 @@ def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.n
             tpl = _template_image(camera, size_px)
         # A point-symmetric template: the centre by symmetry, not where the template was cut.
         sym, offset = _template_symmetry(tpl)
-        symmetric = sym >= MIN_TEMPLATE_SYMMETRY
+        symmetric = sym >= PARAMS.min_template_symmetry
         if symmetric:
             tpl = _centred(tpl, offset)
     else:
@@ -70,7 +70,7 @@ def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.n
     yy, xx = np.mgrid[0:win.shape[0], 0:win.shape[1]]
     score_map[np.hypot(xx - r_win, yy - r_win) > search] = 0.0
     col, row, score = _peak(score_map)
-    if score < (MIN_FINE_SCORE_IDENTIFIED if fid in sol.found else MIN_FINE_SCORE):
+    if score < (PARAMS.min_fine_score_identified if fid in sol.found else PARAMS.min_fine_score):
         return _missing(fid, start, f"{how}: no mark there (correlation {score:.2f})")
     try:
         if symmetric:
@@ -79,7 +79,7 @@ def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.n
             support = mark_support(cover, max(2.0, 0.08 * size_px))
             loc = refine_point_symmetry(win, (col, row), radius, support=support, coverage=cover)
             quality = loc.score
-            if quality < MIN_SYMMETRY:
+            if quality < PARAMS.min_symmetry:
                 return _missing(fid, start, f"{how}: the mark is not symmetric (score {quality:.2f}): damaged?")
         elif _base(shape) == "notch" and learnt is None:
             # The notch's own edge model, V or U: the V template's best fit on a U is a pixel off.
@@ -93,7 +93,7 @@ def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.n
     moved = math.hypot(loc.col_px - col, loc.row_px - row)
     # The notch model searches its axis itself: the template's peak on a notch whose base
     # merges into the frame's edge can lie a third of the notch off.
-    notch_fit = loc.method.startswith("notch-") and loc.score >= MIN_NOTCH_FIT
+    notch_fit = loc.method.startswith("notch-") and loc.score >= PARAMS.min_notch_fit
     if moved > max(2.0, 0.25 * size_px) and not notch_fit:
         if symmetric:
             return _missing(fid, start, f"{how}: sub-pixel fit moved {moved:.1f} px")

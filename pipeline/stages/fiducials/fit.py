@@ -8,11 +8,11 @@ import math
 import numpy as np
 
 from pipeline.camera import Camera
-from pipeline.geometry import (PLANE_MODELS, apply_homogeneous, fit_transform)
+from pipeline.geometry import PLANE_MODELS, apply_homogeneous, fit_transform
 from pipeline.types import FiducialMark, InteriorOrientation
 
-from .params import MAX_PIXEL_ANISOTROPY, MAX_RMS_PX, MAX_RMS_UM, MIN_FOUND_FRACTION, REJECT_PX, WARN_RMS_PX
 from .verdict import FiducialError
+from .params import PARAMS
 
 
 def fit_interior_orientation(image_name: str, marks: list[FiducialMark], camera: Camera,
@@ -54,7 +54,7 @@ def fit_interior_orientation(image_name: str, marks: list[FiducialMark], camera:
         missing = [m.id for m in marks if m.status != "ok"]
         raise FiducialError(f"{image_name}: only {len(ok)} fiducial mark(s) found "
                             f"(missing or rejected: {', '.join(missing) or '-'}); at least two are needed")
-    n_needed = max(2, math.ceil(MIN_FOUND_FRACTION * len(marks)))
+    n_needed = max(2, math.ceil(PARAMS.min_found_fraction * len(marks)))
     if len(ok) < n_needed:
         missing = [m.id for m in marks if m.status != "ok"]
         raise FiducialError(f"{image_name}: only {len(ok)} of {len(marks)} fiducial marks of camera "
@@ -78,7 +78,7 @@ def fit_interior_orientation(image_name: str, marks: list[FiducialMark], camera:
             loo.append(err_um / np.mean(pix_um))
         worst = int(np.argmax(loo))
         others = np.delete(np.array(loo), worst)
-        if loo[worst] > REJECT_PX and loo[worst] > 4.0 * max(np.median(others), 0.25):
+        if loo[worst] > PARAMS.reject_px and loo[worst] > 4.0 * max(np.median(others), 0.25):
             k = ok[worst]
             marks[k] = dataclasses.replace(
                 marks[k], status="rejected",
@@ -107,19 +107,19 @@ def fit_interior_orientation(image_name: str, marks: list[FiducialMark], camera:
         raise FiducialError(f"{image_name}: the marks found fit only a mirrored transformation "
                             f"(photo y runs with the rows): the scan is mirrored")
     rms_px = rms_um / float(np.mean(pix_um))
-    if rms_px > MAX_RMS_PX and rms_um > MAX_RMS_UM:
+    if rms_px > PARAMS.max_rms_px and rms_um > PARAMS.max_rms_um:
         raise FiducialError(f"{image_name}: interior orientation not credible: RMS residual "
                             f"{rms_um:.0f} um ({rms_px:.1f} px) on marks {[marks[k].id for k in ok]} "
                             f"of camera {camera.name!r} (wrong camera file?)")
     aniso = pix_um[0] / pix_um[1] - 1.0
-    if abs(aniso) > MAX_PIXEL_ANISOTROPY:
+    if abs(aniso) > PARAMS.max_pixel_anisotropy:
         raise FiducialError(f"{image_name}: pixel sizes {pix_um[0]:.2f} x {pix_um[1]:.2f} um differ by "
                             f"{100 * aniso:+.1f} %: not a credible scan of camera {camera.name!r} "
                             "(wrong camera file?)")
     # issue 19: the layout's own standard errors (an estimated or nominal layout) are part of
     # the residuals; only what goes beyond them is a doubt
     layout_um = _layout_rms_um(camera, [marks[k].id for k in ok], redundancy)
-    if math.sqrt(max(rms_um ** 2 - layout_um ** 2, 0.0)) / float(np.mean(pix_um)) > WARN_RMS_PX:
+    if math.sqrt(max(rms_um ** 2 - layout_um ** 2, 0.0)) / float(np.mean(pix_um)) > PARAMS.warn_rms_px:
         doubts.append(f"RMS residual {rms_um:.1f} um ({rms_px:.2f} px) is large: the certificate's "
                       "mark positions may be nominal only, or marks are damaged or not marks"
                       + (f" (the layout's own standard errors account for {layout_um:.1f} um)"

@@ -8,11 +8,11 @@ import cv2
 import numpy as np
 
 from pipeline.scan import Scan
-from pipeline.stages.marks import (dihedral_correlation, highpass)
+from pipeline.stages.marks import dihedral_correlation, highpass
 from pipeline.types import FiducialMark
 
 from . import frame
-from .params import LOOK_ALIKE_MARK_PX, N_SCENE_WINDOWS
+from .params import PARAMS
 
 
 def _look_alike(scan: Scan, marks: list[FiducialMark], size_px: float, cache: dict | None = None) -> dict:
@@ -24,11 +24,11 @@ def _look_alike(scan: Scan, marks: list[FiducialMark], size_px: float, cache: di
     designs, each turned to its own place (a notch points outwards, diagonal arms
     point at the corner). Scene detail can look like other scene detail (craters lit
     from one side, trees): so each mark is also compared with windows at
-    :data:`N_SCENE_WINDOWS` fixed (seeded) places of the scan. A mark must look more
+    :attr:`Params.n_scene_windows` fixed (seeded) places of the scan. A mark must look more
     like the other marks than like the scene.
 
     Big marks are compared on a pyramid level where they span about
-    :data:`LOOK_ALIKE_MARK_PX` pixels (a mark of 150 px at full resolution is the same
+    :attr:`Params.look_alike_mark_px` pixels (a mark of 150 px at full resolution is the same
     design at 37 px; its full-resolution windows and their high-pass cost seconds).
     ``cache`` (a dict the caller keeps for one scan) holds the scene's windows, which
     are the same for every design of one size.
@@ -51,8 +51,8 @@ def _look_alike(scan: Scan, marks: list[FiducialMark], size_px: float, cache: di
         rng = np.random.default_rng(20261215)
         lo = 4 * half * factor
         places = [FiducialMark(id="", col_px=float(c), row_px=float(r), status="ok")
-                  for c, r in zip(rng.uniform(lo, max(lo + 1, cols - 1 - lo), N_SCENE_WINDOWS),
-                                  rng.uniform(lo, max(lo + 1, rows - 1 - lo), N_SCENE_WINDOWS))]
+                  for c, r in zip(rng.uniform(lo, max(lo + 1, cols - 1 - lo), PARAMS.n_scene_windows),
+                                  rng.uniform(lo, max(lo + 1, rows - 1 - lo), PARAMS.n_scene_windows))]
         scene = inner(_mark_windows(scan, places, 2 * half, factor))
         if cache is not None:
             cache[key] = scene
@@ -65,8 +65,8 @@ def _look_alike(scan: Scan, marks: list[FiducialMark], size_px: float, cache: di
 
 def _look_alike_factor(size_px: float) -> int:
     """The reduction (a power of two) at which a mark of ``size_px`` spans at least
-    :data:`LOOK_ALIKE_MARK_PX` pixels (1 for marks up to twice that)."""
-    return 2 ** max(0, int(math.floor(math.log2(max(size_px / LOOK_ALIKE_MARK_PX, 1.0)))))
+    :attr:`Params.look_alike_mark_px` pixels (1 for marks up to twice that)."""
+    return 2 ** max(0, int(math.floor(math.log2(max(size_px / PARAMS.look_alike_mark_px, 1.0)))))
 
 
 def _mark_windows(scan: Scan, marks: list[FiducialMark], half: int, factor: int = 1) -> list[np.ndarray]:

@@ -8,8 +8,6 @@ import numpy as np
 from scipy import ndimage
 
 
-
-
 # ------------------------------------------------------------------ notches cut into the frame's edge
 _SIDES = {"top": (0.0, -1.0), "bottom": (0.0, 1.0), "left": (-1.0, 0.0), "right": (1.0, 0.0)}
 

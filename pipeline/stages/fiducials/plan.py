@@ -12,9 +12,9 @@ from typing import Callable
 import numpy as np
 
 from pipeline.camera import Camera
-from pipeline.geometry import (fit_transform)
+from pipeline.geometry import fit_transform
 from pipeline.scan import Scan
-from pipeline.stages.marks import (POINT_SYMMETRIC)
+from pipeline.stages.marks import POINT_SYMMETRIC
 from pipeline.types import FiducialMark, InteriorOrientation
 
 from . import faint, frame, pinhole
@@ -22,9 +22,9 @@ from .coarse import _mark_size_mm, _max_px_per_mm, _overview, _overview_level
 from .designs import _base
 from .fit import fit_interior_orientation
 from .lookalike import _look_alike
-from .params import FRAME_SCALE_SLACK, FRAME_WINDOW_MM, MIN_FOUND_FRACTION, MIN_SPAN_FRACTION
 from .search import _detect, _rival
 from .verdict import FiducialError, check_plausibility
+from .params import PARAMS
 
 
 def _verdict(scan: Scan, camera: Camera, marks: list[FiducialMark], ctx: dict, model: str) -> InteriorOrientation:
@@ -42,7 +42,7 @@ def _detect_in_frame(scan: Scan, camera: Camera, areas: list | None = None,
     hypothesis of the picture area (``areas``, found when None) and turn of an asymmetric
     layout in turn, until one gives enough marks; FiducialError when none does. ``cache``:
     the plan's overviews and look-alike windows."""
-    n_needed = max(2, math.ceil(MIN_FOUND_FRACTION * len(camera.fiducial_ids)))
+    n_needed = max(2, math.ceil(PARAMS.min_found_fraction * len(camera.fiducial_ids)))
     areas = frame.picture_areas(scan, camera) if areas is None else areas
     best = None
     for area in areas:
@@ -143,8 +143,8 @@ def _global_at_marks_of(scan: Scan, camera: Camera, shared: dict, after: str):
     large fits a ring worse than a dot does)."""
     marks, _, _ = shared["accepted"][after]
     area = _area_of_marks(marks, camera)
-    found, ctx = _detect(scan, camera, area=area, cache=shared, slack=FRAME_SCALE_SLACK,
-                         window_mm=FRAME_WINDOW_MM)
+    found, ctx = _detect(scan, camera, area=area, cache=shared, slack=PARAMS.frame_scale_slack,
+                         window_mm=PARAMS.frame_window_mm)
     ctx["doubts"] = list(ctx.get("doubts", ())) + _frame_disagreement(marks, found, ctx)
     return found, ctx
 
@@ -238,7 +238,7 @@ def _frame_disagreement(frame_marks: list[FiducialMark], marks: list[FiducialMar
     sol = ctx.get("coarse")
     if sol is None or _base(sol.shape) not in POINT_SYMMETRIC:
         return []
-    # further apart than RIVAL_REACH mark sizes the frame search had found other things (dust,
+    # further apart than PARAMS.rival_reach mark sizes the frame search had found other things (dust,
     # scene spots): the global search's marks stand on their own verdict, as everywhere
     rival = _rival(frame_marks, marks, ctx["mark_px"])
     if rival is not None:
@@ -254,7 +254,7 @@ def _picture_areas(scan: Scan, camera: Camera, shared: dict) -> list:
         # the global search everywhere needs a finer level on big scans: made first, so that
         # the scan is decoded once and this level averaged from it
         mark_mm = _mark_size_mm(camera)
-        finest = _overview_level(scan, mark_mm * MIN_SPAN_FRACTION * _max_px_per_mm(scan, camera, mark_mm))
+        finest = _overview_level(scan, mark_mm * PARAMS.min_span_fraction * _max_px_per_mm(scan, camera, mark_mm))
         if 0 < finest < level:
             _overview(scan, finest, shared)
         shared["areas"] = frame.picture_areas(scan, camera, overview=_overview(scan, level, shared))

@@ -8,7 +8,7 @@ import numpy as np
 
 from pipeline.camera import Camera
 from pipeline.scan import Scan
-from pipeline.stages.marks import (POINT_SYMMETRIC, match_template)
+from pipeline.stages.marks import POINT_SYMMETRIC, match_template
 from pipeline.types import FiducialMark
 
 from . import frame
@@ -16,13 +16,14 @@ from .coarse import CoarseSolution, _coarse, _mark_size_mm, _max_px_per_mm, _ove
 from .designs import _base, _highpass_px, _render, _template_symmetry
 from .fine import _fine, _missing
 from .lookalike import _look_alike, _mark_windows
-from .params import AREA_MARK_MARGIN, BLOB_DESIGNS, DESIGN_DISAGREEMENT_PX, DESIGN_SCORE_MARGIN, ENOUGH_DISTINCT, FRAME_SCALE_SLACK, FRAME_WINDOW_MM, MAX_EXTENT_FORMAT, MIN_EXTENT_FORMAT, MIN_SPAN_FRACTION, MIN_TEMPLATE_SYMMETRY, NOTCH_BLUR_RATIO, NOTCH_SHAPE_TOLERANCE, NOTCH_SHAPE_TOLERANCE_PX, NOTCH_TURN_TOLERANCE_DEG, NO_HINT_FALLBACK, NO_HINT_SHAPES, NO_HINT_SIZE_FACTORS, RIVAL_REACH, SECOND_CHANCE_MAX_RMS_MM, SYMMETRIC_NO_HINT
 from .verdict import FiducialError, _distinct
+from .params import PARAMS
+from .designs import NO_HINT_SHAPES, NO_HINT_FALLBACK, BLOB_DESIGNS, SYMMETRIC_NO_HINT
 
 
 # ------------------------------------------------------------------ detection
 def _detect(scan: Scan, camera: Camera, area: frame.PictureArea | None = None, cache: dict | None = None,
-            slack: float = FRAME_SCALE_SLACK, window_mm: float = FRAME_WINDOW_MM) -> tuple[list[FiducialMark], dict]:
+            slack: float = PARAMS.frame_scale_slack, window_mm: float = PARAMS.frame_window_mm) -> tuple[list[FiducialMark], dict]:
     """The global search: the marks of every design at every plausible scale; with ``area``
     (the pattern's centre and scale), at that scale within the factor ``slack`` and within
     ``window_mm`` of where it puts the marks. ``cache`` holds the scan's overviews and
@@ -32,11 +33,11 @@ def _detect(scan: Scan, camera: Camera, area: frame.PictureArea | None = None, c
     mark_mm = _mark_size_mm(camera)
     if area is None:
         s_hi = _max_px_per_mm(scan, camera, mark_mm)
-        s_lo = MIN_SPAN_FRACTION * s_hi
+        s_lo = PARAMS.min_span_fraction * s_hi
         level = _overview_level(scan, mark_mm * s_lo)
     else:
         s_lo, s_hi = min(area.px_per_mm) / slack, max(area.px_per_mm) * slack
-        level = _overview_level(scan, mark_mm * s_lo * AREA_MARK_MARGIN)
+        level = _overview_level(scan, mark_mm * s_lo * PARAMS.area_mark_margin)
     ov = _overview(scan, level, cache)
     ctx.update(level=level, overview=ov)
     k = 2 ** level
@@ -53,7 +54,7 @@ def _detect(scan: Scan, camera: Camera, area: frame.PictureArea | None = None, c
     size_of = {id(c): (mark_mm, level, ov) for c in evaluated}   # the mark size and overview of each
     # Not every mark found and distinct: a hint narrows the search, it is not a condition (a
     # "cross" may be an X); the other designs are tried too, the costly ones last.
-    n_enough = max(2, math.ceil(ENOUGH_DISTINCT * len(camera.fiducial_ids)))
+    n_enough = max(2, math.ceil(PARAMS.enough_distinct * len(camera.fiducial_ids)))
     hinted = bool(camera.mark_shape or camera.mark_template)
     for extra in (NO_HINT_SHAPES, NO_HINT_FALLBACK):
         more_shapes = [sh for sh in extra if sh not in shapes]
@@ -79,9 +80,9 @@ def _detect(scan: Scan, camera: Camera, area: frame.PictureArea | None = None, c
     # too where the default size gave no clear answer. A 1.5 mm ring was otherwise taken for a
     # notch beside it (2 mm off at every mark, so no residual showed it) with the verdict ok.
     if not camera.mark_size_mm and not camera.mark_template and _smaller_marks_needed(scan, best, camera, mark_mm):
-        for factor in NO_HINT_SIZE_FACTORS:
+        for factor in PARAMS.no_hint_size_factors:
             small_mm = mark_mm * factor
-            lvl = _overview_level(scan, small_mm * s_lo * (1.0 if area is None else AREA_MARK_MARGIN))
+            lvl = _overview_level(scan, small_mm * s_lo * (1.0 if area is None else PARAMS.area_mark_margin))
             ov_small = _overview(scan, lvl, cache)
             at_small = None if area is None else ((np.asarray(area.centre_px) + 0.5) / 2 ** lvl - 0.5, window_mm)
             more, more_error, more_evaluated = _best_design(scan, camera, ov_small, SYMMETRIC_NO_HINT, small_mm,
@@ -91,7 +92,7 @@ def _detect(scan: Scan, camera: Camera, area: frame.PictureArea | None = None, c
             # A second chance, so only a whole answer replaces the first: every mark distinct,
             # at a scale that fits a whole frame (small craters lit by one sun look alike too).
             if more is not None and more[0][0] == len(camera.fiducial_ids) and _whole_frame(scan, camera, more[1]) \
-                    and _affine_rms_mm(more[2], camera) <= SECOND_CHANCE_MAX_RMS_MM \
+                    and _affine_rms_mm(more[2], camera) <= PARAMS.second_chance_max_rms_mm \
                     and (best is None or more[0][:2] > best[0][:2]):
                 best = more
             if best is None:
@@ -128,26 +129,26 @@ def _smaller_marks_needed(scan: Scan, best, camera: Camera, mark_mm: float) -> b
 
 def _small_marks_beside(scan: Scan, marks: list[FiducialMark], size_px: float, score: float) -> bool:
     """Whether a point-symmetric design of a smaller size fits the window of most of the
-    marks clearly better (DESIGN_SCORE_MARGIN) than their own design: cheap, on windows only."""
+    marks clearly better (PARAMS.design_score_margin) than their own design: cheap, on windows only."""
     ok = [m for m in marks if m.status == "ok"]
     better = 0
     for m in ok:
         r = int(math.ceil(1.5 * size_px))
         win = scan.read_window(int(round(m.row_px)) - r, int(round(m.col_px)) - r, 2 * r + 1, 2 * r + 1)
         fits = []
-        for factor in NO_HINT_SIZE_FACTORS:
+        for factor in PARAMS.no_hint_size_factors:
             small = factor * size_px
             for shape in SYMMETRIC_NO_HINT:
                 tpl = _render(shape, small, None)
                 fits.append(float(match_template(win, tpl, highpass_px=_highpass_px(small, shape)).max()))
-        better += max(fits) >= score + DESIGN_SCORE_MARGIN
-    return better >= max(2, math.ceil(ENOUGH_DISTINCT * len(ok)))
+        better += max(fits) >= score + PARAMS.design_score_margin
+    return better >= max(2, math.ceil(PARAMS.enough_distinct * len(ok)))
 
 
 def _whole_frame(scan: Scan, camera: Camera, sol: CoarseSolution) -> bool:
     """The scale of a coarse solution makes the scan a whole frame (as check_plausibility asks)."""
     extent = np.array(scan.shape[::-1], float) / sol.px_per_mm / np.asarray(camera.format_mm, float)
-    return bool(np.all(extent <= MAX_EXTENT_FORMAT) and np.all(extent >= MIN_EXTENT_FORMAT))
+    return bool(np.all(extent <= PARAMS.max_extent_format) and np.all(extent >= PARAMS.min_extent_format))
 
 
 def _affine_rms_mm(marks: list[FiducialMark], camera: Camera) -> float:
@@ -179,9 +180,9 @@ def _apart_px(a: list[FiducialMark], b: list[FiducialMark]) -> tuple[float, int]
 
 def _rival(a: list[FiducialMark], b: list[FiducialMark], mark_px: float) -> tuple[float, int] | None:
     """``(median distance, n)`` when designs ``a`` and ``b`` put the same marks apart (more than
-    DESIGN_DISAGREEMENT_PX, within RIVAL_REACH mark sizes: further off, ``b`` found other things)."""
+    PARAMS.design_disagreement_px, within PARAMS.rival_reach mark sizes: further off, ``b`` found other things)."""
     apart, n = _apart_px(a, b)
-    return (apart, n) if DESIGN_DISAGREEMENT_PX < apart <= RIVAL_REACH * mark_px else None
+    return (apart, n) if PARAMS.design_disagreement_px < apart <= PARAMS.rival_reach * mark_px else None
 
 
 def _template_scored(shape: str | None) -> bool:
@@ -192,7 +193,7 @@ def _template_scored(shape: str | None) -> bool:
 
 def _resolve_designs(best, evaluated, mark_px: float):
     """Between designs that find as many marks but centre them apart, the one whose template
-    fits the marks clearly better (DESIGN_SCORE_MARGIN): a 3 mm notch beside a 1.5 mm ring
+    fits the marks clearly better (PARAMS.design_score_margin): a 3 mm notch beside a 1.5 mm ring
     fits it worse than a 1.5 mm ring does, a dot on a U notch worse than a notch."""
     if not _template_scored(best[1].shape):
         return best
@@ -201,7 +202,7 @@ def _resolve_designs(best, evaluated, mark_px: float):
     if not rivals:
         return best
     top = max(rivals, key=lambda c: _median_score(c[2]))
-    return top if _median_score(top[2]) >= _median_score(best[2]) + DESIGN_SCORE_MARGIN else best
+    return top if _median_score(top[2]) >= _median_score(best[2]) + PARAMS.design_score_margin else best
 
 
 def _design_doubts(marks: list[FiducialMark], shape: str | None, evaluated: list, n_enough: int,
@@ -218,7 +219,7 @@ def _design_doubts(marks: list[FiducialMark], shape: str | None, evaluated: list
         if other is marks or key[0] < n_enough:
             continue
         if _template_scored(shape) and _template_scored(other_shape) and \
-                _median_score(other) <= _median_score(marks) - DESIGN_SCORE_MARGIN:
+                _median_score(other) <= _median_score(marks) - PARAMS.design_score_margin:
             continue      # its template fits the marks clearly worse: not their design
         rival = _rival(marks, other, mark_px)
         if rival is not None and rival[1] >= n_enough:
@@ -241,7 +242,7 @@ def _relearn_missing(scan: Scan, camera: Camera, sol: CoarseSolution, marks: lis
                            size_px)
     # Only a point-symmetric design is the same at every place: the marks of an oriented one
     # (notches pointing outwards) would average into no mark at all.
-    if tpl is None or _template_symmetry(tpl)[0] < MIN_TEMPLATE_SYMMETRY:
+    if tpl is None or _template_symmetry(tpl)[0] < PARAMS.min_template_symmetry:
         return marks
     mm_of = dict(zip(camera.fiducial_ids, camera.fiducials_mm))
     out = []
@@ -340,7 +341,7 @@ def _notch_consensus(marks: list[FiducialMark], fits: dict, size_px: float) -> l
     turn = {fid: abs(math.degrees(math.remainder(sh.theta_rad - expected, 2 * math.pi)))
             for fid, (sh, expected) in same.items()}
     common = float(np.median(list(turn.values())))
-    tolerance = max(NOTCH_SHAPE_TOLERANCE, NOTCH_SHAPE_TOLERANCE_PX / max(1.0, size_px))
+    tolerance = max(PARAMS.notch_shape_tolerance, PARAMS.notch_shape_tolerance_px / max(1.0, size_px))
     out = []
     for m in marks:
         why = _unlike(fits[m.id][0], design, size, blur, turn.get(m.id, 0.0) - common, tolerance) \
@@ -359,9 +360,9 @@ def _unlike(sh, design: str, size: float, blur: float, turn_deg: float, toleranc
         if design == "V":
             return f"its half angle is {math.degrees(sh.shape):.1f} deg, the others' {math.degrees(size):.1f} deg"
         return f"its round's radius is {sh.shape:.1f} px, the others' {size:.1f} px"
-    if not 1 / NOTCH_BLUR_RATIO <= sh.blur_px / blur <= NOTCH_BLUR_RATIO:
+    if not 1 / PARAMS.notch_blur_ratio <= sh.blur_px / blur <= PARAMS.notch_blur_ratio:
         return f"its edges are blurred {sh.blur_px:.2f} px, the others' {blur:.2f} px"
-    if abs(turn_deg) > NOTCH_TURN_TOLERANCE_DEG:
+    if abs(turn_deg) > PARAMS.notch_turn_tolerance_deg:
         return f"it opens {turn_deg:+.1f} deg further off the pattern's direction than the others"
     return None
 

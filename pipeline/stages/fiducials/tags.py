@@ -5,9 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 
-
-
-
 _DEFAULT_DPI = (72.0, 96.0)
 
 

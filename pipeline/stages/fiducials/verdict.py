@@ -10,8 +10,7 @@ import numpy as np
 from pipeline.camera import Camera
 from pipeline.scan import Scan
 from pipeline.types import InteriorOrientation
-
-from .params import FORMAT_SLACK, MAX_EXTENT_FORMAT, MAX_TAG_DISAGREEMENT, MIN_DISTINCT, MIN_EXTENT_FORMAT, MIN_LOOK_ALIKE
+from .params import PARAMS
 
 
 class FiducialError(ValueError):
@@ -29,10 +28,10 @@ def check_plausibility(scan: Scan, camera: Camera, io: InteriorOrientation,
 
     * the scan shows the whole frame (the contract): the extent implied by the
       pixel size must hold the format and not be absurdly larger
-      (:data:`MAX_EXTENT_FORMAT` times the format: refused); the format's corners
+      (:attr:`Params.max_extent_format` times the format: refused); the format's corners
       must lie on the scan (else a doubt);
     * a resolution tag in the file (TIFF XResolution, JPEG JFIF density, PNG pHYs)
-      must agree with the pixel size within :data:`MAX_TAG_DISAGREEMENT`
+      must agree with the pixel size within :attr:`Params.max_tag_disagreement`
       (else a doubt; the common 72 and 96 dpi software defaults are ignored);
     * the marks of one camera look alike: every mark used must have a look-alike
       among the others (``look_alike``: mark id -> best correlation of its window
@@ -41,7 +40,7 @@ def check_plausibility(scan: Scan, camera: Camera, io: InteriorOrientation,
 
     With ``picture_seen`` (the marks were found where the picture area's own border, at
     the marks' scale, puts them: :mod:`.frame`), a scan larger than
-    :data:`MAX_EXTENT_FORMAT` times the format is a print on a scanner bed, not a
+    :attr:`Params.max_extent_format` times the format is a print on a scanner bed, not a
     misread scale: a note, not a refusal.
 
     Returns ``io`` with more ``doubts`` (and ``warnings``); raises
@@ -52,23 +51,23 @@ def check_plausibility(scan: Scan, camera: Camera, io: InteriorOrientation,
     rows, cols = scan.shape
     extent_mm = np.array([cols * pix[0], rows * pix[1]]) * 1e-3
     fmt = np.asarray(camera.format_mm, float)
-    if extent_mm.max() > MAX_EXTENT_FORMAT * fmt.max() and picture_seen:
+    if extent_mm.max() > PARAMS.max_extent_format * fmt.max() and picture_seen:
         notes.append(f"the scan is {extent_mm[0]:.0f} x {extent_mm[1]:.0f} mm: the frame lies on a larger "
                      "scanner bed (its picture area seen at the marks' scale)")
-    elif extent_mm.max() > MAX_EXTENT_FORMAT * fmt.max():
+    elif extent_mm.max() > PARAMS.max_extent_format * fmt.max():
         raise FiducialError(
             f"{scan.name}: refused: the marks imply {pix[0]:.1f} x {pix[1]:.1f} um pixels, so the scan of "
             f"{cols} x {rows} px would be {extent_mm[0]:.0f} x {extent_mm[1]:.0f} mm for a format of "
             f"{fmt[0]:.0f} x {fmt[1]:.0f} mm: the points found are not the marks of camera {camera.name!r} "
             "(scene detail, or the wrong camera file)")
-    if extent_mm.min() < MIN_EXTENT_FORMAT * fmt.min():
+    if extent_mm.min() < PARAMS.min_extent_format * fmt.min():
         raise FiducialError(
             f"{scan.name}: refused: at {pix[0]:.1f} x {pix[1]:.1f} um per pixel the scan covers only "
             f"{extent_mm[0]:.0f} x {extent_mm[1]:.0f} mm of a {fmt[0]:.0f} x {fmt[1]:.0f} mm format: not a "
             "whole frame, or the points found are not the marks (wrong camera file?)")
     half = 0.5 * fmt
     corners_px = io.mm_to_px(np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * half)
-    slack = FORMAT_SLACK * fmt.max() * 1e3 / pix.mean()
+    slack = PARAMS.format_slack * fmt.max() * 1e3 / pix.mean()
     outside = (corners_px < -slack).any(axis=1) | (corners_px[:, 0] > cols - 1 + slack) | \
         (corners_px[:, 1] > rows - 1 + slack)
     if outside.any():
@@ -80,7 +79,7 @@ def check_plausibility(scan: Scan, camera: Camera, io: InteriorOrientation,
         dev = pix / np.asarray(tag_um) - 1.0
         if what.endswith("(a software default)"):
             notes.append(f"the file's resolution tag {what} is ignored")
-        elif np.abs(dev).max() > MAX_TAG_DISAGREEMENT:
+        elif np.abs(dev).max() > PARAMS.max_tag_disagreement:
             doubts.append(f"the file says {tag_um[0]:.2f} x {tag_um[1]:.2f} um per pixel ({what}), the marks "
                           f"{pix[0]:.2f} x {pix[1]:.2f} um ({100 * dev[np.argmax(np.abs(dev))]:+.1f} %): "
                           "the file was resampled, or the points found are not the marks")
@@ -96,7 +95,7 @@ def check_plausibility(scan: Scan, camera: Camera, io: InteriorOrientation,
             raise FiducialError(
                 f"{scan.name}: refused: the {len(used)} marks found do not look alike, or look as much like "
                 f"the scene as like each other (best correlation of one mark's window with another's "
-                f"{best:.2f}, with the scene {scene:.2f}; {MIN_LOOK_ALIKE} and a margin of {MIN_DISTINCT} "
+                f"{best:.2f}, with the scene {scene:.2f}; {PARAMS.min_look_alike} and a margin of {PARAMS.min_distinct} "
                 f"needed): they are not fiducial marks of camera {camera.name!r} (scene detail, no marks "
                 "on this scan, or the wrong camera file)")
         for k in used:
@@ -129,4 +128,4 @@ def _polarity_doubts(scan: Scan, camera: Camera, io: InteriorOrientation) -> lis
 
 def _distinct(look: tuple[float, float]) -> bool:
     """A mark that looks like another mark, and more so than like the scene."""
-    return look[0] >= MIN_LOOK_ALIKE and look[0] >= look[1] + MIN_DISTINCT
+    return look[0] >= PARAMS.min_look_alike and look[0] >= look[1] + PARAMS.min_distinct
