@@ -12,9 +12,9 @@ from scipy.spatial import cKDTree
 from pipeline.camera import Camera
 from pipeline.geometry import fit_transform
 from pipeline.scan import Scan
-from pipeline.stages.marks import POINT_SYMMETRIC, highpass, match_template
+from pipeline.stages.marks import highpass, match_template
 
-from .designs import _DIHEDRAL, _base, _coarse_templates, _highpass_px
+from .designs import _DIHEDRAL, Design, _coarse_templates, _highpass_px
 from .notches import _edge_notch_candidates
 from .params import PARAMS
 
@@ -29,7 +29,7 @@ class CoarseSolution:
     """
 
     level: int
-    shape: str | None
+    design: Design              # whose candidates they are
     mm_to_overview: np.ndarray
     found: dict
     n_candidates: int
@@ -155,7 +155,7 @@ def _area_windows(ov: np.ndarray, q: np.ndarray, at_ov: np.ndarray, scales: tupl
     return out
 
 
-def _coarse(ov: np.ndarray, camera: Camera, shape: str, mark_mm: float, s_lo: float, s_hi: float,
+def _coarse(ov: np.ndarray, camera: Camera, design: Design, mark_mm: float, s_lo: float, s_hi: float,
             level: int, at_ov: tuple | None = None):
     """Candidates at every plausible scale, then the consensus with the certificate.
 
@@ -168,7 +168,7 @@ def _coarse(ov: np.ndarray, camera: Camera, shape: str, mark_mm: float, s_lo: fl
     """
     n_scales = max(1, int(math.ceil(math.log(s_hi / s_lo) / math.log(PARAMS.scale_step))) + 1)
     scales = np.geomspace(s_lo, s_hi, n_scales)
-    hp_px = _highpass_px(mark_mm * math.sqrt(s_lo * s_hi), shape)
+    hp_px = _highpass_px(mark_mm * math.sqrt(s_lo * s_hi), design)
     xy = camera.fiducials_mm
     q0 = np.column_stack([xy[:, 0], -xy[:, 1]])
     # Where the marks can lie if the scan is as it should be, or turned or mirrored.
@@ -176,11 +176,11 @@ def _coarse(ov: np.ndarray, camera: Camera, shape: str, mark_mm: float, s_lo: fl
     if at_ov is not None:   # one window for places within a millimetre (certificates scatter about nominal)
         q = q[_first_of_clusters(q, 1.0)]
     pool = []
-    if shape == "notch_edge":
+    if design.candidates == "edge profile":
         cand = _edge_notch_candidates(ov, mark_mm * s_lo, mark_mm * s_hi)
         if len(cand) < 2:
             return None, {n: None for n in _DIHEDRAL}
-        return _consensus_all(cand, camera, s_lo, s_hi, mark_mm, level, shape)
+        return _consensus_all(cand, camera, s_lo, s_hi, mark_mm, level, design)
     if at_ov is None:
         ov_hp = highpass(ov, hp_px)
         windows = [((0, 0), ov_hp, None)]
@@ -189,12 +189,12 @@ def _coarse(ov: np.ndarray, camera: Camera, shape: str, mark_mm: float, s_lo: fl
     for s in scales:
         size_px = mark_mm * s
         found = []
-        for tpl, outward in _coarse_templates(shape, camera, size_px, None):
+        for tpl, outward in _coarse_templates(design, camera, size_px):
             c = _window_candidates(windows, tpl, hp_px)
             angle = math.atan2(outward[1], outward[0]) if outward is not None else np.nan
             found.append(np.column_stack([c, np.full(len(c), s), np.full(len(c), angle)]))
         c = _nms(np.vstack(found), radius=0.4 * size_px)   # per orientation
-        if _base(shape) in POINT_SYMMETRIC:
+        if design.symmetric:
             sym = _patch_symmetries(ov, c[:, 0], c[:, 1], 0.55 * size_px)
             c = c[sym >= PARAMS.min_candidate_symmetry] if len(c) else c
         # The best few where each mark can lie at this scale (the whole pattern inside the scan).
@@ -205,7 +205,7 @@ def _coarse(ov: np.ndarray, camera: Camera, shape: str, mark_mm: float, s_lo: fl
                 continue
             (c0, c1), (r0, r1) = region
             sel = (c[:, 0] >= c0) & (c[:, 0] <= c1) & (c[:, 1] >= r0) & (c[:, 1] <= r1)
-            if shape in ("notch", "notch_edge"):
+            if design.oriented:
                 mark_angle = math.atan2(q[k, 1], q[k, 0])
                 sel &= np.abs(np.angle(np.exp(1j * (c[:, 4] - mark_angle)))) <= math.radians(30.0)
             pool.append(c[sel][:PARAMS.per_mark_candidates])
@@ -213,10 +213,10 @@ def _coarse(ov: np.ndarray, camera: Camera, shape: str, mark_mm: float, s_lo: fl
     if not pool:
         return None, {name: None for name in _DIHEDRAL}
     cand = _nms(np.vstack(pool), radius=0.3 * mark_mm * s_lo)[:PARAMS.max_candidates]
-    return _consensus_all(cand, camera, s_lo, s_hi, mark_mm, level, shape)
+    return _consensus_all(cand, camera, s_lo, s_hi, mark_mm, level, design)
 
 
-def _consensus_all(cand, camera, s_lo, s_hi, mark_mm, level, shape):
+def _consensus_all(cand, camera, s_lo, s_hi, mark_mm, level, design):
     """The consensus in every orientation, with the tight tolerance unless the loose one finds more."""
     best = None
     xy = camera.fiducials_mm
@@ -227,13 +227,13 @@ def _consensus_all(cand, camera, s_lo, s_hi, mark_mm, level, shape):
 
     for tol_mm in PARAMS.tolerances_mm:
         per = {"nominal": _consensus(cand, camera, _DIHEDRAL["nominal"], s_lo, s_hi, mark_mm, level,
-                                     shape, "nominal", tol_mm)}
+                                     design, "nominal", tol_mm)}
         for name, G in _DIHEDRAL.items():
             if name == "nominal":
                 continue
             # A turn or mirroring that maps the pattern onto itself finds what the nominal one does.
             per[name] = per["nominal"] if maps_onto_itself(G) else \
-                _consensus(cand, camera, G, s_lo, s_hi, mark_mm, level, shape, name, tol_mm)
+                _consensus(cand, camera, G, s_lo, s_hi, mark_mm, level, design, name, tol_mm)
         n = len(per["nominal"].found) if per["nominal"] is not None else 0
         if best is None or n > best[0]:
             best = (n, per)
@@ -337,7 +337,7 @@ def _nms(c: np.ndarray, radius: float) -> np.ndarray:
 
 
 def _consensus(cand: np.ndarray, camera: Camera, G: np.ndarray, s_lo: float, s_hi: float,
-               mark_mm: float, level: int, shape: str, name: str,
+               mark_mm: float, level: int, design: Design, name: str,
                tol_mm: float = PARAMS.nominal_tolerance_mm) -> CoarseSolution | None:
     """Similarity hypotheses from pairs of candidates and pairs of marks; the best-supported wins.
 
@@ -422,6 +422,6 @@ def _consensus(cand: np.ndarray, camera: Camera, G: np.ndarray, s_lo: float, s_h
     T[:2, :2] = G @ np.diag([1.0, -1.0])
     Hmm = H @ T
     found = {fid: (float(dst[n, 0]), float(dst[n, 1])) for n, fid in enumerate(ids)}
-    return CoarseSolution(level=level, shape=shape, mm_to_overview=Hmm, found=found,
+    return CoarseSolution(level=level, design=design, mm_to_overview=Hmm, found=found,
                           n_candidates=len(cand), orientation=name,
                           score=float(cand[nearest[inl], 2].sum()), tolerance_mm=tol_mm)

@@ -1,17 +1,90 @@
-"""The mark designs: their templates, turns and mirrorings."""
+"""The mark designs as data: one row of :data:`DESIGNS` per design, and their templates.
+
+A row says how the design looks (its shape for :func:`pipeline.stages.marks.render_mark`,
+the turn of its arms, its polarity), whether it is point-symmetric or oriented (a notch
+points outwards), how its candidates are found and scored (template correlation, or the
+depth profile of the frame's edge), how its centre is refined (point symmetry, the notch's
+edge model, a template fit, the edge profile), and when it is searched without a hint
+(first, or as a fallback). The search reads these fields; it parses no names.
+"""
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from pipeline.camera import Camera
 from pipeline.geometry import parabolic_peak_offset
-from pipeline.stages.marks import POINT_SYMMETRIC, render_mark
+from pipeline.stages.marks import render_mark
 
 from .verdict import FiducialError
+
+
+@dataclass(frozen=True)
+class Design:
+    """One mark design: how it looks, is searched, scored and centred."""
+
+    name: str                   # in messages: "cross@45" is a cross with its arms turned by 45 degrees
+    mark: str                   # render_mark's shape; "template": the camera file's template image
+    hint: str | None = None     # the camera file's shape hint it answers (fiducial_mark.shape)
+    arms_deg: float = 0.0       # its arms turned by this (an X is a cross at 45 degrees)
+    polarity: str = "both"      # bright or dark: match_template's polarity ("both": either)
+    symmetric: bool = True      # unchanged by a half turn: centred by point symmetry
+    oriented: bool = False      # points outwards (a notch): one template per direction, checked by it
+    candidates: str = "template"   # "template": correlation peaks; "edge profile": bumps of the frame's edge
+    refine: str = "symmetry"    # "symmetry", "notch" (its edge model), "template" (a fit) or "edge profile"
+    solid: bool = False         # one solid shape: only the background far larger than it is high-passed away
+    no_hint: str | None = None  # searched without a hint: "first", or as a "fallback" when those leave marks unfound
+    blob: bool = False          # fits any compact blob (a U notch's body): cross-checked as a notch
+    also: str | None = None     # with this design's hint, that design is searched too
+
+    @property
+    def template_scored(self) -> bool:
+        """Its marks' score is a template correlation (an edge notch's is the depth of its bump
+        in the frame's edge, which no template's correlation can be weighed against)."""
+        return self.candidates == "template"
+
+
+# Without a shape hint: the point-symmetric designs, arms upright and diagonal (either polarity),
+# and notches cut into the frame's edge, first; notches inside the format (slower: 8 directions)
+# when those leave marks unfound. The order is the search's (a tie between designs keeps it).
+DESIGNS = (
+    Design("cross", "cross", hint="cross", no_hint="first"),
+    Design("cross@45", "cross", hint="cross", arms_deg=45.0, no_hint="first"),
+    Design("dot", "dot", hint="dot", no_hint="first", blob=True),
+    Design("ring", "ring", hint="ring", no_hint="first"),
+    Design("circle_cross", "circle_cross", hint="circle_cross", no_hint="first"),
+    Design("circle_cross@45", "circle_cross", hint="circle_cross", arms_deg=45.0, no_hint="first"),
+    Design("notch_edge", "notch", hint="notch", symmetric=False, oriented=True, candidates="edge profile",
+           refine="edge profile", solid=True, no_hint="first"),
+    Design("notch", "notch", hint="notch", symmetric=False, oriented=True, refine="notch", solid=True,
+           no_hint="fallback", also="notch_edge"),
+    Design("template", "template", symmetric=False, refine="template", solid=True),
+)
+"""Every design the global search knows, in its order."""
+
+DESIGN = {d.name: d for d in DESIGNS}
+"""The designs by name; a camera file's shape hint is the name of its upright design."""
+
+
+def no_hint_designs(when: str = "first") -> tuple[Design, ...]:
+    """The designs searched without a hint: ``'first'`` or as a ``'fallback'``."""
+    return tuple(d for d in DESIGNS if d.no_hint == when)
+
+
+def hinted_designs(shape: str) -> list[Design]:
+    """The designs a camera file's shape hint names: its own, and the one it brings along (a
+    notch inside the format, or cut into the film's edge)."""
+    d = DESIGN[shape]
+    return [d] + ([DESIGN[d.also]] if d.also else [])
+
+
+def symmetric_no_hint() -> tuple[Design, ...]:
+    """The point-symmetric designs searched without a hint (the smaller-size search's)."""
+    return tuple(d for d in no_hint_designs() if d.symmetric)
 
 
 # The eight turns and mirrorings of the mark pattern, as seen on the screen
@@ -73,19 +146,19 @@ def _outward_px(xy_mm: np.ndarray, A_px_per_mm: np.ndarray) -> tuple[float, floa
     return (0.0, -1.0) if n == 0 else (float(v[0] / n), float(v[1] / n))
 
 
-def _coarse_templates(shape: str, camera: Camera, size_px: float, line_px: float | None):
+def _coarse_templates(design: Design, camera: Camera, size_px: float):
     """(template, outward direction or None) for the coarse search."""
-    if shape == "notch":
+    if design.oriented:
         # Notches point outwards: along the axes at the sides, the diagonals at the corners.
         xy = camera.fiducials_mm
         q = np.column_stack([xy[:, 0], -xy[:, 1]])
         steps = {int(round(math.degrees(math.atan2(p[1], p[0])) / 45.0)) % 8
                  for G in _DIHEDRAL.values() for p in q @ G.T}
         dirs = [(math.cos(math.radians(45 * k)), math.sin(math.radians(45 * k))) for k in sorted(steps)]
-        return [(_render(shape, size_px, o), o) for o in dirs]
-    if shape == "template":
+        return [(_render(design, size_px, o), o) for o in dirs]
+    if design.mark == "template":
         return [(_template_image(camera, size_px), None)]
-    return [(render_mark(_base(shape), size_px, line_px=line_px, angle_deg=_arms_deg(shape)), None)]
+    return [(render_mark(design.mark, size_px, angle_deg=design.arms_deg), None)]
 
 
 def _template_image(camera: Camera, size_px: float) -> np.ndarray:
@@ -98,38 +171,22 @@ def _template_image(camera: Camera, size_px: float) -> np.ndarray:
     return (t - t.min()) / max(float(np.ptp(t)), 1e-6)
 
 
-def _highpass_px(size_px: float, shape: str | None = None) -> float:
+def _highpass_px(size_px: float, design: Design | None = None) -> float:
     """High-pass scale for correlation: keeps a mark's lines, drops the scene behind it.
 
     A notch is one solid wedge: only the background far larger than it is removed.
     """
-    if shape in ("notch", "notch_edge", "template"):
+    if design is not None and design.solid:
         return max(3.0, 2.0 * size_px)
     return max(1.5, 0.25 * size_px)
 
 
-def _render(shape: str, size_px: float, outward):
+def _render(design: Design, size_px: float, outward):
     """The template of a mark at full scale."""
-    return render_mark(_base(shape), size_px, outward=outward, angle_deg=_arms_deg(shape))
-
-
-def _base(shape: str | None) -> str | None:
-    """``'cross@45'`` (a cross turned by 45 degrees) -> ``'cross'``."""
-    return shape.split("@")[0] if shape else shape
-
-
-def _arms_deg(shape: str | None) -> float:
-    return float(shape.split("@")[1]) if shape and "@" in shape else 0.0
+    return render_mark(design.mark, size_px, outward=outward, angle_deg=design.arms_deg)
 
 
 def _parabola(a: float, b: float, c: float) -> float:
     """The sub-pixel offset of a peak from three samples (the project's one helper)."""
     return parabolic_peak_offset(a, b, c)
 
-
-# Without a shape hint: the point-symmetric designs, arms upright and diagonal (either polarity),
-# and notches cut into the frame's edge.
-NO_HINT_SHAPES = ("cross", "cross@45", "dot", "ring", "circle_cross", "circle_cross@45", "notch_edge")
-NO_HINT_FALLBACK = ("notch",)  # searched too when those leave marks unfound (slower: 8 directions)
-BLOB_DESIGNS = ("dot",)        # designs that fit any compact blob: cross-checked as notches
-SYMMETRIC_NO_HINT = tuple(sh for sh in NO_HINT_SHAPES if sh.split("@")[0] in POINT_SYMMETRIC)

@@ -10,12 +10,12 @@ import numpy as np
 from pipeline.camera import Camera
 from pipeline.geometry import apply_homogeneous, subpixel_peak
 from pipeline.scan import Scan
-from pipeline.stages.marks import (POINT_SYMMETRIC, MarkFitError, mark_support,
+from pipeline.stages.marks import (MarkFitError, mark_support,
                                    match_template, refine_notch, refine_point_symmetry, refine_template)
 from pipeline.types import FiducialMark
 
 from .coarse import CoarseSolution
-from .designs import _base, _centred, _highpass_px, _outward_px, _render, _template_cover, _template_image, _template_symmetry
+from .designs import _centred, _highpass_px, _outward_px, _render, _template_cover, _template_image, _template_symmetry
 from .notches import _SIDES, _edge_notch_candidates
 from .params import PARAMS
 
@@ -43,12 +43,12 @@ def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.n
         how = "predicted from the other marks"
     start = (c_ov + 0.5) * k - 0.5
     predicted[fid] = (float(start[0]), float(start[1]))
-    shape = sol.shape
+    design = sol.design
     outward = _outward_px(xy_mm, A_full)
-    if shape == "notch_edge" and learnt is None:
+    if design.refine == "edge profile" and learnt is None:
         return _fine_edge_notch(scan, fid, start, outward, size_px, search, how)
-    symmetric = _base(shape) in POINT_SYMMETRIC
-    if learnt is not None or shape == "template":
+    symmetric = design.symmetric
+    if learnt is not None or design.mark == "template":
         if learnt is not None:
             tpl, how = learnt, how + " (template learnt from the other marks)"
         else:
@@ -59,14 +59,14 @@ def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.n
         if symmetric:
             tpl = _centred(tpl, offset)
     else:
-        tpl = _render(shape, size_px, outward)
+        tpl = _render(design, size_px, outward)
     half = tpl.shape[0] // 2
     r_win = int(math.ceil(half + search + 3))
     row0, col0 = int(round(start[1])) - r_win, int(round(start[0])) - r_win
     win = scan.read_window(row0, col0, 2 * r_win + 1, 2 * r_win + 1)
     if np.isnan(win).mean() > 0.6:
         return _missing(fid, start, f"{how}: the mark's window lies outside the scan")
-    score_map = match_template(win, tpl, highpass_px=_highpass_px(size_px, shape))
+    score_map = match_template(win, tpl, polarity=design.polarity, highpass_px=_highpass_px(size_px, design))
     yy, xx = np.mgrid[0:win.shape[0], 0:win.shape[1]]
     score_map[np.hypot(xx - r_win, yy - r_win) > search] = 0.0
     col, row, score = _peak(score_map)
@@ -75,13 +75,13 @@ def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.n
     try:
         if symmetric:
             radius = 0.5 * size_px * 1.15 + 2.0
-            cover = tpl if _base(shape) in POINT_SYMMETRIC and learnt is None else _template_cover(tpl)
+            cover = tpl if design.symmetric and learnt is None else _template_cover(tpl)
             support = mark_support(cover, max(2.0, 0.08 * size_px))
             loc = refine_point_symmetry(win, (col, row), radius, support=support, coverage=cover)
             quality = loc.score
             if quality < PARAMS.min_symmetry:
                 return _missing(fid, start, f"{how}: the mark is not symmetric (score {quality:.2f}): damaged?")
-        elif _base(shape) == "notch" and learnt is None:
+        elif design.refine == "notch" and learnt is None:
             # The notch's own edge model, V or U: the V template's best fit on a U is a pixel off.
             loc, notch = refine_notch(win, (col, row), outward, size_px)
             if notch_shapes is not None:   # with the direction the pattern says it opens in

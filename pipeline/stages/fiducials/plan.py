@@ -14,12 +14,10 @@ import numpy as np
 from pipeline.camera import Camera
 from pipeline.geometry import fit_transform
 from pipeline.scan import Scan
-from pipeline.stages.marks import POINT_SYMMETRIC
 from pipeline.types import FiducialMark, InteriorOrientation
 
 from . import faint, frame, pinhole
 from .coarse import _mark_size_mm, _max_px_per_mm, _overview, _overview_level
-from .designs import _base
 from .fit import fit_interior_orientation
 from .lookalike import _look_alike
 from .search import _detect, _rival
@@ -236,13 +234,13 @@ def _frame_disagreement(frame_marks: list[FiducialMark], marks: list[FiducialMar
     """A doubt when the global search centres point-symmetric marks away from the frame
     search's centres of symmetry (both found the same marks: their centres should agree)."""
     sol = ctx.get("coarse")
-    if sol is None or _base(sol.shape) not in POINT_SYMMETRIC:
+    if sol is None or not sol.design.symmetric:
         return []
     # further apart than PARAMS.rival_reach mark sizes the frame search had found other things (dust,
     # scene spots): the global search's marks stand on their own verdict, as everywhere
     rival = _rival(frame_marks, marks, ctx["mark_px"])
     if rival is not None:
-        return [f"the frame search and the global search ({sol.shape}) centre the marks {rival[0]:.1f} px apart "
+        return [f"the frame search and the global search ({sol.design.name}) centre the marks {rival[0]:.1f} px apart "
                 f"(median of {rival[1]}): the marks' reference point is uncertain"]
     return []
 

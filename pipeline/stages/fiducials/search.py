@@ -8,17 +8,16 @@ import numpy as np
 
 from pipeline.camera import Camera
 from pipeline.scan import Scan
-from pipeline.stages.marks import POINT_SYMMETRIC, match_template
+from pipeline.stages.marks import match_template
 from pipeline.types import FiducialMark
 
 from . import frame
 from .coarse import CoarseSolution, _coarse, _mark_size_mm, _max_px_per_mm, _overview, _overview_level
-from .designs import _base, _highpass_px, _render, _template_symmetry
+from .designs import DESIGN, Design, _highpass_px, _render, _template_symmetry, hinted_designs, no_hint_designs, symmetric_no_hint
 from .fine import _fine, _missing
 from .lookalike import _look_alike, _mark_windows
 from .verdict import FiducialError, _distinct
 from .params import PARAMS
-from .designs import NO_HINT_SHAPES, NO_HINT_FALLBACK, BLOB_DESIGNS, SYMMETRIC_NO_HINT
 
 
 # ------------------------------------------------------------------ detection
@@ -43,31 +42,30 @@ def _detect(scan: Scan, camera: Camera, area: frame.PictureArea | None = None, c
     k = 2 ** level
     # the picture area's centre on the overview: the marks are searched where it puts them
     at_ov = None if area is None else ((np.asarray(area.centre_px) + 0.5) / k - 0.5, window_mm)
-    if camera.mark_shape == "notch":
-        shapes = ["notch", "notch_edge"]   # inside the format, or cut into the film's edge
-    elif camera.mark_shape:
-        shapes = [camera.mark_shape]
+    if camera.mark_shape:
+        designs = hinted_designs(camera.mark_shape)
     else:
-        shapes = ["template"] if camera.mark_template else list(NO_HINT_SHAPES)
-    best, first_error, evaluated = _best_design(scan, camera, ov, shapes, mark_mm, s_lo / k, s_hi / k, level,
+        designs = [DESIGN["template"]] if camera.mark_template else list(no_hint_designs("first"))
+    best, first_error, evaluated = _best_design(scan, camera, ov, designs, mark_mm, s_lo / k, s_hi / k, level,
                                                 cache, at_ov)
     size_of = {id(c): (mark_mm, level, ov) for c in evaluated}   # the mark size and overview of each
     # Not every mark found and distinct: a hint narrows the search, it is not a condition (a
     # "cross" may be an X); the other designs are tried too, the costly ones last.
     n_enough = max(2, math.ceil(PARAMS.enough_distinct * len(camera.fiducial_ids)))
     hinted = bool(camera.mark_shape or camera.mark_template)
-    for extra in (NO_HINT_SHAPES, NO_HINT_FALLBACK):
-        more_shapes = [sh for sh in extra if sh not in shapes]
+    for when in ("first", "fallback"):
+        extra = no_hint_designs(when)
+        more_designs = [sh for sh in extra if sh not in designs]
         enough = best is not None and best[0][0] >= n_enough
         # With no hint, marks taken for dots are tried as notches too: a dot fits any compact
         # blob, a U notch's body among them, and centres it on its middle, millimetres off the
         # apex and by the same amount at every mark, which the fit takes for scale (no residual
         # shows it). Only a second design that fits the marks too can tell (_design_doubts).
         # (Not for the other designs: a dark frame corner fits a notch too, next to the mark.)
-        cross_check = enough and not hinted and extra is NO_HINT_FALLBACK and best[1].shape in BLOB_DESIGNS
-        if not more_shapes or (enough and not cross_check) or (best is None and first_error is not None):
+        cross_check = enough and not hinted and when == "fallback" and best[1].design.blob
+        if not more_designs or (enough and not cross_check) or (best is None and first_error is not None):
             continue
-        more, more_error, more_evaluated = _best_design(scan, camera, ov, more_shapes, mark_mm,
+        more, more_error, more_evaluated = _best_design(scan, camera, ov, more_designs, mark_mm,
                                                         s_lo / k, s_hi / k, level, cache, at_ov)
         evaluated += more_evaluated
         size_of.update({id(c): (mark_mm, level, ov) for c in more_evaluated})
@@ -75,7 +73,7 @@ def _detect(scan: Scan, camera: Camera, area: frame.PictureArea | None = None, c
             best = more
         if not cross_check:   # a cross-check only doubts the marks found, it does not refuse the scan
             first_error = first_error or more_error
-        shapes = list(shapes) + more_shapes
+        designs = list(designs) + more_designs
     # The mark's size is not known without a hint: marks smaller than the default are searched
     # too where the default size gave no clear answer. A 1.5 mm ring was otherwise taken for a
     # notch beside it (2 mm off at every mark, so no residual showed it) with the verdict ok.
@@ -85,7 +83,7 @@ def _detect(scan: Scan, camera: Camera, area: frame.PictureArea | None = None, c
             lvl = _overview_level(scan, small_mm * s_lo * (1.0 if area is None else PARAMS.area_mark_margin))
             ov_small = _overview(scan, lvl, cache)
             at_small = None if area is None else ((np.asarray(area.centre_px) + 0.5) / 2 ** lvl - 0.5, window_mm)
-            more, more_error, more_evaluated = _best_design(scan, camera, ov_small, SYMMETRIC_NO_HINT, small_mm,
+            more, more_error, more_evaluated = _best_design(scan, camera, ov_small, symmetric_no_hint(), small_mm,
                                                             s_lo / 2 ** lvl, s_hi / 2 ** lvl, lvl, cache, at_small)
             evaluated += more_evaluated
             size_of.update({id(c): (small_mm, lvl, ov_small) for c in more_evaluated})
@@ -103,14 +101,14 @@ def _detect(scan: Scan, camera: Camera, area: frame.PictureArea | None = None, c
         ctx.update(level=level, overview=ov)
     if best is None and first_error is None:
         raise FiducialError(f"{scan.name}: no fiducial marks of camera {camera.name!r} found "
-                            f"(no {len(camera.fiducial_ids)}-mark pattern of {'/'.join(map(str, shapes))} "
+                            f"(no {len(camera.fiducial_ids)}-mark pattern of {'/'.join(d.name for d in designs)} "
                             "marks at any plausible scale): no marks in this scan, or the wrong camera file")
     # A design whose marks tell that the scan is turned or mirrored outweighs one that sees fewer.
     if first_error is not None and (best is None or first_error[1] >= len(best[1].found)):
         raise first_error[0]
     _, sol, marks, look, predicted, warnings = best
     ctx["warnings"] += warnings
-    ctx["doubts"] = _design_doubts(marks, sol.shape, evaluated, n_enough, mark_mm * sol.px_per_mm)
+    ctx["doubts"] = _design_doubts(marks, sol.design, evaluated, n_enough, mark_mm * sol.px_per_mm)
     ctx.update(coarse=sol, mark_px=mark_mm * sol.px_per_mm, predicted_px=predicted, look_alike=look)
     return marks, ctx
 
@@ -121,8 +119,8 @@ def _smaller_marks_needed(scan: Scan, best, camera: Camera, mark_mm: float) -> b
     the marks it found (its centre then rests on the design being the marks')."""
     if best is None or best[0][0] < len(camera.fiducial_ids):
         return True
-    shape = best[1].shape
-    if _base(shape) in POINT_SYMMETRIC or (camera.mark_shape and shape.startswith(camera.mark_shape)):
+    design = best[1].design
+    if design.symmetric or (camera.mark_shape and design.hint == camera.mark_shape):
         return False
     return _small_marks_beside(scan, best[2], mark_mm * best[1].px_per_mm, _median_score(best[2]))
 
@@ -138,9 +136,10 @@ def _small_marks_beside(scan: Scan, marks: list[FiducialMark], size_px: float, s
         fits = []
         for factor in PARAMS.no_hint_size_factors:
             small = factor * size_px
-            for shape in SYMMETRIC_NO_HINT:
-                tpl = _render(shape, small, None)
-                fits.append(float(match_template(win, tpl, highpass_px=_highpass_px(small, shape)).max()))
+            for design in symmetric_no_hint():
+                tpl = _render(design, small, None)
+                fits.append(float(match_template(win, tpl, polarity=design.polarity,
+                                                 highpass_px=_highpass_px(small, design)).max()))
         better += max(fits) >= score + PARAMS.design_score_margin
     return better >= max(2, math.ceil(PARAMS.enough_distinct * len(ok)))
 
@@ -185,19 +184,13 @@ def _rival(a: list[FiducialMark], b: list[FiducialMark], mark_px: float) -> tupl
     return (apart, n) if PARAMS.design_disagreement_px < apart <= PARAMS.rival_reach * mark_px else None
 
 
-def _template_scored(shape: str | None) -> bool:
-    """A design whose marks' ``score`` is a template correlation (an edge notch's is the depth
-    of its bump in the frame's edge, which no template's correlation can be weighed against)."""
-    return shape != "notch_edge"
-
-
 def _resolve_designs(best, evaluated, mark_px: float):
     """Between designs that find as many marks but centre them apart, the one whose template
     fits the marks clearly better (PARAMS.design_score_margin): a 3 mm notch beside a 1.5 mm ring
     fits it worse than a 1.5 mm ring does, a dot on a U notch worse than a notch."""
-    if not _template_scored(best[1].shape):
+    if not best[1].design.template_scored:
         return best
-    rivals = [c for c in evaluated if c is not best and c[0][:2] == best[0][:2] and _template_scored(c[1].shape)
+    rivals = [c for c in evaluated if c is not best and c[0][:2] == best[0][:2] and c[1].design.template_scored
               and _rival(best[2], c[2], mark_px) is not None]
     if not rivals:
         return best
@@ -205,7 +198,7 @@ def _resolve_designs(best, evaluated, mark_px: float):
     return top if _median_score(top[2]) >= _median_score(best[2]) + PARAMS.design_score_margin else best
 
 
-def _design_doubts(marks: list[FiducialMark], shape: str | None, evaluated: list, n_enough: int,
+def _design_doubts(marks: list[FiducialMark], design: Design, evaluated: list, n_enough: int,
                    mark_px: float) -> list[str]:
     """A doubt when another design fits the marks as well but centres them elsewhere.
 
@@ -215,16 +208,16 @@ def _design_doubts(marks: list[FiducialMark], shape: str | None, evaluated: list
     on its apex by the notch design): an offset common to every mark shows in no residual.
     """
     for cand in evaluated:
-        key, other_shape, other = cand[0], cand[1].shape, cand[2]
+        key, other_design, other = cand[0], cand[1].design, cand[2]
         if other is marks or key[0] < n_enough:
             continue
-        if _template_scored(shape) and _template_scored(other_shape) and \
+        if design.template_scored and other_design.template_scored and \
                 _median_score(other) <= _median_score(marks) - PARAMS.design_score_margin:
             continue      # its template fits the marks clearly worse: not their design
         rival = _rival(marks, other, mark_px)
         if rival is not None and rival[1] >= n_enough:
             apart, n = rival
-            return [f"the marks fit two designs, {shape} and {other_shape}, whose centres lie "
+            return [f"the marks fit two designs, {design.name} and {other_design.name}, whose centres lie "
                     f"{apart:.1f} px apart (median of {n} marks): the marks' "
                     "reference point is uncertain (a notch centred on its middle, not its apex?); give "
                     "camera.json a fiducial_mark hint or a template"]
@@ -271,7 +264,7 @@ def _learnt_template(scan: Scan, marks: list[FiducialMark], size_px: float) -> n
     return np.mean(wins, axis=0).astype(np.float32)
 
 
-def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, shapes, mark_mm: float, s_lo: float,
+def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, designs, mark_mm: float, s_lo: float,
                  s_hi: float, level: int, cache: dict | None = None, at_ov: tuple | None = None):
     """The coarse consensus of each design, measured at full resolution; the best one.
 
@@ -284,8 +277,8 @@ def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, shapes, mark_mm: fl
     (:func:`_coarse`).
     """
     coarse = []
-    for shape in shapes:
-        sol, per_orientation = _coarse(ov, camera, shape, mark_mm, s_lo, s_hi, level, at_ov)
+    for design in designs:
+        sol, per_orientation = _coarse(ov, camera, design, mark_mm, s_lo, s_hi, level, at_ov)
         if sol is not None:
             coarse.append((sol, per_orientation))
     if not coarse:
