@@ -47,7 +47,8 @@ from .debug import _debug_overview, _draw_debug
 from .fit import fit_interior_orientation
 from .plan import _detect_in_plan, _run_plan
 from .tags import file_pixel_size_um
-from .verdict import FiducialError, check_plausibility
+from .errors import FiducialError
+from .verdict import check_plausibility
 
 __all__ = ["FiducialError", "interior_orientation", "detect_fiducials",
            "fit_interior_orientation", "check_plausibility", "file_pixel_size_um", "CoarseSolution"]

@@ -20,7 +20,7 @@ from pipeline.camera import Camera
 from pipeline.geometry import parabolic_peak_offset
 from pipeline.stages.marks import render_mark
 
-from .verdict import FiducialError
+from .errors import FiducialError
 
 
 @dataclass(frozen=True)

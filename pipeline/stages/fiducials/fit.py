@@ -11,7 +11,7 @@ from pipeline.camera import Camera
 from pipeline.geometry import PLANE_MODELS, apply_homogeneous, fit_transform
 from pipeline.types import FiducialMark, InteriorOrientation
 
-from .verdict import FiducialError
+from .errors import FiducialError
 from .params import PARAMS
 
 

@@ -21,7 +21,8 @@ from .coarse import _mark_size_mm, _max_px_per_mm, _overview, _overview_level
 from .fit import fit_interior_orientation
 from .lookalike import _look_alike
 from .search import _detect, _rival
-from .verdict import FiducialError, check_plausibility
+from .errors import FiducialError
+from .verdict import check_plausibility
 from .params import PARAMS
 
 

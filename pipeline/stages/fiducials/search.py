@@ -14,9 +14,10 @@ from pipeline.types import FiducialMark
 from . import frame
 from .coarse import CoarseSolution, _coarse, _mark_size_mm, _max_px_per_mm, _overview, _overview_level
 from .designs import DESIGN, Design, _highpass_px, _render, _template_symmetry, hinted_designs, no_hint_designs, symmetric_no_hint
-from .fine import _fine, _missing
+from .fine import _fine
 from .lookalike import _look_alike, _mark_windows
-from .verdict import FiducialError, _distinct
+from .errors import FiducialError
+from .verdict import _check_orientation, _distinct, _notch_consensus
 from .params import PARAMS
 
 
@@ -311,55 +312,6 @@ def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, designs, mark_mm: f
     return best, first_error, evaluated
 
 
-def _notch_consensus(marks: list[FiducialMark], fits: dict, size_px: float) -> list[FiducialMark]:
-    """Notches unlike the others are not the camera's: its notches are copies of one design,
-    cut to point at the format's centre, and so agree in design, size and blur, and each opens
-    where the pattern says it does, up to one common turn. Scene details taken for notches (a
-    tree crown's edge fits a U) agree in none of these.
-
-    ``fits``: mark id -> (NotchShape, the direction in which the pattern says it opens);
-    ``size_px`` the notches' size: the shape's tolerance grows for small ones.
-    """
-    ok = {m.id for m in marks if m.status == "ok"}
-    fits = {fid: f for fid, f in fits.items() if fid in ok}
-    if len(fits) < 3:
-        return marks
-    designs = [sh.design for sh, _ in fits.values()]
-    design = max(sorted(set(designs)), key=designs.count)
-    same = {fid: f for fid, f in fits.items() if f[0].design == design}
-    size = float(np.median([sh.shape for sh, _ in same.values()]))
-    blur = float(np.median([sh.blur_px for sh, _ in same.values()]))
-    # How far each opens off where the pattern says (the scan's turn is in that already): 0 for
-    # a symmetric notch, +-t for right-angled ones, which may be mirrored copies of each other.
-    turn = {fid: abs(math.degrees(math.remainder(sh.theta_rad - expected, 2 * math.pi)))
-            for fid, (sh, expected) in same.items()}
-    common = float(np.median(list(turn.values())))
-    tolerance = max(PARAMS.notch_shape_tolerance, PARAMS.notch_shape_tolerance_px / max(1.0, size_px))
-    out = []
-    for m in marks:
-        why = _unlike(fits[m.id][0], design, size, blur, turn.get(m.id, 0.0) - common, tolerance) \
-            if m.id in fits else None
-        if why:
-            m = _missing(m.id, np.array([m.col_px, m.row_px]), f"unlike the other notches: {why}")
-        out.append(m)
-    return out
-
-
-def _unlike(sh, design: str, size: float, blur: float, turn_deg: float, tolerance: float) -> str | None:
-    """Why a notch's fitted shape is not the others' (None when it is)."""
-    if sh.design != design:
-        return f"a {sh.design} notch where the others are {design}s"
-    if abs(sh.shape / size - 1) > tolerance:
-        if design == "V":
-            return f"its half angle is {math.degrees(sh.shape):.1f} deg, the others' {math.degrees(size):.1f} deg"
-        return f"its round's radius is {sh.shape:.1f} px, the others' {size:.1f} px"
-    if not 1 / PARAMS.notch_blur_ratio <= sh.blur_px / blur <= PARAMS.notch_blur_ratio:
-        return f"its edges are blurred {sh.blur_px:.2f} px, the others' {blur:.2f} px"
-    if abs(turn_deg) > PARAMS.notch_turn_tolerance_deg:
-        return f"it opens {turn_deg:+.1f} deg further off the pattern's direction than the others"
-    return None
-
-
 def _fine_quality(marks: list[FiducialMark], look: dict) -> tuple:
     """How good a set of marks found at full resolution is: marks found that have a
     look-alike, then marks found, then their mean look-alike correlation."""
@@ -367,32 +319,6 @@ def _fine_quality(marks: list[FiducialMark], look: dict) -> tuple:
     alike = [look.get(k, (0.0, 1.0)) for k in ok]
     margin = [a[0] - a[1] for a in alike]
     return (sum(_distinct(a) for a in alike), len(ok), float(np.mean(margin)) if margin else 0.0)
-
-
-def _check_orientation(scan: Scan, camera: Camera, best: CoarseSolution, best_orient: dict) -> list[str]:
-    """Refuse a scan that is turned or mirrored (when the pattern tells); warnings otherwise."""
-    n_nominal = len(best.found)
-    rival = [(name, len(s.found)) for name, s in best_orient.items()
-             if name != "nominal" and s is not None and len(s.found) > n_nominal]
-    if rival:
-        n = max(r[1] for r in rival)
-        # A pattern with a mirror symmetry cannot tell some turns from mirrorings: name them all.
-        names = " or ".join(name for name, k in rival if k == n)
-        raise FiducialError(f"{scan.name}: the scan is {names}: {n} marks of camera {camera.name!r} "
-                            f"agree with the certificate that way, {n_nominal} in the nominal orientation")
-    if best.orientation != "nominal":
-        raise FiducialError(f"{scan.name}: the scan is {best.orientation}")
-    min_found = min(3, len(camera.fiducial_ids))
-    if len(best.found) < min_found:
-        raise FiducialError(f"{scan.name}: only {len(best.found)} of {len(camera.fiducial_ids)} marks of "
-                            f"camera {camera.name!r} agree with the certificate (wrong camera file, "
-                            "or marks not visible)")
-    symmetric = [name for name, s in best_orient.items()
-                 if name != "nominal" and s is not None and len(s.found) == n_nominal]
-    if symmetric:
-        return [f"the mark pattern looks the same turned or mirrored {len(symmetric)} ways: "
-                "a turned or mirrored scan cannot be told; nominal orientation assumed"]
-    return []
 
 
 def _better(a: CoarseSolution, b: CoarseSolution) -> bool:
