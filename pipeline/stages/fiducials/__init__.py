@@ -48,7 +48,7 @@ from .fit import fit_interior_orientation
 from .plan import _detect_in_plan, _run_plan
 from .tags import file_pixel_size_um
 from .errors import FiducialError
-from .verdict import check_plausibility
+from .verdict import check_plausibility, refuse
 
 __all__ = ["FiducialError", "interior_orientation", "detect_fiducials",
            "fit_interior_orientation", "check_plausibility", "file_pixel_size_um", "CoarseSolution"]
@@ -87,8 +87,8 @@ def interior_orientation(scan: Scan, camera: Camera, model: str = "affine",
     if io is None:
         if debug_dir is not None:
             ctx = ctx if "overview" in ctx else {"overview": _debug_overview(scan)}
-            _draw_debug(Path(debug_dir), scan, camera, marks, None, ctx, verdict=("failed", [str(error)]))
-        raise error
+            _draw_debug(Path(debug_dir), scan, camera, marks, None, ctx, verdict=("failed", [error.reason]))
+        refuse(error)
     if debug_dir is not None:
         _draw_debug(Path(debug_dir), scan, camera, list(io.marks), io, ctx,
                     verdict=(io.status, list(io.doubts)))

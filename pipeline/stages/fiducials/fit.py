@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
 
@@ -13,6 +12,8 @@ from pipeline.types import FiducialMark, InteriorOrientation
 
 from .errors import FiducialError
 from .params import PARAMS
+from .verdict import (Finding, Refusal, anisotropy_rule, first_refusal, marks_rule, mirror_rule, redundancy_rule,
+                      refuse, rms_rule)
 
 
 def fit_interior_orientation(image_name: str, marks: list[FiducialMark], camera: Camera,
@@ -40,33 +41,76 @@ def fit_interior_orientation(image_name: str, marks: list[FiducialMark], camera:
         With fewer than two marks, a mirrored or strongly anisotropic
         transformation, or residuals that are not credible.
     """
-    if model not in PLANE_MODELS:
-        raise FiducialError(f"{image_name}: unknown interior orientation model {model!r}; "
-                            f"use one of {', '.join(sorted(PLANE_MODELS))}")
+    return refuse_or(fit_marks(image_name, marks, camera, model))
+
+
+def refuse_or(io: InteriorOrientation | Refusal) -> InteriorOrientation:
+    """The fit, or its refusal raised (:func:`.verdict.refuse`)."""
+    if isinstance(io, Refusal):
+        refuse(io)
+    return io
+
+
+def fit_marks(image_name: str, marks: list[FiducialMark], camera: Camera,
+              model: str = "affine") -> InteriorOrientation | Refusal:
+    """:func:`fit_interior_orientation` without the raise: the fit, or the first refusal of
+    the fit's rules (:func:`.verdict.marks_rule`, then the mirror, RMS and anisotropy rules)."""
+    refusal = marks_rule(image_name, marks, camera, model)
+    if refusal is not None:
+        return refusal
     mm_of = dict(zip(camera.fiducial_ids, camera.fiducials_mm))
-    unknown = [m.id for m in marks if m.id not in mm_of]
-    if unknown:
-        raise FiducialError(f"{image_name}: marks {unknown} are not in the certificate {camera.name!r}")
     marks = list(marks)
     warnings: list[str] = []
     ok = [i for i, m in enumerate(marks) if m.status == "ok"]
-    if len(ok) < 2:
-        missing = [m.id for m in marks if m.status != "ok"]
-        raise FiducialError(f"{image_name}: only {len(ok)} fiducial mark(s) found "
-                            f"(missing or rejected: {', '.join(missing) or '-'}); at least two are needed")
-    n_needed = max(2, math.ceil(PARAMS.min_found_fraction * len(marks)))
-    if len(ok) < n_needed:
-        missing = [m.id for m in marks if m.status != "ok"]
-        raise FiducialError(f"{image_name}: only {len(ok)} of {len(marks)} fiducial marks of camera "
-                            f"{camera.name!r} found (missing: {', '.join(missing)}): wrong camera file, "
-                            "or the marks are not visible")
-    doubts: list[str] = []
     used_model = _usable_model(model, len(ok))
     if used_model != model:
         warnings.append(f"{model} needs {PLANE_MODELS[model]} marks, {len(ok)} found: fitted {used_model}")
     px = np.array([[m.col_px, m.row_px] for m in marks])
     mm = np.array([mm_of[m.id] for m in marks])
-    # Leave-one-out: a mark the others predict badly is excluded (needs redundancy left).
+    try:
+        H, ok = _fit_leaving_out(image_name, px, mm, used_model, marks, ok)
+    except FiducialError as exc:     # the marks found do not determine the model (a line of marks)
+        return Refusal(str(exc))
+    res_mm = apply_homogeneous(H, px) - mm
+    for i, m in enumerate(marks):
+        if m.status in ("ok", "rejected"):
+            marks[i] = dataclasses.replace(m, residual_um=(float(1e3 * res_mm[i, 0]), float(1e3 * res_mm[i, 1])))
+    r_ok = 1e3 * res_mm[ok]
+    rms_um = float(np.sqrt((r_ok ** 2).sum(axis=1).mean()))
+    redundancy = 2 * len(ok) - 2 * PLANE_MODELS[used_model]
+    sigma0_um = float(np.sqrt((r_ok ** 2).sum() / redundancy)) if redundancy > 0 else float("nan")
+    centre = px[ok].mean(axis=0)
+    pix_um = _pixel_sizes_um(H, centre)
+    J = _linear_part(H, centre)
+    # issue 19: the layout's own standard errors (an estimated or nominal layout) are part of
+    # the residuals; only what goes beyond them is a doubt
+    layout_um = _layout_rms_um(camera, [marks[k].id for k in ok], redundancy)
+    findings = [redundancy_rule(len(ok), used_model, redundancy), mirror_rule(image_name, J),
+                rms_rule(image_name, camera, rms_um, pix_um, [marks[k].id for k in ok], layout_um),
+                anisotropy_rule(image_name, camera, pix_um),
+                Finding(doubts=tuple(f"mark {m.id} {m.status}: {m.reason}" for m in marks if m.status != "ok"))]
+    refusal = first_refusal(findings)
+    if refusal is not None:
+        return refusal
+    doubts = [d for f in findings for d in f.doubts]
+    if camera.layout != "certificate":
+        warnings.append(camera.layout_note())
+    warnings += doubts
+    # Rotation of the film in the scan: mm -> px is diag(1,-1) R(theta) D / pixel.
+    A = np.linalg.inv(J)
+    M = np.diag([1.0, -1.0]) @ A
+    rotation_deg = float(np.degrees(np.arctan2(M[1, 0], M[0, 0])))
+    return InteriorOrientation(
+        image=image_name, model=used_model, pixel_to_mm=H, marks=tuple(marks), rms_um=rms_um,
+        sigma0_um=sigma0_um, pixel_size_um=(float(pix_um[0]), float(pix_um[1])),
+        rotation_deg=rotation_deg, warnings=tuple(warnings), redundancy=redundancy,
+        doubts=tuple(doubts))
+
+
+def _fit_leaving_out(image_name: str, px: np.ndarray, mm: np.ndarray, used_model: str,
+                     marks: list[FiducialMark], ok: list[int]) -> tuple[np.ndarray, list[int]]:
+    """The fit on the marks ``ok``, less each mark the others predict badly (leave-one-out,
+    while redundancy is left; ``marks`` gets those as ``rejected``): ``(H, ok)``."""
     while len(ok) - 1 > PLANE_MODELS[used_model]:
         H = _fit(image_name, px[ok], mm[ok], used_model)
         pix_um = _pixel_sizes_um(H, px[ok].mean(axis=0))
@@ -83,62 +127,10 @@ def fit_interior_orientation(image_name: str, marks: list[FiducialMark], camera:
             marks[k] = dataclasses.replace(
                 marks[k], status="rejected",
                 reason=f"{loo[worst]:.1f} px from where the other marks put it")
-            ok.remove(k)
+            ok = [j for j in ok if j != k]
         else:
             break
-    H = _fit(image_name, px[ok], mm[ok], used_model)
-    res_mm = apply_homogeneous(H, px) - mm
-    for i, m in enumerate(marks):
-        if m.status in ("ok", "rejected"):
-            marks[i] = dataclasses.replace(m, residual_um=(float(1e3 * res_mm[i, 0]), float(1e3 * res_mm[i, 1])))
-    r_ok = 1e3 * res_mm[ok]
-    rms_um = float(np.sqrt((r_ok ** 2).sum(axis=1).mean()))
-    redundancy = 2 * len(ok) - 2 * PLANE_MODELS[used_model]
-    if redundancy > 0:
-        sigma0_um = float(np.sqrt((r_ok ** 2).sum() / redundancy))
-    else:
-        sigma0_um = float("nan")
-        doubts.append(f"{len(ok)} marks for a {used_model} fit: no redundancy, the marks cannot "
-                      "check each other (sigma0 undefined)")
-    centre = px[ok].mean(axis=0)
-    pix_um = _pixel_sizes_um(H, centre)
-    J = _linear_part(H, centre)
-    if np.linalg.det(J) > 0:
-        raise FiducialError(f"{image_name}: the marks found fit only a mirrored transformation "
-                            f"(photo y runs with the rows): the scan is mirrored")
-    rms_px = rms_um / float(np.mean(pix_um))
-    if rms_px > PARAMS.max_rms_px and rms_um > PARAMS.max_rms_um:
-        raise FiducialError(f"{image_name}: interior orientation not credible: RMS residual "
-                            f"{rms_um:.0f} um ({rms_px:.1f} px) on marks {[marks[k].id for k in ok]} "
-                            f"of camera {camera.name!r} (wrong camera file?)")
-    aniso = pix_um[0] / pix_um[1] - 1.0
-    if abs(aniso) > PARAMS.max_pixel_anisotropy:
-        raise FiducialError(f"{image_name}: pixel sizes {pix_um[0]:.2f} x {pix_um[1]:.2f} um differ by "
-                            f"{100 * aniso:+.1f} %: not a credible scan of camera {camera.name!r} "
-                            "(wrong camera file?)")
-    # issue 19: the layout's own standard errors (an estimated or nominal layout) are part of
-    # the residuals; only what goes beyond them is a doubt
-    layout_um = _layout_rms_um(camera, [marks[k].id for k in ok], redundancy)
-    if math.sqrt(max(rms_um ** 2 - layout_um ** 2, 0.0)) / float(np.mean(pix_um)) > PARAMS.warn_rms_px:
-        doubts.append(f"RMS residual {rms_um:.1f} um ({rms_px:.2f} px) is large: the certificate's "
-                      "mark positions may be nominal only, or marks are damaged or not marks"
-                      + (f" (the layout's own standard errors account for {layout_um:.1f} um)"
-                         if layout_um > 0 else ""))
-    if camera.layout != "certificate":
-        warnings.append(camera.layout_note())
-    for m in marks:
-        if m.status != "ok":
-            doubts.append(f"mark {m.id} {m.status}: {m.reason}")
-    warnings += doubts
-    # Rotation of the film in the scan: mm -> px is diag(1,-1) R(theta) D / pixel.
-    A = np.linalg.inv(J)
-    M = np.diag([1.0, -1.0]) @ A
-    rotation_deg = float(np.degrees(np.arctan2(M[1, 0], M[0, 0])))
-    return InteriorOrientation(
-        image=image_name, model=used_model, pixel_to_mm=H, marks=tuple(marks), rms_um=rms_um,
-        sigma0_um=sigma0_um, pixel_size_um=(float(pix_um[0]), float(pix_um[1])),
-        rotation_deg=rotation_deg, warnings=tuple(warnings), redundancy=redundancy,
-        doubts=tuple(doubts))
+    return _fit(image_name, px[ok], mm[ok], used_model), ok
 
 
 def _layout_rms_um(camera: Camera, ids: list[str], redundancy: int) -> float:

@@ -18,29 +18,36 @@ from pipeline.types import FiducialMark, InteriorOrientation
 
 from . import faint, frame, pinhole
 from .coarse import _mark_size_mm, _max_px_per_mm, _overview, _overview_level
-from .fit import fit_interior_orientation
+from .fit import fit_marks
 from .lookalike import _look_alike
 from .search import _detect, _rival
 from .errors import FiducialError
-from .verdict import check_plausibility
+from .verdict import Refusal, plausibility, refuse
 from .params import PARAMS
 
 
-def _verdict(scan: Scan, camera: Camera, marks: list[FiducialMark], ctx: dict, model: str) -> InteriorOrientation:
-    """Fit the marks found and judge the fit (raises FiducialError when refused)."""
-    io = fit_interior_orientation(scan.name, marks, camera, model=model)
+def _verdict(scan: Scan, camera: Camera, marks: list[FiducialMark], ctx: dict,
+             model: str) -> InteriorOrientation | Refusal:
+    """The verdict step: fit the marks found (:func:`.fit.fit_marks`), add the search's own
+    evidence (its warnings and design doubts), and judge the fit (:func:`.verdict.plausibility`);
+    the fit, or the first refusal of the rules."""
+    io = fit_marks(scan.name, marks, camera, model=model)
+    if isinstance(io, Refusal):
+        return io
     design_doubts = tuple(ctx.get("doubts", ()))
     io = dataclasses.replace(io, warnings=tuple(ctx.get("warnings", ())) + design_doubts + io.warnings,
                              doubts=design_doubts + io.doubts)
-    return check_plausibility(scan, camera, io, ctx.get("look_alike", {}), picture_seen=ctx.get("picture_seen", False))
+    io, refusal = plausibility(scan, camera, io, ctx.get("look_alike", {}), picture_seen=ctx.get("picture_seen", False))
+    return io if refusal is None else refusal
 
 
 def _detect_in_frame(scan: Scan, camera: Camera, areas: list | None = None,
-                     cache: dict | None = None) -> tuple[list[FiducialMark], dict]:
+                     cache: dict | None = None) -> tuple[list[FiducialMark], dict] | Refusal:
     """The marks where the picture area's border predicts them (:mod:`.frame`): each
     hypothesis of the picture area (``areas``, found when None) and turn of an asymmetric
-    layout in turn, until one gives enough marks; FiducialError when none does. ``cache``:
-    the plan's overviews and look-alike windows."""
+    layout in turn, until one gives enough marks; a :class:`.verdict.Refusal` when none does,
+    or when the marks say the scan is turned. ``cache``: the plan's overviews and look-alike
+    windows."""
     n_needed = max(2, math.ceil(PARAMS.min_found_fraction * len(camera.fiducial_ids)))
     areas = frame.picture_areas(scan, camera) if areas is None else areas
     best = None
@@ -76,10 +83,10 @@ def _detect_in_frame(scan: Scan, camera: Camera, areas: list | None = None,
             ctx["warnings"].append(f"marks found as the design '{design.name}' where the picture area's "
                                    "border puts them")
         if turn_name != "nominal":   # the contract: the film as the certificate has it (as _check_orientation)
-            raise FiducialError(f"{scan.name}: the scan is {turn_name}: {best[0]} marks of camera "
+            return Refusal(f"{scan.name}: the scan is {turn_name}: {best[0]} marks of camera "
                                 f"{camera.name!r} lie where the picture area puts them that way")
         return marks, ctx
-    raise FiducialError(f"{scan.name}: no fiducial marks of camera {camera.name!r} where the picture area's "
+    return Refusal(f"{scan.name}: no fiducial marks of camera {camera.name!r} where the picture area's "
                         f"border ({len(areas)} hypotheses) puts them")
 
 
@@ -108,8 +115,8 @@ def _designs_or(scan: Scan, camera: Camera, area, turn, marks: list[FiducialMark
 
 @dataclass(frozen=True)
 class SearchStep:
-    """One search of the plan: ``run(scan, camera, shared)`` returns ``(marks, ctx)`` or raises
-    FiducialError; ``shared`` holds what the searches of one scan share (overviews, the picture
+    """One search of the plan: ``run(scan, camera, shared)`` returns ``(marks, ctx)`` or a
+    :class:`.verdict.Refusal`; ``shared`` holds what the searches of one scan share (overviews, the picture
     areas, look-alike windows, the marks each search had accepted).
 
     ``after``: the step runs only when the step of that name was accepted, and then its
@@ -142,8 +149,11 @@ def _global_at_marks_of(scan: Scan, camera: Camera, shared: dict, after: str):
     large fits a ring worse than a dot does)."""
     marks, _, _ = shared["accepted"][after]
     area = _area_of_marks(marks, camera)
-    found, ctx = _detect(scan, camera, area=area, cache=shared, slack=PARAMS.frame_scale_slack,
-                         window_mm=PARAMS.frame_window_mm)
+    result = _detect(scan, camera, area=area, cache=shared, slack=PARAMS.frame_scale_slack,
+                     window_mm=PARAMS.frame_window_mm)
+    if isinstance(result, Refusal):
+        return result
+    found, ctx = result
     ctx["doubts"] = list(ctx.get("doubts", ())) + _frame_disagreement(marks, found, ctx)
     return found, ctx
 
@@ -181,9 +191,10 @@ def _run_plan(scan: Scan, camera: Camera, model: str, plan=None):
     """Run the searches of ``plan`` (see :class:`SearchStep`; :func:`_plan_for` the camera
     when None) until the verdict is clear.
 
-    Returns ``(marks, ctx, io, error)``: with ``io`` None, every search was refused and
+    Returns ``(marks, ctx, io, refusal)``: with ``io`` None, every search was refused and
     ``marks, ctx`` are those of the search whose refusal is the scan's (when it found
-    marks), ``error`` that refusal.
+    marks; a search that found none leaves them empty), ``refusal`` that
+    :class:`.verdict.Refusal`. Nothing is raised here: the entry points raise the refusal.
     """
     plan = _plan_for(camera) if plan is None else plan
     shared: dict = {"accepted": {}}
@@ -198,15 +209,19 @@ def _run_plan(scan: Scan, camera: Camera, model: str, plan=None):
         marks, ctx = [], {}
         t0 = time.perf_counter()
         try:
-            marks, ctx = step.run(scan, camera, shared)
-            io = _verdict(scan, camera, marks, ctx, model)
-        except FiducialError as exc:
-            error = exc
+            found = step.run(scan, camera, shared)
+        except FiducialError as exc:    # the camera file's template image cannot be read
+            found = Refusal(str(exc))
+        if not isinstance(found, Refusal):
+            marks, ctx = found
+            found = _verdict(scan, camera, marks, ctx, model)
+        seconds[step.name] = time.perf_counter() - t0
+        if isinstance(found, Refusal):
+            error = found
             if step.refusal or refused is None:
-                refused = (marks, ctx, exc)
+                refused = (marks, ctx, found)
             continue
-        finally:
-            seconds[step.name] = time.perf_counter() - t0
+        io = found
         ctx["search"] = step.name
         shared["accepted"][step.name] = (marks, ctx, io)
         kept = step.name
@@ -272,4 +287,4 @@ def _detect_in_plan(scan: Scan, camera: Camera) -> tuple[list[FiducialMark], dic
         return (list(io.marks) if ctx["search"] == "frame search" else marks), ctx
     if marks:
         return marks, ctx
-    raise error
+    refuse(error)

@@ -14,20 +14,20 @@ from pipeline.types import FiducialMark
 from . import frame
 from .coarse import CoarseSolution, _coarse, _mark_size_mm, _max_px_per_mm, _overview, _overview_level
 from .designs import DESIGN, Design, _highpass_px, _render, _template_symmetry, hinted_designs, no_hint_designs, symmetric_no_hint
-from .fine import _fine
+from .fine import _fine, _missing
 from .lookalike import _look_alike, _mark_windows
-from .errors import FiducialError
-from .verdict import _check_orientation, _distinct, _notch_consensus
+from .verdict import Refusal, _distinct, notch_consensus_rule, orientation_rule
 from .params import PARAMS
 
 
 # ------------------------------------------------------------------ detection
 def _detect(scan: Scan, camera: Camera, area: frame.PictureArea | None = None, cache: dict | None = None,
-            slack: float = PARAMS.frame_scale_slack, window_mm: float = PARAMS.frame_window_mm) -> tuple[list[FiducialMark], dict]:
+            slack: float = PARAMS.frame_scale_slack, window_mm: float = PARAMS.frame_window_mm):
     """The global search: the marks of every design at every plausible scale; with ``area``
     (the pattern's centre and scale), at that scale within the factor ``slack`` and within
     ``window_mm`` of where it puts the marks. ``cache`` holds the scan's overviews and
-    look-alike windows between the searches of one plan."""
+    look-alike windows between the searches of one plan. Returns ``(marks, ctx)``, or the
+    :class:`.verdict.Refusal` (no pattern found, or its marks tell a turned scan)."""
     ctx: dict = {"warnings": []}
     cache = {} if cache is None else cache
     mark_mm = _mark_size_mm(camera)
@@ -101,12 +101,12 @@ def _detect(scan: Scan, camera: Camera, area: frame.PictureArea | None = None, c
         mark_mm, level, ov = size_of[id(best)]
         ctx.update(level=level, overview=ov)
     if best is None and first_error is None:
-        raise FiducialError(f"{scan.name}: no fiducial marks of camera {camera.name!r} found "
+        return Refusal(f"{scan.name}: no fiducial marks of camera {camera.name!r} found "
                             f"(no {len(camera.fiducial_ids)}-mark pattern of {'/'.join(d.name for d in designs)} "
                             "marks at any plausible scale): no marks in this scan, or the wrong camera file")
     # A design whose marks tell that the scan is turned or mirrored outweighs one that sees fewer.
-    if first_error is not None and (best is None or first_error[1] >= len(best[1].found)):
-        raise first_error[0]
+    if first_error is not None and (best is None or first_error.n_marks >= len(best[1].found)):
+        return first_error
     _, sol, marks, look, predicted, warnings = best
     ctx["warnings"] += warnings
     ctx["doubts"] = _design_doubts(marks, sol.design, evaluated, n_enough, mark_mm * sol.px_per_mm)
@@ -270,7 +270,7 @@ def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, designs, mark_mm: f
     """The coarse consensus of each design, measured at full resolution; the best one.
 
     Returns ``(best, first_error, evaluated)``: ``best`` is ``(quality, solution, marks,
-    look_alike, predicted, warnings)`` or None; ``first_error`` is ``(FiducialError, n marks)``
+    look_alike, predicted, warnings)`` or None; ``first_error`` is the :class:`.verdict.Refusal`
     of the first design whose marks say the scan is turned or mirrored, or None;
     ``evaluated`` lists every design measured at full resolution, in the form of ``best``.
     ``cache``: the scan's look-alike windows (:func:`_look_alike`); ``at_ov``: ``(the pattern's
@@ -292,16 +292,18 @@ def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, designs, mark_mm: f
     for sol, per_orientation in coarse:
         if len(sol.found) < n_top - 1:
             continue
-        try:
-            warnings = _check_orientation(scan, camera, sol, per_orientation)
-        except FiducialError as exc:
-            first_error = first_error or (exc, len(sol.found))
+        orientation = orientation_rule(scan, camera, sol, per_orientation)
+        if orientation.refusal is not None:
+            first_error = first_error or Refusal(orientation.refusal, len(sol.found))
             continue
+        warnings = list(orientation.notes)
         predicted: dict = {}
         notch_shapes: dict = {}
         marks = [_fine(scan, camera, sol, fid, mm_xy, mark_mm, predicted, notch_shapes=notch_shapes)
                  for fid, mm_xy in zip(camera.fiducial_ids, camera.fiducials_mm)]
-        marks = _notch_consensus(marks, notch_shapes, mark_mm * sol.px_per_mm)
+        unlike = notch_consensus_rule(marks, notch_shapes, mark_mm * sol.px_per_mm)
+        marks = [_missing(m.id, np.array([m.col_px, m.row_px]), unlike[m.id]) if m.id in unlike else m
+                 for m in marks]
         look = _look_alike(scan, marks, mark_mm * sol.px_per_mm, cache)
         marks = _relearn_missing(scan, camera, sol, marks, look, mark_mm, predicted)
         look = _look_alike(scan, marks, mark_mm * sol.px_per_mm, cache)

@@ -1,23 +1,75 @@
-"""The verdict on a fitted interior orientation: refuse it, doubt it, or let it stand."""
+"""The verdict as its own step: the rules that judge what a search found.
+
+Each rule is a small function over the evidence (the fit, the scan, the marks' windows)
+that returns a :class:`Finding`: its doubts, its notes, or the reason it refuses the scan.
+Nothing is raised while the rules run; the verdict (:func:`check_plausibility`, and in the
+search plan :func:`plausibility`) collects every finding in the order of the rules, and a
+refusal, the first one, is raised once, at the end (:func:`refuse`). The rules:
+
+* extent (:func:`extent_rule`): the scan shows the whole frame;
+* the format's corners on the scan (:func:`corners_rule`);
+* file resolution (:func:`resolution_rule`): the file's resolution tag agrees;
+* polarity (:func:`polarity_rule`): the marks of one camera are all bright or all dark;
+* look-alike (:func:`look_alike_rule`): the marks look like each other more than like the scene;
+* orientation (:func:`orientation_rule`): a scan turned or mirrored against the certificate;
+* notch consensus (:func:`notch_consensus_rule`): notches unlike the others are not marks;
+* the fit's own (:mod:`.fit`): too few marks, a mirrored or anisotropic fit, the RMS.
+
+Designs that disagree are :func:`.search._design_doubts` (it compares the designs the search
+evaluated).
+"""
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
 from pipeline.camera import Camera
+from pipeline.geometry import PLANE_MODELS
 from pipeline.scan import Scan
 from pipeline.types import FiducialMark, InteriorOrientation
 
 from .coarse import CoarseSolution
 from .errors import FiducialError
-from .fine import _missing
 from .params import PARAMS
 
 
-# ------------------------------------------------------------------ plausibility (the verdict)
+@dataclass(frozen=True)
+class Finding:
+    """What one rule found: doubts (the scan is ``unverified``), notes (warnings only), or
+    the reason it refuses the scan (the message names the scan)."""
+
+    doubts: tuple[str, ...] = ()
+    notes: tuple[str, ...] = ()
+    refusal: str | None = None
+
+
+@dataclass(frozen=True)
+class Refusal:
+    """A search or verdict that refuses the scan: ``reason`` names the scan; ``n_marks``, how
+    many marks say so (a design whose marks tell a turn outweighs one that sees fewer)."""
+
+    reason: str
+    n_marks: int = 0
+
+    def error(self) -> FiducialError:
+        return FiducialError(self.reason)
+
+
+def first_refusal(findings) -> Refusal | None:
+    """The first refusal among the findings, in the order of the rules (None when none refuses)."""
+    return next((Refusal(f.refusal) for f in findings if f.refusal is not None), None)
+
+
+def refuse(refusal: Refusal | None) -> None:
+    """The one place the verdict raises: :class:`FiducialError` with the refusal's reason."""
+    if refusal is not None:
+        raise refusal.error()
+
+
 def check_plausibility(scan: Scan, camera: Camera, io: InteriorOrientation,
                        look_alike: dict | None = None, picture_seen: bool = False) -> InteriorOrientation:
     """The verdict on a fitted interior orientation: refuse it, doubt it, or let it stand.
@@ -33,10 +85,10 @@ def check_plausibility(scan: Scan, camera: Camera, io: InteriorOrientation,
     * a resolution tag in the file (TIFF XResolution, JPEG JFIF density, PNG pHYs)
       must agree with the pixel size within :attr:`Params.max_tag_disagreement`
       (else a doubt; the common 72 and 96 dpi software defaults are ignored);
-    * the marks of one camera look alike: every mark used must have a look-alike
-      among the others (``look_alike``: mark id -> best correlation of its window
-      with another's, turned or mirrored, :func:`_look_alike`); when fewer than half
-      of them have one, the scan is refused.
+    * the marks of one camera are of one polarity, and look alike: every mark used must
+      have a look-alike among the others (``look_alike``: mark id -> best correlation of
+      its window with another's, turned or mirrored, :func:`.lookalike._look_alike`);
+      when fewer than half of them have one, the scan is refused.
 
     With ``picture_seen`` (the marks were found where the picture area's own border, at
     the marks' scale, puts them: :mod:`.frame`), a scan larger than
@@ -46,68 +98,86 @@ def check_plausibility(scan: Scan, camera: Camera, io: InteriorOrientation,
     Returns ``io`` with more ``doubts`` (and ``warnings``); raises
     :class:`FiducialError` with the reason when the scan is refused.
     """
-    doubts, notes = [], []
+    io, refusal = plausibility(scan, camera, io, look_alike, picture_seen)
+    refuse(refusal)
+    return io
+
+
+def plausibility(scan: Scan, camera: Camera, io: InteriorOrientation, look_alike: dict | None = None,
+                 picture_seen: bool = False) -> tuple[InteriorOrientation, Refusal | None]:
+    """:func:`check_plausibility` without the raise: ``(io with the doubts, the refusal or None)``."""
     pix = np.asarray(io.pixel_size_um, float)
+    findings = [extent_rule(scan, camera, pix, picture_seen), corners_rule(scan, camera, io, pix),
+                resolution_rule(scan, pix), polarity_rule(scan, camera, io),
+                look_alike_rule(scan, camera, io, look_alike)]
+    doubts = tuple(d for f in findings for d in f.doubts)
+    notes = tuple(n for f in findings for n in f.notes)
+    io = dataclasses.replace(io, doubts=io.doubts + doubts, warnings=io.warnings + doubts + notes)
+    return io, first_refusal(findings)
+
+
+def _extent_mm(scan: Scan, pix: np.ndarray) -> np.ndarray:
     rows, cols = scan.shape
-    extent_mm = np.array([cols * pix[0], rows * pix[1]]) * 1e-3
+    return np.array([cols * pix[0], rows * pix[1]]) * 1e-3
+
+
+def extent_rule(scan: Scan, camera: Camera, pix: np.ndarray, picture_seen: bool) -> Finding:
+    """The scan shows the whole frame: the extent the pixel size implies holds the format and
+    is not absurdly larger (a print on a scanner bed is, where its picture area was seen)."""
+    rows, cols = scan.shape
+    extent_mm = _extent_mm(scan, pix)
     fmt = np.asarray(camera.format_mm, float)
+    notes = ()
     if extent_mm.max() > PARAMS.max_extent_format * fmt.max() and picture_seen:
-        notes.append(f"the scan is {extent_mm[0]:.0f} x {extent_mm[1]:.0f} mm: the frame lies on a larger "
-                     "scanner bed (its picture area seen at the marks' scale)")
+        notes = (f"the scan is {extent_mm[0]:.0f} x {extent_mm[1]:.0f} mm: the frame lies on a larger "
+                 "scanner bed (its picture area seen at the marks' scale)",)
     elif extent_mm.max() > PARAMS.max_extent_format * fmt.max():
-        raise FiducialError(
+        return Finding(refusal=(
             f"{scan.name}: refused: the marks imply {pix[0]:.1f} x {pix[1]:.1f} um pixels, so the scan of "
             f"{cols} x {rows} px would be {extent_mm[0]:.0f} x {extent_mm[1]:.0f} mm for a format of "
             f"{fmt[0]:.0f} x {fmt[1]:.0f} mm: the points found are not the marks of camera {camera.name!r} "
-            "(scene detail, or the wrong camera file)")
+            "(scene detail, or the wrong camera file)"))
     if extent_mm.min() < PARAMS.min_extent_format * fmt.min():
-        raise FiducialError(
+        return Finding(notes=notes, refusal=(
             f"{scan.name}: refused: at {pix[0]:.1f} x {pix[1]:.1f} um per pixel the scan covers only "
             f"{extent_mm[0]:.0f} x {extent_mm[1]:.0f} mm of a {fmt[0]:.0f} x {fmt[1]:.0f} mm format: not a "
-            "whole frame, or the points found are not the marks (wrong camera file?)")
+            "whole frame, or the points found are not the marks (wrong camera file?)"))
+    return Finding(notes=notes)
+
+
+def corners_rule(scan: Scan, camera: Camera, io: InteriorOrientation, pix: np.ndarray) -> Finding:
+    """The format's corners lie on the scan (within :attr:`Params.format_slack`), else a doubt."""
+    rows, cols = scan.shape
+    fmt = np.asarray(camera.format_mm, float)
     half = 0.5 * fmt
     corners_px = io.mm_to_px(np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * half)
     slack = PARAMS.format_slack * fmt.max() * 1e3 / pix.mean()
     outside = (corners_px < -slack).any(axis=1) | (corners_px[:, 0] > cols - 1 + slack) | \
         (corners_px[:, 1] > rows - 1 + slack)
     if outside.any():
-        doubts.append(f"{int(outside.sum())} corner(s) of the {fmt[0]:.0f} x {fmt[1]:.0f} mm format fall "
-                      "outside the scan: not the whole frame, or not the marks")
+        return Finding(doubts=(f"{int(outside.sum())} corner(s) of the {fmt[0]:.0f} x {fmt[1]:.0f} mm format fall "
+                               "outside the scan: not the whole frame, or not the marks",))
+    return Finding()
+
+
+def resolution_rule(scan: Scan, pix: np.ndarray) -> Finding:
+    """The file's resolution tag (read on opening, :mod:`pipeline.scan`) agrees with the pixel
+    size within :attr:`Params.max_tag_disagreement`, else a doubt; software defaults are ignored."""
     tag = scan.file_pixel_size_um   # read on opening (pipeline.scan); no second decode
-    if tag is not None:
-        tag_um, what = tag
-        dev = pix / np.asarray(tag_um) - 1.0
-        if what.endswith("(a software default)"):
-            notes.append(f"the file's resolution tag {what} is ignored")
-        elif np.abs(dev).max() > PARAMS.max_tag_disagreement:
-            doubts.append(f"the file says {tag_um[0]:.2f} x {tag_um[1]:.2f} um per pixel ({what}), the marks "
-                          f"{pix[0]:.2f} x {pix[1]:.2f} um ({100 * dev[np.argmax(np.abs(dev))]:+.1f} %): "
-                          "the file was resampled, or the points found are not the marks")
-        else:
-            notes.append(f"pixel size agrees with the file's resolution tag {what} ({100 * np.abs(dev).max():.2f} %)")
-    doubts += _polarity_doubts(scan, camera, io)
-    if look_alike:
-        used = [m.id for m in io.marks if m.status == "ok" and m.id in look_alike]
-        alike = [k for k in used if _distinct(look_alike[k])]
-        if used and len(alike) < max(2, math.ceil(0.5 * len(used))):
-            best = max(look_alike[k][0] for k in used)
-            scene = max(look_alike[k][1] for k in used)
-            raise FiducialError(
-                f"{scan.name}: refused: the {len(used)} marks found do not look alike, or look as much like "
-                f"the scene as like each other (best correlation of one mark's window with another's "
-                f"{best:.2f}, with the scene {scene:.2f}; {PARAMS.min_look_alike} and a margin of {PARAMS.min_distinct} "
-                f"needed): they are not fiducial marks of camera {camera.name!r} (scene detail, no marks "
-                "on this scan, or the wrong camera file)")
-        for k in used:
-            if not _distinct(look_alike[k]):
-                doubts.append(f"mark {k} does not look like any other mark more than like the scene "
-                              f"(correlation {look_alike[k][0]:.2f} with the marks, {look_alike[k][1]:.2f} "
-                              "with the scene): damaged, or not a mark")
-    return dataclasses.replace(io, doubts=io.doubts + tuple(doubts),
-                               warnings=io.warnings + tuple(doubts) + tuple(notes))
+    if tag is None:
+        return Finding()
+    tag_um, what = tag
+    dev = pix / np.asarray(tag_um) - 1.0
+    if what.endswith("(a software default)"):
+        return Finding(notes=(f"the file's resolution tag {what} is ignored",))
+    if np.abs(dev).max() > PARAMS.max_tag_disagreement:
+        return Finding(doubts=(f"the file says {tag_um[0]:.2f} x {tag_um[1]:.2f} um per pixel ({what}), the marks "
+                               f"{pix[0]:.2f} x {pix[1]:.2f} um ({100 * dev[np.argmax(np.abs(dev))]:+.1f} %): "
+                               "the file was resampled, or the points found are not the marks",))
+    return Finding(notes=(f"pixel size agrees with the file's resolution tag {what} ({100 * np.abs(dev).max():.2f} %)",))
 
 
-def _polarity_doubts(scan: Scan, camera: Camera, io: InteriorOrientation) -> list[str]:
+def polarity_rule(scan: Scan, camera: Camera, io: InteriorOrientation) -> Finding:
     """The marks of one camera are all bright (a negative) or all dark (a positive): marks of
     both polarities in equal numbers are scene detail (dark and bright blobs), a single odd
     one is a doubt. Marks whose contrast is unknown (edge notches) do not count."""
@@ -115,15 +185,36 @@ def _polarity_doubts(scan: Scan, camera: Camera, io: InteriorOrientation) -> lis
     bright = [k for k, c in signed if c > 0]
     dark = [k for k, c in signed if c < 0]
     if not bright or not dark:
-        return []
+        return Finding()
     odd, usual = (bright, "dark") if len(bright) < len(dark) else (dark, "bright")
     if len(bright) == len(dark) or len(odd) > 1:
-        raise FiducialError(
+        return Finding(refusal=(
             f"{scan.name}: refused: the points found are of both polarities ({len(bright)} bright, "
             f"{len(dark)} dark): the marks of a camera are not; they are not the marks of camera "
-            f"{camera.name!r} (scene detail, no marks on this scan, or the wrong camera file)")
-    return [f"mark {odd[0]} is {'dark' if usual == 'bright' else 'bright'} where the others are {usual}: "
-            "damaged, or not a mark"]
+            f"{camera.name!r} (scene detail, no marks on this scan, or the wrong camera file)"))
+    return Finding(doubts=(f"mark {odd[0]} is {'dark' if usual == 'bright' else 'bright'} where the others are "
+                           f"{usual}: damaged, or not a mark",))
+
+
+def look_alike_rule(scan: Scan, camera: Camera, io: InteriorOrientation, look_alike: dict | None) -> Finding:
+    """The marks of one camera look alike, and more so than like the scene: fewer than half of
+    them with a look-alike refuses the scan, each other one without is a doubt."""
+    if not look_alike:
+        return Finding()
+    used = [m.id for m in io.marks if m.status == "ok" and m.id in look_alike]
+    alike = [k for k in used if _distinct(look_alike[k])]
+    if used and len(alike) < max(2, math.ceil(0.5 * len(used))):
+        best = max(look_alike[k][0] for k in used)
+        scene = max(look_alike[k][1] for k in used)
+        return Finding(refusal=(
+            f"{scan.name}: refused: the {len(used)} marks found do not look alike, or look as much like "
+            f"the scene as like each other (best correlation of one mark's window with another's "
+            f"{best:.2f}, with the scene {scene:.2f}; {PARAMS.min_look_alike} and a margin of {PARAMS.min_distinct} "
+            f"needed): they are not fiducial marks of camera {camera.name!r} (scene detail, no marks "
+            "on this scan, or the wrong camera file)"))
+    return Finding(doubts=tuple(f"mark {k} does not look like any other mark more than like the scene "
+                                f"(correlation {look_alike[k][0]:.2f} with the marks, {look_alike[k][1]:.2f} "
+                                "with the scene): damaged, or not a mark" for k in used if not _distinct(look_alike[k])))
 
 
 def _distinct(look: tuple[float, float]) -> bool:
@@ -131,7 +222,7 @@ def _distinct(look: tuple[float, float]) -> bool:
     return look[0] >= PARAMS.min_look_alike and look[0] >= look[1] + PARAMS.min_distinct
 
 
-def _notch_consensus(marks: list[FiducialMark], fits: dict, size_px: float) -> list[FiducialMark]:
+def notch_consensus_rule(marks: list[FiducialMark], fits: dict, size_px: float) -> dict[str, str]:
     """Notches unlike the others are not the camera's: its notches are copies of one design,
     cut to point at the format's centre, and so agree in design, size and blur, and each opens
     where the pattern says it does, up to one common turn. Scene details taken for notches (a
@@ -139,11 +230,13 @@ def _notch_consensus(marks: list[FiducialMark], fits: dict, size_px: float) -> l
 
     ``fits``: mark id -> (NotchShape, the direction in which the pattern says it opens);
     ``size_px`` the notches' size: the shape's tolerance grows for small ones.
+
+    Returns ``{mark id: why it is not one of them}`` (the search takes those marks as missing).
     """
     ok = {m.id for m in marks if m.status == "ok"}
     fits = {fid: f for fid, f in fits.items() if fid in ok}
     if len(fits) < 3:
-        return marks
+        return {}
     designs = [sh.design for sh, _ in fits.values()]
     design = max(sorted(set(designs)), key=designs.count)
     same = {fid: f for fid, f in fits.items() if f[0].design == design}
@@ -155,14 +248,9 @@ def _notch_consensus(marks: list[FiducialMark], fits: dict, size_px: float) -> l
             for fid, (sh, expected) in same.items()}
     common = float(np.median(list(turn.values())))
     tolerance = max(PARAMS.notch_shape_tolerance, PARAMS.notch_shape_tolerance_px / max(1.0, size_px))
-    out = []
-    for m in marks:
-        why = _unlike(fits[m.id][0], design, size, blur, turn.get(m.id, 0.0) - common, tolerance) \
-            if m.id in fits else None
-        if why:
-            m = _missing(m.id, np.array([m.col_px, m.row_px]), f"unlike the other notches: {why}")
-        out.append(m)
-    return out
+    why = {m.id: _unlike(fits[m.id][0], design, size, blur, turn.get(m.id, 0.0) - common, tolerance)
+           for m in marks if m.id in fits}
+    return {k: f"unlike the other notches: {w}" for k, w in why.items() if w}
 
 
 def _unlike(sh, design: str, size: float, blur: float, turn_deg: float, tolerance: float) -> str | None:
@@ -180,8 +268,9 @@ def _unlike(sh, design: str, size: float, blur: float, turn_deg: float, toleranc
     return None
 
 
-def _check_orientation(scan: Scan, camera: Camera, best: CoarseSolution, best_orient: dict) -> list[str]:
-    """Refuse a scan that is turned or mirrored (when the pattern tells); warnings otherwise."""
+def orientation_rule(scan: Scan, camera: Camera, best: CoarseSolution, best_orient: dict) -> Finding:
+    """Refuse a scan that is turned or mirrored (when the pattern tells); notes otherwise
+    (a pattern that looks the same turned cannot tell)."""
     n_nominal = len(best.found)
     rival = [(name, len(s.found)) for name, s in best_orient.items()
              if name != "nominal" and s is not None and len(s.found) > n_nominal]
@@ -189,18 +278,85 @@ def _check_orientation(scan: Scan, camera: Camera, best: CoarseSolution, best_or
         n = max(r[1] for r in rival)
         # A pattern with a mirror symmetry cannot tell some turns from mirrorings: name them all.
         names = " or ".join(name for name, k in rival if k == n)
-        raise FiducialError(f"{scan.name}: the scan is {names}: {n} marks of camera {camera.name!r} "
-                            f"agree with the certificate that way, {n_nominal} in the nominal orientation")
+        return Finding(refusal=f"{scan.name}: the scan is {names}: {n} marks of camera {camera.name!r} "
+                               f"agree with the certificate that way, {n_nominal} in the nominal orientation")
     if best.orientation != "nominal":
-        raise FiducialError(f"{scan.name}: the scan is {best.orientation}")
+        return Finding(refusal=f"{scan.name}: the scan is {best.orientation}")
     min_found = min(3, len(camera.fiducial_ids))
     if len(best.found) < min_found:
-        raise FiducialError(f"{scan.name}: only {len(best.found)} of {len(camera.fiducial_ids)} marks of "
-                            f"camera {camera.name!r} agree with the certificate (wrong camera file, "
-                            "or marks not visible)")
+        return Finding(refusal=f"{scan.name}: only {len(best.found)} of {len(camera.fiducial_ids)} marks of "
+                               f"camera {camera.name!r} agree with the certificate (wrong camera file, "
+                               "or marks not visible)")
     symmetric = [name for name, s in best_orient.items()
                  if name != "nominal" and s is not None and len(s.found) == n_nominal]
     if symmetric:
-        return [f"the mark pattern looks the same turned or mirrored {len(symmetric)} ways: "
-                "a turned or mirrored scan cannot be told; nominal orientation assumed"]
-    return []
+        return Finding(notes=(f"the mark pattern looks the same turned or mirrored {len(symmetric)} ways: "
+                              "a turned or mirrored scan cannot be told; nominal orientation assumed",))
+    return Finding()
+
+
+# ------------------------------------------------------------------ the fit's rules (:mod:`.fit`)
+def marks_rule(image_name: str, marks: list[FiducialMark], camera: Camera, model: str) -> Refusal | None:
+    """A fit needs a known model, marks of the certificate, and enough of them found (at
+    least two, and :attr:`Params.min_found_fraction` of the certificate's)."""
+    if model not in PLANE_MODELS:
+        return Refusal(f"{image_name}: unknown interior orientation model {model!r}; "
+                       f"use one of {', '.join(sorted(PLANE_MODELS))}")
+    unknown = [m.id for m in marks if m.id not in set(camera.fiducial_ids)]
+    if unknown:
+        return Refusal(f"{image_name}: marks {unknown} are not in the certificate {camera.name!r}")
+    ok = [m for m in marks if m.status == "ok"]
+    missing = [m.id for m in marks if m.status != "ok"]
+    if len(ok) < 2:
+        return Refusal(f"{image_name}: only {len(ok)} fiducial mark(s) found "
+                       f"(missing or rejected: {', '.join(missing) or '-'}); at least two are needed")
+    if len(ok) < max(2, math.ceil(PARAMS.min_found_fraction * len(marks))):
+        return Refusal(f"{image_name}: only {len(ok)} of {len(marks)} fiducial marks of camera "
+                       f"{camera.name!r} found (missing: {', '.join(missing)}): wrong camera file, "
+                       "or the marks are not visible")
+    return None
+
+
+def redundancy_rule(n_marks: int, model: str, redundancy: int) -> Finding:
+    """Marks that only just determine the model cannot check each other: a doubt."""
+    if redundancy > 0:
+        return Finding()
+    return Finding(doubts=(f"{n_marks} marks for a {model} fit: no redundancy, the marks cannot "
+                           "check each other (sigma0 undefined)",))
+
+
+def mirror_rule(image_name: str, J: np.ndarray) -> Finding:
+    """Photo y runs against the rows: a fit that keeps the orientation is a mirrored scan."""
+    if np.linalg.det(J) > 0:
+        return Finding(refusal=f"{image_name}: the marks found fit only a mirrored transformation "
+                               f"(photo y runs with the rows): the scan is mirrored")
+    return Finding()
+
+
+def rms_rule(image_name: str, camera: Camera, rms_um: float, pix_um: np.ndarray, ids: list[str],
+             layout_um: float) -> Finding:
+    """Residuals above :attr:`Params.max_rms_px` and :attr:`Params.max_rms_um` are not credible
+    (refused); beyond the layout's own standard errors (``layout_um``) by more than
+    :attr:`Params.warn_rms_px`, a doubt."""
+    rms_px = rms_um / float(np.mean(pix_um))
+    if rms_px > PARAMS.max_rms_px and rms_um > PARAMS.max_rms_um:
+        return Finding(refusal=f"{image_name}: interior orientation not credible: RMS residual "
+                               f"{rms_um:.0f} um ({rms_px:.1f} px) on marks {ids} "
+                               f"of camera {camera.name!r} (wrong camera file?)")
+    if math.sqrt(max(rms_um ** 2 - layout_um ** 2, 0.0)) / float(np.mean(pix_um)) > PARAMS.warn_rms_px:
+        return Finding(doubts=(f"RMS residual {rms_um:.1f} um ({rms_px:.2f} px) is large: the certificate's "
+                               "mark positions may be nominal only, or marks are damaged or not marks"
+                               + (f" (the layout's own standard errors account for {layout_um:.1f} um)"
+                                  if layout_um > 0 else ""),))
+    return Finding()
+
+
+def anisotropy_rule(image_name: str, camera: Camera, pix_um: np.ndarray) -> Finding:
+    """Pixel sizes that differ by more than :attr:`Params.max_pixel_anisotropy`: not a scan of
+    this camera (the wrong camera file)."""
+    aniso = pix_um[0] / pix_um[1] - 1.0
+    if abs(aniso) > PARAMS.max_pixel_anisotropy:
+        return Finding(refusal=f"{image_name}: pixel sizes {pix_um[0]:.2f} x {pix_um[1]:.2f} um differ by "
+                               f"{100 * aniso:+.1f} %: not a credible scan of camera {camera.name!r} "
+                               "(wrong camera file?)")
+    return Finding()
