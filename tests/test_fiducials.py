@@ -562,3 +562,24 @@ def test_look_alike_windows_on_a_pyramid_level_stay_centred():
             a = w - w.mean()
             sym.append(float((a * a[::-1, ::-1]).sum() / (a * a).sum()))
         assert sym[0] > 0.99 and sym[1] < sym[0] - 0.02
+
+
+def test_edge_notch_widths_are_the_columns_above_half_the_peak():
+    """notches._bumps (scipy.signal.peak_widths) gives each peak the run of columns above half its
+    height that the old column-by-column walk gave, on random and on quantised (flat-run) profiles."""
+    from pipeline.stages.fiducials.notches import _bumps
+    rng = np.random.default_rng(11)
+    for k in range(200):
+        bump = rng.normal(0, 3, int(rng.integers(5, 400))).cumsum() % 17
+        if k % 2:
+            bump = np.round(bump)          # flat runs and exact ties, as an 8-bit edge gives
+        got = _bumps(bump, 2.0, 15.0, int(rng.integers(1, 6)) * 2 + 1)
+        for t, lo, hi in got:
+            above = bump > 0.5 * bump[t]
+            a, b = t, t
+            while a > 0 and above[a - 1]:
+                a -= 1
+            while b < len(bump) - 1 and above[b + 1]:
+                b += 1
+            assert (lo, hi) == (a, b), (k, t)
+        assert all(2.0 <= bump[t] <= 15.0 for t, _, _ in got)

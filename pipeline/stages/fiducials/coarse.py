@@ -15,7 +15,7 @@ from pipeline.scan import Scan
 from pipeline.stages.marks import highpass, match_template
 
 from .designs import _DIHEDRAL, Design, _coarse_templates, _highpass_px
-from .notches import _edge_notch_candidates
+from .notches import edge_notch_rows, edge_notches
 from .params import PARAMS
 
 
@@ -32,7 +32,6 @@ class CoarseSolution:
     design: Design              # whose candidates they are
     mm_to_overview: np.ndarray
     found: dict
-    n_candidates: int
     orientation: str = "nominal"
     score: float = 0.0          # summed correlation of the identified candidates
     tolerance_mm: float = PARAMS.nominal_tolerance_mm   # of the consensus: certificate vs. scan
@@ -177,7 +176,7 @@ def _coarse(ov: np.ndarray, camera: Camera, design: Design, mark_mm: float, s_lo
         q = q[_first_of_clusters(q, 1.0)]
     pool = []
     if design.candidates == "edge profile":
-        cand = _edge_notch_candidates(ov, mark_mm * s_lo, mark_mm * s_hi)
+        cand = edge_notch_rows(edge_notches(ov, mark_mm * s_lo, mark_mm * s_hi))
         if len(cand) < 2:
             return None, {n: None for n in _DIHEDRAL}
         return _consensus_all(cand, camera, s_lo, s_hi, mark_mm, level, design)
@@ -423,5 +422,5 @@ def _consensus(cand: np.ndarray, camera: Camera, G: np.ndarray, s_lo: float, s_h
     Hmm = H @ T
     found = {fid: (float(dst[n, 0]), float(dst[n, 1])) for n, fid in enumerate(ids)}
     return CoarseSolution(level=level, design=design, mm_to_overview=Hmm, found=found,
-                          n_candidates=len(cand), orientation=name,
+                          orientation=name,
                           score=float(cand[nearest[inl], 2].sum()), tolerance_mm=tol_mm)

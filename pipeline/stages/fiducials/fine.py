@@ -16,7 +16,7 @@ from pipeline.types import FiducialMark
 
 from .coarse import CoarseSolution
 from .designs import _centred, _highpass_px, _outward_px, _render, _template_cover, _template_image, _template_symmetry
-from .notches import _SIDES, _edge_notch_candidates
+from .notches import _SIDES, edge_notches
 from .params import PARAMS
 
 
@@ -120,16 +120,15 @@ def _fine_edge_notch(scan: Scan, fid: str, start: np.ndarray, outward, size_px: 
         col0 = 0 if side == "left" else W - depth_px
         row0 = int(round(start[1])) - reach
         win = scan.read_window(row0, col0, 2 * reach + 1, depth_px)
-    cand = [c for c in _edge_notch_candidates(win, 0.7 * size_px, 1.4 * size_px,
-                                              max_depth=int(depth_px - size_px))
-            if abs(c[4] - math.atan2(*_SIDES[side][::-1])) < 1e-6]
+    cand = [n for n in edge_notches(win, 0.7 * size_px, 1.4 * size_px, max_depth=int(depth_px - size_px))
+            if n.side == side]
     if not cand:
         return _missing(fid, start, f"{how}: no notch in the frame's edge there")
-    c = min(cand, key=lambda c: math.hypot(c[0] + col0 - start[0], c[1] + row0 - start[1]))
-    col, row = c[0] + col0, c[1] + row0
+    c = min(cand, key=lambda n: math.hypot(n.col_px + col0 - start[0], n.row_px + row0 - start[1]))
+    col, row = c.col_px + col0, c.row_px + row0
     if math.hypot(col - start[0], row - start[1]) > search + 2:
         return _missing(fid, start, f"{how}: the nearest notch is {math.hypot(col - start[0], row - start[1]):.0f} px away")
-    return FiducialMark(id=fid, col_px=float(col), row_px=float(row), status="ok", score=float(c[2]),
+    return FiducialMark(id=fid, col_px=float(col), row_px=float(row), status="ok", score=c.score,
                         contrast=float("nan"), sigma_px=0.5)
 
 

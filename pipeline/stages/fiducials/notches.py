@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
+from scipy import ndimage, signal
 
 
-# ------------------------------------------------------------------ notches cut into the frame's edge
 _SIDES = {"top": (0.0, -1.0), "bottom": (0.0, 1.0), "left": (-1.0, 0.0), "right": (1.0, 0.0)}
 
 
@@ -41,16 +41,34 @@ def _edge_depths(img: np.ndarray, max_depth: int) -> tuple[np.ndarray, float]:
     return depth, inside_level - dark_level
 
 
-def _edge_notch_candidates(ov: np.ndarray, size_lo: float, size_hi: float,
-                           max_depth: int | None = None) -> np.ndarray:
+@dataclass(frozen=True)
+class EdgeNotch:
+    """A notch cut into the frame's edge, found in one image (its pixels)."""
+
+    col_px: float
+    row_px: float
+    score: float            # the bump's depth relative to a notch as deep as it is wide (at most 1)
+    side: str               # the image's side it is cut into: top, bottom, left or right
+
+    @property
+    def outward_rad(self) -> float:
+        """The direction it opens in, outwards (the pixel frame: col right, row down)."""
+        o = _SIDES[self.side]
+        return math.atan2(o[1], o[0])
+
+
+def edge_notches(ov: np.ndarray, size_lo: float, size_hi: float, max_depth: int | None = None) -> list[EdgeNotch]:
     """Notches cut into the frame's edge: bumps of the dark outside reaching inwards.
 
-    Rows of (col, row, score, nan, outward angle) at each notch's apex. The
-    score is the bump's depth against the edge's running median, relative to a
-    notch as deep as it is wide (1 at the smallest plausible size).
+    Per side, the depth the dark outside reaches inwards (:func:`_edge_depths`) less its
+    running median is the bump profile. Its peaks (:func:`_bumps`: each the highest within a
+    notch's smallest width) as deep as a notch of ``size_lo..size_hi`` can be are notches
+    where their width at half their depth (:func:`scipy.signal.peak_widths`) is a notch's,
+    not a dark area's. Each is
+    placed at its apex: the middle of its deepest columns.
     """
     out = []
-    for side, o in _SIDES.items():
+    for side in _SIDES:
         img = _to_side(ov, side)
         if max_depth is None:
             reach = int(min(img.shape[0] // 4, 3 * size_hi + 0.05 * img.shape[0])) + 2
@@ -60,22 +78,40 @@ def _edge_notch_candidates(ov: np.ndarray, size_lo: float, size_hi: float,
         if contrast <= 0:
             continue
         win = min(int(6 * size_hi), len(depth)) | 1
-        base = ndimage.median_filter(depth, size=win, mode="nearest")
-        bump = depth - base
-        peak = (bump == ndimage.maximum_filter(bump, size=max(3, int(size_lo)) | 1)) & \
-            (bump >= 0.4 * size_lo) & (bump <= 2.5 * size_hi)
-        for t in np.nonzero(peak)[0]:
-            # The notch's width at half its depth must be that of a notch (not a dark area).
-            half = bump > 0.5 * bump[t]
-            lo, hi = t, t
-            while lo > 0 and half[lo - 1]:
-                lo -= 1
-            while hi < len(half) - 1 and half[hi + 1]:
-                hi += 1
-            width = hi - lo + 1
-            if not (0.2 * size_lo <= width <= 1.5 * size_hi):
+        bump = depth - ndimage.median_filter(depth, size=win, mode="nearest")
+        for t, lo, hi in _bumps(bump, 0.4 * size_lo, 2.5 * size_hi, max(3, int(size_lo)) | 1):
+            if not (0.2 * size_lo <= hi - lo + 1 <= 1.5 * size_hi):
                 continue
             tops = np.nonzero(depth[lo:hi + 1] >= depth[t] - 0.5)[0] + lo
             col, row = _from_side(float(tops.mean()), float(depth[t]) - 0.5, side, ov.shape)
-            out.append((col, row, min(1.0, bump[t] / size_lo), np.nan, math.atan2(o[1], o[0])))
-    return np.array(out, dtype=float).reshape(-1, 5)
+            out.append(EdgeNotch(col, row, float(min(1.0, bump[t] / size_lo)), side))
+    return out
+
+
+def _bumps(bump: np.ndarray, low: float, high: float, width: int) -> list[tuple[int, int, int]]:
+    """``(peak, first, last)`` column of each peak of ``bump`` within ``low..high`` that is the
+    highest within ``width`` columns, and the columns about it above half its height.
+
+    A peak is a column no lower than any within ``width`` (:func:`scipy.ndimage.maximum_filter`):
+    every column of a flat top, and a flat run's shoulder, count. :func:`scipy.signal.find_peaks`
+    would keep one column of a flat top and no shoulder, and on 8-bit scans the edge's depth
+    often repeats exactly from column to column: tried, it dropped notches this rule finds.
+    The half-height crossings are :func:`scipy.signal.peak_widths`' (with the peak's height
+    above zero as its prominence)."""
+    peaks = np.nonzero((bump == ndimage.maximum_filter(bump, size=width)) & (bump >= low) & (bump <= high))[0]
+    if not len(peaks):
+        return []
+    n = len(bump)
+    _, half, left, right = signal.peak_widths(bump, peaks, rel_height=0.5, prominence_data=(
+        bump[peaks].astype(np.float64), np.zeros(len(peaks), np.intp), np.full(len(peaks), n - 1, np.intp)))
+    first = np.floor(left).astype(int)
+    first += bump[first] <= half            # the first column above half the height
+    last = np.ceil(right).astype(int)
+    last -= bump[last] <= half
+    return list(zip(peaks.tolist(), first.tolist(), last.tolist()))
+
+
+def edge_notch_rows(notches: list[EdgeNotch]) -> np.ndarray:
+    """The coarse search's candidate rows ``(col, row, score, nan, outward angle)`` of notches."""
+    return np.array([(n.col_px, n.row_px, n.score, np.nan, n.outward_rad) for n in notches],
+                    dtype=float).reshape(-1, 5)
