@@ -65,13 +65,13 @@ def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.n
     row0, col0 = int(round(start[1])) - r_win, int(round(start[0])) - r_win
     win = scan.read_window(row0, col0, 2 * r_win + 1, 2 * r_win + 1)
     if np.isnan(win).mean() > 0.6:
-        return _missing(fid, start, f"{how}: the mark's window lies outside the scan")
+        return _missing(fid, f"{how}: the mark's window lies outside the scan")
     score_map = match_template(win, tpl, polarity=design.polarity, highpass_px=_highpass_px(size_px, design))
     yy, xx = np.mgrid[0:win.shape[0], 0:win.shape[1]]
     score_map[np.hypot(xx - r_win, yy - r_win) > search] = 0.0
     col, row, score = _peak(score_map)
     if score < (PARAMS.min_fine_score_identified if fid in sol.found else PARAMS.min_fine_score):
-        return _missing(fid, start, f"{how}: no mark there (correlation {score:.2f})")
+        return _missing(fid, f"{how}: no mark there (correlation {score:.2f})")
     try:
         if symmetric:
             radius = 0.5 * size_px * 1.15 + 2.0
@@ -80,7 +80,7 @@ def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.n
             loc = refine_point_symmetry(win, (col, row), radius, support=support, coverage=cover)
             quality = loc.score
             if quality < PARAMS.min_symmetry:
-                return _missing(fid, start, f"{how}: the mark is not symmetric (score {quality:.2f}): damaged?")
+                return _missing(fid, f"{how}: the mark is not symmetric (score {quality:.2f}): damaged?")
         elif design.refine == "notch" and learnt is None:
             # The notch's own edge model, V or U: the V template's best fit on a U is a pixel off.
             loc, notch = refine_notch(win, (col, row), outward, size_px)
@@ -89,14 +89,14 @@ def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.n
         else:
             loc = refine_template(win, tpl, (col, row))
     except MarkFitError as exc:
-        return _missing(fid, start, f"{how}: sub-pixel fit failed ({exc})")
+        return _missing(fid, f"{how}: sub-pixel fit failed ({exc})")
     moved = math.hypot(loc.col_px - col, loc.row_px - row)
     # The notch model searches its axis itself: the template's peak on a notch whose base
     # merges into the frame's edge can lie a third of the notch off.
     notch_fit = loc.method.startswith("notch-") and loc.score >= PARAMS.min_notch_fit
     if moved > max(2.0, 0.25 * size_px) and not notch_fit:
         if symmetric:
-            return _missing(fid, start, f"{how}: sub-pixel fit moved {moved:.1f} px")
+            return _missing(fid, f"{how}: sub-pixel fit moved {moved:.1f} px")
         # The mark is not quite the template's shape: keep the correlation peak.
         col, row, _ = subpixel_peak(score_map)
         loc = dataclasses.replace(loc, col_px=col, row_px=row, sigma_px=0.5, method="correlation-peak")
@@ -123,11 +123,11 @@ def _fine_edge_notch(scan: Scan, fid: str, start: np.ndarray, outward, size_px: 
     cand = [n for n in edge_notches(win, 0.7 * size_px, 1.4 * size_px, max_depth=int(depth_px - size_px))
             if n.side == side]
     if not cand:
-        return _missing(fid, start, f"{how}: no notch in the frame's edge there")
+        return _missing(fid, f"{how}: no notch in the frame's edge there")
     c = min(cand, key=lambda n: math.hypot(n.col_px + col0 - start[0], n.row_px + row0 - start[1]))
     col, row = c.col_px + col0, c.row_px + row0
     if math.hypot(col - start[0], row - start[1]) > search + 2:
-        return _missing(fid, start, f"{how}: the nearest notch is {math.hypot(col - start[0], row - start[1]):.0f} px away")
+        return _missing(fid, f"{how}: the nearest notch is {math.hypot(col - start[0], row - start[1]):.0f} px away")
     return FiducialMark(id=fid, col_px=float(col), row_px=float(row), status="ok", score=c.score,
                         contrast=float("nan"), sigma_px=0.5)
 
@@ -137,6 +137,6 @@ def _peak(score: np.ndarray) -> tuple[float, float, float]:
     return float(c), float(r), float(score[r, c])
 
 
-def _missing(fid: str, at_px: np.ndarray, reason: str) -> FiducialMark:
-    del at_px  # the prediction is kept in the detection context for the debug image
+def _missing(fid: str, reason: str) -> FiducialMark:
+    """A mark not found, with the reason (its prediction is in the search's ``predicted``)."""
     return FiducialMark(id=fid, col_px=float("nan"), row_px=float("nan"), status="missing", reason=reason)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -18,6 +20,29 @@ from .fine import _fine, _missing
 from .lookalike import _look_alike, _mark_windows
 from .verdict import Refusal, _distinct, notch_consensus_rule, orientation_rule
 from .params import PARAMS
+
+
+class Quality(NamedTuple):
+    """How good a set of marks found at full resolution is (compared in this order)."""
+
+    distinct: int          # marks found that have a look-alike
+    found: int             # marks found
+    margin: float          # their mean look-alike margin over the scene
+
+
+@dataclass(frozen=True, eq=False)
+class DesignResult:
+    """One design's marks, measured at full resolution (:func:`_best_design`)."""
+
+    quality: Quality               # higher wins
+    solution: CoarseSolution       # the coarse consensus (its design, scale, orientation)
+    marks: list                    # FiducialMark per certificate mark
+    look_alike: dict               # mark id -> (best correlation with another mark, with the scene)
+    predicted: dict                # mark id -> where the consensus put it (full-resolution px)
+    warnings: list
+    mark_mm: float                 # the mark size searched ...
+    level: int                     # ... on the overview of this level
+    overview: np.ndarray
 
 
 # ------------------------------------------------------------------ detection
@@ -49,7 +74,6 @@ def _detect(scan: Scan, camera: Camera, area: frame.PictureArea | None = None, c
         designs = [DESIGN["template"]] if camera.mark_template else list(no_hint_designs("first"))
     best, first_error, evaluated = _best_design(scan, camera, ov, designs, mark_mm, s_lo / k, s_hi / k, level,
                                                 cache, at_ov)
-    size_of = {id(c): (mark_mm, level, ov) for c in evaluated}   # the mark size and overview of each
     # Not every mark found and distinct: a hint narrows the search, it is not a condition (a
     # "cross" may be an X); the other designs are tried too, the costly ones last.
     n_enough = max(2, math.ceil(PARAMS.enough_distinct * len(camera.fiducial_ids)))
@@ -57,20 +81,19 @@ def _detect(scan: Scan, camera: Camera, area: frame.PictureArea | None = None, c
     for when in ("first", "fallback"):
         extra = no_hint_designs(when)
         more_designs = [sh for sh in extra if sh not in designs]
-        enough = best is not None and best[0][0] >= n_enough
+        enough = best is not None and best.quality.distinct >= n_enough
         # With no hint, marks taken for dots are tried as notches too: a dot fits any compact
         # blob, a U notch's body among them, and centres it on its middle, millimetres off the
         # apex and by the same amount at every mark, which the fit takes for scale (no residual
         # shows it). Only a second design that fits the marks too can tell (_design_doubts).
         # (Not for the other designs: a dark frame corner fits a notch too, next to the mark.)
-        cross_check = enough and not hinted and when == "fallback" and best[1].design.blob
+        cross_check = enough and not hinted and when == "fallback" and best.solution.design.blob
         if not more_designs or (enough and not cross_check) or (best is None and first_error is not None):
             continue
         more, more_error, more_evaluated = _best_design(scan, camera, ov, more_designs, mark_mm,
                                                         s_lo / k, s_hi / k, level, cache, at_ov)
         evaluated += more_evaluated
-        size_of.update({id(c): (mark_mm, level, ov) for c in more_evaluated})
-        if more is not None and (best is None or more[0] > best[0]):
+        if more is not None and (best is None or more.quality > best.quality):
             best = more
         if not cross_check:   # a cross-check only doubts the marks found, it does not refuse the scan
             first_error = first_error or more_error
@@ -87,27 +110,26 @@ def _detect(scan: Scan, camera: Camera, area: frame.PictureArea | None = None, c
             more, more_error, more_evaluated = _best_design(scan, camera, ov_small, symmetric_no_hint(), small_mm,
                                                             s_lo / 2 ** lvl, s_hi / 2 ** lvl, lvl, cache, at_small)
             evaluated += more_evaluated
-            size_of.update({id(c): (small_mm, lvl, ov_small) for c in more_evaluated})
             # A second chance, so only a whole answer replaces the first: every mark distinct,
             # at a scale that fits a whole frame (small craters lit by one sun look alike too).
-            if more is not None and more[0][0] == len(camera.fiducial_ids) and _whole_frame(scan, camera, more[1]) \
-                    and _affine_rms_mm(more[2], camera) <= PARAMS.second_chance_max_rms_mm \
-                    and (best is None or more[0][:2] > best[0][:2]):
+            if more is not None and more.quality.distinct == len(camera.fiducial_ids) and _whole_frame(scan, camera, more.solution) \
+                    and _affine_rms_mm(more.marks, camera) <= PARAMS.second_chance_max_rms_mm \
+                    and (best is None or more.quality[:2] > best.quality[:2]):
                 best = more
             if best is None:
                 first_error = first_error or more_error
     if best is not None:
-        best = _resolve_designs(best, evaluated, size_of[id(best)][0] * best[1].px_per_mm)
-        mark_mm, level, ov = size_of[id(best)]
+        best = _resolve_designs(best, evaluated, best.mark_mm * best.solution.px_per_mm)
+        mark_mm, level, ov = best.mark_mm, best.level, best.overview
         ctx.update(level=level, overview=ov)
     if best is None and first_error is None:
         return Refusal(f"{scan.name}: no fiducial marks of camera {camera.name!r} found "
                             f"(no {len(camera.fiducial_ids)}-mark pattern of {'/'.join(d.name for d in designs)} "
                             "marks at any plausible scale): no marks in this scan, or the wrong camera file")
     # A design whose marks tell that the scan is turned or mirrored outweighs one that sees fewer.
-    if first_error is not None and (best is None or first_error.n_marks >= len(best[1].found)):
+    if first_error is not None and (best is None or first_error.n_marks >= len(best.solution.found)):
         return first_error
-    _, sol, marks, look, predicted, warnings = best
+    sol, marks, look, predicted, warnings = best.solution, best.marks, best.look_alike, best.predicted, best.warnings
     ctx["warnings"] += warnings
     ctx["doubts"] = _design_doubts(marks, sol.design, evaluated, n_enough, mark_mm * sol.px_per_mm)
     ctx.update(coarse=sol, mark_px=mark_mm * sol.px_per_mm, predicted_px=predicted, look_alike=look)
@@ -118,12 +140,12 @@ def _smaller_marks_needed(scan: Scan, best, camera: Camera, mark_mm: float) -> b
     """No design at the default size found every mark distinct; or the one that did is not
     point-symmetric (not the hint's either) and a smaller point-symmetric mark lies beside
     the marks it found (its centre then rests on the design being the marks')."""
-    if best is None or best[0][0] < len(camera.fiducial_ids):
+    if best is None or best.quality.distinct < len(camera.fiducial_ids):
         return True
-    design = best[1].design
+    design = best.solution.design
     if design.symmetric or (camera.mark_shape and design.hint == camera.mark_shape):
         return False
-    return _small_marks_beside(scan, best[2], mark_mm * best[1].px_per_mm, _median_score(best[2]))
+    return _small_marks_beside(scan, best.marks, mark_mm * best.solution.px_per_mm, _median_score(best.marks))
 
 
 def _small_marks_beside(scan: Scan, marks: list[FiducialMark], size_px: float, score: float) -> bool:
@@ -189,14 +211,14 @@ def _resolve_designs(best, evaluated, mark_px: float):
     """Between designs that find as many marks but centre them apart, the one whose template
     fits the marks clearly better (PARAMS.design_score_margin): a 3 mm notch beside a 1.5 mm ring
     fits it worse than a 1.5 mm ring does, a dot on a U notch worse than a notch."""
-    if not best[1].design.template_scored:
+    if not best.solution.design.template_scored:
         return best
-    rivals = [c for c in evaluated if c is not best and c[0][:2] == best[0][:2] and c[1].design.template_scored
-              and _rival(best[2], c[2], mark_px) is not None]
+    rivals = [c for c in evaluated if c is not best and c.quality[:2] == best.quality[:2] and c.solution.design.template_scored
+              and _rival(best.marks, c.marks, mark_px) is not None]
     if not rivals:
         return best
-    top = max(rivals, key=lambda c: _median_score(c[2]))
-    return top if _median_score(top[2]) >= _median_score(best[2]) + PARAMS.design_score_margin else best
+    top = max(rivals, key=lambda c: _median_score(c.marks))
+    return top if _median_score(top.marks) >= _median_score(best.marks) + PARAMS.design_score_margin else best
 
 
 def _design_doubts(marks: list[FiducialMark], design: Design, evaluated: list, n_enough: int,
@@ -209,8 +231,8 @@ def _design_doubts(marks: list[FiducialMark], design: Design, evaluated: list, n
     on its apex by the notch design): an offset common to every mark shows in no residual.
     """
     for cand in evaluated:
-        key, other_design, other = cand[0], cand[1].design, cand[2]
-        if other is marks or key[0] < n_enough:
+        key, other_design, other = cand.quality, cand.solution.design, cand.marks
+        if other is marks or key.distinct < n_enough:
             continue
         if design.template_scored and other_design.template_scored and \
                 _median_score(other) <= _median_score(marks) - PARAMS.design_score_margin:
@@ -269,10 +291,10 @@ def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, designs, mark_mm: f
                  s_hi: float, level: int, cache: dict | None = None, at_ov: tuple | None = None):
     """The coarse consensus of each design, measured at full resolution; the best one.
 
-    Returns ``(best, first_error, evaluated)``: ``best`` is ``(quality, solution, marks,
-    look_alike, predicted, warnings)`` or None; ``first_error`` is the :class:`.verdict.Refusal`
+    Returns ``(best, first_error, evaluated)``: ``best`` is the best :class:`DesignResult`
+    or None; ``first_error`` is the :class:`.verdict.Refusal`
     of the first design whose marks say the scan is turned or mirrored, or None;
-    ``evaluated`` lists every design measured at full resolution, in the form of ``best``.
+    ``evaluated`` lists every design measured at full resolution (a DesignResult each).
     ``cache``: the scan's look-alike windows (:func:`_look_alike`); ``at_ov``: ``(the pattern's
     centre on the overview, window half size in mm)``, where the candidates are searched
     (:func:`_coarse`).
@@ -302,28 +324,22 @@ def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, designs, mark_mm: f
         marks = [_fine(scan, camera, sol, fid, mm_xy, mark_mm, predicted, notch_shapes=notch_shapes)
                  for fid, mm_xy in zip(camera.fiducial_ids, camera.fiducials_mm)]
         unlike = notch_consensus_rule(marks, notch_shapes, mark_mm * sol.px_per_mm)
-        marks = [_missing(m.id, np.array([m.col_px, m.row_px]), unlike[m.id]) if m.id in unlike else m
+        marks = [_missing(m.id, unlike[m.id]) if m.id in unlike else m
                  for m in marks]
         look = _look_alike(scan, marks, mark_mm * sol.px_per_mm, cache)
         marks = _relearn_missing(scan, camera, sol, marks, look, mark_mm, predicted)
         look = _look_alike(scan, marks, mark_mm * sol.px_per_mm, cache)
         key = _fine_quality(marks, look)
-        evaluated.append((key, sol, marks, look, predicted, warnings))
-        if best is None or key > best[0]:
+        evaluated.append(DesignResult(key, sol, marks, look, predicted, warnings, mark_mm, level, ov))
+        if best is None or key > best.quality:
             best = evaluated[-1]
     return best, first_error, evaluated
 
 
-def _fine_quality(marks: list[FiducialMark], look: dict) -> tuple:
+def _fine_quality(marks: list[FiducialMark], look: dict) -> Quality:
     """How good a set of marks found at full resolution is: marks found that have a
     look-alike, then marks found, then their mean look-alike correlation."""
     ok = [m.id for m in marks if m.status == "ok"]
     alike = [look.get(k, (0.0, 1.0)) for k in ok]
     margin = [a[0] - a[1] for a in alike]
-    return (sum(_distinct(a) for a in alike), len(ok), float(np.mean(margin)) if margin else 0.0)
-
-
-def _better(a: CoarseSolution, b: CoarseSolution) -> bool:
-    """More marks identified wins; on a tie the higher summed score (correlation, or an
-    edge notch's relative depth)."""
-    return (len(a.found), a.score) > (len(b.found), b.score)
+    return Quality(sum(_distinct(a) for a in alike), len(ok), float(np.mean(margin)) if margin else 0.0)
