@@ -511,8 +511,9 @@ def test_nms_keeps_the_best_within_the_radius():
                     math.hypot(ref[k, 0] - ref[i, 0], ref[k, 1] - ref[i, 1]) <= radius]
             if not near:
                 kept.append(i)
-        got = fid._nms(c, radius)
-        assert np.array_equal(np.nan_to_num(got, nan=-1), np.nan_to_num(ref[kept], nan=-1))
+        got = fid._nms(fid.Candidates.of(*c[:, :5].T), radius)
+        got = np.column_stack([got.col, got.row, got.score, got.scale, got.angle])
+        assert np.array_equal(np.nan_to_num(got, nan=-1), np.nan_to_num(ref[kept][:, :5], nan=-1))
 
 
 def test_symmetry_maps_of_several_radii_are_each_disc_s_point_symmetry():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -15,8 +16,48 @@ from pipeline.scan import Scan
 from pipeline.stages.marks import highpass, match_template
 
 from .designs import _DIHEDRAL, Design, _coarse_templates, _highpass_px
-from .notches import edge_notch_rows, edge_notches
+from .notches import edge_notches
 from .params import PARAMS
+
+
+@dataclass(frozen=True)
+class Candidates:
+    """Coarse candidates: overview positions, scores (a correlation, or an edge notch's relative
+    depth), the scale (overview px per mm) of the template that found each (NaN: no template),
+    and the direction an oriented one opens in, outwards (NaN: unoriented)."""
+
+    col: np.ndarray
+    row: np.ndarray
+    score: np.ndarray
+    scale: np.ndarray
+    angle: np.ndarray
+
+    @classmethod
+    def of(cls, col, row, score, scale=np.nan, angle=np.nan) -> "Candidates":
+        col, row, score = (np.asarray(v, float).reshape(-1) for v in (col, row, score))
+        return cls(col, row, score, np.broadcast_to(np.asarray(scale, float), col.shape).copy(),
+                   np.broadcast_to(np.asarray(angle, float), col.shape).copy())
+
+    @classmethod
+    def concat(cls, parts) -> "Candidates":
+        parts = list(parts)
+        if not parts:
+            return cls.of([], [], [])
+        return cls(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(cls)))
+
+    def take(self, idx) -> "Candidates":
+        """The candidates at ``idx`` (indices or a mask), in that order."""
+        return Candidates(*(getattr(self, f.name)[idx] for f in dataclasses.fields(self)))
+
+    def best_first(self) -> "Candidates":
+        return self.take(np.argsort(-self.score, kind="stable"))
+
+    @property
+    def xy(self) -> np.ndarray:
+        return np.column_stack([self.col, self.row])
+
+    def __len__(self) -> int:
+        return len(self.col)
 
 
 @dataclass(frozen=True)
@@ -91,18 +132,18 @@ def _overview_level(scan: Scan, mark_px_min: float) -> int:
     return level
 
 
-def _candidates(ov_hp: np.ndarray, tpl: np.ndarray, hp_px: float) -> np.ndarray:
-    """Local maxima of the correlation: rows of (col, row, score), best first."""
+def _candidates(ov_hp: np.ndarray, tpl: np.ndarray, hp_px: float) -> Candidates:
+    """Local maxima of the correlation, best first."""
     score = match_template(ov_hp, highpass(tpl, hp_px))
     size = max(3, tpl.shape[0] // 2) | 1
     peak = (score >= cv2.dilate(score, np.ones((size, size), np.uint8))) & (score >= PARAMS.min_coarse_score)
     r, c = np.nonzero(peak)
     s = score[r, c]
     order = np.argsort(-s)[:4 * PARAMS.max_candidates]   # scene detail can outscore a faint mark
-    return np.column_stack([c[order], r[order], s[order]]).astype(float)
+    return Candidates.of(c[order], r[order], s[order])
 
 
-def _window_candidates(windows, tpl: np.ndarray, hp_px: float) -> np.ndarray:
+def _window_candidates(windows, tpl: np.ndarray, hp_px: float) -> Candidates:
     """:func:`_candidates` in each window ``((col0, row0), high-passed image, region)``, in
     overview pixels; a window's candidates only inside its region (its margin holds the
     filters' reach, where a window's border would make peaks of its own)."""
@@ -111,14 +152,12 @@ def _window_candidates(windows, tpl: np.ndarray, hp_px: float) -> np.ndarray:
         if img.shape[0] < tpl.shape[0] or img.shape[1] < tpl.shape[1]:
             continue
         c = _candidates(img, tpl, hp_px)
-        c[:, 0] += c0
-        c[:, 1] += r0
+        c = dataclasses.replace(c, col=c.col + c0, row=c.row + r0)
         if region is not None:
             (a0, a1), (b0, b1) = region
-            c = c[(c[:, 0] >= a0) & (c[:, 0] <= a1) & (c[:, 1] >= b0) & (c[:, 1] <= b1)]
+            c = c.take((c.col >= a0) & (c.col <= a1) & (c.row >= b0) & (c.row <= b1))
         out.append(c)
-    c = np.vstack(out) if out else np.zeros((0, 3))
-    return c[np.argsort(-c[:, 2], kind="stable")]
+    return Candidates.concat(out).best_first()
 
 
 def _first_of_clusters(points: np.ndarray, reach: float) -> np.ndarray:
@@ -176,7 +215,9 @@ def _coarse(ov: np.ndarray, camera: Camera, design: Design, mark_mm: float, s_lo
         q = q[_first_of_clusters(q, 1.0)]
     pool = []
     if design.candidates == "edge profile":
-        cand = edge_notch_rows(edge_notches(ov, mark_mm * s_lo, mark_mm * s_hi))
+        notches = edge_notches(ov, mark_mm * s_lo, mark_mm * s_hi)
+        cand = Candidates.of([n.col_px for n in notches], [n.row_px for n in notches], [n.score for n in notches],
+                             angle=[n.outward_rad for n in notches])
         if len(cand) < 2:
             return None, {n: None for n in _DIHEDRAL}
         return _consensus_all(cand, camera, s_lo, s_hi, mark_mm, level, design)
@@ -191,11 +232,11 @@ def _coarse(ov: np.ndarray, camera: Camera, design: Design, mark_mm: float, s_lo
         for tpl, outward in _coarse_templates(design, camera, size_px):
             c = _window_candidates(windows, tpl, hp_px)
             angle = math.atan2(outward[1], outward[0]) if outward is not None else np.nan
-            found.append(np.column_stack([c, np.full(len(c), s), np.full(len(c), angle)]))
-        c = _nms(np.vstack(found), radius=0.4 * size_px)   # per orientation
+            found.append(Candidates.of(c.col, c.row, c.score, s, angle))
+        c = _nms(Candidates.concat(found), radius=0.4 * size_px)   # per orientation
         if design.symmetric:
-            sym = _patch_symmetries(ov, c[:, 0], c[:, 1], 0.55 * size_px)
-            c = c[sym >= PARAMS.min_candidate_symmetry] if len(c) else c
+            sym = _patch_symmetries(ov, c.col, c.row, 0.55 * size_px)
+            c = c.take(sym >= PARAMS.min_candidate_symmetry) if len(c) else c
         # The best few where each mark can lie at this scale (the whole pattern inside the scan).
         regions = _mark_regions(q, s, ov.shape, size_px, PARAMS.nominal_tolerance_mm * s + 3) if at_ov is None else \
             [w[2] for w in windows]
@@ -203,15 +244,16 @@ def _coarse(ov: np.ndarray, camera: Camera, design: Design, mark_mm: float, s_lo
             if region is None:
                 continue
             (c0, c1), (r0, r1) = region
-            sel = (c[:, 0] >= c0) & (c[:, 0] <= c1) & (c[:, 1] >= r0) & (c[:, 1] <= r1)
+            sel = (c.col >= c0) & (c.col <= c1) & (c.row >= r0) & (c.row <= r1)
             if design.oriented:
                 mark_angle = math.atan2(q[k, 1], q[k, 0])
-                sel &= np.abs(np.angle(np.exp(1j * (c[:, 4] - mark_angle)))) <= math.radians(30.0)
-            pool.append(c[sel][:PARAMS.per_mark_candidates])
+                sel &= np.abs(np.angle(np.exp(1j * (c.angle - mark_angle)))) <= math.radians(30.0)
+            pool.append(c.take(np.nonzero(sel)[0][:PARAMS.per_mark_candidates]))
     pool = [p for p in pool if len(p)]
     if not pool:
         return None, {name: None for name in _DIHEDRAL}
-    cand = _nms(np.vstack(pool), radius=0.3 * mark_mm * s_lo)[:PARAMS.max_candidates]
+    cand = _nms(Candidates.concat(pool), radius=0.3 * mark_mm * s_lo)
+    cand = cand.take(np.arange(min(len(cand), PARAMS.max_candidates)))
     return _consensus_all(cand, camera, s_lo, s_hi, mark_mm, level, design)
 
 
@@ -308,21 +350,21 @@ def _symmetry_block(ov, r, c, off, h) -> np.ndarray:
     return np.where(finite & (best > -1.0), best, 0.0)
 
 
-def _nms(c: np.ndarray, radius: float) -> np.ndarray:
-    """Keep the best candidate within ``radius`` of each other (rows sorted by score).
+def _nms(c: Candidates, radius: float) -> Candidates:
+    """Keep the best candidate within ``radius`` of each other (sorted by score, best first).
 
-    Oriented candidates (column 4, notches) only suppress others of their orientation.
+    Oriented candidates (notches) only suppress others of their orientation.
     Greedy in the order of the scores, the neighbours from a k-d tree: a candidate is
     dropped when a better one that was kept lies within ``radius``.
     """
     if len(c) == 0:
         return c
-    c = c[np.argsort(-c[:, 2], kind="stable")]
-    angle = np.nan_to_num(c[:, 4], nan=99.0) if c.shape[1] > 4 else np.zeros(len(c))
+    c = c.best_first()
+    angle = np.nan_to_num(c.angle, nan=99.0)
     keep = np.zeros(len(c), bool)
     for a in np.unique(angle):
         idx = np.nonzero(angle == a)[0]          # ascending: best first
-        pairs = cKDTree(c[idx, :2]).query_pairs(radius, output_type="ndarray")
+        pairs = cKDTree(c.xy[idx]).query_pairs(radius, output_type="ndarray")
         gone = np.zeros(len(idx), bool)
         if len(pairs):
             pairs = np.sort(pairs, axis=1)
@@ -332,10 +374,10 @@ def _nms(c: np.ndarray, radius: float) -> np.ndarray:
                 if not gone[i]:
                     gone[pairs[starts[i]:starts[i + 1], 1]] = True
         keep[idx[~gone]] = True
-    return c[keep]
+    return c.take(keep)
 
 
-def _consensus(cand: np.ndarray, camera: Camera, G: np.ndarray, s_lo: float, s_hi: float,
+def _consensus(cand: Candidates, camera: Camera, G: np.ndarray, s_lo: float, s_hi: float,
                mark_mm: float, level: int, design: Design, name: str,
                tol_mm: float = PARAMS.nominal_tolerance_mm) -> CoarseSolution | None:
     """Similarity hypotheses from pairs of candidates and pairs of marks; the best-supported wins.
@@ -348,7 +390,7 @@ def _consensus(cand: np.ndarray, camera: Camera, G: np.ndarray, s_lo: float, s_h
     xy = camera.fiducials_mm
     qv = np.column_stack([xy[:, 0], -xy[:, 1]]) @ G.T
     q = qv[:, 0] + 1j * qv[:, 1]
-    z = cand[:, 0] + 1j * cand[:, 1]
+    z = cand.col + 1j * cand.row
     M, K = len(q), len(z)
     a, b = np.nonzero(~np.eye(M, dtype=bool))
     i, j = np.nonzero(~np.eye(K, dtype=bool))
@@ -358,11 +400,12 @@ def _consensus(cand: np.ndarray, camera: Camera, G: np.ndarray, s_lo: float, s_h
     mag = np.abs(m)
     ang = np.degrees(np.abs(np.angle(m)))
     # Candidates found with a template much smaller or larger than the hypothesis' scale are unlikely.
-    ratio = np.nan_to_num(np.maximum(cand[i, 3], cand[j, 3]) / np.minimum(cand[i, 3], cand[j, 3]), nan=1.0)[None, :]
+    scale = cand.scale
+    ratio = np.nan_to_num(np.maximum(scale[i], scale[j]) / np.minimum(scale[i], scale[j]), nan=1.0)[None, :]
     # ... and so is a candidate found at a scale far from the hypothesis' own.
     with np.errstate(invalid="ignore"):
-        near = ((np.abs(np.log(mag / cand[i, 3][None, :])) <= math.log(1.45)) | np.isnan(cand[i, 3])[None, :]) & \
-            ((np.abs(np.log(mag / cand[j, 3][None, :])) <= math.log(1.45)) | np.isnan(cand[j, 3])[None, :])
+        near = ((np.abs(np.log(mag / scale[i][None, :])) <= math.log(1.45)) | np.isnan(scale[i])[None, :]) & \
+            ((np.abs(np.log(mag / scale[j][None, :])) <= math.log(1.45)) | np.isnan(scale[j])[None, :])
     ok = (mag >= s_lo / 1.1) & (mag <= s_hi * 1.1) & (ang <= PARAMS.max_rotation_deg) & (ratio <= 1.6) & near
     ha, hc = np.nonzero(ok)
     if len(ha) == 0:
@@ -373,12 +416,12 @@ def _consensus(cand: np.ndarray, camera: Camera, G: np.ndarray, s_lo: float, s_h
     tol = np.maximum(3.0, np.abs(mm_) * (tol_mm + 0.004 * np.abs(q).max()))
     # Oriented marks (notches): a candidate found pointing one way cannot be a mark pointing another.
     mark_angle = np.angle(q)
-    diff = np.abs(np.angle(np.exp(1j * (mark_angle[:, None] - cand[None, :, 4]))))
-    incompatible = np.where(np.isnan(cand[None, :, 4]), False, diff > math.radians(30.0))
+    diff = np.abs(np.angle(np.exp(1j * (mark_angle[:, None] - cand.angle[None, :]))))
+    incompatible = np.where(np.isnan(cand.angle[None, :]), False, diff > math.radians(30.0))
     best = None
     # Unoriented candidates: the nearest one to each predicted mark from a k-d tree; oriented
     # ones (notches) through the whole (H, M, K) distance array, masked by orientation.
-    tree = cKDTree(cand[:, :2]) if not incompatible.any() else None
+    tree = cKDTree(cand.xy) if not incompatible.any() else None
     chunk = 1024 if tree is None else 16384   # hypotheses at a time: bounds the arrays
     for s0 in range(0, len(mm_), chunk):
         sl = slice(s0, s0 + chunk)
@@ -396,7 +439,7 @@ def _consensus(cand: np.ndarray, camera: Camera, G: np.ndarray, s_lo: float, s_h
         # Rank: most marks found, then closest fit (relative to the tolerance), then scores.
         n_safe = np.maximum(n_in, 1)
         quality = n_in - 0.5 * np.where(inl, dmin / tol[sl, None], 0).sum(axis=1) / n_safe \
-            + np.where(inl, cand[nearest, 2], 0).sum(axis=1) / n_safe
+            + np.where(inl, cand.score[nearest], 0).sum(axis=1) / n_safe
         h = int(np.argmax(quality))
         if best is None or quality[h] > best[0]:
             best = (float(quality[h]), s0 + h, nearest[h], inl[h])
@@ -414,7 +457,7 @@ def _consensus(cand: np.ndarray, camera: Camera, G: np.ndarray, s_lo: float, s_h
             seen.add(nearest[k])
     ids = [camera.fiducial_ids[k] for k in np.nonzero(inl)[0]]
     src = qv[inl]
-    dst = cand[nearest[inl], :2]
+    dst = cand.xy[nearest[inl]]
     H = fit_transform(src, dst, "similarity").matrix if len(ids) >= 2 else None
     # Express as mm -> overview px (undo the pixel-frame flip and G).
     T = np.eye(3)
@@ -423,4 +466,4 @@ def _consensus(cand: np.ndarray, camera: Camera, G: np.ndarray, s_lo: float, s_h
     found = {fid: (float(dst[n, 0]), float(dst[n, 1])) for n, fid in enumerate(ids)}
     return CoarseSolution(level=level, design=design, mm_to_overview=Hmm, found=found,
                           orientation=name,
-                          score=float(cand[nearest[inl], 2].sum()), tolerance_mm=tol_mm)
+                          score=float(cand.score[nearest[inl]].sum()), tolerance_mm=tol_mm)

@@ -110,8 +110,3 @@ def _bumps(bump: np.ndarray, low: float, high: float, width: int) -> list[tuple[
     last -= bump[last] <= half
     return list(zip(peaks.tolist(), first.tolist(), last.tolist()))
 
-
-def edge_notch_rows(notches: list[EdgeNotch]) -> np.ndarray:
-    """The coarse search's candidate rows ``(col, row, score, nan, outward angle)`` of notches."""
-    return np.array([(n.col_px, n.row_px, n.score, np.nan, n.outward_rad) for n in notches],
-                    dtype=float).reshape(-1, 5)
