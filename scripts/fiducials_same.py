@@ -85,7 +85,7 @@ def record(out: Path) -> None:
     from pipeline.stages.fiducials import detect_fiducials, interior_orientation
     res = {}
     for key, path, camera in _scans():
-        if ARGS.only and not any(s in key for s in ARGS.only):
+        if ARGS.only and not any(key.startswith(s) for s in ARGS.only):
             continue
         res[key] = {"io": _answer(lambda: interior_orientation(open_scan(path), camera)),
                     "detect": _answer(lambda: detect_fiducials(open_scan(path), camera))}
@@ -118,7 +118,7 @@ def _diff(a, b, tol: float, where: str, out: list) -> None:
 def compare(before: Path, after: Path, tol: float) -> int:
     a, b = json.loads(before.read_text()), json.loads(after.read_text())
     if ARGS.only:   # the scans of both files that --only names
-        a, b = ({k: v for k, v in d.items() if k in a and k in b and any(s in k for s in ARGS.only)}
+        a, b = ({k: v for k, v in d.items() if k in a and k in b and any(k.startswith(s) for s in ARGS.only)}
                 for d in (a, b))
     out: list[str] = []
     _diff(a, b, tol, "", out)
@@ -137,7 +137,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, help="record the answers of the pipeline on sys.path here")
     ap.add_argument("--seeds", type=int, default=3, help="seeds per look (the tests use 3)")
     ap.add_argument("--compare", type=Path, nargs=2, metavar=("BEFORE", "AFTER"))
-    ap.add_argument("--only", nargs="*", default=[], help="only the scans whose key holds one of these")
+    ap.add_argument("--only", nargs="*", default=[], help="only the scans whose key starts with one of these")
     ap.add_argument("--tol", type=float, default=1e-6, help="px (and um) two answers may differ by")
     ARGS = ap.parse_args(argv)
     if ARGS.compare:
