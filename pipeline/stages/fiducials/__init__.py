@@ -16,7 +16,7 @@ Three steps, each a function:
    integer position by correlation, then the sub-pixel centre by point symmetry
    (cross, dot, ring, circle with cross) or a least-squares template fit (notch,
    template image), see :mod:`pipeline.stages.marks`.
-   Both run in a search plan (:data:`PLAN`, :data:`PLAN_HINTED`, :class:`SearchStep`):
+   Both run in a search plan (:mod:`.plan`: ``PLAN``, ``PLAN_HINTED``, ``SearchStep``):
    without a hint the frame search (:mod:`.frame`) first, then the global search at the
    scale and places of its marks (it identifies their design), then the global search
    above everywhere; the plan stops at the first search the verdict accepts.
@@ -24,6 +24,14 @@ Three steps, each a function:
    (similarity, affine or projective), excludes a mark that disagrees with the
    others, and refuses a fit that is not credible.
 3. :func:`interior_orientation` does both for the batch and draws the debug image.
+
+The modules: :mod:`.plan` (the search plan and the verdict step), :mod:`.search` (the
+global search), :mod:`.coarse` (candidates and consensus on an overview), :mod:`.fine`
+(full-resolution centres), :mod:`.notches` (notches in the frame's edge), :mod:`.designs`
+(the mark designs as a table), :mod:`.params` (the settings), :mod:`.verdict` (the
+verdict's rules; nothing raises while the marks are searched, the entry points raise the
+refusal once), :mod:`.fit`, :mod:`.lookalike`, :mod:`.tags`, :mod:`.debug`, and the frame
+search's :mod:`.frame`, :mod:`.faint`, :mod:`.pinhole`.
 
 Conventions: pixels ``(col, row)`` with the top-left pixel centre at ``(0, 0)``;
 photo mm ``x`` right, ``y`` up (so ``y`` runs against ``row``). Residuals are
