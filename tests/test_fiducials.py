@@ -584,3 +584,23 @@ def test_edge_notch_widths_are_the_columns_above_half_the_peak():
                 b += 1
             assert (lo, hi) == (a, b), (k, t)
         assert all(2.0 <= bump[t] <= 15.0 for t, _, _ in got)
+
+
+def test_the_designs_table_agrees_with_the_mark_shapes():
+    """Each row of designs.DESIGNS: a point-symmetric row renders a point-symmetric mark (its
+    centre is then found by symmetry), an oriented one does not; every camera-file hint names a
+    row, and a no-hint search has every hint's design."""
+    from pipeline.camera import MARK_SHAPES
+    from pipeline.stages.fiducials.designs import DESIGN, DESIGNS, hinted_designs, no_hint_designs
+    from pipeline.stages.marks import render_mark
+    for d in DESIGNS:
+        if d.mark == "template":
+            continue
+        tpl = render_mark(d.mark, 23.0, angle_deg=d.arms_deg)
+        a = tpl - tpl.mean()
+        half_turn = float((a * a[::-1, ::-1]).sum() / (a * a).sum())
+        assert (half_turn > 0.99) == d.symmetric, (d.name, half_turn)
+        assert d.oriented == (not d.symmetric), d.name
+    for shape in MARK_SHAPES:
+        assert hinted_designs(shape)[0] is DESIGN[shape]
+        assert any(x.hint == shape for x in no_hint_designs("first") + no_hint_designs("fallback"))
