@@ -78,6 +78,40 @@ def _scans():
         path = FRAMES / d["frame"]
         if path.is_file():
             yield f"canberra {lab.stem}", path, camera_from_dict(d["camera"])
+    yield from _refusals()
+
+
+def _refusals():
+    """Scans the stage must refuse, as the tests build them (tests/test_fiducials*.py): crops,
+    a blank page, grain, marks painted out, camera files of another pattern."""
+    import tempfile
+
+    import numpy as np
+    import tifffile
+    from conftest import render_cached
+    from test_fiducials import CAM, CASE_A, _paint_out_marks
+
+    from pipeline.camera import camera_from_dict, load_camera
+    from pipeline.synth import load_truth
+    from pipeline.synth.looks import no_hint
+    case = render_cached("nominal", **CASE_A)
+    truth = load_truth(case)
+    camera = load_camera(case / "scans" / "camera.json")
+    name = truth.images[0]
+    img = tifffile.imread(case / "scans" / name)
+    out = Path(tempfile.mkdtemp(prefix="fiducials_same_"))
+    scans = {"crop": (img[250:1750, 250:1750], camera), "crop off centre": (img[400:1400, 300:1500], no_hint(camera)),
+             "blank": (np.full((1200, 1200), 230, np.uint8), no_hint(camera)),
+             "grain": (np.random.default_rng(1).normal(200, 20, (1000, 1000)).clip(0, 255).astype(np.uint8), camera)}
+    for key, (pixels, cam) in scans.items():
+        tifffile.imwrite(out / f"{key.replace(' ', '_')}.tif", pixels)
+        yield f"refusal {key}", out / f"{key.replace(' ', '_')}.tif", cam
+    _paint_out_marks(case / "scans" / name, out / name, truth.fiducials_px[0], radius_px=20)
+    yield "refusal marks painted out", out / name, camera
+    yield "refusal eight-mark camera", case / "scans" / name, camera_from_dict(
+        {**CAM, "fiducial_mark": {"shape": "cross", "size_mm": 3.0}})
+    yield "refusal oblong camera", case / "scans" / name, camera_from_dict({**CAM, "format_mm": [230.0, 127.0], "fiducials_mm": {
+        "1": [-110.0, -58.0], "2": [110.0, 58.0], "3": [-110.0, 58.0], "4": [110.0, -58.0]}})
 
 
 def record(out: Path) -> None:
