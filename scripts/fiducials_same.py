@@ -151,6 +151,10 @@ def _diff(a, b, tol: float, where: str, out: list) -> None:
 
 def compare(before: Path, after: Path, tol: float) -> int:
     a, b = json.loads(before.read_text()), json.loads(after.read_text())
+    if ARGS.common:   # the scans both files hold (a run cut short, or fewer seeds after)
+        left = sorted(set(a) ^ set(b))
+        print(f"{len(left)} scans in one file only, left out")
+        a, b = ({k: v for k, v in d.items() if k in a and k in b} for d in (a, b))
     if ARGS.only:   # the scans of both files that --only names
         a, b = ({k: v for k, v in d.items() if k in a and k in b and any(k.startswith(s) for s in ARGS.only)}
                 for d in (a, b))
@@ -172,6 +176,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=3, help="seeds per look (the tests use 3)")
     ap.add_argument("--compare", type=Path, nargs=2, metavar=("BEFORE", "AFTER"))
     ap.add_argument("--only", nargs="*", default=[], help="only the scans whose key starts with one of these")
+    ap.add_argument("--common", action="store_true", help="compare only the scans both files hold")
     ap.add_argument("--tol", type=float, default=1e-6, help="px (and um) two answers may differ by")
     ARGS = ap.parse_args(argv)
     if ARGS.compare:
