@@ -482,7 +482,7 @@ def _patch_symmetry(ov: np.ndarray, col: float, row: float, radius: float) -> fl
 def test_patch_symmetry_batch_is_the_same_numbers():
     """The coarse search scores thousands of candidates at once; the batch gives exactly the
     one-by-one numbers, at the scan's border and beside NaN (off the scan) too."""
-    from pipeline.stages.fiducials import _patch_symmetries
+    from pipeline.stages.fiducials.coarse import _patch_symmetries
     rng = np.random.default_rng(RNG_SEED)
     ov = rng.normal(100, 20, (300, 340)).astype(np.float32)
     ov[100:120, 200:220] = np.nan
@@ -496,7 +496,7 @@ def test_patch_symmetry_batch_is_the_same_numbers():
 def test_nms_keeps_the_best_within_the_radius():
     """The k-d tree NMS keeps exactly what the greedy rule keeps: a candidate goes when a
     better one that was kept lies within the radius (of its orientation only)."""
-    from pipeline.stages import fiducials as fid
+    from pipeline.stages.fiducials import coarse as fid
     rng = np.random.default_rng(7)
     for _ in range(10):
         n = int(rng.integers(2, 400))
@@ -511,8 +511,9 @@ def test_nms_keeps_the_best_within_the_radius():
                     math.hypot(ref[k, 0] - ref[i, 0], ref[k, 1] - ref[i, 1]) <= radius]
             if not near:
                 kept.append(i)
-        got = fid._nms(c, radius)
-        assert np.array_equal(np.nan_to_num(got, nan=-1), np.nan_to_num(ref[kept], nan=-1))
+        got = fid._nms(fid.Candidates.of(*c[:, :5].T), radius)
+        got = np.column_stack([got.col, got.row, got.score, got.scale, got.angle])
+        assert np.array_equal(np.nan_to_num(got, nan=-1), np.nan_to_num(ref[kept][:, :5], nan=-1))
 
 
 def test_symmetry_maps_of_several_radii_are_each_disc_s_point_symmetry():
@@ -532,7 +533,7 @@ def test_symmetry_maps_of_several_radii_are_each_disc_s_point_symmetry():
 def test_look_alike_windows_on_a_pyramid_level_stay_centred():
     """A big mark's look-alike window, taken on a reduced level, is centred on the mark's
     sub-pixel centre: a point-symmetric mark stays point-symmetric in it."""
-    from pipeline.stages import fiducials as fid
+    from pipeline.stages.fiducials import lookalike as fid
     from pipeline.stages.marks import render_mark
 
     class Windows:   # a scan of one big cross, off the pixel grid
@@ -562,3 +563,44 @@ def test_look_alike_windows_on_a_pyramid_level_stay_centred():
             a = w - w.mean()
             sym.append(float((a * a[::-1, ::-1]).sum() / (a * a).sum()))
         assert sym[0] > 0.99 and sym[1] < sym[0] - 0.02
+
+
+def test_edge_notch_widths_are_the_columns_above_half_the_peak():
+    """notches._bumps (scipy.signal.peak_widths) gives each peak the run of columns above half its
+    height that the old column-by-column walk gave, on random and on quantised (flat-run) profiles."""
+    from pipeline.stages.fiducials.notches import _bumps
+    rng = np.random.default_rng(11)
+    for k in range(200):
+        bump = rng.normal(0, 3, int(rng.integers(5, 400))).cumsum() % 17
+        if k % 2:
+            bump = np.round(bump)          # flat runs and exact ties, as an 8-bit edge gives
+        got = _bumps(bump, 2.0, 15.0, int(rng.integers(1, 6)) * 2 + 1)
+        for t, lo, hi in got:
+            above = bump > 0.5 * bump[t]
+            a, b = t, t
+            while a > 0 and above[a - 1]:
+                a -= 1
+            while b < len(bump) - 1 and above[b + 1]:
+                b += 1
+            assert (lo, hi) == (a, b), (k, t)
+        assert all(2.0 <= bump[t] <= 15.0 for t, _, _ in got)
+
+
+def test_the_designs_table_agrees_with_the_mark_shapes():
+    """Each row of designs.DESIGNS: a point-symmetric row renders a point-symmetric mark (its
+    centre is then found by symmetry), an oriented one does not; every camera-file hint names a
+    row, and a no-hint search has every hint's design."""
+    from pipeline.camera import MARK_SHAPES
+    from pipeline.stages.fiducials.designs import DESIGN, DESIGNS, hinted_designs, no_hint_designs
+    from pipeline.stages.marks import render_mark
+    for d in DESIGNS:
+        if d.mark == "template":
+            continue
+        tpl = render_mark(d.mark, 23.0, angle_deg=d.arms_deg)
+        a = tpl - tpl.mean()
+        half_turn = float((a * a[::-1, ::-1]).sum() / (a * a).sum())
+        assert (half_turn > 0.99) == d.symmetric, (d.name, half_turn)
+        assert d.oriented == (not d.symmetric), d.name
+    for shape in MARK_SHAPES:
+        assert hinted_designs(shape)[0] is DESIGN[shape]
+        assert any(x.hint == shape for x in no_hint_designs("first") + no_hint_designs("fallback"))
