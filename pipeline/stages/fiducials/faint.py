@@ -33,6 +33,7 @@ import itertools
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from scipy import ndimage
 from skimage.feature import peak_local_max
@@ -71,9 +72,22 @@ def flattened(win: np.ndarray, px_per_mm: float, params: FaintParams = FAINT_PAR
     """The window less its median over :attr:`FaintParams.median_mm`, clipped at
     :attr:`FaintParams.clip_sigma` noise sigmas (robust, from neighbour differences)."""
     size = max(3, int(round(params.median_mm * px_per_mm)) | 1)
-    flat = win - ndimage.median_filter(win, size=size, mode="reflect")
+    flat = win - _median(win, size)
     sigma = math.sqrt(frame._noise_var(win))
     return np.clip(flat, -params.clip_sigma * sigma, params.clip_sigma * sigma)
+
+
+def _median(win: np.ndarray, size: int) -> np.ndarray:
+    """``ndimage.median_filter(win, size, mode="reflect")``, by OpenCV where it gives the same
+    numbers (a median picks one of the values: float32 up to 5 px, 8-bit values any size),
+    padded as scipy's "reflect" (numpy's "symmetric"); 20-50x faster."""
+    p = size // 2
+    if win.dtype == np.float32 and size <= 5:
+        return cv2.medianBlur(np.pad(win, p, mode="symmetric"), size)[p:-p, p:-p]
+    if win.size and win.min() >= 0 and win.max() <= 255 and np.array_equal(win, np.round(win)):
+        byte = np.pad(win, p, mode="symmetric").astype(np.uint8)
+        return cv2.medianBlur(byte, size)[p:-p, p:-p].astype(win.dtype)
+    return ndimage.median_filter(win, size=size, mode="reflect")
 
 
 def _template(shape: str, turn_deg: float, size_mm: float, px_per_mm: float, params: FaintParams) -> np.ndarray:
@@ -90,18 +104,37 @@ def _window(scan: Scan, at_px, half: int) -> tuple[np.ndarray, int, int]:
 
 def design_scores(scan: Scan, at_px, half_mm: float, px_per_mm: float, tpl: np.ndarray,
                   params: FaintParams = FAINT_PARAMS, polarity: str = "bright",
-                  mask: np.ndarray | None = None) -> tuple[np.ndarray, int, int]:
+                  mask: np.ndarray | None = None, memo: dict | None = None) -> tuple[np.ndarray, int, int]:
     """The design's correlation about ``at_px`` (full res) over +-``half_mm`` (over ``mask`` of
-    the template where given), and the window's origin."""
+    the template where given), and the window's origin.
+
+    ``memo`` (a dict kept by the caller for one scale) keeps each flattened window and each
+    template's bright correlation on it: the designs of one size read the same window, and a
+    dark design's correlation is the bright one's negative (:func:`match_template`).
+    """
     half = int(math.ceil(half_mm * px_per_mm)) + tpl.shape[0] // 2 + 1
-    win, c0, r0 = _window(scan, at_px, half)
-    return match_template(flattened(win, px_per_mm, params), tpl, polarity=polarity, mask=mask), c0, r0
+    if memo is None:
+        win, c0, r0 = _window(scan, at_px, half)
+        return match_template(flattened(win, px_per_mm, params), tpl, polarity=polarity, mask=mask), c0, r0
+    key = (float(at_px[0]), float(at_px[1]), half)
+    if key not in memo:
+        win, c0, r0 = _window(scan, at_px, half)
+        memo[key] = (flattened(win, px_per_mm, params), c0, r0)
+    flat, c0, r0 = memo[key]
+    if polarity not in ("bright", "dark") or mask is not None:
+        return match_template(flat, tpl, polarity=polarity, mask=mask), c0, r0
+    tkey = key + (tpl.shape, tpl.tobytes())
+    if tkey not in memo:
+        memo[tkey] = match_template(flat, tpl, polarity="bright")
+    score = memo[tkey]
+    return (score if polarity == "bright" else -score), c0, r0
 
 
 def _candidates(scan: Scan, at_px, px_per_mm: float, tpl: np.ndarray, params: FaintParams,
-                polarity: str) -> list:
+                polarity: str, memo: dict | None = None) -> list:
     """``[(col, row, score)]`` of the window's best peaks (full-res px), best first."""
-    score, c0, r0 = design_scores(scan, at_px, frame.PARAMS.window_mm, px_per_mm, tpl, params, polarity)
+    score, c0, r0 = design_scores(scan, at_px, frame.PARAMS.window_mm, px_per_mm, tpl, params, polarity,
+                                  memo=memo)
     pk = peak_local_max(score, min_distance=max(2, int(0.5 * frame.PARAMS.alike_mm * px_per_mm)),
                         threshold_abs=params.min_match, num_peaks=params.candidates_per_mark,
                         exclude_border=False)
@@ -110,22 +143,42 @@ def _candidates(scan: Scan, at_px, px_per_mm: float, tpl: np.ndarray, params: Fa
 
 def _choose(cands: dict, mm_of: dict, area: frame.PictureArea, params: FaintParams) -> dict:
     """One candidate (or none) per mark: the most marks, then the best summed correlation, that
-    fit the layout as the area's scale puts it."""
+    fit the layout as the area's scale puts it.
+
+    Every subset of the marks (most first) times every product of their candidates is a set;
+    among the sets of the largest size that has a consistent one, the one with the best sum
+    (the first enumerated on a tie) is chosen. The sets of one size are sorted by their sum,
+    screened all at once by :func:`frame.consistent_screen` (a necessary test: it never
+    refuses a set :func:`frame._consistent` accepts) and only the screened ones are checked
+    by :func:`frame._consistent` itself, best first. So the choice is exactly the one of
+    trying every set in turn, at a fraction of the cost where none fits (a refusal).
+    """
     ids = [k for k in cands if cands[k]]
-    best, best_key = {}, (0, 0.0)
     for n in range(len(ids), params.min_marks - 1, -1):
+        sums, passed, sets = [], [], []
         for subset in itertools.combinations(ids, n):
-            for pick in itertools.product(*[range(len(cands[k])) for k in subset]):
-                chosen = {k: cands[k][j] for k, j in zip(subset, pick)}
-                key = (n, sum(q[2] for q in chosen.values()))
-                if key <= best_key:
-                    continue
-                px = np.array([q[:2] for q in chosen.values()])
-                if frame._consistent(px, np.array([mm_of[k] for k in chosen]), area, frame.PARAMS):
-                    best, best_key = chosen, key
-        if best:
-            return best
-    return best
+            picks = np.array(list(itertools.product(*[range(len(cands[k])) for k in subset])), dtype=np.intp)
+            table = [np.array(cands[k], float) for k in subset]        # rows (col, row, score)
+            px = np.stack([table[i][picks[:, i], :2] for i in range(n)], axis=1)   # (sets, n, 2)
+            total = 0
+            for i in range(n):              # summed in the set's order, as sum() would
+                total = total + table[i][picks[:, i], 2]
+            mm = np.array([mm_of[k] for k in subset], float)
+            sums.append(total)
+            passed.append(frame.consistent_screen(px, mm, area, frame.PARAMS))
+            sets.append((subset, picks, px, mm))
+        if not sets:
+            continue
+        which = np.concatenate([np.full(len(s[1]), i) for i, s in enumerate(sets)])
+        row = np.concatenate([np.arange(len(s[1])) for s in sets])
+        total = np.concatenate(sums)
+        order = np.lexsort((np.arange(len(total)), -total))     # best sum first, enumeration order on ties
+        ok = np.concatenate(passed)
+        for t in order[ok[order]]:
+            subset, picks, px, mm = sets[which[t]]
+            if frame._consistent(px[row[t]], mm, area, frame.PARAMS):
+                return {k: cands[k][j] for k, j in zip(subset, picks[row[t]])}
+    return {}
 
 
 def _predict(chosen: dict, mm_of: dict, k: str) -> np.ndarray:
@@ -217,11 +270,11 @@ def marks_by_design(scan: Scan, camera: Camera, area: frame.PictureArea, turn: n
     predicted = {k: (area.centre_px[0] + sx * x, area.centre_px[1] - sy * y)
                  for k, (x, y) in zip(camera.fiducial_ids, mm)}
     mm_of = dict(zip(camera.fiducial_ids, mm))
-    best = None
+    best, memo = None, {}
     for (shape, turn_deg), size_mm, polarity in itertools.product(params.designs, params.sizes_mm,
                                                                   ("bright", "dark")):
         tpl = _template(shape, turn_deg, size_mm, s, params)
-        cands = {k: _candidates(scan, predicted[k], s, tpl, params, polarity) for k in camera.fiducial_ids}
+        cands = {k: _candidates(scan, predicted[k], s, tpl, params, polarity, memo) for k in camera.fiducial_ids}
         chosen = _choose(cands, mm_of, area, params)
         if len(chosen) < params.min_marks:
             continue
@@ -229,7 +282,7 @@ def marks_by_design(scan: Scan, camera: Camera, area: frame.PictureArea, turn: n
             if k in chosen:
                 continue
             at = _predict(chosen, mm_of, k)
-            score, c0, r0 = design_scores(scan, at, params.reach_mm, s, tpl, params, polarity)
+            score, c0, r0 = design_scores(scan, at, params.reach_mm, s, tpl, params, polarity, memo=memo)
             r, c = np.unravel_index(int(np.argmax(score)), score.shape)
             if score[r, c] >= params.min_match:
                 q = (c0 + float(c), r0 + float(r), float(score[r, c]))

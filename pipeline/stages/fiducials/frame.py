@@ -374,6 +374,46 @@ def _consistent(px: np.ndarray, mm: np.ndarray, area: PictureArea, params: Frame
     return True
 
 
+_SCREEN_SLACK = 1e-6   # the screen's margin on every bound: far above lstsq's rounding, far below any bound
+
+
+def consistent_screen(px: np.ndarray, mm: np.ndarray, area: PictureArea, params: FrameParams = PARAMS) -> np.ndarray:
+    """A necessary test of :func:`_consistent` for many sets of one layout at once.
+
+    ``px`` holds ``(sets, n, 2)`` marks at the certificate's ``mm`` ``(n, 2)``. Returns a
+    boolean per set; False only where :func:`_consistent` surely refuses it (every bound
+    loosened by :data:`_SCREEN_SLACK`), so a set it passes is checked by :func:`_consistent`
+    itself. The mm side is the same for every set, so the affines of all of them are one
+    product with the pseudo-inverse of the layout; the 2 x 2 singular values, rotation and
+    skew are closed forms.
+    """
+    px = np.asarray(px, float)
+    A = np.column_stack([mm, np.ones(len(mm))])
+    sv_A = np.linalg.svd(A, compute_uv=False)
+    if len(mm) < 3 or sv_A[-1] <= 1e-6 * sv_A[0]:       # (nearly) collinear: lstsq's own rank rule decides
+        return np.ones(len(px), bool)
+    coef = np.einsum("ij,sjk->sik", np.linalg.pinv(A), px)       # (sets, 3, 2): mm -> px
+    # L = coef[:2].T @ diag(1, -1): mm (y up) -> px (rows down), unmirrored
+    p, q, r, t = coef[:, 0, 0], -coef[:, 1, 0], coef[:, 0, 1], -coef[:, 1, 1]
+    s = 0.5 * sum(area.px_per_mm)
+    eps = _SCREEN_SLACK
+    det = p * t - q * r
+    ok = ~(det <= -eps * s * s)                  # NaN never refuses: _consistent decides
+    s_sum, s_dif = np.hypot(p + t, r - q), np.hypot(p - t, r + q)          # sv0 + sv1, sv0 - sv1
+    sv0, sv1 = 0.5 * (s_sum + s_dif), 0.5 * (s_sum - s_dif)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ok &= ~(np.abs(0.5 * s_sum / s - 1) > params.scale_tolerance + eps)
+        ok &= ~(sv0 / sv1 - 1 > params.max_anisotropy + eps)
+        ok &= ~(np.abs(np.degrees(np.arctan2(r - q, p + t))) > params.max_rotation_deg + eps)
+        cos_skew = (p * q + r * t) / (np.hypot(p, r) * np.hypot(q, t))
+        skew = np.abs(90.0 - np.degrees(np.arccos(np.clip(cos_skew, -1.0, 1.0))))
+        ok &= ~(skew > params.max_skew_deg + eps)
+    if len(mm) > 3:
+        res = np.hypot(*np.moveaxis(np.einsum("ij,sjk->sik", A, coef) - px, -1, 0)).max(axis=1)
+        ok &= ~(res > max(params.max_misfit_px, params.max_misfit_mm * s) * (1 + eps) + eps)
+    return ok
+
+
 def _alike(scan: Scan, cands: dict, px_per_mm: float, params: FrameParams) -> dict:
     """How much each candidate's window looks like each other's (best over the 8 turns and
     mirrorings): ``{(id, j, id2, j2): corr}``. The marks of one camera are copies of a design."""
