@@ -103,3 +103,24 @@ def test_median_is_scipys(size):
                 rng.normal(100, 20, (61, 47)).astype(np.float32),             # any float32
                 rng.integers(0, 65536, (61, 47)).astype(np.float64)):         # 16-bit values, float64
         assert np.array_equal(faint._median(win, size), ndimage.median_filter(win, size=size, mode="reflect"))
+
+
+def test_misfit_sets_keep_every_consistent_set():
+    rng = np.random.default_rng(11)
+    kept = 0
+    for layout in (CORNERS, {**CORNERS, **SIDES}):
+        ids = list(layout)[:6]
+        for trial in range(8):
+            cands, mm_of, area = _case(rng, {k: layout[k] for k in ids}, len(ids), 3, 0.0, 0.0)
+            for k in ids:                  # candidates about the true place, some inside the bound, some not
+                c, r, q = cands[k][0]
+                cands[k] = [(c + dc, r + dr, q) for dc, dr in rng.normal(0, 2.5, (3, 2))]
+            px_of = [np.array(cands[k])[:, :2] for k in ids]
+            mm = np.array([mm_of[k] for k in ids])
+            rows = {tuple(r) for r in frame.misfit_sets(px_of, mm, area)}
+            for pick in itertools.product(*[range(3)] * len(ids)):
+                px = np.array([px_of[i][j] for i, j in enumerate(pick)])
+                if frame._consistent(px, mm, area, frame.PARAMS):
+                    assert pick in rows
+                    kept += 1
+    assert kept > 0

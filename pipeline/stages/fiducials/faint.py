@@ -147,23 +147,26 @@ def _choose(cands: dict, mm_of: dict, area: frame.PictureArea, params: FaintPara
 
     Every subset of the marks (most first) times every product of their candidates is a set;
     among the sets of the largest size that has a consistent one, the one with the best sum
-    (the first enumerated on a tie) is chosen. The sets of one size are sorted by their sum,
-    screened all at once by :func:`frame.consistent_screen` (a necessary test: it never
-    refuses a set :func:`frame._consistent` accepts) and only the screened ones are checked
-    by :func:`frame._consistent` itself, best first. So the choice is exactly the one of
+    (the first enumerated on a tie) is chosen. The sets of one size are those
+    :func:`frame.misfit_sets` leaves, sorted by their sum, screened all at once by
+    :func:`frame.consistent_screen` (both are necessary tests: they never refuse a set
+    :func:`frame._consistent` accepts), and only the screened ones are checked by
+    :func:`frame._consistent` itself, best first. So the choice is exactly the one of
     trying every set in turn, at a fraction of the cost where none fits (a refusal).
     """
     ids = [k for k in cands if cands[k]]
     for n in range(len(ids), params.min_marks - 1, -1):
         sums, passed, sets = [], [], []
         for subset in itertools.combinations(ids, n):
-            picks = np.array(list(itertools.product(*[range(len(cands[k])) for k in subset])), dtype=np.intp)
             table = [np.array(cands[k], float) for k in subset]        # rows (col, row, score)
+            mm = np.array([mm_of[k] for k in subset], float)
+            picks = frame.misfit_sets([t[:, :2] for t in table], mm, area, frame.PARAMS)
+            if not len(picks):
+                continue
             px = np.stack([table[i][picks[:, i], :2] for i in range(n)], axis=1)   # (sets, n, 2)
             total = 0
             for i in range(n):              # summed in the set's order, as sum() would
                 total = total + table[i][picks[:, i], 2]
-            mm = np.array([mm_of[k] for k in subset], float)
             sums.append(total)
             passed.append(frame.consistent_screen(px, mm, area, frame.PARAMS))
             sets.append((subset, picks, px, mm))

@@ -374,6 +374,55 @@ def _consistent(px: np.ndarray, mm: np.ndarray, area: PictureArea, params: Frame
     return True
 
 
+def misfit_sets(px_of: list, mm: np.ndarray, area: PictureArea, params: FrameParams = PARAMS) -> np.ndarray:
+    """Every choice of one candidate per mark that :func:`_consistent` could accept by its
+    residuals: rows of candidate indices (``px_of[i]`` holds mark ``i``'s candidates, ``(m_i, 2)``
+    px, at the certificate's ``mm[i]``), in ``itertools.product`` order.
+
+    With 4 or more marks every residual under their affine is at most ``R`` (the misfit bound of
+    :func:`_consistent`). The affine through three of them differs from theirs by an affine that
+    moves those three by at most ``R``, so it moves any other mark, at barycentric coordinates
+    ``lam`` of the three, by at most ``R * sum(|lam|)``: every other mark lies within
+    ``R * (1 + sum(|lam|))`` of where the three put it. That necessary test, per choice of the
+    three (the layout's largest triangle), leaves few sets where the candidates are scattered.
+    """
+    n = len(mm)
+    everything = lambda: np.array(list(itertools.product(*[range(len(p)) for p in px_of])),
+                                  dtype=np.intp).reshape(-1, n)
+    if n < 4:
+        return everything()
+    def tri(t):                                         # twice the triangle's area (mm^2)
+        (x1, y1), (x2, y2), (x3, y3) = mm[t[0]], mm[t[1]], mm[t[2]]
+        return abs((x2 - x1) * (y3 - y1) - (x3 - x1) * (y2 - y1))
+    base = max(itertools.combinations(range(n), 3), key=tri)
+    span = max(float(np.ptp(mm[:, 0])), float(np.ptp(mm[:, 1])), 1e-9)
+    if tri(base) <= 1e-6 * span ** 2:                   # a (nearly) collinear layout: no bound
+        return everything()
+    rest = [i for i in range(n) if i not in base]
+    B = np.column_stack([mm[list(base)], np.ones(3)])
+    lam = np.linalg.solve(B.T, np.column_stack([mm[rest], np.ones(len(rest))]).T).T     # (rest, 3)
+    s = 0.5 * sum(area.px_per_mm)
+    R = max(params.max_misfit_px, params.max_misfit_mm * s)
+    reach = R * (1 + np.abs(lam).sum(axis=1)) * (1 + _SCREEN_SLACK) + _SCREEN_SLACK        # (rest,)
+    base_picks = np.array(list(itertools.product(*[range(len(px_of[i])) for i in base])), dtype=np.intp)
+    base_px = np.stack([np.asarray(px_of[i], float)[base_picks[:, j]] for j, i in enumerate(base)], axis=1)
+    where = np.einsum("rt,btk->brk", lam, base_px)     # (base picks, rest, 2): where the three put the rest
+    fits = np.ones(len(base_picks), bool).reshape(-1, *[1] * len(rest))
+    for j, i in enumerate(rest):                       # (base picks, rest 1's candidates, rest 2's, ...)
+        d = np.asarray(px_of[i], float)[None, :, :] - where[:, [j], :]
+        near = np.hypot(d[..., 0], d[..., 1]) <= reach[j]
+        fits = fits & near.reshape(len(base_picks), *[len(px_of[i]) if jj == j else 1 for jj in range(len(rest))])
+    hit = np.nonzero(fits)
+    if not len(hit[0]):
+        return np.zeros((0, n), np.intp)
+    rows = np.empty((len(hit[0]), n), np.intp)
+    rows[:, list(base)] = base_picks[hit[0]]
+    for j, i in enumerate(rest):
+        rows[:, i] = hit[1 + j]
+    radix = np.ravel_multi_index(rows.T, [len(p) for p in px_of])
+    return rows[np.argsort(radix, kind="stable")]
+
+
 _SCREEN_SLACK = 1e-6   # the screen's margin on every bound: far above lstsq's rounding, far below any bound
 
 
