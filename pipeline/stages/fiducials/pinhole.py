@@ -30,6 +30,7 @@ the reason, and the others are kept.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 
@@ -139,10 +140,20 @@ def tab_template(design: TabDesign, px_per_mm: tuple[float, float], outward: tup
                  params: TabParams = TAB_PARAMS) -> tuple[np.ndarray, tuple[float, float]]:
     """The tab's darkness (1 on the tab, 0 on the picture) facing ``outward`` (unit, pixel frame).
 
-    Returns the template (rows, cols) and the pinhole's place in it ``(col, row)``.
+    Returns the template (rows, cols, read-only) and the pinhole's place in it ``(col, row)``.
     Each pixel is the fraction of its area on the tab (the outline blurred by half a
-    pixel), so the template is as sharp as the level it is matched on.
+    pixel), so the template is as sharp as the level it is matched on. Kept for the
+    scan's marks: every mid-side mark of one picture area compares the same four facings.
     """
+    px_per_mm = tuple(float(v) for v in px_per_mm)
+    outward = tuple(float(v) for v in outward)
+    signs = tuple(math.copysign(1.0, v) for v in px_per_mm + outward)      # -0.0 is its own key
+    return _tab_template(design, px_per_mm, outward, params, signs)
+
+
+@functools.lru_cache(maxsize=64)
+def _tab_template(design: TabDesign, px_per_mm: tuple[float, float], outward: tuple[float, float],
+                  params: TabParams, signs: tuple) -> tuple[np.ndarray, tuple[float, float]]:
     ox, oy = outward
     reach = math.hypot(max(params.inward_mm, design.outward_mm), params.across_mm)
     half_c = int(math.ceil(reach * px_per_mm[0]))
@@ -158,7 +169,8 @@ def tab_template(design: TabDesign, px_per_mm: tuple[float, float], outward: tup
     tpl = np.where(keep, tpl, np.nan)
     rows = np.where(np.isfinite(tpl).any(axis=1))[0]
     cols = np.where(np.isfinite(tpl).any(axis=0))[0]
-    tpl = tpl[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]
+    tpl = tpl[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1].copy()
+    tpl.flags.writeable = False
     return tpl, (float(half_c - cols[0]), float(half_r - rows[0]))
 
 
