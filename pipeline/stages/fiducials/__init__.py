@@ -1848,8 +1848,19 @@ def _highpass_px(size_px: float, shape: str | None = None) -> float:
 
 
 def _render(shape: str, size_px: float, outward):
-    """The template of a mark at full scale."""
-    return render_mark(_base(shape), size_px, outward=outward, angle_deg=_arms_deg(shape))
+    """The template of a mark at full scale (read-only, kept: a scan's marks share one size,
+    and rendering a big mark's supersampled template costs more than matching it)."""
+    # only a notch has a direction (render_mark reads ``outward`` for notches alone)
+    key = None if outward is None or _base(shape) != "notch" else tuple(float(v) for v in outward)
+    signs = () if key is None else tuple(math.copysign(1.0, v) for v in key)    # -0.0 is its own key
+    return _rendered(shape, float(size_px), key, signs)
+
+
+@functools.lru_cache(maxsize=128)
+def _rendered(shape: str, size_px: float, outward, signs) -> np.ndarray:
+    tpl = render_mark(_base(shape), size_px, outward=outward, angle_deg=_arms_deg(shape))
+    tpl.flags.writeable = False
+    return tpl
 
 
 def _base(shape: str | None) -> str | None:

@@ -98,7 +98,10 @@ def _template(shape: str, turn_deg: float, size_mm: float, px_per_mm: float, par
 def _window(scan: Scan, at_px, half: int) -> tuple[np.ndarray, int, int]:
     c0, r0 = int(round(at_px[0])) - half, int(round(at_px[1])) - half
     win = scan.read_window(r0, c0, 2 * half + 1, 2 * half + 1)
-    fill = float(np.nanmedian(win)) if np.isfinite(win).any() else 0.0
+    nan = np.isnan(win)
+    if not nan.any():                   # inside the scan: nothing to fill
+        return win, c0, r0
+    fill = float(np.nanmedian(win)) if not nan.all() else 0.0
     return np.nan_to_num(win, nan=fill), c0, r0
 
 
