@@ -21,6 +21,7 @@ a JPEG's or PNG's from its header by Pillow (``Image.info``), without decoding i
 from __future__ import annotations
 
 import os
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -282,20 +283,41 @@ class _TiffReader:
             th, tw = int(page.rowsperstrip or self.shape[0]), self.shape[1]
         n_across = -(-self.shape[1] // tw)
         out = np.empty((r1 - r0, c1 - c0, self.samples), dtype=self.dtype)
-        fh = self._tf.filehandle
         for tr in range(r0 // th, (r1 - 1) // th + 1):
             for tc in range(c0 // tw, (c1 - 1) // tw + 1):
-                index = tr * n_across + tc
-                fh.seek(page.dataoffsets[index])
-                data = fh.read(page.databytecounts[index])
-                seg, _, _ = page.decode(data, index, jpegtables=page.jpegtables)
-                seg = seg.reshape(seg.shape[-3], seg.shape[-2], seg.shape[-1])
+                seg = self._segment(tr * n_across + tc)
                 # Intersection of the tile with the window, in scan pixels.
                 y0, x0 = tr * th, tc * tw
                 ya, yb = max(r0, y0), min(r1, y0 + seg.shape[0], self.shape[0])
                 xa, xb = max(c0, x0), min(c1, x0 + seg.shape[1], self.shape[1])
                 out[ya - r0:yb - r0, xa - c0:xb - c0] = seg[ya - y0:yb - y0, xa - x0:xb - x0]
         return out[:, :, 0] if self.samples == 1 else out
+
+
+    def _segment(self, index: int) -> np.ndarray:
+        """Tile or strip ``index`` decoded, ``(rows, cols, samples)``; the last ones decoded are kept
+        (:data:`TILE_CACHE_BYTES`): a mark's windows (search, fit, look-alike) overlap, and
+        each would decode the same tiles again."""
+        cache = self.__dict__.setdefault("_segments", OrderedDict())
+        seg = cache.get(index)
+        if seg is not None:
+            cache.move_to_end(index)
+            return seg
+        page, fh = self.page, self._tf.filehandle
+        fh.seek(page.dataoffsets[index])
+        data = fh.read(page.databytecounts[index])
+        seg, _, _ = page.decode(data, index, jpegtables=page.jpegtables)
+        seg = seg.reshape(seg.shape[-3], seg.shape[-2], seg.shape[-1])
+        seg.flags.writeable = False
+        if seg.nbytes <= TILE_CACHE_BYTES // 4:
+            cache[index] = seg
+            self._cached_bytes = getattr(self, "_cached_bytes", 0) + seg.nbytes
+            while self._cached_bytes > TILE_CACHE_BYTES:
+                self._cached_bytes -= cache.popitem(last=False)[1].nbytes
+        return seg
+
+
+TILE_CACHE_BYTES = 32 * 2 ** 20   # decoded tiles kept per open scan (a 512 px 16-bit tile is 0.5 MB)
 
 
 def _tiff_resolution(page):

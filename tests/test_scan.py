@@ -92,3 +92,29 @@ def test_exif_resolution_of_a_jpeg_without_jfif_density(tmp_path):
     tag = open_scan(tmp_path / "a.jpg").file_pixel_size_um
     assert tag is not None and "EXIF" in tag[1]
     assert tag[0] == pytest.approx((25.4e3 / 600,) * 2)
+
+
+@pytest.mark.parametrize("layout", [dict(tile=(64, 64), compression="zlib"), dict(rowsperstrip=16, compression="zlib")],
+                         ids=["tiles", "strips"])
+def test_windows_of_a_compressed_tiff_read_through_the_tile_cache(tmp_path, monkeypatch, layout):
+    """Windows read again, overlapping and beyond the border, are the file's pixels; the
+    decoded tiles kept stay within the cache's bytes."""
+    import pipeline.scan as scan_module
+
+    img = np.random.default_rng(3).integers(0, 65535, (300, 260), dtype=np.uint16)
+    tifffile.imwrite(tmp_path / "s.tif", img, **layout)
+    monkeypatch.setattr(scan_module, "TILE_CACHE_BYTES", 40_000)     # a few tiles: eviction runs
+    scan = open_scan(tmp_path / "s.tif")
+    rng = np.random.default_rng(4)
+    for _ in range(60):
+        r0, c0 = (int(v) for v in rng.integers(-40, 290, 2))
+        rows, cols = (int(v) for v in rng.integers(1, 120, 2))
+        win = scan.read_window(r0, c0, rows, cols)
+        want = np.full((rows, cols), np.nan, np.float32)
+        ra, rb, ca, cb = max(r0, 0), min(r0 + rows, 300), max(c0, 0), min(c0 + cols, 260)
+        if rb > ra and cb > ca:
+            want[ra - r0:rb - r0, ca - c0:cb - c0] = img[ra:rb, ca:cb]
+        np.testing.assert_array_equal(win, want)
+    reader = scan._reader
+    assert 0 < reader._cached_bytes <= 40_000
+    assert reader._cached_bytes == sum(t.nbytes for t in reader._segments.values())
