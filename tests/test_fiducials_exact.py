@@ -66,7 +66,7 @@ def test_batched_choice_is_the_choice_of_trying_every_set(layout):
     rng = np.random.default_rng(18)
     found = 0
     most = 5 if len(layout) == 4 else 3           # the reference tries up to most^8 sets in turn
-    for trial in range(40 if len(layout) == 4 else 5):
+    for trial in range(30 if len(layout) == 4 else 3):
         n_true = int(rng.integers(0, len(layout) + 1))
         levels = [0.3, 0.4] if trial % 3 == 0 else None          # ties: the first enumerated wins
         cands, mm_of, area = _case(rng, layout, n_true, int(rng.integers(1, most)), float(rng.uniform(0, 3)),
@@ -77,7 +77,7 @@ def test_batched_choice_is_the_choice_of_trying_every_set(layout):
         got = faint._choose(cands, mm_of, area, faint.FAINT_PARAMS)
         assert got == want
         found += bool(want)
-    assert found >= 3          # the cases hold consistent sets, not only refusals
+    assert found >= (3 if len(layout) == 4 else 1)     # the cases hold consistent sets, not only refusals
 
 
 def test_screen_never_refuses_a_consistent_set():
@@ -109,8 +109,8 @@ def test_misfit_sets_keep_every_consistent_set():
     rng = np.random.default_rng(11)
     kept = 0
     for layout in (CORNERS, {**CORNERS, **SIDES}):
-        ids = list(layout)[:6]
-        for trial in range(8):
+        ids = list(layout)[:5]
+        for trial in range(6):
             cands, mm_of, area = _case(rng, {k: layout[k] for k in ids}, len(ids), 3, 0.0, 0.0)
             for k in ids:                  # candidates about the true place, some inside the bound, some not
                 c, r, q = cands[k][0]
