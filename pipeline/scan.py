@@ -89,9 +89,12 @@ class Scan:
         Parts outside the scan are filled with ``fill`` (default: NaN), so a window
         can straddle the border and callers see exactly which pixels are real.
         """
-        out = np.full((rows, cols), np.nan if fill is None else fill, dtype=np.float32)
         r0, c0 = max(row0, 0), max(col0, 0)
         r1, c1 = min(row0 + rows, self.shape[0]), min(col0 + cols, self.shape[1])
+        if (r0, c0, r1, c1) == (row0, col0, row0 + rows, col0 + cols) and rows > 0 and cols > 0:
+            # inside the scan: nothing to fill (an overview's bands: no second copy of 100 MB)
+            return np.asarray(_grey(self._reader.read(r0, r1, c0, c1)), dtype=np.float32)
+        out = np.full((rows, cols), np.nan if fill is None else fill, dtype=np.float32)
         if r1 <= r0 or c1 <= c0:
             return out
         raw = self._reader.read(r0, r1, c0, c1)
