@@ -99,10 +99,27 @@ def test_screen_never_refuses_a_consistent_set():
 @pytest.mark.parametrize("size", [3, 5, 7, 9, 15])
 def test_median_is_scipys(size):
     rng = np.random.default_rng(size)
-    for win in (rng.integers(0, 256, (61, 47)).astype(np.float32),           # 8-bit values
-                rng.normal(100, 20, (61, 47)).astype(np.float32),             # any float32
-                rng.integers(0, 65536, (61, 47)).astype(np.float64)):         # 16-bit values, float64
+    wins = [rng.integers(0, 256, (61, 47)).astype(np.float32)]                  # 8-bit values: any size
+    if size <= 5:
+        wins += [rng.normal(100, 20, (61, 47)).astype(np.float32),              # any float32
+                 rng.integers(0, 65536, (61, 47)).astype(np.float64)]           # 16-bit values, float64
+    for win in wins:
         assert np.array_equal(faint._median(win, size), ndimage.median_filter(win, size=size, mode="reflect"))
+
+
+def test_wide_median_of_16_bit_values_is_the_background():
+    """Wider than 5 px on 16-bit values: the median of block means, within the noise (150 DN) of
+    scipy's, and a 0.25 mm stroke (12 px at 50 px/mm) leaks no more into the background."""
+    rng = np.random.default_rng(5)
+    yy, xx = np.mgrid[:300, :300]
+    bg = 20000 + 3000 * np.sin(xx / 150) + 2000 * np.cos(yy / 120)
+    win = (bg + rng.normal(0, 150, bg.shape)).astype(np.float32)
+    win[140:152] += 800
+    want = ndimage.median_filter(win, size=25, mode="reflect")
+    got = faint._median(win, 25)
+    assert np.median(np.abs(got - want)) < 0.1 * 150 and np.percentile(np.abs(got - want), 99) < 2 * 150
+    stroke = lambda m: float(np.median(m[140:152] - bg[140:152]))      # of the stroke's 800 DN
+    assert stroke(got) <= stroke(want) + 50
 
 
 def test_misfit_sets_keep_every_consistent_set():

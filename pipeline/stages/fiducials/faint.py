@@ -80,14 +80,26 @@ def flattened(win: np.ndarray, px_per_mm: float, params: FaintParams = FAINT_PAR
 def _median(win: np.ndarray, size: int) -> np.ndarray:
     """``ndimage.median_filter(win, size, mode="reflect")``, by OpenCV where it gives the same
     numbers (a median picks one of the values: float32 up to 5 px, 8-bit values any size),
-    padded as scipy's "reflect" (numpy's "symmetric"); 20-50x faster."""
+    padded as scipy's "reflect" (numpy's "symmetric"); 20-50x faster.
+
+    Wider than 5 px on other values (16-bit scans at 12 px per mm and finer; scipy's took 3 s
+    per 700 px window of an 11,500 px scan, 835 s per scan with no hint), the median over the
+    same 0.5 mm of the window's ``k x k`` means, brought back by bilinear interpolation: the
+    background is smooth over 0.5 mm (the mark's strokes, 0.25 mm, are what it must leave out).
+    """
     p = size // 2
     if win.dtype == np.float32 and size <= 5:
         return cv2.medianBlur(np.pad(win, p, mode="symmetric"), size)[p:-p, p:-p]
     if win.size and win.min() >= 0 and win.max() <= 255 and np.array_equal(win, np.round(win)):
         byte = np.pad(win, p, mode="symmetric").astype(np.uint8)
         return cv2.medianBlur(byte, size)[p:-p, p:-p].astype(win.dtype)
-    return ndimage.median_filter(win, size=size, mode="reflect")
+    if size <= 5 or min(win.shape) < 4 * size:
+        return ndimage.median_filter(win, size=size, mode="reflect")
+    k = -(-size // 5)
+    h, w = win.shape
+    small = cv2.resize(np.asarray(win, np.float32), (max(1, w // k), max(1, h // k)), interpolation=cv2.INTER_AREA)
+    med = _median(small, max(3, (size // k) | 1))
+    return cv2.resize(med, (w, h), interpolation=cv2.INTER_LINEAR).astype(win.dtype)
 
 
 def _template(shape: str, turn_deg: float, size_mm: float, px_per_mm: float, params: FaintParams) -> np.ndarray:
