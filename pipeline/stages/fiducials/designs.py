@@ -10,6 +10,7 @@ edge model, a template fit, the edge profile), and when it is searched without a
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -182,8 +183,19 @@ def _highpass_px(size_px: float, design: Design | None = None) -> float:
 
 
 def _render(design: Design, size_px: float, outward):
-    """The template of a mark at full scale."""
-    return render_mark(design.mark, size_px, outward=outward, angle_deg=design.arms_deg)
+    """The template of a mark at full scale (read-only, kept: a scan's marks share one size,
+    and rendering a big mark's supersampled template costs more than matching it)."""
+    # only a notch has a direction (render_mark reads ``outward`` for notches alone)
+    key = None if outward is None or design.mark != "notch" else tuple(float(v) for v in outward)
+    signs = () if key is None else tuple(math.copysign(1.0, v) for v in key)    # -0.0 is its own key
+    return _rendered(design.mark, design.arms_deg, float(size_px), key, signs)
+
+
+@functools.lru_cache(maxsize=128)
+def _rendered(mark: str, arms_deg: float, size_px: float, outward, signs) -> np.ndarray:
+    tpl = render_mark(mark, size_px, outward=outward, angle_deg=arms_deg)
+    tpl.flags.writeable = False
+    return tpl
 
 
 def _parabola(a: float, b: float, c: float) -> float:
