@@ -28,6 +28,8 @@ MARK_SHAPES = ("cross", "dot", "ring", "circle_cross", "notch")
 """Shape hints for fiducial marks that the detector can build a template for."""
 
 LAYOUTS = ("certificate", "nominal", "estimated", "distances")
+# The sides of the photo frame (x right, y up) a camera's data strip can lie beside.
+DATA_STRIP_SIDES = ("left", "right", "top", "bottom")
 """Where ``fiducials_mm`` come from: a calibration certificate, a nominal layout (the
 camera library's, or one written by hand), estimated from the scans of a roll
 (``radtri camera``), or solved from a certificate's distances between the marks."""
@@ -71,6 +73,11 @@ class Camera:
         The layout's source in words (empty for a certificate).
     fiducial_sigma_mm : ndarray, shape (K, 2), or None
         Standard errors of ``fiducials_mm`` (x, y), mm, where known.
+    data_strip : str or None
+        The side of the photo frame (``fiducials_mm``'s: x right, y up) beside which the
+        camera prints its data strip, one of :data:`DATA_STRIP_SIDES`; None where the file
+        does not say (camera.json's ``"data_strip"``; a library layout's own). Stage 1 tells
+        a turned scan of a symmetric layout by it (:mod:`pipeline.stages.fiducials.turn`).
     """
 
     name: str
@@ -88,6 +95,7 @@ class Camera:
     layout: str = "certificate"
     layout_source: str = ""
     fiducial_sigma_mm: np.ndarray | None = None
+    data_strip: str | None = None
     _spline: CubicSpline | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -189,6 +197,8 @@ class Camera:
         if self.fiducial_sigma_mm is not None:
             d["fiducial_sigma_mm"] = {k: [float(v) for v in s]
                                       for k, s in zip(self.fiducial_ids, self.fiducial_sigma_mm)}
+        if self.data_strip:
+            d["data_strip"] = self.data_strip
         return d
 
 
@@ -267,6 +277,7 @@ def camera_from_dict(data: dict, source: str = "camera.json", base_dir: Path | N
         mark = entry.get("fiducial_mark")
     shape, size, template = _mark_hint(mark, problems, base_dir)
     r_tab, dr_tab = _distortion_table(data.get("radial_distortion"), problems)
+    strip = _data_strip(data, entry if layout == "nominal" and "fiducials_mm" not in data else None, problems)
     if problems:
         raise CameraError(f"{source}: " + "; ".join(problems))
     if not name and entry is not None:
@@ -276,7 +287,17 @@ def camera_from_dict(data: dict, source: str = "camera.json", base_dir: Path | N
                   mark_shape=shape, mark_size_mm=size, mark_template=template,
                   distortion_r_mm=r_tab, distortion_dr_um=dr_tab,
                   model=entry["model"] if entry is not None else None, layout=layout,
-                  layout_source=layout_source, fiducial_sigma_mm=sigma)
+                  layout_source=layout_source, fiducial_sigma_mm=sigma, data_strip=strip)
+
+
+def _data_strip(data: dict, entry: dict | None, problems: list[str]) -> str | None:
+    """camera.json's ``"data_strip"`` (a side of the photo frame), else the library layout's
+    (``entry``: only where the layout is the library's, whose frame it names)."""
+    side = data.get("data_strip", entry.get("data_strip") if entry is not None else None)
+    if side is not None and side not in DATA_STRIP_SIDES:
+        problems.append(f"data_strip: must be one of {', '.join(DATA_STRIP_SIDES)}, got {side!r}")
+        return None
+    return side
 
 
 def _fiducials(data: dict, entry: dict | None, problems: list[str]):

@@ -92,6 +92,7 @@ def _image_entry(state, name: str) -> dict:
             "model": io_.model, "rms_um": _f(io_.rms_um), "sigma0_um": _f(io_.sigma0_um),
             "pixel_size_um": [_f(v) for v in io_.pixel_size_um],
             "rotation_deg": _f(io_.rotation_deg), "redundancy": getattr(io_, "redundancy", None),
+            "turn_deg": getattr(io_, "turn_deg", 0),
             "n_marks_used": sum(1 for m in io_.marks if m.status == "ok"),
             "pixel_to_mm": np.asarray(io_.pixel_to_mm).tolist(),
             "warnings": list(io_.warnings)}

@@ -86,6 +86,8 @@ class InteriorOrientation:
     warnings: tuple[str, ...] = ()
     redundancy: int = 0              # 2 * marks used - parameters of the model
     doubts: tuple[str, ...] = ()     # why the orientation cannot be verified (status 'unverified')
+    turn_deg: int = 0                # the film turned on the scanner, counter-clockwise on the screen
+                                     # (0, 90, 180, 270; pixel_to_mm includes it: stage 1's turn.py)
 
     @property
     def status(self) -> str:

@@ -6,6 +6,10 @@ standard errors from wrong ones: the RMS of 6 normal values scatters by a factor
 of their own and add a grid of check points over it, measured from the truth, so that a
 run's stated errors can be compared with enough true errors (``tests/test_short_strip.py``,
 ``scripts/short_strip_errors.py``, ``tests/test_roll.py``). They draw no scans.
+
+:func:`turn_scan` turns a rendered scan by quarter turns (exactly: a permutation of its
+pixels) and :func:`turned_px` carries its true pixel positions along: the scans an archive
+laid on the scanner turned (``tests/test_turned.py``).
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import numpy as np
 
 from .truth import load_truth
 
-__all__ = ["first_scans", "add_grid_check_points", "check_point_errors"]
+__all__ = ["first_scans", "add_grid_check_points", "check_point_errors", "turn_scan", "turned_px"]
 
 
 def first_scans(case: Path, dst: Path, camera: dict, n: int) -> Path:
@@ -90,3 +94,25 @@ def check_point_errors(out: Path, truth_xy: dict):
             cxy = float(r["cXY"])
             cov.append([[float(r["sX"]) ** 2, cxy], [cxy, float(r["sY"]) ** 2]])
     return ids, np.array(d), np.array(cov)
+
+
+def turn_scan(src: Path, dst: Path, quarter_turns: int) -> tuple[int, int]:
+    """The TIFF scan ``src`` turned ``quarter_turns`` times by 90 degrees counter-clockwise on
+    the screen (``numpy.rot90``), written to ``dst``; returns ``src``'s shape ``(rows, cols)``
+    (for :func:`turned_px`)."""
+    import tifffile
+
+    img = tifffile.imread(src)
+    tifffile.imwrite(dst, np.ascontiguousarray(np.rot90(img, quarter_turns % 4)))
+    return int(img.shape[0]), int(img.shape[1])
+
+
+def turned_px(px: np.ndarray, shape: tuple[int, int], quarter_turns: int) -> np.ndarray:
+    """Pixel positions ``(N, 2)`` as ``(col, row)`` of a scan of ``shape`` ``(rows, cols)``,
+    where they lie on the scan turned as :func:`turn_scan` turns it."""
+    px = np.array(px, float).reshape(-1, 2)
+    rows, cols = shape
+    for _ in range(quarter_turns % 4):   # one counter-clockwise quarter: (c, r) -> (r, cols - 1 - c)
+        px = np.column_stack([px[:, 1], cols - 1 - px[:, 0]])
+        rows, cols = cols, rows
+    return px

@@ -58,6 +58,7 @@ from pipeline.stages.marks import (POINT_SYMMETRIC, MarkFitError, dihedral_corre
 from pipeline.types import FiducialMark, InteriorOrientation
 
 from . import faint, frame, pinhole
+from . import turn as _turn   # 18h: turned scans
 
 __all__ = ["FiducialError", "interior_orientation", "detect_fiducials",
            "fit_interior_orientation", "check_plausibility", "file_pixel_size_um", "CoarseSolution"]
@@ -190,6 +191,7 @@ def interior_orientation(scan: Scan, camera: Camera, model: str = "affine",
             ctx = ctx if "overview" in ctx else {"overview": _debug_overview(scan)}
             _draw_debug(Path(debug_dir), scan, camera, marks, None, ctx, verdict=("failed", [str(error)]))
         raise error
+    io = _turn.orient(scan, camera, io, ctx)   # 18h hook: the turn (marks, data strip), or nominal said so
     if debug_dir is not None:
         _draw_debug(Path(debug_dir), scan, camera, list(io.marks), io, ctx,
                     verdict=(io.status, list(io.doubts)))
@@ -245,9 +247,12 @@ def _detect_in_frame(scan: Scan, camera: Camera, areas: list | None = None,
         if tab:
             ctx["warnings"].append(f"marks found as the design '{design.name}' where the picture area's "
                                    "border puts them")
-        if turn_name != "nominal":   # the contract: the film as the certificate has it (as _check_orientation)
+        # 18h: a turn every mark shows is read with it (turn.orient says so); with a mark missing
+        # a mirrored scan can fit a turn too: the global search (which sees mirrorings) decides
+        if turn_name != "nominal" and best[0] < len(camera.fiducial_ids):
             raise FiducialError(f"{scan.name}: the scan is {turn_name}: {best[0]} marks of camera "
                                 f"{camera.name!r} lie where the picture area puts them that way")
+        ctx["turn_name"] = turn_name
         return marks, ctx
     raise FiducialError(f"{scan.name}: no fiducial marks of camera {camera.name!r} where the picture area's "
                         f"border ({len(areas)} hypotheses) puts them")
@@ -1250,7 +1255,7 @@ def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, shapes, mark_mm: fl
         if len(sol.found) < n_top - 1:
             continue
         try:
-            warnings = _check_orientation(scan, camera, sol, per_orientation)
+            sol, warnings = _check_orientation(scan, camera, sol, per_orientation)
         except FiducialError as exc:
             first_error = first_error or (exc, len(sol.found))
             continue
@@ -1327,8 +1332,11 @@ def _fine_quality(marks: list[FiducialMark], look: dict) -> tuple:
     return (sum(_distinct(a) for a in alike), len(ok), float(np.mean(margin)) if margin else 0.0)
 
 
-def _check_orientation(scan: Scan, camera: Camera, best: CoarseSolution, best_orient: dict) -> list[str]:
-    """Refuse a scan that is turned or mirrored (when the pattern tells); warnings otherwise."""
+def _check_orientation(scan: Scan, camera: Camera, best: CoarseSolution,
+                       best_orient: dict) -> tuple[CoarseSolution, list[str]]:
+    """The solution in the orientation the pattern tells: a turned scan is read turned (one
+    turn fits more marks than the nominal orientation: :mod:`.turn` says so); a mirrored
+    one is refused, naming the mirroring. Returns ``(solution, warnings)``."""
     n_nominal = len(best.found)
     rival = [(name, len(s.found)) for name, s in best_orient.items()
              if name != "nominal" and s is not None and len(s.found) > n_nominal]
@@ -1336,9 +1344,12 @@ def _check_orientation(scan: Scan, camera: Camera, best: CoarseSolution, best_or
         n = max(r[1] for r in rival)
         # A pattern with a mirror symmetry cannot tell some turns from mirrorings: name them all.
         names = " or ".join(name for name, k in rival if k == n)
-        raise FiducialError(f"{scan.name}: the scan is {names}: {n} marks of camera {camera.name!r} "
-                            f"agree with the certificate that way, {n_nominal} in the nominal orientation")
-    if best.orientation != "nominal":
+        turned = [name for name, k in rival if k == n and name in _turn.TURN_NAMES]
+        if len(turned) != 1:
+            raise FiducialError(f"{scan.name}: the scan is {names}: {n} marks of camera {camera.name!r} "
+                                f"agree with the certificate that way, {n_nominal} in the nominal orientation")
+        best = best_orient[turned[0]]     # 18h: read turned (a tie with a mirroring is turn.orient's doubt)
+    if best.orientation not in _turn.TURN_NAMES:
         raise FiducialError(f"{scan.name}: the scan is {best.orientation}")
     min_found = min(3, len(camera.fiducial_ids))
     if len(best.found) < min_found:
@@ -1347,10 +1358,10 @@ def _check_orientation(scan: Scan, camera: Camera, best: CoarseSolution, best_or
                             "or marks not visible)")
     symmetric = [name for name, s in best_orient.items()
                  if name != "nominal" and s is not None and len(s.found) == n_nominal]
-    if symmetric:
-        return [f"the mark pattern looks the same turned or mirrored {len(symmetric)} ways: "
-                "a turned or mirrored scan cannot be told; nominal orientation assumed"]
-    return []
+    if symmetric and best.orientation == "nominal":
+        return best, [f"the mark pattern looks the same turned or mirrored {len(symmetric)} ways: "
+                      "a turned or mirrored scan cannot be told; nominal orientation assumed"]
+    return best, []
 
 
 def _better(a: CoarseSolution, b: CoarseSolution) -> bool:
