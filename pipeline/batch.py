@@ -603,11 +603,50 @@ def _run_fiducials(state: RunState, cache: Cache, force: bool) -> bool:
                                              _unit_debug_dir(debug_dir, name))),
         store=lambda value: {"io": value["io"], "shape": value["shape"]}, load=load)
     state.keys['fiducials'] = _run_units(state, cache, force, spec, list(project.images))
+    _reidentify_turned(state)   # 18h hook: scans turned unlike their neighbours (fiducials/turn.py)
     if len(state.ios) < (1 if _stage_index(opts.only, len(STAGES) - 1) == 0 else 2):
         state.failures.append(Problem("fiducials", "strip", f"{len(state.ios)} scan(s) with an interior "
                                                             "orientation; the later stages need two"))
         return False
     return True
+
+
+def _reidentify_turned(state: RunState) -> None:
+    """Scans whose interior orientation is read turned by a quarter against their neighbours'
+    (a symmetric layout read in the nominal orientation) are caught by the coarse matching
+    between consecutive scans and read again turned (:func:`pipeline.stages.fiducials.turn.strip_turns`);
+    the scan's warnings and the run's say so. Only for a layout its marks cannot turn, and
+    only while some scan's turn is not told by its marks or a clear data strip."""
+    from pipeline.scan import open_scan
+    from pipeline.stages.fiducials import turn
+    from pipeline.stages.tiepoints import MatchError, coarse_rotation_deg
+
+    project, camera = state.project, state.project.camera
+    if not turn.self_turns(camera) or all(turn.anchored(io) for io in state.ios.values()):
+        return
+    for strip in (project.strips if project.is_block else (project.images,)):
+        names = [n for n in strip if n in state.ios]
+        rotations = {}
+        for a, b in zip(names[:-1], names[1:]):
+            try:
+                rotations[(a, b)] = coarse_rotation_deg(open_scan(project.scan_path(a)), open_scan(project.scan_path(b)),
+                                                        state.ios[a], state.ios[b], camera,
+                                                        seed=state.options.seed)["rotation_deg"]
+            except MatchError:
+                rotations[(a, b)] = None
+        for name, (k, doubt) in turn.strip_turns(names, rotations, state.ios, camera).items():
+            io, said = state.ios[name], [d for d in (doubt,) if d]
+            if k:
+                why = (f"re-identified: the coarse matching with its neighbours shows this scan "
+                       f"{turn.turn_text(k)} against them; the marks are read that way")
+                turned = turn.reidentify(io, camera, k, why)
+                said = [why] + said if turned is not None else \
+                    [f"{why}, but they cannot be read that way: its orientation is in doubt"]
+                io = turned if turned is not None else turn.with_doubts(io, said[-1:])
+            state.ios[name] = turn.with_doubts(io, [d for d in (doubt,) if d])
+            for text in said:
+                state.warnings.append(f"{name}: {text}")
+                log.warning("%s: %s", name, text)
 
 
 def _unit_debug_dir(debug_dir: Path | None, *names: str) -> Path | None:

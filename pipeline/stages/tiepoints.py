@@ -76,6 +76,7 @@ from pipeline.scan import Scan, to_uint8
 from pipeline.types import InteriorOrientation, Observations, PairTiePointStats, TiePoints
 
 __all__ = ["TiePointParams", "PairMatches", "MatchError", "match_pair", "merge_pairs", "coarse_overlap",
+           "coarse_rotation_deg",
            "reference_grid", "sampson_distance_px", "epipolar_variance_component", "window_sizes",
            "epipolar_directions", "relief_variance_component"]
 
@@ -418,6 +419,40 @@ def coarse_overlap(scan_left: Scan, scan_right: Scan, io_left: InteriorOrientati
     area = cv2.intersectConvexConvex(box_l, box_r.astype(np.float32))[0] if convex else 0.0
     return {"fraction": max(float(area), 0.0) / float(rl * cl), "n_matches": int(len(pl)),
             "H": np.asarray(H, float)}
+
+
+def coarse_rotation_deg(scan_left: Scan, scan_right: Scan, io_left: InteriorOrientation,
+                        io_right: InteriorOrientation, camera: Camera, *,
+                        params: TiePointParams = TiePointParams(), seed: int = 0) -> dict:
+    """The rotation between two photos' frames as their interior orientations read them,
+    from the coarse matching alone (:func:`coarse_overlap`).
+
+    Two consecutive photos of a strip are turned alike on the ground (kappa differs by a
+    few degrees), so the rotation is near 0; a scan whose interior orientation is read
+    turned by a quarter against its neighbour's shows 90, 180 or 270 degrees
+    (:func:`pipeline.stages.fiducials.turn.strip_turns`).
+
+    Returns
+    -------
+    dict
+        ``rotation_deg`` (counter-clockwise in the photo frame, from the left photo's
+        frame to the right one's, at the left photo's centre, in (-180, 180]),
+        ``n_matches``, ``fraction`` (as :func:`coarse_overlap`).
+
+    Raises
+    ------
+    MatchError
+        When the coarse matching finds no consistent geometry.
+    """
+    found = coarse_overlap(scan_left, scan_right, io_left, io_right, camera, params=params, seed=seed)
+    p = io_left.mm_to_px(np.zeros((1, 2)))
+    pts = np.vstack([p, p + [10.0, 0.0], p + [0.0, 10.0]])
+    mm_l = io_left.px_to_mm(pts)
+    mm_r = io_right.px_to_mm(_apply_h(found["H"], pts))
+    d_l, d_r = (mm_l[1:] - mm_l[0]).T, (mm_r[1:] - mm_r[0]).T      # columns: the two steps
+    A = d_r @ np.linalg.inv(d_l)                                     # left mm -> right mm, linear part
+    rotation = float(np.degrees(np.arctan2(A[1, 0] - A[0, 1], A[0, 0] + A[1, 1])))
+    return {"rotation_deg": rotation, "n_matches": found["n_matches"], "fraction": found["fraction"]}
 
 
 def _format_only(overview: np.ndarray, level: int, io: InteriorOrientation | None,

@@ -45,7 +45,7 @@ from pipeline.scan import Scan
 from pipeline.types import InteriorOrientation
 
 __all__ = ["TURN_NAMES", "DataStrip", "find_data_strip", "orient", "reidentify", "self_turns",
-           "mirror_ties", "strip_turns"]
+           "mirror_ties", "strip_turns", "anchored", "turn_text", "with_doubts"]
 
 # The turns of _DIHEDRAL and frame._turns by their quarter turns counter-clockwise on the screen.
 TURN_NAMES = {"nominal": 0, "turned 90 degrees counter-clockwise": 1, "turned 180 degrees": 2,
@@ -118,7 +118,7 @@ def mirror_ties(camera: Camera, k: int) -> list[str]:
             if np.all(np.abs((xy @ M.T)[:, None, :] - turned[None, :, :]).max(axis=2).min(axis=1) < SAME_PLACE_MM)]
 
 
-def _turn_text(k: int) -> str:
+def turn_text(k: int) -> str:
     return {1: "turned 90 degrees counter-clockwise", 2: "turned 180 degrees",
             3: "turned 90 degrees clockwise"}.get(k % 4, "in the nominal orientation")
 
@@ -241,7 +241,8 @@ def reidentify(io: InteriorOrientation, camera: Camera, k: int, why: str) -> Int
                                turn_deg=(io.turn_deg + 90 * k) % 360)
 
 
-def _with(io: InteriorOrientation, notes=(), doubts=()) -> InteriorOrientation:
+def with_doubts(io: InteriorOrientation, doubts=(), notes=()) -> InteriorOrientation:
+    """``io`` with more doubts (also among its warnings) and notes (warnings only)."""
     return dataclasses.replace(io, warnings=io.warnings + tuple(notes) + tuple(doubts),
                                doubts=io.doubts + tuple(doubts))
 
@@ -264,9 +265,9 @@ def orient(scan: Scan, camera: Camera, io: InteriorOrientation, ctx: dict) -> In
     free = self_turns(camera)
     if k_marks:
         ties = mirror_ties(camera, k_marks)
-        io = _with(io, notes=[f"the scan is {_turn_text(k_marks)} (the marks' layout tells it): the interior "
+        io = with_doubts(io, notes=[f"the scan is {turn_text(k_marks)} (the marks' layout tells it): the interior "
                               "orientation includes the turn"],
-                   doubts=[f"the marks lie where the layout {_turn_text(k_marks)} puts them, and where it "
+                   doubts=[f"the marks lie where the layout {turn_text(k_marks)} puts them, and where it "
                            f"{' or '.join(ties)} puts them: turned assumed (a scan is never mirrored by the "
                            "contract), not verified"] if ties else [])
     if len(free) == 0 and camera.data_strip is None:
@@ -274,7 +275,7 @@ def orient(scan: Scan, camera: Camera, io: InteriorOrientation, ctx: dict) -> In
     strip = find_data_strip(scan, camera, io, ctx.get("overview"), ctx.get("level"))
     if not free:      # the marks told the turn; the data strip can only confirm it
         if strip.side is not None and strip.clear and strip.side != camera.data_strip:
-            return _with(io, doubts=[f"the data strip lies beside the scan's {strip.screen_side} side, where "
+            return with_doubts(io, doubts=[f"the data strip lies beside the scan's {strip.screen_side} side, where "
                                      f"the marks' turn puts the photo's {strip.side} side; the camera prints it "
                                      f"beside the {camera.data_strip} side: the turn is in doubt"])
         return io
@@ -283,10 +284,10 @@ def orient(scan: Scan, camera: Camera, io: InteriorOrientation, ctx: dict) -> In
     assumed = "the mark pattern looks the same turned " + ", ".join(f"{90 * k}" for k in free) + " degrees"
     if camera.data_strip is None:
         seen = f" (a dense band, a data strip, lies beside its {strip.screen_side} side)" if strip.side else ""
-        return _with(io, notes=[f"{assumed} and the camera file does not say where its data strip is"
+        return with_doubts(io, notes=[f"{assumed} and the camera file does not say where its data strip is"
                                 f"{seen}: a turned scan cannot be told; nominal orientation assumed"])
     if strip.side is None:
-        return _with(io, notes=[f"{assumed} and no data strip stands out beside any side of the format (densest "
+        return with_doubts(io, notes=[f"{assumed} and no data strip stands out beside any side of the format (densest "
                                 f"over the next {strip.ratio:.2f}): a turned scan cannot be told; nominal "
                                 "orientation assumed"])
     k = _quarters_between(strip.side, camera.data_strip)
@@ -295,41 +296,25 @@ def orient(scan: Scan, camera: Camera, io: InteriorOrientation, ctx: dict) -> In
     weak = [] if strip.clear else [f"{evidence}: a weak sign ({STRIP.clear_ratio} needed to be sure); "
                                    "the turn it gives is not verified"]
     if k not in allowed:
-        return _with(io, doubts=[f"{evidence}, which no turn of the marks allows: the orientation is in doubt"])
+        return with_doubts(io, doubts=[f"{evidence}, which no turn of the marks allows: the orientation is in doubt"])
     if k == 0:
-        return _with(io, notes=[f"{evidence}: nominal orientation"])
-    turned = reidentify(io, camera, k, f"the scan is {_turn_text(k_marks + k)}: {evidence}; the marks are "
+        return with_doubts(io, notes=[f"{evidence}: nominal orientation"])
+    turned = reidentify(io, camera, k, f"the scan is {turn_text(k_marks + k)}: {evidence}; the marks are "
                                        "re-identified and the interior orientation includes the turn")
     if turned is None:
-        return _with(io, doubts=[f"{evidence}, but the marks could not be read that way: the orientation is "
+        return with_doubts(io, doubts=[f"{evidence}, but the marks could not be read that way: the orientation is "
                                  "in doubt"])
-    return _with(turned, doubts=weak)
+    return with_doubts(turned, doubts=weak)
 
 
 # ------------------------------------------------------------------ a strip
-def photo_rotation_deg(H_px: np.ndarray, io_left: InteriorOrientation, io_right: InteriorOrientation,
-                       at_px: np.ndarray) -> float:
-    """The rotation (degrees, counter-clockwise in the photo frame) from the left photo's
-    frame to the right one's through ``H_px`` (left scan pixels to right scan pixels) at
-    the left pixel ``at_px``: near 0 for two photos of a strip read alike."""
-    from pipeline.geometry import apply_homogeneous
-
-    p = np.asarray(at_px, float).reshape(1, 2)
-    e = 10.0
-    pts = np.vstack([p, p + [e, 0.0], p + [0.0, e]])
-    mm_l = io_left.px_to_mm(pts)
-    mm_r = io_right.px_to_mm(apply_homogeneous(np.asarray(H_px, float), pts))
-    A = np.linalg.solve(np.column_stack([mm_l[1] - mm_l[0], mm_l[2] - mm_l[0]]).T,
-                        np.column_stack([mm_r[1] - mm_r[0], mm_r[2] - mm_r[0]]).T).T
-    return float(np.degrees(math.atan2(A[1, 0] - A[0, 1], A[0, 0] + A[1, 1])))
-
-
 def strip_turns(names: list[str], rotations: dict, ios: dict, camera: Camera,
                 tolerance_deg: float = 20.0) -> dict:
     """Scans of a strip read turned by quarters against their neighbours.
 
-    ``rotations``: ``{(left, right): degrees}`` between consecutive scans
-    (:func:`photo_rotation_deg`), None where the coarse matching found none. Each run of
+    ``rotations``: ``{(left, right): degrees}`` between consecutive scans' photo frames as
+    read (``mm_right = R(degrees) mm_left``: :func:`pipeline.stages.tiepoints.coarse_rotation_deg`),
+    None where the coarse matching found none. Each run of
     scans joined by rotations is put in one frame: each scan's quarter turn against the
     run's first, then the turn most scans share is taken as right and the others are
     re-identified, where their layout allows that turn and their marks did not tell theirs
@@ -363,26 +348,26 @@ def strip_turns(names: list[str], rotations: dict, ios: dict, camera: Camera,
             continue
         top = max(counts.values())
         best = [t for t, c in counts.items() if c == top]
-        anchored = {rel[n] for n in run if _anchored(ios.get(n))}
-        ref = (anchored & set(best)) or set(best)
+        anchors = {rel[n] for n in run if anchored(ios.get(n))}
+        ref = (anchors & set(best)) or set(best)
         doubt = None
-        if len(ref) > 1 or (len(best) > 1 and not anchored):
+        if len(ref) > 1 or (len(best) > 1 and not anchors):
             doubt = ("scans of this strip are turned against each other by a quarter and nothing tells which "
                      "are right (as many each way)")
-        t_ref = (sorted(anchored & set(best)) or [rel[run[0]]])[0]
+        t_ref = (sorted(anchors & set(best)) or [rel[run[0]]])[0]
         for n in run:
             k = (t_ref - rel[n]) % 4
             if k == 0:
                 continue
-            if _anchored(ios.get(n)) or k not in free:
-                out[n] = (0, f"the coarse matching with its neighbours shows this scan {_turn_text(-k)} against "
+            if anchored(ios.get(n)) or k not in free:
+                out[n] = (0, f"the coarse matching with its neighbours shows this scan {turn_text(-k)} against "
                              "them, which its marks do not allow: its orientation or its neighbours' is in doubt")
             else:
                 out[n] = (k, doubt)
     return out
 
 
-def _anchored(io: InteriorOrientation | None) -> bool:
+def anchored(io: InteriorOrientation | None) -> bool:
     """The scan's turn was told by its marks or a clear data strip (not assumed)."""
     if io is None:
         return False
