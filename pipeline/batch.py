@@ -622,7 +622,11 @@ def _reidentify_turned(state: RunState) -> None:
     from pipeline.stages.tiepoints import MatchError, coarse_rotation_deg
 
     project, camera = state.project, state.project.camera
-    if not turn.self_turns(camera) or all(turn.anchored(io) for io in state.ios.values()):
+    # nothing to catch: a layout the marks turn, every turn told, or every scan's clear data
+    # strip beside one side as read (the scans are read alike)
+    sides = {getattr(io, "data_strip_side", None) for io in state.ios.values()}
+    if not turn.self_turns(camera) or all(turn.anchored(io) for io in state.ios.values()) or \
+            (len(sides) == 1 and None not in sides):
         return
     for strip in (project.strips if project.is_block else (project.images,)):
         names = [n for n in strip if n in state.ios]

@@ -88,6 +88,8 @@ class InteriorOrientation:
     doubts: tuple[str, ...] = ()     # why the orientation cannot be verified (status 'unverified')
     turn_deg: int = 0                # the film turned on the scanner, counter-clockwise on the screen
                                      # (0, 90, 180, 270; pixel_to_mm includes it: stage 1's turn.py)
+    data_strip_side: str | None = None   # the photo frame's side (as read) beside which the scan shows
+                                         # a clear data strip; None where none is clear
 
     @property
     def status(self) -> str:

@@ -373,11 +373,13 @@ def test_detect_reads_only_windows_at_full_resolution(render, monkeypatch):
 @pytest.mark.parametrize("how,expected", [
     ("rot90", "turned 90 degrees counter-clockwise"),
     ("rot270", "turned 90 degrees clockwise"),
-    ("fliplr", "turned 180 degrees or mirrored left-right"),
+    ("fliplr", "turned 180 degrees"),
 ])
 def test_turned_or_mirrored_scan_is_named(render, tmp_path, how, expected):
     """With a pattern that is not symmetric (the corners and the left side mark only), a scan
-    turned by 90 degrees or mirrored is refused and the error says which way."""
+    turned by 90 degrees is read turned and the warnings say which way (issue 18h: turn.py);
+    mirrored left-right its marks lie where a half turn puts them: read turned 180 degrees,
+    unverified, the mirroring named (tests/test_turned.py has the rest)."""
     case = render("nominal", **CASE_B)
     truth = load_truth(case)
     cam = load_camera(case / "scans" / "camera.json").to_dict()
@@ -391,8 +393,10 @@ def test_turned_or_mirrored_scan_is_named(render, tmp_path, how, expected):
     img = tifffile.imread(tmp_path / "as_is" / name)
     img = {"rot90": np.rot90(img), "rot270": np.rot90(img, 3), "fliplr": img[:, ::-1]}[how]
     tifffile.imwrite(tmp_path / name, np.ascontiguousarray(img))
-    with pytest.raises(FiducialError, match=f"{name}: the scan is {expected}"):
-        interior_orientation(open_scan(tmp_path / name), camera)
+    io = interior_orientation(open_scan(tmp_path / name), camera)
+    assert any(f"the scan is {expected}" in w for w in io.warnings), io.warnings
+    assert io.turn_deg == {"rot90": 90, "rot270": 270, "fliplr": 180}[how]
+    assert io.status == "unverified" and any("mirrored" in d for d in io.doubts), io.doubts
     # The same certificate on the scan as it is: every mark found.
     io = interior_orientation(open_scan(tmp_path / "as_is" / name), camera)
     assert all(m.status == "ok" for m in io.marks)

@@ -18,7 +18,7 @@ import pytest
 
 from pipeline.camera import camera_from_dict, load_camera
 from pipeline.scan import open_scan
-from pipeline.stages.fiducials import FiducialError, interior_orientation
+from pipeline.stages.fiducials import interior_orientation
 from pipeline.synth import load_truth
 from pipeline.synth.looks import APPEARANCES, BASE, NOTCH_RMS_PX, U_NOTCHES, V_NOTCHES, no_hint, seeded
 
@@ -75,7 +75,8 @@ def test_every_mark_found_without_a_hint(render, name, overrides, tmp_path):
 @pytest.mark.slow
 def test_frame_turned_by_180_degrees_is_named(render):
     """A pattern that tells a half turn (the corners and the left side mark only): a film laid on
-    the scanner turned by 180 degrees is refused, and the reason names the turn."""
+    the scanner turned by 180 degrees is read turned (issue 18h), the warnings name the turn; a
+    mirrored scan would look the same (mark 5 on the x axis): unverified."""
     case = render("nominal", **BASE, seed=26, mark_shape="circle_cross", mark_arms_deg=45.0,
                   corner_chamfer_mm=30.0, mark_layout="corner+side", turn_180=True,
                   occluded_marks=((0, "6"), (0, "7"), (0, "8")))
@@ -83,8 +84,11 @@ def test_frame_turned_by_180_degrees_is_named(render):
     cam = no_hint(load_camera(case / "scans" / "camera.json")).to_dict()
     cam["fiducials_mm"] = {k: v for k, v in cam["fiducials_mm"].items() if k in ("1", "2", "3", "4", "5")}
     camera = camera_from_dict(cam)
-    with pytest.raises(FiducialError, match="turned 180 degrees"):
-        interior_orientation(open_scan(case / "scans" / truth.images[0]), camera)
+    io = interior_orientation(open_scan(case / "scans" / truth.images[0]), camera)
+    assert io.turn_deg == 180 and any("the scan is turned 180 degrees" in w for w in io.warnings)
+    assert io.status == "unverified"
+    errs = _errors_px(io, {k: v for k, v in truth.fiducials_px[0].items() if k in "12345"})
+    assert len(errs) == 5 and errs.max() <= 0.15, errs
 
 
 @pytest.mark.slow

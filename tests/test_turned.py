@@ -78,6 +78,7 @@ def test_data_strip_tells_the_turn_of_a_symmetric_layout(symmetric_cases, tmp_pa
             mm = io.px_to_mm(np.array([true_px[f] for f in ids]))
             assert np.abs(mm - np.array([mm_of[f] for f in ids])).max() < 0.02
             assert any("data strip lies beside" in w for w in io.warnings), io.warnings
+            assert io.data_strip_side == "left"         # as now read: where the camera prints it
             assert io.status == "ok", io.doubts
 
 

@@ -237,8 +237,12 @@ def reidentify(io: InteriorOrientation, camera: Camera, k: int, why: str) -> Int
     # what the verdict added beyond the fit (plausibility, the design) stands as it was
     extra_w = tuple(w for w in io.warnings if w not in old.warnings and "nominal orientation assumed" not in w)
     extra_d = tuple(w for w in io.doubts if w not in old.doubts)
+    side = io.data_strip_side       # the same side of the film, in the frame as now read
+    if side is not None:
+        d = _rot(-k) @ np.asarray(_SIDE_DIRECTIONS[side])
+        side = next(s for s, v in _SIDE_DIRECTIONS.items() if np.allclose(v, d))
     return dataclasses.replace(new, warnings=new.warnings + extra_w + (why,), doubts=new.doubts + extra_d,
-                               turn_deg=(io.turn_deg + 90 * k) % 360)
+                               turn_deg=(io.turn_deg + 90 * k) % 360, data_strip_side=side)
 
 
 def with_doubts(io: InteriorOrientation, doubts=(), notes=()) -> InteriorOrientation:
@@ -273,6 +277,8 @@ def orient(scan: Scan, camera: Camera, io: InteriorOrientation, ctx: dict) -> In
     if len(free) == 0 and camera.data_strip is None:
         return io
     strip = find_data_strip(scan, camera, io, ctx.get("overview"), ctx.get("level"))
+    if strip.clear:
+        io = dataclasses.replace(io, data_strip_side=strip.side)
     if not free:      # the marks told the turn; the data strip can only confirm it
         if strip.side is not None and strip.clear and strip.side != camera.data_strip:
             return with_doubts(io, doubts=[f"the data strip lies beside the scan's {strip.screen_side} side, where "
