@@ -244,3 +244,27 @@ def test_a_scan_turned_unlike_its_neighbours_is_re_identified(symmetric_cases, t
     shape = tifffile.imread(case / "scans" / middle).shape[:2]
     errs = _errors_by_id(state.ios[middle], _turned_truth(truth.fiducials_px[1], shape, 1))
     assert len(errs) == 4 and max(errs.values()) < 0.1, errs
+
+
+def test_a_data_strip_against_the_marks_turn_is_a_doubt(asymmetric, tmp_path):
+    """The marks tell the half turn; a camera file that puts the data strip on the right (the
+    render prints it on the left) contradicts them: the scan is read as the marks say, in doubt."""
+    case, base, keep = asymmetric
+    turn_scan(base, tmp_path / "t.tif", 2)
+    io = interior_orientation(open_scan(tmp_path / "t.tif"), _camera(case, keep="12345", data_strip="right"))
+    assert io.turn_deg == 180
+    assert any("the turn is in doubt" in d for d in io.doubts), io.doubts
+
+
+def test_a_turn_from_a_weak_data_strip_is_unverified(symmetric_cases, tmp_path, monkeypatch):
+    """A data strip that stands out less than the clear ratio (here: the ratio raised out of
+    reach) still gives the turn, but the scan is unverified and says why."""
+    case = symmetric_cases[1]
+    truth = load_truth(case)
+    shape = turn_scan(case / "scans" / truth.images[0], tmp_path / "t.tif", 1)
+    monkeypatch.setattr(turn, "STRIP", turn.StripParams(clear_ratio=1e9))
+    io = interior_orientation(open_scan(tmp_path / "t.tif"), _camera(case))
+    assert io.turn_deg == 90 and io.status == "unverified"
+    assert any("weak sign" in d for d in io.doubts), io.doubts
+    errs = _errors_by_id(io, _turned_truth(truth.fiducials_px[0], shape, 1))
+    assert len(errs) == 4 and max(errs.values()) < 0.1

@@ -276,7 +276,7 @@ def orient(scan: Scan, camera: Camera, io: InteriorOrientation, ctx: dict) -> In
                            "contract), not verified"] if ties else [])
     if len(free) == 0 and camera.data_strip is None:
         return io
-    strip = find_data_strip(scan, camera, io, ctx.get("overview"), ctx.get("level"))
+    strip = find_data_strip(scan, camera, io, ctx.get("overview"), ctx.get("level"), params=STRIP)
     if strip.clear:
         io = dataclasses.replace(io, data_strip_side=strip.side)
     if not free:      # the marks told the turn; the data strip can only confirm it
