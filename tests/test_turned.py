@@ -268,3 +268,26 @@ def test_a_turn_from_a_weak_data_strip_is_unverified(symmetric_cases, tmp_path, 
     assert any("weak sign" in d for d in io.doubts), io.doubts
     errs = _errors_by_id(io, _turned_truth(truth.fiducials_px[0], shape, 1))
     assert len(errs) == 4 and max(errs.values()) < 0.1
+
+
+@pytest.mark.slow
+def test_a_strip_with_a_turned_scan_adjusts_with_the_true_kappa(symmetric_cases, tmp_path):
+    """The whole run on the strip whose last scan is turned by 270 degrees: the scan is
+    re-identified, so every photo's kappa is the true one (read nominal, as before issue 18h,
+    that scan's kappa came out 1.59 rad, the turn taken for the photo's), and the check
+    points within 0.5 m (0.22 m at most, as on the strip not turned)."""
+    from pipeline.batch import RunOptions, run_project
+
+    case = symmetric_cases[1]
+    truth = load_truth(case)
+    cam = load_camera(case / "scans" / "camera.json").to_dict()
+    scans = _turned_strip(case, tmp_path / "scans", {2: 3}, cam)
+    state = run_project(scans, RunOptions(out_dir=tmp_path / "out", progress="none", use_cache=False))
+    assert state.exit_code == 0, state.failures
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    kappa = [im["kappa"] for im in report["images"]]
+    true = [p.kappa_rad for p in truth.photos[:3]]
+    assert np.abs(np.array(kappa) - true).max() < 0.01, (kappa, true)
+    assert [im["interior"]["turn_deg"] for im in report["images"]] == [0, 0, 270]
+    checks = report["adjustment"]["check"]
+    assert checks and max(np.hypot(c["dX"], c["dY"]) for c in checks) < 0.5, checks
