@@ -147,6 +147,40 @@ def test_a_mirrored_scan_of_a_layout_without_symmetry_is_refused(asymmetric, tmp
     assert io.turn_deg == 90 and len(errs) == 4 and max(errs.values()) < 0.1, errs
 
 
+def _turn_matrix(shape, k: int) -> np.ndarray:
+    """Pixels of a scan of ``shape`` to pixels of it turned as :func:`turn_scan` turns it (3 x 3)."""
+    rows, cols = shape
+    T = np.eye(3)
+    for _ in range(k % 4):   # (c, r) -> (r, cols - 1 - c)
+        T = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, cols - 1.0], [0.0, 0.0, 1.0]]) @ T
+        rows, cols = cols, rows
+    return T
+
+
+@pytest.mark.parametrize("case_overrides", [
+    dict(seed=1, n_photos=2, mark_shape="cross", mark_layout="corner", grain_dn=3.0),
+    dict(seed=3, n_photos=2, mark_shape="ring", mark_layout="corner+side", grain_dn=3.0, camera_fiducial_error_mm=0.5),
+    dict(seed=4, n_photos=2, mark_shape="circle_cross", mark_layout="corner", grain_dn=3.0),
+], ids=["seed1", "seed3", "seed4"])
+def test_data_strip_found_on_renders_turned_four_ways(render, tmp_path, case_overrides):
+    """The data strip alone, with each scan's true interior orientation (test_fiducials' renders
+    of three more seeds, shared with its tests): on every photo turned 0/90/180/270 degrees it is
+    found beside the side the turn puts the render's strip (the left one), clearly."""
+    from pipeline.types import InteriorOrientation
+
+    case = render("nominal", **case_overrides)
+    truth = load_truth(case)
+    camera = _camera(case)
+    for i, name in enumerate(truth.images):
+        for k in range(4):
+            dst = tmp_path / f"{k}_{name}"
+            shape = turn_scan(case / "scans" / name, dst, k)
+            H = np.asarray(truth.pixel_to_film[i]) @ np.linalg.inv(_turn_matrix(shape, k))
+            io = InteriorOrientation(name, "affine", H, (), 0.0, 0.0, (125.0, 125.0))
+            strip = turn.find_data_strip(open_scan(dst), camera, io)
+            assert strip.screen_side == ["left", "bottom", "right", "top"][k] and strip.clear, (k, strip)
+
+
 def _label_side(what: str) -> str | None:
     for side in ("left", "right", "bottom", "top"):
         if f"data strip on the {side}" in what.lower() or f"data strip at the {side}" in what.lower() or \
