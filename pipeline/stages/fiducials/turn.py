@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -178,16 +179,16 @@ def _density(band: np.ndarray, params: StripParams, step_mm: float) -> float | N
         return None
     band = band[rows]
     n_bin = max(4, int(round(params.bin_mm / step_mm)))
-    values = []
-    for j0 in range(0, band.shape[1] - n_bin // 2, n_bin):
-        b = band[:, j0:j0 + n_bin]
-        ok_rows = np.isfinite(b).mean(axis=1) >= 0.5
-        if ok_rows.sum() < 3:
-            continue
-        b = b[ok_rows]
-        rest = b - np.nanmedian(b, axis=1, keepdims=True)
-        values.append(float(np.nanmean(np.abs(rest))))
-    return float(np.median(values)) if values else None
+    n = band.shape[1] // n_bin
+    if n == 0:
+        return None
+    bins = band[:, :n * n_bin].reshape(band.shape[0], n, n_bin)        # (line, bin, along)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)                  # all-NaN lines off the scan
+        med = np.nanmedian(bins, axis=2, keepdims=True)
+        per_bin = np.nanmean(np.abs(bins - med), axis=(0, 2))
+    values = per_bin[np.isfinite(per_bin) & (np.isfinite(med[:, :, 0]).sum(axis=0) >= 3)]
+    return float(np.median(values)) if values.size else None
 
 
 def _screen_side(io: InteriorOrientation, side: str) -> str:
