@@ -617,6 +617,8 @@ def _reidentify_turned(state: RunState) -> None:
     between consecutive scans and read again turned (:func:`pipeline.stages.fiducials.turn.strip_turns`);
     the scan's warnings and the run's say so. Only for a layout its marks cannot turn, and
     only while some scan's turn is not told by its marks or a clear data strip."""
+    import numpy as np
+
     from pipeline.scan import open_scan
     from pipeline.stages.fiducials import turn
     from pipeline.stages.tiepoints import MatchError, coarse_rotation_deg
@@ -636,7 +638,7 @@ def _reidentify_turned(state: RunState) -> None:
                 rotations[(a, b)] = coarse_rotation_deg(open_scan(project.scan_path(a)), open_scan(project.scan_path(b)),
                                                         state.ios[a], state.ios[b], camera,
                                                         seed=state.options.seed)["rotation_deg"]
-            except MatchError:
+            except (MatchError, np.linalg.LinAlgError):   # no consistent coarse matches: no rotation
                 rotations[(a, b)] = None
         for name, (k, doubt) in turn.strip_turns(names, rotations, state.ios, camera).items():
             io, said = state.ios[name], [d for d in (doubt,) if d]
