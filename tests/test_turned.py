@@ -51,7 +51,8 @@ def _turned_truth(truth_px: dict, shape, k: int) -> dict:
 
 @pytest.fixture(scope="module")
 def symmetric_cases(render):
-    return {seed: render("nominal", seed=seed, **SYMMETRIC) for seed in (1, 5)}
+    """Seed 1: test_fiducials' two-photo render (shared); seed 5: three photos, for the strips."""
+    return {1: render("nominal", seed=1, **{**SYMMETRIC, "n_photos": 2}), 5: render("nominal", seed=5, **SYMMETRIC)}
 
 
 @pytest.mark.parametrize("seed", [1, 5])
@@ -262,7 +263,7 @@ def test_a_scan_turned_unlike_its_neighbours_is_re_identified(symmetric_cases, t
     turned (its marks under their true ids, ``turn_deg`` 90) and the report says so."""
     from pipeline.batch import RunOptions, run_project
 
-    case = symmetric_cases[1]
+    case = symmetric_cases[5]
     truth = load_truth(case)
     cam = load_camera(case / "scans" / "camera.json").to_dict()
     scans = _turned_strip(case, tmp_path / "scans", {1: 1}, cam)
@@ -307,12 +308,12 @@ def test_a_turn_from_a_weak_data_strip_is_unverified(symmetric_cases, tmp_path, 
 @pytest.mark.slow
 def test_a_strip_with_a_turned_scan_adjusts_with_the_true_kappa(symmetric_cases, tmp_path):
     """The whole run on the strip whose last scan is turned by 270 degrees: the scan is
-    re-identified, so every photo's kappa is the true one (read nominal, as before issue 18h,
-    that scan's kappa came out 1.59 rad, the turn taken for the photo's), and the check
-    points within 0.5 m (0.22 m at most, as on the strip not turned)."""
+    re-identified, so every photo's kappa is the true one (read nominal, at 542abe6, such a
+    scan's kappa took the turn: 1.589 rad against 0.018 on seed 1's strip), and the check
+    points lie within 0.5 m (0.22 m at most on seed 1's, turned or not)."""
     from pipeline.batch import RunOptions, run_project
 
-    case = symmetric_cases[1]
+    case = symmetric_cases[5]
     truth = load_truth(case)
     cam = load_camera(case / "scans" / "camera.json").to_dict()
     scans = _turned_strip(case, tmp_path / "scans", {2: 3}, cam)
