@@ -20,7 +20,7 @@ from pipeline.scan import open_scan
 from pipeline.stages.fiducials import FiducialError, interior_orientation
 from pipeline.stages.fiducials import turn
 from pipeline.synth import load_truth
-from pipeline.synth.substrip import first_scans, turn_scan, turned_px
+from pipeline.synth.substrip import first_scans, turn_matrix, turn_scan, turned_px
 
 FRAMES = Path("/tmp/radtri-realframes/canberra")
 # the symmetric 4-corner crosses and their data strip (the renderer draws it beside the left side)
@@ -148,16 +148,6 @@ def test_a_mirrored_scan_of_a_layout_without_symmetry_is_refused(asymmetric, tmp
     assert io.turn_deg == 90 and len(errs) == 4 and max(errs.values()) < 0.1, errs
 
 
-def _turn_matrix(shape, k: int) -> np.ndarray:
-    """Pixels of a scan of ``shape`` to pixels of it turned as :func:`turn_scan` turns it (3 x 3)."""
-    rows, cols = shape
-    T = np.eye(3)
-    for _ in range(k % 4):   # (c, r) -> (r, cols - 1 - c)
-        T = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, cols - 1.0], [0.0, 0.0, 1.0]]) @ T
-        rows, cols = cols, rows
-    return T
-
-
 @pytest.mark.parametrize("case_overrides", [
     dict(seed=1, n_photos=2, mark_shape="cross", mark_layout="corner", grain_dn=3.0),
     dict(seed=3, n_photos=2, mark_shape="ring", mark_layout="corner+side", grain_dn=3.0, camera_fiducial_error_mm=0.5),
@@ -176,7 +166,7 @@ def test_data_strip_found_on_renders_turned_four_ways(render, tmp_path, case_ove
         for k in range(4):
             dst = tmp_path / f"{k}_{name}"
             shape = turn_scan(case / "scans" / name, dst, k)
-            H = np.asarray(truth.pixel_to_film[i]) @ np.linalg.inv(_turn_matrix(shape, k))
+            H = np.asarray(truth.pixel_to_film[i]) @ np.linalg.inv(turn_matrix(shape, k))
             io = InteriorOrientation(name, "affine", H, (), 0.0, 0.0, (125.0, 125.0))
             strip = turn.find_data_strip(open_scan(dst), camera, io)
             assert strip.screen_side == ["left", "bottom", "right", "top"][k] and strip.clear, (k, strip)

@@ -23,7 +23,7 @@ import numpy as np
 
 from .truth import load_truth
 
-__all__ = ["first_scans", "add_grid_check_points", "check_point_errors", "turn_scan", "turned_px"]
+__all__ = ["first_scans", "add_grid_check_points", "check_point_errors", "turn_scan", "turned_px", "turn_matrix"]
 
 
 def first_scans(case: Path, dst: Path, camera: dict, n: int) -> Path:
@@ -116,3 +116,15 @@ def turned_px(px: np.ndarray, shape: tuple[int, int], quarter_turns: int) -> np.
         px = np.column_stack([px[:, 1], cols - 1 - px[:, 0]])
         rows, cols = cols, rows
     return px
+
+
+def turn_matrix(shape: tuple[int, int], quarter_turns: int) -> np.ndarray:
+    """Pixels ``(col, row, 1)`` of a scan of ``shape`` to pixels of it turned as
+    :func:`turn_scan` turns it (3 x 3): a true ``pixel_to_film`` ``P`` becomes
+    ``P @ inv(turn_matrix(...))`` on the turned scan."""
+    rows, cols = shape
+    T = np.eye(3)
+    for _ in range(quarter_turns % 4):   # (c, r) -> (r, cols - 1 - c)
+        T = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, cols - 1.0], [0.0, 0.0, 1.0]]) @ T
+        rows, cols = cols, rows
+    return T
