@@ -294,9 +294,11 @@ def orient(scan: Scan, camera: Camera, io: InteriorOrientation, ctx: dict) -> In
         return with_doubts(io, notes=[f"{assumed} and the camera file does not say where its data strip is"
                                 f"{seen}: a turned scan cannot be told; nominal orientation assumed"])
     if strip.side is None:
-        return with_doubts(io, notes=[f"{assumed} and no data strip stands out beside any side of the format (densest "
-                                f"over the next {strip.ratio:.2f}): a turned scan cannot be told; nominal "
-                                "orientation assumed"])
+        n_seen = sum(d is not None for d in strip.density.values())
+        why = (f"only {n_seen} side(s) of the format have a band outside it on the scan" if n_seen < 3 else
+               f"no data strip stands out beside any side of the format (densest over the next {strip.ratio:.2f})")
+        return with_doubts(io, notes=[f"{assumed} and {why}: a turned scan cannot be told; nominal orientation "
+                                      "assumed"])
     k = _quarters_between(strip.side, camera.data_strip)
     evidence = (f"the data strip lies beside the scan's {strip.screen_side} side (its band {strip.ratio:.1f} "
                 f"times as dense as the next side's), the camera prints it beside the {camera.data_strip} side")
