@@ -50,6 +50,7 @@ from pipeline.scan import Scan
 from pipeline.types import FiducialMark, InteriorOrientation
 
 from . import faint, frame, pinhole  # noqa: F401  (the designs of their own, for the tests)
+from . import turn as _turn   # 18h: turned scans
 from .coarse import CoarseSolution
 from .debug import _debug_overview, _draw_debug
 from .fit import fit_interior_orientation
@@ -97,6 +98,7 @@ def interior_orientation(scan: Scan, camera: Camera, model: str = "affine",
             ctx = ctx if "overview" in ctx else {"overview": _debug_overview(scan)}
             _draw_debug(Path(debug_dir), scan, camera, marks, None, ctx, verdict=("failed", [error.reason]))
         refuse(error)
+    io = _turn.orient(scan, camera, io, ctx)   # 18h hook: the turn (marks, data strip), or nominal said so
     if debug_dir is not None:
         _draw_debug(Path(debug_dir), scan, camera, list(io.marks), io, ctx,
                     verdict=(io.status, list(io.doubts)))

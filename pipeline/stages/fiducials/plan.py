@@ -82,9 +82,12 @@ def _detect_in_frame(scan: Scan, camera: Camera, areas: list | None = None,
         if tab:
             ctx["warnings"].append(f"marks found as the design '{design.name}' where the picture area's "
                                    "border puts them")
-        if turn_name != "nominal":   # the contract: the film as the certificate has it (as _check_orientation)
+        # 18h: a turn every mark shows is read with it (turn.orient says so); with a mark missing
+        # a mirrored scan can fit a turn too: the global search (which sees mirrorings) decides
+        if turn_name != "nominal" and best[0] < len(camera.fiducial_ids):
             return Refusal(f"{scan.name}: the scan is {turn_name}: {best[0]} marks of camera "
                                 f"{camera.name!r} lie where the picture area puts them that way")
+        ctx["turn_name"] = turn_name
         return marks, ctx
     return Refusal(f"{scan.name}: no fiducial marks of camera {camera.name!r} where the picture area's "
                         f"border ({len(areas)} hypotheses) puts them")

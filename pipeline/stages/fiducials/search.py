@@ -18,7 +18,7 @@ from .coarse import CoarseSolution, _coarse, _mark_size_mm, _max_px_per_mm, _ove
 from .designs import DESIGN, Design, _highpass_px, _render, _template_symmetry, hinted_designs, no_hint_designs, symmetric_no_hint
 from .fine import _fine, _missing
 from .lookalike import _look_alike, _mark_windows
-from .verdict import Refusal, _distinct, notch_consensus_rule, orientation_rule
+from .verdict import Refusal, _distinct, notch_consensus_rule, orientation_rule, turned_solution
 from .params import PARAMS
 
 
@@ -314,6 +314,7 @@ def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, designs, mark_mm: f
     for sol, per_orientation in coarse:
         if len(sol.found) < n_top - 1:
             continue
+        sol = turned_solution(sol, per_orientation)   # 18h: a turn the marks show is read with it
         orientation = orientation_rule(scan, camera, sol, per_orientation)
         if orientation.refusal is not None:
             first_error = first_error or Refusal(orientation.refusal, len(sol.found))

@@ -268,9 +268,28 @@ def _unlike(sh, design: str, size: float, blur: float, turn_deg: float, toleranc
     return None
 
 
+def turned_solution(best: CoarseSolution, best_orient: dict) -> CoarseSolution:
+    """The solution in the turn the pattern tells (18h): where one turn (not a mirroring)
+    fits more marks than the nominal orientation and every other turn, the scan is read
+    turned (:mod:`.turn` says so; a tie with a mirroring is its doubt); else ``best``."""
+    from .turn import TURN_NAMES
+
+    n_nominal = len(best.found)
+    rival = [(name, len(s.found)) for name, s in best_orient.items()
+             if name != "nominal" and s is not None and len(s.found) > n_nominal]
+    if not rival:
+        return best
+    n = max(r[1] for r in rival)
+    turned = [name for name, k in rival if k == n and name in TURN_NAMES]
+    return best_orient[turned[0]] if len(turned) == 1 else best
+
+
 def orientation_rule(scan: Scan, camera: Camera, best: CoarseSolution, best_orient: dict) -> Finding:
-    """Refuse a scan that is turned or mirrored (when the pattern tells); notes otherwise
-    (a pattern that looks the same turned cannot tell)."""
+    """Refuse a scan that is mirrored (or turned ambiguously) when the pattern tells; notes
+    otherwise (a pattern that looks the same turned cannot tell). ``best``: the solution
+    in the turn :func:`turned_solution` chose."""
+    from .turn import TURN_NAMES
+
     n_nominal = len(best.found)
     rival = [(name, len(s.found)) for name, s in best_orient.items()
              if name != "nominal" and s is not None and len(s.found) > n_nominal]
@@ -280,7 +299,7 @@ def orientation_rule(scan: Scan, camera: Camera, best: CoarseSolution, best_orie
         names = " or ".join(name for name, k in rival if k == n)
         return Finding(refusal=f"{scan.name}: the scan is {names}: {n} marks of camera {camera.name!r} "
                                f"agree with the certificate that way, {n_nominal} in the nominal orientation")
-    if best.orientation != "nominal":
+    if best.orientation not in TURN_NAMES:
         return Finding(refusal=f"{scan.name}: the scan is {best.orientation}")
     min_found = min(3, len(camera.fiducial_ids))
     if len(best.found) < min_found:
@@ -289,7 +308,7 @@ def orientation_rule(scan: Scan, camera: Camera, best: CoarseSolution, best_orie
                                "or marks not visible)")
     symmetric = [name for name, s in best_orient.items()
                  if name != "nominal" and s is not None and len(s.found) == n_nominal]
-    if symmetric:
+    if symmetric and best.orientation == "nominal":
         return Finding(notes=(f"the mark pattern looks the same turned or mirrored {len(symmetric)} ways: "
                               "a turned or mirrored scan cannot be told; nominal orientation assumed",))
     return Finding()
