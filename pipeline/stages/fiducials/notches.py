@@ -6,7 +6,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage, signal
+from scipy import ndimage
 
 
 _SIDES = {"top": (0.0, -1.0), "bottom": (0.0, 1.0), "left": (-1.0, 0.0), "right": (1.0, 0.0)}
@@ -98,6 +98,8 @@ def _bumps(bump: np.ndarray, low: float, high: float, width: int) -> list[tuple[
     often repeats exactly from column to column: tried, it dropped notches this rule finds.
     The half-height crossings are :func:`scipy.signal.peak_widths`' (with the peak's height
     above zero as its prominence)."""
+    from scipy import signal   # here: scipy.signal pulls in scipy.stats and scipy.optimize, 0.6-1 s of a start-up
+
     peaks = np.nonzero((bump == ndimage.maximum_filter(bump, size=width)) & (bump >= low) & (bump <= high))[0]
     if not len(peaks):
         return []
