@@ -67,11 +67,16 @@ def _rendered(cache: Path, key: str, name: str, overrides: dict) -> Path:
     return out
 
 
-def bench_case(case_dir: Path, debug_dir: Path | None) -> dict:
+def bench_case(case_dir: Path, debug_dir: Path | None, no_hint: bool = False, scans: int | None = None) -> dict:
+    """One rendered case: every scan (the first ``scans`` where given), the camera file's hint
+    dropped with ``no_hint`` (as a user who gives none)."""
     truth = load_truth(case_dir)
     camera = load_camera(case_dir / "scans" / "camera.json")
+    if no_hint:
+        from pipeline.synth.looks import no_hint as without_hint
+        camera = without_hint(camera)
     errs, times, peaks, shapes = [], [], [], []
-    for i, name in enumerate(truth.images):
+    for i, name in enumerate(truth.images[:scans]):
         scan = open_scan(case_dir / "scans" / name)
         shapes.append(scan.shape)
         tracemalloc.start()
@@ -214,7 +219,8 @@ def main(argv=None) -> int:
                          "--case-dir scan in a fresh process of it and of this tree, taking turns; ratios")
     ap.add_argument("--repeat", type=int, default=1, help="with --baseline: runs of each, medians")
     ap.add_argument("--no-hint", action="store_true",
-                    help="with --baseline: the --case-dir cameras without their mark hint (as a user gives none)")
+                    help="the rendered cases' cameras without their mark hint (as a user gives none)")
+    ap.add_argument("--scans", type=int, default=None, help="only the first N scans of each rendered case")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--worker-root", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -251,7 +257,7 @@ def main(argv=None) -> int:
     todo = [(key, _rendered(args.cache, key, name, ov)) for key, (name, ov) in cases.items()] if not args.case_dir \
         else [(d.name, d) for d in args.case_dir]
     for key, case_dir in todo:
-        r = bench_case(case_dir, args.debug)
+        r = bench_case(case_dir, args.debug, args.no_hint, args.scans)
         results[key] = r
         print(f"{key:34s} {r['scan_px'][0]:>5d}x{r['scan_px'][1]:<5d} {r['n_marks']:5d} "
               f"{r['centre_rms_px']:7.3f} {r['centre_max_px']:7.3f} {r['time_per_scan_s']:7.2f} "

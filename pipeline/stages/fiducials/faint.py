@@ -29,6 +29,7 @@ The design with the most marks (then the best mean correlation) is kept.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from dataclasses import dataclass
@@ -63,9 +64,51 @@ class FaintParams:
     reach_mm: float = 0.4               # a mark left out, looked for this near where the others put it
     min_alike: float = 0.3              # a mark's correlation with the mean of the others (leave one out) ...
     min_lead: float = 0.05              # ... and by this much more than anywhere else in its window
+    # The search's level (block means of k x k pixels) on scans finer than level_from_px_per_mm
+    # (below it level 0, as the frame search: the 200-300 dpi prints and 63 um scans this search
+    # was made on, 7.8-16 px per mm, keep their numbers): the smallest k that leaves 1 mm at most
+    # level_px_per_mm pixels, so 7-10.5 px (the strokes, 0.25 mm, 2-3 px as on those prints).
+    # Not a power of two on purpose: the flattening's median is then at most 5 px wide, which
+    # OpenCV takes exactly; a wider median of a level's fractional means takes _median's
+    # approximation, and that lost all four faint crosses of 0fe0563c upscaled 4x and searched
+    # at 15.7 px per mm (found at 10.5, and at full resolution). An 11,500 px scan (50 px per mm)
+    # is searched on a level of 1/25 of its pixels, then centred at full resolution (frame._refined).
+    level_from_px_per_mm: float = 16.0
+    level_px_per_mm: float = 10.5
 
 
 FAINT_PARAMS = FaintParams()
+
+
+class _Level:
+    """A scan seen on a pyramid level: ``read_window`` in level pixels returns the block means
+    of ``k x k`` full-resolution pixels (windows only: the scan is never whole in float).
+    Level pixel ``i`` covers full-resolution ``[i k, (i + 1) k)``, its centre at ``(i + 0.5) k - 0.5``."""
+
+    def __init__(self, scan: Scan, k: int):
+        self.scan, self.k = scan, k
+        self.shape = (scan.shape[0] // k, scan.shape[1] // k)
+        self.name = scan.name
+
+    def read_window(self, row0: int, col0: int, rows: int, cols: int) -> np.ndarray:
+        k = self.k
+        return frame._reduce(self.scan.read_window(row0 * k, col0 * k, rows * k, cols * k), k)
+
+
+def _level_factor(px_per_mm: float, params: FaintParams = FAINT_PARAMS) -> int:
+    """The search level's reduction ``k`` (:attr:`FaintParams.level_px_per_mm`; 1 below
+    :attr:`FaintParams.level_from_px_per_mm`)."""
+    if px_per_mm < params.level_from_px_per_mm:
+        return 1
+    return int(math.ceil(px_per_mm / params.level_px_per_mm))
+
+
+def _to_level(at_px, k: int) -> tuple[float, float]:
+    return ((at_px[0] + 0.5) / k - 0.5, (at_px[1] + 0.5) / k - 0.5)
+
+
+def _from_level(at_px, k: int) -> tuple[float, float]:
+    return ((at_px[0] + 0.5) * k - 0.5, (at_px[1] + 0.5) * k - 0.5)
 
 
 def flattened(win: np.ndarray, px_per_mm: float, params: FaintParams = FAINT_PARAMS) -> np.ndarray:
@@ -248,6 +291,11 @@ def look_alike(scan: Scan, marks: list[FiducialMark], design: str, px_per_mm: fl
     design's support, dilated by a pixel) and against the others' mean, a copy correlates
     well and a scene spot does not. Returns ``{id: (with the marks, with the scene)}``.
     """
+    k = _level_factor(px_per_mm, params)      # on the search's level, as the marks were found
+    if k > 1:
+        scan, px_per_mm = _Level(scan, k), px_per_mm / k
+        marks = [dataclasses.replace(m, col_px=c, row_px=r) for m in marks
+                 for c, r in [_to_level((m.col_px, m.row_px), k)]]
     _, shape_turn, size = design.split()[:3]
     shape, turn_deg = shape_turn.split("@")
     tpl = _template(shape, float(turn_deg), float(size), px_per_mm, params)
@@ -280,9 +328,42 @@ def marks_by_design(scan: Scan, camera: Camera, area: frame.PictureArea, turn: n
 
     Returns the marks (certificate order; missing ones with the reason), the predicted
     positions ``{id: (col, row)}`` and the design's name, or None when no design gives
-    :attr:`FaintParams.min_marks` marks.
+    :attr:`FaintParams.min_marks` marks, or when the area's border is not real
+    (:func:`.frame.border_is_real`: scene edges, so no mark is where it puts them).
     """
+    if not frame.border_is_real(area):
+        return None
     mm = np.asarray(camera.fiducials_mm, float) @ turn.T
+    sx, sy = area.px_per_mm
+    predicted = {k: (area.centre_px[0] + sx * x, area.centre_px[1] - sy * y)
+                 for k, (x, y) in zip(camera.fiducial_ids, mm)}
+    # Searched on the level (:class:`_Level`), centred at full resolution.
+    lvl = _level_factor(0.5 * (sx + sy), params)
+    found = _chosen_by_design(scan if lvl == 1 else _Level(scan, lvl), camera, frame.PictureArea(
+        _to_level(area.centre_px, lvl), (sx / lvl, sy / lvl), area.strength, area.support), mm, params)
+    if found is None:
+        return None
+    chosen, why, name = found
+    size_px = float(name.split()[2]) * 0.5 * (sx + sy)
+    marks = []
+    for k in camera.fiducial_ids:
+        q = chosen.get(k)
+        if q is None:
+            marks.append(FiducialMark(k, float("nan"), float("nan"), "missing",
+                                      reason=why.get(k, f"no {name} cross in its window fits the other marks "
+                                                        "(covered, damaged, or cut off by the scan's edge)")))
+            continue
+        col, row = _from_level(q[:2], lvl) if lvl > 1 else q[:2]
+        marks.append(frame._refined(scan, k, frame.Candidate(col, row, q[2], 0.45 * size_px)))
+    return marks, predicted, name
+
+
+def _chosen_by_design(scan: Scan | _Level, camera: Camera, area: frame.PictureArea, mm: np.ndarray,
+                      params: FaintParams) -> tuple[dict, dict, str] | None:
+    """The search of :func:`marks_by_design` on ``scan`` (a level of the scan, ``area`` on it):
+    ``(chosen, why, name)``, the candidate ``(col, row, score)`` chosen per mark id (``scan``'s
+    pixels), the reasons of the marks left out, the design's name; None when no design gives
+    :attr:`FaintParams.min_marks` marks."""
     sx, sy = area.px_per_mm
     s = 0.5 * (sx + sy)
     predicted = {k: (area.centre_px[0] + sx * x, area.centre_px[1] - sy * y)
@@ -315,7 +396,6 @@ def marks_by_design(scan: Scan, camera: Camera, area: frame.PictureArea, turn: n
         return None
     _, chosen, _, name = best
     why = {}
-    size_mm = float(name.split()[2])
     learnt = _learnt(scan, {k: q[:2] for k, q in chosen.items()}, s, best[2], params)
     for k, (at, elsewhere) in learnt.items():
         if at < max(params.min_alike, elsewhere + params.min_lead):
@@ -325,15 +405,4 @@ def marks_by_design(scan: Scan, camera: Camera, area: frame.PictureArea, turn: n
             del chosen[k]
     if len(chosen) < params.min_marks:
         return None
-    size_px = size_mm * s
-    marks = []
-    for k in camera.fiducial_ids:
-        q = chosen.get(k)
-        if q is None:
-            marks.append(FiducialMark(k, float("nan"), float("nan"), "missing",
-                                      reason=why.get(k, f"no {name} cross in its window fits the other marks "
-                                                        "(covered, damaged, or cut off by the scan's edge)")))
-            continue
-        m = frame._refined(scan, k, frame.Candidate(q[0], q[1], q[2], 0.45 * size_px))
-        marks.append(m)
-    return marks, predicted, name
+    return chosen, why, name

@@ -57,6 +57,15 @@ class FrameParams:
     min_span_fraction: float = 0.45     # the picture spans at least this of the scan's shorter side
     aspect_tolerance: float = 0.05      # picture width/height vs the format's (prints: <= 1.2 %; edges +-1-2 px)
     max_areas: int = 6                  # hypotheses of the picture area tried, strongest first
+    # A picture area's border is real when along most of each side's length the gradient has
+    # the side's sign and is above the overview's typical gradient (median |gx| + |gy|): the
+    # mean of the four sides' fractions (PictureArea.support). Measured (issue 18i): every
+    # hypothesis of the 7 Canberra frames 0.60-0.94 (their strongest 0.72-0.94), the strongest
+    # of 22 rendered looks 0.71-1.0 (their others 0.55-0.97, one 0.48); scene edges taken for
+    # sides on both scans of the 11,500 px render, whose picture fills the scan, 0.28-0.42.
+    # Below it the costly design searches (faint.py, pinhole.py) are not run for that
+    # hypothesis (the point symmetry, cheap, still is).
+    min_border_support: float = 0.5
     window_mm: float = 6.0              # half window about a prediction: 3 % of scale over 115 mm + 2.5 mm
     search_px_per_mm: float = 8.0       # search level: 1 mm of film is at least this many pixels
     radii_mm: tuple = (0.75, 1.0, 1.25) # discs compared with their reflection: every one symmetric for a mark
@@ -88,6 +97,7 @@ class PictureArea:
     centre_px: tuple[float, float]
     px_per_mm: tuple[float, float]      # along columns, along rows
     strength: float                     # the weaker side's projection (share of |gradient|)
+    support: float = 1.0                # how much of the sides' length shows the border (_support)
 
 
 @dataclass(frozen=True)
@@ -146,8 +156,9 @@ def picture_areas(scan: Scan, camera: Camera, params: FrameParams = PARAMS,
     gx, gy = ndimage.sobel(g, axis=1), ndimage.sobel(g, axis=0)
     norm = float(np.median(np.abs(gx)) + np.median(np.abs(gy))) + 1e-9
     min_span = params.min_span_fraction * min(ov.shape)
-    col_pairs = _pairs(_sides(gx.mean(axis=0) / norm, params), ov.shape[1], min_span)
-    row_pairs = _pairs(_sides(gy.mean(axis=1) / norm, params), ov.shape[0], min_span)
+    col_profile, row_profile = gx.mean(axis=0), gy.mean(axis=1)
+    col_pairs = _pairs(_sides(col_profile / norm, params), ov.shape[1], min_span)
+    row_pairs = _pairs(_sides(row_profile / norm, params), ov.shape[0], min_span)
     fmt = np.asarray(camera.format_mm, float)
     areas = []
     for c0, c1, sc in col_pairs:
@@ -157,7 +168,12 @@ def picture_areas(scan: Scan, camera: Camera, params: FrameParams = PARAMS,
                 if abs(aspect / (fx / fy) - 1.0) <= params.aspect_tolerance:
                     # overview index i covers full-res [i k, (i + 1) k): an edge between i and i+1.
                     centre = (0.5 * (c0 + c1 + 1) * k - 0.5, 0.5 * (r0 + r1 + 1) * k - 0.5)
-                    areas.append(PictureArea(centre, ((c1 - c0) * k / fx, (r1 - r0) * k / fy), min(sc, sr)))
+                    support = 0.25 * (_support(gx, col_profile, c0, r0, r1, norm) +
+                                      _support(gx, col_profile, c1, r0, r1, norm) +
+                                      _support(gy.T, row_profile, r0, c0, c1, norm) +
+                                      _support(gy.T, row_profile, r1, c0, c1, norm))
+                    areas.append(PictureArea(centre, ((c1 - c0) * k / fx, (r1 - r0) * k / fy), min(sc, sr),
+                                             support))
     areas.sort(key=lambda a: -a.strength)
     out: list[PictureArea] = []
     for a in areas:   # one per place and scale
@@ -165,6 +181,22 @@ def picture_areas(scan: Scan, camera: Camera, params: FrameParams = PARAMS,
                math.dist(a.centre_px, b.centre_px) > 2 * a.px_per_mm[0] for b in out):
             out.append(a)
     return out[:params.max_areas]
+
+
+def _support(g: np.ndarray, profile: np.ndarray, at: int, lo: int, hi: int, norm: float) -> float:
+    """The share of a side's length (``g``'s rows ``lo..hi`` at column ``at``, +-1 for the
+    edge's place between two pixels) whose gradient has the side's sign (``profile[at]``'s) and
+    exceeds ``norm``: a border runs along the whole side, a scene edge that peaks the
+    projection (a field's side, a road) along a part of it."""
+    sign = 1.0 if profile[at] > 0 else -1.0
+    v = (sign * g[lo:hi + 1, max(at - 1, 0):at + 2]).max(axis=1)
+    return float((v > norm).mean()) if v.size else 0.0
+
+
+def border_is_real(area: PictureArea, params: FrameParams = PARAMS) -> bool:
+    """Whether ``area``'s sides are a border (:attr:`FrameParams.min_border_support`), not
+    scene edges that happen to peak the projections."""
+    return area.support >= params.min_border_support
 
 
 # ------------------------------------------------------------------ symmetry

@@ -377,8 +377,11 @@ def marks_in_tabs(scan: Scan, camera: Camera, area: frame.PictureArea, turn: np.
 
     Returns the marks (certificate order; missing ones with the reason) and the
     predicted positions ``{id: (col, row)}``, or None when fewer than
-    :attr:`TabParams.min_marks` tabs with a pinhole are found (not this design).
+    :attr:`TabParams.min_marks` tabs with a pinhole are found (not this design), or when the
+    area's border is not real (:func:`.frame.border_is_real`).
     """
+    if not frame.border_is_real(area):
+        return None
     mm = np.asarray(camera.fiducials_mm, float) @ turn.T
     sx, sy = area.px_per_mm
     s = 0.5 * (sx + sy)
