@@ -116,6 +116,34 @@ def test_scan_windows_match_the_stored_pixels(tmp_path, layout):
     np.testing.assert_allclose(ov[5, 7], a[20:24, 28:32].mean(), rtol=1e-6)
 
 
+@pytest.mark.parametrize("dtype, level, fmt", [(np.uint16, 2, "tif"), (np.uint16, 5, "tif"), (np.uint8, 3, "png"),
+                                               (np.uint16, 9, "tif")])
+def test_overview_is_the_exact_block_mean(tmp_path, dtype, level, fmt):
+    """A grey overview is summed in integers (issue 18i): the exact block mean rounded once to
+    float32 (k = 512 too: 2**18 samples of up to 65,535 each). The float32 mean of float32
+    windows (before) is the same where its sums stay below 2**24 (16-bit blocks up to 16 x 16,
+    8-bit up to 256 x 256), and within float32 rounding beyond."""
+    import cv2
+    rng = np.random.default_rng(5)
+    k = 2 ** level
+    a = rng.integers(0, np.iinfo(dtype).max, (3 * k + k // 2, 2 * k + k // 2 + 1), endpoint=True).astype(dtype)
+    p = tmp_path / f"g.{fmt}"
+    if fmt == "png":
+        cv2.imwrite(str(p), a)
+    else:
+        tifffile.imwrite(p, a, tile=(64, 64) if level < 9 else None)
+    ov = open_scan(p).overview(level, band_rows=max(k, 64))
+    blocks = a[:3 * k, :2 * k].astype(np.float64).reshape(3, k, 2, k)
+    np.testing.assert_array_equal(ov, blocks.mean(axis=(1, 3)).astype(np.float32))
+    if level <= 5:   # the float32 mean before issue 18i: the same where its sums are exact, else within rounding
+        old = a[:3 * k, :2 * k].astype(np.float32).reshape(3, k, 2, k).mean(axis=(1, 3))
+        if k * k * int(np.iinfo(dtype).max) < 2 ** 24:
+            np.testing.assert_array_equal(ov, old)
+        else:
+            np.testing.assert_allclose(ov, old, rtol=1e-6, atol=0)
+            assert not np.array_equal(ov, old)     # this case is the inexact one: the test sees it
+
+
 def test_scan_errors_name_the_file(tmp_path):
     p = tmp_path / "t.tif"
     tifffile.imwrite(p, np.zeros((200, 200), np.uint8))
