@@ -155,8 +155,13 @@ def _one_scan(scan_path: Path, camera_path: Path | None, label_path: Path | None
     errs = [math.hypot(marks[k].col_px - c, marks[k].row_px - r) for k, (c, r) in ref.items()
             if k in marks and marks[k].status == "ok"]
     return {"time_s": dt, "verdict": verdict, "found": len(errs), "n": len(ref),
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "err_max_px": max(errs) if errs else float("nan"),
             "err_rms_px": float(np.sqrt(np.mean(np.square(errs)))) if errs else float("nan")}
+
+
+def _times(rs: list[dict]) -> str:
+    return " ".join(f"{r['time_s']:.2f}" for r in rs)
 
 
 def compare(baseline: Path, jobs: list[dict], repeat: int) -> list[dict]:
@@ -180,7 +185,9 @@ def compare(baseline: Path, jobs: list[dict], repeat: int) -> list[dict]:
         b, t = row["baseline"], row["this"]
         print(f"{job['name']:26s} base {b['found']}/{b['n']} {b['err_max_px']:6.3f} {b['time_s']:7.2f} s "
               f"{b['verdict'][:28]:28s} | this {t['found']}/{t['n']} {t['err_max_px']:6.3f} {t['time_s']:7.2f} s "
-              f"{t['verdict'][:28]:28s} | x{row['ratio']:.2f}", flush=True)
+              f"{t['verdict'][:28]:28s} | x{row['ratio']:.2f} | runs base {_times(runs['baseline'])} "
+              f"this {_times(runs['this'])} s | peak RSS base "
+              f"{b.get('peak_rss_mb', float('nan')):.0f} this {t.get('peak_rss_mb', float('nan')):.0f} MB", flush=True)
     return out
 
 

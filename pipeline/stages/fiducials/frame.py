@@ -114,14 +114,32 @@ class Candidate:
 # ------------------------------------------------------------------ picture area
 def _sides(profile: np.ndarray, p: FrameParams) -> list[tuple[int, float]]:
     """Peaks of a signed projection: ``(index, signed value)``, strongest first."""
-    from scipy.signal import find_peaks   # here: scipy.signal pulls in scipy.stats, 0.6-1 s of a start-up
-
     a = np.abs(profile)
     if not np.isfinite(a).all() or a.max() <= 0:
         return []
-    idx, props = find_peaks(a, height=p.edge_fraction * a.max(), distance=2)
-    order = np.argsort(-props["peak_heights"])[:p.max_edges]
+    idx = _local_maxima(a)
+    idx = idx[a[idx] >= p.edge_fraction * a.max()]
+    order = np.argsort(-a[idx])[:p.max_edges]
     return [(int(idx[i]), float(profile[idx[i]])) for i in order]
+
+
+def _local_maxima(x: np.ndarray) -> np.ndarray:
+    """Indices of the local maxima of ``x`` (a flat top's middle, rounded down; never the
+    ends), ascending: ``scipy.signal.find_peaks(x)[0]``, whose ``distance=2`` drops none of
+    them, without importing scipy.signal (0.6-3 s of a process's first scan; issue 18i;
+    tests/test_fiducials_designs.py compares the two)."""
+    out = []
+    i, i_max = 1, len(x) - 1
+    while i < i_max:
+        if x[i - 1] < x[i]:
+            ahead = i + 1
+            while ahead < i_max and x[ahead] == x[i]:
+                ahead += 1
+            if x[ahead] < x[i]:
+                out.append((i + ahead - 1) // 2)
+                i = ahead
+        i += 1
+    return np.array(out, dtype=np.intp)
 
 
 def _pairs(sides, n: int, min_span: float):
