@@ -42,7 +42,7 @@ from pipeline.types import (DEFAULT_CONTROL_SIGMA_M, ControlPoint, PhotoCoordina
                             RelativeOrientation, StripOrientation)
 
 __all__ = ["relative_orientation", "orient_strip", "orient_block", "y_parallax_mm",
-           "RO_PARAMETERS"]
+           "RO_PARAMETERS", "focal_check", "FOCAL_TOLERANCE_REL", "FOCAL_K_SIGMA"]
 
 RO_PARAMETERS = ("by", "bz", "omega", "phi", "kappa")
 """Parameters of the dependent relative orientation (see the module docstring)."""
@@ -54,6 +54,14 @@ _MIN_CONTROL_SPREAD = 0.05  # control nearer to a line than this cannot level th
 # standard errors does not fit its tie points (most of the matches wrong, the robust
 # step broken down): good pairs, rendered and real, give 0.5-1.
 RO_MAX_SIGMA0 = 20.0
+FOCAL_TOLERANCE_REL = 0.005
+"""A focal length (principal distance) off by more than this fraction is named
+(:func:`focal_check`): on the rendered 1:10,000 strips 1 % moves the levelled phi and
+omega by 2.6-2.7e-4 rad (10 of their standard errors) and the heights by about 1 % of
+the relief, so 0.5 % is about the 1.2e-4 rad the tilts are asked to keep
+(docs/parallax.md, "A wrong focal length")."""
+FOCAL_K_SIGMA = 3.0
+"""... and by more than this many of its standard errors (both must hold)."""
 TERRAIN_SLOPE_SIGMA_RAD = 0.015
 """Without height control the strip is levelled on the terrain's best-fitting plane:
 the assumed standard deviation of that plane's true slope (about X and about Y,
@@ -552,11 +560,18 @@ def _orient(coords, ros, control, control_sigma_m, debug_dir, chain, who: str) -
         raise ValueError(f"{who}: the joint adjustment of {images[0]} .. {images[-1]} "
                          "did not converge")
     notes.extend(ba["notes"])
-    Rs, Cs, XYZ = ba["R"], ba["C"], ba["XYZ"]
-    angle_cov = ba["angle_cov"]
     extra = {"bundle_sigma0": ba["sigma0"], "bundle_iterations": ba["iterations"],
              "bundle_rejected": ba["n_rejected"], "n_points": int(len(pid)),
              "n_observations": ba["n_obs"]}
+    if fixed:      # the height control's residuals: of the levelling's similarity, after the bundle
+        at = {p: i for i, p in enumerate(pid)}
+        given = np.array(list(fixed.values()))
+        extra["levelling_rms_m"] = np.sqrt(np.mean((XYZ[[at[p] for p in fixed]] - given) ** 2, 0)).tolist()
+        extra["control_rms_m"] = np.sqrt(np.mean((ba["XYZ"][[at[p] for p in fixed]] - given) ** 2, 0)).tolist()
+    extra["focal_check"] = focal_check(coords, ba, levelling, fixed)
+    notes.append(extra["focal_check"]["text"])
+    Rs, Cs, XYZ = ba["R"], ba["C"], ba["XYZ"]
+    angle_cov = ba["angle_cov"]
     vertical_cov = np.zeros((2, 2))
     if levelling == "terrain-plane":
         Rs, Cs, XYZ, angle_cov, vertical_cov = _terrain_plane_frame(Rs, Cs, XYZ, angle_cov, notes, extra)
@@ -897,7 +912,8 @@ def _bundle(coords, use, Rs, Cs, pid, XYZ, fixed: dict, free_datum: bool, contro
                     f", {int(has_prior.sum())} control points observed at {control_sigma_m:g} m"
                     if has_prior.any() else "; datum: first photo and the first base's length held"))
     return {"R": R, "C": C, "XYZ": X, "angle_cov": angle_cov, "sigma0": sigma0,
-            "iterations": it, "n_rejected": n_rej, "n_obs": int(active.sum()), "notes": notes}
+            "iterations": it, "n_rejected": n_rej, "n_obs": int(active.sum()), "notes": notes,
+            "problem": bp, "angles": ang, "active": active, "held": held}
 
 
 def _bundle_problem(coords, use, pid, XYZ, fixed, control_sigma_m, own_sigma=None) -> dict:
@@ -956,20 +972,32 @@ def _bundle_design(bp, ang, C, X):
     return Jc, Jp, r
 
 
-def _bundle_solve(bp, ang, C, X, active, held, want_q=False):
+def _bundle_solve(bp, ang, C, X, active, held, want_q=False, focal_group=None):
     """One Gauss-Newton step: image rows, control observations, held control points
     (identity rows) and a 1e-12 regularisation of every point (a point left with one
-    ray keeps its place), through :func:`pipeline.lsq.solve_reduced`."""
+    ray keeps its place), through :func:`pipeline.lsq.solve_reduced`.
+
+    ``focal_group`` (n_cam,) int: also one focal length per group of photos
+    (unknowns after the photos' six, :func:`_focal_check`); ``bp["f"]`` is then the
+    current focal length of every row."""
     Jc, Jp, r = _bundle_design(bp, ang, C, X)
     cam, pt = bp["cam"], bp["pt"]
     n_cam, P = len(ang), len(bp["pid"])
-    n_s, M = 6 * n_cam, len(pt)
+    n_f = 0 if focal_group is None else int(np.max(focal_group)) + 1
+    n_s, M = 6 * n_cam + n_f, len(pt)
     Jp[bp["is_fixed"][pt]] = 0.0
-    rr = np.repeat(np.arange(2 * M).reshape(M, 2), 9, axis=1).reshape(M, 2, 9)
-    cc = np.concatenate([np.broadcast_to((6 * cam)[:, None] + np.arange(6), (M, 6)),
-                         np.broadcast_to(n_s + (3 * pt)[:, None] + np.arange(3), (M, 3))], 1)
-    cc = np.broadcast_to(cc[:, None, :], (M, 2, 9))
-    vals = np.concatenate([Jc, Jp], axis=2)
+    w = 9 + (n_f > 0)
+    cols = [np.broadcast_to((6 * cam)[:, None] + np.arange(6), (M, 6))]
+    parts = [Jc]
+    if n_f:
+        # pred = -f q_xy / q_z: d pred / d f = pred / f
+        cols.append((6 * n_cam + np.asarray(focal_group)[cam])[:, None])
+        parts.append(((bp["obs"] - r) / bp["f"][:, None])[:, :, None])
+    cols.append(np.broadcast_to(n_s + (3 * pt)[:, None] + np.arange(3), (M, 3)))
+    parts.append(Jp)
+    rr = np.repeat(np.arange(2 * M).reshape(M, 2), w, axis=1).reshape(M, 2, w)
+    cc = np.broadcast_to(np.concatenate(cols, 1)[:, None, :], (M, 2, w))
+    vals = np.concatenate(parts, axis=2)
     A_img = sp.csr_matrix((vals.ravel(), (rr.ravel(), cc.ravel())), shape=(2 * M, n_s + 3 * P))
     pts = np.arange(P)
     A_pts = sp.csr_matrix((np.ones(3 * P), (np.arange(3 * P), n_s + 3 * np.repeat(pts, 3) + np.tile(np.arange(3), P))),
@@ -1024,6 +1052,122 @@ def _bundle_control_moves(bp, X, sigma0, control_sigma_m):
     return ["control points " + ", ".join(f"{p} ({d:.2f} m)" for p, d in zip(bp["pid"][has_prior][off], dev[off]))
             + f" moved by more than 5 x their {control_sigma_m:g} m in the joint "
               "adjustment: check their coordinates and measurements"]
+
+
+def _height_relief_m(XYZ: np.ndarray) -> tuple[float, float]:
+    """Peak-to-peak and RMS departure of the heights of ``XYZ`` (the height control)
+    from their best-fitting plane, m: what tells a wrong focal length (a plane, even
+    a sloping one, stretched in Z is another plane that a rotation fits)."""
+    XYZ = np.asarray(XYZ, float).reshape(-1, 3)
+    if len(XYZ) < 4:
+        return 0.0, 0.0
+    A = np.column_stack([np.ones(len(XYZ)), XYZ[:, :2] - XYZ[:, :2].mean(0)])
+    res = XYZ[:, 2] - A @ np.linalg.lstsq(A, XYZ[:, 2], rcond=None)[0]
+    return float(np.ptp(res)), float(np.sqrt(np.mean(res ** 2)))
+
+
+def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
+                max_iter: int = 30) -> dict:
+    """Is the stated focal length (principal distance) the one the height control implies?
+
+    With a wrong focal length ``f`` the strip model is stretched in Z by about
+    ``f_true / f`` against its planimetry; the bundle on the height control (X, Y, Z
+    observed) absorbs the stretch into the tilts and the heights of the centres,
+    and the check points (radial directions) do not show it. Here the bundle's
+    solution is adjusted once more with one more unknown per focal length of the
+    photos (a camera of a block's strip, or the strip's): the focal length the
+    observations and the height control imply, with its standard error from the
+    same normal equations (``max(sigma0, 1)^2`` times the cofactor: never more precise
+    than the observations' stated errors). Only the heights' departures from a
+    plane tell it (:func:`_height_relief_m`); without height control or on flat
+    control it cannot be told, and the result says so. The run's results are those
+    of the bundle at the stated focal length; this only checks it.
+
+    Returns
+    -------
+    dict
+        ``status`` ``'ok'`` (every focal length within ``FOCAL_TOLERANCE_REL`` or
+        ``FOCAL_K_SIGMA`` sigma, and the check could see the tolerance), ``'off'``
+        (one is off by more than both: named in ``cameras[].off``) or ``'cannot be
+        checked'``; ``reason``, ``text`` (one line), ``relief_m`` (peak-to-peak,
+        RMS of the height control about its plane), ``n_height_control`` and
+        ``cameras``: per focal length its ``images``, ``focal_mm`` (stated),
+        ``estimate_mm``, ``sigma_mm``, ``ratio`` (estimate / stated), ``z``
+        ((estimate - stated) / sigma), ``off``, ``determined`` (``FOCAL_K_SIGMA``
+        sigma within the tolerance).
+    """
+    names = coords.images
+    f_img = np.array([coords.focal_of(i) for i in range(len(names))])
+    stated, group = np.unique(f_img, return_inverse=True)
+    cams = [{"images": [names[i] for i in np.flatnonzero(group == g)], "focal_mm": float(v)}
+            for g, v in enumerate(stated)]
+    out = {"status": "cannot be checked", "tolerance_rel": FOCAL_TOLERANCE_REL, "k_sigma": FOCAL_K_SIGMA,
+           "n_height_control": len(fixed), "relief_m": None, "cameras": cams}
+    tol = f"{100 * FOCAL_TOLERANCE_REL:g} %"
+    if levelling != "control":
+        why = ("no height control (fewer than three control points with heights, spread in plan, "
+               "measured in two photos)")
+        return {**out, "reason": why, "text": f"focal length cannot be checked: {why}"}
+    ptp, rms = _height_relief_m(np.array(list(fixed.values())))
+    out["relief_m"] = [ptp, rms]
+    flat = (f"terrain too flat (the height control departs from its plane by {ptp:.1f} m peak to peak, "
+            f"{rms:.1f} m RMS)")
+    bp = dict(ba["problem"])
+    ang, C, X = ba["angles"].copy(), ba["C"].copy(), ba["XYZ"].copy()
+    active, held = ba["active"], ba["held"]
+    n_cam, n_f = len(ang), len(stated)
+    f = stated.astype(float).copy()
+    try:
+        for _ in range(max_iter):
+            bp["f"] = f[group[bp["cam"]]]
+            sol = _bundle_solve(bp, ang, C, X, active, held, focal_group=group)
+            d = sol.dx_groups
+            ang += d[:6 * n_cam].reshape(n_cam, 6)[:, :3]
+            C += d[:6 * n_cam].reshape(n_cam, 6)[:, 3:]
+            f = f + d[6 * n_cam:]
+            X += sol.dx_points
+            if np.max(np.abs(d[6 * n_cam:]) / f) < 1e-9 and np.max(np.abs(d[:6 * n_cam])) < 1e-9:
+                break
+        if not (np.all(np.isfinite(f)) and np.all(f > 0)):
+            raise np.linalg.LinAlgError("diverged")
+        bp["f"] = f[group[bp["cam"]]]
+        sigma0 = _bundle_fit(bp, ang, C, X, active, len(held) - n_f)[1]
+        Q = _bundle_solve(bp, ang, C, X, active, held, want_q=True, focal_group=group).Qss
+        sd = max(sigma0, 1.0) * np.sqrt(np.maximum(np.diag(Q)[6 * n_cam:], 0.0))
+    except np.linalg.LinAlgError:
+        why = f"{flat}: the focal length is not determined by it"
+        return {**out, "reason": why, "text": f"focal length cannot be checked: {why}"}
+    # how far phi and omega move with the implied focal length: what the stated one costs
+    shift = np.abs(ang - ba["angles"])[:, :2]
+    for g, (c, fs, fh, s) in enumerate(zip(cams, stated, f, sd)):
+        dev = fh - fs
+        c.update(estimate_mm=float(fh), sigma_mm=float(s), ratio=float(fh / fs),
+                 tilt_shift_rad=float(shift[group == g].max()),
+                 z=float(dev / s) if s > 0 else float("inf"),
+                 off=bool(abs(dev) > FOCAL_K_SIGMA * s and abs(dev) > FOCAL_TOLERANCE_REL * fs),
+                 determined=bool(FOCAL_K_SIGMA * s <= FOCAL_TOLERANCE_REL * fs))
+    out["sigma0"] = float(sigma0)
+
+    def one(c):
+        return (f"{c['focal_mm']:g} mm stated, {c['estimate_mm']:.2f} +- {c['sigma_mm']:.2f} mm implied "
+                f"({100 * (c['ratio'] - 1):+.2f} %, {c['z']:+.1f} sigma; phi, omega move by up to "
+                f"{c['tilt_shift_rad']:.1e} rad with it)")
+    off = [c for c in cams if c["off"]]
+    if off:
+        out["status"] = "off"
+        out["reason"] = (f"the height control implies another focal length (off by more than {tol} and "
+                         f"{FOCAL_K_SIGMA:g} sigma): the tilts, the heights and the tilt-corrected coordinates "
+                         "of those photos are wrong")
+    elif not all(c["determined"] for c in cams):
+        out["reason"] = f"{flat}: the focal length is known to +-{FOCAL_K_SIGMA:g} sigma only, wider than {tol}"
+    else:
+        out["status"] = "ok"
+        out["reason"] = f"within {tol} and {FOCAL_K_SIGMA:g} sigma of the height control's"
+    head = {"ok": "focal length checked", "off": "FOCAL LENGTH OFF",
+            "cannot be checked": "focal length cannot be checked"}[out["status"]]
+    out["text"] = f"{head}: {out['reason']}; " + "; ".join(
+        (f"{c['images'][0]} .. {c['images'][-1]}: " if n_f > 1 else "") + one(c) for c in cams)
+    return out
 
 
 def _draw_strip(so: StripOrientation, out_dir: Path) -> None:
