@@ -297,6 +297,42 @@ def _strip_entry(state) -> dict:
     return e
 
 
+def _focal_entry(state) -> dict | None:
+    """The focal-length check of the levelling step (``parallax.focal_check``), each
+    focal length's cameras (and a block's strips) named; None before stage 3."""
+    fc = (getattr(state.strip, "extra", None) or {}).get("focal_check")
+    if not fc:
+        return None
+    fc = jsonable(fc)
+    project = state.project
+    for c in fc.get("cameras", ()):
+        if project is not None:
+            c["camera"] = list(dict.fromkeys(project.camera_of(n).name for n in c["images"]))
+            if project.is_block:
+                c["strips"] = list(dict.fromkeys(n.split("/", 1)[0] for n in c["images"]))
+    return fc
+
+
+def focal_warnings(fc: dict | None) -> list[str]:
+    """One warning per focal length the height control says is off (the camera, a
+    block's strips, the stated and implied focal lengths): a wrong camera.json gives
+    wrong tilts, heights and tilt-corrected coordinates while the check points still
+    look right."""
+    out = []
+    for c in (fc or {}).get("cameras", ()):
+        if not c.get("off"):
+            continue
+        where = f" (strip {', '.join(c['strips'])})" if c.get("strips") else ""
+        out.append(f"camera {' / '.join(c.get('camera') or ['?'])}{where}: the height control implies a focal "
+                   f"length of {c['estimate_mm']:.2f} +- {c['sigma_mm']:.2f} mm, not the {c['focal_mm']:g} mm of "
+                   f"camera.json ({100 * (c['ratio'] - 1):+.1f} %, {abs(c['z']):.0f} sigma; the check names "
+                   f"more than {100 * fc['tolerance_rel']:g} % and {fc['k_sigma']:g} sigma): phi and omega "
+                   f"move by up to {c['tilt_shift_rad']:.1e} rad with it; the tilts, heights and "
+                   "tilt-corrected coordinates of these photos are wrong while the check points can look "
+                   "right. Check the camera's focal length")
+    return out
+
+
 def run_status(state) -> str:
     """``failed``, ``relative`` (adjusted in a local datum, without ground control) or ``ok``."""
     if state.failures:
@@ -328,7 +364,8 @@ def build_report(state) -> dict:
         "strip": _strip_entry(state),
         "adjustment": _adjustment_entry(state),
         "failures": [p.to_dict() for p in state.failures],
-        "warnings": list(state.warnings),
+        "warnings": list(state.warnings) + focal_warnings(_focal_entry(state)),
+        "focal_length_check": _focal_entry(state),
         "stopped_after": state.stopped_after,
         "cache": state.cache_counts,
         "timings_s": dict(state.timings_s),
@@ -817,6 +854,7 @@ def render_html(rep: dict, out_dir: Path, strip_plot: np.ndarray | None, max_poi
         "strip_plot": _png_data_uri(strip_plot, 2000) if strip_plot is not None else None,
         "adjustment": _adjustment_view(adj),
         "images": _image_rows(rep), "levelling": strip.get("levelling"), "strip_notes": strip.get("notes", []),
+        "focal": _focal_view(rep.get("focal_length_check")),
         "pairs": pair_rows, "gruber": gruber, "gruber_header": [label for _, label, _ in VON_GRUBER_COLUMNS],
         "points": None if pts is None else {
             "total": pts[1],
@@ -935,6 +973,21 @@ def truth_comparison_lines(cmp: dict) -> list[str]:
     return lines
 
 
+def _focal_view(fc: dict | None) -> dict | None:
+    """The focal-length check for the page: its line and a row per focal length."""
+    if not fc:
+        return None
+    rows = [[", ".join(c.get("camera") or []), ", ".join(c.get("strips") or []), _num(c.get("focal_mm"), "{:g}"),
+             _num(c.get("estimate_mm"), "{:.2f}"), _num(c.get("sigma_mm"), "{:.2f}"),
+             _num(None if c.get("ratio") is None else 100 * (c["ratio"] - 1), "{:+.2f}"),
+             _num(c.get("z"), "{:+.1f}"), _num(c.get("tilt_shift_rad"), "{:.1e}"),
+             "off" if c.get("off") else ("ok" if c.get("determined") else "not determined")
+             if c.get("estimate_mm") is not None else ""] for c in fc.get("cameras", ())]
+    return {"status": fc.get("status"), "text": fc.get("text"), "rows": rows,
+            "estimated": any(c.get("estimate_mm") is not None for c in fc.get("cameras", ())),
+            "verdict": {"ok": "ok", "off": "failed"}.get(fc.get("status"), "unverified")}
+
+
 # ------------------------------------------------------------------ the summary
 def summary_lines(state) -> list[str]:
     rep_adj = _adjustment_entry(state) if state.adjustment is not None else {}
@@ -954,6 +1007,10 @@ def summary_lines(state) -> list[str]:
                          + (f" (predicted {p['planimetric']:.3f} m)" if p else ""))
         for c in rep_adj.get("check_not_triangulated", ()):
             lines.append(f"          check point {c['id']} not triangulated: {c['reason']}")
+    fc = _focal_entry(state)
+    if fc:
+        lines.append(f"focal     {fc['text']}")
+        lines += [f"WARNING   {w}" for w in focal_warnings(fc)]
     times = "  ".join(f"{k} {v:.1f}s" for k, v in state.timings_s.items())
     lines.append(f"time      {times}  total {state.total_s:.1f}s")
     counts = state.cache_counts

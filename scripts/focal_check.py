@@ -27,7 +27,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import json
 import sys
@@ -44,40 +43,6 @@ FACTORS = (-0.40, -0.05, -0.01, 0.0, 0.01, 0.05, 0.40)
 BLOCK_2x3 = dict(n_strips=2, n_photos=3, n_control=10, n_check=6, scan_size_px=800)
 
 
-@contextlib.contextmanager
-def geometry_only():
-    """Render cases without drawing their scans or texture (truth and inputs only)."""
-    from pipeline.synth import block, render
-
-    class _NoScan:
-        def __init__(self, *a, **k):
-            pass
-
-        def block(self, r0, r1):
-            return None
-
-    saved = (render._ScanRenderer, render._write_scan, render._preview, render._to_samples, render.ground_model)
-    gm = render.ground_model
-    render._ScanRenderer = _NoScan
-    def no_scan(path, blocks, case):       # an empty file: the folder lists the scan
-        for _ in blocks:
-            pass
-        Path(path).write_bytes(b"")
-
-    render._write_scan = no_scan
-    render._preview = lambda *a, **k: None
-    render._to_samples = lambda dn, case: None
-    render.ground_model = lambda case, seed=0, texture=True: gm(case, seed, texture=False)
-    bgm = block._block_ground
-    block._block_ground = lambda case, seed, texture=True: bgm(case, seed, texture=False)
-    try:
-        yield
-    finally:
-        (render._ScanRenderer, render._write_scan, render._preview, render._to_samples,
-         render.ground_model) = saved
-        block._block_ground = bgm
-
-
 def case_dir(case: str, seed: int, work: Path, obs: str) -> Path:
     """The folder of a rendered case: ``scans/`` (a strip) or ``block/``, and truth.json."""
     if obs == "matched":
@@ -86,29 +51,18 @@ def case_dir(case: str, seed: int, work: Path, obs: str) -> Path:
         if case.startswith("block"):
             return render_block_cached("block-2x3-800", seed=seed, **BLOCK_2x3)
         return render_cached(case, seed=seed)
-    from pipeline.synth import render_case
-    from pipeline.synth.block import render_block_case
+    from focal_cases import geometry_case
 
-    d = work / f"{case}-{seed}"
-    if not (d / "truth.json").is_file():
-        with geometry_only():
-            if case.startswith("block"):
-                render_block_case(d, seed=seed, **BLOCK_2x3)
-            else:
-                render_case(case, d, seed=seed)
-    return d
+    return geometry_case(work, case, seed, **(BLOCK_2x3 if case.startswith("block") else {}))
 
 
 def observations(d: Path, truth, project, obs: str, seed: int, work: Path):
     """Observations and interior orientations of every image."""
-    from pipeline.types import InteriorOrientation
-
     if obs == "truth":
         from block_runs import truth_observations
+        from focal_cases import truth_ios
 
-        ios = [InteriorOrientation(im, "affine", truth.pixel_to_film[i], (), 0.0, 0.0, (0.0, 0.0))
-               for i, im in enumerate(truth.images)]
-        return truth_observations(truth, project, n_grid=20, seed=100 + seed), ios
+        return truth_observations(truth, project, n_grid=20, seed=100 + seed), truth_ios(truth)
     from pipeline.batch import RunOptions, run_project
 
     out = work / f"run-{d.name}"
@@ -118,37 +72,8 @@ def observations(d: Path, truth, project, obs: str, seed: int, work: Path):
     return state.observations, [state.ios[n] for n in state.segment]
 
 
-def stages_3_to_5(truth, project, obs, ios, cameras):
-    """Photo coordinates, relative orientations, levelling and bundle, tilts, ground."""
-    from pipeline.stages import adjustment, tilt
-    from pipeline.stages.parallax import orient_block, orient_strip, relative_orientation
-    from pipeline.stages.photo import photo_coordinates
-
-    coords = photo_coordinates(obs, ios, cameras)
-    n = len(truth.images)
-    if project.is_block:
-        strip = [project.strip_of(im) for im in truth.images]
-        forward = [(i, i + 1) for i in range(n - 1) if strip[i] == strip[i + 1]]
-        X = np.array([p.center_m[0] for p in truth.photos])
-        side = [(i, j) for i in range(n) for j in range(n) if strip[j] == strip[i] + 1
-                and abs(X[i] - X[j]) < 300]
-        ros = [relative_orientation(coords, i, j) for i, j in forward + side]
-        so = orient_block(coords, ros, list(project.control))
-        vertical = tilt.correct_tilts(coords, so.photos, cameras, pairs=forward)
-        adj = adjustment.triangulate_block(vertical, list(project.control), so)
-    else:
-        ros = [relative_orientation(coords, i, i + 1) for i in range(n - 1)]
-        so = orient_strip(coords, ros, list(project.control))
-        vertical = tilt.correct_tilts(coords, so.photos, cameras)
-        adj = adjustment.triangulate(vertical, list(project.control), levelling=so)
-    return ros, so, adj
-
-
-def scaled(camera, factor: float):
-    return dataclasses.replace(camera, focal_mm=round(camera.focal_mm * (1.0 + factor), 4))
-
-
 def one_case(case: str, seed: int, factors, obs_kind: str, work: Path, no_height: bool) -> list[dict]:
+    from focal_cases import scaled, stages_3_to_5
     from pipeline.project import load_block, load_project
     from pipeline.synth import load_truth
 
@@ -198,9 +123,8 @@ def one_case(case: str, seed: int, factors, obs_kind: str, work: Path, no_height
 def line(r: dict) -> str:
     if "failed" in r:
         return f"{r['case']:8s} s{r['seed']} {100 * r['factor']:+6.1f}%  FAILED {r['failed']}"
-    c = r["cams"][-1]
-    est = (f"f {c['estimate_mm']:.2f}+-{c['sigma_mm']:.2f} ({c['z']:+.1f}s)" if c.get("estimate_mm") is not None
-           else "f -")
+    est = " ".join(f"f {c['focal_mm']:g}: {c['estimate_mm']:.2f}+-{c['sigma_mm']:.2f} ({c['z']:+.1f}s)"
+                   if c.get("estimate_mm") is not None else f"f {c['focal_mm']:g}: -" for c in r["cams"])
     lev = r["levelling_rms_m"][2] if r["levelling_rms_m"] else float("nan")
     ctl = r["control_rms_m"][2] if r["control_rms_m"] else float("nan")
     return (f"{r['case']:8s} s{r['seed']} {100 * r['factor']:+6.1f}%  RO s0 {r['ro_sigma0']:.2f} "

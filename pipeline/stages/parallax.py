@@ -1159,7 +1159,11 @@ def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
                          f"{FOCAL_K_SIGMA:g} sigma): the tilts, the heights and the tilt-corrected coordinates "
                          "of those photos are wrong")
     elif not all(c["determined"] for c in cams):
-        out["reason"] = f"{flat}: the focal length is known to +-{FOCAL_K_SIGMA:g} sigma only, wider than {tol}"
+        wide = max(FOCAL_K_SIGMA * c["sigma_mm"] / c["focal_mm"] for c in cams)
+        out["reason"] = (f"the height control (departing from its plane by {ptp:.1f} m peak to peak, {rms:.1f} m "
+                         f"RMS, {len(fixed)} points) fixes the focal length to +-{100 * wide:.2g} % "
+                         f"({FOCAL_K_SIGMA:g} sigma) only, wider than the {tol} that matters: too flat or too "
+                         "few or too imprecise to tell")
     else:
         out["status"] = "ok"
         out["reason"] = f"within {tol} and {FOCAL_K_SIGMA:g} sigma of the height control's"
