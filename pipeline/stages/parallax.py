@@ -972,27 +972,34 @@ def _bundle_design(bp, ang, C, X):
     return Jc, Jp, r
 
 
-def _bundle_solve(bp, ang, C, X, active, held, want_q=False, focal_group=None):
+def _bundle_solve(bp, ang, C, X, active, held, want_q=False, focal_group=None, io_prior=None):
     """One Gauss-Newton step: image rows, control observations, held control points
     (identity rows) and a 1e-12 regularisation of every point (a point left with one
     ray keeps its place), through :func:`pipeline.lsq.solve_reduced`.
 
     ``focal_group`` (n_cam,) int: also one focal length per group of photos
-    (unknowns after the photos' six, :func:`_focal_check`); ``bp["f"]`` is then the
-    current focal length of every row."""
+    (unknowns after the photos' six, :func:`focal_check`); ``bp["f"]`` is then the
+    current focal length of every row. ``io_prior`` (with ``focal_group``):
+    ``(P, delta)``, per photo the weight (n_cam, 6, 6) and current value (n_cam, 6) of
+    an affine correction of its photo coordinates (:func:`_io_priors`), six more
+    unknowns per photo after the focal lengths."""
     Jc, Jp, r = _bundle_design(bp, ang, C, X)
     cam, pt = bp["cam"], bp["pt"]
     n_cam, P = len(ang), len(bp["pid"])
     n_f = 0 if focal_group is None else int(np.max(focal_group)) + 1
-    n_s, M = 6 * n_cam + n_f, len(pt)
+    n_io = 0 if io_prior is None else 6 * n_cam
+    n_s, M = 6 * n_cam + n_f + n_io, len(pt)
     Jp[bp["is_fixed"][pt]] = 0.0
-    w = 9 + (n_f > 0)
+    w = 9 + (n_f > 0) + 6 * (n_io > 0)
     cols = [np.broadcast_to((6 * cam)[:, None] + np.arange(6), (M, 6))]
     parts = [Jc]
     if n_f:
         # pred = -f q_xy / q_z: d pred / d f = pred / f
         cols.append((6 * n_cam + np.asarray(focal_group)[cam])[:, None])
         parts.append(((bp["obs"] - r) / bp["f"][:, None])[:, :, None])
+    if n_io:
+        cols.append(6 * n_cam + n_f + (6 * cam)[:, None] + np.arange(6))
+        parts.append(_io_design(bp["obs"]))
     cols.append(np.broadcast_to(n_s + (3 * pt)[:, None] + np.arange(3), (M, 3)))
     parts.append(Jp)
     rr = np.repeat(np.arange(2 * M).reshape(M, 2), w, axis=1).reshape(M, 2, w)
@@ -1010,6 +1017,14 @@ def _bundle_solve(bp, ang, C, X, active, held, want_q=False, focal_group=None):
     W = sp.block_diag([block_diagonal(bp["Wt"] * active[:, None, None]), sp.diags(w_pts.ravel())],
                       format="csr")
     N, b = lsq.normal_equations(A, W, np.concatenate([(r * active[:, None]).ravel(), r_pts.ravel()]))
+    if n_io:        # the corrections observed at zero with their weights
+        Pio, delta = io_prior
+        at = 6 * n_cam + n_f
+        N = N.tolil()
+        N[at:at + n_io, at:at + n_io] = N[at:at + n_io, at:at + n_io] + block_diagonal(Pio).toarray()
+        N = N.tocsr()
+        b = b.copy()
+        b[at:at + n_io] -= np.einsum("nij,nj->ni", Pio, delta).ravel()
     try:
         return lsq.solve_reduced(N, b, n_s, 3, held=held, want_q=want_q, weak_ratio=0.0)
     except lsq.SingularSystem:
@@ -1066,6 +1081,74 @@ def _height_relief_m(XYZ: np.ndarray) -> tuple[float, float]:
     return float(np.ptp(res)), float(np.sqrt(np.mean(res ** 2)))
 
 
+_IO_UNIT_MM = 100.0     # the affine correction's linear terms per 100 mm (well scaled)
+
+
+def _io_design(xy_mm: np.ndarray) -> np.ndarray:
+    """d (x, y) / d (a0, a1, a2, b0, b1, b2) (M, 2, 6) of the affine correction
+    ``dx = a0 + a1 x' + a2 y'``, ``dy = b0 + b1 x' + b2 y'`` (``x' = x / 100 mm``)."""
+    x, y = (np.asarray(xy_mm, float) / _IO_UNIT_MM).T
+    E = np.zeros((len(x), 2, 6))
+    E[:, 0, 0] = E[:, 1, 3] = 1.0
+    E[:, 0, 1], E[:, 0, 2], E[:, 1, 4], E[:, 1, 5] = x, y, x, y
+    return E
+
+
+def _io_priors(ios) -> np.ndarray | None:
+    """Per photo the weight (6, 6) of the affine correction of its photo coordinates
+    that its interior orientation leaves open: the affine fit's cofactors at its marks
+    times the larger of its a-posteriori sigma0 and its RMS (at least 1 um). None
+    where a photo has fewer than three marks with positions (no fit to take it from:
+    an orientation given, not measured)."""
+    out = []
+    for io in ios:
+        pts = [(m.col_px, m.row_px) for m in getattr(io, "marks", ()) if m.status == "ok"
+               and np.isfinite(m.col_px) and np.isfinite(m.row_px)]
+        if len(pts) < 3:
+            return None
+        E = _io_design(io.px_to_mm(np.array(pts, float))).reshape(-1, 6)
+        s_mm = 1e-3 * max(float(np.nan_to_num(io.sigma0_um)), float(np.nan_to_num(io.rms_um)), 1.0)
+        out.append(E.T @ E / s_mm ** 2)
+    return np.array(out)
+
+
+def _height_control_fit(bp, ang, C, X, active, sigma0: float, n_par: int) -> tuple[float, int]:
+    """How well the height control agrees with the images' heights, after the bundle:
+    ``sqrt(sum(d^2 / (s_img^2 + s_Z^2)) / dof)`` over the control points with heights
+    and its degrees of freedom ``dof = n - n_par``, where ``d`` is the height of the
+    point intersected from its rays alone (one Gauss-Newton step from the adjusted
+    point, the photos as adjusted) minus its given height, ``s_img`` that height's
+    standard error (``sigma0`` times the rays' cofactor) and ``s_Z`` the control's.
+    About 1 when the model holds; larger where the photos carry errors the image
+    observations' covariances do not say (interior orientation, film, lens)."""
+    ctl = bp["has_prior"] | bp["is_fixed"]
+    if not ctl.any():
+        return 1.0, 0
+    Jc, Jp, r = _bundle_design(bp, ang, C, X)
+    rows = active & ctl[bp["pt"]]
+    pt = bp["pt"][rows]
+    JW = np.einsum("nki,nkl->nil", Jp[rows], bp["Wt"][rows])            # Jp^T W (n, 3, 2)
+    A = np.zeros((len(ctl), 3, 3))
+    b = np.zeros((len(ctl), 3))
+    np.add.at(A, pt, JW @ Jp[rows])
+    np.add.at(b, pt, np.einsum("nil,nl->ni", JW, r[rows]))
+    idx = np.flatnonzero(ctl)
+    idx = idx[np.linalg.det(A[idx]) > 0]
+    if len(idx) == 0:
+        return 1.0, 0
+    Ainv = np.linalg.inv(A[idx])
+    z_img = X[idx, 2] + np.einsum("nij,nj->ni", Ainv, b[idx])[:, 2]
+    var_img = sigma0 ** 2 * Ainv[:, 2, 2]
+    prior = np.zeros(len(ctl))
+    w = bp["w_prior"][:, 2] if len(bp["w_prior"]) else np.zeros(0)
+    prior[np.flatnonzero(bp["has_prior"])] = 1.0 / np.where(w > 0, w, np.inf)
+    d = z_img - bp["X0"][idx, 2]
+    dof = len(idx) - n_par
+    if dof < 1:
+        return 1.0, dof
+    return float(np.sqrt(np.sum(d ** 2 / (var_img + prior[idx])) / dof)), dof
+
+
 def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
                 max_iter: int = 30) -> dict:
     """Is the stated focal length (principal distance) the one the height control implies?
@@ -1075,7 +1158,7 @@ def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
     observed) absorbs the stretch into the tilts and the heights of the centres,
     and the check points (radial directions) do not show it. Here the bundle's
     solution is adjusted once more with one more unknown per focal length of the
-    photos (a camera of a block's strip, or the strip's): the focal length the
+    photos (the strip's camera; in a block, each strip's): the focal length the
     observations and the height control imply, with its standard error from the
     same normal equations (``max(sigma0, 1)^2`` times the cofactor: never more precise
     than the observations' stated errors). Only the heights' departures from a
@@ -1091,14 +1174,20 @@ def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
         (one is off by more than both: named in ``cameras[].off``) or ``'cannot be
         checked'``; ``reason``, ``text`` (one line), ``relief_m`` (peak-to-peak,
         RMS of the height control about its plane), ``n_height_control`` and
-        ``cameras``: per focal length its ``images``, ``focal_mm`` (stated),
-        ``estimate_mm``, ``sigma_mm``, ``ratio`` (estimate / stated), ``z``
-        ((estimate - stated) / sigma), ``off``, ``determined`` (``FOCAL_K_SIGMA``
-        sigma within the tolerance).
+        ``cameras``: per camera (a block: per strip) its ``images``, ``focal_mm``
+        (stated), ``estimate_mm``, ``sigma_mm``, ``ratio`` (estimate / stated), ``z``
+        ((estimate - stated) / sigma), ``tilt_shift_rad`` (the largest change of
+        phi or omega of its photos when the focal lengths are freed: what the stated
+        one costs), ``off``, ``determined`` (``FOCAL_K_SIGMA`` sigma within the
+        tolerance).
     """
     names = coords.images
-    f_img = np.array([coords.focal_of(i) for i in range(len(names))])
-    stated, group = np.unique(f_img, return_inverse=True)
+    # one focal length per camera, and in a block per strip (``STRIP/SCAN``): a strip
+    # flown with another cone than camera.json states is the block's likely mistake
+    keys = [(coords.focal_of(i), n.split("/", 1)[0] if "/" in n else "") for i, n in enumerate(names)]
+    order = list(dict.fromkeys(keys))
+    group = np.array([order.index(k) for k in keys])
+    stated = np.array([k[0] for k in order], float)
     cams = [{"images": [names[i] for i in np.flatnonzero(group == g)], "focal_mm": float(v)}
             for g, v in enumerate(stated)]
     out = {"status": "cannot be checked", "tolerance_rel": FOCAL_TOLERANCE_REL, "k_sigma": FOCAL_K_SIGMA,
@@ -1117,26 +1206,52 @@ def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
     active, held = ba["active"], ba["held"]
     n_cam, n_f = len(ang), len(stated)
     f = stated.astype(float).copy()
+    # the interior orientations' own uncertainty: an affine correction per photo, observed
+    # at zero with the weight its fiducial fit gives (a few micrometres move the heights
+    # by tenths of a metre at 1:10,000, as much as a focal length 1 % off on 30 m of relief)
+    io_P = _io_priors(coords.ios)
+    obs0, cam = bp["obs"].copy(), bp["cam"]
+    E0 = _io_design(obs0)
+    delta = np.zeros((n_cam, 6))
+    n_io = 0 if io_P is None else 6 * n_cam
+
+    def solve(want_q=False):
+        bp["f"] = f[group[cam]]
+        if n_io:
+            bp["obs"] = obs0 - np.einsum("nij,nj->ni", E0, delta[cam])
+        return _bundle_solve(bp, ang, C, X, active, held, want_q=want_q, focal_group=group,
+                             io_prior=None if io_P is None else (io_P, delta))
     try:
         for _ in range(max_iter):
-            bp["f"] = f[group[bp["cam"]]]
-            sol = _bundle_solve(bp, ang, C, X, active, held, focal_group=group)
+            sol = solve()
             d = sol.dx_groups
             ang += d[:6 * n_cam].reshape(n_cam, 6)[:, :3]
             C += d[:6 * n_cam].reshape(n_cam, 6)[:, 3:]
-            f = f + d[6 * n_cam:]
+            f = f + d[6 * n_cam:6 * n_cam + n_f]
+            if n_io:
+                delta += d[6 * n_cam + n_f:].reshape(n_cam, 6)
             X += sol.dx_points
-            if np.max(np.abs(d[6 * n_cam:]) / f) < 1e-9 and np.max(np.abs(d[:6 * n_cam])) < 1e-9:
+            if np.max(np.abs(d[6 * n_cam:6 * n_cam + n_f]) / f) < 1e-9 and np.max(np.abs(d[:6 * n_cam])) < 1e-9:
                 break
         if not (np.all(np.isfinite(f)) and np.all(f > 0)):
             raise np.linalg.LinAlgError("diverged")
-        bp["f"] = f[group[bp["cam"]]]
+        Q = solve(want_q=True).Qss
         sigma0 = _bundle_fit(bp, ang, C, X, active, len(held) - n_f)[1]
-        Q = _bundle_solve(bp, ang, C, X, active, held, want_q=True, focal_group=group).Qss
-        sd = max(sigma0, 1.0) * np.sqrt(np.maximum(np.diag(Q)[6 * n_cam:], 0.0))
+        sd = max(sigma0, 1.0) * np.sqrt(np.maximum(np.diag(Q)[6 * n_cam:6 * n_cam + n_f], 0.0))
+        fit, dof = _height_control_fit(bp, ang, C, X, active, max(sigma0, 1.0), 3 + n_f)
     except np.linalg.LinAlgError:
         why = f"{flat}: the focal length is not determined by it"
         return {**out, "reason": why, "text": f"focal length cannot be checked: {why}"}
+    out["height_control_fit"] = [fit, dof]
+    if dof < 2:
+        why = (f"too few height control points ({len(fixed)}) to check their fit to the images "
+               f"({3 + n_f} of them fix the datum's height and tilt and the focal lengths)")
+        return {**out, "reason": why, "text": f"focal length cannot be checked: {why}"}
+    # the standard error from the image noise alone misses the model's systematic errors
+    # (the interior orientation's few micrometres per photo, film, lens): where the
+    # height control disagrees with the images' heights more than their precisions say,
+    # the focal length is known only that much less well
+    sd = sd * max(fit, 1.0)
     # how far phi and omega move with the implied focal length: what the stated one costs
     shift = np.abs(ang - ba["angles"])[:, :2]
     for g, (c, fs, fh, s) in enumerate(zip(cams, stated, f, sd)):
@@ -1170,7 +1285,8 @@ def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
     head = {"ok": "focal length checked", "off": "FOCAL LENGTH OFF",
             "cannot be checked": "focal length cannot be checked"}[out["status"]]
     out["text"] = f"{head}: {out['reason']}; " + "; ".join(
-        (f"{c['images'][0]} .. {c['images'][-1]}: " if n_f > 1 else "") + one(c) for c in cams)
+        (f"strip {k[1]}: " if k[1] else f"{c['images'][0]} .. {c['images'][-1]}: " if n_f > 1 else "") + one(c)
+        for c, k in zip(cams, order))
     return out
 
 
