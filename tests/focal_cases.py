@@ -73,12 +73,29 @@ def scaled(camera, factor: float):
     return dataclasses.replace(camera, focal_mm=round(camera.focal_mm * (1.0 + factor), 4))
 
 
-def truth_ios(truth) -> list:
-    """Every image's interior orientation from the truth (the scanner's true affinity)."""
-    from pipeline.types import InteriorOrientation
+def truth_ios(truth, io_error_um: float = 0.0, seed: int = 0) -> list:
+    """Every image's interior orientation from the truth (the scanner's true affinity).
 
-    return [InteriorOrientation(im, "affine", truth.pixel_to_film[i], (), 0.0, 0.0, (0.0, 0.0))
-            for i, im in enumerate(truth.images)]
+    ``io_error_um`` > 0: each one off by a random affinity of about that many
+    micrometres at the format's corners (as a fiducial fit leaves it), its marks at
+    their true pixels and ``sigma0_um = rms_um = io_error_um`` (what the fit would
+    say); else exact, without marks (an orientation given, not measured)."""
+    from pipeline.types import FiducialMark, InteriorOrientation
+
+    if io_error_um <= 0:
+        return [InteriorOrientation(im, "affine", truth.pixel_to_film[i], (), 0.0, 0.0, (0.0, 0.0))
+                for i, im in enumerate(truth.images)]
+    rng = np.random.default_rng(seed)
+    out = []
+    for i, im in enumerate(truth.images):
+        e = io_error_um * 1e-3                          # mm
+        A = np.eye(3)
+        A[:2, :2] += rng.normal(0, e / 115.0, (2, 2))   # linear terms: e at 115 mm
+        A[:2, 2] = rng.normal(0, e, 2)
+        marks = tuple(FiducialMark(k, float(c), float(r), "ok") for k, (c, r) in truth.fiducials_px[i].items())
+        out.append(InteriorOrientation(im, "affine", A @ truth.pixel_to_film[i], marks, io_error_um,
+                                       io_error_um, (0.0, 0.0)))
+    return out
 
 
 def stages_3_to_5(truth, project, obs, ios, cameras, ground: bool = True):

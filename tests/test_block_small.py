@@ -73,6 +73,10 @@ def test_small_2x3_block_of_800px_scans_adjusts_against_truth(tmp_path_factory):
     # 6 points' RMSE is 0.658 m against 0.396 m predicted (0.675 m with the side pair
     # left out: not this pair's doing; every photo's phi error is +1.5 to +2.8e-4 rad).
     assert len(err) == 6 and np.all(err < 0.3 * truth.gsd_m), err / truth.gsd_m
+    # the right camera is not named (20i: it was, 165.2 +- 1.2 mm, before the interior
+    # orientations' own uncertainty went into the focal-length check)
+    fc = rep["focal_length_check"]
+    assert fc["status"] != "off" and all(abs(c["z"]) < 3 for c in fc["cameras"]), fc["text"]
 
 
 def test_a_singular_block_adjustment_is_named_as_a_block(monkeypatch):

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import numpy as np
 import pytest
 
 from focal_cases import geometry_case, scaled, stages_3_to_5, truth_ios
@@ -28,7 +27,7 @@ def work(tmp_path_factory):
     return tmp_path_factory.mktemp("focal-cases")
 
 
-def _check(d, factor: float, noise_seed: int = 3, no_height: bool = False):
+def _check(d, factor: float, noise_seed: int = 3, no_height: bool = False, io_error_um: float = 0.0):
     """Stage 3 on observations cast from the truth of case folder ``d`` with the
     focal length changed by ``factor`` (a block: its last strip's camera only);
     returns the truth, the check and the strip orientation."""
@@ -46,7 +45,8 @@ def _check(d, factor: float, noise_seed: int = 3, no_height: bool = False):
         cams = [scaled(project.camera_of(n), factor) if n in last else project.camera_of(n) for n in truth.images]
     else:
         cams = scaled(project.camera, factor)
-    _, so, _ = stages_3_to_5(truth, project, obs, truth_ios(truth), cams, ground=False)
+    ios = truth_ios(truth, io_error_um, seed=noise_seed)
+    _, so, _ = stages_3_to_5(truth, project, obs, ios, cams, ground=False)
     return truth, so.extra["focal_check"], so
 
 
@@ -77,6 +77,24 @@ def test_the_right_focal_length_is_not_named(work, case, seed, noise):
     assert fc["status"] == "ok" and not c["off"] and c["determined"], fc["text"]
     assert abs(c["estimate_mm"] - truth.camera.focal_mm) < 3.0 * c["sigma_mm"], c
     assert fc["text"].startswith("focal length checked")
+
+
+@pytest.mark.parametrize("noise", [3, 4, 5])
+def test_interior_orientations_a_few_micrometres_off_are_no_false_alarm(work, noise):
+    """Each photo's interior orientation off by a random affinity of 8 um (what a
+    fiducial fit leaves, and says so: its marks and sigma0 go into the check as an
+    affine correction per photo with that weight): the right camera is not named, and
+    the correction does not absorb a 5 % wrong focal length of the nominal strip. (The
+    2 x 3 block's pipeline run, whose interior orientations are off by up to 8 um in
+    shift and 10 um at 115 mm, read 165.2 +- 1.2 mm, 10 sigma, for its right
+    153.012 mm before the correction: ``test_block_small``; random affinities of this
+    size do not move the estimate that far.)"""
+    d = geometry_case(work, "block", 0, **BLOCK)
+    _, fc, _ = _check(d, 0.0, noise_seed=noise, io_error_um=8.0)
+    assert not any(c["off"] for c in fc["cameras"]) and fc["status"] != "off", fc["text"]
+    assert all(abs(c["z"]) < 3.0 for c in fc["cameras"]), fc["text"]
+    _, wrong, _ = _check(geometry_case(work, "nominal", 0), 0.05, noise_seed=noise, io_error_um=8.0)
+    assert wrong["status"] == "off", wrong["text"]
 
 
 def test_a_blocks_wrong_strip_camera_is_named_and_the_right_one_not(work):
