@@ -1020,9 +1020,8 @@ def _bundle_solve(bp, ang, C, X, active, held, want_q=False, focal_group=None, i
     if n_io:        # the corrections observed at zero with their weights
         Pio, delta = io_prior
         at = 6 * n_cam + n_f
-        N = N.tolil()
-        N[at:at + n_io, at:at + n_io] = N[at:at + n_io, at:at + n_io] + block_diagonal(Pio).toarray()
-        N = N.tocsr()
+        blk = block_diagonal(Pio).tocoo()
+        N = (N + sp.csr_matrix((blk.data, (blk.row + at, blk.col + at)), shape=N.shape)).tocsr()
         b = b.copy()
         b[at:at + n_io] -= np.einsum("nij,nj->ni", Pio, delta).ravel()
     try:
@@ -1221,6 +1220,7 @@ def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
             bp["obs"] = obs0 - np.einsum("nij,nj->ni", E0, delta[cam])
         return _bundle_solve(bp, ang, C, X, active, held, want_q=want_q, focal_group=group,
                              io_prior=None if io_P is None else (io_P, delta))
+    n_it = 0
     try:
         for _ in range(max_iter):
             sol = solve()
@@ -1231,7 +1231,8 @@ def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
             if n_io:
                 delta += d[6 * n_cam + n_f:].reshape(n_cam, 6)
             X += sol.dx_points
-            if np.max(np.abs(d[6 * n_cam:6 * n_cam + n_f]) / f) < 1e-9 and np.max(np.abs(d[:6 * n_cam])) < 1e-9:
+            n_it += 1
+            if np.max(np.abs(d[6 * n_cam:6 * n_cam + n_f]) / f) < 1e-8 and np.max(np.abs(d[:6 * n_cam])) < 1e-8:
                 break
         if not (np.all(np.isfinite(f)) and np.all(f > 0)):
             raise np.linalg.LinAlgError("diverged")
@@ -1243,6 +1244,7 @@ def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
         why = f"{flat}: the focal length is not determined by it"
         return {**out, "reason": why, "text": f"focal length cannot be checked: {why}"}
     out["height_control_fit"] = [fit, dof]
+    out["iterations"] = n_it
     if dof < 2:
         why = (f"too few height control points ({len(fixed)}) to check their fit to the images "
                f"({3 + n_f} of them fix the datum's height and tilt and the focal lengths)")
