@@ -1245,14 +1245,12 @@ def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
         return {**out, "reason": why, "text": f"focal length cannot be checked: {why}"}
     out["height_control_fit"] = [fit, dof]
     out["iterations"] = n_it
-    if dof < 2:
-        why = (f"too few height control points ({len(fixed)}) to check their fit to the images "
-               f"({3 + n_f} of them fix the datum's height and tilt and the focal lengths)")
-        return {**out, "reason": why, "text": f"focal length cannot be checked: {why}"}
     # the standard error from the image noise alone misses the model's systematic errors
-    # (the interior orientation's few micrometres per photo, film, lens): where the
-    # height control disagrees with the images' heights more than their precisions say,
-    # the focal length is known only that much less well
+    # (film, lens, the control's own): where the height control disagrees with the
+    # images' heights more than their precisions say, the focal length is known only
+    # that much less well. With fewer than two height points to spare that fit cannot
+    # be judged: a focal length off is still named, a right one not confirmed.
+    few = dof < 2
     sd = sd * max(fit, 1.0)
     # how far phi and omega move with the implied focal length: what the stated one costs
     shift = np.abs(ang - ba["angles"])[:, :2]
@@ -1275,6 +1273,10 @@ def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
         out["reason"] = (f"the height control implies another focal length (off by more than {tol} and "
                          f"{FOCAL_K_SIGMA:g} sigma): the tilts, the heights and the tilt-corrected coordinates "
                          "of those photos are wrong")
+    elif few:
+        out["reason"] = (f"too few height control points ({len(fixed)}) to check their fit to the images "
+                         f"({3 + n_f} of them fix the datum's height and tilt and the focal lengths): not "
+                         "confirmed, though within the bounds")
     elif not all(c["determined"] for c in cams):
         wide = max(FOCAL_K_SIGMA * c["sigma_mm"] / c["focal_mm"] for c in cams)
         out["reason"] = (f"the height control (departing from its plane by {ptp:.1f} m peak to peak, {rms:.1f} m "
