@@ -22,6 +22,9 @@ Usage::
     python scripts/focal_check.py --cases nominal hard block --seeds 0 1 2
     python scripts/focal_check.py --cases nominal --obs matched --factors -0.05 0 0.05
     python scripts/focal_check.py --cases nominal --no-height   # control without Z
+    python scripts/focal_check.py --cases block-2cams --factors 0 0.4
+        # 20e's 2 x 3 block, strip 2 flown with 213.74 mm: each strip's own camera (0),
+        # the top-level 153.012 mm camera for both (0.4)
 """
 
 from __future__ import annotations
@@ -53,6 +56,10 @@ def case_dir(case: str, seed: int, work: Path, obs: str) -> Path:
         return render_cached(case, seed=seed)
     from focal_cases import geometry_case
 
+    if case == "block-2cams":
+        from test_block_cameras import CASE
+
+        return geometry_case(work, case, seed, **CASE)
     return geometry_case(work, case, seed, **(BLOCK_2x3 if case.startswith("block") else {}))
 
 
@@ -87,7 +94,11 @@ def one_case(case: str, seed: int, factors, obs_kind: str, work: Path, no_height
     rows = []
     for fac in factors:
         # a block: the last strip's camera wrong (a strip camera of its own), the rest right
-        if is_block:
+        if case == "block-2cams":     # 20e's block: strip 2 flown with a 213.74 mm cone
+            cams = [project.camera if fac else project.camera_of(im) for im in truth.images]
+            if fac and fac != 0.40:
+                continue                 # a nonzero factor: the top-level camera for both strips
+        elif is_block:
             last = project.strips[-1]
             cams = [scaled(project.camera_of(im), fac) if im in last else project.camera_of(im)
                     for im in truth.images]
@@ -115,6 +126,8 @@ def one_case(case: str, seed: int, factors, obs_kind: str, work: Path, no_height
                    strip_sigma0=float(adj.sigma0), status=fc["status"], reason=fc["reason"],
                    cams=[{k: c.get(k) for k in ("focal_mm", "estimate_mm", "sigma_mm", "z", "off")}
                          for c in fc["cameras"]], relief_m=fc["relief_m"])
+        changed = truth.images[-1]
+        row["changed"] = next(k for k, c in enumerate(fc["cameras"]) if changed in c["images"])
         rows.append(row)
         print(line(row), flush=True)
     return rows
@@ -157,8 +170,13 @@ def main(argv=None) -> int:
             off = sum(r.get("status") == "off" for r in rs)
             cbc = sum(r.get("status") == "cannot be checked" for r in rs)
             failed = sum("failed" in r for r in rs)
+            # z of the camera whose focal length was changed (a block: its last strip's)
+            z = np.array([r["cams"][r["changed"]]["z"] for r in rs if r.get("cams")
+                          and r["cams"][r["changed"]].get("z") is not None])
+            zs = f"   z mean {z.mean():+.2f} sd {z.std(ddof=1) if len(z) > 1 else 0:.2f} max|z| {np.abs(z).max():.1f}" \
+                if len(z) else ""
             print(f"{case:8s} {100 * fac:+6.1f}%   {off} / {len(rs)}" + (f" ({failed} failed)" if failed else "")
-                  + f"   {cbc}")
+                  + f"   {cbc}" + zs)
     if a.json:
         a.json.write_text(json.dumps(rows, indent=1, default=float))
     return 0

@@ -144,6 +144,8 @@ def test_the_report_names_the_camera_and_the_strip(work):
     (w,) = report.focal_warnings(entry)
     assert w.startswith(f"camera {project.camera.name} (strip s2): the height control implies a focal length of")
     assert f"not the {153.012 * 1.05:g} mm of camera.json" in w and "0.5 %" in w
+    html = report.render_html({"focal_length_check": entry, "warnings": [w], "status": "ok"}, work, None)
+    assert 'id="focal-check"' in html and "FOCAL LENGTH OFF" in html and '<tr class="failed">' in html
     view = report._focal_view(entry)
     assert view["estimated"] and [r[1] for r in view["rows"]] == ["s1", "s2"], view
     assert view["rows"][1][8] == "off" and view["rows"][0][8] in ("ok", "not determined"), view
