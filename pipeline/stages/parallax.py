@@ -972,7 +972,8 @@ def _bundle_design(bp, ang, C, X):
     return Jc, Jp, r
 
 
-def _bundle_solve(bp, ang, C, X, active, held, want_q=False, focal_group=None, io_prior=None):
+def _bundle_solve(bp, ang, C, X, active, held, want_q=False, focal_group=None, io_prior=None,
+                  damping: float = 0.0):
     """One Gauss-Newton step: image rows, control observations, held control points
     (identity rows) and a 1e-12 regularisation of every point (a point left with one
     ray keeps its place), through :func:`pipeline.lsq.solve_reduced`.
@@ -982,7 +983,9 @@ def _bundle_solve(bp, ang, C, X, active, held, want_q=False, focal_group=None, i
     current focal length of every row. ``io_prior`` (with ``focal_group``):
     ``(P, delta)``, per photo the weight (n_cam, 6, 6) and current value (n_cam, 6) of
     an affine correction of its photo coordinates (:func:`_io_priors`), six more
-    unknowns per photo after the focal lengths."""
+    unknowns per photo after the focal lengths. ``damping`` > 0: Levenberg-Marquardt's
+    ``lambda diag(N)`` added to the photos' and focal lengths' normals (a step, never
+    the solution nor its cofactors)."""
     Jc, Jp, r = _bundle_design(bp, ang, C, X)
     cam, pt = bp["cam"], bp["pt"]
     n_cam, P = len(ang), len(bp["pid"])
@@ -1024,6 +1027,10 @@ def _bundle_solve(bp, ang, C, X, active, held, want_q=False, focal_group=None, i
         N = (N + sp.csr_matrix((blk.data, (blk.row + at, blk.col + at)), shape=N.shape)).tocsr()
         b = b.copy()
         b[at:at + n_io] -= np.einsum("nij,nj->ni", Pio, delta).ravel()
+    if damping > 0:
+        dg = np.zeros(N.shape[0])
+        dg[:n_s] = damping * N.diagonal()[:n_s]
+        N = (N + sp.diags(dg)).tocsr()
     try:
         return lsq.solve_reduced(N, b, n_s, 3, held=held, want_q=want_q, weak_ratio=0.0)
     except lsq.SingularSystem:
@@ -1214,34 +1221,68 @@ def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
     delta = np.zeros((n_cam, 6))
     n_io = 0 if io_P is None else 6 * n_cam
 
-    def solve(want_q=False):
+    def solve(want_q=False, damping=0.0):
         bp["f"] = f[group[cam]]
         if n_io:
             bp["obs"] = obs0 - np.einsum("nij,nj->ni", E0, delta[cam])
         return _bundle_solve(bp, ang, C, X, active, held, want_q=want_q, focal_group=group,
-                             io_prior=None if io_P is None else (io_P, delta))
-    n_it = 0
+                             io_prior=None if io_P is None else (io_P, delta), damping=damping)
+    def objective():
+        bp["f"] = f[group[cam]]
+        if n_io:
+            bp["obs"] = obs0 - np.einsum("nij,nj->ni", E0, delta[cam])
+        r = _bundle_residuals(bp, ang, C, X)[3]
+        hp = bp["has_prior"]
+        out = float(np.einsum("ni,nij,nj->", r[active], bp["Wt"][active], r[active]))
+        out += float(np.sum(bp["w_prior"] * (bp["X0"][hp] - X[hp]) ** 2))
+        return out + (float(np.einsum("ni,nij,nj->", delta, io_P, delta)) if n_io else 0.0)
+
+    # Levenberg-Marquardt: from the stated focal length the free one moves along the
+    # valley of f / H (the heights of the centres and the focal lengths together), which
+    # a plain Gauss-Newton step overshoots (20e's block: 33 % in one step, then singular)
+    n_it, lam = 0, 1e-4
     try:
+        cur = objective()
         for _ in range(max_iter):
-            sol = solve()
-            d = sol.dx_groups
-            ang += d[:6 * n_cam].reshape(n_cam, 6)[:, :3]
-            C += d[:6 * n_cam].reshape(n_cam, 6)[:, 3:]
-            f = f + d[6 * n_cam:6 * n_cam + n_f]
-            if n_io:
-                delta += d[6 * n_cam + n_f:].reshape(n_cam, 6)
-            X += sol.dx_points
+            base = (ang, C, f, delta, X)
+            for _ in range(12):
+                try:
+                    sol = solve(damping=lam)
+                except np.linalg.LinAlgError:
+                    lam *= 10.0
+                    continue
+                d, dX = sol.dx_groups, sol.dx_points
+                ang = base[0] + d[:6 * n_cam].reshape(n_cam, 6)[:, :3]
+                C = base[1] + d[:6 * n_cam].reshape(n_cam, 6)[:, 3:]
+                f = base[2] + d[6 * n_cam:6 * n_cam + n_f]
+                delta = base[3] + d[6 * n_cam + n_f:].reshape(n_cam, 6) if n_io else base[3]
+                X = base[4] + dX
+                new = objective() if np.all(f > 0) else np.inf
+                if new <= cur * (1.0 + 1e-12):
+                    lam = max(lam / 10.0, 1e-9)
+                    break
+                ang, C, f, delta, X = base
+                lam *= 10.0
+            else:
+                raise np.linalg.LinAlgError("no step lowered its sum of squares")
+            cur = new
             n_it += 1
-            if np.max(np.abs(d[6 * n_cam:6 * n_cam + n_f]) / f) < 1e-8 and np.max(np.abs(d[:6 * n_cam])) < 1e-8:
+            if (np.max(np.abs(d[6 * n_cam:6 * n_cam + n_f]) / f) < 1e-8
+                    and np.max(np.abs(d[:6 * n_cam])) < 1e-8):
                 break
+        else:   # a solution half way is no verdict (20e's block heads for a wrong one there)
+            raise np.linalg.LinAlgError(f"not settled after {max_iter} steps, at "
+                                        + ", ".join(f"{v:.2f}" for v in f) + " mm")
         if not (np.all(np.isfinite(f)) and np.all(f > 0)):
             raise np.linalg.LinAlgError("diverged")
         Q = solve(want_q=True).Qss
         sigma0 = _bundle_fit(bp, ang, C, X, active, len(held) - n_f)[1]
         sd = max(sigma0, 1.0) * np.sqrt(np.maximum(np.diag(Q)[6 * n_cam:6 * n_cam + n_f], 0.0))
         fit, dof = _height_control_fit(bp, ang, C, X, active, max(sigma0, 1.0), 3 + n_f)
-    except np.linalg.LinAlgError:
-        why = f"{flat}: the focal length is not determined by it"
+    except np.linalg.LinAlgError as exc:
+        why = (f"{flat}: the focal length is not determined by it" if "singular" in str(exc) else
+               f"the adjustment with free focal lengths did not converge ({exc}; the height control departs "
+               f"from its plane by {ptp:.1f} m peak to peak)")
         return {**out, "reason": why, "text": f"focal length cannot be checked: {why}"}
     out["height_control_fit"] = [fit, dof]
     out["iterations"] = n_it
