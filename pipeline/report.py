@@ -319,6 +319,12 @@ def focal_warnings(fc: dict | None) -> list[str]:
     wrong tilts, heights and tilt-corrected coordinates while the check points still
     look right."""
     out = []
+    if (fc or {}).get("settled") is False:
+        names = sorted({n for c in fc.get("cameras", ()) for n in (c.get("camera") or [])})
+        out.append(f"camera {' / '.join(names) or '?'}: its focal length could not be checked against the height "
+                   f"control ({fc['reason']}): a camera.json whose focal length is wrong (a strip flown with "
+                   "another cone?) does this; the tilts and heights may be wrong while the check points look "
+                   "right. Check the focal lengths")
     for c in (fc or {}).get("cameras", ()):
         if not c.get("off"):
             continue

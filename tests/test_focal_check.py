@@ -151,6 +151,22 @@ def test_the_report_names_the_camera_and_the_strip(work):
     assert view["rows"][1][8] == "off" and view["rows"][0][8] in ("ok", "not determined"), view
 
 
+def test_an_adjustment_that_does_not_settle_is_a_warning_not_silence():
+    """Where the focal lengths set free do not settle with the height control (20e's
+    2 x 3 block through the matcher with strip 2's 21 cm cone stated as 15 cm: 30
+    steps, heading for 136 and 173 mm), the check gives no verdict from half way, and
+    the report warns, naming the camera."""
+    from pipeline import report
+
+    fc = {"status": "cannot be checked", "settled": False, "tolerance_rel": 0.005, "k_sigma": 3.0,
+          "reason": "the adjustment with free focal lengths did not converge (not settled after 30 steps)",
+          "cameras": [{"images": ["s1/001.tif"], "focal_mm": 153.012, "camera": ["RC10 15/4"]},
+                      {"images": ["s2/001.tif"], "focal_mm": 153.012, "camera": ["RC10 15/4"]}]}
+    (w,) = report.focal_warnings(fc)
+    assert w.startswith("camera RC10 15/4: its focal length could not be checked") and "did not converge" in w
+    assert report.focal_warnings({**fc, "settled": None}) == []
+
+
 def test_the_nominal_run_says_it_checked_the_focal_length(nominal_run):
     """End to end (the session's run of the rendered nominal strip, right camera):
     checked and ``ok`` in report.json, the summary and report.html; no warning."""

@@ -1280,10 +1280,16 @@ def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
         sd = max(sigma0, 1.0) * np.sqrt(np.maximum(np.diag(Q)[6 * n_cam:6 * n_cam + n_f], 0.0))
         fit, dof = _height_control_fit(bp, ang, C, X, active, max(sigma0, 1.0), 3 + n_f)
     except np.linalg.LinAlgError as exc:
-        why = (f"{flat}: the focal length is not determined by it" if "singular" in str(exc) else
-               f"the adjustment with free focal lengths did not converge ({exc}; the height control departs "
-               f"from its plane by {ptp:.1f} m peak to peak)")
-        return {**out, "reason": why, "text": f"focal length cannot be checked: {why}"}
+        if "singular" in str(exc):
+            why = f"{flat}: the focal length is not determined by it"
+            return {**out, "reason": why, "text": f"focal length cannot be checked: {why}"}
+        # with relief enough to try, the stated cameras and the height control do not settle
+        # together: a sign in itself (20e's strip flown with a 21 cm cone stated as 15 cm)
+        why = (f"the adjustment with free focal lengths did not converge ({exc}; the height control departs "
+               f"from its plane by {ptp:.1f} m peak to peak; the bundle at the stated focal lengths has "
+               f"sigma0 {ba['sigma0']:.2f})")
+        return {**out, "reason": why, "text": f"focal length cannot be checked: {why}", "settled": False,
+                "bundle_sigma0": float(ba["sigma0"])}
     out["height_control_fit"] = [fit, dof]
     out["iterations"] = n_it
     # the standard error from the image noise alone misses the model's systematic errors
