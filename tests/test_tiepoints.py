@@ -7,6 +7,7 @@ matcher with that, never with its own earlier output.
 
 from __future__ import annotations
 
+import dataclasses
 import pickle
 
 import cv2
@@ -380,6 +381,55 @@ def test_non_overlapping_scans_raise_naming_both(tmp_path):
         (tmp_path / strip / "w.png").hardlink_to(tmp_path / name)
     with pytest.raises(MatchError, match="s1/w.png / s2/w.png"):
         match_pair(open_scan(tmp_path / "s1" / "w.png"), open_scan(tmp_path / "s2" / "w.png"), None, None, None)
+
+
+def test_features_once_per_scan_give_the_same_answers():
+    """A scan's SIFT features computed once (``overview_features``, as the batch does for
+    all the pairs and overlap tries of a scan), and a pair's coarse step done once
+    (``coarse_match``, which the check of turned scans reads first), give every coarse
+    answer and every tie point that computing them inside each call gives, bit for bit.
+    The descriptors are stored as uint8 (SIFT's values are whole numbers)."""
+    from conftest import render_block_cached
+    from pipeline.stages.tiepoints import (coarse_match, coarse_overlap, coarse_rotation_deg, frame_rotation_deg,
+                                           overview_features)
+
+    case = render_block_cached("block-2x3-800", n_strips=2, n_photos=3, n_control=10, n_check=6,
+                               scan_size_px=800)
+    truth = synth.load_truth(case)
+    names = ("s1/001.tif", "s1/002.tif", "s2/002.tif")
+    k = [truth.images.index(n) for n in names]
+    scans = [open_scan(case / "block" / n) for n in names]
+    ios = [io_from_truth(truth, i) for i in k]
+    pair = [overview_features(s) for s in scans]
+    fmt = [overview_features(s, io, truth.camera, kind="format") for s, io in zip(scans, ios)]
+    assert all(f.descriptors.dtype == np.uint8 and len(f.px) > 500 for f in pair + fmt)
+    for i, j in ((0, 1), (1, 2), (0, 2)):
+        alone = coarse_overlap(scans[i], scans[j], ios[i], ios[j], truth.camera)
+        once = coarse_overlap(scans[i], scans[j], ios[i], ios[j], truth.camera, features=(fmt[i], fmt[j]))
+        assert alone["n_matches"] == once["n_matches"] and alone["fraction"] == once["fraction"]
+        assert np.array_equal(alone["H"], once["H"])
+    assert coarse_rotation_deg(scans[0], scans[1], ios[0], ios[1], truth.camera) == \
+        coarse_rotation_deg(scans[0], scans[1], ios[0], ios[1], truth.camera, features=(fmt[0], fmt[1]))
+    params = TiePointParams(grid_cells=12)
+    alone = match_pair(scans[1], scans[2], ios[1], ios[2], truth.camera, params=params)
+    assert len(alone) > 50
+    coarse = coarse_match(scans[1], scans[2], params=params, features=(pair[1], pair[2]))
+    assert np.array_equal(coarse.H, coarse_match(scans[1], scans[2], params=params).H)
+    for once in (match_pair(scans[1], scans[2], ios[1], ios[2], truth.camera, params=params,
+                            features=(pair[1], pair[2])),
+                 match_pair(scans[1], scans[2], ios[1], ios[2], truth.camera, params=params, coarse=coarse)):
+        for f in dataclasses.fields(alone):
+            a, b = getattr(alone, f.name), getattr(once, f.name)
+            assert np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b, f.name
+    # the turn check's rotation from the pair's own coarse step: the scans' frames as read
+    # turn by the few degrees of kappa between consecutive photos (the format-only
+    # coarse matching of 18h's check gives the same, within a degree)
+    rotation = frame_rotation_deg(coarse_match(scans[0], scans[1], params=params).H, ios[0], ios[1])
+    assert abs(rotation - coarse_rotation_deg(scans[0], scans[1], ios[0], ios[1], truth.camera)["rotation_deg"]) < 1.0
+    assert abs(rotation) < 10.0
+    with pytest.raises(ValueError, match="features of levels"):
+        match_pair(scans[1], scans[2], ios[1], ios[2], truth.camera, params=params,
+                   features=(dataclasses.replace(pair[1], level=pair[1].level + 1), pair[2]))
 
 
 def test_same_result_on_one_and_two_threads(render):

@@ -77,7 +77,8 @@ from pipeline.scan import Scan, to_uint8
 from pipeline.types import InteriorOrientation, Observations, PairTiePointStats, TiePoints
 
 __all__ = ["TiePointParams", "PairMatches", "MatchError", "match_pair", "merge_pairs", "coarse_overlap",
-           "coarse_rotation_deg",
+           "coarse_rotation_deg", "OverviewFeatures", "overview_features", "CoarseMatch", "coarse_match",
+           "frame_rotation_deg",
            "reference_grid", "sampson_distance_px", "epipolar_variance_component", "window_sizes",
            "epipolar_directions", "relief_variance_component", "rename_pair"]
 
@@ -208,7 +209,9 @@ class PairMatches:
 def match_pair(scan_left: Scan, scan_right: Scan, io_left: InteriorOrientation | None,
                io_right: InteriorOrientation | None, camera: Camera | None, *,
                params: TiePointParams = TiePointParams(), device: str = "cpu",
-               seed: int = 0, debug_dir: Path | None = None) -> PairMatches:
+               seed: int = 0, debug_dir: Path | None = None,
+               features: tuple[OverviewFeatures, OverviewFeatures] | None = None,
+               coarse: CoarseMatch | None = None) -> PairMatches:
     """Match the reference points of two overlapping scans into each other.
 
     Parameters
@@ -231,6 +234,12 @@ def match_pair(scan_left: Scan, scan_right: Scan, io_left: InteriorOrientation |
     debug_dir : Path or None
         When given, the matches coloured by precision, the grid coverage and the
         histogram of precisions are written there as PNG.
+    features : (OverviewFeatures, OverviewFeatures) or None
+        The two scans' ``kind="pair"`` features (:func:`overview_features`), where they
+        were computed once per scan for all its pairs; the same matches.
+    coarse : CoarseMatch or None
+        The pair's coarse step already done (:func:`coarse_match`, which the batch's
+        check of turned scans needs first); the same matches.
 
     Returns
     -------
@@ -244,7 +253,7 @@ def match_pair(scan_left: Scan, scan_right: Scan, io_left: InteriorOrientation |
     """
     with _torch_threads(params.torch_threads):
         return _match_pair(scan_left, scan_right, io_left, io_right, camera, params, device,
-                           seed, debug_dir)
+                           seed, debug_dir, features, coarse)
 
 
 def _import_torch():
@@ -322,7 +331,8 @@ def _pair_cameras(camera) -> tuple:
     return tuple(camera) if isinstance(camera, (tuple, list)) else (camera, camera)
 
 
-def _match_pair(scan_left, scan_right, io_left, io_right, camera, params, device, seed, debug_dir):
+def _match_pair(scan_left, scan_right, io_left, io_right, camera, params, device, seed, debug_dir,
+                features=None, coarse=None):
     pair = _pair_label(scan_left, scan_right)
     cv2.setRNGSeed(int(seed))
     cam_l, cam_r = _pair_cameras(camera)
@@ -334,9 +344,12 @@ def _match_pair(scan_left, scan_right, io_left, io_right, camera, params, device
     # band as float32 (2,048 rows of an 11,500 px scan are 94 MB); the same result.
     ov_l, ov_r = both(lambda: scan_left.overview(lvl_l, band_rows=OVERVIEW_BAND_ROWS),
                       lambda: scan_right.overview(lvl_r, band_rows=OVERVIEW_BAND_ROWS))
-    H, pl, pr = _coarse_geometry(ov_l, ov_r, lvl_l, lvl_r,
-                                 max(lvl_l, scan_left.level_for(params.sift_max_px)),
-                                 max(lvl_r, scan_right.level_for(params.sift_max_px)), params, pair)
+    if coarse is None:
+        H, pl, pr = _coarse_geometry(ov_l, ov_r, lvl_l, lvl_r,
+                                     max(lvl_l, scan_left.level_for(params.sift_max_px)),
+                                     max(lvl_r, scan_right.level_for(params.sift_max_px)), params, pair, features)
+    else:
+        H, pl, pr = coarse.H, coarse.px_left, coarse.px_right
     fwd = _Predictor(pl, pr, H)
     bwd = _Predictor(pr, pl, np.linalg.inv(H))
 
@@ -414,9 +427,57 @@ def _match_pair(scan_left, scan_right, io_left, io_right, camera, params, device
     return pm
 
 
+@dataclass(frozen=True)
+class CoarseMatch:
+    """The coarse step of a pair (:func:`coarse_match`): what :func:`match_pair` predicts
+    its points from."""
+
+    H: np.ndarray                # (3, 3) homography, left px -> right px
+    px_left: np.ndarray          # (K, 2) the consistent SIFT matches, full-res px
+    px_right: np.ndarray         # (K, 2)
+
+
+def coarse_match(scan_left: Scan, scan_right: Scan, *, params: TiePointParams = TiePointParams(),
+                 features: tuple[OverviewFeatures, OverviewFeatures] | None = None) -> CoarseMatch:
+    """The coarse step of :func:`match_pair` on its own: SIFT on the scans' coarse levels
+    (``features``: both scans' ``kind="pair"`` features, :func:`overview_features`), MAGSAC,
+    a homography over the inliers; again on the overviews where too few are consistent.
+    Given to :func:`match_pair` (``coarse=``), the same matches; it needs no interior
+    orientation, so the rotation between two scans as read (:func:`frame_rotation_deg`)
+    comes from it before their orientations are final.
+
+    Raises
+    ------
+    MatchError
+        When the coarse matching finds no consistent geometry (the message names both scans).
+    """
+    pair = _pair_label(scan_left, scan_right)
+    lvl_l, lvl_r = scan_left.level_for(params.overview_max_px), scan_right.level_for(params.overview_max_px)
+    H, pl, pr = _coarse_geometry(lambda: scan_left.overview(lvl_l, band_rows=OVERVIEW_BAND_ROWS),
+                                 lambda: scan_right.overview(lvl_r, band_rows=OVERVIEW_BAND_ROWS), lvl_l, lvl_r,
+                                 max(lvl_l, scan_left.level_for(params.sift_max_px)),
+                                 max(lvl_r, scan_right.level_for(params.sift_max_px)), params, pair, features)
+    return CoarseMatch(np.asarray(H, float), pl, pr)
+
+
+def frame_rotation_deg(H: np.ndarray, io_left: InteriorOrientation, io_right: InteriorOrientation) -> float:
+    """The rotation between two photos' frames as their interior orientations read them,
+    through the homography ``H`` (left px -> right px) of their coarse matching:
+    counter-clockwise in the photo frame, from the left photo's frame to the right one's,
+    at the left photo's centre, degrees in (-180, 180] (see :func:`coarse_rotation_deg`)."""
+    p = io_left.mm_to_px(np.zeros((1, 2)))
+    pts = np.vstack([p, p + [10.0, 0.0], p + [0.0, 10.0]])
+    mm_l = io_left.px_to_mm(pts)
+    mm_r = io_right.px_to_mm(_apply_h(H, pts))
+    d_l, d_r = (mm_l[1:] - mm_l[0]).T, (mm_r[1:] - mm_r[0]).T      # columns: the two steps
+    A = d_r @ np.linalg.inv(d_l)                                     # left mm -> right mm, linear part
+    return float(np.degrees(np.arctan2(A[1, 0] - A[0, 1], A[0, 0] + A[1, 1])))
+
+
 def coarse_overlap(scan_left: Scan, scan_right: Scan, io_left: InteriorOrientation | None = None,
                    io_right: InteriorOrientation | None = None, camera: Camera | None = None, *,
-                   params: TiePointParams = TiePointParams(), seed: int = 0) -> dict:
+                   params: TiePointParams = TiePointParams(), seed: int = 0,
+                   features: tuple[OverviewFeatures, OverviewFeatures] | None = None) -> dict:
     """How far two scans overlap, from the coarse matching alone (no fine matching).
 
     The coarse step of :func:`match_pair` (SIFT on the overviews, MAGSAC, a
@@ -425,7 +486,9 @@ def coarse_overlap(scan_left: Scan, scan_right: Scan, io_left: InteriorOrientati
     block is found with it. With the interior orientations and the camera (or a
     pair ``(left's, right's)``, see :func:`match_pair`), only the photo format is
     matched: every scan shows the same frame, marks and data strip at the same
-    place, which would otherwise match as an overlap.
+    place, which would otherwise match as an overlap. ``features``: the two scans'
+    ``kind="format"`` features (:func:`overview_features`, with the same interior
+    orientations and cameras), computed once per scan for all its tries: the same answer.
 
     Returns
     -------
@@ -442,9 +505,10 @@ def coarse_overlap(scan_left: Scan, scan_right: Scan, io_left: InteriorOrientati
     cv2.setRNGSeed(int(seed))
     cam_l, cam_r = _pair_cameras(camera)
     lvl_l, lvl_r = scan_left.level_for(params.sift_max_px), scan_right.level_for(params.sift_max_px)
-    ov_l = _format_only(scan_left.overview(lvl_l, band_rows=OVERVIEW_BAND_ROWS), lvl_l, io_left, cam_l)
-    ov_r = _format_only(scan_right.overview(lvl_r, band_rows=OVERVIEW_BAND_ROWS), lvl_r, io_right, cam_r)
-    H, pl, _ = _coarse_geometry(ov_l, ov_r, lvl_l, lvl_r, lvl_l, lvl_r, params, pair)
+    if features is None:
+        features = (overview_features(scan_left, io_left, cam_l, kind="format", params=params),
+                    overview_features(scan_right, io_right, cam_r, kind="format", params=params))
+    H, pl, _ = _coarse_geometry(None, None, lvl_l, lvl_r, lvl_l, lvl_r, params, pair, features)
     rl, cl = scan_left.shape[:2]
     rr, cr = scan_right.shape[:2]
     box_l = np.array([[0, 0], [cl - 1, 0], [cl - 1, rl - 1], [0, rl - 1]], np.float32)
@@ -458,7 +522,8 @@ def coarse_overlap(scan_left: Scan, scan_right: Scan, io_left: InteriorOrientati
 
 def coarse_rotation_deg(scan_left: Scan, scan_right: Scan, io_left: InteriorOrientation,
                         io_right: InteriorOrientation, camera: Camera, *,
-                        params: TiePointParams = TiePointParams(), seed: int = 0) -> dict:
+                        params: TiePointParams = TiePointParams(), seed: int = 0,
+                        features: tuple[OverviewFeatures, OverviewFeatures] | None = None) -> dict:
     """The rotation between two photos' frames as their interior orientations read them,
     from the coarse matching alone (:func:`coarse_overlap`).
 
@@ -479,14 +544,9 @@ def coarse_rotation_deg(scan_left: Scan, scan_right: Scan, io_left: InteriorOrie
     MatchError
         When the coarse matching finds no consistent geometry.
     """
-    found = coarse_overlap(scan_left, scan_right, io_left, io_right, camera, params=params, seed=seed)
-    p = io_left.mm_to_px(np.zeros((1, 2)))
-    pts = np.vstack([p, p + [10.0, 0.0], p + [0.0, 10.0]])
-    mm_l = io_left.px_to_mm(pts)
-    mm_r = io_right.px_to_mm(_apply_h(found["H"], pts))
-    d_l, d_r = (mm_l[1:] - mm_l[0]).T, (mm_r[1:] - mm_r[0]).T      # columns: the two steps
-    A = d_r @ np.linalg.inv(d_l)                                     # left mm -> right mm, linear part
-    rotation = float(np.degrees(np.arctan2(A[1, 0] - A[0, 1], A[0, 0] + A[1, 1])))
+    found = coarse_overlap(scan_left, scan_right, io_left, io_right, camera, params=params, seed=seed,
+                           features=features)
+    rotation = frame_rotation_deg(found["H"], io_left, io_right)
     return {"rotation_deg": rotation, "n_matches": found["n_matches"], "fraction": found["fraction"]}
 
 
@@ -902,30 +962,84 @@ def _pyramid_level(overview: np.ndarray, n_down: int) -> np.ndarray:
     return img
 
 
+@dataclass(frozen=True)
+class OverviewFeatures:
+    """SIFT keypoints and descriptors of one scan's coarse level (:func:`overview_features`):
+    computed once per scan and matched in every pair, overlap try and turn check it is in,
+    with the answers of features computed inside each."""
+
+    level: int                   # the pyramid level SIFT ran on
+    px: np.ndarray               # (N, 2) keypoints in full-resolution px (col, row)
+    descriptors: np.ndarray      # (N, 128) uint8 where SIFT's values are whole numbers (they are), else float32
+
+
+def overview_features(scan: Scan, io: InteriorOrientation | None = None, camera: Camera | None = None, *,
+                      kind: str = "pair", params: TiePointParams = TiePointParams()) -> OverviewFeatures:
+    """The SIFT features of one scan that the coarse matching starts from.
+
+    ``kind="pair"``: those of :func:`match_pair`'s coarse step (the overview of
+    ``overview_max_px`` reduced to ``sift_max_px``; no interior orientation needed).
+    ``kind="format"``: those of :func:`coarse_overlap` (the overview of ``sift_max_px``,
+    the photo format only, with ``io`` and ``camera``). Given to those functions
+    (``features=``), they give the answers they give computing them.
+    """
+    if kind == "pair":
+        lvl = scan.level_for(params.overview_max_px)
+        sift = max(lvl, scan.level_for(params.sift_max_px))
+        img = _pyramid_level(scan.overview(lvl, band_rows=OVERVIEW_BAND_ROWS), sift - lvl)
+    elif kind == "format":
+        sift = scan.level_for(params.sift_max_px)
+        img = _pyramid_level(_format_only(scan.overview(sift, band_rows=OVERVIEW_BAND_ROWS), sift, io, camera), 0)
+    else:
+        raise ValueError(f"unknown kind of features {kind!r} (pair or format)")
+    return _detect(img, sift, params)
+
+
+def _detect(img: np.ndarray, level: int, params: TiePointParams) -> OverviewFeatures:
+    """SIFT on one image of pyramid level ``level``."""
+    kp, desc = cv2.SIFT_create(nfeatures=params.sift_features).detectAndCompute(to_uint8(img), None)
+    px = _to_full(np.array([k.pt for k in kp], dtype=float).reshape(-1, 2), level)
+    desc = np.zeros((0, 128), np.float32) if desc is None else desc
+    whole = desc.astype(np.uint8)
+    return OverviewFeatures(level, px, whole if np.array_equal(whole, desc) else desc)
+
+
+def _match_features(fl: OverviewFeatures, fr: OverviewFeatures, params) -> tuple[np.ndarray, np.ndarray]:
+    """SIFT matches with the ratio test; in full-res pixels."""
+    if len(fl.px) < 2 or len(fr.px) < 2:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(fl.descriptors.astype(np.float32),
+                                              fr.descriptors.astype(np.float32), k=2)
+    good = [m[0] for m in knn if len(m) == 2 and m[0].distance < params.sift_ratio * m[1].distance]
+    il = np.array([m.queryIdx for m in good], dtype=int)
+    ir = np.array([m.trainIdx for m in good], dtype=int)
+    return fl.px[il].reshape(-1, 2), fr.px[ir].reshape(-1, 2)
+
+
 def _sift_matches(ov_l, ov_r, lvl_l, lvl_r, sift_l, sift_r, params):
     """SIFT with the ratio test on coarser levels of the two overviews; matches in
     full-res pixels."""
-    img_l, img_r = _pyramid_level(ov_l, sift_l - lvl_l), _pyramid_level(ov_r, sift_r - lvl_r)
-    sift = cv2.SIFT_create(nfeatures=params.sift_features)
-    kl, dl = sift.detectAndCompute(to_uint8(img_l), None)
-    kr, dr = sift.detectAndCompute(to_uint8(img_r), None)
-    if dl is None or dr is None or len(kl) < 2 or len(kr) < 2:
-        return np.zeros((0, 2)), np.zeros((0, 2))
-    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(dl, dr, k=2)
-    good = [m[0] for m in knn if len(m) == 2 and m[0].distance < params.sift_ratio * m[1].distance]
-    pl = np.array([kl[m.queryIdx].pt for m in good], dtype=float).reshape(-1, 2)
-    pr = np.array([kr[m.trainIdx].pt for m in good], dtype=float).reshape(-1, 2)
-    return _to_full(pl, sift_l), _to_full(pr, sift_r)
+    return _match_features(_detect(_pyramid_level(ov_l, sift_l - lvl_l), sift_l, params),
+                           _detect(_pyramid_level(ov_r, sift_r - lvl_r), sift_r, params), params)
 
 
-def _coarse_geometry(ov_l, ov_r, lvl_l, lvl_r, sift_l, sift_r, params, pair):
+def _coarse_geometry(ov_l, ov_r, lvl_l, lvl_r, sift_l, sift_r, params, pair, features=None):
     """Homography and its consistent SIFT matches (full-res px). SIFT runs on the coarse
-    pyramid level first; where that finds fewer than ``min_sift_inliers`` consistent
-    matches (little texture, small scans) it runs again on the overview itself."""
+    pyramid level first (``features``: the two scans' features there, computed once per
+    scan, :func:`overview_features`); where that finds fewer than ``min_sift_inliers``
+    consistent matches (little texture, small scans) it runs again on the overview itself
+    (``ov_l``, ``ov_r``: the overviews, or callables that read them)."""
     levels = [(sift_l, sift_r)] + ([(lvl_l, lvl_r)] if (sift_l, sift_r) != (lvl_l, lvl_r) else [])
     for k, (sl, sr) in enumerate(levels):
         last = k == len(levels) - 1
-        pl, pr = _sift_matches(ov_l, ov_r, lvl_l, lvl_r, sl, sr, params)
+        if k == 0 and features is not None:
+            if (features[0].level, features[1].level) != (sl, sr):
+                raise ValueError(f"{pair}: features of levels {features[0].level}, {features[1].level} "
+                                 f"given for levels {sl}, {sr}")
+            pl, pr = _match_features(features[0], features[1], params)
+        else:
+            ov_l, ov_r = (ov() if callable(ov) else ov for ov in (ov_l, ov_r))
+            pl, pr = _sift_matches(ov_l, ov_r, lvl_l, lvl_r, sl, sr, params)
         if len(pl) < 12:
             if last:
                 raise MatchError(f"{pair}: only {len(pl)} coarse SIFT matches; do the scans overlap?")
