@@ -3,9 +3,11 @@
 ``run(path, options)`` processes a scan folder (or a folder of such folders) into
 a results folder:
 
-1. ``fiducials``  per scan: interior orientation (parallel over scans);
-2. ``tiepoints``  per consecutive pair: matching (parallel over pairs), then the
-   merge into tracks;
+1. ``fiducials``  per scan: interior orientation (parallel over scans), and the
+   re-identification of scans turned against their neighbours;
+2. ``tiepoints``  per consecutive pair (a block: every overlapping pair): matching
+   (parallel over pairs, in one graph of tasks with stage 1), then the merge into
+   tracks;
 3. ``parallax``   photo coordinates, the relative orientation of every pair, the
    tilts of the strip;
 4. ``tilt``       image coordinates on the equivalent vertical photos;
@@ -32,13 +34,15 @@ tilt, strip: :func:`_run_global`).
 Where the units run: in this process (``--workers 1``), on N local processes
 (``--workers N``), or on a Dask distributed cluster (``--scheduler ADDRESS``,
 through ``client.get_executor()``), where a folder of strip folders is processed
-strip by strip in parallel. A strip or a block is a graph of tasks: one per scan,
-then one per pair (a block: its overlap tries and forward pairs together, then its
-side-lap pairs), then one per global step, each map of tasks submitted together once
-what it needs is known (a pair's cache key holds its scans' interior orientations; a
-block's side pairs come from its overlap tries). Every unit
-runs on one thread wherever it runs, so the results are the same byte for byte
-however the work is spread.
+strip by strip in parallel. Stages 1 and 2 of a strip or a block are one graph of
+tasks (:class:`_Graph`, :func:`_run_scans_and_pairs`): a task per scan, the
+re-identification of turned scans, a task per scan's SIFT features, per pair's coarse
+step, per pair's tie points, per overlap try of a block and its side-pair choice, each
+submitted as soon as what it needs is done (a pair's cache key holds its scans'
+interior orientations; a block's side pairs come from its overlap tries); then one
+task per global step. Every unit runs on one thread wherever it runs, and the report
+takes the failures and warnings in the nodes' order, so the results are the same byte
+for byte however the work is spread.
 """
 
 from __future__ import annotations
@@ -47,6 +51,7 @@ import contextlib
 import dataclasses
 import functools
 import inspect
+import itertools
 import logging
 import sys
 import textwrap
@@ -54,7 +59,8 @@ import threading
 import time
 import traceback
 import types
-from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
+from collections import deque
+from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -81,6 +87,7 @@ SCHEDULER_ENV = "RADTRI_SCHEDULER"
 STAGE_FUNCTIONS = {
     "fiducials": ("_fiducials_unit",),
     "overlap": ("_overlap_unit",),
+    "coarse": ("_coarse_unit",),
     "tiepoints": ("_tiepoints_unit",),
     "parallax": ("_run_parallax", "_parallax_unit"),
     "tilt": ("_run_tilt", "_tilt_unit"),
@@ -247,15 +254,18 @@ def _fiducials_unit(path: str, camera, model: str, debug_dir: Path | None):
 
 
 def _tiepoints_unit(path_l: str, path_r: str, io_l, io_r, camera, device: str, seed: int,
-                    debug_dir: Path | None):
+                    debug_dir: Path | None, coarse: dict | None = None):
     """Tie points of one pair (runs in a worker), under the scans' file names (a block's
-    names are given when they are loaded, :func:`_renamed`)."""
+    names are given when they are loaded, :func:`_renamed`); ``coarse``: the pair's
+    coarse step done already (:func:`_coarse_unit`), or None."""
     from pipeline.scan import open_scan
-    from pipeline.stages.tiepoints import match_pair
+    from pipeline.stages.tiepoints import MatchError, match_pair
 
     t0 = time.perf_counter()
-    matches = match_pair(open_scan(path_l), open_scan(path_r), io_l, io_r, camera,
-                         device=device, seed=seed, debug_dir=debug_dir)
+    if coarse is not None and coarse["error"] is not None:
+        raise MatchError(coarse["error"])
+    matches = match_pair(open_scan(path_l), open_scan(path_r), io_l, io_r, camera, device=device, seed=seed,
+                         debug_dir=debug_dir, coarse=coarse["coarse"] if coarse is not None else None)
     return {"matches": matches, "seconds": time.perf_counter() - t0}
 
 
@@ -277,7 +287,36 @@ def _renamed(pm, left: str, right: str):
     return rename_pair(pm, left, right)
 
 
-def _overlap_unit(path_l: str, path_r: str, io_l, io_r, camera, seed: int):
+def _features_unit(path: str, io, camera, kind: str):
+    """A scan's SIFT features of the coarse matching (runs in a worker), once per scan for
+    every pair, overlap try and turn check it is in
+    (:func:`pipeline.stages.tiepoints.overview_features`: the same answers as features
+    computed in each)."""
+    from pipeline.scan import open_scan
+    from pipeline.stages.tiepoints import overview_features
+
+    t0 = time.perf_counter()
+    found = overview_features(open_scan(path), io, camera, kind=kind)
+    return {"features": found, "seconds": time.perf_counter() - t0}
+
+
+def _coarse_unit(path_l: str, path_r: str, features=None):
+    """The coarse step of a pair's tie points (runs in a worker; ``features``: both scans'
+    SIFT features, :func:`_features_unit`): the rotation between the scans as read (the
+    check of turned scans) and the tie points' start. No consistent geometry is an
+    answer, ``error`` (the pair's failure when its tie points are asked for)."""
+    from pipeline.scan import open_scan
+    from pipeline.stages.tiepoints import MatchError, coarse_match
+
+    t0 = time.perf_counter()
+    try:
+        found, error = coarse_match(open_scan(path_l), open_scan(path_r), features=features), None
+    except MatchError as exc:
+        found, error = None, str(exc)
+    return {"coarse": found, "error": error, "seconds": time.perf_counter() - t0}
+
+
+def _overlap_unit(path_l: str, path_r: str, io_l, io_r, camera, seed: int, features=None):
     """How far two scans of a block overlap, from their coarse matching (runs in a worker).
     No consistent coarse matches, or matches too degenerate for a transform (a singular
     system: a few chance matches between scans of different strips), is no overlap."""
@@ -288,7 +327,8 @@ def _overlap_unit(path_l: str, path_r: str, io_l, io_r, camera, seed: int):
 
     t0 = time.perf_counter()
     try:
-        found = coarse_overlap(open_scan(path_l), open_scan(path_r), io_l, io_r, camera, seed=seed)
+        found = coarse_overlap(open_scan(path_l), open_scan(path_r), io_l, io_r, camera, seed=seed,
+                               features=features)
         found = {"fraction": found["fraction"], "n_matches": found["n_matches"]}
     except (MatchError, np.linalg.LinAlgError):
         found = {"fraction": 0.0, "n_matches": 0}
@@ -466,7 +506,7 @@ def _run_project_locked(scans_dir: Path, out: Path, options: RunOptions) -> RunS
             log.error("%s: %s: %s", name, type(exc).__name__, exc)
             log.debug("%s", traceback.format_exc())
             ok = False
-        state.timings_s[name] = time.perf_counter() - t0
+        state.timings_s.setdefault(name, time.perf_counter() - t0)   # a graph of stages times its own
         if not ok:
             break
     if options.export:
@@ -519,6 +559,7 @@ class UnitStage:
     store: Callable[[Any], Any] = lambda value: value
     load: Callable[[Any, Any], None] = lambda item, value: None
     debug: bool = True
+    cached: bool = True          # False: computed every run, never stored (nor counted)
 
 
 def _run_units(state: RunState, cache: Cache, force: bool, spec: UnitStage, items: list,
@@ -586,6 +627,21 @@ def _run_global(state: RunState, cache: Cache, force: bool, spec: UnitStage) -> 
 
 
 def _run_fiducials(state: RunState, cache: Cache, force: bool) -> bool:
+    """Stages 1 and 2 as one graph (:func:`_run_scans_and_pairs`); the tie-point
+    stage's step then only chooses the segment (:func:`_run_tiepoints`)."""
+    opts = state.options
+    last = _stage_index(opts.only, len(STAGES) - 1)
+    return _run_scans_and_pairs(state, cache, force_scans=force,
+                                force_pairs=_stage_index(opts.from_stage, len(STAGES)) <= 1,
+                                pairs=last >= 1)
+
+
+def _run_tiepoints(state: RunState, cache: Cache, force: bool) -> bool:
+    """The pairs were matched in the graph of stages 1 and 2; the segment to triangulate."""
+    return _choose_segment(state)
+
+
+def _fiducials_spec(state: RunState) -> UnitStage:
     project, opts = state.project, state.options
     debug_dir = _debug_dir(state, "fiducials")
 
@@ -593,51 +649,231 @@ def _run_fiducials(state: RunState, cache: Cache, force: bool) -> bool:
         state.ios[name] = _in_block(value["io"], name)
         state.scan_shapes[name] = value["shape"]
 
-    spec = UnitStage(
+    return UnitStage(
         "fiducials",
         key=lambda name: {"scan": scan_fingerprint(project.scan_path(name)), "camera": _camera_digest(project, name),
                           "model": opts.io_model},
         unit=lambda name: (_fiducials_unit, (str(project.scan_path(name)), project.camera_of(name), opts.io_model,
                                              _unit_debug_dir(debug_dir, name))),
         store=lambda value: {"io": value["io"], "shape": value["shape"]}, load=load)
-    state.keys['fiducials'] = _run_units(state, cache, force, spec, list(project.images))
-    _reidentify_turned(state)   # 18h hook: scans turned unlike their neighbours (fiducials/turn.py)
-    if len(state.ios) < (1 if _stage_index(opts.only, len(STAGES) - 1) == 0 else 2):
+
+
+def _tiepoints_spec(state: RunState) -> UnitStage:
+    project, opts = state.project, state.options
+    debug_dir = _debug_dir(state, "tiepoints")
+    return UnitStage(
+        "tiepoints",
+        key=lambda p: {**_pair_key(state, *p), "device": opts.device, "seed": opts.seed},
+        unit=lambda p: (_tiepoints_unit, (str(project.scan_path(p[0])), str(project.scan_path(p[1])),
+                                          state.ios[p[0]], state.ios[p[1]], _camera_of(project, *p), opts.device,
+                                          opts.seed, _unit_debug_dir(debug_dir, *p))),
+        store=lambda value: value["matches"],
+        load=lambda p, matches: state.pair_matches.__setitem__(p, _renamed(matches, *p)))
+
+
+def _run_scans_and_pairs(state: RunState, cache: Cache, force_scans: bool, force_pairs: bool,
+                         pairs: bool = True) -> bool:
+    """Stages 1 and 2 as one graph of tasks (:class:`_Graph`): a node per scan (its
+    interior orientation); the re-identification of turned scans (where the camera's
+    layout cannot tell a turn: it needs every scan's orientation and the rotation
+    between neighbours, and the pairs' keys hold its result); a node per pair (its tie
+    points); a block's overlap tries, the side-pair choice and the side-lap pairs it
+    chooses. A pair's coarse step is a cached unit of its own (it reads no interior
+    orientation): the turn check reads the rotation from it and the tie points start
+    from it. Each scan's SIFT features are a unit too, computed once where a coarse
+    step or an overlap try needs them (not cached: cached steps need none). ``pairs``
+    False: stage 1 alone (``--only fiducials``)."""
+    project = state.project
+    g = _Graph(state, cache)
+    fid, tie = _fiducials_spec(state), _tiepoints_spec(state)
+    features = _features_nodes(g, state)
+    label = "-".join
+    found_coarse: dict = {}
+    coarse_spec = _coarse_spec(state, found_coarse)
+
+    def coarse_node(a, b):
+        if not g.lookup(coarse_spec, (a, b), label((a, b)), force_pairs):
+            fa, fb = yield _Wait((features(a, "pair"), features(b, "pair")))
+            both = (fa, fb) if fa is not None and fb is not None else None
+            yield _Run(coarse_spec, (a, b), label((a, b)), force_pairs, extra=(both,), lookup=False)
+        return found_coarse.get((a, b))
+
+    def coarse(a, b):
+        """The node of the pair's coarse step (added where first asked for)."""
+        return g.spawn(("coarse", a, b), coarse_node(a, b))
+
+    scans = [g.spawn(("scan", n), g.unit(fid, n, n, force_scans), rank=(0, i))
+             for i, n in enumerate(project.images)]
+    turns = [] if not _layout_turns(project) else \
+        [g.spawn(("turns",), _turn_node(g, state, scans, coarse), rank=(1,))]
+    t0 = time.perf_counter()
+    stage1 = g.spawn(("stage 1",), _stage1_done(scans + turns))
+
+    def unit_node(spec, a, b, kind, waits=()):
+        """A pair's unit: from the cache, else computed from its coarse step (tie points)
+        or from both scans' features (an overlap try)."""
+        if waits:
+            yield _Wait(waits)
+        if a not in state.ios or b not in state.ios or g.lookup(spec, (a, b), label((a, b)), force_pairs):
+            return
+        if kind == "pair":
+            (extra,) = yield _Wait((coarse(a, b),))
+        else:
+            fa, fb = yield _Wait((features(a, kind), features(b, kind)))
+            extra = (fa, fb) if fa is not None and fb is not None else None
+        yield _Run(spec, (a, b), label((a, b)), force_pairs, extra=(extra,), lookup=False)
+
+    if pairs and not project.is_block:
+        for i, (a, b) in enumerate(zip(project.images[:-1], project.images[1:])):
+            g.spawn(("pair", a, b), unit_node(tie, a, b, "pair", (("scan", a), ("scan", b), *turns)),
+                    rank=(3, 0, i))
+    elif pairs:
+        strips = project.strips
+        found: dict = {}
+        over = _overlap_stage(state, found)
+        cand = [(a, b) for i, si in enumerate(strips) for sj in strips[i + 1:] for a in si for b in sj]
+        chosen: list = []
+
+        def forward_node(k, strip):
+            yield _Wait(tuple(("scan", n) for n in strip) + tuple(turns))
+            have = [n for n in strip if n in state.ios]
+            for j, (a, b) in enumerate(zip(have[:-1], have[1:])):
+                g.spawn(("pair", a, b), unit_node(tie, a, b, "pair"), rank=(3, k, j))
+
+        def side_node():
+            yield _Wait(tuple(("try", a, b) for a, b in cand))
+            tried = [p for p in cand if p[0] in state.ios and p[1] in state.ios]
+            chosen.extend(_block_side_pairs(state, tried, found))
+            for j, (a, b) in enumerate(chosen):
+                g.spawn(("pair", a, b), unit_node(tie, a, b, "pair"), rank=(5, j))
+
+        for j, (a, b) in enumerate(cand):
+            g.spawn(("try", a, b), unit_node(over, a, b, "format", (("scan", a), ("scan", b), *turns)),
+                    rank=(2, j))
+        for k, strip in enumerate(strips):
+            g.spawn(("forward", k), forward_node(k, strip), rank=(3, k, -1))
+        g.spawn(("side",), side_node(), rank=(4,))
+    g.run()
+    g.finish()
+    # the run's tables in the project's order, as the stage-by-stage runner left them
+    order = {n: i for i, n in enumerate(project.images)}
+    for table in ("ios", "scan_shapes"):
+        setattr(state, table, dict(sorted(getattr(state, table).items(), key=lambda kv: order[kv[0]])))
+    if project.is_block and pairs:
+        have = [[n for n in s if n in state.ios] for s in project.strips]
+        state.pairs = [(a, b) for s in have for a, b in zip(s[:-1], s[1:])] + chosen
+        every = state.pairs
+    else:
+        every = list(zip(project.images[:-1], project.images[1:]))
+    rank = {p: i for i, p in enumerate(every)}
+    state.pair_matches = dict(sorted(state.pair_matches.items(), key=lambda kv: rank.get(kv[0], len(rank))))
+    got = g.keys.get("fiducials", {})
+    state.keys["fiducials"] = {n: got[n] for n in project.images if n in got}
+    state.timings_s["fiducials"] = g.nodes[stage1].value - t0
+    if pairs:
+        got = g.keys.get("tiepoints", {})
+        state.keys["tiepoints"] = {p: got[p] for p in every if p in got}
+        state.timings_s["tiepoints"] = time.perf_counter() - g.nodes[stage1].value
+    if len(state.ios) < (2 if pairs else 1):
         state.failures.append(Problem("fiducials", "strip", f"{len(state.ios)} scan(s) with an interior "
                                                             "orientation; the later stages need two"))
         return False
     return True
 
 
-def _reidentify_turned(state: RunState) -> None:
-    """Scans whose interior orientation is read turned by a quarter against their neighbours'
-    (a symmetric layout read in the nominal orientation) are caught by the coarse matching
-    between consecutive scans and read again turned (:func:`pipeline.stages.fiducials.turn.strip_turns`);
-    the scan's warnings and the run's say so. Only for a layout its marks cannot turn, and
-    only while some scan's turn is not told by its marks or a clear data strip."""
+def _coarse_spec(state: RunState, found: dict) -> UnitStage:
+    """A pair's coarse step (:func:`_coarse_unit`), a cached unit keyed by the two scans
+    alone (it reads no interior orientation), loaded into ``found``."""
+    project, opts = state.project, state.options
+    return UnitStage(
+        "coarse", key=lambda p: {"left": scan_fingerprint(project.scan_path(p[0])),
+                                 "right": scan_fingerprint(project.scan_path(p[1])), "seed": opts.seed},
+        unit=lambda p: (_coarse_unit, (str(project.scan_path(p[0])), str(project.scan_path(p[1])))),
+        store=lambda value: {"coarse": value["coarse"], "error": value["error"]}, load=found.__setitem__,
+        debug=False)
+
+
+def _features_nodes(g: "_Graph", state: RunState) -> Callable[[str, str], Any]:
+    """``features(name, kind)``: the node of a scan's SIFT features (:func:`_features_unit`;
+    ``kind`` ``"pair"`` for the pairs' coarse steps, ``"format"`` for a block's overlap
+    tries, of the scan's interior orientation as it is then), added where first asked for."""
+    project = state.project
+    spec = UnitStage("features", key=lambda item: {},
+                     unit=lambda item: (_features_unit, (str(project.scan_path(item[0])),
+                                                         state.ios[item[0]] if item[1] == "format" else None,
+                                                         project.camera_of(item[0]) if item[1] == "format" else None,
+                                                         item[1])),
+                     store=lambda value: value["features"], cached=False, debug=False)
+
+    def features(name: str, kind: str):
+        io = _io_digest(state.ios[name]) if kind == "format" else None
+        return g.spawn(("features", name, kind, io), g.unit(spec, (name, kind), f"{name} ({kind})", True))
+
+    return features
+
+
+def _stage1_done(names: list):
+    """A node that is done when stage 1 is (its value: the time)."""
+    yield _Wait(tuple(names))
+    return time.perf_counter()
+
+
+def _layout_turns(project: Project) -> bool:
+    """Whether the camera's layout maps onto itself turned (its marks cannot tell a turn):
+    only then are scans re-identified from their neighbours (:func:`_turn_node`)."""
+    from pipeline.stages.fiducials import turn
+
+    return bool(turn.self_turns(project.camera))
+
+
+def _turn_node(g: "_Graph", state: RunState, scans: list, coarse: Callable):
+    """The re-identification of turned scans as a node of the graph: after every scan's
+    interior orientation (whether there is anything to catch is the whole project's),
+    the rotation between consecutive scans as read, from the coarse step of their tie
+    points (``coarse(a, b)``: its node, which the pair's tie points use too), then
+    :func:`_reidentify_turned`. The pairs wait for it: their keys hold its result."""
     import numpy as np
 
-    from pipeline.scan import open_scan
-    from pipeline.stages.fiducials import turn
-    from pipeline.stages.tiepoints import MatchError, coarse_rotation_deg
+    from pipeline.stages.tiepoints import frame_rotation_deg
 
-    project, camera = state.project, state.project.camera
-    # nothing to catch: a layout the marks turn, every turn told, or every scan's clear data
-    # strip beside one side as read (the scans are read alike)
-    sides = {getattr(io, "data_strip_side", None) for io in state.ios.values()}
-    if not turn.self_turns(camera) or all(turn.anchored(io) for io in state.ios.values()) or \
-            (len(sides) == 1 and None not in sides):
+    yield _Wait(tuple(scans))
+    if not _turn_check_needed(state):
         return
-    for strip in (project.strips if project.is_block else (project.images,)):
-        names = [n for n in strip if n in state.ios]
-        rotations = {}
-        for a, b in zip(names[:-1], names[1:]):
-            try:
-                rotations[(a, b)] = coarse_rotation_deg(open_scan(project.scan_path(a)), open_scan(project.scan_path(b)),
-                                                        state.ios[a], state.ios[b], camera,
-                                                        seed=state.options.seed)["rotation_deg"]
-            except (MatchError, np.linalg.LinAlgError):   # no consistent coarse matches: no rotation
-                rotations[(a, b)] = None
+    project = state.project
+    strips = [[n for n in s if n in state.ios] for s in (project.strips if project.is_block else (project.images,))]
+    steps = [(a, b) for names in strips for a, b in zip(names[:-1], names[1:])]
+    got = yield _Wait(tuple(coarse(a, b) for a, b in steps))
+    rotations = {}
+    for (a, b), found in zip(steps, got):
+        try:          # no consistent coarse matches, or a degenerate homography: no rotation
+            rotations[(a, b)] = frame_rotation_deg(found["coarse"].H, state.ios[a], state.ios[b]) \
+                if found is not None and found["coarse"] is not None else None
+        except np.linalg.LinAlgError:
+            rotations[(a, b)] = None
+    _reidentify_turned(state, strips, rotations)
+
+
+def _turn_check_needed(state: RunState) -> bool:
+    """Nothing to catch: a layout the marks turn, every turn told, or every scan's clear
+    data strip beside one side as read (the scans are read alike)."""
+    from pipeline.stages.fiducials import turn
+
+    sides = {getattr(io, "data_strip_side", None) for io in state.ios.values()}
+    return not (not turn.self_turns(state.project.camera) or all(turn.anchored(io) for io in state.ios.values())
+                or (len(sides) == 1 and None not in sides))
+
+
+def _reidentify_turned(state: RunState, strips: list[list[str]], rotations: dict) -> None:
+    """Scans whose interior orientation is read turned by a quarter against their neighbours'
+    (a symmetric layout read in the nominal orientation) are caught by the coarse matching
+    between consecutive scans (``rotations``, degrees or None, :func:`_turn_unit`) and read
+    again turned (:func:`pipeline.stages.fiducials.turn.strip_turns`); the scan's warnings
+    and the run's say so. Only for a layout its marks cannot turn, and only while some
+    scan's turn is not told by its marks or a clear data strip (:func:`_turn_check_needed`)."""
+    from pipeline.stages.fiducials import turn
+
+    camera = state.project.camera
+    for names in strips:
         for name, (k, doubt) in turn.strip_turns(names, rotations, state.ios, camera).items():
             io, said = state.ios[name], [d for d in (doubt,) if d]
             if k:
@@ -678,36 +914,6 @@ def _pair_key(state: RunState, left: str, right: str) -> dict:
             "camera": _camera_digest(project, left, right)}
 
 
-def _run_tiepoints(state: RunState, cache: Cache, force: bool) -> bool:
-    """The tie points of every pair. A block: its overlap tries and its forward pairs in
-    one map (both need only the scans' interior orientations), then the side-lap pairs
-    the tries found (:func:`_block_side_pairs`)."""
-    project, opts = state.project, state.options
-    debug_dir = _debug_dir(state, "tiepoints")
-    spec = UnitStage(
-        "tiepoints",
-        key=lambda p: {**_pair_key(state, *p), "device": opts.device, "seed": opts.seed},
-        unit=lambda p: (_tiepoints_unit, (str(project.scan_path(p[0])), str(project.scan_path(p[1])),
-                                          state.ios[p[0]], state.ios[p[1]], _camera_of(project, *p), opts.device,
-                                          opts.seed, _unit_debug_dir(debug_dir, *p))),
-        store=lambda value: value["matches"],
-        load=lambda p, matches: state.pair_matches.__setitem__(p, _renamed(matches, *p)))
-    pair = "-".join
-    if not project.is_block:
-        state.keys['tiepoints'] = _run_units(state, cache, force, spec, _pairs(state), label=pair)
-        return _choose_segment(state)
-    strips = [[n for n in s if n in state.ios] for s in project.strips]
-    forward = [(a, b) for s in strips for a, b in zip(s[:-1], s[1:])]
-    candidates = [(a, b) for i, si in enumerate(strips) for sj in strips[i + 1:] for a in si for b in sj]
-    found: dict = {}
-    _, keys = _run_stages(state, cache, force, [(_overlap_stage(state, found), candidates, pair),
-                                                (spec, forward, pair)])
-    side = _block_side_pairs(state, candidates, found)
-    state.pairs = forward + side
-    state.keys['tiepoints'] = {**keys, **_run_units(state, cache, force, spec, side, label=pair)}
-    return _choose_segment(state)
-
-
 def _choose_segment(state: RunState) -> bool:
     """The longest run of consecutive scans joined by matched pairs; the rest reported.
     (A block: its largest part joined by matched pairs, see :mod:`pipeline.block`.)"""
@@ -745,6 +951,212 @@ def _keep_largest(state: RunState, parts: list[list[str]], stage: str, why: str)
         problem = Problem(stage, f"{p[0]}..{p[-1]}", f"{len(p)} scans " + why.format(f"{best[0]}..{best[-1]}"))
         if p is not best and problem not in state.failures:   # chosen again after a cut: said once
             state.failures.append(problem)
+
+
+# ------------------------------------------------------------------ the graph of stages 1 and 2
+@dataclass(frozen=True)
+class _Run:
+    """A node's request: one unit of a cached stage (``spec``, ``item``) through the cache;
+    the node is resumed with its stored value (None where it failed)."""
+
+    spec: UnitStage
+    item: Any
+    label: str
+    force: bool
+    extra: tuple = ()            # more arguments of the unit (what other nodes gave: features)
+    lookup: bool = True          # False: the node looked in the cache already (:meth:`_Graph.lookup`)
+
+
+@dataclass(frozen=True)
+class _Wait:
+    """A node's request: wait for the nodes ``names``; resumed with their values."""
+
+    names: tuple
+
+
+@dataclass(eq=False)
+class _Node:
+    name: Any
+    body: Any                                   # the node's generator
+    rank: tuple                                 # where its failures and warnings go in the report
+    done: bool = False
+    value: Any = None
+    waiting: tuple | None = None                # the nodes it waits for
+    waiters: list = field(default_factory=list)
+    failures: list = field(default_factory=list)
+    warnings: list = field(default_factory=list)
+
+
+class _Graph:
+    """Stages 1 and 2 of a strip or a block as one graph of tasks: a node per scan, per
+    pair, per overlap try and per global step (the re-identification of turned scans,
+    a block's side-pair choice), each a generator in this process that asks for the
+    units it needs (:class:`_Run`, through the cache as :func:`_run_stages` does) and
+    for the nodes it depends on (:class:`_Wait`). A unit is submitted to the run's
+    executor (:func:`_executor`: this process, local processes or a Dask cluster) as
+    soon as what it needs is known, with no barrier between the stages.
+
+    The results are the same however the work is spread: every unit is computed as it
+    would be alone; the failures and warnings of each node are kept apart and go into
+    the report in the order of the nodes' ranks (the order the stage-by-stage runner
+    gave them); the run's tables are put in the project's order at the end
+    (:meth:`finish`)."""
+
+    def __init__(self, state: RunState, cache: Cache):
+        self.state, self.cache = state, cache
+        self.nodes: dict = {}
+        self.ready: deque = deque()
+        self.futures: dict = {}
+        self.keys: dict = {}                    # stage -> {item: key}
+        self.progress: dict = {}
+        self.order = itertools.count()
+        self._stack = contextlib.ExitStack()
+        self._pool = None
+
+    # --- building
+    def spawn(self, name, body, rank: tuple | None = None):
+        """Add node ``name`` (once: a second spawn of a name is the first node)."""
+        if name not in self.nodes:
+            node = _Node(name, body, rank if rank is not None else (99, next(self.order)))
+            self.nodes[name] = node
+            self.ready.append((node, None))
+        return name
+
+    @staticmethod
+    def unit(spec: UnitStage, item, label: str, force: bool):
+        """A node that is one unit: its value is the unit's stored value (None: failed)."""
+        return (yield _Run(spec, item, label, force))
+
+    # --- running
+    def run(self) -> None:
+        with self._stack:
+            while self.ready or self.futures:
+                while self.ready:
+                    node, value = self.ready.popleft()
+                    self._step(node, value)
+                if self.futures:
+                    done, _ = wait(list(self.futures), return_when=FIRST_COMPLETED)
+                    for fut in sorted(done, key=lambda f: self.futures[f][0]):
+                        self._finished(fut)
+        for p in self.progress.values():
+            p.close()
+        stuck = [n.name for n in self.nodes.values() if not n.done]
+        if stuck:
+            raise RuntimeError(f"the graph of tasks stopped with nodes waiting: {stuck[:5]}")
+
+    @contextlib.contextmanager
+    def _as(self, node: _Node):
+        """The failures and warnings said while ``node`` runs are kept apart (:meth:`finish`)."""
+        st = self.state
+        saved = st.failures, st.warnings
+        st.failures, st.warnings = node.failures, node.warnings
+        try:
+            yield
+        finally:
+            st.failures, st.warnings = saved
+
+    def _step(self, node: _Node, value) -> None:
+        with self._as(node):
+            try:
+                request = node.body.send(value)
+            except StopIteration as stop:
+                node.done, node.value = True, stop.value
+                for waiter in node.waiters:
+                    self._wake(waiter)
+                node.waiters = []
+                return
+        if isinstance(request, _Wait):
+            node.waiting = request.names
+            for name in request.names:
+                if not self.nodes[name].done:
+                    self.nodes[name].waiters.append(node)
+            self._wake(node)
+        elif isinstance(request, _Run):
+            self._submit(node, request)
+        else:
+            raise TypeError(f"a node of the graph asked for {request!r}")
+
+    def _wake(self, node: _Node) -> None:
+        names = node.waiting
+        if names is not None and all(self.nodes[n].done for n in names):
+            node.waiting = None
+            self.ready.append((node, [self.nodes[n].value for n in names]))
+
+    def _progress(self, stage: str) -> Progress:
+        if stage not in self.progress:
+            self.progress[stage] = Progress(stage, 0, self.state.options.progress)
+        return self.progress[stage]
+
+    def _key(self, spec: UnitStage, item) -> str:
+        key = digest({"stage": spec.name, "code": _code(self.state.options, spec.name), **spec.key(item)})
+        self.keys.setdefault(spec.name, {})[item] = key
+        return key
+
+    def lookup(self, spec: UnitStage, item, label: str, force: bool) -> bool:
+        """Called in a node: the unit's cache entry loaded where there is one (True); else
+        the node asks for what the unit needs, then for the unit (``_Run(lookup=False)``)."""
+        return self._cached(spec, item, label, force) is not None
+
+    def _cached(self, spec: UnitStage, item, label: str, force: bool) -> dict | None:
+        opts = self.state.options
+        hit = None if force or not spec.cached else \
+            self.cache.get(spec.name, self._key(spec, item), need_debug=opts.debug and spec.debug)
+        if hit is not None:
+            spec.load(item, hit["value"])
+            self.cache.count(spec.name, "cached")
+            progress = self._progress(spec.name)
+            progress.total += 1
+            progress.step(label, "cached")
+        return hit
+
+    def _submit(self, node: _Node, run: _Run) -> None:
+        opts, spec = self.state.options, run.spec
+        if run.lookup:
+            with self._as(node):
+                hit = self._cached(spec, run.item, run.label, run.force)
+            if hit is not None:
+                self.ready.append((node, hit["value"]))
+                return
+        key = self._key(spec, run.item) if spec.cached else None
+        self._progress(spec.name).total += 1
+        if self._pool is None:
+            self._pool = self._stack.enter_context(_executor(opts, max(opts.workers, 2)))
+        fn, args = spec.unit(run.item)
+        fut = self._pool.submit(_guarded, fn, *args, *run.extra)
+        self.futures[fut] = (next(self.order), node, run, key, opts.debug and spec.debug)
+
+    def _finished(self, fut) -> None:
+        _, node, run, key, need_debug = self.futures.pop(fut)
+        spec, cache, progress = run.spec, self.cache, self._progress(run.spec.name)
+        try:
+            status, value = fut.result()
+        except Exception as exc:  # a worker that died (memory, signal), a task whose workers
+            # kept dying on the cluster (KilledWorker), a lost scheduler
+            status, value = "error", {"reason": f"worker or cluster task failed: {type(exc).__name__}: "
+                                                f"{exc}", "traceback": ""}
+        with self._as(node):
+            if status != "ok" and not spec.cached:     # its node says what it means
+                progress.step(run.label, "failed")
+                self.ready.append((node, None))
+                return
+            if status != "ok":
+                _unit_failed(self.state, cache, progress, spec.name, run.label, value)
+                progress.step(run.label, "failed")
+                self.ready.append((node, None))
+                return
+            stored = spec.store(value)
+            spec.load(run.item, stored)
+        if spec.cached:
+            cache.put(spec.name, key, stored, debug=need_debug)
+            cache.count(spec.name, "computed")
+        progress.step(run.label, "computed", value.get("seconds") if isinstance(value, dict) else None)
+        self.ready.append((node, stored))
+
+    def finish(self) -> None:
+        """The nodes' failures and warnings into the run's, in the order of their ranks."""
+        for node in sorted(self.nodes.values(), key=lambda n: n.rank):
+            self.state.failures += node.failures
+            self.state.warnings += node.warnings
 
 
 # ------------------------------------------------------------------ blocks
