@@ -782,12 +782,16 @@ def _run_scans_and_pairs(state: RunState, cache: Cache, force_scans: bool, force
 
 
 def _coarse_spec(state: RunState, found: dict) -> UnitStage:
-    """A pair's coarse step (:func:`_coarse_unit`), a cached unit keyed by the two scans
-    alone (it reads no interior orientation), loaded into ``found``."""
+    """A pair's coarse step (:func:`_coarse_unit`), a cached unit loaded into ``found``. It
+    reads no interior orientation; its key holds the scans' as they are when it is asked
+    for only as more of what identifies a scan than its name, size and time (two strips'
+    scans of one name, size and a time kept by an archive to the second)."""
     project, opts = state.project, state.options
     return UnitStage(
         "coarse", key=lambda p: {"left": scan_fingerprint(project.scan_path(p[0])),
-                                 "right": scan_fingerprint(project.scan_path(p[1])), "seed": opts.seed},
+                                 "right": scan_fingerprint(project.scan_path(p[1])),
+                                 "io_left": _io_digest(state.ios[p[0]]), "io_right": _io_digest(state.ios[p[1]]),
+                                 "seed": opts.seed},
         unit=lambda p: (_coarse_unit, (str(project.scan_path(p[0])), str(project.scan_path(p[1])))),
         store=lambda value: {"coarse": value["coarse"], "error": value["error"]}, load=found.__setitem__,
         debug=False)
@@ -1088,9 +1092,11 @@ class _Graph:
         return self.progress[stage]
 
     def _key(self, spec: UnitStage, item) -> str:
-        key = digest({"stage": spec.name, "code": _code(self.state.options, spec.name), **spec.key(item)})
-        self.keys.setdefault(spec.name, {})[item] = key
-        return key
+        """A unit's key, made once (a node that looked in the cache computes under that key)."""
+        keys = self.keys.setdefault(spec.name, {})
+        if item not in keys:
+            keys[item] = digest({"stage": spec.name, "code": _code(self.state.options, spec.name), **spec.key(item)})
+        return keys[item]
 
     def lookup(self, spec: UnitStage, item, label: str, force: bool) -> bool:
         """Called in a node: the unit's cache entry loaded where there is one (True); else
