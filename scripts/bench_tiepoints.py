@@ -224,8 +224,16 @@ def phases_process(case: Path, out: Path) -> int:
         mark("import torch, kornia, lsm (the matcher's)")
 
     batch.load_project = timed("load the project (camera.json, scans, points)", batch.load_project)
-    batch._run_fiducials = timed("stage 1: fiducials, both scans", batch._run_fiducials)
-    batch._run_tiepoints = timed("tie-point stage (the pair)", batch._run_tiepoints, torch_first)
+    # stages 1 and 2 are one graph of tasks (batch._Graph): its units are timed, in this
+    # process (--workers 1); the pair's features and coarse step belong to its tie points
+    if hasattr(batch, "_coarse_unit"):
+        batch._fiducials_unit = timed("stage 1: fiducials, both scans", batch._fiducials_unit)
+        for unit in ("_features_unit", "_coarse_unit", "_tiepoints_unit"):
+            setattr(batch, unit, timed("tie-point stage (the pair)", getattr(batch, unit),
+                                       torch_first if unit == "_tiepoints_unit" else None))
+    else:                               # an older tree: a stage after the other
+        batch._run_fiducials = timed("stage 1: fiducials, both scans", batch._run_fiducials)
+        batch._run_tiepoints = timed("tie-point stage (the pair)", batch._run_tiepoints, torch_first)
     report.write_outputs = timed("write the outputs (report.json, csv, html)", report.write_outputs)
     rc = cli.main(["run", str(case / "scans"), "--out", str(out), "--only", "tiepoints", "--no-cache", "-q"])
     mark("the rest")

@@ -314,5 +314,8 @@ def test_a_strip_with_a_turned_scan_adjusts_with_the_true_kappa(symmetric_cases,
     true = [p.kappa_rad for p in truth.photos[:3]]
     assert np.abs(np.array(kappa) - true).max() < 0.01, (kappa, true)
     assert [im["interior"]["turn_deg"] for im in report["images"]] == [0, 0, 270]
+    # one coarse step per pair, read by the turn check and then by the tie points (the
+    # check had a coarse matching of its own per pair: 0.72 s per 2,000 px pair)
+    assert report["cache"]["coarse"]["computed"] == 2 and report["cache"]["tiepoints"]["computed"] == 2
     checks = report["adjustment"]["check"]
     assert checks and max(np.hypot(c["dX"], c["dY"]) for c in checks) < 0.5, checks
