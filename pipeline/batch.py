@@ -702,6 +702,7 @@ def _run_scans_and_pairs(state: RunState, cache: Cache, force_scans: bool, force
         """The node of the pair's coarse step (added where first asked for)."""
         return g.spawn(("coarse", a, b), coarse_node(a, b))
 
+    g.expect("fiducials", len(project.images))
     scans = [g.spawn(("scan", n), g.unit(fid, n, n, force_scans), rank=(0, i))
              for i, n in enumerate(project.images)]
     turns = [] if not _layout_turns(project) else \
@@ -724,6 +725,7 @@ def _run_scans_and_pairs(state: RunState, cache: Cache, force_scans: bool, force
         yield _Run(spec, (a, b), label((a, b)), force_pairs, extra=(extra,), lookup=False)
 
     if pairs and not project.is_block:
+        g.expect("tiepoints", len(project.images) - 1)
         for i, (a, b) in enumerate(zip(project.images[:-1], project.images[1:])):
             g.spawn(("pair", a, b), unit_node(tie, a, b, "pair", (("scan", a), ("scan", b), *turns)),
                     rank=(3, 0, i))
@@ -737,6 +739,7 @@ def _run_scans_and_pairs(state: RunState, cache: Cache, force_scans: bool, force
         def forward_node(k, strip):
             yield _Wait(tuple(("scan", n) for n in strip) + tuple(turns))
             have = [n for n in strip if n in state.ios]
+            g.expect("tiepoints", max(len(have) - 1, 0))
             for j, (a, b) in enumerate(zip(have[:-1], have[1:])):
                 g.spawn(("pair", a, b), unit_node(tie, a, b, "pair"), rank=(3, k, j))
 
@@ -744,9 +747,11 @@ def _run_scans_and_pairs(state: RunState, cache: Cache, force_scans: bool, force
             yield _Wait(tuple(("try", a, b) for a, b in cand))
             tried = [p for p in cand if p[0] in state.ios and p[1] in state.ios]
             chosen.extend(_block_side_pairs(state, tried, found))
+            g.expect("tiepoints", len(chosen))
             for j, (a, b) in enumerate(chosen):
                 g.spawn(("pair", a, b), unit_node(tie, a, b, "pair"), rank=(5, j))
 
+        g.expect("overlap", len(cand))
         for j, (a, b) in enumerate(cand):
             g.spawn(("try", a, b), unit_node(over, a, b, "format", (("scan", a), ("scan", b), *turns)),
                     rank=(2, j))
@@ -1089,7 +1094,18 @@ class _Graph:
     def _progress(self, stage: str) -> Progress:
         if stage not in self.progress:
             self.progress[stage] = Progress(stage, 0, self.state.options.progress)
+            self.progress[stage].seen = 0
         return self.progress[stage]
+
+    def expect(self, stage: str, n: int) -> None:
+        """``n`` more units of ``stage`` to come (the progress lines' totals: ``3/5``)."""
+        self._progress(stage).total += n
+
+    def _count(self, stage: str) -> Progress:
+        progress = self._progress(stage)
+        progress.seen += 1
+        progress.total = max(progress.total, progress.seen)
+        return progress
 
     def _key(self, spec: UnitStage, item) -> str:
         """A unit's key, made once (a node that looked in the cache computes under that key)."""
@@ -1110,9 +1126,7 @@ class _Graph:
         if hit is not None:
             spec.load(item, hit["value"])
             self.cache.count(spec.name, "cached")
-            progress = self._progress(spec.name)
-            progress.total += 1
-            progress.step(label, "cached")
+            _step(self._count(spec.name), label, "cached")
         return hit
 
     def _submit(self, node: _Node, run: _Run) -> None:
@@ -1124,7 +1138,7 @@ class _Graph:
                 self.ready.append((node, hit["value"]))
                 return
         key = self._key(spec, run.item) if spec.cached else None
-        self._progress(spec.name).total += 1
+        self._count(spec.name)
         if self._pool is None:
             self._pool = self._stack.enter_context(_executor(opts, max(opts.workers, 2)))
         fn, args = spec.unit(run.item)
@@ -1142,12 +1156,12 @@ class _Graph:
                                                 f"{exc}", "traceback": ""}
         with self._as(node):
             if status != "ok" and not spec.cached:     # its node says what it means
-                progress.step(run.label, "failed")
+                _step(progress, run.label, "failed")
                 self.ready.append((node, None))
                 return
             if status != "ok":
                 _unit_failed(self.state, cache, progress, spec.name, run.label, value)
-                progress.step(run.label, "failed")
+                _step(progress, run.label, "failed")
                 self.ready.append((node, None))
                 return
             stored = spec.store(value)
@@ -1155,7 +1169,7 @@ class _Graph:
         if spec.cached:
             cache.put(spec.name, key, stored, debug=need_debug)
             cache.count(spec.name, "computed")
-        progress.step(run.label, "computed", value.get("seconds") if isinstance(value, dict) else None)
+        _step(progress, run.label, "computed", value.get("seconds") if isinstance(value, dict) else None)
         self.ready.append((node, stored))
 
     def finish(self) -> None:
@@ -1163,6 +1177,15 @@ class _Graph:
         for node in sorted(self.nodes.values(), key=lambda n: n.rank):
             self.state.failures += node.failures
             self.state.warnings += node.warnings
+
+
+def _step(progress: Progress, label: str, word: str, seconds: float | None = None) -> None:
+    """A unit of a stage done; its bar closed when the stage's units known so far are all
+    done (and drawn again on a line of its own when more come: a block's side pairs)."""
+    progress.closed = False
+    progress.step(label, word, seconds)
+    if progress.done == progress.total:
+        progress.close()
 
 
 # ------------------------------------------------------------------ blocks
