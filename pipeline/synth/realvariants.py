@@ -92,7 +92,8 @@ VARIANTS = (
     Variant("tiff16-gamma", "tiff16gamma", 0, "tif"), Variant("tiff16-rgb", "tiff16rgb", 0, "tif"),
     Variant("jpeg-q20", "jpeg", 20, "jpg"), Variant("negative", "negative", 0, "png"),
     Variant("negative16", "negative16", 0, "tif"),
-    Variant("skew1", "skew", 1.0), Variant("skew2", "skew", 2.0), Variant("cut-half", "skewcut", 0.0),
+    Variant("skew1", "skew", 1.0), Variant("skew2", "skew", 2.0), Variant("skew5", "skew", 5.0),
+    Variant("skew-8", "skew", -8.0), Variant("cut-half", "skewcut", 0.0),
     Variant("cut-off", "skewcut", 1.0),
     Variant("margin30", "margin", 30.0), Variant("noise6", "noise", 6.0), Variant("blur1", "blur", 1.0),
     Variant("noise4+blur0.7", "noiseblur", 0.7),
@@ -297,7 +298,8 @@ def make_variant(stem: str, variant: Variant | str, cache: Path | None = None, f
         order = np.argsort(pts[:, 1])
         deg = 0.0
         if pts[order[-2], 1] > pts[order[-1], 1] - (v.value + CUT_KEEP_MM) * px_per_mm:
-            deg = CUT_SKEW_DEG
+            # turned so that the lower of the two goes further down (counter-clockwise raises the right)
+            deg = -CUT_SKEW_DEG if pts[order[-1], 0] > pts[order[-2], 0] else CUT_SKEW_DEG
             img, pts = _skew(img, pts, deg)
             order = np.argsort(pts[:, 1])
         low = int(order[-1])

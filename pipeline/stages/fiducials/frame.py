@@ -146,8 +146,9 @@ def picture_areas(scan: Scan, camera: Camera, params: FrameParams = PARAMS,
     gx, gy = ndimage.sobel(g, axis=1), ndimage.sobel(g, axis=0)
     norm = float(np.median(np.abs(gx)) + np.median(np.abs(gy))) + 1e-9
     min_span = params.min_span_fraction * min(ov.shape)
-    col_pairs = _pairs(_sides(gx.mean(axis=0) / norm, params), ov.shape[1], min_span)
-    row_pairs = _pairs(_sides(gy.mean(axis=1) / norm, params), ov.shape[0], min_span)
+    col_sides, row_sides = _sides(gx.mean(axis=0) / norm, params), _sides(gy.mean(axis=1) / norm, params)
+    col_pairs = _pairs(col_sides, ov.shape[1], min_span)
+    row_pairs = _pairs(row_sides, ov.shape[0], min_span)
     fmt = np.asarray(camera.format_mm, float)
     areas = []
     for c0, c1, sc in col_pairs:
@@ -157,13 +158,25 @@ def picture_areas(scan: Scan, camera: Camera, params: FrameParams = PARAMS,
                 if abs(aspect / (fx / fy) - 1.0) <= params.aspect_tolerance:
                     # overview index i covers full-res [i k, (i + 1) k): an edge between i and i+1.
                     centre = (0.5 * (c0 + c1 + 1) * k - 0.5, 0.5 * (r0 + r1 + 1) * k - 0.5)
-                    areas.append(PictureArea(centre, ((c1 - c0) * k / fx, (r1 - r0) * k / fy), min(sc, sr)))
-    areas.sort(key=lambda a: -a.strength)
+                    areas.append((PictureArea(centre, ((c1 - c0) * k / fx, (r1 - r0) * k / fy), min(sc, sr)),
+                                  (c0, c1), (r0, r1)))
+    from .cut import cut_areas    # 18k: a scan cut through the picture (one side off its edge)
+    areas += [(PictureArea(c, px, st), cols, rows) for c, px, st, cols, rows in
+              cut_areas(col_sides, row_sides, ov.shape, fmt, k, min_span)]
+    areas.sort(key=lambda a: -a[0].strength)
+    # One per place and scale; first those whose column and row sides are both new: a print on
+    # a wider scanner bed has its own edges against the bed as the strongest pair on both axes,
+    # and each of them with every other pair would outrank the picture's own sides.
     out: list[PictureArea] = []
-    for a in areas:   # one per place and scale
-        if all(abs(a.px_per_mm[0] / b.px_per_mm[0] - 1) > 0.01 or
-               math.dist(a.centre_px, b.centre_px) > 2 * a.px_per_mm[0] for b in out):
-            out.append(a)
+    used: set = set()
+    for first in (True, False):
+        for a, cols, rows in areas:
+            if first and (("c", cols) in used or ("r", rows) in used) or any(a is b for b in out):
+                continue
+            if all(abs(a.px_per_mm[0] / b.px_per_mm[0] - 1) > 0.01 or
+                   math.dist(a.centre_px, b.centre_px) > 2 * a.px_per_mm[0] for b in out):
+                out.append(a)
+                used |= {("c", cols), ("r", rows)}
     return out[:params.max_areas]
 
 

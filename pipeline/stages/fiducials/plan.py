@@ -42,17 +42,19 @@ def _verdict(scan: Scan, camera: Camera, marks: list[FiducialMark], ctx: dict,
 
 
 def _detect_in_frame(scan: Scan, camera: Camera, areas: list | None = None,
-                     cache: dict | None = None) -> tuple[list[FiducialMark], dict] | Refusal:
+                     cache: dict | None = None, skew: np.ndarray | None = None
+                     ) -> tuple[list[FiducialMark], dict] | Refusal:
     """The marks where the picture area's border predicts them (:mod:`.frame`): each
     hypothesis of the picture area (``areas``, found when None) and turn of an asymmetric
     layout in turn, until one gives enough marks; a :class:`.verdict.Refusal` when none does,
     or when the marks say the scan is turned. ``cache``: the plan's overviews and look-alike
-    windows."""
+    windows; ``skew``: the layout turned by a print's few degrees askew (:mod:`.skew`)."""
     n_needed = max(2, math.ceil(PARAMS.min_found_fraction * len(camera.fiducial_ids)))
     areas = frame.picture_areas(scan, camera) if areas is None else areas
     best = None
     for area in areas:
         for turn_name, turn in frame._turns(camera):
+            turn = turn if skew is None else skew @ turn      # 18k: a print askew
             marks, predicted = frame.marks_in_frame(scan, camera, area, turn)
             marks, predicted, design = _designs_or(scan, camera, area, turn, marks, predicted)   # 18e hook
             n_found = sum(m.status == "ok" for m in marks)
@@ -138,6 +140,12 @@ def _frame_search(scan: Scan, camera: Camera, shared: dict):
     return _detect_in_frame(scan, camera, _picture_areas(scan, camera, shared), shared)
 
 
+def _frame_search_askew(scan: Scan, camera: Camera, shared: dict):
+    """18k: the frame search on a print lying a few degrees askew (:mod:`.skew`)."""
+    from .skew import frame_search_askew
+    return frame_search_askew(scan, camera, shared)
+
+
 def _global_at_marks(after: str) -> Callable:
     """The search that runs the global search at the scale of step ``after``'s marks and where
     they lie."""
@@ -176,6 +184,9 @@ def _global_everywhere(scan: Scan, camera: Camera, shared: dict):
 PLAN = (SearchStep("frame search", _frame_search),
         SearchStep("global search at the frame search's marks", _global_at_marks("frame search"),
                    after="frame search"),
+        SearchStep("frame search askew", _frame_search_askew),          # 18k: a print a few degrees askew
+        SearchStep("global search at the askew frame search's marks", _global_at_marks("frame search askew"),
+                   after="frame search askew"),
         SearchStep("global search at every scale", _global_everywhere, refusal=True))
 # With a hint (the mark's design, or a template) the global search everywhere searches one
 # design and is cheaper than the frame search; it runs first, the frame search after it.

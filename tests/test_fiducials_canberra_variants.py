@@ -1,0 +1,157 @@
+"""Stage 1 on the real development frames transformed with their truth, no hint.
+
+The seven frames of ``tests/test_fiducials_canberra.py`` are one scan each; an archive
+next door scans the same film turned, at another resolution, in colour or 16 bit, as
+the negative, cut at the scanner's edge or on a wider bed. :mod:`pipeline.synth.realvariants`
+makes each such variant with the labels moved exactly as the pixels move;
+``scripts/real_frame_variants.py`` runs them all (the table in docs/fiducials.md). Here a
+subset that covers every kind of transform and every mark design runs within the CI
+budget (about 60 s on an idle machine; the variant files are cached under
+``$RADTRI_TEST_CACHE``).
+
+Asserted, per variant: never ``failed`` (while a redundant fit remains); every labelled
+mark within 0.3 px of its moved label (0.5 px where the pixels were resampled); never
+``ok`` with a mark more than 1 px off; a mark cut off the scan not ``ok`` and named in the
+doubts (the scan ``unverified``); a turn the layout and the camera file cannot tell read
+nominal with the warning, a turn the data strip tells read with the film's ids and the
+turn (or nominal with the warning, where the strip is not seen). Variants that stage 1 does
+not yet read are ``xfail(strict=True)`` with what fails.
+"""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from pipeline.camera import camera_from_dict
+from pipeline.scan import open_scan
+from pipeline.stages.fiducials import FiducialError, interior_orientation
+from pipeline.synth import realvariants as rv
+
+# (frame, variant): every kind of transform, every design (rings 63-127 um, faint crosses,
+# the pinhole in a W tab), the turns both told and untold.
+CASES = [
+    ("0b50b18e", "turn90"),          # 63 um, corner rings, turn untold: screen ids, warned
+    ("08320661", "turn270+strip"),   # 127 um rings, the data strip tells the turn: film ids
+    ("0b4cb981", "turn180+strip"),   # Zeiss pinholes, mid-side marks, told
+    ("0b50b18e", "127um"),           # 63 um resampled to 200 dpi, tag right
+    ("0ae1abdc", "127um-notag"),     # the 300 dpi print on a bed to 200 dpi, no tag
+    ("5bdd5cf4", "margin30"),        # 30 mm of scanner bed all round
+    ("5bdd5cf4", "cut-half"),        # askew 1 deg, the bottom edge through mark 2
+    ("0b4cb981", "cut-off"),         # a mid-side mark cut off the scan
+    ("0fe0563c", "negative"),        # faint crosses, inverted polarity
+    ("0b4cb981", "negative16"),      # pinholes: a 16 bit negative
+    ("0cec8b13", "tiff16-gamma"),    # faint crosses (one corner under handwriting), 16 bit, offset and gamma
+    ("0cec8b13", "blur1"),           # faint crosses, blurred by 1 px
+    ("5bdd5cf4", "skew2"),           # a print 2 degrees askew
+    ("08320661", "sepia"),           # colour: sepia toned
+    ("08320661", "noise4+blur0.7"),  # rings under noise and blur a human still reads through
+]
+# What stage 1 does not yet read (measured by scripts/real_frame_variants.py).
+NOT_YET = {
+    ("0cec8b13", "noise4+blur0.7"): "faint crosses under 4 DN of noise and a 0.7 px blur (plainly visible): the "
+                                    "point symmetry at 0.75-1.25 mm finds no candidate at two of the three marks "
+                                    "(the noise's blobs nearby are as symmetric), the faint design search none; "
+                                    "the global search then reads scene spots at 178 um (unverified, 112-407 px off)",
+    ("0b4cb981", "skew5"): "the Zeiss W tabs 5 degrees askew: the angle is found (5.0 degrees) and the picture "
+                           "areas on the overview turned back, but no tab matches where they put them (the tab "
+                           "templates are upright; pinhole.marks_in_tabs gives None for each); the global search "
+                           "reads scene spots (refused: 195 um pixels)",
+}
+
+
+def _param(stem, name):
+    marks = [pytest.mark.xfail(strict=True, reason=NOT_YET[(stem, name)])] if (stem, name) in NOT_YET else []
+    return pytest.param(stem, name, marks=marks, id=f"{stem}-{name}")
+
+
+@pytest.fixture(scope="module")
+def present():
+    stems = rv.frame_stems()
+    if not stems:
+        pytest.skip(f"no development frames: labels in {rv.LABELS_DIR}, images in {rv.FRAMES_DIR} "
+                    "(run ../shared/tools/realframes.py GIT_DIR, see issue 18)")
+    return set(stems)
+
+
+@pytest.mark.realdata
+@pytest.mark.parametrize("stem,name", [_param(s, n) for s, n in CASES + sorted(NOT_YET)])
+def test_variant_marks_within_moved_labels(stem, name, present):
+    if stem not in present:
+        pytest.skip(f"frame {stem} absent from {rv.FRAMES_DIR}")
+    made = rv.make_variant(stem, name)
+    camera = camera_from_dict(made.camera)
+    assert camera.mark_shape is None and camera.mark_template is None    # no hint
+    try:
+        io, error = interior_orientation(open_scan(made.path), camera), None
+    except FiducialError as exc:
+        io, error = None, str(exc)
+    j = rv.judge(made, io, error)
+    assert j.verdict != "failed", error
+    assert j.worst_px <= made.tolerance_px, (j.worst_px, j.problems)
+    assert not (j.verdict == "ok" and j.worst_px > 1.0)
+    assert j.problems == [], j.problems
+    if made.cut:
+        assert io.status == "unverified"
+
+
+# ------------------------------------------------------------------ the transforms themselves
+def _blobs(shape, pts, sigma=3.0):
+    rows, cols = np.mgrid[0:shape[0], 0:shape[1]]
+    img = np.zeros(shape, np.float32)
+    for c, r in pts:
+        img += 200 * np.exp(-((cols - c) ** 2 + (rows - r) ** 2) / (2 * sigma ** 2))
+    return np.repeat(img[:, :, None], 3, axis=2)
+
+
+def _centroid(img, p, half=12):
+    c0, r0 = int(round(p[0])) - half, int(round(p[1])) - half
+    win = img[r0:r0 + 2 * half + 1, c0:c0 + 2 * half + 1, 0].astype(float)
+    rows, cols = np.mgrid[0:win.shape[0], 0:win.shape[1]]
+    return (cols * win).sum() / win.sum() + c0, (rows * win).sum() / win.sum() + r0
+
+
+@pytest.mark.parametrize("how", ["rot1", "rot2", "rot3", "down1.33", "up0.8", "skew2"])
+def test_labels_move_exactly_with_the_pixels(how):
+    """Gaussian blobs at sub-pixel places: after each transform, their centroids are where
+    the transform puts the labels (a wrong half-pixel convention is 0.5 px off)."""
+    pts = np.array([[100.3, 50.7], [300.8, 250.2], [40.1, 240.9]])
+    img = _blobs((301, 411), pts)
+    if how.startswith("rot"):
+        out, moved = rv._rot90(img, pts, int(how[3:]))
+        bound = 0.002
+    elif how.startswith("skew"):
+        out, moved = rv._skew(img, pts, float(how[4:]))
+        out = out.astype(np.float32) - np.float32(0)    # the bed's white lies far from the blobs
+        bound = 0.06                                     # bicubic resampling of a 3 px blob
+    else:
+        out, moved, _ = rv._resample(img, pts, float(how[len("down"):] if how.startswith("down") else how[2:]))
+        bound = 0.03
+    for p in moved:
+        assert math.dist(_centroid(out, p), p) < bound, (how, p, _centroid(out, p))
+
+
+def test_judge_refuses_what_breaks_the_rules():
+    """The rules the variant tests assert hold in judge(): an ``ok`` 2 px off, a cut mark
+    reported ok, a turned scan read nominal without the warning, a failed scan."""
+    made = rv.Made("x", rv.BY_NAME["cut-half"], None, {"fiducials_mm": {}}, {"1": (10.0, 10.0), "3": (50.0, 10.0),
+                   "4": (50.0, 50.0)}, {}, cut=("2",))
+
+    def io(status, marks, doubts=(), warnings=(), turn_deg=0):
+        return SimpleNamespace(status=status, doubts=list(doubts), warnings=list(warnings), turn_deg=turn_deg,
+                               marks=[SimpleNamespace(id=k, status="ok", col_px=c, row_px=r) for k, (c, r) in
+                                      marks.items()])
+
+    good = io("unverified", {"1": (10.1, 10), "3": (50, 10), "4": (50, 50)}, doubts=["mark 2 missing: cut"])
+    assert rv.judge(made, good).problems == []
+    assert rv.judge(made, io("ok", {"1": (12, 10), "3": (50, 10), "4": (50, 50)})).problems
+    assert any("cut off" in p for p in rv.judge(made, io("unverified", {"1": (10, 10), "3": (50, 10), "4": (50, 50),
+                                                                      "2": (5, 60)})).problems)
+    assert rv.judge(made, None, "refused").problems
+    turned = rv.Made("x", rv.BY_NAME["turn90"], None, {"fiducials_mm": {}}, {"1": (10.0, 10.0)}, {"3": (10.0, 10.0)},
+                     turn_k=1)
+    assert rv.judge(turned, io("ok", {"1": (10, 10)})).problems                       # no warning
+    assert rv.judge(turned, io("ok", {"1": (10, 10)}, warnings=["nominal orientation assumed"])).problems == []
