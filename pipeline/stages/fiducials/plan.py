@@ -146,6 +146,20 @@ def _frame_search_askew(scan: Scan, camera: Camera, shared: dict):
     return frame_search_askew(scan, camera, shared)
 
 
+def _frame_search_askew_if_short(scan: Scan, camera: Camera, shared: dict):
+    """18k: where the frame search left marks unfound, the frame search askew (:mod:`.skew`):
+    a print 1-2 degrees askew puts a corner mark at the edge of its window; its marks replace
+    the frame search's only where it finds more."""
+    marks = shared["accepted"]["frame search"][0]
+    n_ok = sum(m.status == "ok" for m in marks)
+    if n_ok == len(marks):
+        return Refusal(f"{scan.name}: the frame search found every mark")
+    found = _frame_search_askew(scan, camera, shared)
+    if isinstance(found, Refusal) or sum(m.status == "ok" for m in found[0]) <= n_ok:
+        return Refusal(f"{scan.name}: the frame search askew finds no more marks")
+    return found
+
+
 def _global_at_marks(after: str) -> Callable:
     """The search that runs the global search at the scale of step ``after``'s marks and where
     they lie."""
@@ -182,6 +196,7 @@ def _global_everywhere(scan: Scan, camera: Camera, shared: dict):
 # picture area, or nothing found in it (crops, windows, notched frames whose border is the
 # film's edge): the global search everywhere, whose refusal is the scan's.
 PLAN = (SearchStep("frame search", _frame_search),
+        SearchStep("frame search askew, marks unfound", _frame_search_askew_if_short, after="frame search"),
         SearchStep("global search at the frame search's marks", _global_at_marks("frame search"),
                    after="frame search"),
         SearchStep("frame search askew", _frame_search_askew),          # 18k: a print a few degrees askew

@@ -31,7 +31,7 @@ class SkewParams:
     coarse_step_deg: float = 1.0   # a side smeared over 1 degree x 230 mm (4 mm) still peaks
     fine_step_deg: float = 0.125   # 0.125 degrees over 115 mm: 0.25 mm, a quarter of a window's slack
     min_deg: float = 0.5           # below this the frame search on the scan's axes has already looked
-    min_gain: float = 1.2          # the sides project this much sharper askew than on the axes
+    min_gain: float = 1.05         # the sides project this much sharper askew than on the axes (a print on a wide bed 1 degree askew: 1.13; on the axes: 1.00)
     side_px: int = 320             # the angle measured on the overview reduced to this (0.7 mm per pixel)
 
 
