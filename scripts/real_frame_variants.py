@@ -12,6 +12,8 @@ what breaks the rules (:func:`pipeline.synth.realvariants.judge`)::
     python scripts/real_frame_variants.py                         # all frames, all variants
     python scripts/real_frame_variants.py --frames 0b50b18e --variants turn90 85um
     python scripts/real_frame_variants.py --json out.json         # the rows as JSON too
+
+At the end, the same as a Markdown table (variant x frame: worst px, verdict letter).
 """
 
 from __future__ import annotations
@@ -39,6 +41,29 @@ def run_one(made: rv.Made) -> tuple[rv.Judged, float, object]:
     except FiducialError as exc:
         io, error = None, str(exc)
     return rv.judge(made, io, error), time.perf_counter() - t0, io
+
+
+def matrix(rows: list[dict]) -> str:
+    """The rows as a Markdown table, one line per variant, one column per frame: the worst
+    error (px, '-' where a labelled mark was not found), the verdict's letter (o ok,
+    u unverified, F failed), ' film' where the data strip re-identified the marks, and
+    ' !' where a rule breaks."""
+    stems = list(dict.fromkeys(r["frame"] for r in rows))
+    names = list(dict.fromkeys(r["variant"] for r in rows))
+    cell = {(r["frame"], r["variant"]): r for r in rows}
+    out = ["| variant | " + " | ".join(stems) + " |", "| --- |" + " --- |" * len(stems)]
+    for n in names:
+        cells = []
+        for st in stems:
+            r = cell.get((st, n))
+            if r is None:
+                cells.append("")
+                continue
+            err = "-" if r["worst_px"] is None else f"{r['worst_px']:.2f}"
+            cells.append(f"{err} {r['verdict'][0].replace('f', 'F')}" + (" film" if r["ids"] == "film" else "")
+                         + (" !" if r["problems"] else ""))
+        out.append(f"| {n} | " + " | ".join(cells) + " |")
+    return "\n".join(out)
 
 
 def main(argv=None) -> int:
@@ -79,7 +104,8 @@ def main(argv=None) -> int:
                              worst_px=None if worst == "-" else j.worst_px, ids=j.ids, verdict=j.verdict,
                              seconds=round(dt, 3), problems=j.problems, note=made.note,
                              doubts=list(io.doubts) if io is not None else [j.reason]))
-    print(f"\n{len(rows)} runs, {n_bad} break a rule")
+    print(f"\n{len(rows)} runs, {n_bad} break a rule\n")
+    print(matrix(rows))
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     return 0 if n_bad == 0 else 2
