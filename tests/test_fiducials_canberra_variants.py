@@ -56,6 +56,11 @@ NOT_YET = {
                                     "point symmetry at 0.75-1.25 mm finds no candidate at two of the three marks "
                                     "(the noise's blobs nearby are as symmetric), the faint design search none; "
                                     "the global search then reads scene spots at 178 um (unverified, 112-407 px off)",
+    ("0fe0563c", "grey-png"): "the RC8 frame's faint crosses as an 8-bit grey PNG (the luminance rounded): the "
+                              "faint design finds all four, but the look-alike rule needs two of four marks at "
+                              ">= 0.5 with another mark; on the colour JPEG mark 2 scores 0.506 (a knife edge), "
+                              "rounded to grey 0.493: refused, then the global search finds 2 of 4 (failed); the "
+                              "same with a colour cast, sepia, 16-bit grey TIFF and a 16-bit negative",
     ("0b4cb981", "skew5"): "the Zeiss W tabs 5 degrees askew: the angle is found (5.0 degrees) and the picture "
                            "areas on the overview turned back, but no tab matches where they put them (the tab "
                            "templates are upright; pinhole.marks_in_tabs gives None for each); the global search "

@@ -161,16 +161,18 @@ def picture_areas(scan: Scan, camera: Camera, params: FrameParams = PARAMS,
                     areas.append((PictureArea(centre, ((c1 - c0) * k / fx, (r1 - r0) * k / fy), min(sc, sr)),
                                   (c0, c1), (r0, r1)))
     from .cut import cut_areas    # 18k: a scan cut through the picture (one side off its edge)
-    areas += [(PictureArea(c, px, st), cols, rows) for c, px, st, cols, rows in
-              cut_areas(col_sides, row_sides, ov.shape, fmt, k, min_span)]
+    cut = [(PictureArea(c, px, st), cols, rows) for c, px, st, cols, rows in
+           cut_areas(col_sides, row_sides, ov.shape, fmt, k, min_span)]
     areas.sort(key=lambda a: -a[0].strength)
+    cut.sort(key=lambda a: -a[0].strength)
     # One per place and scale; first those whose column and row sides are both new: a print on
     # a wider scanner bed has its own edges against the bed as the strongest pair on both axes,
-    # and each of them with every other pair would outrank the picture's own sides.
+    # and each of them with every other pair would outrank the picture's own sides. Areas of
+    # three sides (a cut scan) after every area of four.
     out: list[PictureArea] = []
     used: set = set()
-    for first in (True, False):
-        for a, cols, rows in areas:
+    for first, group in ((True, areas), (False, areas), (False, cut)):
+        for a, cols, rows in group:
             if first and (("c", cols) in used or ("r", rows) in used) or any(a is b for b in out):
                 continue
             if all(abs(a.px_per_mm[0] / b.px_per_mm[0] - 1) > 0.01 or
