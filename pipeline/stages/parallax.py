@@ -42,7 +42,7 @@ from pipeline.types import (DEFAULT_CONTROL_SIGMA_M, ControlPoint, PhotoCoordina
                             RelativeOrientation, StripOrientation)
 
 __all__ = ["relative_orientation", "orient_strip", "orient_block", "y_parallax_mm",
-           "RO_PARAMETERS"]
+           "RO_PARAMETERS", "focal_check", "FOCAL_TOLERANCE_REL", "FOCAL_K_SIGMA"]
 
 RO_PARAMETERS = ("by", "bz", "omega", "phi", "kappa")
 """Parameters of the dependent relative orientation (see the module docstring)."""
@@ -54,6 +54,14 @@ _MIN_CONTROL_SPREAD = 0.05  # control nearer to a line than this cannot level th
 # standard errors does not fit its tie points (most of the matches wrong, the robust
 # step broken down): good pairs, rendered and real, give 0.5-1.
 RO_MAX_SIGMA0 = 20.0
+FOCAL_TOLERANCE_REL = 0.005
+"""A focal length (principal distance) off by more than this fraction is named
+(:func:`focal_check`): on the rendered 1:10,000 strips 1 % moves the levelled phi and
+omega by 2.6-2.7e-4 rad (10 of their standard errors) and the heights by about 1 % of
+the relief, so 0.5 % is about the 1.2e-4 rad the tilts are asked to keep
+(docs/parallax.md, "A wrong focal length")."""
+FOCAL_K_SIGMA = 3.0
+"""... and by more than this many of its standard errors (both must hold)."""
 TERRAIN_SLOPE_SIGMA_RAD = 0.015
 """Without height control the strip is levelled on the terrain's best-fitting plane:
 the assumed standard deviation of that plane's true slope (about X and about Y,
@@ -552,11 +560,18 @@ def _orient(coords, ros, control, control_sigma_m, debug_dir, chain, who: str) -
         raise ValueError(f"{who}: the joint adjustment of {images[0]} .. {images[-1]} "
                          "did not converge")
     notes.extend(ba["notes"])
-    Rs, Cs, XYZ = ba["R"], ba["C"], ba["XYZ"]
-    angle_cov = ba["angle_cov"]
     extra = {"bundle_sigma0": ba["sigma0"], "bundle_iterations": ba["iterations"],
              "bundle_rejected": ba["n_rejected"], "n_points": int(len(pid)),
              "n_observations": ba["n_obs"]}
+    if fixed:      # the height control's residuals: of the levelling's similarity, after the bundle
+        at = {p: i for i, p in enumerate(pid)}
+        given = np.array(list(fixed.values()))
+        extra["levelling_rms_m"] = np.sqrt(np.mean((XYZ[[at[p] for p in fixed]] - given) ** 2, 0)).tolist()
+        extra["control_rms_m"] = np.sqrt(np.mean((ba["XYZ"][[at[p] for p in fixed]] - given) ** 2, 0)).tolist()
+    extra["focal_check"] = focal_check(coords, ba, levelling, fixed)
+    notes.append(extra["focal_check"]["text"])
+    Rs, Cs, XYZ = ba["R"], ba["C"], ba["XYZ"]
+    angle_cov = ba["angle_cov"]
     vertical_cov = np.zeros((2, 2))
     if levelling == "terrain-plane":
         Rs, Cs, XYZ, angle_cov, vertical_cov = _terrain_plane_frame(Rs, Cs, XYZ, angle_cov, notes, extra)
@@ -897,7 +912,8 @@ def _bundle(coords, use, Rs, Cs, pid, XYZ, fixed: dict, free_datum: bool, contro
                     f", {int(has_prior.sum())} control points observed at {control_sigma_m:g} m"
                     if has_prior.any() else "; datum: first photo and the first base's length held"))
     return {"R": R, "C": C, "XYZ": X, "angle_cov": angle_cov, "sigma0": sigma0,
-            "iterations": it, "n_rejected": n_rej, "n_obs": int(active.sum()), "notes": notes}
+            "iterations": it, "n_rejected": n_rej, "n_obs": int(active.sum()), "notes": notes,
+            "problem": bp, "angles": ang, "active": active, "held": held}
 
 
 def _bundle_problem(coords, use, pid, XYZ, fixed, control_sigma_m, own_sigma=None) -> dict:
@@ -956,20 +972,42 @@ def _bundle_design(bp, ang, C, X):
     return Jc, Jp, r
 
 
-def _bundle_solve(bp, ang, C, X, active, held, want_q=False):
+def _bundle_solve(bp, ang, C, X, active, held, want_q=False, focal_group=None, io_prior=None,
+                  damping: float = 0.0):
     """One Gauss-Newton step: image rows, control observations, held control points
     (identity rows) and a 1e-12 regularisation of every point (a point left with one
-    ray keeps its place), through :func:`pipeline.lsq.solve_reduced`."""
+    ray keeps its place), through :func:`pipeline.lsq.solve_reduced`.
+
+    ``focal_group`` (n_cam,) int: also one focal length per group of photos
+    (unknowns after the photos' six, :func:`focal_check`); ``bp["f"]`` is then the
+    current focal length of every row. ``io_prior`` (with ``focal_group``):
+    ``(P, delta)``, per photo the weight (n_cam, 6, 6) and current value (n_cam, 6) of
+    an affine correction of its photo coordinates (:func:`_io_priors`), six more
+    unknowns per photo after the focal lengths. ``damping`` > 0: Levenberg-Marquardt's
+    ``lambda diag(N)`` added to the photos' and focal lengths' normals (a step, never
+    the solution nor its cofactors)."""
     Jc, Jp, r = _bundle_design(bp, ang, C, X)
     cam, pt = bp["cam"], bp["pt"]
     n_cam, P = len(ang), len(bp["pid"])
-    n_s, M = 6 * n_cam, len(pt)
+    n_f = 0 if focal_group is None else int(np.max(focal_group)) + 1
+    n_io = 0 if io_prior is None else 6 * n_cam
+    n_s, M = 6 * n_cam + n_f + n_io, len(pt)
     Jp[bp["is_fixed"][pt]] = 0.0
-    rr = np.repeat(np.arange(2 * M).reshape(M, 2), 9, axis=1).reshape(M, 2, 9)
-    cc = np.concatenate([np.broadcast_to((6 * cam)[:, None] + np.arange(6), (M, 6)),
-                         np.broadcast_to(n_s + (3 * pt)[:, None] + np.arange(3), (M, 3))], 1)
-    cc = np.broadcast_to(cc[:, None, :], (M, 2, 9))
-    vals = np.concatenate([Jc, Jp], axis=2)
+    w = 9 + (n_f > 0) + 6 * (n_io > 0)
+    cols = [np.broadcast_to((6 * cam)[:, None] + np.arange(6), (M, 6))]
+    parts = [Jc]
+    if n_f:
+        # pred = -f q_xy / q_z: d pred / d f = pred / f
+        cols.append((6 * n_cam + np.asarray(focal_group)[cam])[:, None])
+        parts.append(((bp["obs"] - r) / bp["f"][:, None])[:, :, None])
+    if n_io:
+        cols.append(6 * n_cam + n_f + (6 * cam)[:, None] + np.arange(6))
+        parts.append(_io_design(bp["obs"]))
+    cols.append(np.broadcast_to(n_s + (3 * pt)[:, None] + np.arange(3), (M, 3)))
+    parts.append(Jp)
+    rr = np.repeat(np.arange(2 * M).reshape(M, 2), w, axis=1).reshape(M, 2, w)
+    cc = np.broadcast_to(np.concatenate(cols, 1)[:, None, :], (M, 2, w))
+    vals = np.concatenate(parts, axis=2)
     A_img = sp.csr_matrix((vals.ravel(), (rr.ravel(), cc.ravel())), shape=(2 * M, n_s + 3 * P))
     pts = np.arange(P)
     A_pts = sp.csr_matrix((np.ones(3 * P), (np.arange(3 * P), n_s + 3 * np.repeat(pts, 3) + np.tile(np.arange(3), P))),
@@ -982,6 +1020,17 @@ def _bundle_solve(bp, ang, C, X, active, held, want_q=False):
     W = sp.block_diag([block_diagonal(bp["Wt"] * active[:, None, None]), sp.diags(w_pts.ravel())],
                       format="csr")
     N, b = lsq.normal_equations(A, W, np.concatenate([(r * active[:, None]).ravel(), r_pts.ravel()]))
+    if n_io:        # the corrections observed at zero with their weights
+        Pio, delta = io_prior
+        at = 6 * n_cam + n_f
+        blk = block_diagonal(Pio).tocoo()
+        N = (N + sp.csr_matrix((blk.data, (blk.row + at, blk.col + at)), shape=N.shape)).tocsr()
+        b = b.copy()
+        b[at:at + n_io] -= np.einsum("nij,nj->ni", Pio, delta).ravel()
+    if damping > 0:
+        dg = np.zeros(N.shape[0])
+        dg[:n_s] = damping * N.diagonal()[:n_s]
+        N = (N + sp.diags(dg)).tocsr()
     try:
         return lsq.solve_reduced(N, b, n_s, 3, held=held, want_q=want_q, weak_ratio=0.0)
     except lsq.SingularSystem:
@@ -1024,6 +1073,272 @@ def _bundle_control_moves(bp, X, sigma0, control_sigma_m):
     return ["control points " + ", ".join(f"{p} ({d:.2f} m)" for p, d in zip(bp["pid"][has_prior][off], dev[off]))
             + f" moved by more than 5 x their {control_sigma_m:g} m in the joint "
               "adjustment: check their coordinates and measurements"]
+
+
+def _height_relief_m(XYZ: np.ndarray) -> tuple[float, float]:
+    """Peak-to-peak and RMS departure of the heights of ``XYZ`` (the height control)
+    from their best-fitting plane, m: what tells a wrong focal length (a plane, even
+    a sloping one, stretched in Z is another plane that a rotation fits)."""
+    XYZ = np.asarray(XYZ, float).reshape(-1, 3)
+    if len(XYZ) < 4:
+        return 0.0, 0.0
+    A = np.column_stack([np.ones(len(XYZ)), XYZ[:, :2] - XYZ[:, :2].mean(0)])
+    res = XYZ[:, 2] - A @ np.linalg.lstsq(A, XYZ[:, 2], rcond=None)[0]
+    return float(np.ptp(res)), float(np.sqrt(np.mean(res ** 2)))
+
+
+_IO_UNIT_MM = 100.0     # the affine correction's linear terms per 100 mm (well scaled)
+
+
+def _io_design(xy_mm: np.ndarray) -> np.ndarray:
+    """d (x, y) / d (a0, a1, a2, b0, b1, b2) (M, 2, 6) of the affine correction
+    ``dx = a0 + a1 x' + a2 y'``, ``dy = b0 + b1 x' + b2 y'`` (``x' = x / 100 mm``)."""
+    x, y = (np.asarray(xy_mm, float) / _IO_UNIT_MM).T
+    E = np.zeros((len(x), 2, 6))
+    E[:, 0, 0] = E[:, 1, 3] = 1.0
+    E[:, 0, 1], E[:, 0, 2], E[:, 1, 4], E[:, 1, 5] = x, y, x, y
+    return E
+
+
+def _io_priors(ios) -> np.ndarray | None:
+    """Per photo the weight (6, 6) of the affine correction of its photo coordinates
+    that its interior orientation leaves open: the affine fit's cofactors at its marks
+    times the larger of its a-posteriori sigma0 and its RMS (at least 1 um). None
+    where a photo has fewer than three marks with positions (no fit to take it from:
+    an orientation given, not measured)."""
+    out = []
+    for io in ios:
+        pts = [(m.col_px, m.row_px) for m in getattr(io, "marks", ()) if m.status == "ok"
+               and np.isfinite(m.col_px) and np.isfinite(m.row_px)]
+        if len(pts) < 3:
+            return None
+        E = _io_design(io.px_to_mm(np.array(pts, float))).reshape(-1, 6)
+        s_mm = 1e-3 * max(float(np.nan_to_num(io.sigma0_um)), float(np.nan_to_num(io.rms_um)), 1.0)
+        out.append(E.T @ E / s_mm ** 2)
+    return np.array(out)
+
+
+def _height_control_fit(bp, ang, C, X, active, sigma0: float, n_par: int) -> tuple[float, int]:
+    """How well the height control agrees with the images' heights, after the bundle:
+    ``sqrt(sum(d^2 / (s_img^2 + s_Z^2)) / dof)`` over the control points with heights
+    and its degrees of freedom ``dof = n - n_par``, where ``d`` is the height of the
+    point intersected from its rays alone (one Gauss-Newton step from the adjusted
+    point, the photos as adjusted) minus its given height, ``s_img`` that height's
+    standard error (``sigma0`` times the rays' cofactor) and ``s_Z`` the control's.
+    About 1 when the model holds; larger where the photos carry errors the image
+    observations' covariances do not say (interior orientation, film, lens)."""
+    ctl = bp["has_prior"] | bp["is_fixed"]
+    if not ctl.any():
+        return 1.0, 0
+    Jc, Jp, r = _bundle_design(bp, ang, C, X)
+    rows = active & ctl[bp["pt"]]
+    pt = bp["pt"][rows]
+    JW = np.einsum("nki,nkl->nil", Jp[rows], bp["Wt"][rows])            # Jp^T W (n, 3, 2)
+    A = np.zeros((len(ctl), 3, 3))
+    b = np.zeros((len(ctl), 3))
+    np.add.at(A, pt, JW @ Jp[rows])
+    np.add.at(b, pt, np.einsum("nil,nl->ni", JW, r[rows]))
+    idx = np.flatnonzero(ctl)
+    idx = idx[np.linalg.det(A[idx]) > 0]
+    if len(idx) == 0:
+        return 1.0, 0
+    Ainv = np.linalg.inv(A[idx])
+    z_img = X[idx, 2] + np.einsum("nij,nj->ni", Ainv, b[idx])[:, 2]
+    var_img = sigma0 ** 2 * Ainv[:, 2, 2]
+    prior = np.zeros(len(ctl))
+    w = bp["w_prior"][:, 2] if len(bp["w_prior"]) else np.zeros(0)
+    prior[np.flatnonzero(bp["has_prior"])] = 1.0 / np.where(w > 0, w, np.inf)
+    d = z_img - bp["X0"][idx, 2]
+    dof = len(idx) - n_par
+    if dof < 1:
+        return 1.0, dof
+    return float(np.sqrt(np.sum(d ** 2 / (var_img + prior[idx])) / dof)), dof
+
+
+def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
+                max_iter: int = 30) -> dict:
+    """Is the stated focal length (principal distance) the one the height control implies?
+
+    With a wrong focal length ``f`` the strip model is stretched in Z by about
+    ``f_true / f`` against its planimetry; the bundle on the height control (X, Y, Z
+    observed) absorbs the stretch into the tilts and the heights of the centres,
+    and the check points (radial directions) do not show it. Here the bundle's
+    solution is adjusted once more with one more unknown per focal length of the
+    photos (the strip's camera; in a block, each strip's): the focal length the
+    observations and the height control imply, with its standard error from the
+    same normal equations (``max(sigma0, 1)^2`` times the cofactor: never more precise
+    than the observations' stated errors). Only the heights' departures from a
+    plane tell it (:func:`_height_relief_m`); without height control or on flat
+    control it cannot be told, and the result says so. The run's results are those
+    of the bundle at the stated focal length; this only checks it.
+
+    Returns
+    -------
+    dict
+        ``status`` ``'ok'`` (every focal length within ``FOCAL_TOLERANCE_REL`` or
+        ``FOCAL_K_SIGMA`` sigma, and the check could see the tolerance), ``'off'``
+        (one is off by more than both: named in ``cameras[].off``) or ``'cannot be
+        checked'``; ``reason``, ``text`` (one line), ``relief_m`` (peak-to-peak,
+        RMS of the height control about its plane), ``n_height_control`` and
+        ``cameras``: per camera (a block: per strip) its ``images``, ``focal_mm``
+        (stated), ``estimate_mm``, ``sigma_mm``, ``ratio`` (estimate / stated), ``z``
+        ((estimate - stated) / sigma), ``tilt_shift_rad`` (the largest change of
+        phi or omega of its photos when the focal lengths are freed: what the stated
+        one costs), ``off``, ``determined`` (``FOCAL_K_SIGMA`` sigma within the
+        tolerance).
+    """
+    names = coords.images
+    # one focal length per camera, and in a block per strip (``STRIP/SCAN``): a strip
+    # flown with another cone than camera.json states is the block's likely mistake
+    keys = [(coords.focal_of(i), n.split("/", 1)[0] if "/" in n else "") for i, n in enumerate(names)]
+    order = list(dict.fromkeys(keys))
+    group = np.array([order.index(k) for k in keys])
+    stated = np.array([k[0] for k in order], float)
+    cams = [{"images": [names[i] for i in np.flatnonzero(group == g)], "focal_mm": float(v)}
+            for g, v in enumerate(stated)]
+    out = {"status": "cannot be checked", "tolerance_rel": FOCAL_TOLERANCE_REL, "k_sigma": FOCAL_K_SIGMA,
+           "n_height_control": len(fixed), "relief_m": None, "cameras": cams}
+    tol = f"{100 * FOCAL_TOLERANCE_REL:g} %"
+    if levelling != "control":
+        why = ("no height control (fewer than three control points with heights, spread in plan, "
+               "measured in two photos)")
+        return {**out, "reason": why, "text": f"focal length cannot be checked: {why}"}
+    ptp, rms = _height_relief_m(np.array(list(fixed.values())))
+    out["relief_m"] = [ptp, rms]
+    flat = (f"terrain too flat (the height control departs from its plane by {ptp:.1f} m peak to peak, "
+            f"{rms:.1f} m RMS)")
+    bp = dict(ba["problem"])
+    ang, C, X = ba["angles"].copy(), ba["C"].copy(), ba["XYZ"].copy()
+    active, held = ba["active"], ba["held"]
+    n_cam, n_f = len(ang), len(stated)
+    f = stated.astype(float).copy()
+    # the interior orientations' own uncertainty: an affine correction per photo, observed
+    # at zero with the weight its fiducial fit gives (a few micrometres move the heights
+    # by tenths of a metre at 1:10,000, as much as a focal length 1 % off on 30 m of relief)
+    io_P = _io_priors(coords.ios)
+    obs0, cam = bp["obs"].copy(), bp["cam"]
+    E0 = _io_design(obs0)
+    delta = np.zeros((n_cam, 6))
+    n_io = 0 if io_P is None else 6 * n_cam
+
+    def solve(want_q=False, damping=0.0):
+        bp["f"] = f[group[cam]]
+        if n_io:
+            bp["obs"] = obs0 - np.einsum("nij,nj->ni", E0, delta[cam])
+        return _bundle_solve(bp, ang, C, X, active, held, want_q=want_q, focal_group=group,
+                             io_prior=None if io_P is None else (io_P, delta), damping=damping)
+    def objective():
+        bp["f"] = f[group[cam]]
+        if n_io:
+            bp["obs"] = obs0 - np.einsum("nij,nj->ni", E0, delta[cam])
+        r = _bundle_residuals(bp, ang, C, X)[3]
+        hp = bp["has_prior"]
+        out = float(np.einsum("ni,nij,nj->", r[active], bp["Wt"][active], r[active]))
+        out += float(np.sum(bp["w_prior"] * (bp["X0"][hp] - X[hp]) ** 2))
+        return out + (float(np.einsum("ni,nij,nj->", delta, io_P, delta)) if n_io else 0.0)
+
+    # Levenberg-Marquardt: from the stated focal length the free one moves along the
+    # valley of f / H (the heights of the centres and the focal lengths together), which
+    # a plain Gauss-Newton step overshoots (20e's block: 33 % in one step, then singular)
+    n_it, lam = 0, 1e-4
+    try:
+        cur = objective()
+        for _ in range(max_iter):
+            base = (ang, C, f, delta, X)
+            for _ in range(12):
+                try:
+                    sol = solve(damping=lam)
+                except np.linalg.LinAlgError:
+                    lam *= 10.0
+                    continue
+                d, dX = sol.dx_groups, sol.dx_points
+                ang = base[0] + d[:6 * n_cam].reshape(n_cam, 6)[:, :3]
+                C = base[1] + d[:6 * n_cam].reshape(n_cam, 6)[:, 3:]
+                f = base[2] + d[6 * n_cam:6 * n_cam + n_f]
+                delta = base[3] + d[6 * n_cam + n_f:].reshape(n_cam, 6) if n_io else base[3]
+                X = base[4] + dX
+                new = objective() if np.all(f > 0) else np.inf
+                if new <= cur * (1.0 + 1e-12):
+                    lam = max(lam / 10.0, 1e-9)
+                    break
+                ang, C, f, delta, X = base
+                lam *= 10.0
+            else:
+                raise np.linalg.LinAlgError("no step lowered its sum of squares")
+            cur = new
+            n_it += 1
+            if (np.max(np.abs(d[6 * n_cam:6 * n_cam + n_f]) / f) < 1e-8
+                    and np.max(np.abs(d[:6 * n_cam])) < 1e-8):
+                break
+        else:   # a solution half way is no verdict (20e's block heads for a wrong one there)
+            raise np.linalg.LinAlgError(f"not settled after {max_iter} steps, at "
+                                        + ", ".join(f"{v:.2f}" for v in f) + " mm")
+        if not (np.all(np.isfinite(f)) and np.all(f > 0)):
+            raise np.linalg.LinAlgError("diverged")
+        Q = solve(want_q=True).Qss
+        sigma0 = _bundle_fit(bp, ang, C, X, active, len(held) - n_f)[1]
+        sd = max(sigma0, 1.0) * np.sqrt(np.maximum(np.diag(Q)[6 * n_cam:6 * n_cam + n_f], 0.0))
+        fit, dof = _height_control_fit(bp, ang, C, X, active, max(sigma0, 1.0), 3 + n_f)
+    except np.linalg.LinAlgError as exc:
+        if "singular" in str(exc):
+            why = f"{flat}: the focal length is not determined by it"
+            return {**out, "reason": why, "text": f"focal length cannot be checked: {why}"}
+        # with relief enough to try, the stated cameras and the height control do not settle
+        # together: a sign in itself (20e's strip flown with a 21 cm cone stated as 15 cm)
+        why = (f"the adjustment with free focal lengths did not converge ({exc}; the height control departs "
+               f"from its plane by {ptp:.1f} m peak to peak; the bundle at the stated focal lengths has "
+               f"sigma0 {ba['sigma0']:.2f})")
+        return {**out, "reason": why, "text": f"focal length cannot be checked: {why}", "settled": False,
+                "bundle_sigma0": float(ba["sigma0"])}
+    out["height_control_fit"] = [fit, dof]
+    out["iterations"] = n_it
+    # the standard error from the image noise alone misses the model's systematic errors
+    # (film, lens, the control's own): where the height control disagrees with the
+    # images' heights more than their precisions say, the focal length is known only
+    # that much less well. With fewer than two height points to spare that fit cannot
+    # be judged: a focal length off is still named, a right one not confirmed.
+    few = dof < 2
+    sd = sd * max(fit, 1.0)
+    # how far phi and omega move with the implied focal length: what the stated one costs
+    shift = np.abs(ang - ba["angles"])[:, :2]
+    for g, (c, fs, fh, s) in enumerate(zip(cams, stated, f, sd)):
+        dev = fh - fs
+        c.update(estimate_mm=float(fh), sigma_mm=float(s), ratio=float(fh / fs),
+                 tilt_shift_rad=float(shift[group == g].max()),
+                 z=float(dev / s) if s > 0 else float("inf"),
+                 off=bool(abs(dev) > FOCAL_K_SIGMA * s and abs(dev) > FOCAL_TOLERANCE_REL * fs),
+                 determined=bool(FOCAL_K_SIGMA * s <= FOCAL_TOLERANCE_REL * fs))
+    out["sigma0"] = float(sigma0)
+
+    def one(c):
+        return (f"{c['focal_mm']:g} mm stated, {c['estimate_mm']:.2f} +- {c['sigma_mm']:.2f} mm implied "
+                f"({100 * (c['ratio'] - 1):+.2f} %, {c['z']:+.1f} sigma; phi, omega move by up to "
+                f"{c['tilt_shift_rad']:.1e} rad with it)")
+    off = [c for c in cams if c["off"]]
+    if off:
+        out["status"] = "off"
+        out["reason"] = (f"the height control implies another focal length (off by more than {tol} and "
+                         f"{FOCAL_K_SIGMA:g} sigma): the tilts, the heights and the tilt-corrected coordinates "
+                         "of those photos are wrong")
+    elif few:
+        out["reason"] = (f"too few height control points ({len(fixed)}) to check their fit to the images "
+                         f"({3 + n_f} of them fix the datum's height and tilt and the focal lengths): not "
+                         "confirmed, though within the bounds")
+    elif not all(c["determined"] for c in cams):
+        wide = max(FOCAL_K_SIGMA * c["sigma_mm"] / c["focal_mm"] for c in cams)
+        out["reason"] = (f"the height control (departing from its plane by {ptp:.1f} m peak to peak, {rms:.1f} m "
+                         f"RMS, {len(fixed)} points) fixes the focal length to +-{100 * wide:.2g} % "
+                         f"({FOCAL_K_SIGMA:g} sigma) only, wider than the {tol} that matters: too flat or too "
+                         "few or too imprecise to tell")
+    else:
+        out["status"] = "ok"
+        out["reason"] = f"within {tol} and {FOCAL_K_SIGMA:g} sigma of the height control's"
+    head = {"ok": "focal length checked", "off": "FOCAL LENGTH OFF",
+            "cannot be checked": "focal length cannot be checked"}[out["status"]]
+    out["text"] = f"{head}: {out['reason']}; " + "; ".join(
+        (f"strip {k[1]}: " if k[1] else f"{c['images'][0]} .. {c['images'][-1]}: " if n_f > 1 else "") + one(c)
+        for c, k in zip(cams, order))
+    return out
 
 
 def _draw_strip(so: StripOrientation, out_dir: Path) -> None:

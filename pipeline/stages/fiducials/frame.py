@@ -57,6 +57,15 @@ class FrameParams:
     min_span_fraction: float = 0.45     # the picture spans at least this of the scan's shorter side
     aspect_tolerance: float = 0.05      # picture width/height vs the format's (prints: <= 1.2 %; edges +-1-2 px)
     max_areas: int = 6                  # hypotheses of the picture area tried, strongest first
+    # A picture area's border is real when along most of each side's length the gradient has
+    # the side's sign and is above the overview's typical gradient (median |gx| + |gy|): the
+    # mean of the four sides' fractions (PictureArea.support). Measured (issue 18i): every
+    # hypothesis of the 7 Canberra frames 0.60-0.94 (their strongest 0.72-0.94), the strongest
+    # of 22 rendered looks 0.71-1.0 (their others 0.55-0.97, one 0.48); scene edges taken for
+    # sides on both scans of the 11,500 px render, whose picture fills the scan, 0.28-0.42.
+    # Below it the costly design searches (faint.py, pinhole.py) are not run for that
+    # hypothesis (the point symmetry, cheap, still is).
+    min_border_support: float = 0.5
     window_mm: float = 6.0              # half window about a prediction: 3 % of scale over 115 mm + 2.5 mm
     search_px_per_mm: float = 8.0       # search level: 1 mm of film is at least this many pixels
     radii_mm: tuple = (0.75, 1.0, 1.25) # discs compared with their reflection: every one symmetric for a mark
@@ -88,6 +97,7 @@ class PictureArea:
     centre_px: tuple[float, float]
     px_per_mm: tuple[float, float]      # along columns, along rows
     strength: float                     # the weaker side's projection (share of |gradient|)
+    support: float = 1.0                # how much of the sides' length shows the border (_support)
 
 
 @dataclass(frozen=True)
@@ -104,14 +114,32 @@ class Candidate:
 # ------------------------------------------------------------------ picture area
 def _sides(profile: np.ndarray, p: FrameParams) -> list[tuple[int, float]]:
     """Peaks of a signed projection: ``(index, signed value)``, strongest first."""
-    from scipy.signal import find_peaks   # here: scipy.signal pulls in scipy.stats, 0.6-1 s of a start-up
-
     a = np.abs(profile)
     if not np.isfinite(a).all() or a.max() <= 0:
         return []
-    idx, props = find_peaks(a, height=p.edge_fraction * a.max(), distance=2)
-    order = np.argsort(-props["peak_heights"])[:p.max_edges]
+    idx = _local_maxima(a)
+    idx = idx[a[idx] >= p.edge_fraction * a.max()]
+    order = np.argsort(-a[idx])[:p.max_edges]
     return [(int(idx[i]), float(profile[idx[i]])) for i in order]
+
+
+def _local_maxima(x: np.ndarray) -> np.ndarray:
+    """Indices of the local maxima of ``x`` (a flat top's middle, rounded down; never the
+    ends), ascending: ``scipy.signal.find_peaks(x)[0]``, whose ``distance=2`` drops none of
+    them, without importing scipy.signal (0.6-3 s of a process's first scan; issue 18i;
+    tests/test_fiducials_designs.py compares the two)."""
+    out = []
+    i, i_max = 1, len(x) - 1
+    while i < i_max:
+        if x[i - 1] < x[i]:
+            ahead = i + 1
+            while ahead < i_max and x[ahead] == x[i]:
+                ahead += 1
+            if x[ahead] < x[i]:
+                out.append((i + ahead - 1) // 2)
+                i = ahead
+        i += 1
+    return np.array(out, dtype=np.intp)
 
 
 def _pairs(sides, n: int, min_span: float):
@@ -146,7 +174,8 @@ def picture_areas(scan: Scan, camera: Camera, params: FrameParams = PARAMS,
     gx, gy = ndimage.sobel(g, axis=1), ndimage.sobel(g, axis=0)
     norm = float(np.median(np.abs(gx)) + np.median(np.abs(gy))) + 1e-9
     min_span = params.min_span_fraction * min(ov.shape)
-    col_sides, row_sides = _sides(gx.mean(axis=0) / norm, params), _sides(gy.mean(axis=1) / norm, params)
+    col_profile, row_profile = gx.mean(axis=0), gy.mean(axis=1)
+    col_sides, row_sides = _sides(col_profile / norm, params), _sides(row_profile / norm, params)
     col_pairs = _pairs(col_sides, ov.shape[1], min_span)
     row_pairs = _pairs(row_sides, ov.shape[0], min_span)
     fmt = np.asarray(camera.format_mm, float)
@@ -158,11 +187,12 @@ def picture_areas(scan: Scan, camera: Camera, params: FrameParams = PARAMS,
                 if abs(aspect / (fx / fy) - 1.0) <= params.aspect_tolerance:
                     # overview index i covers full-res [i k, (i + 1) k): an edge between i and i+1.
                     centre = (0.5 * (c0 + c1 + 1) * k - 0.5, 0.5 * (r0 + r1 + 1) * k - 0.5)
-                    areas.append((PictureArea(centre, ((c1 - c0) * k / fx, (r1 - r0) * k / fy), min(sc, sr)),
-                                  (c0, c1), (r0, r1)))
+                    support = _area_support(gx, gy, col_profile, row_profile, (c0, c1), (r0, r1), norm)
+                    areas.append((PictureArea(centre, ((c1 - c0) * k / fx, (r1 - r0) * k / fy), min(sc, sr),
+                                              support), (c0, c1), (r0, r1)))
     from .cut import cut_areas    # 18k: a scan cut through the picture (one side off its edge)
-    cut = [(PictureArea(c, px, st), cols, rows) for c, px, st, cols, rows in
-           cut_areas(col_sides, row_sides, ov.shape, fmt, k, min_span)]
+    cut = [(PictureArea(c, px, st, _area_support(gx, gy, col_profile, row_profile, cols, rows, norm)), cols, rows)
+           for c, px, st, cols, rows in cut_areas(col_sides, row_sides, ov.shape, fmt, k, min_span)]
     areas.sort(key=lambda a: -a[0].strength)
     cut.sort(key=lambda a: -a[0].strength)
     # One per place and scale; first those whose column and row sides are both new: a print on
@@ -180,6 +210,34 @@ def picture_areas(scan: Scan, camera: Camera, params: FrameParams = PARAMS,
                 out.append(a)
                 used |= {("c", cols), ("r", rows)}
     return out[:params.max_areas]
+
+
+def _area_support(gx, gy, col_profile, row_profile, cols, rows, norm: float) -> float:
+    """The mean :func:`_support` of an area's sides that lie on the overview (all four on a
+    whole frame; three on a scan cut through the picture, :mod:`.cut`), each along its part
+    on the overview."""
+    (c0, c1), (r0, r1) = cols, rows
+    h, w = gx.shape
+    rlo, rhi, clo, chi = max(r0, 0), min(r1, h - 1), max(c0, 0), min(c1, w - 1)
+    vals = [_support(gx, col_profile, c, rlo, rhi, norm) for c in (c0, c1) if 0 <= c < w] + \
+           [_support(gy.T, row_profile, r, clo, chi, norm) for r in (r0, r1) if 0 <= r < h]
+    return float(np.mean(vals)) if vals else 0.0
+
+
+def _support(g: np.ndarray, profile: np.ndarray, at: int, lo: int, hi: int, norm: float) -> float:
+    """The share of a side's length (``g``'s rows ``lo..hi`` at column ``at``, +-1 for the
+    edge's place between two pixels) whose gradient has the side's sign (``profile[at]``'s) and
+    exceeds ``norm``: a border runs along the whole side, a scene edge that peaks the
+    projection (a field's side, a road) along a part of it."""
+    sign = 1.0 if profile[at] > 0 else -1.0
+    v = (sign * g[lo:hi + 1, max(at - 1, 0):at + 2]).max(axis=1)
+    return float((v > norm).mean()) if v.size else 0.0
+
+
+def border_is_real(area: PictureArea, params: FrameParams = PARAMS) -> bool:
+    """Whether ``area``'s sides are a border (:attr:`FrameParams.min_border_support`), not
+    scene edges that happen to peak the projections."""
+    return area.support >= params.min_border_support
 
 
 # ------------------------------------------------------------------ symmetry
