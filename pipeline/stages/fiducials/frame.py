@@ -175,8 +175,9 @@ def picture_areas(scan: Scan, camera: Camera, params: FrameParams = PARAMS,
     norm = float(np.median(np.abs(gx)) + np.median(np.abs(gy))) + 1e-9
     min_span = params.min_span_fraction * min(ov.shape)
     col_profile, row_profile = gx.mean(axis=0), gy.mean(axis=1)
-    col_pairs = _pairs(_sides(col_profile / norm, params), ov.shape[1], min_span)
-    row_pairs = _pairs(_sides(row_profile / norm, params), ov.shape[0], min_span)
+    col_sides, row_sides = _sides(col_profile / norm, params), _sides(row_profile / norm, params)
+    col_pairs = _pairs(col_sides, ov.shape[1], min_span)
+    row_pairs = _pairs(row_sides, ov.shape[0], min_span)
     fmt = np.asarray(camera.format_mm, float)
     areas = []
     for c0, c1, sc in col_pairs:
@@ -186,19 +187,41 @@ def picture_areas(scan: Scan, camera: Camera, params: FrameParams = PARAMS,
                 if abs(aspect / (fx / fy) - 1.0) <= params.aspect_tolerance:
                     # overview index i covers full-res [i k, (i + 1) k): an edge between i and i+1.
                     centre = (0.5 * (c0 + c1 + 1) * k - 0.5, 0.5 * (r0 + r1 + 1) * k - 0.5)
-                    support = 0.25 * (_support(gx, col_profile, c0, r0, r1, norm) +
-                                      _support(gx, col_profile, c1, r0, r1, norm) +
-                                      _support(gy.T, row_profile, r0, c0, c1, norm) +
-                                      _support(gy.T, row_profile, r1, c0, c1, norm))
-                    areas.append(PictureArea(centre, ((c1 - c0) * k / fx, (r1 - r0) * k / fy), min(sc, sr),
-                                             support))
-    areas.sort(key=lambda a: -a.strength)
+                    support = _area_support(gx, gy, col_profile, row_profile, (c0, c1), (r0, r1), norm)
+                    areas.append((PictureArea(centre, ((c1 - c0) * k / fx, (r1 - r0) * k / fy), min(sc, sr),
+                                              support), (c0, c1), (r0, r1)))
+    from .cut import cut_areas    # 18k: a scan cut through the picture (one side off its edge)
+    cut = [(PictureArea(c, px, st, _area_support(gx, gy, col_profile, row_profile, cols, rows, norm)), cols, rows)
+           for c, px, st, cols, rows in cut_areas(col_sides, row_sides, ov.shape, fmt, k, min_span)]
+    areas.sort(key=lambda a: -a[0].strength)
+    cut.sort(key=lambda a: -a[0].strength)
+    # One per place and scale; first those whose column and row sides are both new: a print on
+    # a wider scanner bed has its own edges against the bed as the strongest pair on both axes,
+    # and each of them with every other pair would outrank the picture's own sides. Areas of
+    # three sides (a cut scan) after every area of four.
     out: list[PictureArea] = []
-    for a in areas:   # one per place and scale
-        if all(abs(a.px_per_mm[0] / b.px_per_mm[0] - 1) > 0.01 or
-               math.dist(a.centre_px, b.centre_px) > 2 * a.px_per_mm[0] for b in out):
-            out.append(a)
+    used: set = set()
+    for first, group in ((True, areas), (False, areas), (False, cut)):
+        for a, cols, rows in group:
+            if first and (("c", cols) in used or ("r", rows) in used) or any(a is b for b in out):
+                continue
+            if all(abs(a.px_per_mm[0] / b.px_per_mm[0] - 1) > 0.01 or
+                   math.dist(a.centre_px, b.centre_px) > 2 * a.px_per_mm[0] for b in out):
+                out.append(a)
+                used |= {("c", cols), ("r", rows)}
     return out[:params.max_areas]
+
+
+def _area_support(gx, gy, col_profile, row_profile, cols, rows, norm: float) -> float:
+    """The mean :func:`_support` of an area's sides that lie on the overview (all four on a
+    whole frame; three on a scan cut through the picture, :mod:`.cut`), each along its part
+    on the overview."""
+    (c0, c1), (r0, r1) = cols, rows
+    h, w = gx.shape
+    rlo, rhi, clo, chi = max(r0, 0), min(r1, h - 1), max(c0, 0), min(c1, w - 1)
+    vals = [_support(gx, col_profile, c, rlo, rhi, norm) for c in (c0, c1) if 0 <= c < w] + \
+           [_support(gy.T, row_profile, r, clo, chi, norm) for r in (r0, r1) if 0 <= r < h]
+    return float(np.mean(vals)) if vals else 0.0
 
 
 def _support(g: np.ndarray, profile: np.ndarray, at: int, lo: int, hi: int, norm: float) -> float:
