@@ -127,8 +127,10 @@ def bench_real(labels: Path, frames: Path, debug_dir: Path | None) -> dict:
 
 
 def _one_scan(scan_path: Path, camera_path: Path | None, label_path: Path | None, truth_dir: Path | None,
-              index: int, no_hint: bool = False) -> dict:
-    """One scan with the pipeline this process imported: time, verdict, error against truth or labels."""
+              index: int, no_hint: bool = False, warm: bool = False) -> dict:
+    """One scan with the pipeline this process imported: time, verdict, error against truth or labels.
+    ``warm``: the scan is run once untimed first (imports done, templates cached: a scan of a
+    batch after the first), then timed on a freshly opened scan."""
     from pipeline.camera import camera_from_dict
     from pipeline.stages.fiducials import FiducialError
     if label_path is not None:
@@ -139,6 +141,11 @@ def _one_scan(scan_path: Path, camera_path: Path | None, label_path: Path | None
         if no_hint:
             from pipeline.synth.looks import no_hint as without_hint
             camera = without_hint(camera)
+    if warm:
+        try:
+            interior_orientation(open_scan(scan_path), camera)
+        except FiducialError:
+            pass
     scan = open_scan(scan_path)
     t0 = time.perf_counter()
     try:
@@ -185,13 +192,13 @@ def _compare_jobs(args) -> list[dict]:
         for lab_path in sorted(args.labels.glob("*.json")):
             frame = args.frames / json.loads(lab_path.read_text())["frame"]
             if frame.is_file():
-                jobs.append({"name": f"real {lab_path.stem}", "scan": frame, "labels": lab_path})
+                jobs.append({"name": f"real {lab_path.stem}", "scan": frame, "labels": lab_path, "warm": args.warm})
     if not args.real_only:
         for d in args.case_dir:
             truth = load_truth(d)
             jobs.append({"name": f"{d.name[:18]} {truth.images[0]}" + (" no hint" if args.no_hint else ""),
                          "scan": d / "scans" / truth.images[0], "camera": d / "scans" / "camera.json",
-                         "truth": d, "index": 0, "no_hint": args.no_hint})
+                         "truth": d, "index": 0, "no_hint": args.no_hint, "warm": args.warm})
     return jobs
 
 
@@ -215,6 +222,9 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=1, help="with --baseline: runs of each, medians")
     ap.add_argument("--no-hint", action="store_true",
                     help="with --baseline: the --case-dir cameras without their mark hint (as a user gives none)")
+    ap.add_argument("--warm", action="store_true",
+                    help="with --baseline: each scan run once untimed first in its process (imports and template "
+                         "caches warm: a scan of a batch after the first), then timed")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--worker-root", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -222,7 +232,7 @@ def main(argv=None) -> int:
         job = json.loads(args.worker)
         p = lambda k: Path(job[k]) if job.get(k) else None
         print(json.dumps(_one_scan(Path(job["scan"]), p("camera"), p("labels"), p("truth"), int(job.get("index", 0)),
-                                   bool(job.get("no_hint")))))
+                                   bool(job.get("no_hint")), bool(job.get("warm")))))
         return 0
     if args.baseline is not None:
         rows = compare(args.baseline, _compare_jobs(args), args.repeat)

@@ -454,6 +454,26 @@ def test_refine_notch_apex_and_design_on_drawn_notches(design):
     assert max(errs) < 0.08
 
 
+@pytest.mark.parametrize("design,shape", [("V", 0.46), ("U", 6.0), ("U", 0.04)])
+def test_refine_notch_jacobian_is_the_residuals_derivative(design, shape):
+    """The notch fit's analytic Jacobian (variable projection, :func:`marks._notch_residual`)
+    against central differences of its residual, on a drawn notch with noise, at a point off
+    the fit's minimum (the projection's second term matters there): within 1e-6 of the largest
+    derivative. A U radius under 0.05 px is clamped by the model: its derivative is zero."""
+    from pipeline.stages.marks import _disc_samples, _notch_residual
+    rng = np.random.default_rng(RNG_SEED)
+    img = _draw_notch(design, (45.3, 44.8), -80.0, noise_dn=3.0, rng=rng).astype(np.float64)
+    pts, vals, w = _disc_samples(img, np.array([45.0, 45.0]), 0.8 * 26.0)
+    residual, jacobian = _notch_residual(design, pts, vals, w)
+    q = np.array([45.6, 44.1, math.radians(-84.0), math.log(shape), math.log(1.1)])
+    J = jacobian(q)
+    h = 1e-6
+    numeric = np.column_stack([(residual(q + e) - residual(q - e)) / (2 * h) for e in np.eye(5) * h])
+    assert np.abs(J - numeric).max() <= 1e-6 * np.abs(numeric).max()
+    if shape < 0.05:
+        assert np.all(J[:, 3] == 0.0)
+
+
 def _patch_symmetry(ov: np.ndarray, col: float, row: float, radius: float) -> float:
     """Correlation of a patch with itself turned by 180 degrees (1 for a cross, -1 for an edge).
 

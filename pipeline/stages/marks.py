@@ -229,7 +229,7 @@ def match_template(image: np.ndarray, template: np.ndarray, polarity: str = "bot
         ncc = cv2.matchTemplate(padded, tpl, cv2.TM_CCOEFF_NORMED)
     else:
         ncc = cv2.matchTemplate(padded, tpl, cv2.TM_CCOEFF_NORMED, mask=mask.astype(np.float32))
-    ncc = np.nan_to_num(ncc, nan=0.0, posinf=0.0, neginf=0.0)
+    ncc[~np.isfinite(ncc)] = 0.0     # flat places (0/0): no match; as nan_to_num, in place
     if polarity == "both":
         ncc = np.abs(ncc)
     elif polarity == "dark":
@@ -329,10 +329,10 @@ def refine_point_symmetry(image: np.ndarray, start: tuple[float, float], radius_
     for it in range(max_iter):
         if not (radius_px <= c[0] <= W - 1 - radius_px and radius_px <= c[1] <= H - 1 - radius_px):
             raise MarkFitError(f"symmetry fit left the window at (col {c[0]:.1f}, row {c[1]:.1f})")
-        p, m = c + d, c - d
-        r = smp(p) - smp(m)
+        ip, im, xp, xm, yp, ym = _pair_samples(smp, c, d)
+        r = ip - im
         # Unknowns: centre shift (2) and background gradient (2): r = J dc + 2 g.d.
-        J = np.column_stack([smp(p, "x") - smp(m, "x"), smp(p, "y") - smp(m, "y"), dg])
+        J = np.column_stack([xp - xm, yp - ym, dg])
         JW = J * w[:, None]
         N = JW.T @ J
         try:
@@ -345,9 +345,8 @@ def refine_point_symmetry(image: np.ndarray, start: tuple[float, float], radius_
             raise MarkFitError("symmetry fit diverged")
         if np.max(np.abs(step[:2])) < tol_px:
             break
-    p, m = c + d, c - d
-    ip, im = smp(p), smp(m)
-    J = np.column_stack([smp(p, "x") - smp(m, "x"), smp(p, "y") - smp(m, "y"), dg])
+    ip, im, xp, xm, yp, ym = _pair_samples(smp, c, d)
+    J = np.column_stack([xp - xm, yp - ym, dg])
     JW = J * w[:, None]
     N = JW.T @ J
     x = np.linalg.solve(N, -(JW.T @ (ip - im)))
@@ -363,6 +362,18 @@ def refine_point_symmetry(image: np.ndarray, start: tuple[float, float], radius_
     score = float((a * b).sum() / max(np.sqrt((a * a).sum() * (b * b).sum()), 1e-12))
     contrast = _contrast(smp, c, radius_px)
     return MarkLocation(float(c[0]), float(c[1]), score, contrast, sigma, "point-symmetry")
+
+
+def _pair_samples(smp: _Sampler, c: np.ndarray, d: np.ndarray):
+    """The window and its two derivatives at ``c + d`` and ``c - d``: ``(i+, i-, x+, x-, y+, y-)``,
+    both point sets in one interpolation call per array (the same values as one call each)."""
+    n = len(d)
+    pm = np.concatenate([c + d, c - d])
+    out = []
+    for which in ("i", "x", "y"):
+        v = smp(pm, which)
+        out += [v[:n], v[n:]]
+    return tuple(out)
 
 
 def _contrast(smp: _Sampler, c: np.ndarray, radius_px: float) -> float:
@@ -508,6 +519,88 @@ def notch_coverage(design: str, d: np.ndarray, theta_rad: float, shape_param: fl
     raise ValueError(f"unknown notch design {design!r}")
 
 
+_INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
+
+
+def _phi(x: np.ndarray) -> np.ndarray:
+    """The standard normal density."""
+    return _INV_SQRT_2PI * np.exp(-0.5 * x * x)
+
+
+def notch_coverage_jacobian(design: str, d: np.ndarray, theta_rad: float, shape_param: float,
+                            sigma_px: float) -> np.ndarray:
+    """The derivatives of :func:`notch_coverage` by the notch's parameters, analytically.
+
+    Returns an ``(N, 5)`` array: by the reference point's ``col`` and ``row`` (``d`` is the
+    offset from it, so ``d`` moves against them), by ``theta_rad``, and by the logarithms of
+    ``shape_param`` and ``sigma_px`` (the parameters :func:`refine_notch` fits). Where
+    :func:`notch_coverage` clamps a parameter (a blur under 0.05 px, a U radius under
+    0.05 px) its derivative is zero, as the clamped function's is.
+
+    Notes
+    -----
+    V: the coverage is the bivariate normal probability ``F(h, k; rho)`` of the sides'
+    signed distances; ``dF/dh = phi(h) Phi((k - rho h) / sqrt(1 - rho^2))`` (and the same
+    with ``h``, ``k`` swapped) and ``dF/drho`` is the bivariate normal density. U: the
+    coverage is ``Phi(-dist / sigma)`` with ``dist`` the blurred distance to the boundary.
+    """
+    c, s = math.cos(theta_rad), math.sin(theta_rad)
+    a = d[:, 0] * c + d[:, 1] * s
+    b = -d[:, 0] * s + d[:, 1] * c
+    # d(a, b) / d(col, row, theta): d = pts - centre moves against the centre
+    da = (-c, -s, b)
+    db = (s, -c, -a)
+    sig_free = float(sigma_px) > 0.05
+    sig = max(float(sigma_px), 0.05)
+    out = np.zeros((len(d), 5))
+    if design == "V":
+        alpha = float(shape_param)
+        ca, sa = math.cos(alpha), math.sin(alpha)
+        h = (a * sa - b * ca) / sig
+        k = (a * sa + b * ca) / sig
+        rho = sa * sa - ca * ca
+        q = math.sqrt(max(1.0 - rho * rho, 1e-12))
+        Fh = _phi(h) * ndtr((k - rho * h) / q)
+        Fk = _phi(k) * ndtr((h - rho * k) / q)
+        Frho = np.exp(-(h * h - 2.0 * rho * h * k + k * k) / (2.0 * q * q)) / (2.0 * math.pi * q)
+        for j in range(3):
+            dh = (da[j] * sa - db[j] * ca) / sig
+            dk = (da[j] * sa + db[j] * ca) / sig
+            out[:, j] = Fh * dh + Fk * dk
+        # by log(alpha): alpha d/dalpha; rho = -cos(2 alpha)
+        dh_da = (a * ca + b * sa) / sig
+        dk_da = (a * ca - b * sa) / sig
+        out[:, 3] = alpha * (Fh * dh_da + Fk * dk_da + Frho * 2.0 * math.sin(2.0 * alpha))
+        if sig_free:    # h, k scale as 1 / sigma
+            out[:, 4] = -(Fh * h + Fk * k)
+        return out
+    if design == "U":
+        rc_free = float(shape_param) > 0.05
+        rc = max(float(shape_param), 0.05)
+        side = a >= rc
+        rho_ = np.maximum(np.hypot(a - rc, b), 1e-12)
+        dist0 = np.where(side, np.abs(b) - rc, rho_ - rc)
+        g = (rc - a) / sig
+        Pg, pg = ndtr(g), _phi(g)
+        dist = dist0 + sig * sig / (2.0 * rc) * Pg
+        u = -dist / sig
+        pu = _phi(u)
+        # d dist / d a, d b, d rc, d sigma
+        dd_a = np.where(side, 0.0, (a - rc) / rho_) - sig / (2.0 * rc) * pg
+        dd_b = np.where(side, np.sign(b), b / rho_)
+        dd_rc = np.where(side, -1.0, -(a - rc) / rho_ - 1.0) - sig * sig / (2.0 * rc * rc) * Pg \
+            + sig / (2.0 * rc) * pg
+        dd_sig = sig / rc * Pg - (rc - a) / (2.0 * rc) * pg
+        for j in range(3):
+            out[:, j] = -pu * (dd_a * da[j] + dd_b * db[j]) / sig
+        if rc_free:
+            out[:, 3] = -pu * dd_rc / sig * rc
+        if sig_free:    # u = -dist / sigma: du/dsigma = -dd_sig / sigma + dist / sigma^2
+            out[:, 4] = pu * (-dd_sig / sig + dist / (sig * sig)) * sig
+        return out
+    raise ValueError(f"unknown notch design {design!r}")
+
+
 @dataclass(frozen=True)
 class NotchShape:
     """The fitted shape of a notch (:func:`refine_notch`): the notches of one camera are copies,
@@ -577,15 +670,12 @@ def refine_notch(image: np.ndarray, start: tuple[float, float], outward: tuple[f
         if pts is None:
             continue
 
-        def residual(q, design=design, pts=pts, vals=vals, w=w):
-            m = notch_coverage(design, pts - q[:2], q[2], math.exp(q[3]), math.exp(q[4]))
-            return _linear_residual(m, vals, w)[0]
-
+        residual, jacobian = _notch_residual(design, pts, vals, w)
         q0 = np.array([c_start[0], c_start[1], theta0, math.log(shape0[design]), 0.0])
         try:
             from scipy.optimize import least_squares   # here, not at the top: 0.5 s of a start-up
 
-            fit = least_squares(residual, q0, method="lm", x_scale=np.array([1, 1, 0.1, 0.1, 0.1]),
+            fit = least_squares(residual, q0, jac=jacobian, method="lm", x_scale=np.array([1, 1, 0.1, 0.1, 0.1]),
                                 xtol=1e-7, ftol=1e-9, max_nfev=300)
         except (ValueError, np.linalg.LinAlgError):
             continue
@@ -614,6 +704,41 @@ def refine_notch(image: np.ndarray, start: tuple[float, float], outward: tuple[f
     score = math.sqrt(max(0.0, 1.0 - cost))
     loc = MarkLocation(float(fit.x[0]), float(fit.x[1]), score, float(ab[1]), sigma, f"notch-{design}")
     return loc, NotchShape(design, float(math.exp(fit.x[3])), float(fit.x[2]), float(math.exp(fit.x[4])))
+
+
+def _notch_residual(design: str, pts: np.ndarray, vals: np.ndarray, w: np.ndarray):
+    """The residual of :func:`refine_notch`'s fit and its Jacobian, both functions of
+    ``q = (col, row, theta, log shape, log blur)``.
+
+    The residual is the weighted misfit of ``vals = a + b C(q)`` at the least-squares
+    ``(a, b)`` (a variable projection: ``r = P y`` with ``P`` the projector off the columns
+    ``A = w [1, C]``). Its Jacobian is exact (Golub and Pereyra):
+    ``dr/dq_k = -P dA_k ab - A+^T dA_k^T r``, with ``dA_k = w [0, dC/dq_k]`` from
+    :func:`notch_coverage_jacobian`; five finite differences per step cost five times the
+    model, and the model (Owen's T) is most of the fit's time.
+    """
+    memo: dict = {}
+
+    def model(q):
+        key = q.tobytes()
+        if memo.get("key") != key:
+            m = notch_coverage(design, pts - q[:2], q[2], math.exp(q[3]), math.exp(q[4]))
+            r, ab = _linear_residual(m, vals, w)
+            memo.update(key=key, m=m, r=r, ab=ab)
+        return memo["m"], memo["r"], memo["ab"]
+
+    def residual(q):
+        return model(q)[1]
+
+    def jacobian(q):
+        m, r, ab = model(q)
+        V = notch_coverage_jacobian(design, pts - q[:2], q[2], math.exp(q[3]), math.exp(q[4])) * w[:, None]
+        A = np.column_stack([w, w * m])
+        pinv = np.linalg.pinv(A)                           # (2, N): A+ = (A^T A)^-1 A^T
+        proj = V - A @ (pinv @ V)                          # P dC_k, column by column
+        return -ab[1] * proj - np.outer(pinv[1], r @ V)
+
+    return residual, jacobian
 
 
 _NOTCH_SHAPE_LIMITS = {"V": lambda size: (math.radians(5), math.radians(70)),   # half angle

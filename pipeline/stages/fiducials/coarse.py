@@ -132,9 +132,11 @@ def _overview_level(scan: Scan, mark_px_min: float) -> int:
     return level
 
 
-def _candidates(ov_hp: np.ndarray, tpl: np.ndarray, hp_px: float) -> Candidates:
-    """Local maxima of the correlation, best first."""
-    score = match_template(ov_hp, highpass(tpl, hp_px))
+def _candidates(ov_hp: np.ndarray, tpl_hp: np.ndarray) -> Candidates:
+    """Local maxima of the correlation of the high-passed overview ``ov_hp`` with the
+    high-passed template ``tpl_hp``, best first."""
+    tpl = tpl_hp
+    score = match_template(ov_hp, tpl_hp)
     size = max(3, tpl.shape[0] // 2) | 1
     peak = (score >= cv2.dilate(score, np.ones((size, size), np.uint8))) & (score >= PARAMS.min_coarse_score)
     r, c = np.nonzero(peak)
@@ -148,10 +150,11 @@ def _window_candidates(windows, tpl: np.ndarray, hp_px: float) -> Candidates:
     overview pixels; a window's candidates only inside its region (its margin holds the
     filters' reach, where a window's border would make peaks of its own)."""
     out = []
+    tpl_hp = highpass(tpl, hp_px)     # once, not per window
     for (c0, r0), img, region in windows:
         if img.shape[0] < tpl.shape[0] or img.shape[1] < tpl.shape[1]:
             continue
-        c = _candidates(img, tpl, hp_px)
+        c = _candidates(img, tpl_hp)
         c = dataclasses.replace(c, col=c.col + c0, row=c.row + r0)
         if region is not None:
             (a0, a1), (b0, b1) = region
@@ -194,12 +197,15 @@ def _area_windows(ov: np.ndarray, q: np.ndarray, at_ov: np.ndarray, scales: tupl
 
 
 def _coarse(ov: np.ndarray, camera: Camera, design: Design, mark_mm: float, s_lo: float, s_hi: float,
-            level: int, at_ov: tuple | None = None):
+            level: int, at_ov: tuple | None = None, cache: dict | None = None):
     """Candidates at every plausible scale, then the consensus with the certificate.
 
     With ``at_ov`` (``(the pattern's centre on the overview, window half size in mm)``;
     ``s_lo..s_hi`` its scale) the candidates are searched only in windows about the places
     the marks have about that centre, nominal, turned or mirrored (:func:`_area_windows`).
+
+    ``cache`` (the plan's dict of the scan's overviews, keyed by level): the high-passed
+    overview or windows are kept there, the same for every design of one high-pass scale.
 
     Returns the nominal-orientation solution (or None) and the best solution per
     orientation (for the turned/mirrored check).
@@ -221,11 +227,19 @@ def _coarse(ov: np.ndarray, camera: Camera, design: Design, mark_mm: float, s_lo
         if len(cand) < 2:
             return None, {n: None for n in _DIHEDRAL}
         return _consensus_all(cand, camera, s_lo, s_hi, mark_mm, level, design)
-    if at_ov is None:
-        ov_hp = highpass(ov, hp_px)
-        windows = [((0, 0), ov_hp, None)]
-    else:
-        windows = _area_windows(ov, q, at_ov[0], (s_lo, s_hi), mark_mm * s_hi, hp_px, at_ov[1])
+    # The high-passed overview (or its windows) depends on the high-pass scale, not on the
+    # design: made once per plan for all designs of one scale (``ov`` is the plan's overview
+    # of ``level``).
+    key = ("high-passed", level, hp_px, None if at_ov is None else
+           (tuple(np.round(np.asarray(at_ov[0], float), 9)), at_ov[1], s_lo, s_hi, mark_mm))
+    windows = None if cache is None else cache.get(key)
+    if windows is None:
+        if at_ov is None:
+            windows = [((0, 0), highpass(ov, hp_px), None)]
+        else:
+            windows = _area_windows(ov, q, at_ov[0], (s_lo, s_hi), mark_mm * s_hi, hp_px, at_ov[1])
+        if cache is not None:
+            cache[key] = windows
     for s in scales:
         size_px = mark_mm * s
         found = []

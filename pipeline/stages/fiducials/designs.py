@@ -159,7 +159,7 @@ def _coarse_templates(design: Design, camera: Camera, size_px: float):
         return [(_render(design, size_px, o), o) for o in dirs]
     if design.mark == "template":
         return [(_template_image(camera, size_px), None)]
-    return [(render_mark(design.mark, size_px, angle_deg=design.arms_deg), None)]
+    return [(_render(design, size_px, None), None)]   # cached: every scan of a batch asks the same sizes
 
 
 def _template_image(camera: Camera, size_px: float) -> np.ndarray:

@@ -301,7 +301,7 @@ def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, designs, mark_mm: f
     """
     coarse = []
     for design in designs:
-        sol, per_orientation = _coarse(ov, camera, design, mark_mm, s_lo, s_hi, level, at_ov)
+        sol, per_orientation = _coarse(ov, camera, design, mark_mm, s_lo, s_hi, level, at_ov, cache)
         if sol is not None:
             coarse.append((sol, per_orientation))
     if not coarse:
@@ -328,8 +328,10 @@ def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, designs, mark_mm: f
         marks = [_missing(m.id, unlike[m.id]) if m.id in unlike else m
                  for m in marks]
         look = _look_alike(scan, marks, mark_mm * sol.px_per_mm, cache)
-        marks = _relearn_missing(scan, camera, sol, marks, look, mark_mm, predicted)
-        look = _look_alike(scan, marks, mark_mm * sol.px_per_mm, cache)
+        relearnt = _relearn_missing(scan, camera, sol, marks, look, mark_mm, predicted)
+        if any(a is not b for a, b in zip(relearnt, marks)):   # 18j: only a mark found again changes it
+            look = _look_alike(scan, relearnt, mark_mm * sol.px_per_mm, cache)
+        marks = relearnt
         key = _fine_quality(marks, look)
         evaluated.append(DesignResult(key, sol, marks, look, predicted, warnings, mark_mm, level, ov))
         if best is None or key > best.quality:
