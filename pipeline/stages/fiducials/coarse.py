@@ -406,7 +406,9 @@ def _consensus(cand: Candidates, camera: Camera, G: np.ndarray, s_lo: float, s_h
     q = qv[:, 0] + 1j * qv[:, 1]
     z = cand.col + 1j * cand.row
     M, K = len(q), len(z)
-    a, b = np.nonzero(~np.eye(M, dtype=bool))
+    # Mark pairs a < b only: (b, a) on candidates (j, i) is the same similarity as (a, b) on
+    # (i, j) (the same scale, turn and shift), so half the hypotheses were twins.
+    a, b = np.nonzero(np.triu(np.ones((M, M), dtype=bool), 1))
     i, j = np.nonzero(~np.eye(K, dtype=bool))
     # All (mark pair) x (candidate pair) hypotheses.
     dq = (q[b] - q[a])[:, None]
