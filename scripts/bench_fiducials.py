@@ -147,16 +147,16 @@ def _one_scan(scan_path: Path, camera_path: Path | None, label_path: Path | None
         except FiducialError:
             pass
     scan = open_scan(scan_path)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         io = interior_orientation(scan, camera)
         verdict, marks = io.status, {m.id: m for m in io.marks}
     except FiducialError as exc:
         verdict, marks = "failed: " + str(exc)[len(scan_path.name) + 2:][:50], {}
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     errs = [math.hypot(marks[k].col_px - c, marks[k].row_px - r) for k, (c, r) in ref.items()
             if k in marks and marks[k].status == "ok"]
-    return {"time_s": dt, "verdict": verdict, "found": len(errs), "n": len(ref),
+    return {"time_s": dt, "cpu_s": cpu, "verdict": verdict, "found": len(errs), "n": len(ref),
             "err_max_px": max(errs) if errs else float("nan"),
             "err_rms_px": float(np.sqrt(np.mean(np.square(errs)))) if errs else float("nan")}
 
@@ -176,13 +176,16 @@ def compare(baseline: Path, jobs: list[dict], repeat: int) -> list[dict]:
                 runs[which].append(json.loads(res.stdout.strip().splitlines()[-1]))
         row = {"job": job["name"]}
         for which, rs in runs.items():
-            row[which] = {**rs[-1], "time_s": float(np.median([r["time_s"] for r in rs]))}
+            row[which] = {**rs[-1], "time_s": float(np.median([r["time_s"] for r in rs])),
+                          "cpu_s": float(np.median([r.get("cpu_s", np.nan) for r in rs]))}
         row["ratio"] = row["this"]["time_s"] / row["baseline"]["time_s"]
+        row["cpu_ratio"] = row["this"]["cpu_s"] / row["baseline"]["cpu_s"]   # steadier than wall on a loaded machine
         out.append(row)
         b, t = row["baseline"], row["this"]
         print(f"{job['name']:26s} base {b['found']}/{b['n']} {b['err_max_px']:6.3f} {b['time_s']:7.2f} s "
               f"{b['verdict'][:28]:28s} | this {t['found']}/{t['n']} {t['err_max_px']:6.3f} {t['time_s']:7.2f} s "
-              f"{t['verdict'][:28]:28s} | x{row['ratio']:.2f}", flush=True)
+              f"{t['verdict'][:28]:28s} | x{row['ratio']:.2f} wall, x{row['cpu_ratio']:.2f} CPU "
+              f"({b['cpu_s']:.2f} / {t['cpu_s']:.2f} s)", flush=True)
     return out
 
 
