@@ -67,11 +67,16 @@ def _rendered(cache: Path, key: str, name: str, overrides: dict) -> Path:
     return out
 
 
-def bench_case(case_dir: Path, debug_dir: Path | None) -> dict:
+def bench_case(case_dir: Path, debug_dir: Path | None, no_hint: bool = False, scans: int | None = None) -> dict:
+    """One rendered case: every scan (the first ``scans`` where given), the camera file's hint
+    dropped with ``no_hint`` (as a user who gives none)."""
     truth = load_truth(case_dir)
     camera = load_camera(case_dir / "scans" / "camera.json")
+    if no_hint:
+        from pipeline.synth.looks import no_hint as without_hint
+        camera = without_hint(camera)
     errs, times, peaks, shapes = [], [], [], []
-    for i, name in enumerate(truth.images):
+    for i, name in enumerate(truth.images[:scans]):
         scan = open_scan(case_dir / "scans" / name)
         shapes.append(scan.shape)
         tracemalloc.start()
@@ -157,8 +162,13 @@ def _one_scan(scan_path: Path, camera_path: Path | None, label_path: Path | None
     errs = [math.hypot(marks[k].col_px - c, marks[k].row_px - r) for k, (c, r) in ref.items()
             if k in marks and marks[k].status == "ok"]
     return {"time_s": dt, "cpu_s": cpu, "verdict": verdict, "found": len(errs), "n": len(ref),
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "err_max_px": max(errs) if errs else float("nan"),
             "err_rms_px": float(np.sqrt(np.mean(np.square(errs)))) if errs else float("nan")}
+
+
+def _times(rs: list[dict]) -> str:
+    return " ".join(f"{r['time_s']:.2f}" for r in rs)
 
 
 def compare(baseline: Path, jobs: list[dict], repeat: int) -> list[dict]:
@@ -185,7 +195,9 @@ def compare(baseline: Path, jobs: list[dict], repeat: int) -> list[dict]:
         print(f"{job['name']:26s} base {b['found']}/{b['n']} {b['err_max_px']:6.3f} {b['time_s']:7.2f} s "
               f"{b['verdict'][:28]:28s} | this {t['found']}/{t['n']} {t['err_max_px']:6.3f} {t['time_s']:7.2f} s "
               f"{t['verdict'][:28]:28s} | x{row['ratio']:.2f} wall, x{row['cpu_ratio']:.2f} CPU "
-              f"({b['cpu_s']:.2f} / {t['cpu_s']:.2f} s)", flush=True)
+              f"({b['cpu_s']:.2f} / {t['cpu_s']:.2f} s) | runs base {_times(runs['baseline'])} "
+              f"this {_times(runs['this'])} s | peak RSS base "
+              f"{b.get('peak_rss_mb', float('nan')):.0f} this {t.get('peak_rss_mb', float('nan')):.0f} MB", flush=True)
     return out
 
 
@@ -224,7 +236,8 @@ def main(argv=None) -> int:
                          "--case-dir scan in a fresh process of it and of this tree, taking turns; ratios")
     ap.add_argument("--repeat", type=int, default=1, help="with --baseline: runs of each, medians")
     ap.add_argument("--no-hint", action="store_true",
-                    help="with --baseline: the --case-dir cameras without their mark hint (as a user gives none)")
+                    help="the rendered cases' cameras without their mark hint (as a user gives none)")
+    ap.add_argument("--scans", type=int, default=None, help="only the first N scans of each rendered case")
     ap.add_argument("--warm", action="store_true",
                     help="with --baseline: each scan run once untimed first in its process (imports and template "
                          "caches warm: a scan of a batch after the first), then timed")
@@ -264,7 +277,7 @@ def main(argv=None) -> int:
     todo = [(key, _rendered(args.cache, key, name, ov)) for key, (name, ov) in cases.items()] if not args.case_dir \
         else [(d.name, d) for d in args.case_dir]
     for key, case_dir in todo:
-        r = bench_case(case_dir, args.debug)
+        r = bench_case(case_dir, args.debug, args.no_hint, args.scans)
         results[key] = r
         print(f"{key:34s} {r['scan_px'][0]:>5d}x{r['scan_px'][1]:<5d} {r['n_marks']:5d} "
               f"{r['centre_rms_px']:7.3f} {r['centre_max_px']:7.3f} {r['time_per_scan_s']:7.2f} "
