@@ -474,6 +474,40 @@ def test_refine_notch_jacobian_is_the_residuals_derivative(design, shape):
         assert np.all(J[:, 3] == 0.0)
 
 
+def test_edge_notch_half_height_crossings_are_scipy_peak_widths():
+    """notches._half_height_crossings (which spares a process scipy.signal's import) gives
+    scipy.signal.peak_widths' numbers exactly on random profiles with flat tops, plateaus and
+    peaks at both ends."""
+    from scipy.signal import peak_widths
+
+    from pipeline.stages.fiducials.notches import _half_height_crossings
+    rng = np.random.default_rng(RNG_SEED)
+    for trial in range(40):
+        n = int(rng.integers(5, 300))
+        x = np.round(rng.gamma(1.5, 4.0, n) * (rng.random(n) < 0.6), 0 if trial % 2 else 3)
+        x[:: max(1, n // 7)] = x.max() if trial % 3 == 0 else x[:: max(1, n // 7)]
+        peaks = np.nonzero(x > 0)[0]
+        if not len(peaks):
+            continue
+        _, half, left, right = peak_widths(x, peaks, rel_height=0.5, prominence_data=(
+            x[peaks].astype(np.float64), np.zeros(len(peaks), np.intp), np.full(len(peaks), n - 1, np.intp)))
+        ours = _half_height_crossings(x, peaks)
+        for a, b in zip((half, left, right), ours):
+            assert np.array_equal(a, b)
+
+
+def test_template_autoconvolution_is_scipy_fftconvolve():
+    """designs._autoconvolution (the template-symmetry test without importing scipy.signal)
+    gives scipy.signal.fftconvolve(a, a, 'full')'s numbers exactly, square and oblong."""
+    from scipy.signal import fftconvolve
+
+    from pipeline.stages.fiducials.designs import _autoconvolution
+    rng = np.random.default_rng(RNG_SEED)
+    for shape in ((7, 7), (31, 31), (40, 23), (57, 57)):
+        a = rng.normal(size=shape)
+        assert np.array_equal(_autoconvolution(a), fftconvolve(a, a, mode="full"))
+
+
 def _patch_symmetry(ov: np.ndarray, col: float, row: float, radius: float) -> float:
     """Correlation of a patch with itself turned by 180 degrees (1 for a cross, -1 for an edge).
 

@@ -114,8 +114,7 @@ def _template_symmetry(tpl: np.ndarray) -> tuple[float, tuple[float, float]]:
     e = float((a * a).sum())
     if e <= 0:
         return 0.0, (0.0, 0.0)
-    from scipy.signal import fftconvolve
-    conv = fftconvolve(a, a, mode="full") / e        # lag (0, 0) at index (n - 1, m - 1)
+    conv = _autoconvolution(a) / e                    # lag (0, 0) at index (n - 1, m - 1)
     n, m = a.shape
     reach = max(2, min(n, m) // 3)
     sub = conv[n - 1 - reach:n + reach, m - 1 - reach:m + reach]
@@ -123,6 +122,18 @@ def _template_symmetry(tpl: np.ndarray) -> tuple[float, tuple[float, float]]:
     dr = _parabola(*sub[r - 1:r + 2, c]) if 0 < r < sub.shape[0] - 1 else 0.0
     dc = _parabola(*sub[r, c - 1:c + 2]) if 0 < c < sub.shape[1] - 1 else 0.0
     return float(sub[r, c]), (0.5 * (c + dc - reach), 0.5 * (r + dr - reach))
+
+
+def _autoconvolution(a: np.ndarray) -> np.ndarray:
+    """``scipy.signal.fftconvolve(a, a, mode="full")`` of a real 2-D array, by its own steps
+    (padded to the next fast lengths, ``rfftn``, the product, ``irfftn``, cut to the full
+    size): the same numbers without importing scipy.signal, which pulls in scipy.stats
+    (0.4 s of a process's first scan at load 5)."""
+    from scipy import fft as sp_fft
+    shape = [2 * d - 1 for d in a.shape]
+    fshape = [sp_fft.next_fast_len(d, True) for d in shape]
+    sp = sp_fft.rfftn(a, fshape, axes=(0, 1))
+    return sp_fft.irfftn(sp * sp, fshape, axes=(0, 1))[:shape[0], :shape[1]].copy()
 
 
 def _centred(tpl: np.ndarray, offset: tuple[float, float]) -> np.ndarray:

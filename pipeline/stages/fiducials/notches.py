@@ -97,18 +97,40 @@ def _bumps(bump: np.ndarray, low: float, high: float, width: int) -> list[tuple[
     would keep one column of a flat top and no shoulder, and on 8-bit scans the edge's depth
     often repeats exactly from column to column: tried, it dropped notches this rule finds.
     The half-height crossings are :func:`scipy.signal.peak_widths`' (with the peak's height
-    above zero as its prominence)."""
-    from scipy import signal   # here: scipy.signal pulls in scipy.stats and scipy.optimize, 0.6-1 s of a start-up
-
+    above zero as its prominence), by :func:`_half_height_crossings`: the same numbers without
+    importing scipy.signal (it pulls in scipy.stats: 0.4 s of a process's first scan at load 5)."""
     peaks = np.nonzero((bump == ndimage.maximum_filter(bump, size=width)) & (bump >= low) & (bump <= high))[0]
     if not len(peaks):
         return []
-    n = len(bump)
-    _, half, left, right = signal.peak_widths(bump, peaks, rel_height=0.5, prominence_data=(
-        bump[peaks].astype(np.float64), np.zeros(len(peaks), np.intp), np.full(len(peaks), n - 1, np.intp)))
+    half, left, right = _half_height_crossings(bump, peaks)
     first = np.floor(left).astype(int)
     first += bump[first] <= half            # the first column above half the height
     last = np.ceil(right).astype(int)
     last -= bump[last] <= half
     return list(zip(peaks.tolist(), first.tolist(), last.tolist()))
 
+
+def _half_height_crossings(bump: np.ndarray, peaks: np.ndarray):
+    """``(height, left, right)`` per peak: half its height above zero and where ``bump``
+    crosses it on either side (interpolated), as ``scipy.signal.peak_widths(bump, peaks,
+    rel_height=0.5, prominence_data=(bump[peaks], 0, len(bump) - 1))`` gives them (its
+    algorithm, the same float64 arithmetic; tests/test_fiducials.py checks it against scipy)."""
+    x = np.asarray(bump, dtype=np.float64)
+    n = len(x)
+    half, left, right = (np.empty(len(peaks)) for _ in range(3))
+    for k, p in enumerate(np.asarray(peaks, dtype=np.intp)):
+        height = x[p] - x[p] * 0.5
+        i = p
+        while 0 < i and height < x[i]:
+            i -= 1
+        lo = float(i)
+        if x[i] < height:
+            lo += (height - x[i]) / (x[i + 1] - x[i])
+        i = p
+        while i < n - 1 and height < x[i]:
+            i += 1
+        hi = float(i)
+        if x[i] < height:
+            hi -= (height - x[i]) / (x[i - 1] - x[i])
+        half[k], left[k], right[k] = height, lo, hi
+    return half, left, right
