@@ -132,8 +132,10 @@ def bench_real(labels: Path, frames: Path, debug_dir: Path | None) -> dict:
 
 
 def _one_scan(scan_path: Path, camera_path: Path | None, label_path: Path | None, truth_dir: Path | None,
-              index: int, no_hint: bool = False) -> dict:
-    """One scan with the pipeline this process imported: time, verdict, error against truth or labels."""
+              index: int, no_hint: bool = False, warm: bool = False) -> dict:
+    """One scan with the pipeline this process imported: time, verdict, error against truth or labels.
+    ``warm``: the scan is run once untimed first (imports done, templates cached: a scan of a
+    batch after the first), then timed on a freshly opened scan."""
     from pipeline.camera import camera_from_dict
     from pipeline.stages.fiducials import FiducialError
     if label_path is not None:
@@ -144,17 +146,22 @@ def _one_scan(scan_path: Path, camera_path: Path | None, label_path: Path | None
         if no_hint:
             from pipeline.synth.looks import no_hint as without_hint
             camera = without_hint(camera)
+    if warm:
+        try:
+            interior_orientation(open_scan(scan_path), camera)
+        except FiducialError:
+            pass
     scan = open_scan(scan_path)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         io = interior_orientation(scan, camera)
         verdict, marks = io.status, {m.id: m for m in io.marks}
     except FiducialError as exc:
         verdict, marks = "failed: " + str(exc)[len(scan_path.name) + 2:][:50], {}
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     errs = [math.hypot(marks[k].col_px - c, marks[k].row_px - r) for k, (c, r) in ref.items()
             if k in marks and marks[k].status == "ok"]
-    return {"time_s": dt, "verdict": verdict, "found": len(errs), "n": len(ref),
+    return {"time_s": dt, "cpu_s": cpu, "verdict": verdict, "found": len(errs), "n": len(ref),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "err_max_px": max(errs) if errs else float("nan"),
             "err_rms_px": float(np.sqrt(np.mean(np.square(errs)))) if errs else float("nan")}
@@ -179,13 +186,16 @@ def compare(baseline: Path, jobs: list[dict], repeat: int) -> list[dict]:
                 runs[which].append(json.loads(res.stdout.strip().splitlines()[-1]))
         row = {"job": job["name"]}
         for which, rs in runs.items():
-            row[which] = {**rs[-1], "time_s": float(np.median([r["time_s"] for r in rs]))}
+            row[which] = {**rs[-1], "time_s": float(np.median([r["time_s"] for r in rs])),
+                          "cpu_s": float(np.median([r.get("cpu_s", np.nan) for r in rs]))}
         row["ratio"] = row["this"]["time_s"] / row["baseline"]["time_s"]
+        row["cpu_ratio"] = row["this"]["cpu_s"] / row["baseline"]["cpu_s"]   # steadier than wall on a loaded machine
         out.append(row)
         b, t = row["baseline"], row["this"]
         print(f"{job['name']:26s} base {b['found']}/{b['n']} {b['err_max_px']:6.3f} {b['time_s']:7.2f} s "
               f"{b['verdict'][:28]:28s} | this {t['found']}/{t['n']} {t['err_max_px']:6.3f} {t['time_s']:7.2f} s "
-              f"{t['verdict'][:28]:28s} | x{row['ratio']:.2f} | runs base {_times(runs['baseline'])} "
+              f"{t['verdict'][:28]:28s} | x{row['ratio']:.2f} wall, x{row['cpu_ratio']:.2f} CPU "
+              f"({b['cpu_s']:.2f} / {t['cpu_s']:.2f} s) | runs base {_times(runs['baseline'])} "
               f"this {_times(runs['this'])} s | peak RSS base "
               f"{b.get('peak_rss_mb', float('nan')):.0f} this {t.get('peak_rss_mb', float('nan')):.0f} MB", flush=True)
     return out
@@ -197,13 +207,13 @@ def _compare_jobs(args) -> list[dict]:
         for lab_path in sorted(args.labels.glob("*.json")):
             frame = args.frames / json.loads(lab_path.read_text())["frame"]
             if frame.is_file():
-                jobs.append({"name": f"real {lab_path.stem}", "scan": frame, "labels": lab_path})
+                jobs.append({"name": f"real {lab_path.stem}", "scan": frame, "labels": lab_path, "warm": args.warm})
     if not args.real_only:
         for d in args.case_dir:
             truth = load_truth(d)
             jobs.append({"name": f"{d.name[:18]} {truth.images[0]}" + (" no hint" if args.no_hint else ""),
                          "scan": d / "scans" / truth.images[0], "camera": d / "scans" / "camera.json",
-                         "truth": d, "index": 0, "no_hint": args.no_hint})
+                         "truth": d, "index": 0, "no_hint": args.no_hint, "warm": args.warm})
     return jobs
 
 
@@ -228,6 +238,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-hint", action="store_true",
                     help="the rendered cases' cameras without their mark hint (as a user gives none)")
     ap.add_argument("--scans", type=int, default=None, help="only the first N scans of each rendered case")
+    ap.add_argument("--warm", action="store_true",
+                    help="with --baseline: each scan run once untimed first in its process (imports and template "
+                         "caches warm: a scan of a batch after the first), then timed")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--worker-root", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -235,7 +248,7 @@ def main(argv=None) -> int:
         job = json.loads(args.worker)
         p = lambda k: Path(job[k]) if job.get(k) else None
         print(json.dumps(_one_scan(Path(job["scan"]), p("camera"), p("labels"), p("truth"), int(job.get("index", 0)),
-                                   bool(job.get("no_hint")))))
+                                   bool(job.get("no_hint")), bool(job.get("warm")))))
         return 0
     if args.baseline is not None:
         rows = compare(args.baseline, _compare_jobs(args), args.repeat)

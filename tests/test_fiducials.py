@@ -454,6 +454,60 @@ def test_refine_notch_apex_and_design_on_drawn_notches(design):
     assert max(errs) < 0.08
 
 
+@pytest.mark.parametrize("design,shape", [("V", 0.46), ("U", 6.0), ("U", 0.04)])
+def test_refine_notch_jacobian_is_the_residuals_derivative(design, shape):
+    """The notch fit's analytic Jacobian (variable projection, :func:`marks._notch_residual`)
+    against central differences of its residual, on a drawn notch with noise, at a point off
+    the fit's minimum (the projection's second term matters there): within 1e-6 of the largest
+    derivative. A U radius under 0.05 px is clamped by the model: its derivative is zero."""
+    from pipeline.stages.marks import _disc_samples, _notch_residual
+    rng = np.random.default_rng(RNG_SEED)
+    img = _draw_notch(design, (45.3, 44.8), -80.0, noise_dn=3.0, rng=rng).astype(np.float64)
+    pts, vals, w = _disc_samples(img, np.array([45.0, 45.0]), 0.8 * 26.0)
+    residual, jacobian = _notch_residual(design, pts, vals, w)
+    q = np.array([45.6, 44.1, math.radians(-84.0), math.log(shape), math.log(1.1)])
+    J = jacobian(q)
+    h = 1e-6
+    numeric = np.column_stack([(residual(q + e) - residual(q - e)) / (2 * h) for e in np.eye(5) * h])
+    assert np.abs(J - numeric).max() <= 1e-6 * np.abs(numeric).max()
+    if shape < 0.05:
+        assert np.all(J[:, 3] == 0.0)
+
+
+def test_edge_notch_half_height_crossings_are_scipy_peak_widths():
+    """notches._half_height_crossings (which spares a process scipy.signal's import) gives
+    scipy.signal.peak_widths' numbers exactly on random profiles with flat tops, plateaus and
+    peaks at both ends."""
+    from scipy.signal import peak_widths
+
+    from pipeline.stages.fiducials.notches import _half_height_crossings
+    rng = np.random.default_rng(RNG_SEED)
+    for trial in range(40):
+        n = int(rng.integers(5, 300))
+        x = np.round(rng.gamma(1.5, 4.0, n) * (rng.random(n) < 0.6), 0 if trial % 2 else 3)
+        x[:: max(1, n // 7)] = x.max() if trial % 3 == 0 else x[:: max(1, n // 7)]
+        peaks = np.nonzero(x > 0)[0]
+        if not len(peaks):
+            continue
+        _, half, left, right = peak_widths(x, peaks, rel_height=0.5, prominence_data=(
+            x[peaks].astype(np.float64), np.zeros(len(peaks), np.intp), np.full(len(peaks), n - 1, np.intp)))
+        ours = _half_height_crossings(x, peaks)
+        for a, b in zip((half, left, right), ours):
+            assert np.array_equal(a, b)
+
+
+def test_template_autoconvolution_is_scipy_fftconvolve():
+    """designs._autoconvolution (the template-symmetry test without importing scipy.signal)
+    gives scipy.signal.fftconvolve(a, a, 'full')'s numbers exactly, square and oblong."""
+    from scipy.signal import fftconvolve
+
+    from pipeline.stages.fiducials.designs import _autoconvolution
+    rng = np.random.default_rng(RNG_SEED)
+    for shape in ((7, 7), (31, 31), (40, 23), (57, 57)):
+        a = rng.normal(size=shape)
+        assert np.array_equal(_autoconvolution(a), fftconvolve(a, a, mode="full"))
+
+
 def _patch_symmetry(ov: np.ndarray, col: float, row: float, radius: float) -> float:
     """Correlation of a patch with itself turned by 180 degrees (1 for a cross, -1 for an edge).
 
