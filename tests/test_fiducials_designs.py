@@ -94,12 +94,12 @@ def test_local_maxima_are_scipy_find_peaks():
             np.testing.assert_array_equal(find_peaks(values, distance=2)[0], want)
 
 
-def test_scene_edges_are_no_picture_border(render, tmp_path):
+def test_scene_edges_are_no_picture_border(render, tmp_path, monkeypatch):
     """The picture area's hypotheses inside a picture (a crop of a rendered look's scene,
     no film border in it) are scene edges: their border support is below
     FrameParams.min_border_support, and the design searches are not run there; the whole
     scan's picture area has a real border (measured: crops 0.31-0.44, borders >= 0.55 but one
-    0.48 among the renders' weaker hypotheses)."""
+    0.48 among the renders' weaker hypotheses); nor point symmetry (issue 18m)."""
     import tifffile
     truth, camera, scan = _case(render, seeded(APPEARANCES["rc10-bright-diagonal-dark-corner"])[0])
     assert frame.border_is_real(frame.picture_areas(scan, camera)[0])
@@ -113,6 +113,16 @@ def test_scene_edges_are_no_picture_border(render, tmp_path):
     assert all(not frame.border_is_real(x) for x in areas), [x.support for x in areas]
     assert all(faint.marks_by_design(crop, camera, x, np.eye(2)) is None and
                pinhole.marks_in_tabs(crop, camera, x, np.eye(2)) is None for x in areas)
+    # nor point symmetry (issue 18m): every mark missing, saying why, and no window searched
+    searched = []
+    monkeypatch.setattr(frame, "window_candidates", lambda *a, **k: searched.append(a) or [])
+    for x in areas:
+        marks, predicted = frame.marks_in_frame(crop, camera, x, np.eye(2))
+        assert [m.id for m in marks] == list(camera.fiducial_ids) and set(predicted) == set(camera.fiducial_ids)
+        assert all(m.status == "missing" and "border is not real" in m.reason for m in marks), marks
+    assert not searched
+    frame.marks_in_frame(scan, camera, frame.picture_areas(scan, camera)[0], np.eye(2))
+    assert len(searched) == len(camera.fiducial_ids), "a real border's windows are searched"
 
 
 def test_faint_search_level():

@@ -633,13 +633,19 @@ def marks_in_frame(scan: Scan, camera: Camera, area: PictureArea, turn: np.ndarr
     """The marks of ``camera`` about their places predicted by ``area`` (layout turned by ``turn``).
 
     Returns the marks (certificate order; missing ones with the reason) and the
-    predicted positions ``{id: (col, row)}``.
+    predicted positions ``{id: (col, row)}``. An area whose border is not real
+    (:func:`border_is_real`: scene edges) gives every mark missing without a search: no mark
+    is where its sides put them (issue 18m: 2.8 s of the 11,500 px scan's stage 1).
     """
     mm = np.asarray(camera.fiducials_mm, float) @ turn.T
     sx, sy = area.px_per_mm
     s = 0.5 * (sx + sy)
     predicted = {k: np.array([area.centre_px[0] + sx * x, area.centre_px[1] - sy * y])
                  for k, (x, y) in zip(camera.fiducial_ids, mm)}
+    if not border_is_real(area, params):
+        why = f"the picture area's border is not real (support {area.support:.2f}): not searched"
+        return ([FiducialMark(k, float("nan"), float("nan"), "missing", reason=why) for k in camera.fiducial_ids],
+                {k: tuple(v) for k, v in predicted.items()})
     cands = {k: window_candidates(scan, predicted[k], s, params) for k in camera.fiducial_ids}
     mm_of = dict(zip(camera.fiducial_ids, mm))
     chosen = _choose(cands, mm_of, area, _alike(scan, cands, s, params), params)
