@@ -43,6 +43,7 @@ CASES = [
     ("5bdd5cf4", "cut-half"),        # askew 1 deg, the bottom edge through mark 2
     ("0b4cb981", "cut-off"),         # a mid-side mark cut off the scan
     ("0fe0563c", "negative"),        # faint crosses, inverted polarity
+    ("0fe0563c", "grey-png"),        # faint crosses as 8-bit grey: mark 2 at 0.49 with the others, 0.18 with the scene
     ("0b4cb981", "negative16"),      # pinholes: a 16 bit negative
     ("0cec8b13", "tiff16-gamma"),    # faint crosses (one corner under handwriting), 16 bit, offset and gamma
     ("0cec8b13", "blur1"),           # faint crosses, blurred by 1 px
@@ -56,11 +57,6 @@ NOT_YET = {
                                     "point symmetry at 0.75-1.25 mm finds no candidate at two of the three marks "
                                     "(the noise's blobs nearby are as symmetric), the faint design search none; "
                                     "the global search then reads scene spots at 178 um (unverified, 112-407 px off)",
-    ("0fe0563c", "grey-png"): "the RC8 frame's faint crosses as an 8-bit grey PNG (the luminance rounded): the "
-                              "faint design finds all four, but the look-alike rule needs two of four marks at "
-                              ">= 0.5 with another mark; on the colour JPEG mark 2 scores 0.506 (a knife edge), "
-                              "rounded to grey 0.493: refused, then the global search finds 2 of 4 (failed); the "
-                              "same with a colour cast, sepia, 16-bit grey TIFF and a 16-bit negative",
     ("0b4cb981", "skew5"): "the Zeiss W tabs 5 degrees askew: the angle is found (5.0 degrees) and the picture "
                            "areas on the overview turned back, but no tab matches where they put them (the tab "
                            "templates are upright; pinhole.marks_in_tabs gives None for each); the global search "
@@ -101,6 +97,11 @@ def test_variant_marks_within_moved_labels(stem, name, present):
     assert j.problems == [], j.problems
     if made.cut:
         assert io.status == "unverified"
+    if (stem, name) == ("0fe0563c", "grey-png"):
+        # 18l: read by the look-alike rule's margin over the scene (refused, then failed before),
+        # never ok, the weak mark named
+        assert io.status == "unverified"
+        assert any(d.startswith("mark 2 looks like the other marks only weakly") for d in io.doubts), io.doubts
 
 
 # ------------------------------------------------------------------ the transforms themselves
@@ -160,3 +161,29 @@ def test_judge_refuses_what_breaks_the_rules():
                      turn_k=1)
     assert rv.judge(turned, io("ok", {"1": (10, 10)})).problems                       # no warning
     assert rv.judge(turned, io("ok", {"1": (10, 10)}, warnings=["nominal orientation assumed"])).problems == []
+
+
+def test_look_alike_rule_counts_a_wide_margin_over_the_scene():
+    """18l: the look-alike rule's quorum on the scores measured (``(with the marks, with the scene)``):
+    0fe0563c's faint crosses as 8-bit grey (one mark over 0.5, mark 2 at 0.49 but 0.31 over the
+    scene) are read, the weak marks named; the scene points and crops refused by
+    tests/test_fiducials_verdict.py stay refused (they look as much like the scene as like each other)."""
+    from pipeline.stages.fiducials.verdict import look_alike_rule
+    scan, camera = SimpleNamespace(name="s.png"), SimpleNamespace(name="cam")
+    io = lambda look: SimpleNamespace(marks=[SimpleNamespace(id=k, status="ok") for k in look])
+    grey = {"1": (0.403, 0.171), "2": (0.493, 0.179), "3": (0.448, 0.205), "4": (0.569, 0.178)}
+    f = look_alike_rule(scan, camera, io(grey), grey)
+    assert f.refusal is None
+    assert [d.split(" (")[0] for d in f.doubts] == [
+        "mark 1 does not look like any other mark more than like the scene",
+        "mark 2 looks like the other marks only weakly, though far more than like the scene",
+        "mark 3 does not look like any other mark more than like the scene"]
+    refused = [{"1": (0.166, 0.42), "2": (0.165, 0.427), "3": (0.217, 0.301), "4": (0.217, 0.397)},   # scene points
+               {"1": (0.58, 0.624), "2": (0.58, 0.668), "3": (0.609, 0.768), "4": (0.609, 0.737)},    # crop
+               {"1": (0.506, 0.523), "3": (0.506, 0.483), "4": (0.312, 0.527)},                       # off centre
+               {"1": (0.393, 0.466), "3": (0.412, 0.483), "4": (0.412, 0.434)},
+               {"1": (0.516, 0.446), "2": (0.516, 0.519), "3": (-0.178, 0.475)},   # 0fe0563c cast: global search
+               # only one mark over the scene by the margin: still too few
+               {"1": (0.45, 0.17), "2": (0.30, 0.10), "3": (0.45, 0.30), "4": (0.45, 0.30)}]
+    for look in refused:
+        assert look_alike_rule(scan, camera, io(look), look).refusal, look

@@ -104,6 +104,14 @@ class Params:
     min_look_alike: float = 0.5
     # ... and by how much more than with the scene's best window
     min_distinct: float = 0.1
+    # 18l: a mark below min_look_alike still counts towards the look-alike rule's quorum
+    # (named in a doubt, so the scan is at most unverified) when it beats the scene's best
+    # window (a maximum over n_scene_windows places) by this much: faint crosses correlate
+    # 0.40-0.58 with the others' mean, 0.17-0.21 with the scene (0fe0563c); scene spots
+    # taken for marks are within 0.1 of the scene (crops, wrong cameras)
+    min_margin_weak: float = 0.25
+    # ... and correlate with the marks at least this much
+    min_look_alike_weak: float = 0.35
     # places of the scan a mark's window is compared with
     n_scene_windows: int = 64
     # big marks are compared on a pyramid level where they span this (or up to 2x)

@@ -202,24 +202,36 @@ def look_alike_rule(scan: Scan, camera: Camera, io: InteriorOrientation, look_al
     if not look_alike:
         return Finding()
     used = [m.id for m in io.marks if m.status == "ok" and m.id in look_alike]
-    alike = [k for k in used if _distinct(look_alike[k])]
+    # the quorum counts the marks alike only by a wide margin over the scene too (faint marks,
+    # 18l); they are named in a doubt below all the same, so such a scan is never ok
+    alike = [k for k in used if _distinct(look_alike[k]) or _alike_by_margin(look_alike[k])]
     if used and len(alike) < max(2, math.ceil(0.5 * len(used))):
         best = max(look_alike[k][0] for k in used)
         scene = max(look_alike[k][1] for k in used)
         return Finding(refusal=(
             f"{scan.name}: refused: the {len(used)} marks found do not look alike, or look as much like "
             f"the scene as like each other (best correlation of one mark's window with another's "
-            f"{best:.2f}, with the scene {scene:.2f}; {PARAMS.min_look_alike} and a margin of {PARAMS.min_distinct} "
-            f"needed): they are not fiducial marks of camera {camera.name!r} (scene detail, no marks "
-            "on this scan, or the wrong camera file)"))
-    return Finding(doubts=tuple(f"mark {k} does not look like any other mark more than like the scene "
-                                f"(correlation {look_alike[k][0]:.2f} with the marks, {look_alike[k][1]:.2f} "
-                                "with the scene): damaged, or not a mark" for k in used if not _distinct(look_alike[k])))
+            f"{best:.2f}, with the scene {scene:.2f}; {PARAMS.min_look_alike} and a margin of {PARAMS.min_distinct}, "
+            f"or {PARAMS.min_look_alike_weak} and a margin of {PARAMS.min_margin_weak}, needed): they are not "
+            f"fiducial marks of camera {camera.name!r} (scene detail, no marks on this scan, or the wrong camera file)"))
+    doubt = lambda k, how: (f"mark {k} {how} (correlation {look_alike[k][0]:.2f} with the marks, "
+                            f"{look_alike[k][1]:.2f} with the scene): damaged, or not a mark")
+    return Finding(doubts=tuple(
+        doubt(k, "looks like the other marks only weakly, though far more than like the scene"
+              if _alike_by_margin(look_alike[k]) else "does not look like any other mark more than like the scene")
+        for k in used if not _distinct(look_alike[k])))
 
 
 def _distinct(look: tuple[float, float]) -> bool:
     """A mark that looks like another mark, and more so than like the scene."""
     return look[0] >= PARAMS.min_look_alike and look[0] >= look[1] + PARAMS.min_distinct
+
+
+def _alike_by_margin(look: tuple[float, float]) -> bool:
+    """A mark that looks like the others only weakly (a faint cross, mostly noise over its
+    window) but far more than the scene's best window does: it counts towards the quorum of
+    :func:`look_alike_rule`, not as :func:`_distinct`."""
+    return look[0] >= PARAMS.min_look_alike_weak and look[0] >= look[1] + PARAMS.min_margin_weak
 
 
 def notch_consensus_rule(marks: list[FiducialMark], fits: dict, size_px: float) -> dict[str, str]:
