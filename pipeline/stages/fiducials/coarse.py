@@ -13,7 +13,7 @@ from scipy.spatial import cKDTree
 from pipeline.camera import Camera
 from pipeline.geometry import fit_transform
 from pipeline.scan import Scan
-from pipeline.stages.marks import highpass, match_template
+from pipeline.stages.marks import _fill_nan, highpass, match_template
 
 from .designs import _DIHEDRAL, Design, _coarse_templates, _highpass_px
 from .notches import edge_notches
@@ -132,12 +132,107 @@ def _overview_level(scan: Scan, mark_px_min: float) -> int:
     return level
 
 
-def _candidates(ov_hp: np.ndarray, tpl_hp: np.ndarray) -> Candidates:
-    """Local maxima of the correlation of the high-passed overview ``ov_hp`` with the
-    high-passed template ``tpl_hp``, best first."""
-    tpl = tpl_hp
-    score = match_template(ov_hp, tpl_hp)
-    size = max(3, tpl.shape[0] // 2) | 1
+class _Correlation:
+    """``cv2.matchTemplate(image, tpl, TM_CCOEFF_NORMED)`` (as :func:`pipeline.stages.marks.match_template`
+    calls it: the image's border repeated, either polarity) for many templates of one shape on
+    one image, the window statistics shared.
+
+    OpenCV's normalised correlation is its plain cross-correlation (``TM_CCORR``) followed by
+    a normalisation (``common_matchTemplate``) that takes three quarters of its time: the
+    image's integral images and, per position, its window's sum and sum of squares. Those
+    depend on the template's shape only, so the designs of one scale share them here. Per
+    template, the cross-correlation is OpenCV's own; the normalisation is OpenCV's, step by
+    step in float64, and so are the numbers (tested bit for bit), but computed exactly only
+    where the score can reach :attr:`Params.min_coarse_score`: a float32 approximation
+    (its error bounded below, a thousandth) picks those places, and every other place scores
+    0, which changes no peak above the threshold (:meth:`peaks`).
+    """
+
+    _FLAT = 10 * float(np.finfo(np.float32).eps)    # OpenCV's "avoid rounding errors" limit
+    _TRUST = 1e3    # float32 terms up to this many times the denominator: error below 1e-3
+
+    def __init__(self, image: np.ndarray, shape: tuple[int, int]):
+        h, w = shape
+        img = _fill_nan(np.asarray(image, np.float32))      # as match_template
+        self.shape = (h, w)
+        self.padded = cv2.copyMakeBorder(img, h // 2, h - 1 - h // 2, w // 2, w - 1 - w // 2, cv2.BORDER_REPLICATE)
+        S, SQ = cv2.integral2(self.padded, sdepth=cv2.CV_64F, sqdepth=cv2.CV_64F)
+        H, W = img.shape
+        # OpenCV's order of operations: t = p0 - p1 - p2 + p3; diff2 = max(sum2 - t * t / area, 0)
+        t = S[:H, :W] - S[:H, w:w + W] - S[h:h + H, :W] + S[h:h + H, w:w + W]
+        del S                                          # (memory: one integral image less at a time)
+        q = SQ[:H, :W] - SQ[:H, w:w + W] - SQ[h:h + H, :W] + SQ[h:h + H, w:w + W]
+        del SQ
+        self.inv_area = 1.0 / (h * w)
+        diff2 = np.maximum(q - t * t * self.inv_area, 0)
+        flat = diff2 <= np.minimum(0.5, self._FLAT * q)
+        del q
+        root = np.sqrt(diff2, out=diff2)
+        root[flat] = 0.0                               # a flat window: no match (OpenCV: 0)
+        self.t, self.root = t, root
+        self.t32 = t.astype(np.float32)
+        with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+            self.inv_root32 = np.where(flat, 0.0, 1.0 / np.where(flat, 1.0, root)).astype(np.float32)
+            # the window mean's term of the numerator against the denominator (times |template mean|)
+            self.mean_term = np.abs(self.t32) * self.inv_root32
+        finite = np.isfinite(self.mean_term)
+        self.mean_term_finite = bool(finite.all())
+        self.mean_term_max = float(self.mean_term.max() if self.mean_term_finite else
+                                   (self.mean_term[finite].max() if finite.any() else 0.0))
+
+    def peaks(self, tpl_hp: np.ndarray) -> Candidates:
+        """:func:`_candidates`' answer: the local maxima of ``|ncc|`` at least
+        :attr:`Params.min_coarse_score`, best first (at most ``4 * max_candidates``).
+
+        Exact where it counts: ``a`` is ``|ncc|`` times the template's norm in float32. Its
+        error is below 1.2e-7 times (the score plus ``|template mean| * mean_term / norm``),
+        so where that ratio stays below :attr:`_TRUST` the error is below 1e-3, and a place whose
+        ``a`` says below the threshold less 0.005 cannot reach it; every other place (NaN or
+        infinite included) is computed as OpenCV does. A place below the threshold changes
+        no peak at least the threshold (a dilation's maximum is the peak's own value or above
+        the threshold), so it scores 0."""
+        tpl = np.asarray(tpl_hp, np.float32)
+        assert tpl.shape == self.shape
+        if np.ptp(tpl) == 0:                           # match_template: no template, no match
+            return Candidates.of([], [], [])
+        mean, sdv = cv2.meanStdDev(tpl)
+        m, norm = float(mean[0, 0]), float(sdv[0, 0]) ** 2
+        if norm < np.finfo(float).eps:                 # OpenCV: every place scores 1
+            return _peaks(np.ones(self.t.shape, np.float32), tpl.shape[0])
+        norm = math.sqrt(norm) / math.sqrt(self.inv_area)
+        cc = cv2.matchTemplate(self.padded, tpl, cv2.TM_CCORR)     # OpenCV's numerator, as is
+        with np.errstate(invalid="ignore", over="ignore"):    # inf * 0 where a window is all but flat
+            a = np.abs(cc - self.t32 * np.float32(m))
+            a *= self.inv_root32
+            exact = ~(a < np.float32((PARAMS.min_coarse_score - 0.005) * norm))
+            if not self.mean_term_finite or abs(m) * self.mean_term_max > 0.5 * self._TRUST * norm:
+                exact |= ~(self.mean_term * np.float32(abs(m)) <= np.float32(0.5 * self._TRUST * norm))
+        idx = np.flatnonzero(exact)
+        n = cc.ravel()[idx].astype(np.float64) - self.t.ravel()[idx] * m
+        T = self.root.ravel()[idx] * norm
+        with np.errstate(invalid="ignore", divide="ignore"):
+            v = np.where(np.abs(n) < T, n / np.where(T > 0, T, 1.0), np.where(np.abs(n) < T * 1.125, np.sign(n), 0.0))
+        v = np.abs(v.astype(np.float32))
+        v[~np.isfinite(v)] = 0.0
+        size = max(3, tpl.shape[0] // 2) | 1
+        rows, cols = np.divmod(idx, cc.shape[1])
+        if len(idx) > 1024:     # many: the dilation of the whole map, as _peaks
+            score = np.zeros(cc.shape, np.float32)
+            score.ravel()[idx] = v
+            peak = (v >= cv2.dilate(score, np.ones((size, size), np.uint8)).ravel()[idx]) & \
+                (v >= PARAMS.min_coarse_score)
+        else:                   # few: each against the others within the dilation's square
+            h = size // 2
+            near = (np.abs(rows[:, None] - rows[None, :]) <= h) & (np.abs(cols[:, None] - cols[None, :]) <= h)
+            peak = ~(near & (v[None, :] > v[:, None])).any(axis=1) & (v >= PARAMS.min_coarse_score)
+        r, c, s = rows[peak], cols[peak], v[peak]
+        order = np.argsort(-s)[:4 * PARAMS.max_candidates]
+        return Candidates.of(c[order], r[order], s[order])
+
+
+def _peaks(score: np.ndarray, tpl_rows: int) -> Candidates:
+    """Local maxima of a correlation at least :attr:`Params.min_coarse_score`, best first."""
+    size = max(3, tpl_rows // 2) | 1
     peak = (score >= cv2.dilate(score, np.ones((size, size), np.uint8))) & (score >= PARAMS.min_coarse_score)
     r, c = np.nonzero(peak)
     s = score[r, c]
@@ -145,22 +240,45 @@ def _candidates(ov_hp: np.ndarray, tpl_hp: np.ndarray) -> Candidates:
     return Candidates.of(c[order], r[order], s[order])
 
 
-def _window_candidates(windows, tpl: np.ndarray, hp_px: float) -> Candidates:
+def _candidates(ov_hp: np.ndarray, tpl_hp: np.ndarray) -> Candidates:
+    """Local maxima of the correlation of the high-passed overview ``ov_hp`` with the
+    high-passed template ``tpl_hp``, best first (:func:`match_template`'s score, the
+    reference :class:`_Correlation` is tested against)."""
+    return _peaks(match_template(ov_hp, tpl_hp), tpl_hp.shape[0])
+
+
+def _window_candidates(windows, tpl: np.ndarray, hp_px: float, answers: dict | None = None,
+                       correlations: dict | None = None) -> Candidates:
     """:func:`_candidates` in each window ``((col0, row0), high-passed image, region)``, in
     overview pixels; a window's candidates only inside its region (its margin holds the
-    filters' reach, where a window's border would make peaks of its own)."""
-    out = []
+    filters' reach, where a window's border would make peaks of its own).
+
+    ``answers`` (a dict kept with the windows): the answers already made, by template;
+    ``correlations`` (a dict kept while the templates of one shape are asked, :func:`_prefetch`):
+    each window's :class:`_Correlation` of that shape."""
     tpl_hp = highpass(tpl, hp_px)     # once, not per window
-    for (c0, r0), img, region in windows:
+    key = (tpl_hp.shape, tpl_hp.tobytes())
+    if answers is not None and key in answers:
+        return answers[key]
+    out = []
+    for k, ((c0, r0), img, region) in enumerate(windows):
         if img.shape[0] < tpl.shape[0] or img.shape[1] < tpl.shape[1]:
             continue
-        c = _candidates(img, tpl_hp)
+        corr = correlations.get((k, tpl_hp.shape)) if correlations is not None else None
+        if corr is None:
+            corr = _Correlation(img, tpl_hp.shape)
+            if correlations is not None:
+                correlations[(k, tpl_hp.shape)] = corr
+        c = corr.peaks(tpl_hp)
         c = dataclasses.replace(c, col=c.col + c0, row=c.row + r0)
         if region is not None:
             (a0, a1), (b0, b1) = region
             c = c.take((c.col >= a0) & (c.col <= a1) & (c.row >= b0) & (c.row <= b1))
         out.append(c)
-    return Candidates.concat(out).best_first()
+    found = Candidates.concat(out).best_first()
+    if answers is not None:
+        answers[key] = found
+    return found
 
 
 def _first_of_clusters(points: np.ndarray, reach: float) -> np.ndarray:
@@ -196,6 +314,64 @@ def _area_windows(ov: np.ndarray, q: np.ndarray, at_ov: np.ndarray, scales: tupl
     return out
 
 
+def _scales(s_lo: float, s_hi: float) -> np.ndarray:
+    """The template scales (overview px per mm) searched from ``s_lo`` to ``s_hi``."""
+    n_scales = max(1, int(math.ceil(math.log(s_hi / s_lo) / math.log(PARAMS.scale_step))) + 1)
+    return np.geomspace(s_lo, s_hi, n_scales)
+
+
+def _search_setup(ov, camera, design, mark_mm, s_lo, s_hi, level, at_ov, cache):
+    """What :func:`_coarse` correlates a template design's templates with: ``(scales, high-pass
+    scale, the places q (mm, pixel frame) a mark can have, the windows, the dict of answers
+    kept with them)``."""
+    scales = _scales(s_lo, s_hi)
+    hp_px = _highpass_px(mark_mm * math.sqrt(s_lo * s_hi), design)
+    xy = camera.fiducials_mm
+    q0 = np.column_stack([xy[:, 0], -xy[:, 1]])
+    # Where the marks can lie if the scan is as it should be, or turned or mirrored.
+    q = np.unique(np.round(np.vstack([q0 @ G.T for G in _DIHEDRAL.values()]), 6), axis=0)
+    if at_ov is not None:   # one window for places within a millimetre (certificates scatter about nominal)
+        q = q[_first_of_clusters(q, 1.0)]
+    # The high-passed overview (or its windows) depends on the high-pass scale, not on the
+    # design: made once per plan for all designs of one scale (``ov`` is the plan's overview
+    # of ``level``).
+    key = ("high-passed", level, hp_px, None if at_ov is None else
+           (tuple(np.round(np.asarray(at_ov[0], float), 9)), at_ov[1], s_lo, s_hi, mark_mm))
+    windows = None if cache is None else cache.get(key)
+    if windows is None:
+        if at_ov is None:
+            windows = [((0, 0), highpass(ov, hp_px), None)]
+        else:
+            windows = _area_windows(ov, q, at_ov[0], (s_lo, s_hi), mark_mm * s_hi, hp_px, at_ov[1])
+        if cache is not None:
+            cache[key] = windows
+    answers = None if cache is None else cache.setdefault(("correlation answers",) + key, {})
+    return scales, hp_px, q, windows, answers
+
+
+def _prefetch(ov: np.ndarray, camera: Camera, designs, mark_mm: float, s_lo: float, s_hi: float, level: int,
+              at_ov: tuple | None, cache: dict | None) -> None:
+    """The correlation candidates of every template design's templates at every scale, made
+    scale by scale so that the designs of one template shape share each window's statistics
+    (:class:`_Correlation`), and kept in ``cache`` where :func:`_coarse` finds them: the same
+    answers, sooner. Only one shape's statistics are held at a time (on the 11,500 px scan's
+    level-3 overview about 50 MB)."""
+    if cache is None:
+        return
+    template = [d for d in designs if d.candidates == "template" and d.mark != "template"]
+    setups = [(d, _search_setup(ov, camera, d, mark_mm, s_lo, s_hi, level, at_ov, cache)) for d in template]
+    for i in range(len(_scales(s_lo, s_hi))):
+        groups: dict = {}    # the designs of one high-pass scale share the windows
+        for d, (scales, hp_px, _, windows, answers) in setups:
+            groups.setdefault(id(windows), []).append((d, scales[i], hp_px, windows, answers))
+        for members in groups.values():
+            correlations: dict = {}
+            for d, s, hp_px, windows, answers in members:
+                for tpl, _ in _coarse_templates(d, camera, mark_mm * s):
+                    _window_candidates(windows, tpl, hp_px, answers, correlations)
+            correlations.clear()
+
+
 def _coarse(ov: np.ndarray, camera: Camera, design: Design, mark_mm: float, s_lo: float, s_hi: float,
             level: int, at_ov: tuple | None = None, cache: dict | None = None):
     """Candidates at every plausible scale, then the consensus with the certificate.
@@ -210,16 +386,6 @@ def _coarse(ov: np.ndarray, camera: Camera, design: Design, mark_mm: float, s_lo
     Returns the nominal-orientation solution (or None) and the best solution per
     orientation (for the turned/mirrored check).
     """
-    n_scales = max(1, int(math.ceil(math.log(s_hi / s_lo) / math.log(PARAMS.scale_step))) + 1)
-    scales = np.geomspace(s_lo, s_hi, n_scales)
-    hp_px = _highpass_px(mark_mm * math.sqrt(s_lo * s_hi), design)
-    xy = camera.fiducials_mm
-    q0 = np.column_stack([xy[:, 0], -xy[:, 1]])
-    # Where the marks can lie if the scan is as it should be, or turned or mirrored.
-    q = np.unique(np.round(np.vstack([q0 @ G.T for G in _DIHEDRAL.values()]), 6), axis=0)
-    if at_ov is not None:   # one window for places within a millimetre (certificates scatter about nominal)
-        q = q[_first_of_clusters(q, 1.0)]
-    pool = []
     if design.candidates == "edge profile":
         notches = edge_notches(ov, mark_mm * s_lo, mark_mm * s_hi)
         cand = Candidates.of([n.col_px for n in notches], [n.row_px for n in notches], [n.score for n in notches],
@@ -227,24 +393,13 @@ def _coarse(ov: np.ndarray, camera: Camera, design: Design, mark_mm: float, s_lo
         if len(cand) < 2:
             return None, {n: None for n in _DIHEDRAL}
         return _consensus_all(cand, camera, s_lo, s_hi, mark_mm, level, design)
-    # The high-passed overview (or its windows) depends on the high-pass scale, not on the
-    # design: made once per plan for all designs of one scale (``ov`` is the plan's overview
-    # of ``level``).
-    key = ("high-passed", level, hp_px, None if at_ov is None else
-           (tuple(np.round(np.asarray(at_ov[0], float), 9)), at_ov[1], s_lo, s_hi, mark_mm))
-    windows = None if cache is None else cache.get(key)
-    if windows is None:
-        if at_ov is None:
-            windows = [((0, 0), highpass(ov, hp_px), None)]
-        else:
-            windows = _area_windows(ov, q, at_ov[0], (s_lo, s_hi), mark_mm * s_hi, hp_px, at_ov[1])
-        if cache is not None:
-            cache[key] = windows
+    scales, hp_px, q, windows, answers = _search_setup(ov, camera, design, mark_mm, s_lo, s_hi, level, at_ov, cache)
+    pool = []
     for s in scales:
         size_px = mark_mm * s
         found = []
         for tpl, outward in _coarse_templates(design, camera, size_px):
-            c = _window_candidates(windows, tpl, hp_px)
+            c = _window_candidates(windows, tpl, hp_px, answers)
             angle = math.atan2(outward[1], outward[0]) if outward is not None else np.nan
             found.append(Candidates.of(c.col, c.row, c.score, s, angle))
         c = _nms(Candidates.concat(found), radius=0.4 * size_px)   # per orientation

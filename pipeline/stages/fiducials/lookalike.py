@@ -75,6 +75,9 @@ def _mark_windows(scan: Scan, marks: list[FiducialMark], half: int, factor: int 
     out = []
     f = int(factor)
     reach = 2 * half * f + f      # full-resolution pixels read on each side of the mark
+    # A grey scan's windows hold its integer samples, and the median (an integer or a half) where
+    # they leave the scan: float32 sums of f * f of them are exact while they stay below 2**24.
+    exact_sums = scan.samples == 1 and 2 * f * f * scan.max_value < 2 ** 24
     for m in marks:
         c, r = int(round(m.col_px)), int(round(m.row_px))
         big = scan.read_window(r - reach, c - reach, 2 * reach + f, 2 * reach + f).astype(np.float32) if f > 1 \
@@ -82,7 +85,7 @@ def _mark_windows(scan: Scan, marks: list[FiducialMark], half: int, factor: int 
         big = frame.fill_nan_median(big)
         if f > 1:
             n = big.shape[0] // f
-            big = big[:n * f, :n * f].reshape(n, f, n, f).mean(axis=(1, 3))
+            big = _block_mean(big[:n * f, :n * f], f, exact_sums)
             # the mark's centre in the reduced window's pixels; the window's middle pixel is ``mid``
             mid = (n - 1) // 2
             du = (m.col_px - (c - reach) + 0.5) / f - 0.5 - mid
@@ -95,3 +98,16 @@ def _mark_windows(scan: Scan, marks: list[FiducialMark], half: int, factor: int 
         big = big[lo:lo + 4 * half + 1, lo:lo + 4 * half + 1]
         out.append(big[half:3 * half + 1, half:3 * half + 1])
     return out
+
+
+def _block_mean(img: np.ndarray, f: int, exact_sums: bool) -> np.ndarray:
+    """Means of the ``f x f`` blocks of a float32 image whose size is a multiple of ``f``.
+    With ``exact_sums`` (every partial sum exact in float32, see :func:`_mark_windows`) the sums
+    are made along rows, then along columns: any order gives the same exact sums, and so the
+    same numbers as the mean over both block axes at once, at a small part of its time (those
+    strided sums were 0.8 s of the 11,500 px scan's look-alike check)."""
+    n_r, n_c = img.shape[0] // f, img.shape[1] // f
+    if not exact_sums:
+        return img.reshape(n_r, f, n_c, f).mean(axis=(1, 3))
+    s = img.reshape(n_r, f, n_c * f).sum(axis=1)
+    return s.reshape(n_r, n_c, f).sum(axis=2) / (f * f)

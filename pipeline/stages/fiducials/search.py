@@ -14,7 +14,7 @@ from pipeline.stages.marks import match_template
 from pipeline.types import FiducialMark
 
 from . import frame
-from .coarse import CoarseSolution, _coarse, _mark_size_mm, _max_px_per_mm, _overview, _overview_level
+from .coarse import CoarseSolution, _coarse, _mark_size_mm, _prefetch, _max_px_per_mm, _overview, _overview_level
 from .designs import DESIGN, Design, _highpass_px, _render, _template_symmetry, hinted_designs, no_hint_designs, symmetric_no_hint
 from .fine import _fine, _missing
 from .lookalike import _look_alike, _mark_windows
@@ -299,6 +299,9 @@ def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, designs, mark_mm: f
     centre on the overview, window half size in mm)``, where the candidates are searched
     (:func:`_coarse`).
     """
+    # 18n: every template design's correlations first, scale by scale (the designs of one scale
+    # share the overview's window statistics); _coarse then finds them made
+    _prefetch(ov, camera, designs, mark_mm, s_lo, s_hi, level, at_ov, cache)
     coarse = []
     for design in designs:
         sol, per_orientation = _coarse(ov, camera, design, mark_mm, s_lo, s_hi, level, at_ov, cache)
