@@ -172,9 +172,11 @@ class _Correlation:
         self.t, self.root = t, root
         self.t32 = t.astype(np.float32)
         with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
-            self.inv_root32 = np.where(flat, 0.0, 1.0 / np.where(flat, 1.0, root)).astype(np.float32)
+            self.inv_root32 = 1.0 / root.astype(np.float32)     # (the float32 approximation's only)
+            self.inv_root32[flat] = 0.0
             # the window mean's term of the numerator against the denominator (times |template mean|)
-            self.mean_term = np.abs(self.t32) * self.inv_root32
+            self.mean_term = np.abs(self.t32)
+            self.mean_term *= self.inv_root32
         finite = np.isfinite(self.mean_term)
         self.mean_term_finite = bool(finite.all())
         self.mean_term_max = float(self.mean_term.max() if self.mean_term_finite else

@@ -80,9 +80,10 @@ def _mark_windows(scan: Scan, marks: list[FiducialMark], half: int, factor: int 
     exact_sums = scan.samples == 1 and 2 * f * f * scan.max_value < 2 ** 24
     for m in marks:
         c, r = int(round(m.col_px)), int(round(m.row_px))
-        big = scan.read_window(r - reach, c - reach, 2 * reach + f, 2 * reach + f).astype(np.float32) if f > 1 \
-            else scan.read_window(r - 2 * half, c - 2 * half, 4 * half + 1, 4 * half + 1).astype(np.float32)
-        big = frame.fill_nan_median(big)
+        r0, c0, n_read = (r - reach, c - reach, 2 * reach + f) if f > 1 else (r - 2 * half, c - 2 * half, 4 * half + 1)
+        big = scan.read_window(r0, c0, n_read, n_read)          # float32 already: no copy
+        if not (r0 >= 0 and c0 >= 0 and r0 + n_read <= scan.shape[0] and c0 + n_read <= scan.shape[1]):
+            big = frame.fill_nan_median(big)       # NaN only where the window leaves the scan
         if f > 1:
             n = big.shape[0] // f
             big = _block_mean(big[:n * f, :n * f], f, exact_sums)
@@ -109,5 +110,10 @@ def _block_mean(img: np.ndarray, f: int, exact_sums: bool) -> np.ndarray:
     n_r, n_c = img.shape[0] // f, img.shape[1] // f
     if not exact_sums:
         return img.reshape(n_r, f, n_c, f).mean(axis=(1, 3))
-    s = img.reshape(n_r, f, n_c * f).sum(axis=1)
-    return s.reshape(n_r, n_c, f).sum(axis=2) / (f * f)
+    rows = img[0::f].copy()
+    for k in range(1, f):
+        rows += img[k::f]
+    s = rows[:, 0::f].copy()
+    for k in range(1, f):
+        s += rows[:, k::f]
+    return s / (f * f)
