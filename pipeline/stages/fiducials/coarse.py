@@ -409,8 +409,16 @@ def _coarse(ov: np.ndarray, camera: Camera, design: Design, mark_mm: float, s_lo
             sym = _patch_symmetries(ov, c.col, c.row, 0.55 * size_px)
             c = c.take(sym >= PARAMS.min_candidate_symmetry) if len(c) else c
         # The best few where each mark can lie at this scale (the whole pattern inside the scan).
-        regions = _mark_regions(q, s, ov.shape, size_px, PARAMS.nominal_tolerance_mm * s + 3) if at_ov is None else \
-            [w[2] for w in windows]
+        if at_ov is None:   # the same for every design at this scale: made once (18n)
+            args = (q, s, ov.shape, size_px, PARAMS.nominal_tolerance_mm * s + 3)
+            key = ("mark regions", q.tobytes(), q.shape) + args[1:]
+            regions = cache.get(key) if cache is not None else None
+            if regions is None:
+                regions = _mark_regions(*args)
+                if cache is not None:
+                    cache[key] = regions
+        else:
+            regions = [w[2] for w in windows]
         for k, region in enumerate(regions):
             if region is None:
                 continue
