@@ -115,3 +115,22 @@ def test_look_alike_block_means_are_the_old_ones(f, max_value):
     colour = (img * np.float32(0.587)).astype(np.float32)   # not integers: the old way, as it was
     assert np.array_equal(lookalike._block_mean(colour, f, exact_sums=False),
                           colour.reshape(41, f, 41, f).mean(axis=(1, 3)))
+
+
+@pytest.mark.parametrize("polarity", ["both", "dark"])
+def test_fine_search_with_the_kept_template_high_pass_is_match_templates(polarity):
+    """The full-resolution search's score map with the template's high-pass kept (18n) is the
+    one match_template makes with ``highpass_px`` (a window straddling the scan's edge too)."""
+    from pipeline.stages.fiducials.fine import _highpassed
+    from pipeline.stages.marks import match_template
+
+    rng = np.random.default_rng(7)
+    for size in (20.0, 60.0):
+        tpl = _render(DESIGN["ring"], size, None)
+        n = int(size * 2.2)
+        win = rng.normal(100.0, 10.0, (n, n)).astype(np.float32)
+        win[:5] = np.nan
+        hp = 0.25 * size
+        want = match_template(win, tpl, polarity=polarity, highpass_px=hp)
+        for _ in range(2):       # made, then kept
+            assert np.array_equal(match_template(highpass(win, hp), _highpassed(tpl, hp), polarity=polarity), want)

@@ -159,13 +159,22 @@ class _Correlation:
         S, SQ = cv2.integral2(self.padded, sdepth=cv2.CV_64F, sqdepth=cv2.CV_64F)
         H, W = img.shape
         # OpenCV's order of operations: t = p0 - p1 - p2 + p3; diff2 = max(sum2 - t * t / area, 0)
-        t = S[:H, :W] - S[:H, w:w + W] - S[h:h + H, :W] + S[h:h + H, w:w + W]
+        # (in place, the same operations: fewer arrays of the overview's size made)
+        t = S[:H, :W] - S[:H, w:w + W]
+        t -= S[h:h + H, :W]
+        t += S[h:h + H, w:w + W]
         del S                                          # (memory: one integral image less at a time)
-        q = SQ[:H, :W] - SQ[:H, w:w + W] - SQ[h:h + H, :W] + SQ[h:h + H, w:w + W]
+        q = SQ[:H, :W] - SQ[:H, w:w + W]
+        q -= SQ[h:h + H, :W]
+        q += SQ[h:h + H, w:w + W]
         del SQ
         self.inv_area = 1.0 / (h * w)
-        diff2 = np.maximum(q - t * t * self.inv_area, 0)
-        flat = diff2 <= np.minimum(0.5, self._FLAT * q)
+        diff2 = t * t
+        diff2 *= self.inv_area
+        np.subtract(q, diff2, out=diff2)
+        np.maximum(diff2, 0, out=diff2)
+        q *= self._FLAT
+        flat = diff2 <= np.minimum(q, 0.5, out=q)
         del q
         root = np.sqrt(diff2, out=diff2)
         root[flat] = 0.0                               # a flat window: no match (OpenCV: 0)
@@ -204,7 +213,9 @@ class _Correlation:
         norm = math.sqrt(norm) / math.sqrt(self.inv_area)
         cc = cv2.matchTemplate(self.padded, tpl, cv2.TM_CCORR)     # OpenCV's numerator, as is
         with np.errstate(invalid="ignore", over="ignore"):    # inf * 0 where a window is all but flat
-            a = np.abs(cc - self.t32 * np.float32(m))
+            a = self.t32 * np.float32(m)
+            np.subtract(cc, a, out=a)
+            np.abs(a, out=a)
             a *= self.inv_root32
             exact = ~(a < np.float32((PARAMS.min_coarse_score - 0.005) * norm))
             if not self.mean_term_finite or abs(m) * self.mean_term_max > 0.5 * self._TRUST * norm:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -10,7 +11,7 @@ import numpy as np
 from pipeline.camera import Camera
 from pipeline.geometry import apply_homogeneous, subpixel_peak
 from pipeline.scan import Scan
-from pipeline.stages.marks import (MarkFitError, mark_support,
+from pipeline.stages.marks import (MarkFitError, highpass, mark_support,
                                    match_template, refine_notch, refine_point_symmetry, refine_template)
 from pipeline.types import FiducialMark
 
@@ -66,7 +67,10 @@ def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.n
     win = scan.read_window(row0, col0, 2 * r_win + 1, 2 * r_win + 1)
     if np.isnan(win).mean() > 0.6:
         return _missing(fid, f"{how}: the mark's window lies outside the scan")
-    score_map = match_template(win, tpl, polarity=design.polarity, highpass_px=_highpass_px(size_px, design))
+    hp = _highpass_px(size_px, design)
+    # match_template(win, tpl, highpass_px=hp)'s numbers, the template's high-pass made once for
+    # every mark of a design (18n: on the 11,500 px scan a 150 px mark's blur is 10-20 ms)
+    score_map = match_template(highpass(win, hp), _highpassed(tpl, hp), polarity=design.polarity)
     yy, xx = np.mgrid[0:win.shape[0], 0:win.shape[1]]
     score_map[np.hypot(xx - r_win, yy - r_win) > search] = 0.0
     col, row, score = _peak(score_map)
@@ -140,3 +144,17 @@ def _peak(score: np.ndarray) -> tuple[float, float, float]:
 def _missing(fid: str, reason: str) -> FiducialMark:
     """A mark not found, with the reason (its prediction is in the search's ``predicted``)."""
     return FiducialMark(id=fid, col_px=float("nan"), row_px=float("nan"), status="missing", reason=reason)
+
+
+def _highpassed(tpl: np.ndarray, hp_px: float) -> np.ndarray:
+    """``highpass`` of a template as match_template makes it (float32 first), kept for the
+    templates asked again (a design's rendered template is one object for all its marks)."""
+    t = np.asarray(tpl, np.float32)
+    return _highpassed_bytes(t.tobytes(), t.shape, float(hp_px))
+
+
+@functools.lru_cache(maxsize=32)
+def _highpassed_bytes(data: bytes, shape: tuple, hp_px: float) -> np.ndarray:
+    out = highpass(np.frombuffer(data, np.float32).reshape(shape), hp_px)
+    out.flags.writeable = False
+    return out
