@@ -77,7 +77,9 @@ def _mark_windows(scan: Scan, marks: list[FiducialMark], half: int, factor: int 
     reach = 2 * half * f + f      # full-resolution pixels read on each side of the mark
     # A grey scan's windows hold its integer samples, and the median (an integer or a half) where
     # they leave the scan: float32 sums of f * f of them are exact while they stay below 2**24.
-    exact_sums = scan.samples == 1 and 2 * f * f * scan.max_value < 2 ** 24
+    # (a scan-like object that does not say so, the old way)
+    dtype = np.dtype(getattr(scan, "dtype", np.float32))
+    exact_sums = getattr(scan, "samples", 0) == 1 and dtype.kind == "u" and 2 * f * f * np.iinfo(dtype).max < 2 ** 24
     for m in marks:
         c, r = int(round(m.col_px)), int(round(m.row_px))
         r0, c0, n_read = (r - reach, c - reach, 2 * reach + f) if f > 1 else (r - 2 * half, c - 2 * half, 4 * half + 1)
