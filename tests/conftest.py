@@ -148,3 +148,53 @@ def nominal_run(render, tmp_path_factory):
 def hard_run(render, tmp_path_factory):
     """The rendered hard strip run through the command line once per session."""
     return _case_run("hard", render, tmp_path_factory)
+
+
+# ------------------------------------------------------------------ runs several test files share
+# (each made once per session: a file that needs one of them alone makes it itself)
+BLOCK_2X3 = dict(n_strips=2, n_photos=3, n_control=10, n_check=6, scan_size_px=800)
+"""The 2 x 3 block of 800 px scans (30 % side lap, the second strip flown back): four
+forward and three side pairs, the smallest rendered block the block tests run whole."""
+
+
+@pytest.fixture(scope="session")
+def block_2x3_case() -> Path:
+    """The rendered 2 x 3 block of 800 px scans (:data:`BLOCK_2X3`)."""
+    return render_block_cached("block-2x3-800", **BLOCK_2X3)
+
+
+@pytest.fixture(scope="session")
+def block_2x3_run(block_2x3_case, tmp_path_factory):
+    """``radtri run --block`` (--workers 2) on :func:`block_2x3_case`, from an empty
+    results folder, once per session: test_block_small checks it against the truth,
+    test_block_errors reruns it from its cache with a grid of check points added,
+    test_batch_scale compares it with the serial and the cluster runs, byte for byte."""
+    from block_runs import memo, run_block
+
+    return memo("block-2x3-800", lambda: run_block(block_2x3_case, tmp_path_factory.mktemp("block-2x3-800")))
+
+
+@pytest.fixture(scope="session")
+def roll_short_strip(render, tmp_path_factory):
+    """The first 4 scans of test_roll's rendered roll with the true camera file, a grid of
+    check points added (:func:`pipeline.synth.substrip.add_grid_check_points`, 0.1 px),
+    run through the command line once per session: test_short_strip's run, whose results
+    cache test_roll's run with the true file reuses (the same scans and camera file: only
+    the check points differ, which no scan or pair unit depends on). Returns the scans
+    folder, the results folder, the true ``(X, Y)`` of every check point and the GSD (m)."""
+    from e2e_runs import radtri
+    from pipeline.synth import load_truth
+    from pipeline.synth.substrip import add_grid_check_points, first_scans
+    from test_roll import ROLL
+
+    n_scans, noise_px = 4, 0.1
+    case = render("nominal", **ROLL)
+    truth = load_truth(case)
+    work = tmp_path_factory.mktemp("short")
+    scans = first_scans(case, work / "scans", truth.camera.to_dict(), n_scans)
+    grid = add_grid_check_points(case, scans, n_scans, noise_px)
+    rc, out, err, _ = radtri("run", scans, "--out", work / "out", "-q")
+    assert rc == 0, out + err[-3000:]
+    truth_xy = {p: (v["X"], v["Y"]) for p, v in json.loads((case / "truth.json").read_text())["points"].items()}
+    truth_xy.update(grid)
+    return scans, work / "out", truth_xy, truth.gsd_m

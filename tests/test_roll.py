@@ -238,11 +238,14 @@ STRIP_SCANS = 4
 """The strip runs take the roll's first four scans (three pairs, control G1-G7, check points
 C1-C3; the estimate itself comes from all six): each run costs two thirds of a six-scan run
 and the comparison keeps its meaning (on these four, the nominal file's check points are
-far outside the bound)."""
+far outside the bound). The run with the true file starts from the results cache of
+test_short_strip's run of the same four scans and camera file (tests/conftest.py,
+``roll_short_strip``: it adds check points, which no scan or pair unit depends on), so it
+redoes only the global steps; the run with the estimated file computes everything."""
 
 
 @pytest.mark.slow
-def test_the_strip_run_with_the_estimated_file_matches_one_with_the_true_file(roll, tmp_path):
+def test_the_strip_run_with_the_estimated_file_matches_one_with_the_true_file(roll, roll_short_strip, tmp_path):
     """The same scans run twice: with the camera.json ``radtri camera`` wrote and with the
     true certificate. Their check points agree within half the run's own standard errors
     (RMS), and every interior orientation with the estimated file is ``ok`` at the true
@@ -254,10 +257,13 @@ def test_the_strip_run_with_the_estimated_file_matches_one_with_the_true_file(ro
     checks, reports = {}, {}
     for kind, cam in (("true", truth.camera.to_dict()), ("estimated", json.loads(est_file.read_text()))):
         scans = first_scans(case, tmp_path / kind, cam, STRIP_SCANS)
+        if kind == "true":          # the same scans and camera file as the short strip's run
+            shutil.copytree(roll_short_strip[1] / "cache", tmp_path / f"out-{kind}" / "cache")
         rc, out, err, _ = radtri("run", scans, "--out", tmp_path / f"out-{kind}", "-q")
         assert rc == 0, out + err[-3000:]
         reports[kind] = json.loads((tmp_path / f"out-{kind}" / "report.json").read_text())
         checks[kind] = {c["id"]: c for c in reports[kind]["adjustment"]["check"]}
+    assert reports["true"]["cache"]["tiepoints"] == {"computed": 0, "cached": STRIP_SCANS - 1, "failed": 0}
     ids = sorted(checks["true"])
     assert len(ids) >= 3 and set(ids) == set(checks["estimated"]), (ids, sorted(checks["estimated"]))
     diff = np.array([[checks["estimated"][i]["dX"] - checks["true"][i]["dX"],

@@ -16,27 +16,15 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from e2e_runs import radtri
-from pipeline.synth import load_truth
-from pipeline.synth.substrip import add_grid_check_points, check_point_errors, first_scans
-from test_roll import ROLL
-
-N_SCANS = 4
-NOISE_PX = 0.1
+from pipeline.synth.substrip import check_point_errors
 
 
 @pytest.fixture(scope="module")
-def short_strip(render, tmp_path_factory):
-    case = render("nominal", **ROLL)
-    truth = load_truth(case)
-    work = tmp_path_factory.mktemp("short")
-    scans = first_scans(case, work / "scans", truth.camera.to_dict(), N_SCANS)
-    grid = add_grid_check_points(case, scans, N_SCANS, NOISE_PX)
-    rc, out, err, _ = radtri("run", scans, "--out", work / "out", "-q")
-    assert rc == 0, out + err[-3000:]
-    truth_xy = {p: (v["X"], v["Y"]) for p, v in json.loads((case / "truth.json").read_text())["points"].items()}
-    truth_xy.update(grid)
-    return work / "out", truth_xy, truth.gsd_m
+def short_strip(roll_short_strip):
+    """The run of the 4 scans with the grid (tests/conftest.py: test_roll's run with the
+    true file reuses its cache)."""
+    scans, out, truth_xy, gsd_m = roll_short_strip
+    return out, truth_xy, gsd_m
 
 
 @pytest.mark.slow
