@@ -252,9 +252,11 @@ def test_a_failed_side_pair_orientation_leaves_the_pair_out(block_run, tmp_path,
 
 def test_too_little_side_lap_is_a_named_failure_the_rest_completes(tmp_path_factory):
     """Strips 2 and 3 overlap by 3 %: that pair is a named failure, s1 + s2 are adjusted.
-    (3 strips of 2 scans, 1,000 px: the smallest block whose rest is a block.)"""
+    (3 strips of 2 scans, 800 px: the smallest block whose rest is a block; the scans' size
+    does not enter: a 30 % side lap of 800 px scans gives thousands of tie points, the 2 x 3
+    block's 2,335, a 3 % one too little ground to match.)"""
     case = render_block_cached("block-narrow", side_lap=(0.3, 0.03), n_photos=2, n_control=12, n_check=6,
-                               scan_size_px=1000)
+                               scan_size_px=800)
     run = run_block(case, tmp_path_factory.mktemp("narrow"))
     assert run.rc == 1, run.stdout + run.stderr[-3000:]
     rep = run.report
