@@ -19,13 +19,15 @@ import pytest
 
 
 @pytest.mark.slow
-def test_block_stated_check_point_errors_against_a_grid_of_true_check_points(tmp_path):
+def test_block_stated_check_point_errors_against_a_grid_of_true_check_points(block_2x3_case, block_2x3_run,
+                                                                            tmp_path):
+    """The run starts from the results cache of the session's run of the block
+    (tests/conftest.py): the same scans, only check points added, which no scan, overlap
+    or pair unit depends on; the global steps are redone with the grid."""
     from block_runs import run_block
-    from conftest import render_block_cached
     from pipeline.synth.substrip import add_block_grid_check_points, check_point_errors
 
-    case = render_block_cached("block-2x3-800", n_strips=2, n_photos=3, n_control=10, n_check=6,
-                               scan_size_px=800)
+    case = block_2x3_case
     block = tmp_path / "block"
     shutil.copytree(case / "block", block, copy_function=os.link)
     for f in ("control.csv", "measurements.csv"):      # appended to: copies, not links
@@ -33,8 +35,10 @@ def test_block_stated_check_point_errors_against_a_grid_of_true_check_points(tmp
         shutil.copy2(case / "block" / f, block / f)
     grid = add_block_grid_check_points(case, block)
     assert len(grid) >= 60
-    run = run_block(case, tmp_path, block=block)
+    assert block_2x3_run.rc == 0, block_2x3_run.stdout + block_2x3_run.stderr[-3000:]
+    run = run_block(case, tmp_path, block=block, cache_from=block_2x3_run.out)
     assert run.rc == 0, run.stdout + run.stderr[-3000:]
+    assert run.report["cache"]["tiepoints"]["computed"] == 0, run.report["cache"]
     truth_xy = {k: (v["X"], v["Y"]) for k, v in json.loads((case / "truth.json").read_text())["points"].items()}
     ids, d, cov = check_point_errors(run.out, {**truth_xy, **{k: v[:2] for k, v in grid.items()}})
     on_grid = np.array([p in grid for p in ids])

@@ -44,19 +44,16 @@ def test_a_pair_of_mostly_wrong_matches_fails_naming_the_pair():
 
 
 @pytest.mark.slow
-def test_small_2x3_block_of_800px_scans_adjusts_against_truth(tmp_path_factory):
+def test_small_2x3_block_of_800px_scans_adjusts_against_truth(block_2x3_case, block_2x3_run):
     """2 strips x 3 scans of 800 px, 10 control, 6 check points: every pair oriented
     (the side pair s1/002-s2/002 of one file name in both strips included: it failed,
     sigma0 254.9, while its tracks were named wrongly), every photo's tilts and every
-    check point against the truth."""
-    from block_runs import angle_errors, check_errors_m, run_block
-    from conftest import render_block_cached
+    check point against the truth. (The session's run of this block, tests/conftest.py.)"""
+    from block_runs import angle_errors, check_errors_m
     from pipeline.synth import load_truth
 
-    case = render_block_cached("block-2x3-800", n_strips=2, n_photos=3, n_control=10, n_check=6,
-                               scan_size_px=800)
-    truth = load_truth(case)
-    run = run_block(case, tmp_path_factory.mktemp("block-2x3-800"))
+    truth = load_truth(block_2x3_case)
+    run = block_2x3_run
     rep = run.report
     assert run.rc == 0 and rep["failures"] == [], run.stdout + run.stderr[-3000:]
     pairs = {(p["left"], p["right"]): p for p in rep["pairs"]}
