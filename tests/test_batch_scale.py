@@ -149,31 +149,27 @@ def test_dask_cluster_gives_the_serial_results(archive, serial, local_cluster, t
         assert_same_results(out / s, serial / s)
 
 
-@pytest.fixture(scope="module")
-def small_block() -> Path:
-    """A small rendered block: 2 strips x 2 scans of 1,000 px, 30 % side lap, the second
-    strip flown back. (2 x 3 scans of 800 px: the bundle of stage 3 was singular.)"""
-    from conftest import render_block_cached
-
-    return render_block_cached("block-small", n_strips=2, n_photos=2, n_control=10, n_check=6,
-                               scan_size_px=1000) / "block"
-
-
-def test_a_block_gives_the_same_results_on_1_and_2_workers_and_a_cluster(small_block, local_cluster,
-                                                                          tmp_path):
+def test_a_block_gives_the_same_results_on_1_and_2_workers_and_a_cluster(block_2x3_case, block_2x3_run,
+                                                                          local_cluster, tmp_path):
     """A block is a graph of tasks per scan, overlap try, pair and global step: on 1
     worker, on 2 local workers and on a Dask cluster (2 worker processes) its
-    results are the same byte for byte."""
-    outs = {}
-    for name, extra in (("serial", ("--workers", "1")), ("two", ("--workers", "2")),
+    results are the same byte for byte. (The 2 x 3 block of 800 px scans, four forward
+    and three side pairs; its 2-worker run is the session's, tests/conftest.py, made
+    from an empty results folder as these are.)"""
+    block = block_2x3_case / "block"
+    outs = {"two": block_2x3_run.out}
+    assert block_2x3_run.rc == 0, block_2x3_run.stderr[-3000:]
+    for name, extra in (("serial", ("--workers", "1")),
                         ("cluster", ("--scheduler", local_cluster.scheduler_address))):
         outs[name] = tmp_path / name
-        rc, so, se, _ = radtri("run", small_block, "--block", "--out", outs[name], *extra)
+        rc, so, se, _ = radtri("run", block, "--block", "--out", outs[name], *extra)
         assert rc == 0, se[-3000:]
     assert "cluster: " in se
     rep = json.loads((outs["serial"] / "report.json").read_text())
-    assert rep["cache"]["fiducials"]["computed"] == 4 and rep["cache"]["overlap"]["computed"] == 4
+    assert rep["cache"]["fiducials"]["computed"] == 6 and rep["cache"]["overlap"]["computed"] == 9
     assert rep["block"]["side_lap"]["s1-s2"]["n_tiepoints"] > 0 and rep["adjustment"]["check"]
+    two = json.loads((outs["two"] / "report.json").read_text())
+    assert two["cache"]["fiducials"]["computed"] == 6 and two["cache"]["overlap"]["computed"] == 9
     for name in ("two", "cluster"):
         assert_same_results(outs[name], outs["serial"])
 
