@@ -198,3 +198,17 @@ def roll_short_strip(render, tmp_path_factory):
     truth_xy = {p: (v["X"], v["Y"]) for p, v in json.loads((case / "truth.json").read_text())["points"].items()}
     truth_xy.update(grid)
     return scans, work / "out", truth_xy, truth.gsd_m
+
+
+@pytest.fixture(scope="session")
+def nominal_rerun(nominal_run, tmp_path_factory):
+    """The nominal strip run again through the command line (``--debug``, stderr no
+    terminal) on a copy of ``nominal_run``'s results folder, nothing changed, once per
+    session: test_end_to_end checks it does no stage work, test_cli that its log is one
+    plain line per unit."""
+    from e2e_runs import Run, radtri
+
+    out = tmp_path_factory.mktemp("rerun") / "out"
+    shutil.copytree(nominal_run.out, out)
+    rc, so, se, sec = radtri("run", nominal_run.scans, "--out", out, "--debug")
+    return Run(nominal_run.case_dir, nominal_run.scans, out, rc, so, se, sec)

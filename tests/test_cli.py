@@ -85,7 +85,7 @@ def test_from_recomputes_the_stage_and_later_ones(nominal_run, tmp_path):
     assert rep["adjustment"]["sigma0"] == nominal_run.report["adjustment"]["sigma0"]
 
 
-def test_progress_bar_on_a_terminal_log_lines_otherwise(nominal_run, tmp_path):
+def test_progress_bar_on_a_terminal_log_lines_otherwise(nominal_run, nominal_rerun, tmp_path):
     import os
     import subprocess
     import sys
@@ -113,9 +113,9 @@ def test_progress_bar_on_a_terminal_log_lines_otherwise(nominal_run, tmp_path):
     assert r.returncode == 0
     assert "\r" in tty_text and "[" + "#" * 30 + "]" in tty_text and "5/5" in tty_text
     assert "fiducials 1/5" not in tty_text          # no log lines on a terminal
-    # not a terminal: one plain line per unit
-    rc, so, se, _ = radtri("run", nominal_run.scans, "--out", out)
-    assert "fiducials 1/5 001.tif: cached" in se and "\r" not in se
+    # not a terminal: one plain line per unit (the session's rerun of the same results, stderr a pipe)
+    se = nominal_rerun.stderr
+    assert nominal_rerun.rc == 0 and "fiducials 1/5 001.tif: cached" in se and "\r" not in se
 
 
 def test_cuda_without_a_gpu_is_a_usage_error(tmp_path):

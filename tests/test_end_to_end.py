@@ -155,10 +155,8 @@ def test_nominal_report_html_has_every_section(nominal_run):
     assert page.count("data:image/png;base64,") >= n_debug
 
 
-def test_rerun_with_nothing_changed_does_no_stage_work(nominal_run, tmp_path):
-    out = tmp_path / "out"
-    shutil.copytree(nominal_run.out, out)
-    rc, so, se, sec = radtri("run", nominal_run.scans, "--out", out, "--debug")
+def test_rerun_with_nothing_changed_does_no_stage_work(nominal_run, nominal_rerun):
+    out, rc, se = nominal_rerun.out, nominal_rerun.rc, nominal_rerun.stderr
     assert rc == 0, se[-3000:]
     rep = json.loads((out / "report.json").read_text())
     for stage, c in rep["cache"].items():
