@@ -57,11 +57,18 @@ class FaintParams:
     sizes_mm: tuple = (2.0, 2.5, 3.0)   # arm to arm: the Wild crosses (2-3 mm)
     line_mm: float = 0.25               # stroke width
     median_mm: float = 0.5              # background: the median over this size (no halo of bright strokes)
+    sigma_floor: float = 0.5            # 18p: the noise sigma at least this share of the one the 90th percentile implies
     clip_sigma: float = 4.0             # brighter or darker than this many noise sigmas: not the mark's strokes
     min_match: float = 0.25             # correlation of a candidate with the design
+    # 18p: a mark left out, where the chosen ones put it (reach_mm): the layout tells the place, so
+    # less is enough (0fe0563c under 4 DN noise and a 0.7 px blur: mark 3 at 0.24), the copies test decides
+    min_match_predicted: float = 0.15
     candidates_per_mark: int = 4
     min_marks: int = 3
     reach_mm: float = 0.4               # a mark left out, looked for this near where the others put it
+    # 18p: ... then this near (4 x FrameParams.max_misfit_mm: the leave-one-out error of a corner of
+    # four under the other three is up to 4 times its residual under all four, leverage 3/4)
+    reach_wide_mm: float = 1.4
     min_alike: float = 0.3              # a mark's correlation with the mean of the others (leave one out) ...
     min_lead: float = 0.05              # ... and by this much more than anywhere else in its window
     # The search's level (block means of k x k pixels) on scans finer than level_from_px_per_mm
@@ -117,6 +124,12 @@ def flattened(win: np.ndarray, px_per_mm: float, params: FaintParams = FAINT_PAR
     size = max(3, int(round(params.median_mm * px_per_mm)) | 1)
     flat = win - _median(win, size)
     sigma = math.sqrt(frame._noise_var(win))
+    # 18p: a JPEG of low quality has smooth blocks whose neighbour differences are mostly 0 (the
+    # noise estimate 0-2 DN on 0cec8b13/0fe0563c at q20, 0.001 where the median difference is 0),
+    # and a clip at 4 such sigmas turned the window into the sign of its blocks' edges. So the
+    # sigma is at least half what the window's 90th percentile of |flat| implies for Gaussian noise
+    # (1.645 sigma): where noise is what the window holds, that floor is below the estimate.
+    sigma = max(sigma, params.sigma_floor * float(np.percentile(np.abs(flat), 90)) / 1.645)
     return np.clip(flat, -params.clip_sigma * sigma, params.clip_sigma * sigma)
 
 
@@ -303,8 +316,13 @@ def look_alike(scan: Scan, marks: list[FiducialMark], design: str, px_per_mm: fl
     half = tpl.shape[0] // 2
 
     def window(c, r):
-        w, _, _ = _window(scan, (c, r), 2 * half)
-        return flattened(w, px_per_mm, params)[half:3 * half + 1, half:3 * half + 1][support]
+        w, c0, r0 = _window(scan, (c, r), 2 * half)
+        flat = flattened(w, px_per_mm, params).astype(np.float32)
+        # 18p: centred sub-pixel on the mark's fitted centre (the window's origin is the rounded
+        # one): strokes of 2-3 px, half a pixel apart in two copies, correlate much less
+        M = np.float32([[1, 0, -(c - c0 - 2 * half)], [0, 1, -(r - r0 - 2 * half)]])
+        flat = cv2.warpAffine(flat, M, flat.shape[::-1], flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        return flat[half:3 * half + 1, half:3 * half + 1][support]
 
     found = {m.id: window(m.col_px, m.row_px) for m in marks if m.status == "ok" and math.isfinite(m.col_px)}
     if len(found) < 2:
@@ -340,7 +358,7 @@ def marks_by_design(scan: Scan, camera: Camera, area: frame.PictureArea, turn: n
     # Searched on the level (:class:`_Level`), centred at full resolution.
     lvl = _level_factor(0.5 * (sx + sy), params)
     found = _chosen_by_design(scan if lvl == 1 else _Level(scan, lvl), camera, frame.PictureArea(
-        _to_level(area.centre_px, lvl), (sx / lvl, sy / lvl), area.strength, area.support), mm, params)
+        _to_level(area.centre_px, lvl), (sx / lvl, sy / lvl), area.strength, area.support), mm, params, turn)
     if found is None:
         return None
     chosen, why, name = found
@@ -354,12 +372,20 @@ def marks_by_design(scan: Scan, camera: Camera, area: frame.PictureArea, turn: n
                                                         "(covered, damaged, or cut off by the scan's edge)")))
             continue
         col, row = _from_level(q[:2], lvl) if lvl > 1 else q[:2]
+        reach = 0.5 * size_px + params.line_mm * 0.5 * (sx + sy)      # the design's arms, to their ends
+        if min(col, row) < reach or col > scan.shape[1] - 1 - reach or row > scan.shape[0] - 1 - reach:
+            # 18p: a cross cut by the scan's edge (0fe0563c cut-half: the edge through mark 2's centre)
+            # is matched by its part on the scan and centred against filled pixels: not measured
+            marks.append(FiducialMark(k, float("nan"), float("nan"), "missing",
+                                      reason=f"its {name} cross reaches beyond the scan's edge at ({col:.0f}, "
+                                             f"{row:.0f}): cut off, not measured"))
+            continue
         marks.append(frame._refined(scan, k, frame.Candidate(col, row, q[2], 0.45 * size_px)))
     return marks, predicted, name
 
 
 def _chosen_by_design(scan: Scan | _Level, camera: Camera, area: frame.PictureArea, mm: np.ndarray,
-                      params: FaintParams) -> tuple[dict, dict, str] | None:
+                      params: FaintParams, turn: np.ndarray = np.eye(2)) -> tuple[dict, dict, str] | None:
     """The search of :func:`marks_by_design` on ``scan`` (a level of the scan, ``area`` on it):
     ``(chosen, why, name)``, the candidate ``(col, row, score)`` chosen per mark id (``scan``'s
     pixels), the reasons of the marks left out, the design's name; None when no design gives
@@ -370,39 +396,82 @@ def _chosen_by_design(scan: Scan | _Level, camera: Camera, area: frame.PictureAr
                  for k, (x, y) in zip(camera.fiducial_ids, mm)}
     mm_of = dict(zip(camera.fiducial_ids, mm))
     best, memo = None, {}
+    # 18p: a print askew (the layout turned by skew.py's angle, composed into ``turn``): the designs
+    # are drawn as they lie, turned clockwise in render_mark's angle for a counter-clockwise print
+    askew = math.degrees(math.atan2(turn[1, 0], turn[0, 0]))
+    askew -= 90.0 * round(askew / 90.0)
     for (shape, turn_deg), size_mm, polarity in itertools.product(params.designs, params.sizes_mm,
                                                                   ("bright", "dark")):
+        turn_deg = turn_deg - askew if abs(askew) > 1e-6 else turn_deg
         tpl = _template(shape, turn_deg, size_mm, s, params)
         cands = {k: _candidates(scan, predicted[k], s, tpl, params, polarity, memo) for k in camera.fiducial_ids}
         chosen = _choose(cands, mm_of, area, params)
         if len(chosen) < params.min_marks:
             continue
         for k in camera.fiducial_ids:       # left out: looked for where the chosen ones put it
-            if k in chosen:
-                continue
-            at = _predict(chosen, mm_of, k)
-            score, c0, r0 = design_scores(scan, at, params.reach_mm, s, tpl, params, polarity, memo=memo)
-            r, c = np.unravel_index(int(np.argmax(score)), score.shape)
-            if score[r, c] >= params.min_match:
-                q = (c0 + float(c), r0 + float(r), float(score[r, c]))
-                trial = {**chosen, k: q}
-                px = np.array([v[:2] for v in trial.values()])
-                if frame._consistent(px, np.array([mm_of[i] for i in trial]), area, frame.PARAMS):
-                    chosen = trial
+            if k not in chosen:
+                chosen = _left_out(scan, chosen, k, mm_of, area, s, tpl, params, polarity, memo)
+        # 18p: copies of one design, per design: a design whose marks are scene spots (an upright
+        # cross on 0fe0563c under noise, 0.34-0.46 against the true X's 0.31-0.35) no longer wins
+        # on its mean correlation and then fails this test, hiding the design that passes it
+        chosen, why = _copies(scan, chosen, s, tpl, params)
+        if len(chosen) < params.min_marks:
+            continue
         key = (len(chosen), float(np.mean([q[2] for q in chosen.values()])))
         if best is None or key > best[0]:
-            best = (key, chosen, tpl, f"{polarity} {shape}@{turn_deg:g} {size_mm:g} mm")
+            best = (key, chosen, why, f"{polarity} {shape}@{turn_deg:g} {size_mm:g} mm")
     if best is None:
         return None
-    _, chosen, _, name = best
-    why = {}
-    learnt = _learnt(scan, {k: q[:2] for k, q in chosen.items()}, s, best[2], params)
+    _, chosen, why, name = best
+    return chosen, why, name
+
+
+def _left_out(scan: Scan | _Level, chosen: dict, k: str, mm_of: dict, area: frame.PictureArea, s: float,
+              tpl: np.ndarray, params: FaintParams, polarity: str, memo: dict) -> dict:
+    """``chosen`` with mark ``k`` added where the chosen ones put it (an affine of them), when a
+    match there keeps the set consistent (:func:`.frame._consistent`).
+
+    First the best match within :attr:`FaintParams.reach_mm`; 18p: where that fails, the local
+    peaks within :attr:`FaintParams.reach_wide_mm`, best first, the first that keeps the set
+    consistent (a corner predicted by three others is off by up to four times the residual
+    the consistency allows: 0fe0563c's mark 3 under noise, 4.6 px = 0.6 mm off).
+    """
+    at = _predict(chosen, mm_of, k)
+
+    def trial(q):
+        t = {**chosen, k: q}
+        px = np.array([v[:2] for v in t.values()])
+        return t if frame._consistent(px, np.array([mm_of[i] for i in t]), area, frame.PARAMS) else None
+
+    score, c0, r0 = design_scores(scan, at, params.reach_mm, s, tpl, params, polarity, memo=memo)
+    r, c = np.unravel_index(int(np.argmax(score)), score.shape)
+    if score[r, c] >= params.min_match_predicted:
+        t = trial((c0 + float(c), r0 + float(r), float(score[r, c])))
+        if t is not None:
+            return t
+    score, c0, r0 = design_scores(scan, at, params.reach_wide_mm, s, tpl, params, polarity, memo=memo)
+    half = (score.shape[0] - 1) / 2.0
+    for r, c in peak_local_max(score, min_distance=1, threshold_abs=params.min_match_predicted,
+                               num_peaks=params.candidates_per_mark, exclude_border=False):
+        if math.hypot(r - half, c - half) > params.reach_wide_mm * s:
+            continue
+        t = trial((c0 + float(c), r0 + float(r), float(score[r, c])))
+        if t is not None:
+            return t
+    return chosen
+
+
+def _copies(scan: Scan | _Level, chosen: dict, px_per_mm: float, tpl: np.ndarray,
+            params: FaintParams) -> tuple[dict, dict]:
+    """The marks of ``chosen`` that pass the copies-of-one-design test (:func:`_learnt`,
+    :attr:`FaintParams.min_alike`, :attr:`FaintParams.min_lead`), and the reasons of those that
+    do not."""
+    chosen, why = dict(chosen), {}
+    learnt = _learnt(scan, {k: q[:2] for k, q in chosen.items()}, px_per_mm, tpl, params)
     for k, (at, elsewhere) in learnt.items():
         if at < max(params.min_alike, elsewhere + params.min_lead):
             why[k] = (f"the mean of the other marks correlates {at:.2f} with it, {elsewhere:.2f} elsewhere in its "
                       f"window (at least {params.min_alike}, and {params.min_lead} more than elsewhere, needed): "
                       "not a copy of their design")
             del chosen[k]
-    if len(chosen) < params.min_marks:
-        return None
-    return chosen, why, name
+    return chosen, why
