@@ -187,3 +187,59 @@ def test_look_alike_rule_counts_a_wide_margin_over_the_scene():
                {"1": (0.45, 0.17), "2": (0.30, 0.10), "3": (0.45, 0.30), "4": (0.45, 0.30)}]
     for look in refused:
         assert look_alike_rule(scan, camera, io(look), look).refusal, look
+
+
+# ------------------------------------------------------------------ 18p: faint crosses, hard variants
+# 0fe0563c's faint crosses (four corners, colour print, JPEG): read by the faint design search
+# (faint.py) where it had failed: under noise and blur (the copies test per design, a left-out
+# corner looked for within 1.4 mm), askew (the designs turned by skew.py's angle), and cut
+# through mark 2 (the cross reaching beyond the scan's edge named missing; the look-alike
+# windows centred sub-pixel, so the three left read 0.65-0.72 with each other, 0.16-0.20 with the
+# scene, where 0.41-0.45 had refused them). Always unverified (faint marks, design not identified).
+FAINT_CASES_18P = [
+    ("0fe0563c", "noise4+blur0.7"),
+    ("0fe0563c", "skew5"),
+    ("0fe0563c", "skew-8"),
+    ("0fe0563c", "cut-half"),
+]
+
+
+@pytest.mark.realdata
+@pytest.mark.parametrize("stem,name", FAINT_CASES_18P, ids=[f"{s}-{n}" for s, n in FAINT_CASES_18P])
+def test_faint_crosses_hard_variants(stem, name, present):
+    if stem not in present:
+        pytest.skip(f"frame {stem} absent from {rv.FRAMES_DIR}")
+    made = rv.make_variant(stem, name)
+    camera = camera_from_dict(made.camera)
+    try:
+        io, error = interior_orientation(open_scan(made.path), camera), None
+    except FiducialError as exc:
+        io, error = None, str(exc)
+    j = rv.judge(made, io, error)
+    assert j.verdict == "unverified", error or io.doubts
+    assert j.found == j.labelled and j.worst_px <= made.tolerance_px, (j.found, j.worst_px)
+    assert j.problems == [], j.problems
+    assert any(d.startswith("faint marks matched by the design") for d in io.doubts), io.doubts
+    if made.cut:                        # half a cross on the scan: missing (its copies test, or the edge's rule)
+        by_id = {m.id: m for m in io.marks}
+        assert all(by_id[k].status == "missing" for k in made.cut), [by_id[k] for k in made.cut]
+
+
+@pytest.mark.realdata
+def test_faint_flattening_keeps_a_cross_on_smooth_jpeg_blocks(present):
+    """A low-quality JPEG's smooth blocks leave neighbour differences of 0 (the noise estimate
+    0.001 DN), and a clip at 4 such sigmas had turned the window into the sign of its blocks'
+    edges: on 0cec8b13 at JPEG quality 20 the 2.5 mm X correlated 0.85 with blocks 40 px off mark
+    2 and 0.30 at it. With the sigma floored (18p) the window's best match is the mark."""
+    from pipeline.stages.fiducials import faint
+
+    if "0cec8b13" not in present:
+        pytest.skip(f"frame 0cec8b13 absent from {rv.FRAMES_DIR}")
+    made = rv.make_variant("0cec8b13", "jpeg-q20")
+    scan = open_scan(made.path)
+    px_per_mm = 7.8                     # 128 um pixels
+    tpl = faint._template("cross", 45.0, 2.5, px_per_mm, faint.FAINT_PARAMS)
+    c, r = made.marks["2"]
+    score, c0, r0 = faint.design_scores(scan, (c + 10, r - 7), 6.0, px_per_mm, tpl)
+    rr, cc = np.unravel_index(int(np.argmax(score)), score.shape)
+    assert math.dist((c0 + cc, r0 + rr), (c, r)) <= 1.5, (c0 + cc - c, r0 + rr - r, float(score.max()))
