@@ -71,6 +71,7 @@ class FaintParams:
     reach_wide_mm: float = 1.4
     min_alike: float = 0.3              # a mark's correlation with the mean of the others (leave one out) ...
     min_lead: float = 0.05              # ... and by this much more than anywhere else in its window
+    min_mean_fit: float = 0.43          # 18p: the marks' mean fits the design this well (_mean_fit: 0.45-0.61 vs 0.31-0.41)
     # The search's level (block means of k x k pixels) on scans finer than level_from_px_per_mm
     # (below it level 0, as the frame search: the 200-300 dpi prints and 63 um scans this search
     # was made on, 7.8-16 px per mm, keep their numbers): the smallest k that leaves 1 mm at most
@@ -415,7 +416,7 @@ def _chosen_by_design(scan: Scan | _Level, camera: Camera, area: frame.PictureAr
         # cross on 0fe0563c under noise, 0.34-0.46 against the true X's 0.31-0.35) no longer wins
         # on its mean correlation and then fails this test, hiding the design that passes it
         chosen, why = _copies(scan, chosen, s, tpl, params)
-        if len(chosen) < params.min_marks:
+        if len(chosen) < params.min_marks or _mean_fit(scan, chosen, s, tpl, params, polarity) < params.min_mean_fit:
             continue
         key = (len(chosen), float(np.mean([q[2] for q in chosen.values()])))
         if best is None or key > best[0]:
@@ -459,6 +460,50 @@ def _left_out(scan: Scan | _Level, chosen: dict, k: str, mm_of: dict, area: fram
         if t is not None:
             return t
     return chosen
+
+
+def _subpixel(scan: Scan | _Level, q, s: float, tpl: np.ndarray, params: FaintParams,
+              polarity: str) -> tuple[float, float]:
+    """The design's correlation peak about candidate ``q``, sub-pixel (a parabola per axis)."""
+    score, c0, r0 = design_scores(scan, q[:2], 1.5 / s, s, tpl, params, polarity)
+    r, c = np.unravel_index(int(np.argmax(score)), score.shape)
+
+    def vertex(a, b, d):
+        den = a - 2 * b + d
+        return 0.0 if den >= 0 else 0.5 * (a - d) / den
+    dc = vertex(*score[r, c - 1:c + 2]) if 0 < c < score.shape[1] - 1 else 0.0
+    dr = vertex(*score[r - 1:r + 2, c]) if 0 < r < score.shape[0] - 1 else 0.0
+    return c0 + c + dc, r0 + r + dr
+
+
+def _mean_fit(scan: Scan | _Level, chosen: dict, s: float, tpl: np.ndarray, params: FaintParams,
+              polarity: str) -> float:
+    """How well the mean of the chosen marks' windows (each centred sub-pixel on its match,
+    flattened) fits the design: the correlation, of the design's polarity.
+
+    18p: faint copies of the design average to it (their noise falls); copies of another design
+    do not, however alike they are (a point of a ring's edge, where a ring meets its arm). Measured
+    (:attr:`FaintParams.min_mean_fit`): the faint crosses of 0fe0563c and 0cec8b13 read by this
+    search (noise and blur, askew, cut, 16 bit, the negative) 0.45-0.61; sets that passed the
+    copies test on the rendered rings of ``faint-dark-rings-dust`` and
+    ``rc10-bright-diagonal-dark-corner`` (14 and 10 px off their centres, or centred on rings
+    with diagonal arms) 0.31-0.41.
+    """
+    half = tpl.shape[0] // 2
+    wins = []
+    for q in chosen.values():
+        c, r = _subpixel(scan, q, s, tpl, params, polarity)
+        w, c0, r0 = _window(scan, (c, r), 2 * half)
+        flat = flattened(w, s, params).astype(np.float32)
+        M = np.float32([[1, 0, -(c - c0 - 2 * half)], [0, 1, -(r - r0 - 2 * half)]])
+        flat = cv2.warpAffine(flat, M, flat.shape[::-1], flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        wins.append(flat[half:3 * half + 1, half:3 * half + 1])
+    m = np.mean(wins, axis=0).ravel()
+    t = tpl.ravel().astype(np.float32)
+    m, t = m - m.mean(), t - t.mean()
+    norm = float(np.sqrt((m @ m) * (t @ t)))
+    fit = float(m @ t) / norm if norm > 0 else 0.0
+    return fit if polarity == "bright" else -fit
 
 
 def _copies(scan: Scan | _Level, chosen: dict, px_per_mm: float, tpl: np.ndarray,
