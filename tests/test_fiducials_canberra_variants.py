@@ -56,7 +56,10 @@ NOT_YET = {
     ("0cec8b13", "noise4+blur0.7"): "faint crosses under 4 DN of noise and a 0.7 px blur (plainly visible): the "
                                     "point symmetry at 0.75-1.25 mm finds no candidate at two of the three marks "
                                     "(the noise's blobs nearby are as symmetric), the faint design search none; "
-                                    "the global search then reads scene spots at 178 um (unverified, 112-407 px off)",
+                                    "the global search then reads scene spots at 178 um (unverified, 112-407 px off). "
+                                    "18p: the faint X finds marks 2 and 3 (the best in their windows), but mark 4 "
+                                    "correlates 0.14-0.17 with it beside the handwriting '8617' at 0.25-0.31, and "
+                                    "0.37 with the others' mean where the handwriting gives 0.34",
     ("0b4cb981", "skew5"): "the Zeiss W tabs 5 degrees askew: the angle is found (5.0 degrees) and the picture "
                            "areas on the overview turned back, but no tab matches where they put them (the tab "
                            "templates are upright; pinhole.marks_in_tabs gives None for each); the global search "
