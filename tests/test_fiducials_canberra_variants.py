@@ -102,9 +102,10 @@ def test_variant_marks_within_moved_labels(stem, name, present):
         assert io.status == "unverified"
     if (stem, name) == ("0fe0563c", "grey-png"):
         # 18l: read by the look-alike rule's margin over the scene (refused, then failed before),
-        # never ok, the weak mark named
+        # never ok. 18p: the look-alike windows centred sub-pixel, its marks now look alike plainly
+        # (no weak mark named); still unverified: faint marks, their design not identified
         assert io.status == "unverified"
-        assert any(d.startswith("mark 2 looks like the other marks only weakly") for d in io.doubts), io.doubts
+        assert any(d.startswith("faint marks matched by the design") for d in io.doubts), io.doubts
 
 
 # ------------------------------------------------------------------ the transforms themselves
