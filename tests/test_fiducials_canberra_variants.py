@@ -56,7 +56,10 @@ NOT_YET = {
     ("0cec8b13", "noise4+blur0.7"): "faint crosses under 4 DN of noise and a 0.7 px blur (plainly visible): the "
                                     "point symmetry at 0.75-1.25 mm finds no candidate at two of the three marks "
                                     "(the noise's blobs nearby are as symmetric), the faint design search none; "
-                                    "the global search then reads scene spots at 178 um (unverified, 112-407 px off)",
+                                    "the global search then reads scene spots at 178 um (unverified, 112-407 px off). "
+                                    "18p: the faint X finds marks 2 and 3 (the best in their windows), but mark 4 "
+                                    "correlates 0.14-0.17 with it beside the handwriting '8617' at 0.25-0.31, and "
+                                    "0.37 with the others' mean where the handwriting gives 0.34",
     ("0b4cb981", "skew5"): "the Zeiss W tabs 5 degrees askew: the angle is found (5.0 degrees) and the picture "
                            "areas on the overview turned back, but no tab matches where they put them (the tab "
                            "templates are upright; pinhole.marks_in_tabs gives None for each); the global search "
@@ -99,9 +102,10 @@ def test_variant_marks_within_moved_labels(stem, name, present):
         assert io.status == "unverified"
     if (stem, name) == ("0fe0563c", "grey-png"):
         # 18l: read by the look-alike rule's margin over the scene (refused, then failed before),
-        # never ok, the weak mark named
+        # never ok. 18p: the look-alike windows centred sub-pixel, its marks now look alike plainly
+        # (no weak mark named); still unverified: faint marks, their design not identified
         assert io.status == "unverified"
-        assert any(d.startswith("mark 2 looks like the other marks only weakly") for d in io.doubts), io.doubts
+        assert any(d.startswith("faint marks matched by the design") for d in io.doubts), io.doubts
 
 
 # ------------------------------------------------------------------ the transforms themselves
@@ -187,3 +191,59 @@ def test_look_alike_rule_counts_a_wide_margin_over_the_scene():
                {"1": (0.45, 0.17), "2": (0.30, 0.10), "3": (0.45, 0.30), "4": (0.45, 0.30)}]
     for look in refused:
         assert look_alike_rule(scan, camera, io(look), look).refusal, look
+
+
+# ------------------------------------------------------------------ 18p: faint crosses, hard variants
+# 0fe0563c's faint crosses (four corners, colour print, JPEG): read by the faint design search
+# (faint.py) where it had failed: under noise and blur (the copies test per design, a left-out
+# corner looked for within 1.4 mm), askew (the designs turned by skew.py's angle), and cut
+# through mark 2 (the cross reaching beyond the scan's edge named missing; the look-alike
+# windows centred sub-pixel, so the three left read 0.65-0.72 with each other, 0.16-0.20 with the
+# scene, where 0.41-0.45 had refused them). Always unverified (faint marks, design not identified).
+FAINT_CASES_18P = [
+    ("0fe0563c", "noise4+blur0.7"),
+    ("0fe0563c", "skew5"),
+    ("0fe0563c", "skew-8"),
+    ("0fe0563c", "cut-half"),
+]
+
+
+@pytest.mark.realdata
+@pytest.mark.parametrize("stem,name", FAINT_CASES_18P, ids=[f"{s}-{n}" for s, n in FAINT_CASES_18P])
+def test_faint_crosses_hard_variants(stem, name, present):
+    if stem not in present:
+        pytest.skip(f"frame {stem} absent from {rv.FRAMES_DIR}")
+    made = rv.make_variant(stem, name)
+    camera = camera_from_dict(made.camera)
+    try:
+        io, error = interior_orientation(open_scan(made.path), camera), None
+    except FiducialError as exc:
+        io, error = None, str(exc)
+    j = rv.judge(made, io, error)
+    assert j.verdict == "unverified", error or io.doubts
+    assert j.found == j.labelled and j.worst_px <= made.tolerance_px, (j.found, j.worst_px)
+    assert j.problems == [], j.problems
+    assert any(d.startswith("faint marks matched by the design") for d in io.doubts), io.doubts
+    if made.cut:                        # half a cross on the scan: missing (its copies test, or the edge's rule)
+        by_id = {m.id: m for m in io.marks}
+        assert all(by_id[k].status == "missing" for k in made.cut), [by_id[k] for k in made.cut]
+
+
+@pytest.mark.realdata
+def test_faint_flattening_keeps_a_cross_on_smooth_jpeg_blocks(present):
+    """A low-quality JPEG's smooth blocks leave neighbour differences of 0 (the noise estimate
+    0.001 DN), and a clip at 4 such sigmas had turned the window into the sign of its blocks'
+    edges: on 0cec8b13 at JPEG quality 20 the 2.5 mm X correlated 0.85 with blocks 40 px off mark
+    2 and 0.30 at it. With the sigma floored (18p) the window's best match is the mark."""
+    from pipeline.stages.fiducials import faint
+
+    if "0cec8b13" not in present:
+        pytest.skip(f"frame 0cec8b13 absent from {rv.FRAMES_DIR}")
+    made = rv.make_variant("0cec8b13", "jpeg-q20")
+    scan = open_scan(made.path)
+    px_per_mm = 7.8                     # 128 um pixels
+    tpl = faint._template("cross", 45.0, 2.5, px_per_mm, faint.FAINT_PARAMS)
+    c, r = made.marks["2"]
+    score, c0, r0 = faint.design_scores(scan, (c + 10, r - 7), 6.0, px_per_mm, tpl)
+    rr, cc = np.unravel_index(int(np.argmax(score)), score.shape)
+    assert math.dist((c0 + cc, r0 + rr), (c, r)) <= 1.5, (c0 + cc - c, r0 + rr - r, float(score.max()))
