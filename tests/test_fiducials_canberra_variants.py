@@ -57,11 +57,13 @@ NOT_YET = {
                                     "point symmetry at 0.75-1.25 mm finds no candidate at two of the three marks "
                                     "(the noise's blobs nearby are as symmetric), the faint design search none; "
                                     "the global search then reads scene spots at 178 um (unverified, 112-407 px off)",
-    ("0b4cb981", "skew5"): "the Zeiss W tabs 5 degrees askew: the angle is found (5.0 degrees) and the picture "
-                           "areas on the overview turned back, but no tab matches where they put them (the tab "
-                           "templates are upright; pinhole.marks_in_tabs gives None for each); the global search "
-                           "reads scene spots (refused: 195 um pixels)",
 }
+# 18o: prints askew and the Zeiss pinholes (skew.py, pinhole.py): each a case of a fix.
+CASES += [
+    ("0b4cb981", "skew5"),           # W tabs 5 deg askew: the tab templates turned by the print's angle
+    ("0b4cb981", "skew-8"),          # ... and -8 deg (failed before: refused at 195 um)
+    ("0ae1abdc", "skew2"),           # RC10 rings 2 deg askew: searched again about the marks first found
+]
 
 
 def _param(stem, name):
@@ -187,3 +189,37 @@ def test_look_alike_rule_counts_a_wide_margin_over_the_scene():
                {"1": (0.45, 0.17), "2": (0.30, 0.10), "3": (0.45, 0.30), "4": (0.45, 0.30)}]
     for look in refused:
         assert look_alike_rule(scan, camera, io(look), look).refusal, look
+
+
+# ------------------------------------------------------------------ 18o: prints askew, the Zeiss pinholes
+def test_split_turn_parts_a_quarter_turn_from_the_angle_askew():
+    """skew.split_turn: every quarter turn (and a mirroring) composed with a print's angle
+    askew comes apart into the two; skew.turned_px turns a scan direction as the print turns."""
+    from pipeline.stages.fiducials.skew import split_turn, turned_px
+    quarters = [np.array(q, float) for q in ([[1, 0], [0, 1]], [[0, -1], [1, 0]], [[-1, 0], [0, -1]],
+                                             [[0, 1], [-1, 0]], [[1, 0], [0, -1]])]
+    for deg in (-8.0, -0.3, 0.0, 2.0, 5.0, 10.0):
+        t = math.radians(deg)
+        R = np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]])
+        for Q in quarters:
+            q, skew_rad = split_turn(R @ Q)
+            assert np.array_equal(q, Q) and abs(math.degrees(skew_rad) - deg) < 1e-9, (deg, Q, q, skew_rad)
+    # the top side's outward direction (up the scan) of a print 5 degrees counter-clockwise askew
+    t = math.radians(5.0)
+    assert np.allclose(turned_px((0.0, -1.0), t), (-math.sin(t), -math.cos(t)))
+
+
+def test_skew_angle_read_between_the_fine_steps():
+    """skew.skew_deg reads the angle of a frame's sides between its 0.125 degree steps (the
+    vertex of the parabola through the best step and its neighbours): a picture area 2.06 and
+    -7.93 degrees askew within 0.05 degrees (0.13 mm at a corner mark 150 mm out)."""
+    import cv2
+    from pipeline.stages.fiducials.skew import skew_deg
+    img = np.full((700, 740), 230.0, np.float32)            # the scanner bed
+    img[60:640, 80:660] = 40.0                               # the picture area
+    img[300:320, 200:400] = 120.0                            # some scene
+    for deg in (2.06, -7.93):
+        M = cv2.getRotationMatrix2D(((740 - 1) / 2, (700 - 1) / 2), deg, 1.0)
+        ov = cv2.warpAffine(img, M, (740, 700), flags=cv2.INTER_LINEAR, borderValue=230.0)
+        got, gain = skew_deg(ov)
+        assert gain > 1.05 and abs(got - deg) < 0.05, (deg, got, gain)

@@ -44,6 +44,7 @@ from pipeline.scan import Scan
 from pipeline.types import FiducialMark
 
 from . import frame
+from .skew import split_turn, turned_px
 
 __all__ = ["TabDesign", "TabParams", "W_TAB", "TabMatch", "tab_template", "find_tab", "find_pinhole",
            "marks_in_tabs"]
@@ -383,16 +384,20 @@ def marks_in_tabs(scan: Scan, camera: Camera, area: frame.PictureArea, turn: np.
     if not frame.border_is_real(area):
         return None
     mm = np.asarray(camera.fiducials_mm, float) @ turn.T
+    # 18o: a print askew turns the layout by a few degrees too: the sides are the quarter
+    # turn's, the tabs face them turned by the print's angle (templates and pinhole search)
+    quarter, skew_rad = split_turn(turn)
+    mm_sides = np.asarray(camera.fiducials_mm, float) @ quarter.T
     sx, sy = area.px_per_mm
     s = 0.5 * (sx + sy)
     # A tab juts from the middle of a side: only a mark on one of the format's axes can be one.
-    on_axis = np.abs(mm).min(axis=1) <= params.off_axis_fraction * np.abs(mm).max(axis=1)
+    on_axis = np.abs(mm_sides).min(axis=1) <= params.off_axis_fraction * np.abs(mm_sides).max(axis=1)
     if on_axis.sum() < params.min_marks:
         return None
     predicted, outward, tabs, dots, why = {}, {}, {}, {}, {}
-    for k, (x, y), side in zip(camera.fiducial_ids, mm, on_axis):
+    for k, (x, y), xy_side, side in zip(camera.fiducial_ids, mm, mm_sides, on_axis):
         predicted[k] = (area.centre_px[0] + sx * x, area.centre_px[1] - sy * y)
-        outward[k] = _outward_px(np.array([x, y]))
+        outward[k] = turned_px(_outward_px(xy_side), skew_rad) if skew_rad else _outward_px(xy_side)
         if not side:
             why[k] = "not at the middle of a side: no tab of the design"
             continue

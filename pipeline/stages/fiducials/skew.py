@@ -20,7 +20,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-__all__ = ["SkewParams", "SKEW", "skew_deg", "frame_search_askew"]
+from pipeline.geometry import parabolic_peak_offset
+
+__all__ = ["SkewParams", "SKEW", "skew_deg", "split_turn", "turned_px", "frame_search_askew"]
 
 
 @dataclass(frozen=True)
@@ -33,9 +35,36 @@ class SkewParams:
     min_deg: float = 0.5           # below this the frame search on the scan's axes has already looked
     min_gain: float = 1.05         # the sides project this much sharper askew than on the axes (a print on a wide bed 1 degree askew: 1.13; on the axes: 1.00)
     side_px: int = 320             # the angle measured on the overview reduced to this (0.7 mm per pixel)
+    remeasure_deg: float = 0.05    # marks unfound, their angle this far off the sides': searched again at it (0.05 degrees: 0.13 mm at a corner mark)
 
 
 SKEW = SkewParams()
+
+
+def split_turn(turn: np.ndarray) -> tuple[np.ndarray, float]:
+    """A layout's turn (2 x 2, photo mm, y up) as ``(quarter, skew_rad)``: the quarter turn
+    (or mirroring) of the layout on the film's axes, entries 0 and +-1, and the print's own
+    angle askew (radians, counter-clockwise, within +-45 degrees), ``turn = R(skew) @ quarter``.
+
+    The frame search composes the angle a print lies askew with each quarter turn of the
+    layout (:func:`frame_search_askew`); an oriented design needs both apart: the quarter
+    tells which side of the format a mark sits at, the angle how its shape lies on the scan
+    (:mod:`.pinhole`'s tabs; the same would turn :mod:`.faint`'s cross templates)."""
+    turn = np.asarray(turn, float)
+    first = turn[:, 0]                                  # the film's x axis as the layout lies
+    angle = math.atan2(first[1], first[0])
+    skew = angle - (math.pi / 2) * round(angle / (math.pi / 2))
+    c, s = math.cos(skew), math.sin(skew)
+    quarter = np.round(np.array([[c, s], [-s, c]]) @ turn) + 0.0     # + 0.0: no -0.0
+    return quarter, float(skew)
+
+
+def turned_px(vec_px: tuple[float, float], skew_rad: float) -> tuple[float, float]:
+    """A direction on the scan (``(col, row)``, rows down) turned as a print lying ``skew_rad``
+    askew (counter-clockwise on the screen, as :func:`split_turn` gives it) turns it."""
+    u, v = float(vec_px[0]), float(vec_px[1])
+    c, s = math.cos(skew_rad), math.sin(skew_rad)
+    return (u * c + v * s, -u * s + v * c)
 
 
 def _turned(ov: np.ndarray, deg: float) -> tuple[np.ndarray, np.ndarray]:
@@ -85,15 +114,25 @@ def skew_deg(ov: np.ndarray, params: SkewParams = SKEW) -> tuple[float, float]:
     gx, gy, norm = _gradients(ov, params.side_px)
     on_axes = _sharpness(gx, gy, norm, 0.0)
     coarse = np.arange(-params.max_deg, params.max_deg + 1e-9, params.coarse_step_deg)
-    scores = {float(a): _sharpness(gx, gy, norm, -float(a)) if a else on_axes for a in coarse}
+    scores = {round(float(a), 6): _sharpness(gx, gy, norm, -float(a)) if a else on_axes for a in coarse}
     best = max(scores, key=scores.get)
     fine = best + np.arange(-params.coarse_step_deg, params.coarse_step_deg + 1e-9, params.fine_step_deg)
     for a in fine:
-        if abs(a) <= params.max_deg and float(a) not in scores:
-            scores[float(a)] = _sharpness(gx, gy, norm, -float(a))
+        a = round(float(a), 6)               # keys the neighbours below can look up
+        if abs(a) <= params.max_deg and a not in scores:
+            scores[a] = _sharpness(gx, gy, norm, -a)
     best = max(scores, key=scores.get)
     gain = scores[best] / max(on_axes, 1e-9)
-    return (best, gain) if gain >= params.min_gain else (0.0, gain)
+    if gain < params.min_gain:
+        return 0.0, gain
+    # 18o: between the fine steps, the vertex of the parabola through the best and its two
+    # neighbours: a quarter step is 0.5 mm at a corner mark 150 mm out (0ae1abdc 2 degrees
+    # askew read at 1.75 put mark 4 on a spot 3 mm off; read at 1.875-2.125 all four within 0.05 px)
+    step = params.fine_step_deg
+    left, right = scores.get(round(best - step, 6)), scores.get(round(best + step, 6))
+    if left is not None and right is not None:
+        best += step * float(parabolic_peak_offset(left, scores[best], right))
+    return float(best), gain
 
 
 def frame_search_askew(scan, camera, shared: dict, params: SkewParams = SKEW):
@@ -101,7 +140,7 @@ def frame_search_askew(scan, camera, shared: dict, params: SkewParams = SKEW):
     turned back by :func:`skew_deg`, the layout turned by the same angle; a
     :class:`.verdict.Refusal` where the print does not lie askew, or nothing is found."""
     from . import frame
-    from .plan import _detect_in_frame, _overview
+    from .plan import _overview
     from .verdict import Refusal
 
     level = scan.level_for(frame.PARAMS.overview_side_px)
@@ -110,6 +149,42 @@ def frame_search_askew(scan, camera, shared: dict, params: SkewParams = SKEW):
     if abs(deg) < params.min_deg:
         return Refusal(f"{scan.name}: the picture's sides do not lie askew (sharpest on the scan's axes, "
                        f"{gain:.2f} x at best askew)")
+    found = _search_at(scan, camera, shared, ov, level, deg)
+    how = "its picture's sides project sharpest so"
+    # 18o: marks unfound: the marks found place the layout better than the picture's sides do
+    # (a few tenths of a degree and 3 % of scale are 5 mm at a corner mark, its window's edge):
+    # the search once more about the layout as they lie, kept where it finds more marks
+    n_ok = lambda f: -1 if isinstance(f, Refusal) else sum(m.status == "ok" for m in f[0])
+    if 3 <= n_ok(found) < len(camera.fiducial_ids):
+        placed = _area_of_marks(found[0], camera, found[1].get("turn_name", "nominal"),
+                                found[1].get("askew_areas", ()))
+        if placed is not None and abs(placed[1]) <= params.max_deg:
+            second = _search_at(scan, camera, shared, ov, level, placed[1], areas=[placed[0]])
+            if n_ok(second) > n_ok(found):
+                final = _area_of_marks(second[0], camera, second[1].get("turn_name", "nominal"), [placed[0]])
+                found, deg, how = second, (placed if final is None else final)[1], "as its marks lie"
+    if isinstance(found, Refusal):
+        return found
+    marks, ctx = found
+    ctx.pop("askew_areas", None)
+    ctx["warnings"] = list(ctx.get("warnings", ())) + [
+        f"the print lies {deg:.2f} degrees askew on the scanner ({how}): the "
+        "frame search looked for the marks with the layout turned by it"]
+    return marks, ctx
+
+
+def _search_at(scan, camera, shared: dict, ov: np.ndarray, level: int, deg: float, areas: list | None = None):
+    """The frame search with the layout turned by ``deg``, on the picture areas of the
+    overview ``ov`` (of pyramid ``level``) turned back by it (or on ``areas``): ``(marks, ctx)``
+    or a Refusal (the areas it searched in ``ctx["askew_areas"]``)."""
+    from . import frame
+    from .plan import _detect_in_frame
+    from .verdict import Refusal
+
+    t = math.radians(deg)        # the print turned counter-clockwise on the screen: so is its photo frame (y up)
+    skew = np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]])
+    if areas is not None:
+        return _detect_in_frame(scan, camera, areas, shared, skew=skew)
     turned, M = _turned(np.nan_to_num(ov, nan=float(np.nanmedian(ov))), -deg)
     k = 2 ** level
     back = np.linalg.inv(np.vstack([M, [0.0, 0.0, 1.0]]))[:2]
@@ -120,13 +195,35 @@ def frame_search_askew(scan, camera, shared: dict, params: SkewParams = SKEW):
         areas.append(replace(a, centre_px=(float((p[0] + 0.5) * k - 0.5), float((p[1] + 0.5) * k - 0.5))))
     if not areas:
         return Refusal(f"{scan.name}: no picture area on the scan turned back by {deg:.2f} degrees")
-    t = math.radians(deg)        # the print turned counter-clockwise on the screen: so is its photo frame (y up)
-    skew = np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]])
     found = _detect_in_frame(scan, camera, areas, shared, skew=skew)
-    if isinstance(found, Refusal):
-        return found
-    marks, ctx = found
-    ctx["warnings"] = list(ctx.get("warnings", ())) + [
-        f"the print lies {deg:.2f} degrees askew on the scanner (its picture's sides project sharpest so): the "
-        "frame search looked for the marks with the layout turned by it"]
-    return marks, ctx
+    if not isinstance(found, Refusal):
+        found[1]["askew_areas"] = areas
+    return found
+
+
+def _area_of_marks(marks, camera, turn_name: str, areas: list):
+    """The picture area and angle (degrees, counter-clockwise on the screen) the marks found
+    put the layout at, turned by the quarter ``turn_name`` (:func:`.frame._turns`): the angle
+    of the least-squares similarity from the layout's mm (y up) to the marks' pixels (rows
+    flipped), then per axis the centre and scale; ``(area, angle)``, or None with fewer than
+    three marks. The area keeps the best support of ``areas`` (the border the marks were
+    found within is real)."""
+    from . import frame
+
+    T = dict(frame._turns(camera)).get(turn_name)
+    if T is None or not areas:
+        return None
+    mm_of = dict(zip(camera.fiducial_ids, np.asarray(camera.fiducials_mm, float) @ np.asarray(T, float).T))
+    ok = [m for m in marks if m.status == "ok" and m.id in mm_of]
+    if len(ok) < 3:
+        return None
+    a = np.array([mm_of[m.id] for m in ok])
+    b = np.array([[m.col_px, -m.row_px] for m in ok])
+    a0, b0 = a - a.mean(axis=0), b - b.mean(axis=0)
+    t = math.atan2(float((a0[:, 0] * b0[:, 1] - a0[:, 1] * b0[:, 0]).sum()), float((a0 * b0).sum()))
+    xy = a @ np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]]).T    # the layout as it lies
+    (sx, c0), *_ = np.linalg.lstsq(np.column_stack([xy[:, 0], np.ones(len(ok))]), b[:, 0], rcond=None)
+    (sy, r0), *_ = np.linalg.lstsq(np.column_stack([xy[:, 1], np.ones(len(ok))]), b[:, 1], rcond=None)
+    if sx <= 0 or sy <= 0:
+        return None
+    return replace(max(areas, key=lambda a: a.support), centre_px=(float(c0), float(-r0)), px_per_mm=(float(sx), float(sy))), math.degrees(t)
