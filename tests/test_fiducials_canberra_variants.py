@@ -192,6 +192,25 @@ def test_look_alike_rule_counts_a_wide_margin_over_the_scene():
 
 
 # ------------------------------------------------------------------ 18o: prints askew, the Zeiss pinholes
+@pytest.mark.realdata
+def test_zeiss_pinholes_at_jpeg_q20_not_replaced_by_the_global_search(present):
+    """JPEG q20 ruins one pinhole of 0b4cb981 (its spot 0.5 mm off its tab's axis: missing, named);
+    the other three are the pinholes, within 1 px of their labels, never the three notches 36-40 px
+    off that the global search at their places once put instead (an exact fit of three, unverified)."""
+    if "0b4cb981" not in present:
+        pytest.skip(f"frame 0b4cb981 absent from {rv.FRAMES_DIR}")
+    made = rv.make_variant("0b4cb981", "jpeg-q20")
+    io = interior_orientation(open_scan(made.path), camera_from_dict(made.camera))
+    assert io.status == "unverified"
+    ok = {m.id: m for m in io.marks if m.status == "ok"}
+    assert len(ok) >= 3
+    for k, m in ok.items():
+        assert math.dist((m.col_px, m.row_px), made.marks[k]) < 1.0, (k, m)
+    for m in io.marks:
+        if m.status != "ok":
+            assert any(d.startswith(f"mark {m.id} missing") for d in io.doubts), io.doubts
+
+
 def test_split_turn_parts_a_quarter_turn_from_the_angle_askew():
     """skew.split_turn: every quarter turn (and a mirroring) composed with a print's angle
     askew comes apart into the two; skew.turned_px turns a scan direction as the print turns."""

@@ -82,6 +82,7 @@ def _detect_in_frame(scan: Scan, camera: Camera, areas: list | None = None,
                           "but not its centre (a U notch's body, where a ring meets an arm) would fit as well"],
                "picture_seen": True}
         if tab:
+            ctx["tab_design"] = design.name      # 18o: the design identified (see _global_at_marks_of)
             ctx["warnings"].append(f"marks found as the design '{design.name}' where the picture area's "
                                    "border puts them")
         # 18h: a turn every mark shows is read with it (turn.orient says so); with a mark missing
@@ -172,7 +173,13 @@ def _global_at_marks_of(scan: Scan, camera: Camera, shared: dict, after: str):
     centres, the look-alike and design checks, as everywhere) at the scale they show (a
     picture area's scale may be the film edge's, 7 % off the format's: a template 7 % too
     large fits a ring worse than a dot does)."""
-    marks, _, _ = shared["accepted"][after]
+    marks, found_ctx, _ = shared["accepted"][after]
+    if found_ctx.get("tab_design"):
+        # 18o: pinholes found in tabs of their design are identified and centred by it; the global
+        # search has no such design and would only put marks elsewhere (0b4cb981 as JPEG q20: three
+        # notches 36-40 px off the pinholes, an exact fit of three, replaced them)
+        return Refusal(f"{scan.name}: the marks were found as the design '{found_ctx['tab_design']}': "
+                       "the global search has no such design to measure them by")
     area = _area_of_marks(marks, camera)
     result = _detect(scan, camera, area=area, cache=shared, slack=PARAMS.frame_scale_slack,
                      window_mm=PARAMS.frame_window_mm)
