@@ -242,3 +242,22 @@ def test_skew_angle_read_between_the_fine_steps():
         ov = cv2.warpAffine(img, M, (740, 700), flags=cv2.INTER_LINEAR, borderValue=230.0)
         got, gain = skew_deg(ov)
         assert gain > 1.05 and abs(got - deg) < 0.05, (deg, got, gain)
+
+
+def test_upright_judges_a_print_askew_in_the_films_own_frame():
+    """skew.upright: paper stretched 2.8 % along the print's axes, the print 10 degrees askew.
+    Seen from the turned layout, the stretch is a shear of 0.55 degrees and frame._consistent
+    (x and y square within 0.5 degrees) refuses the true marks; upright, the affine is the
+    film's own (the stretch along its axes) and they are consistent."""
+    from pipeline.stages.fiducials import frame
+    from pipeline.stages.fiducials.skew import upright
+    t = math.radians(10.0)
+    R = np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]])
+    mm = np.array([[-106.0, 106.0], [106.0, 106.0], [106.0, -106.0], [-106.0, -106.0], [0.0, 113.0]])
+    photo = (R @ np.diag([8.0 * 1.014, 8.0 / 1.014]) @ mm.T).T         # the print's pixels, y up
+    px = np.column_stack([1200.0 + photo[:, 0], 1100.0 - photo[:, 1]])
+    area = frame.PictureArea((1200.0, 1100.0), (8.0, 8.0), 1.0, 1.0)
+    assert not frame._consistent(px, mm @ R.T, area, frame.PARAMS)
+    assert frame._consistent(*upright(px, mm @ R.T, t), area, frame.PARAMS)
+    p2, m2 = upright(px, mm @ R.T, t)
+    assert np.allclose(m2, mm)

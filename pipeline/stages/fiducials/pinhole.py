@@ -44,7 +44,7 @@ from pipeline.scan import Scan
 from pipeline.types import FiducialMark
 
 from . import frame
-from .skew import split_turn, turned_px
+from .skew import split_turn, turned_px, upright
 
 __all__ = ["TabDesign", "TabParams", "W_TAB", "TabMatch", "tab_template", "find_tab", "find_pinhole",
            "marks_in_tabs"]
@@ -419,8 +419,8 @@ def marks_in_tabs(scan: Scan, camera: Camera, area: frame.PictureArea, turn: np.
                       "pinhole, against the other tabs' (dust, not the pinhole)")
             del dots[k]
     mm_of = dict(zip(camera.fiducial_ids, mm))
-    if len(dots) < params.min_marks or not frame._consistent(
-            np.array([[m.col_px, m.row_px] for m in dots.values()]), np.array([mm_of[k] for k in dots]),
+    if len(dots) < params.min_marks or not frame._consistent(*upright(
+            np.array([[m.col_px, m.row_px] for m in dots.values()]), np.array([mm_of[k] for k in dots]), skew_rad),
             area, frame.PARAMS):
         return None
     side_ids = [k for k, a in zip(camera.fiducial_ids, on_axis) if a]

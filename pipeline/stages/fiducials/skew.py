@@ -22,7 +22,7 @@ import numpy as np
 
 from pipeline.geometry import parabolic_peak_offset
 
-__all__ = ["SkewParams", "SKEW", "skew_deg", "split_turn", "turned_px", "frame_search_askew"]
+__all__ = ["SkewParams", "SKEW", "skew_deg", "split_turn", "turned_px", "upright", "frame_search_askew"]
 
 
 @dataclass(frozen=True)
@@ -65,6 +65,22 @@ def turned_px(vec_px: tuple[float, float], skew_rad: float) -> tuple[float, floa
     u, v = float(vec_px[0]), float(vec_px[1])
     c, s = math.cos(skew_rad), math.sin(skew_rad)
     return (u * c + v * s, -u * s + v * c)
+
+
+def upright(px: np.ndarray, mm: np.ndarray, skew_rad: float) -> tuple[np.ndarray, np.ndarray]:
+    """Marks' pixels ``(n, 2)`` and their layout's mm ``(n, 2)`` (turned by ``R(skew) @ quarter``)
+    with the print's angle askew taken out of both (the pixels turned back about their mean):
+    the affine between them is then the film's own, whose x and y stay square
+    (:func:`.frame._consistent`). Paper stretches along the print's axes (0.4-3 %); seen from
+    axes turned by the angle that stretch is a shear of about ``stretch x sin(2 angle)``:
+    0cec8b13 5 degrees askew, its three crosses' affine 2.4 % anisotropic, 0.53 degrees off square."""
+    if not skew_rad:
+        return np.asarray(px, float), np.asarray(mm, float)
+    c, s = math.cos(skew_rad), math.sin(skew_rad)
+    mm = np.asarray(mm, float) @ np.array([[c, -s], [s, c]])          # each row turned by -skew (y up)
+    px = np.asarray(px, float)
+    d = px - px.mean(axis=0)
+    return px.mean(axis=0) + np.column_stack([d[:, 0] * c - d[:, 1] * s, d[:, 0] * s + d[:, 1] * c]), mm
 
 
 def _turned(ov: np.ndarray, deg: float) -> tuple[np.ndarray, np.ndarray]:
