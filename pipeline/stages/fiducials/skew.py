@@ -172,12 +172,12 @@ def frame_search_askew(scan, camera, shared: dict, params: SkewParams = SKEW):
     # the search once more about the layout as they lie, kept where it finds more marks
     n_ok = lambda f: -1 if isinstance(f, Refusal) else sum(m.status == "ok" for m in f[0])
     if 3 <= n_ok(found) < len(camera.fiducial_ids):
-        placed = _area_of_marks(found[0], camera, found[1].get("turn_name", "nominal"),
+        placed = _layout_of_marks(found[0], camera, found[1].get("turn_name", "nominal"),
                                 found[1].get("askew_areas", ()))
         if placed is not None and abs(placed[1]) <= params.max_deg:
             second = _search_at(scan, camera, shared, ov, level, placed[1], areas=[placed[0]])
             if n_ok(second) > n_ok(found):
-                final = _area_of_marks(second[0], camera, second[1].get("turn_name", "nominal"), [placed[0]])
+                final = _layout_of_marks(second[0], camera, second[1].get("turn_name", "nominal"), [placed[0]])
                 found, deg, how = second, (placed if final is None else final)[1], "as its marks lie"
     if isinstance(found, Refusal):
         return found
@@ -217,7 +217,7 @@ def _search_at(scan, camera, shared: dict, ov: np.ndarray, level: int, deg: floa
     return found
 
 
-def _area_of_marks(marks, camera, turn_name: str, areas: list):
+def _layout_of_marks(marks, camera, turn_name: str, areas: list):
     """The picture area and angle (degrees, counter-clockwise on the screen) the marks found
     put the layout at, turned by the quarter ``turn_name`` (:func:`.frame._turns`): the angle
     of the least-squares similarity from the layout's mm (y up) to the marks' pixels (rows
