@@ -35,7 +35,6 @@ class SkewParams:
     min_deg: float = 0.5           # below this the frame search on the scan's axes has already looked
     min_gain: float = 1.05         # the sides project this much sharper askew than on the axes (a print on a wide bed 1 degree askew: 1.13; on the axes: 1.00)
     side_px: int = 320             # the angle measured on the overview reduced to this (0.7 mm per pixel)
-    remeasure_deg: float = 0.05    # marks unfound, their angle this far off the sides': searched again at it (0.05 degrees: 0.13 mm at a corner mark)
 
 
 SKEW = SkewParams()
@@ -142,8 +141,10 @@ def skew_deg(ov: np.ndarray, params: SkewParams = SKEW) -> tuple[float, float]:
     if gain < params.min_gain:
         return 0.0, gain
     # 18o: between the fine steps, the vertex of the parabola through the best and its two
-    # neighbours: a quarter step is 0.5 mm at a corner mark 150 mm out (0ae1abdc 2 degrees
-    # askew read at 1.75 put mark 4 on a spot 3 mm off; read at 1.875-2.125 all four within 0.05 px)
+    # neighbours (half a step, 0.06 degrees, is 0.16 mm at a corner mark 150 mm out; on a
+    # rendered border 2.06 degrees askew read 2.0601). The sides' own angle may still be a
+    # few tenths off the marks' (0ae1abdc: 1.79 for 2.11): frame_search_askew then searches
+    # again about the marks it found
     step = params.fine_step_deg
     left, right = scores.get(round(best - step, 6)), scores.get(round(best + step, 6))
     if left is not None and right is not None:
