@@ -11,6 +11,11 @@ found on the turned overview and brought back to the scan, and the frame search 
 again with the layout turned by that angle: its windows, the marks' geometry and their
 choice all see the layout as it lies (:func:`frame_search_askew`). The marks are centred
 on the scan itself, as always; the fit of the interior orientation carries the rotation.
+Where that search leaves marks unfound, it runs once more about the layout as the marks
+found lie (their angle, centre and scale), kept where it finds more (issue 18o). An
+oriented design (:mod:`.pinhole`'s tabs) takes the quarter turn and the angle apart
+(:func:`split_turn`) and judges its marks' consistency in the film's own frame
+(:func:`upright`).
 """
 
 from __future__ import annotations
