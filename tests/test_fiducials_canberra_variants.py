@@ -228,22 +228,6 @@ def test_split_turn_parts_a_quarter_turn_from_the_angle_askew():
     assert np.allclose(turned_px((0.0, -1.0), t), (-math.sin(t), -math.cos(t)))
 
 
-def test_skew_angle_read_between_the_fine_steps():
-    """skew.skew_deg reads the angle of a frame's sides between its 0.125 degree steps (the
-    vertex of the parabola through the best step and its neighbours): a picture area 2.06 and
-    -7.93 degrees askew within 0.05 degrees (0.13 mm at a corner mark 150 mm out)."""
-    import cv2
-    from pipeline.stages.fiducials.skew import skew_deg
-    img = np.full((700, 740), 230.0, np.float32)            # the scanner bed
-    img[60:640, 80:660] = 40.0                               # the picture area
-    img[300:320, 200:400] = 120.0                            # some scene
-    for deg in (2.06, -7.93):
-        M = cv2.getRotationMatrix2D(((740 - 1) / 2, (700 - 1) / 2), deg, 1.0)
-        ov = cv2.warpAffine(img, M, (740, 700), flags=cv2.INTER_LINEAR, borderValue=230.0)
-        got, gain = skew_deg(ov)
-        assert gain > 1.05 and abs(got - deg) < 0.05, (deg, got, gain)
-
-
 def test_upright_judges_a_print_askew_in_the_films_own_frame():
     """skew.upright: paper stretched 2.8 % along the print's axes, the print 10 degrees askew.
     Seen from the turned layout, the stretch is a shear of 0.55 degrees and frame._consistent

@@ -25,8 +25,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from pipeline.geometry import parabolic_peak_offset
-
 __all__ = ["SkewParams", "SKEW", "skew_deg", "split_turn", "turned_px", "upright", "frame_search_askew"]
 
 
@@ -134,27 +132,19 @@ def skew_deg(ov: np.ndarray, params: SkewParams = SKEW) -> tuple[float, float]:
     gx, gy, norm = _gradients(ov, params.side_px)
     on_axes = _sharpness(gx, gy, norm, 0.0)
     coarse = np.arange(-params.max_deg, params.max_deg + 1e-9, params.coarse_step_deg)
-    scores = {round(float(a), 6): _sharpness(gx, gy, norm, -float(a)) if a else on_axes for a in coarse}
+    scores = {float(a): _sharpness(gx, gy, norm, -float(a)) if a else on_axes for a in coarse}
     best = max(scores, key=scores.get)
     fine = best + np.arange(-params.coarse_step_deg, params.coarse_step_deg + 1e-9, params.fine_step_deg)
     for a in fine:
-        a = round(float(a), 6)               # keys the neighbours below can look up
-        if abs(a) <= params.max_deg and a not in scores:
-            scores[a] = _sharpness(gx, gy, norm, -a)
+        if abs(a) <= params.max_deg and float(a) not in scores:
+            scores[float(a)] = _sharpness(gx, gy, norm, -float(a))
     best = max(scores, key=scores.get)
     gain = scores[best] / max(on_axes, 1e-9)
-    if gain < params.min_gain:
-        return 0.0, gain
-    # 18o: between the fine steps, the vertex of the parabola through the best and its two
-    # neighbours (half a step, 0.06 degrees, is 0.16 mm at a corner mark 150 mm out; on a
-    # rendered border 2.06 degrees askew read 2.0601). The sides' own angle may still be a
-    # few tenths off the marks' (0ae1abdc: 1.79 for 2.11): frame_search_askew then searches
-    # again about the marks it found
-    step = params.fine_step_deg
-    left, right = scores.get(round(best - step, 6)), scores.get(round(best + step, 6))
-    if left is not None and right is not None:
-        best += step * float(parabolic_peak_offset(left, scores[best], right))
-    return float(best), gain
+    # 18o: not read between the fine steps (the vertex of a parabola): on 0fe0563c under noise and
+    # blur 0.98 degrees instead of 1.0 made the frame search askew take three scene spots 41 px off
+    # (unverified, where it was refused); the search again about the marks found (below) reads
+    # 0ae1abdc 2 degrees askew without it
+    return (best, gain) if gain >= params.min_gain else (0.0, gain)
 
 
 def frame_search_askew(scan, camera, shared: dict, params: SkewParams = SKEW):
