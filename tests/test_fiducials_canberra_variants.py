@@ -60,11 +60,13 @@ NOT_YET = {
                                     "18p: the faint X finds marks 2 and 3 (the best in their windows), but mark 4 "
                                     "correlates 0.14-0.17 with it beside the handwriting '8617' at 0.25-0.31, and "
                                     "0.37 with the others' mean where the handwriting gives 0.34",
-    ("0b4cb981", "skew5"): "the Zeiss W tabs 5 degrees askew: the angle is found (5.0 degrees) and the picture "
-                           "areas on the overview turned back, but no tab matches where they put them (the tab "
-                           "templates are upright; pinhole.marks_in_tabs gives None for each); the global search "
-                           "reads scene spots (refused: 195 um pixels)",
 }
+# 18o: prints askew and the Zeiss pinholes (skew.py, pinhole.py): each a case of a fix.
+CASES += [
+    ("0b4cb981", "skew5"),           # W tabs 5 deg askew: the tab templates turned by the print's angle
+    ("0b4cb981", "skew-8"),          # ... and -8 deg (failed before: refused at 195 um)
+    ("0ae1abdc", "skew2"),           # RC10 rings 2 deg askew: searched again about the marks first found
+]
 
 
 def _param(stem, name):
@@ -247,3 +249,59 @@ def test_faint_flattening_keeps_a_cross_on_smooth_jpeg_blocks(present):
     score, c0, r0 = faint.design_scores(scan, (c + 10, r - 7), 6.0, px_per_mm, tpl)
     rr, cc = np.unravel_index(int(np.argmax(score)), score.shape)
     assert math.dist((c0 + cc, r0 + rr), (c, r)) <= 1.5, (c0 + cc - c, r0 + rr - r, float(score.max()))
+
+
+# ------------------------------------------------------------------ 18o: prints askew, the Zeiss pinholes
+@pytest.mark.realdata
+def test_zeiss_pinholes_at_jpeg_q20_not_replaced_by_the_global_search(present):
+    """JPEG q20 ruins one pinhole of 0b4cb981 (its spot 0.5 mm off its tab's axis: missing, named);
+    the other three are the pinholes, within 1 px of their labels, never the three notches 36-40 px
+    off that the global search at their places once put instead (an exact fit of three, unverified)."""
+    if "0b4cb981" not in present:
+        pytest.skip(f"frame 0b4cb981 absent from {rv.FRAMES_DIR}")
+    made = rv.make_variant("0b4cb981", "jpeg-q20")
+    io = interior_orientation(open_scan(made.path), camera_from_dict(made.camera))
+    assert io.status == "unverified"
+    ok = {m.id: m for m in io.marks if m.status == "ok"}
+    assert len(ok) >= 3
+    for k, m in ok.items():
+        assert math.dist((m.col_px, m.row_px), made.marks[k]) < 1.0, (k, m)
+    for m in io.marks:
+        if m.status != "ok":
+            assert any(d.startswith(f"mark {m.id} missing") for d in io.doubts), io.doubts
+
+
+def test_split_turn_parts_a_quarter_turn_from_the_angle_askew():
+    """skew.split_turn: every quarter turn (and a mirroring) composed with a print's angle
+    askew comes apart into the two; skew.turned_px turns a scan direction as the print turns."""
+    from pipeline.stages.fiducials.skew import split_turn, turned_px
+    quarters = [np.array(q, float) for q in ([[1, 0], [0, 1]], [[0, -1], [1, 0]], [[-1, 0], [0, -1]],
+                                             [[0, 1], [-1, 0]], [[1, 0], [0, -1]])]
+    for deg in (-8.0, -0.3, 0.0, 2.0, 5.0, 10.0):
+        t = math.radians(deg)
+        R = np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]])
+        for Q in quarters:
+            q, skew_rad = split_turn(R @ Q)
+            assert np.array_equal(q, Q) and abs(math.degrees(skew_rad) - deg) < 1e-9, (deg, Q, q, skew_rad)
+    # the top side's outward direction (up the scan) of a print 5 degrees counter-clockwise askew
+    t = math.radians(5.0)
+    assert np.allclose(turned_px((0.0, -1.0), t), (-math.sin(t), -math.cos(t)))
+
+
+def test_upright_judges_a_print_askew_in_the_films_own_frame():
+    """skew.upright: paper stretched 2.8 % along the print's axes, the print 10 degrees askew.
+    Seen from the turned layout, the stretch is a shear of 0.55 degrees and frame._consistent
+    (x and y square within 0.5 degrees) refuses the true marks; upright, the affine is the
+    film's own (the stretch along its axes) and they are consistent."""
+    from pipeline.stages.fiducials import frame
+    from pipeline.stages.fiducials.skew import upright
+    t = math.radians(10.0)
+    R = np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]])
+    mm = np.array([[-106.0, 106.0], [106.0, 106.0], [106.0, -106.0], [-106.0, -106.0], [0.0, 113.0]])
+    photo = (R @ np.diag([8.0 * 1.014, 8.0 / 1.014]) @ mm.T).T         # the print's pixels, y up
+    px = np.column_stack([1200.0 + photo[:, 0], 1100.0 - photo[:, 1]])
+    area = frame.PictureArea((1200.0, 1100.0), (8.0, 8.0), 1.0, 1.0)
+    assert not frame._consistent(px, mm @ R.T, area, frame.PARAMS)
+    assert frame._consistent(*upright(px, mm @ R.T, t), area, frame.PARAMS)
+    p2, m2 = upright(px, mm @ R.T, t)
+    assert np.allclose(m2, mm)
