@@ -66,6 +66,8 @@ CASES += [
     ("0b4cb981", "skew5"),           # W tabs 5 deg askew: the tab templates turned by the print's angle
     ("0b4cb981", "skew-8"),          # ... and -8 deg (failed before: refused at 195 um)
     ("0ae1abdc", "skew2"),           # RC10 rings 2 deg askew: searched again about the marks first found
+    ("0cec8b13", "skew5"),           # faint crosses 5 deg askew: frame._choose judges them upright (paper
+                                     # stretch 2.4 %, seen from the turned layout a 0.53 deg shear; failed before)
 ]
 
 

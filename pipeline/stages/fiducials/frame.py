@@ -40,6 +40,7 @@ from skimage.feature import peak_local_max
 
 from pipeline.camera import Camera
 from pipeline.scan import Scan
+from pipeline.stages.fiducials.skew import split_turn, upright
 from pipeline.stages.marks import MarkFitError, dihedral_correlation, refine_point_symmetry
 from pipeline.types import FiducialMark
 
@@ -568,9 +569,15 @@ def _pair_fits(q1: Candidate, q2: Candidate, d_mm: np.ndarray, area: PictureArea
     return abs(np.hypot(*got) - n) <= slack and abs(math.degrees(turn)) <= params.max_rotation_deg
 
 
-def _choose(cands: dict, mm_of: dict, area: PictureArea, alike: dict, params: FrameParams) -> dict:
+def _choose(cands: dict, mm_of: dict, area: PictureArea, alike: dict, params: FrameParams,
+            skew_rad: float = 0.0) -> dict:
     """One candidate (or none) per mark: the most marks that are consistent, then the ones that
     look most alike (a camera's marks are copies of one design, scene spots are not).
+
+    ``skew_rad``: the print's angle askew (:func:`.skew.split_turn`); the consistency is judged
+    in the film's own frame (:func:`.skew.upright`), where paper stretched along the print's
+    axes stays square (seen from the turned layout it is a shear: 0cec8b13 5 degrees askew,
+    0.53 degrees off square, 0.5 allowed).
 
     A depth-first search over the marks, pruned by pairs: every two candidates chosen must
     look alike (:attr:`FrameParams.min_alike`) and lie as the area's scale puts their marks.
@@ -594,7 +601,7 @@ def _choose(cands: dict, mm_of: dict, area: PictureArea, alike: dict, params: Fr
             if key <= best_key:
                 return
             px = np.array([[cands[k][j].col_px, cands[k][j].row_px] for k, j in use])
-            if _consistent(px, np.array([mm_of[k] for k, _ in use]), area, params):
+            if _consistent(*upright(px, np.array([mm_of[k] for k, _ in use]), skew_rad), area, params):
                 best, best_key = {k: cands[k][j] for k, j in use}, key
             return
         k = ids[i]
@@ -648,7 +655,7 @@ def marks_in_frame(scan: Scan, camera: Camera, area: PictureArea, turn: np.ndarr
                 {k: tuple(v) for k, v in predicted.items()})
     cands = {k: window_candidates(scan, predicted[k], s, params) for k in camera.fiducial_ids}
     mm_of = dict(zip(camera.fiducial_ids, mm))
-    chosen = _choose(cands, mm_of, area, _alike(scan, cands, s, params), params)
+    chosen = _choose(cands, mm_of, area, _alike(scan, cands, s, params), params, split_turn(turn)[1])
     marks = []
     for k in camera.fiducial_ids:
         q = chosen.get(k)
