@@ -25,24 +25,27 @@ goes on with the rest: the strip is cut at failed scans and pairs and its
 longest connected part is triangulated. Anything failed makes the exit status
 non-zero.
 
-Every stage goes through one runner (:func:`_run_units`, from a small
+Every unit of work goes through the cache the same way (from a small
 :class:`UnitStage` spec: its key inputs, the unit's function and arguments, what
 is stored and how it is loaded): a unit per scan (fiducials), per pair (a
-block's overlap tries, tie points), or one for a whole-strip step (parallax,
-tilt, strip: :func:`_run_global`).
+block's overlap tries, tie points, relative orientations), or one for a joint
+step (the orientation, tilt, strip).
 
 Where the units run: in this process (``--workers 1``), on N local processes
 (``--workers N``), or on a Dask distributed cluster (``--scheduler ADDRESS``,
 through ``client.get_executor()``), where a folder of strip folders is processed
-strip by strip in parallel. Stages 1 and 2 of a strip or a block are one graph of
-tasks (:class:`_Graph`, :func:`_run_scans_and_pairs`): a task per scan, the
-re-identification of turned scans, a task per scan's SIFT features, per pair's coarse
-step, per pair's tie points, per overlap try of a block and its side-pair choice, each
-submitted as soon as what it needs is done (a pair's cache key holds its scans'
-interior orientations; a block's side pairs come from its overlap tries); then one
-task per global step. Every unit runs on one thread wherever it runs, and the report
-takes the failures and warnings in the nodes' order, so the results are the same byte
-for byte however the work is spread.
+strip by strip in parallel. The five stages of a strip or a block are one graph of
+tasks (:class:`_Graph`, :func:`_run_graph`): a task per scan, the re-identification
+of turned scans, a task per scan's SIFT features, per pair's coarse step, per pair's
+tie points, per overlap try of a block and its side-pair choice, per pair's relative
+orientation (as soon as the pairs that share its photos are matched, while the
+others still match), then the joint steps (the strip's or block's orientation with
+its levelling, bundle and focal-length check, the tilt correction, the radial
+triangulation with its adjustment and error propagation), each submitted as soon
+as what it needs is done (a pair's cache key holds its scans' interior
+orientations; a block's side pairs come from its overlap tries). Every unit runs on
+one thread wherever it runs, and the report takes the failures and warnings in the
+nodes' order, so the results are the same byte for byte however the work is spread.
 """
 
 from __future__ import annotations
@@ -89,9 +92,10 @@ STAGE_FUNCTIONS = {
     "overlap": ("_overlap_unit",),
     "coarse": ("_coarse_unit",),
     "tiepoints": ("_tiepoints_unit",),
-    "parallax": ("_run_parallax", "_parallax_unit"),
-    "tilt": ("_run_tilt", "_tilt_unit"),
-    "strip": ("_run_strip", "_strip_unit"),
+    "relative": ("_relative_unit", "_relative_inputs"),
+    "parallax": ("_parallax_steps", "_parallax_unit"),
+    "tilt": ("_tilt_steps", "_tilt_unit"),
+    "strip": ("_strip_steps", "_strip_unit"),
 }
 # Names from pipeline.project that build keys or report problems, not numbers.
 _KEY_HELPERS = {"Cache", "Problem", "ProjectError", "code_version", "digest", "scan_fingerprint"}
@@ -401,26 +405,6 @@ def _executor(options: "RunOptions", n_units: int):
             yield pool
 
 
-def _map_units(units: list[tuple[Callable, tuple]], options: "RunOptions",
-               on_done: Callable[[int, str, Any], None]) -> None:
-    """Run ``(fn, args)`` units on the run's executor (:func:`_executor`), all submitted
-    at once; ``on_done(i, status, value)`` stores unit ``i``'s result (called in the
-    order of ``units`` whatever the order of completion, so the report is the same
-    however the work is spread)."""
-    if not units:
-        return
-    with _executor(options, len(units)) as pool:
-        futures = [pool.submit(_guarded, fn, *args) for fn, args in units]
-        for i, fut in enumerate(futures):
-            try:
-                status, value = fut.result()
-            except Exception as exc:  # a worker that died (memory, signal), a task whose workers
-                # kept dying on the cluster (KilledWorker), a lost scheduler
-                status, value = "error", {"reason": f"worker or cluster task failed: {type(exc).__name__}: "
-                                                    f"{exc}", "traceback": ""}
-            on_done(i, status, value)
-
-
 # ------------------------------------------------------------------ the cluster
 @contextlib.contextmanager
 def cluster(address: str | None):
@@ -493,22 +477,12 @@ def _run_project_locked(scans_dir: Path, out: Path, options: RunOptions) -> RunS
     for w in project.warnings:
         log.warning("%s", w)
 
-    steps = [_run_fiducials, _run_tiepoints, _run_parallax, _run_tilt, _run_strip_and_reference]
-    for index, (name, step) in enumerate(zip(STAGES, steps)):
-        if index > last:
-            state.stopped_after = STAGES[last]
-            break
-        t0 = time.perf_counter()
-        try:
-            ok = step(state, cache, force=index >= force_from)
-        except Exception as exc:  # a stage's unexpected error still leaves a report
-            state.failures.append(Problem(name, "strip", f"{type(exc).__name__}: {exc}"))
-            log.error("%s: %s: %s", name, type(exc).__name__, exc)
-            log.debug("%s", traceback.format_exc())
-            ok = False
-        state.timings_s.setdefault(name, time.perf_counter() - t0)   # a graph of stages times its own
-        if not ok:
-            break
+    try:        # the five stages as one graph of tasks (:func:`_run_graph`)
+        _run_graph(state, cache, last, force_from)
+    except Exception as exc:  # the graph's own unexpected error (a node's is its stage's) still leaves a report
+        state.failures.append(Problem("fiducials", "strip", f"{type(exc).__name__}: {exc}"))
+        log.error("fiducials: %s: %s", type(exc).__name__, exc)
+        log.debug("%s", traceback.format_exc())
     if options.export:
         from pipeline.export import run_exports
         run_exports(state)
@@ -544,7 +518,7 @@ def _camera_digest(project: Project, *names: str) -> str | list[str]:
 @dataclass(frozen=True)
 class UnitStage:
     """A stage made of cached units (one per scan, per pair, or one for a whole-strip
-    step): what the one runner (:func:`_run_units`) needs.
+    step): what the graph's runner (:class:`_Graph`) needs.
 
     ``key(item)`` the key inputs of an item (besides the stage and its code),
     ``unit(item)`` the function and arguments that compute it in a worker,
@@ -560,85 +534,6 @@ class UnitStage:
     load: Callable[[Any, Any], None] = lambda item, value: None
     debug: bool = True
     cached: bool = True          # False: computed every run, never stored (nor counted)
-
-
-def _run_units(state: RunState, cache: Cache, force: bool, spec: UnitStage, items: list,
-               label: Callable[[Any], str] = str) -> dict:
-    """Every item of a unit stage through the cache (:func:`_run_stages`); the items'
-    cache keys."""
-    return _run_stages(state, cache, force, [(spec, items, label)])[0]
-
-
-def _run_stages(state: RunState, cache: Cache, force: bool,
-                stages: list[tuple[UnitStage, list, Callable[[Any], str]]]) -> list[dict]:
-    """The one runner: the items of one or more unit stages ``(spec, items, label)``
-    through the cache: cached ones loaded, the others computed in one map of the run's
-    executor (:func:`_map_units`; stages whose inputs are all loaded already, such as a
-    block's overlap tries and forward pairs, run side by side), stored and loaded; a
-    failed unit is recorded for the report. Returns each stage's item keys."""
-    opts = state.options
-    todo, pending, all_keys = [], [], []
-    for spec, items, label in stages:
-        code = _code(opts, spec.name)
-        progress = Progress(spec.name, len(items), opts.progress)
-        need_debug = opts.debug and spec.debug
-        keys = {}
-        for item in items:
-            keys[item] = digest({"stage": spec.name, "code": code, **spec.key(item)})
-            hit = None if force else cache.get(spec.name, keys[item], need_debug=need_debug)
-            if hit is not None:
-                spec.load(item, hit["value"])
-                cache.count(spec.name, "cached")
-                progress.step(label(item), "cached")
-            else:
-                todo.append(spec.unit(item))
-                pending.append((spec, item, label(item), keys[item], progress, need_debug))
-        if progress.done == progress.total:
-            progress.close()
-        all_keys.append(keys)
-
-    def done(i, status, value):
-        spec, item, lbl, key, progress, need_debug = pending[i]
-        if status != "ok":
-            word, seconds = _unit_failed(state, cache, progress, spec.name, lbl, value), None
-        else:
-            stored = spec.store(value)
-            spec.load(item, stored)
-            cache.put(spec.name, key, stored, debug=need_debug)
-            cache.count(spec.name, "computed")
-            word, seconds = "computed", value.get("seconds") if isinstance(value, dict) else None
-        progress.step(lbl, word, seconds)
-        if progress.done == progress.total:
-            progress.close()
-
-    _map_units(todo, opts, done)
-    return all_keys
-
-
-def _run_global(state: RunState, cache: Cache, force: bool, spec: UnitStage) -> Any:
-    """A whole-strip (or whole-block) step as one unit of the one runner (item
-    ``strip``): on the cluster when the run has one, else here. Its value, cached or
-    computed, or None after a failure (recorded for the report); its key in
-    ``state.keys``."""
-    got: dict = {}
-    spec = dataclasses.replace(spec, load=got.__setitem__)
-    state.keys[spec.name] = _run_units(state, cache, force, spec, ["strip"])["strip"]
-    return got.get("strip")
-
-
-def _run_fiducials(state: RunState, cache: Cache, force: bool) -> bool:
-    """Stages 1 and 2 as one graph (:func:`_run_scans_and_pairs`); the tie-point
-    stage's step then only chooses the segment (:func:`_run_tiepoints`)."""
-    opts = state.options
-    last = _stage_index(opts.only, len(STAGES) - 1)
-    return _run_scans_and_pairs(state, cache, force_scans=force,
-                                force_pairs=_stage_index(opts.from_stage, len(STAGES)) <= 1,
-                                pairs=last >= 1)
-
-
-def _run_tiepoints(state: RunState, cache: Cache, force: bool) -> bool:
-    """The pairs were matched in the graph of stages 1 and 2; the segment to triangulate."""
-    return _choose_segment(state)
 
 
 def _fiducials_spec(state: RunState) -> UnitStage:
@@ -671,25 +566,33 @@ def _tiepoints_spec(state: RunState) -> UnitStage:
         load=lambda p, matches: state.pair_matches.__setitem__(p, _renamed(matches, *p)))
 
 
-def _run_scans_and_pairs(state: RunState, cache: Cache, force_scans: bool, force_pairs: bool,
-                         pairs: bool = True) -> bool:
-    """Stages 1 and 2 as one graph of tasks (:class:`_Graph`): a node per scan (its
-    interior orientation); the re-identification of turned scans (where the camera's
-    layout cannot tell a turn: it needs every scan's orientation and the rotation
+def _run_graph(state: RunState, cache: Cache, last: int, force_from: int) -> None:
+    """The five stages of a strip or a block as one graph of tasks (:class:`_Graph`): a node
+    per scan (its interior orientation); the re-identification of turned scans (where the
+    camera's layout cannot tell a turn: it needs every scan's orientation and the rotation
     between neighbours, and the pairs' keys hold its result); a node per pair (its tie
     points); a block's overlap tries, the side-pair choice and the side-lap pairs it
-    chooses. A pair's coarse step is a cached unit of its own (it reads no interior
-    orientation): the turn check reads the rotation from it and the tie points start
-    from it. Each scan's SIFT features are a unit too, computed once where a coarse
-    step or an overlap try needs them (not cached: cached steps need none). ``pairs``
-    False: stage 1 alone (``--only fiducials``)."""
+    chooses; a node per pair's relative orientation, started as soon as the tie points of
+    every pair that shares a photo with it are there (they measure its points in its two
+    photos), while other pairs still match; then the joint steps, one node that needs
+    them all (:func:`_global_node`: the segment, the block's or strip's orientation with
+    its levelling, bundle and focal-length check, the tilt correction, the radial
+    triangulation and adjustment, the reference). A pair's coarse step is a cached unit
+    of its own (it reads no interior orientation): the turn check reads the rotation from
+    it and the tie points start from it. Each scan's SIFT features are a unit too,
+    computed once where a coarse step or an overlap try needs them (not cached: cached
+    steps need none). ``last``, ``force_from``: indices into :data:`STAGES` (``--only``,
+    ``--from``)."""
     project = state.project
+    force_scans, force_pairs = force_from <= 0, force_from <= 1
+    pairs, orient = last >= 1, last >= 2
     g = _Graph(state, cache)
     fid, tie = _fiducials_spec(state), _tiepoints_spec(state)
     features = _features_nodes(g, state)
     label = "-".join
     found_coarse: dict = {}
     coarse_spec = _coarse_spec(state, found_coarse)
+    relative = _relative_nodes(g, state, force_from <= 2)
 
     def coarse_node(a, b):
         if not g.lookup(coarse_spec, (a, b), label((a, b)), force_pairs):
@@ -724,24 +627,50 @@ def _run_scans_and_pairs(state: RunState, cache: Cache, force_scans: bool, force
             extra = (fa, fb) if fa is not None and fb is not None else None
         yield _Run(spec, (a, b), label((a, b)), force_pairs, extra=(extra,), lookup=False)
 
+    chosen: list = []
+    forward: dict = {}                       # a block's strip -> its forward pairs
+    spawned: list = []                       # every pair node, as spawned
+
+    def pair(a, b, rank, waits=()):
+        spawned.append(g.spawn(("pair", a, b), unit_node(tie, a, b, "pair", waits), rank=rank))
+        if orient:
+            g.spawn(("early relative", a, b), early_relative(a, b), rank=(6, 1, a, b))
+
+    def known_pairs():
+        """The pairs known so far, in the project's order (forward pairs first, then the side pairs)."""
+        if not project.is_block:
+            return list(zip(project.images[:-1], project.images[1:]))
+        return [p for k in range(len(project.strips)) for p in forward.get(k, [])] + chosen
+
+    def early_relative(a, b):
+        """A pair's relative orientation as soon as every pair that shares a photo with it
+        is matched (:func:`_relative_nodes`; the joint step asks for the same node)."""
+        if project.is_block:    # which pairs share its photos: the strips' forward pairs, the side pairs
+            yield _Wait((("side",),) + tuple(("forward", k) for k, s in enumerate(project.strips)
+                                              if a in s or b in s))
+        touching = [p for p in known_pairs() if a in p or b in p]
+        yield _Wait(tuple(("pair", *p) for p in touching))
+        if (a, b) in state.pair_matches:
+            fmt = project.camera_of(project.images[0]).format_mm    # the joint step's, where its first photo is
+            yield _Wait((relative((a, b), [p for p in touching if p in state.pair_matches], fmt),))
+
     if pairs and not project.is_block:
         g.expect("tiepoints", len(project.images) - 1)
         for i, (a, b) in enumerate(zip(project.images[:-1], project.images[1:])):
-            g.spawn(("pair", a, b), unit_node(tie, a, b, "pair", (("scan", a), ("scan", b), *turns)),
-                    rank=(3, 0, i))
+            pair(a, b, (3, 0, i), (("scan", a), ("scan", b), *turns))
     elif pairs:
         strips = project.strips
         found: dict = {}
         over = _overlap_stage(state, found)
         cand = [(a, b) for i, si in enumerate(strips) for sj in strips[i + 1:] for a in si for b in sj]
-        chosen: list = []
 
         def forward_node(k, strip):
             yield _Wait(tuple(("scan", n) for n in strip) + tuple(turns))
             have = [n for n in strip if n in state.ios]
-            g.expect("tiepoints", max(len(have) - 1, 0))
-            for j, (a, b) in enumerate(zip(have[:-1], have[1:])):
-                g.spawn(("pair", a, b), unit_node(tie, a, b, "pair"), rank=(3, k, j))
+            forward[k] = list(zip(have[:-1], have[1:]))
+            g.expect("tiepoints", len(forward[k]))
+            for j, (a, b) in enumerate(forward[k]):
+                pair(a, b, (3, k, j))
 
         def side_node():
             yield _Wait(tuple(("try", a, b) for a, b in cand))
@@ -749,7 +678,7 @@ def _run_scans_and_pairs(state: RunState, cache: Cache, force_scans: bool, force
             chosen.extend(_block_side_pairs(state, tried, found))
             g.expect("tiepoints", len(chosen))
             for j, (a, b) in enumerate(chosen):
-                g.spawn(("pair", a, b), unit_node(tie, a, b, "pair"), rank=(5, j))
+                pair(a, b, (5, j))
 
         g.expect("overlap", len(cand))
         for j, (a, b) in enumerate(cand):
@@ -758,32 +687,37 @@ def _run_scans_and_pairs(state: RunState, cache: Cache, force_scans: bool, force
         for k, strip in enumerate(strips):
             g.spawn(("forward", k), forward_node(k, strip), rank=(3, k, -1))
         g.spawn(("side",), side_node(), rank=(4,))
+
+    def tables():
+        """Stages 1 and 2 done: the run's tables in the project's order, as the stage-by-stage
+        runner left them; whether the later stages have two scans to work on."""
+        yield _Wait((stage1,) + (tuple(n for n in g.nodes if n[0] in ("forward", "side")) if pairs else ()))
+        yield _Wait(tuple(spawned))
+        order = {n: i for i, n in enumerate(project.images)}
+        for table in ("ios", "scan_shapes"):
+            setattr(state, table, dict(sorted(getattr(state, table).items(), key=lambda kv: order[kv[0]])))
+        if project.is_block and pairs:
+            state.pairs = known_pairs()
+        every = known_pairs()
+        rank = {p: i for i, p in enumerate(every)}
+        state.pair_matches = dict(sorted(state.pair_matches.items(), key=lambda kv: rank.get(kv[0], len(rank))))
+        got = g.keys.get("fiducials", {})
+        state.keys["fiducials"] = {n: got[n] for n in project.images if n in got}
+        state.timings_s["fiducials"] = g.nodes[stage1].value - t0
+        if pairs:
+            got = g.keys.get("tiepoints", {})
+            state.keys["tiepoints"] = {p: got[p] for p in every if p in got}
+            state.timings_s["tiepoints"] = time.perf_counter() - g.nodes[stage1].value
+        if len(state.ios) < (2 if pairs else 1):
+            state.failures.append(Problem("fiducials", "strip", f"{len(state.ios)} scan(s) with an interior "
+                                                                "orientation; the later stages need two"))
+            return False
+        return True
+
+    g.spawn(("tables",), tables(), rank=(6,))
+    g.spawn(("global",), _global_node(g, state, cache, relative, last, force_from), rank=(7,))
     g.run()
     g.finish()
-    # the run's tables in the project's order, as the stage-by-stage runner left them
-    order = {n: i for i, n in enumerate(project.images)}
-    for table in ("ios", "scan_shapes"):
-        setattr(state, table, dict(sorted(getattr(state, table).items(), key=lambda kv: order[kv[0]])))
-    if project.is_block and pairs:
-        have = [[n for n in s if n in state.ios] for s in project.strips]
-        state.pairs = [(a, b) for s in have for a, b in zip(s[:-1], s[1:])] + chosen
-        every = state.pairs
-    else:
-        every = list(zip(project.images[:-1], project.images[1:]))
-    rank = {p: i for i, p in enumerate(every)}
-    state.pair_matches = dict(sorted(state.pair_matches.items(), key=lambda kv: rank.get(kv[0], len(rank))))
-    got = g.keys.get("fiducials", {})
-    state.keys["fiducials"] = {n: got[n] for n in project.images if n in got}
-    state.timings_s["fiducials"] = g.nodes[stage1].value - t0
-    if pairs:
-        got = g.keys.get("tiepoints", {})
-        state.keys["tiepoints"] = {p: got[p] for p in every if p in got}
-        state.timings_s["tiepoints"] = time.perf_counter() - g.nodes[stage1].value
-    if len(state.ios) < (2 if pairs else 1):
-        state.failures.append(Problem("fiducials", "strip", f"{len(state.ios)} scan(s) with an interior "
-                                                            "orientation; the later stages need two"))
-        return False
-    return True
 
 
 def _coarse_spec(state: RunState, found: dict) -> UnitStage:
@@ -962,7 +896,7 @@ def _keep_largest(state: RunState, parts: list[list[str]], stage: str, why: str)
             state.failures.append(problem)
 
 
-# ------------------------------------------------------------------ the graph of stages 1 and 2
+# ------------------------------------------------------------------ the graph of tasks
 @dataclass(frozen=True)
 class _Run:
     """A node's request: one unit of a cached stage (``spec``, ``item``) through the cache;
@@ -983,6 +917,13 @@ class _Wait:
     names: tuple
 
 
+@dataclass(frozen=True)
+class _Thrown:
+    """What a node is resumed with where the driver met an error for it: raised in the node."""
+
+    error: BaseException
+
+
 @dataclass(eq=False)
 class _Node:
     name: Any
@@ -997,10 +938,10 @@ class _Node:
 
 
 class _Graph:
-    """Stages 1 and 2 of a strip or a block as one graph of tasks: a node per scan, per
-    pair, per overlap try and per global step (the re-identification of turned scans,
-    a block's side-pair choice), each a generator in this process that asks for the
-    units it needs (:class:`_Run`, through the cache as :func:`_run_stages` does) and
+    """The stages of a strip or a block as one graph of tasks: a node per scan, per
+    pair, per overlap try, per pair's relative orientation and per global step (the
+    re-identification of turned scans, a block's side-pair choice, the joint steps), each a generator in this process that asks for the
+    units it needs (:class:`_Run`, through the cache) and
     for the nodes it depends on (:class:`_Wait`). A unit is submitted to the run's
     executor (:func:`_executor`: this process, local processes or a Dask cluster) as
     soon as what it needs is known, with no barrier between the stages.
@@ -1066,8 +1007,8 @@ class _Graph:
 
     def _step(self, node: _Node, value) -> None:
         with self._as(node):
-            try:
-                request = node.body.send(value)
+            try:      # an error met in the driver for the node (building a unit's arguments) is its own
+                request = node.body.throw(value.error) if isinstance(value, _Thrown) else node.body.send(value)
             except StopIteration as stop:
                 node.done, node.value = True, stop.value
                 for waiter in node.waiters:
@@ -1107,6 +1048,10 @@ class _Graph:
         progress.total = max(progress.total, progress.seen)
         return progress
 
+    def key(self, spec: UnitStage, item) -> str:
+        """A unit's key, made once (a node that looked in the cache computes under that key)."""
+        return self._key(spec, item)
+
     def _key(self, spec: UnitStage, item) -> str:
         """A unit's key, made once (a node that looked in the cache computes under that key)."""
         keys = self.keys.setdefault(spec.name, {})
@@ -1130,6 +1075,12 @@ class _Graph:
         return hit
 
     def _submit(self, node: _Node, run: _Run) -> None:
+        try:
+            self._submit_unit(node, run)
+        except Exception as exc:  # its key or arguments could not be made: the node's error
+            self.ready.append((node, _Thrown(exc)))
+
+    def _submit_unit(self, node: _Node, run: _Run) -> None:
         opts, spec = self.state.options, run.spec
         if run.lookup:
             with self._as(node):
@@ -1325,32 +1276,132 @@ def _code(options: RunOptions, stage: str) -> str:
     return stage_code(stage) if options.use_cache else "no cache"
 
 
-def _parallax_unit(observations, ios: list, camera, control: list, debug_dir: Path | None,
-                   pairs: list[tuple[int, int]] | None = None):
-    """Photo coordinates, the relative orientation of every pair and the strip's
-    tilts (one task). Pairs whose relative orientation fails come back as
-    ``(pair, reason, traceback)`` with no strip, so the caller can cut there.
-    ``pairs`` (indices): a block's overlapping pairs, oriented as one block."""
+# ------------------------------------------------------------------ the global steps in the graph
+def _relative_unit(observations, ios: list, camera, format_mm, left: int, right: int, debug_dir: Path | None):
+    """The relative orientation of one pair (runs in a worker) from the observations of every
+    pair that shares a photo with it (:func:`_relative_inputs`): the same numbers as from the
+    whole strip's (its points are those of its two photos, taken by id). A failure is its
+    answer (``reason``: the pair is then cut, as a result like any other)."""
+    import numpy as np
+
+    from pipeline.stages import parallax, photo
+
+    t0 = time.perf_counter()
+    coords = photo.photo_coordinates(observations, ios, camera)
+    # the standard positions of von Gruber's points: the format of the segment's first photo,
+    # as the joint step's photo coordinates have it
+    coords = dataclasses.replace(coords, format_mm=np.asarray(format_mm, float))
+    try:
+        ro, reason, tb = parallax.relative_orientation(coords, left, right, debug_dir=debug_dir), None, None
+    except Exception as exc:  # one pair's orientation failed: the strip is cut there
+        ro, reason, tb = None, f"{type(exc).__name__}: {exc}", traceback.format_exc()
+    return {"ro": ro, "reason": reason, "traceback": tb, "seconds": time.perf_counter() - t0}
+
+
+def _relative_inputs(state: RunState, item) -> tuple:
+    """The observations of a pair's relative orientation (:func:`_relative_unit`): the tie
+    points of ``touching`` (the matched pairs that share a photo with it, in the run's pair
+    order) merged as the whole strip's are (a point's row in a photo is the most precise
+    of the pairs that measure it there, so only the pairs of that photo decide it), and the
+    measurements in their photos."""
+    from pipeline.stages.tiepoints import merge_pairs
+    from pipeline.types import Observations
+
+    project = state.project
+    (a, b), touching, fmt = item
+    names = {n for p in touching for n in p}
+    images = tuple(n for n in project.images if n in names)
+    obs = merge_pairs(images, [state.pair_matches[p] for p in touching]).observations
+    meas = measurements_to_observations(project.measurements, images)
+    obs = Observations.concatenate([obs, meas]) if len(meas) else obs
+    return (obs, [state.ios[n] for n in images], _camera_of(project, *images), fmt, images.index(a),
+            images.index(b), _debug_dir(state, "parallax"))
+
+
+def _relative_nodes(g: "_Graph", state: RunState, force: bool) -> Callable:
+    """``relative(pair, touching, format_mm)``: the node of a pair's relative orientation
+    (a cached unit, ``relative``), added where first asked for: by the pair as soon as its
+    neighbours' tie points are there, by the joint step for the segment's pairs (the same
+    node where the inputs are the same; another where a cut changed them)."""
+    project = state.project
+    found: dict = {}
+
+    def key(item):
+        (a, b), touching, fmt = item
+        names = [n for n in project.images if n in {n for p in touching for n in p}]
+        return {"pair": [a, b], "images": names, "pairs": [g.keys["tiepoints"][p] for p in touching],
+                "io": [_io_digest(state.ios[n]) for n in names],
+                "measurements": [m.__dict__ for m in project.measurements if m.image in names],
+                "camera": _camera_digest(project, *names), "format_mm": list(fmt)}
+
+    spec = UnitStage("relative", key=key, unit=lambda item: (_relative_unit, _relative_inputs(state, item)),
+                     store=lambda v: {k: v[k] for k in ("ro", "reason", "traceback")}, load=found.__setitem__)
+
+    def relative(pair, touching, format_mm):
+        item = (tuple(pair), tuple(tuple(p) for p in touching), tuple(float(x) for x in format_mm))
+        return g.spawn(("relative", item), g.unit(spec, item, "-".join(pair), force), rank=(6, 2, *pair))
+
+    return relative
+
+
+def _global_node(g: "_Graph", state: RunState, cache: Cache, relative: Callable, last: int, force_from: int):
+    """The joint steps of the run as one node of its graph, after stages 1 and 2: the segment
+    (tiepoints), the orientation (parallax: each pair's relative orientation, a node of its
+    own started as soon as its neighbours are matched, then the strip's or block's levelling,
+    bundle and focal-length check), the tilt correction, the radial triangulation with its
+    adjustment and error propagation (strip, then the reference where there is one). Each
+    step's unexpected error is that stage's failure; a failed step ends the run there."""
+    (ok,) = yield _Wait((("tables",),))
+    if not ok:
+        return
+    steps = {"tiepoints": lambda force: _segment_step(state),
+             "parallax": lambda force: _parallax_steps(g, state, cache, relative, force),
+             "tilt": lambda force: _tilt_steps(g, state, force),
+             "strip": lambda force: _strip_and_reference_steps(g, state, cache, relative, force)}
+    for index, name in enumerate(STAGES):
+        if index > last:
+            state.stopped_after = STAGES[last]
+            return
+        if index == 0:
+            continue
+        t0 = time.perf_counter()
+        try:
+            ok = yield from steps[name](index >= force_from)
+        except Exception as exc:  # a stage's unexpected error still leaves a report
+            state.failures.append(Problem(name, "strip", f"{type(exc).__name__}: {exc}"))
+            log.error("%s: %s: %s", name, type(exc).__name__, exc)
+            log.debug("%s", traceback.format_exc())
+            ok = False
+        state.timings_s.setdefault(name, time.perf_counter() - t0)
+        if not ok:
+            return
+
+
+def _segment_step(state: RunState):
+    """The tie-point stage's step after its pairs: the segment to triangulate."""
+    return _choose_segment(state)
+    yield  # a step of the graph (a generator)
+
+
+def _parallax_unit(observations, ios: list, camera, control: list, debug_dir: Path | None, block: bool,
+                   ros: list, failed: list):
+    """Photo coordinates and the strip's (block's) tilts from the pairs' relative
+    orientations (one task). Pairs whose relative orientation failed (``failed``:
+    ``(pair, reason, traceback)``) come back with no strip, so the caller cuts there."""
     from pipeline.stages import parallax, photo
 
     coords = photo.photo_coordinates(observations, ios, camera)
-    block = pairs is not None
-    ros, failed = [], []
-    for i, j in pairs if block else [(i, i + 1) for i in range(len(ios) - 1)]:
-        try:
-            ros.append(parallax.relative_orientation(coords, i, j, debug_dir=debug_dir))
-        except Exception as exc:  # one pair's orientation failed: cut the strip there
-            failed.append(((i, j), f"{type(exc).__name__}: {exc}", traceback.format_exc()))
     if failed:
         return coords, ros, failed, None
     orient = parallax.orient_block if block else parallax.orient_strip
     return coords, ros, [], orient(coords, ros, control, debug_dir=debug_dir)
 
 
-def _run_parallax(state: RunState, cache: Cache, force: bool) -> bool:
-    """The relative orientations and the strip's (block's) tilts, one global unit; where
-    a pair's orientation failed, the strip is cut there and the rest oriented
-    (:func:`_cut_at_failed_orientations`, which runs this again on the part left)."""
+def _parallax_steps(g: "_Graph", state: RunState, cache: Cache, relative: Callable, force: bool):
+    """The relative orientations and the strip's (block's) tilts: one cached unit of the
+    joint steps, from the pairs' relative orientations (nodes of their own, asked for only
+    where the joint unit is not cached); where a pair's orientation failed, the strip is
+    cut there and the rest oriented (:func:`_cut_at_failed_orientations`)."""
     from pipeline.stages.tiepoints import merge_pairs
     from pipeline.types import Observations
 
@@ -1365,18 +1416,31 @@ def _run_parallax(state: RunState, cache: Cache, force: bool) -> bool:
                        "pairs": [state.keys['tiepoints'][p] for p in pairs],
                        "measurements": [m.__dict__ for m in project.measurements if m.image in seg],
                        "control": [c.__dict__ for c in project.control]})
-    index = {n: i for i, n in enumerate(seg)}
-    value = _run_global(state, cache, force, UnitStage(
-        "parallax", key=lambda _: {"upstream": upstream},
+    got: dict = {}
+    spec = UnitStage(
+        "parallax", key=lambda _: {"upstream": upstream}, load=got.__setitem__,
         unit=lambda _: (_parallax_unit, (state.observations, [state.ios[n] for n in seg], _camera_of(project, *seg),
-                                         list(project.control), _debug_dir(state, "parallax"),
-                                         [(index[a], index[b]) for a, b in pairs] if project.is_block else None))))
+                                         list(project.control), _debug_dir(state, "parallax"), project.is_block)))
+    state.keys["parallax"] = g.key(spec, upstream)
+    if not g.lookup(spec, upstream, "strip", force):
+        fmt = project.camera_of(seg[0]).format_mm
+        nodes = [relative(p, [q for q in pairs if set(q) & set(p)], fmt) for p in pairs]
+        found = yield _Wait(tuple(nodes))
+        ros, failed = [], []
+        for p, value in zip(pairs, found):
+            if value is None:      # its unit failed (said): the pair cannot be oriented
+                failed.append((p, "its relative orientation could not be computed", ""))
+            elif value["ro"] is None:
+                failed.append((p, value["reason"], value["traceback"]))
+            else:
+                ros.append(value["ro"])
+        yield _Run(spec, upstream, "strip", force, extra=(ros, failed), lookup=False)
+    value = got.get(upstream)
     if value is None:
         return False
     coords, ros, failed, strip = value
     if failed:   # a result like any other: the same inputs fail the same way (cached)
-        return _cut_at_failed_orientations(
-            state, cache, force, [((seg[i], seg[j]), why, tb) for (i, j), why, tb in failed])
+        return (yield from _cut_at_failed_orientations(g, state, cache, relative, force, failed))
     state.coords, state.ros, state.strip = coords, list(ros), strip
     return True
 
@@ -1391,7 +1455,8 @@ def _segment_pairs(state: RunState) -> list[tuple[str, str]]:
     return [p for p in state.pairs if p in state.pair_matches and p[0] in inside and p[1] in inside]
 
 
-def _cut_at_failed_orientations(state: RunState, cache: Cache, force: bool, failed) -> bool:
+def _cut_at_failed_orientations(g: "_Graph", state: RunState, cache: Cache, relative: Callable, force: bool,
+                                failed):
     """Report each pair whose relative orientation failed, cut the strip there (a
     block: leave the pair out) and orient the largest part that is left joined (the
     other parts are reported)."""
@@ -1406,7 +1471,7 @@ def _cut_at_failed_orientations(state: RunState, cache: Cache, force: bool, fail
         state.pair_matches.pop((left, right), None)
     if not _choose_segment(state):
         return False
-    return _run_parallax(state, cache, force)
+    return (yield from _parallax_steps(g, state, cache, relative, force))
 
 
 def _tilt_unit(coords, photos, camera, pairs, debug_dir: Path | None):
@@ -1416,11 +1481,15 @@ def _tilt_unit(coords, photos, camera, pairs, debug_dir: Path | None):
     return tilt.correct_tilts(coords, photos, camera, pairs=pairs, debug_dir=debug_dir)
 
 
-def _run_tilt(state: RunState, cache: Cache, force: bool) -> bool:
-    state.vertical = _run_global(state, cache, force, UnitStage(
-        "tilt", key=lambda _: {"upstream": state.keys['parallax']},
+def _tilt_steps(g: "_Graph", state: RunState, force: bool):
+    """The tilt correction: one cached unit of the joint steps, after the orientation."""
+    upstream = state.keys["parallax"]
+    spec = UnitStage(
+        "tilt", key=lambda _: {"upstream": upstream},
         unit=lambda _: (_tilt_unit, (state.coords, state.strip.photos, _camera_of(state.project, *state.segment),
-                                     _forward_pairs(state), _debug_dir(state, "tilt")))))
+                                     _forward_pairs(state), _debug_dir(state, "tilt"))))
+    state.keys["tilt"] = g.key(spec, upstream)
+    state.vertical = yield _Run(spec, upstream, "strip", force)
     return state.vertical is not None
 
 
@@ -1450,23 +1519,29 @@ def _strip_unit(vertical, control: list, levelling, block: bool, method: str, po
                                   flying_height_m=flying_height_m, levelling=levelling)
 
 
-def _run_strip(state: RunState, cache: Cache, force: bool) -> bool:
+def _strip_steps(g: "_Graph", state: RunState, force: bool):
+    """The radial triangulation, the adjustment and its error propagation: one cached unit
+    of the joint steps, after the tilt correction."""
     opts, block = state.options, state.project.is_block
     height = _flying_height_m(state)
-    state.adjustment = _run_global(state, cache, force, UnitStage(
-        "strip", key=lambda _: {"upstream": state.keys['tilt'], "method": opts.method,
+    upstream = state.keys["tilt"]
+    spec = UnitStage(
+        "strip", key=lambda _: {"upstream": upstream, "method": opts.method,
                                 "polynomial": opts.polynomial, "flying_height_m": height,
                                 **({"block": True} if block else {})},
         unit=lambda _: (_strip_unit, (state.vertical, list(state.project.control), state.strip, block,
-                                      opts.method, opts.polynomial, height, _debug_dir(state, "strip")))))
+                                      opts.method, opts.polynomial, height, _debug_dir(state, "strip"))))
+    state.keys["strip"] = g.key(spec, upstream)
+    state.adjustment = yield _Run(spec, upstream, "strip", force)
     return state.adjustment is not None
 
 
-def _run_strip_and_reference(state: RunState, cache: Cache, force: bool) -> bool:
-    return _run_strip(state, cache, force) and _run_reference(state, cache, force)
+def _strip_and_reference_steps(g: "_Graph", state: RunState, cache: Cache, relative: Callable, force: bool):
+    return (yield from _strip_steps(g, state, force)) and (
+        yield from _reference_steps(g, state, cache, relative, force))
 
 
-def _run_reference(state: RunState, cache: Cache, force: bool) -> bool:
+def _reference_steps(g: "_Graph", state: RunState, cache: Cache, relative: Callable, force: bool):
     """Automatic control from a modern orthophoto + DEM (``--reference-ortho``,
     ``--reference-dem``), after the strip's first adjustment (relative, or on the
     hand control): control points found on the reference
@@ -1511,7 +1586,8 @@ def _run_reference(state: RunState, cache: Cache, force: bool) -> bool:
     shifted = [_replace(c, X_m=c.X_m - origin[0], Y_m=c.Y_m - origin[1])
                for c in list(project.control) + list(auto.points)]
     state.project = _replace(project, control=tuple(shifted))
-    ok = _run_parallax(state, cache, force) and _run_tilt(state, cache, force) and _run_strip(state, cache, force)
+    ok = (yield from _parallax_steps(g, state, cache, relative, force)) and \
+        (yield from _tilt_steps(g, state, force)) and (yield from _strip_steps(g, state, force))
     state.project = project
     if ok:
         state.adjustment = adjustment.in_reference_frame(state.adjustment, origin, auto)

@@ -1,0 +1,93 @@
+"""The global steps in the one graph of tasks (``batch._run_graph``): a pair's relative
+orientation starts as soon as the pairs that share its photos are matched, while the
+strip's other pairs still match, and it is the same number for number as the one from the
+whole strip's observations; the joint steps (orientation, tilt, strip) follow."""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from block_runs import link_cache
+from pipeline import batch
+
+
+@contextlib.contextmanager
+def _threads_kept():
+    """A unit run in this process sets OpenCV's and torch's threads to one (as a worker
+    does); the test session gets its own back."""
+    import cv2
+
+    torch = __import__("sys").modules.get("torch")
+    n_cv, n_torch = cv2.getNumThreads(), torch.get_num_threads() if torch else None
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(n_cv)
+        if torch is not None:
+            torch.set_num_threads(n_torch)
+
+
+def test_a_pairs_relative_orientation_starts_before_the_strip_is_matched(nominal_run, tmp_path, monkeypatch):
+    """On the nominal strip (5 scans, 4 pairs) with the tie points of its last pair slow to
+    come (their stored matches, after a wait), on 4 threads: the first pair's relative
+    orientation is done before the last pair's tie points; the results are the session
+    run's byte for byte, and every relative orientation is the one from the whole strip's
+    photo coordinates, bit for bit."""
+    from pipeline.stages import parallax, photo
+
+    out = link_cache(nominal_run.out, tmp_path / "out")
+    with _threads_kept():
+        cached = batch.run_project(nominal_run.scans, batch.RunOptions(out_dir=out, progress="none"))
+        stored = dict(cached.pair_matches)
+        pairs = list(stored)
+        assert len(pairs) == 4
+        events, lock = [], threading.Lock()
+
+        def note(what, pair):
+            with lock:
+                events.append((what, pair))
+
+        def tiepoints(path_l, path_r, *args, **kwargs):
+            pair = (Path(path_l).name, Path(path_r).name)
+            time.sleep(3.0 if pair == pairs[-1] else 0.05)
+            note("tiepoints", pair)
+            return {"matches": stored[pair], "seconds": 0.0}
+
+        real_relative = batch._relative_unit
+
+        def relative(obs, ios, camera, fmt, left, right, debug_dir):
+            value = real_relative(obs, ios, camera, fmt, left, right, debug_dir)
+            note("relative", (value["ro"].left, value["ro"].right))
+            return value
+
+        @contextlib.contextmanager
+        def threads(options, n_units):
+            with ThreadPoolExecutor(max_workers=4) as pool:
+                yield pool
+
+        monkeypatch.setattr(batch, "_features_unit", lambda *a: {"features": None, "seconds": 0.0})
+        monkeypatch.setattr(batch, "_coarse_unit", lambda *a: {"coarse": None, "error": None, "seconds": 0.0})
+        monkeypatch.setattr(batch, "_tiepoints_unit", tiepoints)
+        monkeypatch.setattr(batch, "_relative_unit", relative)
+        monkeypatch.setattr(batch, "_executor", threads)
+        state = batch.run_project(nominal_run.scans, batch.RunOptions(out_dir=out, progress="none",
+                                                                      from_stage="tiepoints"))
+    assert state.exit_code == 0, state.failures
+    assert state.cache_counts["tiepoints"]["computed"] == 4 and state.cache_counts["relative"]["computed"] == 4
+    assert events.index(("relative", pairs[0])) < events.index(("tiepoints", pairs[-1])), events
+    for name in ("points.csv", "tiepoints.csv", "directions.csv"):
+        assert (out / name).read_bytes() == (nominal_run.out / name).read_bytes(), name
+    coords = photo.photo_coordinates(state.observations, [state.ios[n] for n in state.segment],
+                                     state.project.camera)
+    for k, ro in enumerate(state.ros):
+        whole = parallax.relative_orientation(coords, k, k + 1)
+        assert (ro.left, ro.right) == (whole.left, whole.right)
+        for field in ("values", "covariance", "y_parallax_before_um", "y_parallax_after_um", "inlier"):
+            assert np.array_equal(getattr(ro, field), getattr(whole, field)), (k, field)
+        assert ro.sigma0 == whole.sigma0 and list(ro.point_id) == list(whole.point_id)
