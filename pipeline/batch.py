@@ -762,11 +762,12 @@ def _stage1_done(names: list):
 
 
 def _layout_turns(project: Project) -> bool:
-    """Whether the camera's layout maps onto itself turned (its marks cannot tell a turn):
-    only then are scans re-identified from their neighbours (:func:`_turn_node`)."""
+    """Whether a camera's layout maps onto itself turned (its marks cannot tell a turn; in a
+    block of strip cameras, any strip's own): only then are scans re-identified from their
+    neighbours (:func:`_turn_node`)."""
     from pipeline.stages.fiducials import turn
 
-    return bool(turn.self_turns(project.camera))
+    return any(turn.self_turns(camera) for camera, _ in project.cameras())
 
 
 def _turn_node(g: "_Graph", state: RunState, scans: list, coarse: Callable):
@@ -802,7 +803,7 @@ def _turn_check_needed(state: RunState) -> bool:
     from pipeline.stages.fiducials import turn
 
     sides = {getattr(io, "data_strip_side", None) for io in state.ios.values()}
-    return not (not turn.self_turns(state.project.camera) or all(turn.anchored(io) for io in state.ios.values())
+    return not (not _layout_turns(state.project) or all(turn.anchored(io) for io in state.ios.values())
                 or (len(sides) == 1 and None not in sides))
 
 
@@ -815,8 +816,9 @@ def _reidentify_turned(state: RunState, strips: list[list[str]], rotations: dict
     scan's turn is not told by its marks or a clear data strip (:func:`_turn_check_needed`)."""
     from pipeline.stages.fiducials import turn
 
-    camera = state.project.camera
     for names in strips:
+        # a strip's scans are read with its own camera (a block's strip folder may hold one)
+        camera = state.project.camera_of(names[0]) if names else state.project.camera
         for name, (k, doubt) in turn.strip_turns(names, rotations, state.ios, camera).items():
             io, said = state.ios[name], [d for d in (doubt,) if d]
             if k:

@@ -91,3 +91,37 @@ def test_a_pairs_relative_orientation_starts_before_the_strip_is_matched(nominal
         for field in ("values", "covariance", "y_parallax_before_um", "y_parallax_after_um", "inlier"):
             assert np.array_equal(getattr(ro, field), getattr(whole, field)), (k, field)
         assert ro.sigma0 == whole.sigma0 and list(ro.point_id) == list(whole.point_id)
+
+
+def test_a_block_strips_turned_scan_is_re_identified_with_the_strips_own_camera(render, tmp_path):
+    """A block whose top-level camera.json holds three of the four corner crosses (a layout
+    its marks can turn: nothing to re-identify with it) and whose strip s1 holds its own
+    camera, the four corner crosses (a layout the marks cannot turn), its middle scan turned
+    by 90 degrees: the turn check runs for s1's camera, and the scan is read again turned
+    with it (with the top-level camera, as before, it stayed read nominal)."""
+    import json
+
+    from pipeline.camera import load_camera
+    from pipeline.stages.fiducials import turn
+    from pipeline.synth import load_truth
+    from pipeline.synth.substrip import first_scans
+    from test_turned import SYMMETRIC, _turned_strip
+
+    case = render("nominal", seed=5, **SYMMETRIC)
+    truth = load_truth(case)
+    cam = load_camera(case / "scans" / "camera.json").to_dict()
+    three = {**cam, "fiducials_mm": dict(list(cam["fiducials_mm"].items())[:3])}
+    block = tmp_path / "block"
+    _turned_strip(case, block / "s1", {1: 1}, cam)
+    first_scans(case, block / "s2", three, 2)
+    (block / "s2" / "camera.json").unlink()
+    (block / "camera.json").write_text(json.dumps(three))
+    project = batch.load_block(block, min_scans=1)
+    assert turn.self_turns(project.camera) == [] and turn.self_turns(project.camera_of("s1/x")) == [1, 2, 3]
+    with _threads_kept():
+        state = batch.run_project(block, batch.RunOptions(out_dir=tmp_path / "out", block=True, only="fiducials",
+                                                          progress="none", use_cache=False))
+    middle = f"s1/{truth.images[1]}"
+    assert state.ios[middle].turn_deg == 90, state.warnings
+    assert [state.ios[f"s1/{n}"].turn_deg for n in (truth.images[0], truth.images[2])] == [0, 0]
+    assert any(w.startswith(middle) and "re-identified" in w for w in state.warnings), state.warnings
