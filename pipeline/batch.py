@@ -613,19 +613,50 @@ def _run_graph(state: RunState, cache: Cache, last: int, force_from: int) -> Non
     t0 = time.perf_counter()
     stage1 = g.spawn(("stage 1",), _stage1_done(scans + turns))
 
-    def unit_node(spec, a, b, kind, waits=()):
-        """A pair's unit: from the cache, else computed from its coarse step (tie points)
-        or from both scans' features (an overlap try)."""
-        if waits:
-            yield _Wait(waits)
-        if a not in state.ios or b not in state.ios or g.lookup(spec, (a, b), label((a, b)), force_pairs):
-            return
+    def unit_extra(a, b, kind):
+        """What a pair's unit needs from other nodes: its coarse step (tie points), both
+        scans' features (an overlap try)."""
         if kind == "pair":
             (extra,) = yield _Wait((coarse(a, b),))
-        else:
-            fa, fb = yield _Wait((features(a, kind), features(b, kind)))
-            extra = (fa, fb) if fa is not None and fb is not None else None
+            return extra
+        fa, fb = yield _Wait((features(a, kind), features(b, kind)))
+        return (fa, fb) if fa is not None and fb is not None else None
+
+    def unit_node(spec, a, b, kind, waits=()):
+        """A pair's unit: from the cache, else computed from its coarse step (tie points)
+        or from both scans' features (an overlap try). Where turned scans are re-identified
+        (``turns``), the unit is started on the scans' orientations as first read while the
+        other scans are still read (:func:`guess_node`), and taken where the
+        re-identification left both as they were; else computed again."""
+        if waits:
+            yield _Wait(waits)
+        guess = None
+        if turns and not g.nodes[turns[0]].done and a in state.ios and b in state.ios:
+            guess = g.spawn(("guess", spec.name, a, b), guess_node(spec, a, b, kind))
+        if turns:
+            yield _Wait(tuple(turns))
+        if a not in state.ios or b not in state.ios or g.lookup(spec, (a, b), label((a, b)), force_pairs):
+            return
+        if guess is not None:
+            (got,) = yield _Wait((guess,))
+            if got is not None and got[0][0] is state.ios[a] and got[0][1] is state.ios[b]:
+                yield _Adopt(_Run(spec, (a, b), label((a, b)), force_pairs), got[1])
+                return
+        extra = yield from unit_extra(a, b, kind)
         yield _Run(spec, (a, b), label((a, b)), force_pairs, extra=(extra,), lookup=False)
+
+    def guess_node(spec, a, b, kind):
+        """A pair's unit on the orientations its scans have now, before the re-identification
+        of turned scans is known (it waits for every scan): ``(their orientations, the
+        unit's outcome)``, or None where the cache holds that unit already."""
+        if not force_pairs and cache.has(spec.name, digest({"stage": spec.name, "code": _code(state.options, spec.name),
+                                                           **spec.key((a, b))})):
+            return None
+        extra = yield from unit_extra(a, b, kind)
+        ios = (state.ios[a], state.ios[b])   # the unit's arguments are made from these at once
+        fn, args = spec.unit((a, b))
+        outcome = yield _Run(_guess_spec, (fn, args), label((a, b)), True, extra=(extra,), lookup=False)
+        return None if outcome is None else (ios, outcome)
 
     chosen: list = []
     forward: dict = {}                       # a block's strip -> its forward pairs
@@ -657,7 +688,7 @@ def _run_graph(state: RunState, cache: Cache, last: int, force_from: int) -> Non
     if pairs and not project.is_block:
         g.expect("tiepoints", len(project.images) - 1)
         for i, (a, b) in enumerate(zip(project.images[:-1], project.images[1:])):
-            pair(a, b, (3, 0, i), (("scan", a), ("scan", b), *turns))
+            pair(a, b, (3, 0, i), (("scan", a), ("scan", b)))
     elif pairs:
         strips = project.strips
         found: dict = {}
@@ -665,7 +696,7 @@ def _run_graph(state: RunState, cache: Cache, last: int, force_from: int) -> Non
         cand = [(a, b) for i, si in enumerate(strips) for sj in strips[i + 1:] for a in si for b in sj]
 
         def forward_node(k, strip):
-            yield _Wait(tuple(("scan", n) for n in strip) + tuple(turns))
+            yield _Wait(tuple(("scan", n) for n in strip))   # its pairs wait for the turns themselves
             have = [n for n in strip if n in state.ios]
             forward[k] = list(zip(have[:-1], have[1:]))
             g.expect("tiepoints", len(forward[k]))
@@ -682,7 +713,7 @@ def _run_graph(state: RunState, cache: Cache, last: int, force_from: int) -> Non
 
         g.expect("overlap", len(cand))
         for j, (a, b) in enumerate(cand):
-            g.spawn(("try", a, b), unit_node(over, a, b, "format", (("scan", a), ("scan", b), *turns)),
+            g.spawn(("try", a, b), unit_node(over, a, b, "format", (("scan", a), ("scan", b))),
                     rank=(2, j))
         for k, strip in enumerate(strips):
             g.spawn(("forward", k), forward_node(k, strip), rank=(3, k, -1))
@@ -718,6 +749,12 @@ def _run_graph(state: RunState, cache: Cache, last: int, force_from: int) -> Non
     g.spawn(("global",), _global_node(g, state, cache, relative, last, force_from), rank=(7,))
     g.run()
     g.finish()
+
+
+_guess_spec = UnitStage("speculative", key=lambda item: {}, unit=lambda item: (_guarded, (item[0], *item[1])),
+                        store=lambda value: value, cached=False, debug=False)
+"""A pair's unit computed before its scans' re-identification is known (item: the unit's
+function and arguments): its outcome as :func:`_guarded` gives it, never stored."""
 
 
 def _coarse_spec(state: RunState, found: dict) -> UnitStage:
@@ -920,6 +957,16 @@ class _Wait:
 
 
 @dataclass(frozen=True)
+class _Adopt:
+    """A node's request: the outcome of a unit computed already (``outcome``: what
+    :func:`_guarded` gave, e.g. a speculative pair's whose inputs turned out right) taken
+    as unit ``run``'s: stored under its key, loaded, counted and said as if computed."""
+
+    run: _Run
+    outcome: tuple
+
+
+@dataclass(frozen=True)
 class _Thrown:
     """What a node is resumed with where the driver met an error for it: raised in the node."""
 
@@ -1025,6 +1072,11 @@ class _Graph:
             self._wake(node)
         elif isinstance(request, _Run):
             self._submit(node, request)
+        elif isinstance(request, _Adopt):
+            spec = request.run.spec
+            self._count(spec.name)
+            self._complete(node, request.run, self._key(spec, request.run.item) if spec.cached else None,
+                           self.state.options.debug and spec.debug, *request.outcome)
         else:
             raise TypeError(f"a node of the graph asked for {request!r}")
 
@@ -1100,13 +1152,17 @@ class _Graph:
 
     def _finished(self, fut) -> None:
         _, node, run, key, need_debug = self.futures.pop(fut)
-        spec, cache, progress = run.spec, self.cache, self._progress(run.spec.name)
         try:
             status, value = fut.result()
         except Exception as exc:  # a worker that died (memory, signal), a task whose workers
             # kept dying on the cluster (KilledWorker), a lost scheduler
             status, value = "error", {"reason": f"worker or cluster task failed: {type(exc).__name__}: "
                                                 f"{exc}", "traceback": ""}
+        self._complete(node, run, key, need_debug, status, value)
+
+    def _complete(self, node: _Node, run: _Run, key: str | None, need_debug: bool, status: str, value) -> None:
+        """A unit's outcome into the run: stored, loaded, counted, a failure recorded; the node resumed."""
+        spec, cache, progress = run.spec, self.cache, self._progress(run.spec.name)
         with self._as(node):
             if status != "ok" and not spec.cached:     # its node says what it means
                 _step(progress, run.label, "failed")

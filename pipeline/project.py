@@ -1046,6 +1046,10 @@ class Cache:
     def _path(self, stage: str, key: str) -> Path:
         return self.root / stage / f"{key}.npz"
 
+    def has(self, stage: str, key: str) -> bool:
+        """Whether there is an entry of that key (not read: :meth:`get` still checks it)."""
+        return self.enabled and self._path(stage, key).is_file()
+
     def get(self, stage: str, key: str, need_debug: bool = False):
         """The cached entry (``entry["value"]``), or None. With ``need_debug`` an
         entry made without debug images does not count (it is recomputed so the

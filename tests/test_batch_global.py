@@ -12,6 +12,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from block_runs import link_cache
 from pipeline import batch
@@ -125,3 +126,66 @@ def test_a_block_strips_turned_scan_is_re_identified_with_the_strips_own_camera(
     assert state.ios[middle].turn_deg == 90, state.warnings
     assert [state.ios[f"s1/{n}"].turn_deg for n in (truth.images[0], truth.images[2])] == [0, 0]
     assert any(w.startswith(middle) and "re-identified" in w for w in state.warnings), state.warnings
+
+
+@pytest.mark.slow
+def test_pairs_start_before_every_scan_is_read_and_a_re_identified_scans_are_redone(render, tmp_path,
+                                                                                    monkeypatch):
+    """The strip of three scans of the symmetric layout (its marks cannot tell a turn), the
+    last turned by 270 degrees, its first scan slow to read, on 4 threads: the last pair's
+    tie points start before the first scan is read (no barrier at the re-identification of
+    turned scans, which needs every scan), on the last scan as first read (nominal), and
+    are matched again on it re-identified; the first pair, whose scans the
+    re-identification leaves as read, is matched once. (Slow: three real matchings of
+    2,000 px scans; the barrier is only there on a layout that turns.)"""
+    from pipeline.camera import load_camera
+    from pipeline.synth import load_truth
+    from test_turned import SYMMETRIC, _turned_strip
+
+    case = render("nominal", seed=5, **SYMMETRIC)
+    names = load_truth(case).images[:3]
+    scans = _turned_strip(case, tmp_path / "scans", {2: 3}, load_camera(case / "scans" / "camera.json").to_dict())
+    events, lock = [], threading.Lock()
+    real_fiducials, real_tiepoints = batch._fiducials_unit, batch._tiepoints_unit
+
+    def fiducials(path, *args):
+        if Path(path).name == names[0]:
+            time.sleep(4.0)
+        value = real_fiducials(path, *args)
+        with lock:
+            events.append(("read", Path(path).name))
+        return value
+
+    def tiepoints(path_l, path_r, io_l, io_r, *args):
+        with lock:
+            events.append(("match", (Path(path_l).name, Path(path_r).name), io_l.turn_deg, io_r.turn_deg))
+        return real_tiepoints(path_l, path_r, io_l, io_r, *args)
+
+    @contextlib.contextmanager
+    def threads(options, n_units):
+        with ThreadPoolExecutor(max_workers=4) as pool:
+            yield pool
+
+    import kornia  # noqa: F401 - imported whole before the threads (a unit on one sets torch's threads)
+    import torch  # noqa: F401
+
+    monkeypatch.setattr(batch, "_fiducials_unit", fiducials)
+    monkeypatch.setattr(batch, "_tiepoints_unit", tiepoints)
+    monkeypatch.setattr(batch, "_executor", threads)
+    with _threads_kept():
+        state = batch.run_project(scans, batch.RunOptions(out_dir=tmp_path / "out", only="tiepoints",
+                                                          progress="none"))
+    assert state.exit_code == 0, state.failures
+    assert state.ios[names[2]].turn_deg == 270
+    first, last = (names[0], names[1]), (names[1], names[2])
+    matched = [e for e in events if e[0] == "match"]
+    assert [e for e in matched if e[1] == first] == [("match", first, 0, 0)]
+    assert [e for e in matched if e[1] == last] == [("match", last, 0, 0), ("match", last, 0, 270)]
+    assert events.index(matched[0]) < events.index(("read", names[0])), events
+    counts = state.cache_counts
+    assert counts["tiepoints"]["computed"] == 2, counts     # the speculative units are not stored
+    # each pair is stored (and loaded) under the key of its scans as re-identified
+    for p in (first, last):
+        key = batch.digest({"stage": "tiepoints", "code": batch.stage_code("tiepoints"),
+                            **batch._pair_key(state, *p), "device": "cpu", "seed": 0})
+        assert state.keys["tiepoints"][p] == key
