@@ -96,8 +96,8 @@ def test_a_pairs_relative_orientation_starts_before_the_strip_is_matched(nominal
 
 def test_a_block_strips_turned_scan_is_re_identified_with_the_strips_own_camera(render, tmp_path):
     """A block whose top-level camera.json holds three of the four corner crosses (a layout
-    its marks can turn: nothing to re-identify with it) and whose strip s1 holds its own
-    camera, the four corner crosses (a layout the marks cannot turn), its middle scan turned
+    whose marks tell a turn: nothing to re-identify with it) and whose strip s1 holds its own
+    camera, the four corner crosses (a layout whose marks cannot tell a turn), its middle scan turned
     by 90 degrees: the turn check runs for s1's camera, and the scan is read again turned
     with it (with the top-level camera, as before, it stayed read nominal)."""
     import json
