@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -183,10 +182,18 @@ def _density(band: np.ndarray, params: StripParams, step_mm: float) -> float | N
     if n == 0:
         return None
     bins = band[:, :n * n_bin].reshape(band.shape[0], n, n_bin)        # (line, bin, along)
-    with np.errstate(all="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)                  # all-NaN lines off the scan
-        med = np.nanmedian(bins, axis=2, keepdims=True)
-        per_bin = np.nanmean(np.abs(bins - med), axis=(0, 2))
+    # Lines off the scan are all NaN. They are left out by hand rather than by silencing
+    # nanmedian's warning: warnings.catch_warnings is not thread-safe, and the graph of tasks
+    # runs this beside other threads. The numbers are nanmedian's and nanmean's exactly.
+    on_scan = np.isfinite(bins).any(axis=2, keepdims=True)
+    med = np.full(bins.shape[:2] + (1,), np.nan, dtype=bins.dtype)
+    if on_scan.any():
+        med[on_scan[:, :, 0]] = np.nanmedian(bins[on_scan[:, :, 0]], axis=1, keepdims=True)
+    dev = np.abs(bins - med)
+    finite = np.isfinite(dev)
+    per_bin = np.sum(np.where(finite, dev, dev.dtype.type(0)), axis=(0, 2))
+    with np.errstate(invalid="ignore", divide="ignore"):          # a bin with no line on the scan: NaN
+        np.true_divide(per_bin, finite.sum(axis=(0, 2)), out=per_bin, casting="unsafe")
     values = per_bin[np.isfinite(per_bin) & (np.isfinite(med[:, :, 0]).sum(axis=0) >= 3)]
     return float(np.median(values)) if values.size else None
 
