@@ -307,3 +307,36 @@ def test_upright_judges_a_print_askew_in_the_films_own_frame():
     assert frame._consistent(*upright(px, mm @ R.T, t), area, frame.PARAMS)
     p2, m2 = upright(px, mm @ R.T, t)
     assert np.allclose(m2, mm)
+
+
+# ------------------------------------------------------------------ 18r: fits that cannot be checked
+@pytest.mark.realdata
+def test_three_scene_spots_of_an_unchecked_fit_refused(present):
+    """18o's case: 0fe0563c under noise and blur, the print's angle read 0.98 degrees instead of 1.0.
+    The frame search's point symmetry, in the picture area the askew search found there, takes three
+    scene spots 41-42 px inside the marks: an exact affine fit of three, once ``unverified``. Its scale
+    is +4.0 % on the file's tag and +3.6 % on that area's border: two witnesses, so the unchecked-fit
+    rule refuses it, naming itself and the figures. The same spots with no picture area to compare
+    (the tag alone; their shape is a print's) stand, unverified: a wrong tag must not refuse by itself."""
+    from pipeline.stages.fiducials import frame, plan
+
+    if "0fe0563c" not in present:
+        pytest.skip(f"frame 0fe0563c absent from {rv.FRAMES_DIR}")
+    made = rv.make_variant("0fe0563c", "noise4+blur0.7")
+    camera = camera_from_dict(made.camera)
+    scan = open_scan(made.path)
+    t = math.radians(0.98)
+    area = frame.PictureArea((1013.5, 929.5), (1e3 / 128.4916, 1e3 / 127.4945), 1.0, 0.8)
+    marks, _ = frame.marks_in_frame(scan, camera, area, np.array([[math.cos(t), -math.sin(t)],
+                                                                  [math.sin(t), math.cos(t)]]))
+    ok = [m for m in marks if m.status == "ok"]
+    assert len(ok) == 3
+    assert all(math.dist((m.col_px, m.row_px), made.marks[m.id]) > 30 for m in ok)
+    ctx = {"warnings": [], "doubts": [], "picture_seen": True, "picture_area": area,
+           "look_alike": plan._look_alike(scan, marks, 2 * frame.PARAMS.alike_mm * 7.8, {})}
+    refused = plan._verdict(scan, camera, marks, ctx, "affine")
+    assert isinstance(refused, plan.Refusal), refused
+    assert "unchecked-fit rule" in refused.reason and "2 of 3 witnesses" in refused.reason, refused.reason
+    assert "+3.7 / +4.0 %" in refused.reason and "+2.5 / +3.6 %" in refused.reason, refused.reason
+    io = plan._verdict(scan, camera, marks, dict(ctx, picture_area=None), "affine")
+    assert io.status == "unverified" and any("the file says" in d for d in io.doubts)

@@ -202,3 +202,75 @@ def test_marks_of_both_polarities(case_a):
         assert len(odd) == (1 if -1 in signs else 0)
         if odd:
             assert f"mark {marks[3].id} is dark" in odd[0]
+
+
+# ------------------------------------------------------------------ 18r: fits with no redundancy
+def _three(marks):
+    """The marks with the first one missing: three left, an exact affine fit."""
+    return [FiducialMark(id=marks[0].id, col_px=float("nan"), row_px=float("nan"), status="missing",
+                         reason="painted out")] + list(marks[1:])
+
+
+def _moved(marks, A, centre=(999.5, 999.5)):
+    """The marks moved by the 2 x 2 ``A`` about ``centre`` (col, row)."""
+    c = np.asarray(centre)
+    return [dataclasses.replace(m, col_px=float(p[0]), row_px=float(p[1])) if m.status == "ok" else m
+            for m, p in ((m, c + A @ (np.array([m.col_px, m.row_px]) - c)) for m in marks)]
+
+
+def test_fit_shape_is_square_for_a_print_askew_and_stretched():
+    """verdict.fit_shape: film and paper stretch along their own axes, so a print 5 degrees askew
+    and 1.2 % stretched has its axes square (shear 0) and its x/y scale apart by the stretch; a
+    shear of the pixels shows as the axes off square."""
+    from types import SimpleNamespace
+    from pipeline.stages.fiducials.verdict import fit_shape
+
+    def io_of(L):                                   # mm (x, y up) -> px (col, row down) = L
+        H = np.eye(3)
+        H[:2, :2] = np.linalg.inv(L @ np.diag([1.0, -1.0]))
+        H[:2, 2] = -H[:2, :2] @ np.array([1000.0, 900.0])
+        J = H[:2, :2]
+        return SimpleNamespace(marks=[FiducialMark("1", 1000.0, 900.0, "ok")],
+                               jacobian_mm_per_px=lambda px: np.repeat(J[None], len(px), axis=0))
+    t = np.radians(5.0)
+    R = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+    aniso, shear = fit_shape(io_of(R @ np.diag([7.874 * 1.012, 7.874])))
+    assert aniso == pytest.approx(1 / 1.012 - 1, abs=1e-9) and shear == pytest.approx(0.0, abs=1e-9)
+    aniso, shear = fit_shape(io_of(np.array([[7.874, 7.874 * np.tan(np.radians(0.4))], [0.0, 7.874]])))
+    assert shear == pytest.approx(0.4, abs=1e-3)
+
+
+def test_an_unchecked_fit_two_witnesses_contradict_is_refused(case_a, tmp_path):
+    """Three marks fit an affine exactly whatever they are: three scene spots 4 % inside the marks
+    (18o's 0fe0563c: three spots 41 px off, +4.0 % on the tag, +3.6 % on the picture area's border)
+    do too. The unchecked-fit rule asks three witnesses, the file's resolution tag, the picture
+    area's border and the fit's shape (film and prints), and refuses where two contradict the fit,
+    naming each; one alone never does (a tag may be wrong, a border the film's edge, a print
+    stretched or a layout nominal), and the true three marks with all three stand, unverified."""
+    from pipeline.stages.fiducials.frame import PictureArea
+    case, truth, camera = case_a
+    name = truth.images[0]
+    px_um = 1e3 * truth.strip_case.pixel_mm
+    tifffile.imwrite(tmp_path / name, tifffile.imread(case / "scans" / name), resolution=(1e4 / px_um, 1e4 / px_um),
+                     resolutionunit="CENTIMETER")
+    tagged, untagged = open_scan(tmp_path / name), open_scan(case / "scans" / name)
+    area = PictureArea((999.5, 999.5), (1e3 / px_um, 1e3 / px_um), 1.0)
+    true3 = _three(_true_marks(truth, 0))
+    spots = _three(_true_marks(truth, 0, scale=0.96))
+    shear = np.array([[1.0, np.tan(np.radians(0.4))], [0.0, 1.0]])
+    stretched = np.diag([1.025, 1.0])             # 2.5 %: more than prints (the fit's own rule: 3 %)
+    standing = [(tagged, area, true3), (tagged, None, spots), (untagged, area, spots),
+                (tagged, area, _moved(true3, shear)), (untagged, None, _moved(spots, stretched))]
+    for scan, at, marks in standing:
+        io = check_plausibility(scan, camera, fit_interior_orientation(scan.name, marks, camera), area=at)
+        assert io.status == "unverified" and any("no redundancy" in d for d in io.doubts)
+    refused = [(tagged, area, spots, r"2 of 3 .*tag .*\(\+4\.2 / \+4\.2 %.*border .*\(\+4\.2 / \+4\.2 %"),
+               (tagged, None, _moved(spots, shear), r"2 of 2 .*tag .*\+4\.2 .*0\.[34]\d degrees off square"),
+               (untagged, area, _moved(spots, stretched), r"2 of 2 .*border .*differ by -2\.4 %")]
+    for scan, at, marks, why in refused:
+        io = fit_interior_orientation(scan.name, marks, camera)
+        with pytest.raises(FiducialError, match=r"refused by the unchecked-fit rule: 3 marks .*" + why):
+            check_plausibility(scan, camera, io, area=at)
+    # four marks: their residuals check them; not this rule's
+    io = fit_interior_orientation(tagged.name, _true_marks(truth, 0, scale=0.96), camera)
+    assert "unchecked-fit" not in " ".join(check_plausibility(tagged, camera, io, area=area).doubts)

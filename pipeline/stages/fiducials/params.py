@@ -100,6 +100,17 @@ class Params:
     format_slack: float = 0.03
     # pixel size from the marks vs. the file's resolution tag
     max_tag_disagreement: float = 0.03
+    # 18r: a fit with no redundancy (three marks, affine) is refused where two of three witnesses
+    # contradict it (verdict.unchecked_fit_rule): the file's tag (max_tag_disagreement), the picture
+    # area's border it was found in: its scale off by more than this (the true fits of the real
+    # frames' variants 0-1.6 %, 18o's three scene spots +3.6 %) ...
+    max_unchecked_area_disagreement: float = 0.025
+    # ... and the fit's shape: x and y scales apart by more than this (paper prints 0.4-1.2 %, up
+    # to ~1.6 %) ...
+    max_unchecked_anisotropy: float = 0.02
+    # ... or its film axes more than this off square (degrees; film and paper stretch along their
+    # own axes, so a print askew stays square; 0cec8b13's three true crosses on a nominal layout 0.32)
+    max_unchecked_shear_deg: float = 0.25
     # correlation of a mark's window with its best look-alike
     min_look_alike: float = 0.5
     # ... and by how much more than with the scene's best window

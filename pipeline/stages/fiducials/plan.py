@@ -37,7 +37,8 @@ def _verdict(scan: Scan, camera: Camera, marks: list[FiducialMark], ctx: dict,
     design_doubts = tuple(ctx.get("doubts", ()))
     io = dataclasses.replace(io, warnings=tuple(ctx.get("warnings", ())) + design_doubts + io.warnings,
                              doubts=design_doubts + io.doubts)
-    io, refusal = plausibility(scan, camera, io, ctx.get("look_alike", {}), picture_seen=ctx.get("picture_seen", False))
+    io, refusal = plausibility(scan, camera, io, ctx.get("look_alike", {}), picture_seen=ctx.get("picture_seen", False),
+                               area=ctx.get("picture_area"))
     return io if refusal is None else refusal
 
 
@@ -80,7 +81,8 @@ def _detect_in_frame(scan: Scan, camera: Camera, areas: list | None = None,
                          ["marks found by the frame search (point symmetry where the picture area's border "
                           "puts them), their design not identified: a point of every mark that is symmetric "
                           "but not its centre (a U notch's body, where a ring meets an arm) would fit as well"],
-               "picture_seen": True}
+               "picture_seen": True,
+               "picture_area": area}     # 18r: the area the marks were found in (verdict.unchecked_fit_rule)
         if tab:
             ctx["tab_design"] = design.name      # 18o: the design identified (see _global_at_marks_of)
             ctx["warnings"].append(f"marks found as the design '{design.name}' where the picture area's "
@@ -187,6 +189,7 @@ def _global_at_marks_of(scan: Scan, camera: Camera, shared: dict, after: str):
         return result
     found, ctx = result
     ctx["doubts"] = list(ctx.get("doubts", ())) + _frame_disagreement(marks, found, ctx)
+    ctx["picture_area"] = found_ctx.get("picture_area")     # 18r: its marks lie in that area (verdict.unchecked_fit_rule)
     return found, ctx
 
 

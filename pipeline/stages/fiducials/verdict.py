@@ -13,6 +13,9 @@ refusal, the first one, is raised once, at the end (:func:`refuse`). The rules:
 * look-alike (:func:`look_alike_rule`): the marks look like each other more than like the scene;
 * orientation (:func:`orientation_rule`): a scan turned or mirrored against the certificate;
 * notch consensus (:func:`notch_consensus_rule`): notches unlike the others are not marks;
+* an unchecked fit (:func:`unchecked_fit_rule`): marks that only just determine the fit
+  (three for an affine) have the shape film and prints have, and a scale the file and the
+  picture area's border do not both contradict;
 * the fit's own (:mod:`.fit`): too few marks, a mirrored or anisotropic fit, the RMS.
 
 Designs that disagree are :func:`.search._design_doubts` (it compares the designs the search
@@ -71,7 +74,8 @@ def refuse(refusal: Refusal | None) -> None:
 
 
 def check_plausibility(scan: Scan, camera: Camera, io: InteriorOrientation,
-                       look_alike: dict | None = None, picture_seen: bool = False) -> InteriorOrientation:
+                       look_alike: dict | None = None, picture_seen: bool = False,
+                       area=None) -> InteriorOrientation:
     """The verdict on a fitted interior orientation: refuse it, doubt it, or let it stand.
 
     A fit on the wrong points (scene detail taken for marks, the wrong camera file)
@@ -93,23 +97,24 @@ def check_plausibility(scan: Scan, camera: Camera, io: InteriorOrientation,
     With ``picture_seen`` (the marks were found where the picture area's own border, at
     the marks' scale, puts them: :mod:`.frame`), a scan larger than
     :attr:`Params.max_extent_format` times the format is a print on a scanner bed, not a
-    misread scale: a note, not a refusal.
+    misread scale: a note, not a refusal. ``area`` (a :class:`.frame.PictureArea`, where the
+    marks were found in one) is the border's own scale, for :func:`unchecked_fit_rule`.
 
     Returns ``io`` with more ``doubts`` (and ``warnings``); raises
     :class:`FiducialError` with the reason when the scan is refused.
     """
-    io, refusal = plausibility(scan, camera, io, look_alike, picture_seen)
+    io, refusal = plausibility(scan, camera, io, look_alike, picture_seen, area)
     refuse(refusal)
     return io
 
 
 def plausibility(scan: Scan, camera: Camera, io: InteriorOrientation, look_alike: dict | None = None,
-                 picture_seen: bool = False) -> tuple[InteriorOrientation, Refusal | None]:
+                 picture_seen: bool = False, area=None) -> tuple[InteriorOrientation, Refusal | None]:
     """:func:`check_plausibility` without the raise: ``(io with the doubts, the refusal or None)``."""
     pix = np.asarray(io.pixel_size_um, float)
     findings = [extent_rule(scan, camera, pix, picture_seen), corners_rule(scan, camera, io, pix),
                 resolution_rule(scan, pix), polarity_rule(scan, camera, io),
-                look_alike_rule(scan, camera, io, look_alike)]
+                look_alike_rule(scan, camera, io, look_alike), unchecked_fit_rule(scan, io, area)]
     doubts = tuple(d for f in findings for d in f.doubts)
     notes = tuple(n for f in findings for n in f.notes)
     io = dataclasses.replace(io, doubts=io.doubts + doubts, warnings=io.warnings + doubts + notes)
@@ -175,6 +180,70 @@ def resolution_rule(scan: Scan, pix: np.ndarray) -> Finding:
                                f"{pix[0]:.2f} x {pix[1]:.2f} um ({100 * dev[np.argmax(np.abs(dev))]:+.1f} %): "
                                "the file was resampled, or the points found are not the marks",))
     return Finding(notes=(f"pixel size agrees with the file's resolution tag {what} ({100 * np.abs(dev).max():.2f} %)",))
+
+
+def fit_shape(io: InteriorOrientation) -> tuple[float, float]:
+    """``(anisotropy, shear_deg)`` of a fit in the film's own axes: the film's mm per pixel along
+    its x axis over that along its y axis, less 1 (as ``pixel_size_um[0] / pixel_size_um[1] - 1``
+    on a scan that is not turned or askew), and how far (degrees) the film's x and y axes, as the
+    fit puts them on the scan, are off square. Film and paper stretch along their own axes, so a
+    print askew on the scanner is a turn times a stretch: its axes stay square at any angle."""
+    used = [(m.col_px, m.row_px) for m in io.marks if m.status == "ok"]
+    at_px = np.mean(used, axis=0) if used else np.zeros(2)
+    L = np.linalg.inv(io.jacobian_mm_per_px(np.asarray(at_px, float)[None])[0])
+    x_px, y_px = L[:, 0], L[:, 1]                  # the film's axes on the scan (px per mm, at the marks' mean)
+    nx, ny = float(np.linalg.norm(x_px)), float(np.linalg.norm(y_px))
+    cos = abs(float(x_px @ y_px)) / (nx * ny)
+    return ny / nx - 1.0, math.degrees(math.asin(min(1.0, cos)))
+
+
+def unchecked_fit_rule(scan: Scan, io: InteriorOrientation, area=None) -> Finding:
+    """Marks that only just determine the fit (three for an affine: no redundancy) cannot check
+    each other, so the scan's own evidence must (18o: a 0.02 degree change of a print's angle made
+    0fe0563c take three scene spots 41 px off, an exact fit, ``unverified``). Three witnesses, each
+    of which can be wrong on its own, so two that contradict the fit refuse it:
+
+    * the file's resolution tag: the fitted pixel size off it by more than
+      :attr:`Params.max_tag_disagreement` (a tag may be wrong, or absent: no witness);
+    * the picture area's border the marks were found in (``area``; none for the global search
+      everywhere): off its scale by more than :attr:`Params.max_unchecked_area_disagreement` (a
+      border may be the film's edge, not the format's);
+    * the fit's shape: x and y scales apart by more than :attr:`Params.max_unchecked_anisotropy`,
+      or the film's axes off square by more than :attr:`Params.max_unchecked_shear_deg`
+      (:func:`fit_shape`; a print stretched more than most, or a nominal layout off the camera's:
+      0cec8b13's three true crosses fit 2.4 % and 0.32 degrees).
+
+    The refusal names the rule and every witness's figures.
+    """
+    if io.redundancy > 0:
+        return Finding()
+    pix = np.asarray(io.pixel_size_um, float)
+    aniso, shear_deg = fit_shape(io)
+    said = []                                   # (contradicts, what it says)
+    tag = scan.file_pixel_size_um
+    if tag is not None and not tag[1].endswith("(a software default)"):
+        dev = pix / np.asarray(tag[0], float) - 1.0
+        said.append((bool(np.abs(dev).max() > PARAMS.max_tag_disagreement),
+                     f"the file's resolution tag {tag[1]} says {tag[0][0]:.2f} x {tag[0][1]:.2f} um "
+                     f"({100 * dev[0]:+.1f} / {100 * dev[1]:+.1f} %, {100 * PARAMS.max_tag_disagreement:.0f} % allowed)"))
+    if area is not None:
+        dev = pix * np.asarray(area.px_per_mm, float) * 1e-3 - 1.0
+        said.append((bool(np.abs(dev).max() > PARAMS.max_unchecked_area_disagreement),
+                     f"the picture area's border they were found in says {1e3 / area.px_per_mm[0]:.2f} x "
+                     f"{1e3 / area.px_per_mm[1]:.2f} um ({100 * dev[0]:+.1f} / {100 * dev[1]:+.1f} %, "
+                     f"{100 * PARAMS.max_unchecked_area_disagreement:.1f} % allowed)"))
+    said.append((abs(aniso) > PARAMS.max_unchecked_anisotropy or shear_deg > PARAMS.max_unchecked_shear_deg,
+                 f"their x and y scales differ by {100 * aniso:+.1f} % and the film's axes lie {shear_deg:.2f} degrees "
+                 f"off square ({100 * PARAMS.max_unchecked_anisotropy:.0f} % and {PARAMS.max_unchecked_shear_deg} "
+                 "degrees for film and prints)"))
+    against = [what for no, what in said if no]
+    if len(against) < 2:
+        return Finding()
+    n = sum(m.status == "ok" for m in io.marks)
+    return Finding(refusal=(
+        f"{scan.name}: refused by the unchecked-fit rule: {n} marks only just determine the {io.model} fit "
+        f"(no redundancy) at {pix[0]:.2f} x {pix[1]:.2f} um, and {len(against)} of {len(said)} witnesses contradict "
+        f"it: {'; '.join(against)}: not the marks (scene spots where the layout puts them)"))
 
 
 def polarity_rule(scan: Scan, camera: Camera, io: InteriorOrientation) -> Finding:
