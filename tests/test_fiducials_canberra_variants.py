@@ -56,7 +56,8 @@ NOT_YET = {
     ("0cec8b13", "noise4+blur0.7"): "faint crosses under 4 DN of noise and a 0.7 px blur (plainly visible): the "
                                     "point symmetry at 0.75-1.25 mm finds no candidate at two of the three marks "
                                     "(the noise's blobs nearby are as symmetric), the faint design search none; "
-                                    "the global search then reads scene spots at 178 um (unverified, 112-407 px off). "
+                                    "the global search then reads scene spots at 178 um (112-407 px off: once "
+                                    "unverified, since 18r refused by the unchecked-fit rule, tag and border +40 %). "
                                     "18p: the faint X finds marks 2 and 3 (the best in their windows), but mark 4 "
                                     "correlates 0.14-0.17 with it beside the handwriting '8617' at 0.25-0.31, and "
                                     "0.37 with the others' mean where the handwriting gives 0.34",
@@ -340,3 +341,23 @@ def test_three_scene_spots_of_an_unchecked_fit_refused(present):
     assert "+3.7 / +4.0 %" in refused.reason and "+2.5 / +3.6 %" in refused.reason, refused.reason
     io = plan._verdict(scan, camera, marks, dict(ctx, picture_area=None), "affine")
     assert io.status == "unverified" and any("the file says" in d for d in io.doubts)
+
+
+@pytest.mark.realdata
+def test_scene_spots_of_the_global_search_refused_not_unverified(present):
+    """0cec8b13 under noise and blur (its strict xfail above): the global search everywhere read three
+    scene spots at 178 um, 112-407 px off, as an ``unverified`` answer. Its scale is +40 % on the
+    file's tag and on the closest picture area whose border the scan shows: the unchecked-fit rule
+    refuses it. Whatever reads this scan, it never gives marks off their labels."""
+    if "0cec8b13" not in present:
+        pytest.skip(f"frame 0cec8b13 absent from {rv.FRAMES_DIR}")
+    made = rv.make_variant("0cec8b13", "noise4+blur0.7")
+    try:
+        io, error = interior_orientation(open_scan(made.path), camera_from_dict(made.camera)), None
+    except FiducialError as exc:
+        io, error = None, str(exc)
+    if io is None:
+        assert "unchecked-fit rule" in error and "closest of the" in error, error
+    else:
+        j = rv.judge(made, io, error)
+        assert j.worst_px <= made.tolerance_px, (j.worst_px, j.problems)

@@ -38,7 +38,7 @@ def _verdict(scan: Scan, camera: Camera, marks: list[FiducialMark], ctx: dict,
     io = dataclasses.replace(io, warnings=tuple(ctx.get("warnings", ())) + design_doubts + io.warnings,
                              doubts=design_doubts + io.doubts)
     io, refusal = plausibility(scan, camera, io, ctx.get("look_alike", {}), picture_seen=ctx.get("picture_seen", False),
-                               area=ctx.get("picture_area"))
+                               area=ctx.get("picture_area"), areas=ctx.get("picture_areas", ()))
     return io if refusal is None else refusal
 
 
@@ -195,7 +195,10 @@ def _global_at_marks_of(scan: Scan, camera: Camera, shared: dict, after: str):
 
 def _global_everywhere(scan: Scan, camera: Camera, shared: dict):
     """The global search at every plausible scale, over the whole overview."""
-    return _detect(scan, camera, cache=shared)
+    found = _detect(scan, camera, cache=shared)
+    if not isinstance(found, Refusal):   # 18r: the picture areas the plan saw (verdict.unchecked_fit_rule)
+        found[1]["picture_areas"] = [a for a in shared.get("areas", ()) if frame.border_is_real(a)]
+    return found
 
 
 # The search plan: cheapest first; it stops as soon as the verdict accepts a search's marks.

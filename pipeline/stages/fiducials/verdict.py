@@ -75,7 +75,7 @@ def refuse(refusal: Refusal | None) -> None:
 
 def check_plausibility(scan: Scan, camera: Camera, io: InteriorOrientation,
                        look_alike: dict | None = None, picture_seen: bool = False,
-                       area=None) -> InteriorOrientation:
+                       area=None, areas=()) -> InteriorOrientation:
     """The verdict on a fitted interior orientation: refuse it, doubt it, or let it stand.
 
     A fit on the wrong points (scene detail taken for marks, the wrong camera file)
@@ -98,23 +98,24 @@ def check_plausibility(scan: Scan, camera: Camera, io: InteriorOrientation,
     the marks' scale, puts them: :mod:`.frame`), a scan larger than
     :attr:`Params.max_extent_format` times the format is a print on a scanner bed, not a
     misread scale: a note, not a refusal. ``area`` (a :class:`.frame.PictureArea`, where the
-    marks were found in one) is the border's own scale, for :func:`unchecked_fit_rule`.
+    marks were found in one) is the border's own scale, for :func:`unchecked_fit_rule`; ``areas``
+    the picture areas whose border the scan shows, where the marks were not searched in one.
 
     Returns ``io`` with more ``doubts`` (and ``warnings``); raises
     :class:`FiducialError` with the reason when the scan is refused.
     """
-    io, refusal = plausibility(scan, camera, io, look_alike, picture_seen, area)
+    io, refusal = plausibility(scan, camera, io, look_alike, picture_seen, area, areas)
     refuse(refusal)
     return io
 
 
 def plausibility(scan: Scan, camera: Camera, io: InteriorOrientation, look_alike: dict | None = None,
-                 picture_seen: bool = False, area=None) -> tuple[InteriorOrientation, Refusal | None]:
+                 picture_seen: bool = False, area=None, areas=()) -> tuple[InteriorOrientation, Refusal | None]:
     """:func:`check_plausibility` without the raise: ``(io with the doubts, the refusal or None)``."""
     pix = np.asarray(io.pixel_size_um, float)
     findings = [extent_rule(scan, camera, pix, picture_seen), corners_rule(scan, camera, io, pix),
                 resolution_rule(scan, pix), polarity_rule(scan, camera, io),
-                look_alike_rule(scan, camera, io, look_alike), unchecked_fit_rule(scan, io, area)]
+                look_alike_rule(scan, camera, io, look_alike), unchecked_fit_rule(scan, io, area, areas)]
     doubts = tuple(d for f in findings for d in f.doubts)
     notes = tuple(n for f in findings for n in f.notes)
     io = dataclasses.replace(io, doubts=io.doubts + doubts, warnings=io.warnings + doubts + notes)
@@ -197,7 +198,7 @@ def fit_shape(io: InteriorOrientation) -> tuple[float, float]:
     return ny / nx - 1.0, math.degrees(math.asin(min(1.0, cos)))
 
 
-def unchecked_fit_rule(scan: Scan, io: InteriorOrientation, area=None) -> Finding:
+def unchecked_fit_rule(scan: Scan, io: InteriorOrientation, area=None, areas=()) -> Finding:
     """Marks that only just determine the fit (three for an affine: no redundancy) cannot check
     each other, so the scan's own evidence must (18o: a 0.02 degree change of a print's angle made
     0fe0563c take three scene spots 41 px off, an exact fit, ``unverified``). Three witnesses, each
@@ -205,9 +206,10 @@ def unchecked_fit_rule(scan: Scan, io: InteriorOrientation, area=None) -> Findin
 
     * the file's resolution tag: the fitted pixel size off it by more than
       :attr:`Params.max_tag_disagreement` (a tag may be wrong, or absent: no witness);
-    * the picture area's border the marks were found in (``area``; none for the global search
-      everywhere): off its scale by more than :attr:`Params.max_unchecked_area_disagreement` (a
-      border may be the film's edge, not the format's);
+    * the picture area's border the marks were found in (``area``): off its scale by more than
+      :attr:`Params.max_unchecked_area_disagreement` (a border may be the film's edge, not the
+      format's); for marks not searched in one (the global search everywhere), the one of
+      ``areas`` (whose border the scan shows) closest to the fit's scale;
     * the fit's shape: x and y scales apart by more than :attr:`Params.max_unchecked_anisotropy`,
       or the film's axes off square by more than :attr:`Params.max_unchecked_shear_deg`
       (:func:`fit_shape`; a print stretched more than most, or a nominal layout off the camera's:
@@ -226,10 +228,14 @@ def unchecked_fit_rule(scan: Scan, io: InteriorOrientation, area=None) -> Findin
         said.append((bool(np.abs(dev).max() > PARAMS.max_tag_disagreement),
                      f"the file's resolution tag {tag[1]} says {tag[0][0]:.2f} x {tag[0][1]:.2f} um "
                      f"({100 * dev[0]:+.1f} / {100 * dev[1]:+.1f} %, {100 * PARAMS.max_tag_disagreement:.0f} % allowed)"))
+    where = "the picture area's border they were found in"
+    if area is None and len(areas):
+        area = min(areas, key=lambda a: float(np.abs(pix * np.asarray(a.px_per_mm, float) * 1e-3 - 1.0).max()))
+        where = f"the closest of the {len(areas)} picture areas whose border the scan shows"
     if area is not None:
         dev = pix * np.asarray(area.px_per_mm, float) * 1e-3 - 1.0
         said.append((bool(np.abs(dev).max() > PARAMS.max_unchecked_area_disagreement),
-                     f"the picture area's border they were found in says {1e3 / area.px_per_mm[0]:.2f} x "
+                     f"{where} says {1e3 / area.px_per_mm[0]:.2f} x "
                      f"{1e3 / area.px_per_mm[1]:.2f} um ({100 * dev[0]:+.1f} / {100 * dev[1]:+.1f} %, "
                      f"{100 * PARAMS.max_unchecked_area_disagreement:.1f} % allowed)"))
     said.append((abs(aniso) > PARAMS.max_unchecked_anisotropy or shear_deg > PARAMS.max_unchecked_shear_deg,
