@@ -101,15 +101,17 @@ class Params:
     # pixel size from the marks vs. the file's resolution tag
     max_tag_disagreement: float = 0.03
     # 18r: a fit with no redundancy (three marks, affine) is refused where two of three witnesses
-    # contradict it (verdict.unchecked_fit_rule): the file's tag (max_tag_disagreement), the picture
-    # area's border it was found in: its scale off by more than this (the true fits of the real
-    # frames' variants 0-1.6 %, 18o's three scene spots +3.6 %) ...
-    max_unchecked_area_disagreement: float = 0.025
+    # contradict it (verdict.unchecked_fit_rule): the file's tag (max_tag_disagreement; the true
+    # three-mark fits of the 220 real-frame variants 0-1.6 % off it), the picture area's border it
+    # was found in: its scale off by more than this (true fits 0-2.8 %, 0ae1abdc skew1's first
+    # askew area; 18o's three scene spots +3.6 %, the global search's on 0cec8b13 +38-40 %) ...
+    max_unchecked_area_disagreement: float = 0.03
     # ... and the fit's shape: x and y scales apart by more than this (paper prints 0.4-1.2 %, up
-    # to ~1.6 %) ...
+    # to ~1.6 %; 0cec8b13's true crosses on its nominal layout 2.4 %: a witness can be wrong) ...
     max_unchecked_anisotropy: float = 0.02
     # ... or its film axes more than this off square (degrees; film and paper stretch along their
-    # own axes, so a print askew stays square; 0cec8b13's three true crosses on a nominal layout 0.32)
+    # own axes, so a print askew stays square: true fits 0.02-0.12, 0cec8b13's 0.32; scene spots
+    # taken for marks 0.01-0.58)
     max_unchecked_shear_deg: float = 0.25
     # correlation of a mark's window with its best look-alike
     min_look_alike: float = 0.5
