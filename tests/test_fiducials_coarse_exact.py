@@ -134,3 +134,40 @@ def test_fine_search_with_the_kept_template_high_pass_is_match_templates(polarit
         want = match_template(win, tpl, polarity=polarity, highpass_px=hp)
         for _ in range(2):       # made, then kept
             assert np.array_equal(match_template(highpass(win, hp), _highpassed(tpl, hp), polarity=polarity), want)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_spline_grid_gives_map_coordinates_samples(seed):
+    """18q: the symmetry fit's samples at ``c +- d`` (integer ``d``) from one grid of the spline
+    (``_Sampler.grid``) are ``map_coordinates``' (the old way) to 1e-13 of the window's largest
+    value: windows of odd sizes, NaN corners, centres at the fit's bounds and off the window
+    (mirrored taps)."""
+    from scipy import ndimage
+
+    from pipeline.stages.marks import _disc_offsets, _pair_samples, _Sampler
+    rng = np.random.default_rng(seed)
+    for trial in range(40):
+        H, W = (int(v) for v in rng.integers(9, 120, 2))
+        img = rng.normal(100.0, 30.0, (H, W)).astype(np.float32)
+        if trial % 3 == 0:
+            img[: H // 4, : W // 5] = np.nan
+        smp = _Sampler(img)
+        radius = float(rng.uniform(1.0, max(1.5, min(H, W) / 2 - 1.5)))
+        c = np.array([rng.uniform(radius, W - 1 - radius), rng.uniform(radius, H - 1 - radius)])
+        if trial % 5 == 1:
+            c = np.array([radius, H - 1 - radius])          # the fit's bounds: taps mirrored
+        if trial % 7 == 2:
+            c = c + rng.uniform(-1.0, 1.0, 2)               # the last step may leave the window a little
+        d = _disc_offsets(radius, half_plane=True)
+        if trial % 2:
+            d = d[rng.random(len(d)) < 0.6]                 # a mark's support: some offsets only
+        if not len(d):
+            continue
+        got = _pair_samples(smp, c, d)
+        scale = float(np.abs(smp.coef).max())
+        for k, which in enumerate("ixy"):
+            coef = {"i": smp.coef, "x": smp.cgx, "y": smp.cgy}[which]
+            for sign, v in ((1, got[2 * k]), (-1, got[2 * k + 1])):
+                p = c + sign * d
+                ref = ndimage.map_coordinates(coef, [p[:, 1], p[:, 0]], order=3, mode="mirror", prefilter=False)
+                assert np.max(np.abs(v - ref)) <= 1e-13 * scale, (trial, which, sign)

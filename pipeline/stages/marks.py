@@ -270,6 +270,47 @@ class _Sampler:
         return ndimage.map_coordinates(coef, [pts[:, 1], pts[:, 0]], order=3,
                                        mode="mirror", prefilter=False)
 
+    def grid(self, c: np.ndarray, reach_px: int, which: str = "i") -> np.ndarray:
+        """The spline at ``c + (dcol, drow)`` for every integer offset within ``reach_px`` of each
+        axis: ``out[reach_px + drow, reach_px + dcol]``.
+
+        ``self(c + d)``'s values for integer ``d`` (issue 18q: to 1.5e-14 of the window's largest
+        value, over 300 random windows, offsets and edges): every such point has the fraction of
+        ``c``, so its four weights per axis are computed once and the spline is a separable
+        4-tap sum over one block of coefficients, where ``map_coordinates`` weighs 16
+        coefficients per point (5x the time on a 150 px mark). Taps beyond the window are
+        mirrored as ``mode="mirror"`` mirrors them."""
+        coef = {"i": self.coef, "x": self.cgx, "y": self.cgy}[which]
+        fl = np.floor(c)
+        wx, wy = _cubic_weights(float(c[0] - fl[0])), _cubic_weights(float(c[1] - fl[1]))
+        m = 2 * reach_px + 1
+        r0, c0 = int(fl[1]) - reach_px - 1, int(fl[0]) - reach_px - 1
+        H, W = coef.shape
+        if r0 >= 0 and c0 >= 0 and r0 + m + 3 <= H and c0 + m + 3 <= W:
+            b = coef[r0:r0 + m + 3, c0:c0 + m + 3]
+        else:
+            b = coef[np.ix_(_mirrored(np.arange(r0, r0 + m + 3), H), _mirrored(np.arange(c0, c0 + m + 3), W))]
+        rows = wy[0] * b[0:m] + wy[1] * b[1:m + 1] + wy[2] * b[2:m + 2] + wy[3] * b[3:m + 3]
+        return (wx[0] * rows[:, 0:m] + wx[1] * rows[:, 1:m + 1] + wx[2] * rows[:, 2:m + 2]
+                + wx[3] * rows[:, 3:m + 3])
+
+
+def _cubic_weights(t: float) -> tuple[float, float, float, float]:
+    """The cubic B-spline's weights of the taps ``floor(x) - 1 .. floor(x) + 2`` at ``x``'s
+    fraction ``t``."""
+    s = 1.0 - t
+    return (s * s * s / 6.0, (3.0 * t * t * (t - 2.0) + 4.0) / 6.0, (3.0 * s * s * (s - 2.0) + 4.0) / 6.0,
+            t * t * t / 6.0)
+
+
+def _mirrored(idx: np.ndarray, n: int) -> np.ndarray:
+    """Indices beyond ``0 .. n - 1`` mirrored about the end samples (scipy.ndimage's "mirror")."""
+    if n == 1:
+        return np.zeros_like(idx)
+    period = 2 * (n - 1)
+    idx = np.abs(idx) % period
+    return np.where(idx >= n, period - idx, idx)
+
 
 def refine_point_symmetry(image: np.ndarray, start: tuple[float, float], radius_px: float,
                           max_iter: int = 20, tol_px: float = 1e-4,
@@ -366,20 +407,21 @@ def refine_point_symmetry(image: np.ndarray, start: tuple[float, float], radius_
 
 def _pair_samples(smp: _Sampler, c: np.ndarray, d: np.ndarray):
     """The window and its two derivatives at ``c + d`` and ``c - d``: ``(i+, i-, x+, x-, y+, y-)``,
-    both point sets in one interpolation call per array (the same values as one call each)."""
-    n = len(d)
-    pm = np.concatenate([c + d, c - d])
+    ``d`` integer offsets: from one grid of the spline about ``c`` per array (:meth:`_Sampler.grid`)."""
+    reach = int(np.abs(d).max()) if len(d) else 0
+    dc, dr = d[:, 0].astype(np.intp), d[:, 1].astype(np.intp)
     out = []
     for which in ("i", "x", "y"):
-        v = smp(pm, which)
-        out += [v[:n], v[n:]]
+        g = smp.grid(c, reach, which)
+        out += [g[reach + dr, reach + dc], g[reach - dr, reach - dc]]
     return tuple(out)
 
 
 def _contrast(smp: _Sampler, c: np.ndarray, radius_px: float) -> float:
     """Mark minus background: the extreme tenth of the inner disc against the outer ring's median."""
     d = _disc_offsets(radius_px, half_plane=False)
-    v = smp(c + d)
+    reach = int(math.floor(radius_px))
+    v = smp.grid(c, reach)[reach + d[:, 1].astype(np.intp), reach + d[:, 0].astype(np.intp)]
     rho = np.hypot(d[:, 0], d[:, 1]) / radius_px
     bg = float(np.median(v[rho > 0.85])) if (rho > 0.85).any() else float(np.median(v))
     inner = v[rho <= 0.85] - bg

@@ -395,12 +395,18 @@ def marks_in_tabs(scan: Scan, camera: Camera, area: frame.PictureArea, turn: np.
     if on_axis.sum() < params.min_marks:
         return None
     predicted, outward, tabs, dots, why = {}, {}, {}, {}, {}
+    sides_left = int(on_axis.sum())
     for k, (x, y), xy_side, side in zip(camera.fiducial_ids, mm, mm_sides, on_axis):
         predicted[k] = (area.centre_px[0] + sx * x, area.centre_px[1] - sy * y)
         outward[k] = turned_px(_outward_px(xy_side), skew_rad) if skew_rad else _outward_px(xy_side)
         if not side:
             why[k] = "not at the middle of a side: no tab of the design"
             continue
+        if len(dots) + sides_left < params.min_marks:
+            # 18q: the marks left cannot make min_marks: None, as after the whole loop (on the
+            # looks whose areas hold no tabs this search is a third of the frame search's time)
+            return None
+        sides_left -= 1
         tab = find_tab(scan, np.array(predicted[k]), outward[k], (sx, sy), design, params)
         if tab is None:
             why[k] = "no tab of the design facing its side where the picture area puts it"
