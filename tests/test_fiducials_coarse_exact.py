@@ -171,3 +171,20 @@ def test_spline_grid_gives_map_coordinates_samples(seed):
                 p = c + sign * d
                 ref = ndimage.map_coordinates(coef, [p[:, 1], p[:, 0]], order=3, mode="mirror", prefilter=False)
                 assert np.max(np.abs(v - ref)) <= 1e-13 * scale, (trial, which, sign)
+
+
+def test_look_alike_nan_fill_of_integer_windows_is_frame_fill_nan_median():
+    """18q: the look-alike windows' NaN fill from a histogram (integer samples) gives
+    :func:`frame.fill_nan_median`'s numbers exactly: odd and even counts, many ties, 8 to 16
+    bit, every share of NaN."""
+    from pipeline.stages.fiducials.frame import fill_nan_median
+    rng = np.random.default_rng(18)
+    for t in range(1500):
+        h, w = (int(v) for v in rng.integers(1, 60, 2))
+        top = int(rng.choice([1, 255, 4095, 65535]))
+        win = rng.integers(0, top + 1, (h, w)).astype(np.float32)
+        if t % 3 == 0:
+            win = np.round(win / max(1, top // 3)).astype(np.float32)
+        win[rng.random((h, w)) < rng.uniform(0.0, 1.0)] = np.nan
+        a, b = fill_nan_median(win.copy()), lookalike._fill_nan_median_integers(win.copy())
+        assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True), t

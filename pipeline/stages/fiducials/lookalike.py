@@ -85,7 +85,8 @@ def _mark_windows(scan: Scan, marks: list[FiducialMark], half: int, factor: int 
         r0, c0, n_read = (r - reach, c - reach, 2 * reach + f) if f > 1 else (r - 2 * half, c - 2 * half, 4 * half + 1)
         big = scan.read_window(r0, c0, n_read, n_read)          # float32 already: no copy
         if not (r0 >= 0 and c0 >= 0 and r0 + n_read <= scan.shape[0] and c0 + n_read <= scan.shape[1]):
-            big = frame.fill_nan_median(big)       # NaN only where the window leaves the scan
+            # NaN only where the window leaves the scan
+            big = _fill_nan_median_integers(big) if exact_sums else frame.fill_nan_median(big)
         if f > 1:
             n = big.shape[0] // f
             big = _block_mean(big[:n * f, :n * f], f, exact_sums)
@@ -119,3 +120,23 @@ def _block_mean(img: np.ndarray, f: int, exact_sums: bool) -> np.ndarray:
     for k in range(1, f):
         s += rows[:, k::f]
     return s / (f * f)
+
+
+def _fill_nan_median_integers(win: np.ndarray) -> np.ndarray:
+    """:func:`.frame.fill_nan_median` of a window of integer samples (float32, below 2**24; NaN
+    off the scan), the same numbers: the median from a histogram of the samples, not a
+    partition of the window (18q: 0.2-0.3 s of the 11,500 px scan's look-alike windows at its
+    corners). numpy's median of an even count is the mean of the two middle values in float32,
+    exact for integers below 2**24, as is ``(a + b) / 2`` here."""
+    bad = ~np.isfinite(win)
+    if not bad.any():
+        return win
+    if bad.all():
+        return np.zeros_like(win)
+    values = win[~bad].astype(np.int64)
+    counts = np.cumsum(np.bincount(values))
+    n = int(counts[-1])
+    lo = int(np.searchsorted(counts, (n - 1) // 2, side="right"))   # the (n-1)//2-th smallest
+    hi = int(np.searchsorted(counts, n // 2, side="right"))         # the n//2-th smallest
+    med = (np.float32(lo) + np.float32(hi)) / np.float32(2.0)
+    return np.where(bad, med, win).astype(win.dtype)
