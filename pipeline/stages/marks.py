@@ -315,7 +315,8 @@ def _mirrored(idx: np.ndarray, n: int) -> np.ndarray:
 def refine_point_symmetry(image: np.ndarray, start: tuple[float, float], radius_px: float,
                           max_iter: int = 20, tol_px: float = 1e-4,
                           support: np.ndarray | None = None,
-                          coverage: np.ndarray | None = None) -> MarkLocation:
+                          coverage: np.ndarray | None = None,
+                          sampler: "_Sampler | None" = None) -> MarkLocation:
     """Sub-pixel centre of a point-symmetric mark by Gauss-Newton on its 180-degree symmetry.
 
     Parameters
@@ -334,6 +335,8 @@ def refine_point_symmetry(image: np.ndarray, start: tuple[float, float], radius_
     coverage : ndarray, shape (n, n), optional
         The mark's template (1 on the mark), same layout as ``support``: the
         background gradient is seen only where the mark does not cover it.
+    sampler : _Sampler, optional
+        ``_Sampler(image)`` when the caller has it (the same window fitted again).
 
     Returns
     -------
@@ -347,7 +350,7 @@ def refine_point_symmetry(image: np.ndarray, start: tuple[float, float], radius_
     MarkFitError
         When the fit diverges or the disc leaves the window.
     """
-    smp = _Sampler(image)
+    smp = _Sampler(image) if sampler is None else sampler
     d = _disc_offsets(radius_px, half_plane=True)
     w = _taper(d, radius_px)
     bg = np.ones(len(d))

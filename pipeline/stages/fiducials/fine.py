@@ -11,7 +11,7 @@ import numpy as np
 from pipeline.camera import Camera
 from pipeline.geometry import apply_homogeneous, subpixel_peak
 from pipeline.scan import Scan
-from pipeline.stages.marks import (MarkFitError, highpass, mark_support,
+from pipeline.stages.marks import (MarkFitError, _Sampler, highpass, mark_support,
                                    match_template, refine_notch, refine_point_symmetry, refine_template)
 from pipeline.types import FiducialMark
 
@@ -24,12 +24,15 @@ from .params import PARAMS
 # ------------------------------------------------------------------ fine
 def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.ndarray,
           mark_mm: float, predicted: dict, learnt: np.ndarray | None = None,
-          notch_shapes: dict | None = None) -> FiducialMark:
+          notch_shapes: dict | None = None, cache: dict | None = None) -> FiducialMark:
     """One mark at full resolution, in a window around its coarse position.
 
     ``learnt``: a template of the mark learnt from this scan's other marks
     (:func:`_learnt_template`), used instead of the shape's. ``notch_shapes``: where a
-    notch's fitted :class:`NotchShape` is put, by mark id."""
+    notch's fitted :class:`NotchShape` is put, by mark id. ``cache`` (a dict the caller keeps
+    while it measures the designs of one scan): each window's high-pass and spline, the same
+    for every design measured in that window (18q: on the 11,500 px scan two designs read the
+    same eight windows)."""
     k = 2 ** sol.level
     s_full = sol.px_per_mm
     size_px = mark_mm * s_full
@@ -70,7 +73,14 @@ def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.n
     hp = _highpass_px(size_px, design)
     # match_template(win, tpl, highpass_px=hp)'s numbers, the template's high-pass made once for
     # every mark of a design (18n: on the 11,500 px scan a 150 px mark's blur is 10-20 ms)
-    score_map = match_template(highpass(win, hp), _highpassed(tpl, hp), polarity=design.polarity)
+    win_key = ("fine window", row0, col0, win.shape, float(hp))
+    kept = cache.get(win_key) if cache is not None else None
+    if kept is None:
+        kept = {"highpassed": highpass(win, hp)}
+        kept["highpassed"].flags.writeable = False
+        if cache is not None:
+            cache[win_key] = kept
+    score_map = match_template(kept["highpassed"], _highpassed(tpl, hp), polarity=design.polarity)
     yy, xx = np.mgrid[0:win.shape[0], 0:win.shape[1]]
     score_map[np.hypot(xx - r_win, yy - r_win) > search] = 0.0
     col, row, score = _peak(score_map)
@@ -81,7 +91,10 @@ def _fine(scan: Scan, camera: Camera, sol: CoarseSolution, fid: str, xy_mm: np.n
             radius = 0.5 * size_px * 1.15 + 2.0
             cover = tpl if design.symmetric and learnt is None else _template_cover(tpl)
             support = mark_support(cover, max(2.0, 0.08 * size_px))
-            loc = refine_point_symmetry(win, (col, row), radius, support=support, coverage=cover)
+            if "sampler" not in kept:
+                kept["sampler"] = _Sampler(win)
+            loc = refine_point_symmetry(win, (col, row), radius, support=support, coverage=cover,
+                                        sampler=kept["sampler"])
             quality = loc.score
             if quality < PARAMS.min_symmetry:
                 return _missing(fid, f"{how}: the mark is not symmetric (score {quality:.2f}): damaged?")

@@ -314,6 +314,7 @@ def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, designs, mark_mm: f
     coarse.sort(key=lambda c: (len(c[0].found), c[0].score), reverse=True)
     n_top = len(coarse[0][0].found)
     best, first_error, evaluated = None, None, []
+    windows: dict = {}   # 18q: each full-resolution window's high-pass and spline, shared by the designs
     for sol, per_orientation in coarse:
         if len(sol.found) < n_top - 1:
             continue
@@ -325,7 +326,8 @@ def _best_design(scan: Scan, camera: Camera, ov: np.ndarray, designs, mark_mm: f
         warnings = list(orientation.notes)
         predicted: dict = {}
         notch_shapes: dict = {}
-        marks = [_fine(scan, camera, sol, fid, mm_xy, mark_mm, predicted, notch_shapes=notch_shapes)
+        marks = [_fine(scan, camera, sol, fid, mm_xy, mark_mm, predicted, notch_shapes=notch_shapes,
+                       cache=windows)
                  for fid, mm_xy in zip(camera.fiducial_ids, camera.fiducials_mm)]
         unlike = notch_consensus_rule(marks, notch_shapes, mark_mm * sol.px_per_mm)
         marks = [_missing(m.id, unlike[m.id]) if m.id in unlike else m
