@@ -389,6 +389,8 @@ def refine_point_symmetry(image: np.ndarray, start: tuple[float, float], radius_
             raise MarkFitError("symmetry fit diverged")
         if np.max(np.abs(step[:2])) < tol_px:
             break
+    if not np.isfinite(c).all():    # a last step of NaN: the grid below needs a finite centre
+        raise MarkFitError("symmetry fit diverged (no finite centre)")
     ip, im, xp, xm, yp, ym = _pair_samples(smp, c, d)
     J = np.column_stack([xp - xm, yp - ym, dg])
     JW = J * w[:, None]
