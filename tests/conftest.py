@@ -146,7 +146,8 @@ def nominal_run(render, tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def hard_run(render, tmp_path_factory):
-    """The rendered hard strip run through the command line once per session."""
+    """The rendered hard strip run through the command line once per session (without
+    ``--debug``: test_hard_strip reads no debug image; the results are the same)."""
     return _case_run("hard", render, tmp_path_factory)
 
 

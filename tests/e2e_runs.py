@@ -108,18 +108,27 @@ def add_check_points(case_dir: Path, scans: Path, noise_px: float = 0.1, seed: i
     return ids
 
 
-def run_case(case_dir: Path, work: Path, *extra: str) -> Run:
+def run_case(case_dir: Path, work: Path, *extra: str, debug: bool = True) -> Run:
+    """The case's scans (check points off the flight line added) run through the command
+    line; ``debug``: with ``--debug`` (its images cost about a third of a run's CPU)."""
     scans = copy_scans(case_dir, work / "scans")
     add_check_points(case_dir, scans)
     out = work / "out"
-    rc, so, se, sec = radtri("run", scans, "--out", out, "--debug", *extra)
+    rc, so, se, sec = radtri("run", scans, "--out", out, *(("--debug",) if debug else ()), *extra)
     return Run(case_dir, scans, out, rc, so, se, sec)
 
 
 _RUNS: dict[str, Run] = {}
+DEBUG_RUNS = frozenset({"nominal"})
+"""The session's runs made with ``--debug``: the nominal one, whose debug images
+test_end_to_end checks; nothing reads the hard run's, which is made without them
+(the same results: the images are drawn beside the numbers, never into them)."""
+
+
 def case_run(name: str, render, tmp_path_factory) -> Run:
     """The rendered case ``name`` run through the command line once per session
-    (--workers 2); later calls return the same run."""
+    (--workers 2; ``--debug`` for :data:`DEBUG_RUNS`); later calls return the same run."""
     if name not in _RUNS:
-        _RUNS[name] = run_case(render(name), tmp_path_factory.mktemp(name), "--workers", "2")
+        _RUNS[name] = run_case(render(name), tmp_path_factory.mktemp(name), "--workers", "2",
+                               debug=name in DEBUG_RUNS)
     return _RUNS[name]
