@@ -101,7 +101,7 @@ def test_stage_one_alone_imports_no_torch(render, tmp_path):
     a process that matches no pair: it never imports torch or kornia."""
     import shutil
 
-    case = render("nominal", n_photos=2)
+    case = render("nominal")          # the session's nominal strip (its first scan): no render of its own
     scans = tmp_path / "scans"
     scans.mkdir()
     for name in ("camera.json", "001.tif"):
