@@ -62,6 +62,9 @@ the relief, so 0.5 % is about the 1.2e-4 rad the tilts are asked to keep
 (docs/parallax.md, "A wrong focal length")."""
 FOCAL_K_SIGMA = 3.0
 """... and by more than this many of its standard errors (both must hold)."""
+_FOCAL_P = 0.0027
+"""Where the free focal lengths do not settle: the chance (two-sided 3 sigma) that the
+sum of squares falls by more than the chi-square quantile for the unknowns freed."""
 TERRAIN_SLOPE_SIGMA_RAD = 0.015
 """Without height control the strip is levelled on the terrain's best-fitting plane:
 the assumed standard deviation of that plane's true slope (about X and about Y,
@@ -1156,7 +1159,7 @@ def _height_control_fit(bp, ang, C, X, active, sigma0: float, n_par: int) -> tup
 
 
 def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
-                max_iter: int = 30) -> dict:
+                max_iter: int = 100) -> dict:
     """Is the stated focal length (principal distance) the one the height control implies?
 
     With a wrong focal length ``f`` the strip model is stretched in Z by about
@@ -1210,6 +1213,14 @@ def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
     bp = dict(ba["problem"])
     ang, C, X = ba["angles"].copy(), ba["C"].copy(), ba["XYZ"].copy()
     active, held = ba["active"], ba["held"]
+    # a point left with one ray (its other observations rejected) says nothing here, and
+    # its block (1e-12 along the ray) spoils the reduced normals at 1e-5 of their diagonal:
+    # on 20e's block the focal lengths' step was then refused and the damped one crawled
+    # (not settled in 30 steps, while the minimum is a sharp one: 20k)
+    rays = np.bincount(bp["pt"][active], minlength=len(bp["pid"]))
+    lone = (rays < 2) & ~(bp["is_fixed"] | bp["has_prior"])
+    active = active & ~lone[bp["pt"]]
+    n_lone = int(np.count_nonzero(lone & (rays > 0)))
     n_cam, n_f = len(ang), len(stated)
     f = stated.astype(float).copy()
     # the interior orientations' own uncertainty: an affine correction per photo, observed
@@ -1240,9 +1251,9 @@ def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
     # Levenberg-Marquardt: from the stated focal length the free one moves along the
     # valley of f / H (the heights of the centres and the focal lengths together), which
     # a plain Gauss-Newton step overshoots (20e's block: 33 % in one step, then singular)
-    n_it, lam = 0, 1e-4
+    n_it, lam, unsettled = 0, 1e-4, None
     try:
-        cur = objective()
+        ss0 = cur = objective()
         for _ in range(max_iter):
             base = (ang, C, f, delta, X)
             for _ in range(12):
@@ -1265,18 +1276,43 @@ def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
                 lam *= 10.0
             else:
                 raise np.linalg.LinAlgError("no step lowered its sum of squares")
+            # along the valley a step falls short of its bottom (20e's block: a few % of the
+            # way each, 107 steps to settle): go on in its direction while the sum falls
+            lm, d1 = (ang, C, f, delta, X), d
+            for k in (2.0, 4.0, 8.0, 16.0):
+                good = (ang, C, f, delta, X)
+                ang, C, f, delta, X = (b + k * (s - b) for b, s in zip(base, lm))
+                further = objective() if np.all(f > 0) else np.inf
+                if not further < new:
+                    ang, C, f, delta, X = good
+                    break
+                new, d = further, k * d1
             cur = new
             n_it += 1
             if (np.max(np.abs(d[6 * n_cam:6 * n_cam + n_f]) / f) < 1e-8
                     and np.max(np.abs(d[:6 * n_cam])) < 1e-8):
                 break
-        else:   # a solution half way is no verdict (20e's block heads for a wrong one there)
-            raise np.linalg.LinAlgError(f"not settled after {max_iter} steps, at "
-                                        + ", ".join(f"{v:.2f}" for v in f) + " mm")
+        else:
+            # not settled (the valley of f and flying height is long: 20e's block took 78
+            # steps): a value from half way is no estimate, but how far the sum of squares
+            # fell on the way still tells whether the stated focal lengths fit (a likelihood
+            # ratio against what freeing the focal lengths and IO corrections gives by chance)
+            from scipy.stats import chi2
+
+            cur = objective()          # also puts the current focal lengths into bp
+            s0 = _bundle_fit(bp, ang, C, X, active, len(held) - n_f + 3 * n_lone)[1]
+            unsettled = ((ss0 - cur) / max(s0, 1.0) ** 2, float(chi2.isf(_FOCAL_P, n_f + n_io)))
+            if unsettled[0] <= unsettled[1]:
+                why = (f"{flat}: freed, the focal length runs along the valley of focal length and flying "
+                       f"height ({max_iter} steps, at " + ", ".join(f"{v:.2f}" for v in f) + " mm) while the "
+                       f"sum of squares falls by {unsettled[0]:.1f} sigma0^2 only, less than the "
+                       f"{unsettled[1]:.1f} chance gives: not determined by it")
+                return {**out, "reason": why, "text": f"focal length cannot be checked: {why}",
+                        "iterations": n_it, "determined": False}
         if not (np.all(np.isfinite(f)) and np.all(f > 0)):
             raise np.linalg.LinAlgError("diverged")
         Q = solve(want_q=True).Qss
-        sigma0 = _bundle_fit(bp, ang, C, X, active, len(held) - n_f)[1]
+        sigma0 = _bundle_fit(bp, ang, C, X, active, len(held) - n_f + 3 * n_lone)[1]
         sd = max(sigma0, 1.0) * np.sqrt(np.maximum(np.diag(Q)[6 * n_cam:6 * n_cam + n_f], 0.0))
         fit, dof = _height_control_fit(bp, ang, C, X, active, max(sigma0, 1.0), 3 + n_f)
     except np.linalg.LinAlgError as exc:
@@ -1315,6 +1351,20 @@ def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
                 f"({100 * (c['ratio'] - 1):+.2f} %, {c['z']:+.1f} sigma; phi, omega move by up to "
                 f"{c['tilt_shift_rad']:.1e} rad with it)")
     off = [c for c in cams if c["off"]]
+    if unsettled is not None:
+        # the stated focal lengths do not fit (the sum fell beyond chance) but no value was
+        # reached, and a value from half way names the wrong camera (20e's block after 10
+        # steps: the right one at -4.9 sigma): none is named, none confirmed
+        why = (f"the stated focal lengths do not fit the height control: freed, they lower the sum of squares by "
+               f"{unsettled[0]:.0f} sigma0^2 where chance gives {unsettled[1]:.1f}; but the adjustment did not "
+               f"settle in {max_iter} steps (at " + ", ".join(f"{v:.2f}" for v in f) + " mm), so which is wrong "
+               "and by how much is not known: the tilts, the heights and the tilt-corrected coordinates are wrong")
+        for c in cams:
+            c.update(off=None, determined=False)
+            for k in ("estimate_mm", "sigma_mm", "ratio", "z"):
+                c.pop(k, None)
+        return {**out, "status": "off", "settled": False, "sum_of_squares_drop": list(unsettled),
+                "reason": why, "text": f"FOCAL LENGTH OFF: {why}", "bundle_sigma0": float(ba["sigma0"])}
     if off:
         out["status"] = "off"
         out["reason"] = (f"the height control implies another focal length (off by more than {tol} and "
