@@ -319,7 +319,12 @@ def focal_warnings(fc: dict | None) -> list[str]:
     wrong tilts, heights and tilt-corrected coordinates while the check points still
     look right."""
     out = []
-    if (fc or {}).get("settled") is False:
+    if (fc or {}).get("settled") is False and fc.get("status") == "off":
+        names = sorted({n for c in fc.get("cameras", ()) for n in (c.get("camera") or [])})
+        strips = sorted({n for c in fc.get("cameras", ()) for n in (c.get("strips") or [])})
+        out.append(f"camera {' / '.join(names) or '?'}" + (f" (strips {', '.join(strips)})" if strips else "")
+                   + f": {fc['reason']}. Check the focal lengths")
+    elif (fc or {}).get("settled") is False:
         names = sorted({n for c in fc.get("cameras", ()) for n in (c.get("camera") or [])})
         out.append(f"camera {' / '.join(names) or '?'}: its focal length could not be checked against the height "
                    f"control ({fc['reason']}): a camera.json whose focal length is wrong (a strip flown with "
@@ -339,10 +344,42 @@ def focal_warnings(fc: dict | None) -> list[str]:
     return out
 
 
+def status_doubts(fc: dict | None) -> list[dict]:
+    """What the run's own checks say is wrong in results that were computed: one entry
+    per focal length the height control names off (``parallax.focal_check``), with its
+    cameras, a block's strips and the figures. A focal length that cannot be checked
+    (no height control, flat control, not settled) is no doubt: nothing said it is wrong."""
+    out = []
+    if (fc or {}).get("status") == "off" and fc.get("settled") is False:   # no value reached: every camera
+        cams = fc.get("cameras", ())
+        out.append({"check": "focal_length", "camera": sorted({n for c in cams for n in (c.get("camera") or [])}),
+                    "strips": sorted({n for c in cams for n in (c.get("strips") or [])}),
+                    "images": [n for c in cams for n in c["images"]], "reason": fc["reason"]})
+    for c in (fc or {}).get("cameras", ()):
+        if c.get("off"):
+            out.append({"check": "focal_length", "camera": list(c.get("camera") or []),
+                        "strips": list(c.get("strips") or []), "images": list(c["images"]),
+                        "focal_mm": c["focal_mm"], "estimate_mm": c["estimate_mm"], "sigma_mm": c["sigma_mm"],
+                        "z": c["z"], "ratio": c["ratio"], "tilt_shift_rad": c["tilt_shift_rad"],
+                        "reason": f"the height control implies a focal length of {c['estimate_mm']:.2f} +- "
+                                  f"{c['sigma_mm']:.2f} mm, not the {c['focal_mm']:g} mm stated "
+                                  f"({100 * (c['ratio'] - 1):+.1f} %, {abs(c['z']):.0f} sigma): the tilts, "
+                                  "heights and tilt-corrected coordinates of "
+                                  + (f"strip {', '.join(c['strips'])}" if c.get("strips") else "these photos")
+                                  + " are wrong"})
+    return out
+
+
 def run_status(state) -> str:
-    """``failed``, ``relative`` (adjusted in a local datum, without ground control) or ``ok``."""
+    """``failed`` (something could not be processed), ``unverified`` (everything was
+    computed but the run's own checks say part of it is wrong: a focal length the height
+    control names off, :func:`status_doubts`), ``relative`` (adjusted in a local datum,
+    without ground control) or ``ok``. Only ``ok`` and ``relative`` claim the results
+    are right (CONTRACT.md: a harness takes only ``ok`` as a claim)."""
     if state.failures:
         return "failed"
+    if status_doubts(_focal_entry(state)):
+        return "unverified"
     return "relative" if getattr(state.adjustment, "relative", False) else "ok"
 
 
@@ -357,6 +394,8 @@ def build_report(state) -> dict:
         "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "scans_dir": str(state.scans_dir),
         "status": run_status(state),
+        # why the status is not ``ok`` where the results were computed but a check doubts them
+        "status_reasons": status_doubts(_focal_entry(state)),
         # what shapes the results; not how the work was spread (--workers, --scheduler),
         # so that a rerun elsewhere gives the same report apart from times and dates
         "options": {"debug": opts.debug, "device": opts.device,
@@ -410,8 +449,18 @@ def _block_entry(state) -> dict:
             side[key]["side_pairs"] += 1
             side[key]["n_tiepoints"] += int(e.get("n_tiepoints") or 0)
     out = dict(jsonable(getattr(state, "block", {}) or {}))
-    out.update({"strips": [{"name": s[0].split("/")[0], "images": list(s)} for s in project.strips],
-                "side_lap": side})
+    doubts = status_doubts(_focal_entry(state))
+    # a strip's status: ``unverified`` where a check names its results wrong (its focal
+    # length), else the run's (``failed`` where anything failed), not lowered by another
+    # strip's doubt
+    base = "failed" if state.failures else "relative" if getattr(state.adjustment, "relative", False) else "ok"
+    strips = []
+    for s in project.strips:
+        name = s[0].split("/")[0]
+        why = [d["reason"] for d in doubts if name in d["strips"]]
+        strips.append({"name": name, "images": list(s), "status": "unverified" if why else base,
+                       "status_reasons": why})
+    out.update({"strips": strips, "side_lap": side})
     return out
 
 
@@ -854,6 +903,7 @@ def render_html(rep: dict, out_dir: Path, strip_plot: np.ndarray | None, max_poi
         "camera_layout": _layout_line(cam),
         "focal_mm": _num(cam.get("focal_length_mm")), "version": rep.get("radtri_version"),
         "created": rep.get("created_utc"), "status": rep.get("status"),
+        "status_reasons": [d.get("reason") if isinstance(d, dict) else d for d in rep.get("status_reasons") or ()],
         "run_verdict": VERDICT_CLASS.get(rep.get("status"), "failed"), "boxes": _boxes(rep, adj),
         "failures": rep.get("failures", []), "warnings": rep.get("warnings", []),
         "stopped_after": rep.get("stopped_after"),
@@ -1017,6 +1067,12 @@ def summary_lines(state) -> list[str]:
     if fc:
         lines.append(f"focal     {fc['text']}")
         lines += [f"WARNING   {w}" for w in focal_warnings(fc)]
+    doubts = status_doubts(fc)
+    if doubts and not state.failures:
+        lines.append(f"UNVERIFIED status unverified: {len(doubts)} result(s) the run's checks name wrong:")
+        lines += [f"  - {(', '.join(d['camera']) or 'camera')}"
+                  + (f" (strip {', '.join(d['strips'])})" if d["strips"] else "") + f": {d['reason']}"
+                  for d in doubts]
     times = "  ".join(f"{k} {v:.1f}s" for k, v in state.timings_s.items())
     lines.append(f"time      {times}  total {state.total_s:.1f}s")
     counts = state.cache_counts
@@ -1038,7 +1094,7 @@ def print_summary(state, title: str | None = None) -> None:
     quiet = not logging.getLogger("radtri").isEnabledFor(logging.INFO)
     lines = summary_lines(state)
     if quiet:
-        lines = [ln for ln in lines if ln.startswith(("FAILED", "  - "))]
+        lines = [ln for ln in lines if ln.startswith(("FAILED", "UNVERIFIED", "  - "))]
         if lines and title:
             lines.insert(0, f"== {title}")
         for ln in lines:
