@@ -6,8 +6,10 @@ truth's at a time (issue 20j's note).
     python scripts/focal_check_sources.py CASE_DIR BLOCK OUT
 
 CASE_DIR: the rendered case (``render_block_cached("block-2cams", ...)`` of
-tests/test_block_cameras.py: block/, truth.json). Prints, per variant, the focal check's
-verdict and estimates and the bundle's sigma0.
+tests/test_block_cameras.py: block/, truth.json). Prints the matched tie points' errors
+against the truth, the bundle's sigma0 with the focal lengths held at a grid of values
+(20k: its minimum is near the truth), and per variant the focal check's verdict and
+estimates and the bundle's sigma0.
 """
 
 from __future__ import annotations
@@ -59,6 +61,45 @@ def main(case: Path, block: Path, out: Path) -> None:
                 ("a third of the matched ties / render's control", both([part(ties_m, False, every=3), ctrl_m]), ios_m),
                 ("matched ties with variances x3 / render's control", both([part(ties_m, False, 3.0), ctrl_m]), ios_m),
                 ("matched ties with variances x30 / render's control", both([part(ties_m, False, 30.0), ctrl_m]), ios_m)]
+    # 20k: the matched tie points against the truth (each track's first measurement cast onto
+    # the terrain, projected into its other photos), the same tracks at their true pixels,
+    # and the bundle with the focal lengths held at a grid (its minimum is near the truth)
+    t = ties_m
+    uid, inv = np.unique(t.point_id.astype(str), return_inverse=True)
+    first = np.full(len(uid), -1)
+    for r in range(len(t))[::-1]:
+        first[inv[r]] = r
+    P = np.full((len(uid), 3), np.nan)
+    for k in range(len(seg)):
+        sel = np.flatnonzero(t.image_index[first] == k)
+        P[sel] = truth.pixel_to_ground(k, t.px[first[sel]])
+    true_px = np.full_like(t.px, np.nan)
+    for k in range(len(seg)):
+        rows = t.image_index == k
+        true_px[rows] = truth.project(k, P[inv[rows]])
+    later = first[inv] != np.arange(len(t))
+    err = np.linalg.norm(t.px - true_px, axis=1)[later]
+    print(f"matched tie points against the truth: {later.sum()} measurements, median {np.nanmedian(err):.3f} px, "
+          f"over 1 px {int(np.sum(err > 1))}")
+    sig = np.sqrt(t.cov_px[:, [0, 1], [0, 1]])
+    noisy = np.where(np.isfinite(true_px), true_px, t.px) + np.random.default_rng(0).normal(0, 1, t.px.shape) * sig
+    same = Observations(t.images, t.point_id, t.image_index, noisy, t.cov_px)
+    variants.insert(1, ("the same tracks at their true pixels / render's control, matched IOs",
+                        both([same, ctrl_m]), ios_m))
+    import dataclasses
+
+    from pipeline.stages import parallax
+
+    check = parallax.focal_check
+    parallax.focal_check = lambda *a, **k: {"text": "skipped"}
+    try:
+        for f1, f2 in [(153.012, 153.012), (153.012, 213.74), (143, 199.7), (133, 185.8), (163, 227.7),
+                       (153.012, 185.8)]:
+            cams = [dataclasses.replace(one.camera, focal_mm=f1 if n.startswith("s1/") else f2) for n in seg]
+            _, so, _ = stages_3_to_5(truth, two, both([ties_m, ctrl_m]), ios_m, cams, ground=False)
+            print(f"bundle of the matched ties with f held at {f1:g} / {f2:g} mm: sigma0 {so.sigma0:.4f}")
+    finally:
+        parallax.focal_check = check
     for name, obs, ios in variants:
         try:
             _, so, _ = stages_3_to_5(truth, two, obs, ios, top, ground=False)

@@ -153,8 +153,9 @@ def test_the_report_names_the_camera_and_the_strip(work):
 
 def test_an_adjustment_that_does_not_settle_is_a_warning_not_silence():
     """Where the focal lengths set free do not settle with the height control (20e's
-    2 x 3 block through the matcher with strip 2's 21 cm cone stated as 15 cm: 30
-    steps, heading for 136 and 173 mm), the check gives no verdict from half way, and
+    2 x 3 block through the matcher with strip 2's 21 cm cone stated as 15 cm did, in
+    30 steps, heading for 136 and 173 mm, until 20k left out the points with one ray:
+    it now settles, test_focal_status), the check gives no verdict from half way, and
     the report warns, naming the camera."""
     from pipeline import report
 
