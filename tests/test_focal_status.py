@@ -103,7 +103,7 @@ def test_the_two_camera_block_read_with_one_camera_names_strip_2(tmp_path):
     steps, at 136.49, 172.83 mm", a warning, status ``ok``): not a degeneracy but a gap
     in the check's adjustment (16 tie points left with one ray by the bundle's rejections
     spoilt its reduced normals at 1e-5 of their diagonal, so the steps were refused and
-    the damped ones crawled; and the valley takes ~80 steps). Now strip 2 is named off
+    the damped ones crawled; and the valley takes 63 steps). Now strip 2 is named off
     near its true 213.74 mm (measured 214.86 +- 1.60 mm), strip 1 not (153.48 +- 1.14),
     and the run is ``unverified``. The whole block is run (its scans' keys hold the
     camera): ~40 s idle, the only run of this mistake through the command line."""

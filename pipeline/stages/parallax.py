@@ -1277,9 +1277,12 @@ def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
             else:
                 raise np.linalg.LinAlgError("no step lowered its sum of squares")
             # along the valley a step falls short of its bottom (20e's block: a few % of the
-            # way each, 107 steps to settle): go on in its direction while the sum falls
+            # way each, 107 steps to settle): go on in its direction while the sum falls;
+            # not near the end (a step below 1e-4 of f), where it only delays the settling
+            # (the nominal strip: 29 steps instead of 12)
             lm, d1 = (ang, C, f, delta, X), d
-            for k in (2.0, 4.0, 8.0, 16.0):
+            far = np.max(np.abs(d[6 * n_cam:6 * n_cam + n_f]) / f) > 1e-4
+            for k in (2.0, 4.0, 8.0, 16.0) if far else ():
                 good = (ang, C, f, delta, X)
                 ang, C, f, delta, X = (b + k * (s - b) for b, s in zip(base, lm))
                 further = objective() if np.all(f > 0) else np.inf
@@ -1293,7 +1296,7 @@ def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
                     and np.max(np.abs(d[:6 * n_cam])) < 1e-8):
                 break
         else:
-            # not settled (the valley of f and flying height is long: 20e's block took 78
+            # not settled (the valley of f and flying height is long: 20e's block takes 63
             # steps): a value from half way is no estimate, but how far the sum of squares
             # fell on the way still tells whether the stated focal lengths fit (a likelihood
             # ratio against what freeing the focal lengths and IO corrections gives by chance)
