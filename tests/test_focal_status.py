@@ -23,8 +23,8 @@ import pytest
 def test_a_strip_camera_10_percent_long_makes_the_block_unverified(block_2x3_case, block_2x3_run, tmp_path):
     """The session's 2 x 3 block (right camera: ``ok``) again with strip s2's own
     camera.json stating a focal length 10 % long (strip s1 from the session run's cache:
-    s2's 3 scans and its pairs are redone, ~10 s idle; the only end-to-end run of a wrong
-    camera file through the command line): named off, the run ``unverified`` with the
+    s2's 3 scans and its pairs are redone: 38 s at load 14; the only end-to-end run of a
+    wrong strip camera file through the command line): named off, the run ``unverified`` with the
     figures, the strip s2 ``unverified`` and s1 not, exit status 0 (nothing failed), and
     the page says why. The right run's margins: |z| < 0.2 for both strips (20i: 153.34 +-
     1.88, 153.09 +- 1.85 mm) against the 3 sigma and 0.5 % it would take."""
@@ -106,7 +106,7 @@ def test_the_two_camera_block_read_with_one_camera_names_strip_2(tmp_path):
     the damped ones crawled; and the valley takes 63 steps). Now strip 2 is named off
     near its true 213.74 mm (measured 214.86 +- 1.60 mm), strip 1 not (153.48 +- 1.14),
     and the run is ``unverified``. The whole block is run (its scans' keys hold the
-    camera): ~40 s idle, the only run of this mistake through the command line."""
+    camera): 38-78 s at load 12-16, the only run of this mistake through the command line."""
     from block_runs import link_tree, run_block
     from conftest import render_block_cached
     from test_block_cameras import CASE
