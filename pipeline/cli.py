@@ -224,6 +224,32 @@ def _list_cameras(as_json: bool) -> int:
     return 0
 
 
+# What a CUDA device (or ROCm's, which torch.cuda also drives) leaves on a system: the
+# driver's device nodes and its /proc entry, WSL's GPU node. Where none is there, torch
+# cannot find a device either, and ``--device cuda`` is refused without importing torch
+# (1.5-2 s of CPU, more than the rest of a usage error: issue 21f).
+GPU_TRACES = ("/dev/nvidia*", "/proc/driver/nvidia", "/dev/kfd", "/dev/dxg")
+
+
+def _device_problem_early(device: str) -> str | None:
+    """Why ``device`` cannot be used, where this is known without importing torch; None
+    where only torch can tell (then :func:`pipeline.batch.device_problem` asks it).
+
+    The same messages as :func:`pipeline.batch.device_problem`: torch not installed, or
+    (on Linux) no trace of a GPU driver (:data:`GPU_TRACES`).
+    """
+    import glob
+    import importlib.util
+
+    if device != "cuda":
+        return None
+    if importlib.util.find_spec("torch") is None:
+        return "--device cuda needs torch"
+    if sys.platform.startswith("linux") and not any(glob.glob(pattern) for pattern in GPU_TRACES):
+        return "--device cuda: no CUDA device is available here (use --device cpu)"
+    return None
+
+
 def _configure_logging(args) -> None:
     level = logging.ERROR if getattr(args, "quiet", False) else (
         logging.DEBUG if getattr(args, "verbose", False) else logging.INFO)
@@ -281,12 +307,18 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--crs is the coordinate system of the GIS layers: give it with --export gis")
     if bool(getattr(args, "reference_ortho", None)) != bool(getattr(args, "reference_dem", None)):
         parser.error("--reference-ortho and --reference-dem go together")
+    # Usage errors first, before the pipeline's modules (numpy, scipy, ...) are imported.
+    if args.command in ("run", "camera") and not args.scans_dir.is_dir():
+        parser.error(f"SCANS_DIR {args.scans_dir}: no such folder")
     _configure_logging(args)
+    if args.command in ("run", "demo"):
+        why = _device_problem_early(args.device)
+        if why:
+            logging.getLogger("radtri").error("%s", why)
+            return 2
     if args.command == "run":
         from pipeline.batch import run
 
-        if not args.scans_dir.is_dir():
-            parser.error(f"SCANS_DIR {args.scans_dir}: no such folder")
         return run(args.scans_dir, _options(args))
     if args.command == "demo":
         from pipeline.batch import run_demo
@@ -302,16 +334,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "cameras":
         return _list_cameras(args.json)
     if args.command == "camera":
-        from pipeline.roll import camera_command
-
-        if not args.scans_dir.is_dir():
-            parser.error(f"SCANS_DIR {args.scans_dir}: no such folder")
         dist = None
         if args.distance:
             try:
                 dist = (args.distance[0], args.distance[1], _positive(args.distance[2]))
             except (ValueError, argparse.ArgumentTypeError):
                 parser.error(f"--distance {' '.join(args.distance)}: MM must be a positive number")
+        from pipeline.roll import camera_command
+
         return camera_command(args.scans_dir, args.out, args.model, args.transform, dist,
                               echo=(lambda _text: None) if args.quiet else print)
     parser.print_help()
