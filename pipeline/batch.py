@@ -63,7 +63,7 @@ import time
 import traceback
 import types
 from collections import deque
-from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Executor, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -400,6 +400,9 @@ def _executor(options: "RunOptions", n_units: int):
     elif options.workers <= 1 or n_units <= 1:
         yield _InlineExecutor()
     else:
+        # here: concurrent.futures.process imports multiprocessing, which a --workers 1 run never needs
+        from concurrent.futures import ProcessPoolExecutor
+
         with _no_cv2_threads(), ProcessPoolExecutor(max_workers=min(options.workers, n_units),
                                                     initializer=_init_worker) as pool:
             yield pool
@@ -815,11 +818,13 @@ def _turn_node(g: "_Graph", state: RunState, scans: list, coarse: Callable):
     :func:`_reidentify_turned`. The pairs wait for it: their keys hold its result."""
     import numpy as np
 
-    from pipeline.stages.tiepoints import frame_rotation_deg
-
     yield _Wait(tuple(scans))
     if not _turn_check_needed(state):
         return
+    # here, after the early return: a run with nothing to catch (every rerun of a strip
+    # whose scans are told) does not import the tie-point stage's module
+    from pipeline.stages.tiepoints import frame_rotation_deg
+
     project = state.project
     strips = [[n for n in s if n in state.ios] for s in (project.strips if project.is_block else (project.images,))]
     steps = [(a, b) for names in strips for a, b in zip(names[:-1], names[1:])]

@@ -98,10 +98,14 @@ class Camera:
     data_strip: str | None = None
     _spline: CubicSpline | None = field(default=None, repr=False, compare=False)
 
-    def __post_init__(self) -> None:
-        if self.distortion_r_mm is not None and self._spline is None:
+    def _distortion(self) -> CubicSpline | None:
+        """The spline through the distortion table, built at its first use, not when the
+        camera is read: ``scipy.interpolate`` costs 0.5-0.8 s of CPU to import, and a run
+        served from its cache never evaluates the distortion (issue 21f)."""
+        if self._spline is None and self.distortion_r_mm is not None:
             object.__setattr__(self, "_spline", _distortion_spline(
                 self.distortion_r_mm, self.distortion_dr_um))
+        return self._spline
 
     @property
     def layout_nominal(self) -> bool:
@@ -121,7 +125,7 @@ class Camera:
     # -- radial distortion -------------------------------------------------
     @property
     def has_distortion(self) -> bool:
-        return self._spline is not None
+        return self.distortion_r_mm is not None
 
     def radial_distortion_mm(self, r_mm: np.ndarray) -> np.ndarray:
         """Radial distortion ``dr`` (mm) at ideal radius ``r_mm`` (mm), positive outwards.
@@ -131,11 +135,12 @@ class Camera:
         Zero everywhere when the certificate has no table.
         """
         r = np.asarray(r_mm, dtype=float)
-        if self._spline is None:
+        spline = self._distortion()
+        if spline is None:
             return np.zeros_like(r)
         r_max = float(self.distortion_r_mm[-1])
-        inside = self._spline(np.clip(r, 0.0, r_max))
-        slope = self._spline(r_max, 1)
+        inside = spline(np.clip(r, 0.0, r_max))
+        slope = spline(r_max, 1)
         return 1e-3 * np.where(r > r_max, inside + slope * (r - r_max), inside)
 
     def distort_mm(self, xy_ideal_mm: np.ndarray) -> np.ndarray:

@@ -19,11 +19,9 @@ import math
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from pipeline import __version__
-from pipeline import debug as dbg
 from pipeline.project import (DEFAULT_MEASUREMENT_SIGMA_PX, atomic_write_json, atomic_write_text,
                               jsonable)
 
@@ -537,6 +535,10 @@ def draw_strip_plot(adj, segment=(), width_px: int = 1400, control=(), strips=No
     right, Y up. BGR uint8."""
     if adj is None:
         return None
+    import cv2
+
+    from pipeline import debug as dbg
+
     xy = np.asarray(adj.XY_m, float)
     st = np.asarray(adj.stations_XY_m, float).reshape(-1, 2)
     allxy = np.vstack([xy, st]) if len(st) else xy
@@ -656,6 +658,8 @@ def _block_plot_args(state) -> dict:
 
 
 def _vector_factor(vecs: np.ndarray, px_per_m: float) -> float:
+    from pipeline import debug as dbg
+
     lengths = np.hypot(*np.asarray(vecs, float).reshape(-1, 2).T)
     lengths = lengths[np.isfinite(lengths) & (lengths > 0)]
     if lengths.size == 0:
@@ -687,6 +691,10 @@ def _num(v, fmt: str = "{:.3f}") -> str:
 
 
 def _png_data_uri(image: np.ndarray, max_side: int = 1600) -> str:
+    import cv2
+
+    from pipeline import debug as dbg
+
     h, w = image.shape[:2]
     if max(h, w) > max_side:
         f = max_side / max(h, w)
@@ -695,6 +703,8 @@ def _png_data_uri(image: np.ndarray, max_side: int = 1600) -> str:
 
 
 def _img_file_uri(path: Path, max_side: int = 1600) -> str | None:
+    import cv2
+
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         return None
@@ -956,6 +966,8 @@ def write_outputs(state) -> dict:
     except Exception as exc:  # a picture must never cost the figures
         rep.setdefault("warnings", []).append(f"strip plot not drawn: {type(exc).__name__}: {exc}")
     if plot is not None:
+        from pipeline import debug as dbg      # with cv2: only where there is a plot
+
         dbg.save_png(out / STRIP_PLOT, plot)
     atomic_write_json(out / "report.json", rep)
     atomic_write_text(out / "report.html", render_html(rep, out, plot))
