@@ -6,6 +6,8 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+import pytest
+
 import pipeline
 from pipeline import project
 
@@ -58,9 +60,9 @@ MATCHER_ONLY = ("torch", "kornia")
 ON_DEMAND = ("scipy.signal", "scipy.stats", "scipy.optimize", "skimage.transform")
 
 
-def _imported(args: list[str], cwd: Path | None = None) -> set[str]:
+def _imported(args: list[str], cwd: Path | None = None, rc: int = 0) -> set[str]:
     """The modules a fresh ``python -X importtime ARGS`` process imports (every one,
-    however deep, from importtime's lines on stderr)."""
+    however deep, from importtime's lines on stderr); the process must exit with ``rc``."""
     import subprocess
     import sys
 
@@ -68,7 +70,7 @@ def _imported(args: list[str], cwd: Path | None = None) -> set[str]:
     env = dict(__import__("os").environ, PYTHONPATH=str(root))
     proc = subprocess.run([sys.executable, "-X", "importtime", *args], capture_output=True, text=True,
                           cwd=cwd or root, env=env, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.returncode == rc, proc.stderr[-3000:]
     names = {line.rpartition("|")[2].strip() for line in proc.stderr.splitlines() if line.startswith("import time:")}
     assert "pipeline.cli" in names or "pipeline" in names, proc.stderr[-2000:]
     return names
@@ -78,11 +80,50 @@ def _heavy(names: set[str], roots) -> list[str]:
     return sorted(n for n in names if any(n == r or n.startswith(r + ".") for r in roots))
 
 
-def test_help_imports_no_numerical_library():
-    """``radtri --help`` (and every usage error) answers without numpy, scipy or torch."""
-    names = _imported(["-m", "pipeline", "--help"])
-    assert not _heavy(names, ("numpy", "scipy", "torch", "cv2", "skimage", "kornia")), \
-        _heavy(names, ("numpy", "scipy", "torch", "cv2", "skimage", "kornia"))
+NUMERICAL = ("numpy", "scipy", "torch", "cv2", "skimage", "kornia", "PIL", "tifffile", "jinja2")
+
+
+@pytest.mark.parametrize("args", [["--help"], ["run", "--help"]])
+def test_help_imports_no_numerical_library(args):
+    """``radtri --help`` and ``radtri run --help`` answer without numpy, scipy or torch."""
+    names = _imported(["-m", "pipeline", *args])
+    assert not _heavy(names, NUMERICAL), _heavy(names, NUMERICAL)
+
+
+def test_a_usage_error_imports_no_numerical_library(tmp_path):
+    """A usage error is said before any of the pipeline's modules is imported: a
+    SCANS_DIR that is no folder, and ``--device cuda`` on a system with no trace of a
+    GPU driver (``cli.GPU_TRACES`` pointed at paths that do not exist, so the claim holds
+    on a machine with a GPU too): exit status 2, the reason on stderr, no numpy, scipy,
+    torch (issue 21f: the ``--device cuda`` refusal cost 2.4 s of CPU, torch's import)."""
+    names = _imported(["-m", "pipeline", "run", str(tmp_path / "nowhere"), "--out", str(tmp_path / "out")], rc=2)
+    assert not _heavy(names, NUMERICAL) and "pipeline.batch" not in names, _heavy(names, NUMERICAL)
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    code = ("import sys\nfrom pipeline import cli\n"
+            f"cli.GPU_TRACES = ({str(tmp_path / 'no-gpu*')!r},)\n"
+            f"sys.exit(cli.main(['run', {str(scans)!r}, '--out', {str(tmp_path / 'out')!r}, '--device', 'cuda']))\n")
+    names = _imported(["-c", code], rc=2)
+    assert not _heavy(names, NUMERICAL) and "pipeline.batch" not in names, _heavy(names, NUMERICAL)
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_early_device_answer_is_the_batch_one(tmp_path, monkeypatch):
+    """``cli._device_problem_early`` answers only what needs no torch, with the words of
+    ``batch.device_problem``: with a trace of a driver it leaves the question to torch
+    (None); with none, it refuses as torch would here (where torch finds no device)."""
+    from pipeline import batch, cli
+
+    assert cli._device_problem_early("cpu") is None
+    (tmp_path / "nvidia0").touch()
+    monkeypatch.setattr(cli, "GPU_TRACES", (str(tmp_path / "nvidia*"),))
+    assert cli._device_problem_early("cuda") is None
+    monkeypatch.setattr(cli, "GPU_TRACES", (str(tmp_path / "none*"),))
+    early = cli._device_problem_early("cuda")
+    assert early is not None and "cuda" in early
+    why = batch.device_problem("cuda")          # torch's own answer on this machine
+    if why is not None:
+        assert early == why
 
 
 def test_the_modules_of_a_run_import_neither_torch_nor_unused_scipy():
@@ -111,6 +152,26 @@ def test_stage_one_alone_imports_no_torch(render, tmp_path):
     assert "pipeline.stages.fiducials" in names
     assert not _heavy(names, MATCHER_ONLY), _heavy(names, MATCHER_ONLY)
     assert (tmp_path / "out" / "report.json").is_file()
+
+
+def test_a_cached_rerun_imports_no_matcher_and_no_spline(nominal_run, tmp_path):
+    """A rerun with nothing changed (a copy of the session's nominal results folder)
+    does no stage work, and imports neither torch and kornia (only matching needs them)
+    nor ``scipy.interpolate`` (the camera's distortion spline is built where the
+    distortion is first evaluated, which a rerun served from its cache never does), nor
+    the tie-point stage's module (issue 21f). Its outputs are those of the run."""
+    import shutil
+
+    out = tmp_path / "out"
+    shutil.copytree(nominal_run.out, out)
+    names = _imported(["-m", "pipeline", "run", str(nominal_run.scans), "--out", str(out), "--debug", "-q"])
+    rep = __import__("json").loads((out / "report.json").read_text())
+    assert all(c["computed"] == 0 for c in rep["cache"].values()), rep["cache"]
+    heavy = _heavy(names, MATCHER_ONLY + ON_DEMAND + ("scipy.interpolate", "pipeline.stages.tiepoints",
+                                                      "multiprocessing"))
+    assert not heavy, heavy
+    for name in ("points.csv", "tiepoints.csv"):
+        assert (out / name).read_bytes() == (nominal_run.out / name).read_bytes(), name
 
 
 def test_the_command_exits_at_once_with_its_status_its_output_and_atexit(tmp_path):
