@@ -49,14 +49,18 @@ def _workers(text: str) -> int:
     return n
 
 
-def _exports(text: str) -> tuple[str, ...]:
-    from pipeline.export import EXPORTS
+# The kinds of :data:`pipeline.export.EXPORTS`, named here so that a wrong --export is
+# said without importing the export module (numpy and the project's modules: issue 21f);
+# tests/test_startup.py checks that the two are the same.
+EXPORT_KINDS = ("frames", "colmap", "gis")
 
+
+def _exports(text: str) -> tuple[str, ...]:
     kinds = tuple(k.strip() for k in text.split(",") if k.strip())
-    bad = [k for k in kinds if k not in EXPORTS]
+    bad = [k for k in kinds if k not in EXPORT_KINDS]
     if bad or not kinds:
         raise argparse.ArgumentTypeError(f"unknown export {', '.join(bad) or text!r} "
-                                         f"(choose from {', '.join(EXPORTS)})")
+                                         f"(choose from {', '.join(EXPORT_KINDS)})")
     return kinds
 
 
@@ -325,11 +329,11 @@ def main(argv: list[str] | None = None) -> int:
 
         return run_demo(_options(args))
     if args.command == "render":
-        from pipeline.batch import render_command
-
         overrides = _parse_overrides(args.overrides, parser)
         if not args.list and (args.case is None or args.out is None):
             parser.error("render needs CASE and OUT (or --list)")
+        from pipeline.batch import render_command
+
         return render_command(args.case, args.out, args.seed, overrides, list_cases=args.list)
     if args.command == "cameras":
         return _list_cameras(args.json)

@@ -106,6 +106,16 @@ def test_a_usage_error_imports_no_numerical_library(tmp_path):
     names = _imported(["-c", code], rc=2)
     assert not _heavy(names, NUMERICAL) and "pipeline.batch" not in names, _heavy(names, NUMERICAL)
     assert not (tmp_path / "out").exists()
+    names = _imported(["-m", "pipeline", "run", str(scans), "--out", str(tmp_path / "out"), "--export", "dxf"], rc=2)
+    assert not _heavy(names, NUMERICAL) and "pipeline.export" not in names, _heavy(names, NUMERICAL)
+
+
+def test_the_command_line_knows_the_export_kinds():
+    """``cli.EXPORT_KINDS`` (checked without importing the export module) are the kinds
+    ``pipeline.export`` writes, in its order."""
+    from pipeline import cli, export
+
+    assert cli.EXPORT_KINDS == export.EXPORTS
 
 
 def test_the_early_device_answer_is_the_batch_one(tmp_path, monkeypatch):
