@@ -279,11 +279,10 @@ def _options(args):
 
 
 def _export_options(args):
-    from pipeline.export import ExportOptions
-
     kinds = tuple(dict.fromkeys(k for group in args.export for k in group))
     if not kinds:
         return None
+    from pipeline.export import ExportOptions     # only a run that exports imports the module
     return ExportOptions(kinds=kinds, crs=args.crs, frame_pixel_um=args.frame_pixel_um,
                          frame_undistort=args.frame_undistort)
 
