@@ -65,6 +65,16 @@ FOCAL_K_SIGMA = 3.0
 _FOCAL_P = 0.0027
 """Where the free focal lengths do not settle: the chance (two-sided 3 sigma) that the
 sum of squares falls by more than the chi-square quantile for the unknowns freed."""
+FOCAL_TIE_CELLS = 4
+FOCAL_TIE_SYSTEMATIC_PX = 0.007
+"""The matched tie points' errors are alike over areas of a photo: averaged in cells
+of a quarter of the format a side (``FOCAL_TIE_CELLS``), they exceed what their noise
+gives by 0.0064 px RMS on the rendered 3 x 4 block (1,400 px) and 0.0073 on the 2 x 3
+block (800 px), against truth (scripts/focal_check_sources.py --cells). The focal
+check's standard error allows for such an error in every cell, independent from cell
+to cell (:func:`_tie_systematic_sd`): without it the right camera of the 3 x 4 block
+read +0.47 % at 1.8 sigma in every strip, a false alarm with a little more control
+(docs/parallax.md, "The tie points' systematic errors")."""
 TERRAIN_SLOPE_SIGMA_RAD = 0.015
 """Without height control the strip is levelled on the terrain's best-fitting plane:
 the assumed standard deviation of that plane's true slope (about X and about Y,
@@ -975,6 +985,28 @@ def _bundle_design(bp, ang, C, X):
     return Jc, Jp, r
 
 
+def _image_rows(bp, ang, C, X, focal_group=None, io: bool = False):
+    """The image rows' derivatives by the photos' unknowns of :func:`_bundle_solve`
+    (six per photo, then one per focal group, then with ``io`` six IO corrections per
+    photo): columns (M, w) and values (M, 2, w); d pred / d point (M, 2, 3), zero for
+    held points; residuals (M, 2)."""
+    Jc, Jp, r = _bundle_design(bp, ang, C, X)
+    cam, pt = bp["cam"], bp["pt"]
+    n_cam, M = len(ang), len(pt)
+    n_f = 0 if focal_group is None else int(np.max(focal_group)) + 1
+    Jp[bp["is_fixed"][pt]] = 0.0
+    cols = [np.broadcast_to((6 * cam)[:, None] + np.arange(6), (M, 6))]
+    parts = [Jc]
+    if n_f:
+        # pred = -f q_xy / q_z: d pred / d f = pred / f
+        cols.append((6 * n_cam + np.asarray(focal_group)[cam])[:, None])
+        parts.append(((bp["obs"] - r) / bp["f"][:, None])[:, :, None])
+    if io:
+        cols.append(6 * n_cam + n_f + (6 * cam)[:, None] + np.arange(6))
+        parts.append(_io_design(bp["obs"]))
+    return np.concatenate(cols, 1), np.concatenate(parts, 2), Jp, r
+
+
 def _bundle_solve(bp, ang, C, X, active, held, want_q=False, focal_group=None, io_prior=None,
                   damping: float = 0.0):
     """One Gauss-Newton step: image rows, control observations, held control points
@@ -989,25 +1021,15 @@ def _bundle_solve(bp, ang, C, X, active, held, want_q=False, focal_group=None, i
     unknowns per photo after the focal lengths. ``damping`` > 0: Levenberg-Marquardt's
     ``lambda diag(N)`` added to the photos' and focal lengths' normals (a step, never
     the solution nor its cofactors)."""
-    Jc, Jp, r = _bundle_design(bp, ang, C, X)
-    cam, pt = bp["cam"], bp["pt"]
+    pt = bp["pt"]
     n_cam, P = len(ang), len(bp["pid"])
+    cs, vs, Jp, r = _image_rows(bp, ang, C, X, focal_group, io_prior is not None)
     n_f = 0 if focal_group is None else int(np.max(focal_group)) + 1
     n_io = 0 if io_prior is None else 6 * n_cam
     n_s, M = 6 * n_cam + n_f + n_io, len(pt)
-    Jp[bp["is_fixed"][pt]] = 0.0
-    w = 9 + (n_f > 0) + 6 * (n_io > 0)
-    cols = [np.broadcast_to((6 * cam)[:, None] + np.arange(6), (M, 6))]
-    parts = [Jc]
-    if n_f:
-        # pred = -f q_xy / q_z: d pred / d f = pred / f
-        cols.append((6 * n_cam + np.asarray(focal_group)[cam])[:, None])
-        parts.append(((bp["obs"] - r) / bp["f"][:, None])[:, :, None])
-    if n_io:
-        cols.append(6 * n_cam + n_f + (6 * cam)[:, None] + np.arange(6))
-        parts.append(_io_design(bp["obs"]))
-    cols.append(np.broadcast_to(n_s + (3 * pt)[:, None] + np.arange(3), (M, 3)))
-    parts.append(Jp)
+    w = cs.shape[1] + 3
+    cols = [cs, n_s + (3 * pt)[:, None] + np.arange(3)]
+    parts = [vs, Jp]
     rr = np.repeat(np.arange(2 * M).reshape(M, 2), w, axis=1).reshape(M, 2, w)
     cc = np.broadcast_to(np.concatenate(cols, 1)[:, None, :], (M, 2, w))
     vals = np.concatenate(parts, axis=2)
@@ -1156,6 +1178,53 @@ def _height_control_fit(bp, ang, C, X, active, sigma0: float, n_par: int) -> tup
     if dof < 1:
         return 1.0, dof
     return float(np.sqrt(np.sum(d ** 2 / (var_img + prior[idx])) / dof)), dof
+
+
+def _tie_systematic_sd(bp, ang, C, X, active, focal_group, io: bool, Q: np.ndarray, pixel_mm: np.ndarray,
+                       sys_px: float = FOCAL_TIE_SYSTEMATIC_PX, cells: int = FOCAL_TIE_CELLS) -> np.ndarray:
+    """Each focal length's standard error (mm) from the tie points' systematic errors
+    (:func:`focal_check`).
+
+    The estimate moves with the image rows as ``df = sum_i g_i' W_i r_i``: ``g_i`` is
+    row ``i``'s change along the focal length's row of the photos' cofactor ``Q``
+    (reduced by the points), less what its point takes up (its 3 x 3 normals). An
+    error ``e`` common to the rays of one cell moves it by ``(sum_{i in c} W_i g_i)' e``.
+    With such an error of ``sys_px`` (each axis, in the scan pixels of the photo:
+    ``pixel_mm`` per photo) in every cell, independent from cell to cell, the variance
+    is ``sys^2 sum_c |sum_{i in c} W_i g_i|^2``. A point's rays go to the cell of its
+    first ray (``cells`` x ``cells`` over the photo coordinates of that photo); control
+    points (held or with a prior) are left out: their errors are their own.
+    """
+    cs, vs, Jp, r = _image_rows(bp, ang, C, X, focal_group, io)
+    cam, pt = bp["cam"], bp["pt"]
+    P, n_cam = len(bp["pid"]), len(ang)
+    Wt = bp["Wt"] * active[:, None, None]
+    tie = active & ~(bp["is_fixed"] | bp["has_prior"])[pt]
+    w_pts = np.full((P, 3), 1e-12)
+    w_pts[bp["is_fixed"]] = 1.0
+    w_pts[bp["has_prior"]] += bp["w_prior"]
+    Npp = np.zeros((P, 3, 3))
+    np.add.at(Npp, pt, np.einsum("mij,mik,mkl->mjl", Jp, Wt, Jp))
+    Npp[:, [0, 1, 2], [0, 1, 2]] += w_pts
+    rows = np.flatnonzero(active)[::-1]
+    first = np.zeros(P, int)
+    first[pt[rows]] = rows
+    xy = bp["obs"][first[pt]]
+    lo, hi = bp["obs"][active].min(0), bp["obs"][active].max(0)
+    ij = np.clip(((xy - lo) / np.maximum(hi - lo, 1e-9) * cells).astype(int), 0, cells - 1)
+    cluster = ((cam[first[pt]] * cells + ij[:, 0]) * cells + ij[:, 1])[tie]
+    sys_mm = sys_px * pixel_mm[cam][tie]
+    n_f = int(np.max(focal_group)) + 1
+    out = np.zeros(n_f)
+    for g in range(n_f):
+        q = Q[:, 6 * n_cam + g]
+        y = np.einsum("mik,mk->mi", vs, q[cs])
+        b = np.zeros((P, 3))
+        np.add.at(b, pt, np.einsum("mij,mik,mk->mj", Jp, Wt, y))
+        v = np.linalg.solve(Npp, b[:, :, None])[:, :, 0]
+        Wg = np.einsum("mij,mj->mi", Wt, y - np.einsum("mij,mj->mi", Jp, v[pt]))[tie]
+        out[g] = np.sqrt(sum(np.sum(np.bincount(cluster, sys_mm * Wg[:, j]) ** 2) for j in (0, 1)))
+    return out
 
 
 def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
@@ -1316,7 +1385,12 @@ def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
             raise np.linalg.LinAlgError("diverged")
         Q = solve(want_q=True).Qss
         sigma0 = _bundle_fit(bp, ang, C, X, active, len(held) - n_f + 3 * n_lone)[1]
-        sd = max(sigma0, 1.0) * np.sqrt(np.maximum(np.diag(Q)[6 * n_cam:6 * n_cam + n_f], 0.0))
+        var = max(sigma0, 1.0) ** 2 * np.maximum(np.diag(Q)[6 * n_cam:6 * n_cam + n_f], 0.0)
+        # the matched tie points' errors are alike over areas of a photo (20m), which the
+        # normals (independent errors) do not know: their share added
+        pixel_mm = np.array([np.sqrt(abs(np.linalg.det(np.asarray(io.pixel_to_mm)[:2, :2]))) for io in coords.ios])
+        sd_sys = _tie_systematic_sd(bp, ang, C, X, active, group, bool(n_io), Q, pixel_mm)
+        sd = np.sqrt(var + sd_sys ** 2)
         fit, dof = _height_control_fit(bp, ang, C, X, active, max(sigma0, 1.0), 3 + n_f)
     except np.linalg.LinAlgError as exc:
         if "singular" in str(exc):
@@ -1343,6 +1417,7 @@ def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
     for g, (c, fs, fh, s) in enumerate(zip(cams, stated, f, sd)):
         dev = fh - fs
         c.update(estimate_mm=float(fh), sigma_mm=float(s), ratio=float(fh / fs),
+                 tie_systematic_mm=float(sd_sys[g] * max(fit, 1.0)),
                  tilt_shift_rad=float(shift[group == g].max()),
                  z=float(dev / s) if s > 0 else float("inf"),
                  off=bool(abs(dev) > FOCAL_K_SIGMA * s and abs(dev) > FOCAL_TOLERANCE_REL * fs),
