@@ -69,8 +69,9 @@ FOCAL_TIE_CELLS = 4
 FOCAL_TIE_SYSTEMATIC_PX = 0.007
 """The matched tie points' errors are alike over areas of a photo: averaged in cells
 of a quarter of the format a side (``FOCAL_TIE_CELLS``), they exceed what their noise
-gives by 0.0064 px RMS on the rendered 3 x 4 block (1,400 px) and 0.0073 on the 2 x 3
-block (800 px), against truth (scripts/focal_check_sources.py --cells). The focal
+gives by 0.0064 / 0.0074 px RMS (x / y) on the rendered 3 x 4 block (1,400 px) and
+0.0081 / 0.0064 on the 2 x 3 block (800 px), against truth (scripts/focal_check_ties.py
+--cells-only). The focal
 check's standard error allows for such an error in every cell, independent from cell
 to cell (:func:`_tie_systematic_sd`): without it the right camera of the 3 x 4 block
 read +0.47 % at 1.8 sigma in every strip, a false alarm with a little more control
