@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "scripts")]
 
 
 def main(case: Path, block: Path, out: Path) -> None:
@@ -64,21 +64,12 @@ def main(case: Path, block: Path, out: Path) -> None:
     # 20k: the matched tie points against the truth (each track's first measurement cast onto
     # the terrain, projected into its other photos), the same tracks at their true pixels,
     # and the bundle with the focal lengths held at a grid (its minimum is near the truth)
+    from focal_check_ties import tie_errors
+
     t = ties_m
-    uid, inv = np.unique(t.point_id.astype(str), return_inverse=True)
-    first = np.full(len(uid), -1)
-    for r in range(len(t))[::-1]:
-        first[inv[r]] = r
-    P = np.full((len(uid), 3), np.nan)
-    for k in range(len(seg)):
-        sel = np.flatnonzero(t.image_index[first] == k)
-        P[sel] = truth.pixel_to_ground(k, t.px[first[sel]])
-    true_px = np.full_like(t.px, np.nan)
-    for k in range(len(seg)):
-        rows = t.image_index == k
-        true_px[rows] = truth.project(k, P[inv[rows]])
-    later = first[inv] != np.arange(len(t))
-    err = np.linalg.norm(t.px - true_px, axis=1)[later]
+    e, _, true_px = tie_errors(truth, t)
+    later = np.isfinite(e).all(1)
+    err = np.linalg.norm(e, axis=1)[later]
     print(f"matched tie points against the truth: {later.sum()} measurements, median {np.nanmedian(err):.3f} px, "
           f"over 1 px {int(np.sum(err > 1))}")
     sig = np.sqrt(t.cov_px[:, [0, 1], [0, 1]])

@@ -18,6 +18,8 @@ import json
 
 import pytest
 
+from pipeline.stages.parallax import FOCAL_K_SIGMA
+
 
 @pytest.mark.slow
 def test_a_strip_camera_10_percent_long_makes_the_block_unverified(block_2x3_case, block_2x3_run, tmp_path):
@@ -126,3 +128,32 @@ def test_the_two_camera_block_read_with_one_camera_names_strip_2(tmp_path):
     assert rep["status"] == "unverified" and [d["strips"] for d in rep["status_reasons"]] == [["s2"]]
     assert [s["status"] for s in rep["block"]["strips"]] == ["ok", "unverified"]
     print(f"\n{fc['text']}")
+
+
+@pytest.mark.slow
+def test_the_right_3x4_block_is_no_false_alarm_from_its_tie_points(tmp_path_factory):
+    """20m: the rendered 3 x 4 block (1,400 px, tests/test_block.py's ``block_run``, the
+    same run when both modules run in one session) with its right camera read +0.44 to
+    +0.49 % at 1.7-1.9 sigma in all three strips, one step from a false alarm with a little
+    more control. The cause is the matched tie points' errors, alike over areas of a
+    photo (in place they move every strip by +0.32 %, shuffled among the rays by 0.0 %;
+    the geometry with the tracks at their true pixels gives 153.012 mm exactly:
+    scripts/focal_check_ties.py). The check now allows for them
+    (``FOCAL_TIE_SYSTEMATIC_PX`` per quarter of the format): each strip's share from them
+    is 0.3 mm or more, so no amount of control can bring 3 sigma below 1 mm (0.6 %),
+    more than the 0.47 % this block's tie points give; the strips read within 1.5 sigma."""
+    from block_runs import memo, run_block
+    from conftest import render_block_cached
+
+    run = memo("block", lambda: run_block(render_block_cached(), tmp_path_factory.mktemp("block"),
+                                          "--export", "gis,colmap"))
+    assert run.rc == 0, run.stdout + run.stderr[-3000:]
+    fc = run.report["focal_length_check"]
+    assert fc["status"] != "off" and run.report["status"] == "ok", fc["text"]
+    for c in fc["cameras"]:
+        assert c["tie_systematic_mm"] > 0.25, fc["text"]
+        assert abs(c["estimate_mm"] - c["focal_mm"]) < FOCAL_K_SIGMA * c["tie_systematic_mm"], fc["text"]
+        assert abs(c["z"]) < 1.5, fc["text"]
+    print("\n3 x 4 block: " + "; ".join(f"{c['strips'][0]} {c['estimate_mm']:.2f} +- {c['sigma_mm']:.2f} mm "
+                                       f"({c['z']:+.2f} sigma, ties' systematic {c['tie_systematic_mm']:.2f})"
+                                       for c in fc["cameras"]))
