@@ -64,7 +64,17 @@ def to_bgr(image: np.ndarray) -> np.ndarray:
     return image.copy()
 
 
-def encode_png(image: np.ndarray, compression: int = 6) -> bytes:
+# zlib level 3, not libpng's usual 6: on the debug images of the nominal strip (photo
+# overviews with marks drawn on them, and diagrams) level 6 cost 6.5 s of CPU and gave
+# 32.2 MB, level 3 2.5 s and 31.5 MB (the photos compress better at 3 than at 6 with
+# libpng's adaptive filters; the diagrams grow by about a third, a few tens of kB each).
+# cv2.imwrite's own default (level 1, run-length strategy) is as fast but writes a
+# photo overview twice as large. Measured in debug24 (README, *Reading the debug images*).
+PNG_COMPRESSION = 3
+
+
+def encode_png(image: np.ndarray, compression: int = PNG_COMPRESSION) -> bytes:
+    """PNG bytes of a BGR (or grey) uint8 picture at zlib level ``compression`` (0-9)."""
     ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, int(compression)])
     if not ok:
         raise ValueError("PNG encoding failed")

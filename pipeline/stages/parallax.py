@@ -409,6 +409,8 @@ def _von_gruber(ids, xl, xr, f, B0, p0, format_mm, R_rig):
 def _draw_pair(ro, xl, f, B0, vg, format_mm, out_dir: Path) -> None:
     import cv2
 
+    from pipeline.debug import save_png  # the project's PNG level, written atomically
+
     out_dir.mkdir(parents=True, exist_ok=True)
     size, pad = 700, 30
     half = 0.5 * float(np.max(format_mm))
@@ -444,7 +446,7 @@ def _draw_pair(ro, xl, f, B0, vg, format_mm, out_dir: Path) -> None:
                         f"rejected {int((~ro.inlier).sum())}", (10, size - 12),
                         cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
         panels.append(img)
-    cv2.imwrite(str(out_dir / f"parallax_{stem}.png"), np.hstack(panels))
+    save_png(out_dir / f"parallax_{stem}.png", np.hstack(panels))
     # residual histogram, normalised
     hist = np.full((300, 500, 3), 255, np.uint8)
     r = ro.y_parallax_after_um[ro.inlier]
@@ -454,7 +456,7 @@ def _draw_pair(ro, xl, f, B0, vg, format_mm, out_dir: Path) -> None:
         cv2.rectangle(hist, (i * 10, 290 - hh), (i * 10 + 8, 290), (120, 80, 0), -1)
     cv2.putText(hist, f"residual y-parallax {edges[0]:.1f} .. {edges[-1]:.1f} um", (10, 18),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
-    cv2.imwrite(str(out_dir / f"residuals_{stem}.png"), hist)
+    save_png(out_dir / f"residuals_{stem}.png", hist)
 
 
 # ================================================================ the strip
@@ -1397,6 +1399,8 @@ def focal_check(coords: PhotoCoordinates, ba: dict, levelling: str, fixed: dict,
 def _draw_strip(so: StripOrientation, out_dir: Path) -> None:
     import cv2
 
+    from pipeline.debug import save_png
+
     out_dir.mkdir(parents=True, exist_ok=True)
     W, H = 1000, 500
     img = np.full((H, W, 3), 255, np.uint8)
@@ -1414,4 +1418,4 @@ def _draw_strip(so: StripOrientation, out_dir: Path) -> None:
                        (0, 0, 0), cv2.MARKER_CROSS, 14, 2)
     cv2.putText(img, f"strip model ({so.levelling}), height as colour, centres +; sigma0 {so.sigma0:.2f}",
                 (10, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
-    cv2.imwrite(str(out_dir / "strip_model.png"), img)
+    save_png(out_dir / "strip_model.png", img)

@@ -1449,15 +1449,19 @@ def _write_debug(folder: Path, pm: PairMatches, ov_l, ov_r, lvl_l, lvl_r, ids_l,
     sig = pm.sigma_px
     hi = float(np.percentile(sig, 98)) if len(sig) else 0.1
     colours = debug.colour_map(sig, 0.0, hi)
-    for name, ov, lvl, px in (("left", ov_l, lvl_l, pm.px_left), ("right", ov_r, lvl_r, pm.px_right)):
-        img = debug.to_bgr(ov)
+    # The left overview's stretch to uint8 (two percentiles of the whole overview) once,
+    # for its matches picture and the coverage picture both.
+    bgr_l = debug.to_bgr(ov_l)
+    for name, bgr, lvl, px in (("left", bgr_l.copy(), lvl_l, pm.px_left),
+                               ("right", debug.to_bgr(ov_r), lvl_r, pm.px_right)):
+        img = bgr
         for xy, col in zip(_to_overview(px, lvl), colours):
             debug.draw_marker(img, xy, "dot", 2.5, tuple(int(v) for v in col))
         debug.draw_legend(img, [(f"{pm.left} / {pm.right}: {len(pm)} tie points, {name} scan", debug.COLOURS["text"]),
                                 (f"colour: matched sigma 0 (dark) .. {hi:.3f} px (yellow)", debug.COLOURS["text"])])
         debug.save_png(folder / f"{stem}-matches-{name}.png", img)
     # Grid coverage: reference cells of the left photo, accepted or not.
-    img = debug.to_bgr(ov_l)
+    img = bgr_l
     accepted = set(pm.point_id.tolist())
     for pid, xy in zip(ids_l, _to_overview(ref_l, lvl_l)):
         ok = str(pid) in accepted

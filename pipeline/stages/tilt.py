@@ -261,6 +261,8 @@ def _ray_params(da: np.ndarray, db: np.ndarray, base: np.ndarray):
 def _draw_tilt_fields(coords, xy_v, photos, vpc, out_dir: Path) -> None:
     import cv2
 
+    from pipeline.debug import save_png  # the project's PNG level, written atomically
+
     out_dir.mkdir(parents=True, exist_ok=True)
     size = 800
     half = 0.5 * float(np.max(coords.format_mm))
@@ -285,4 +287,4 @@ def _draw_tilt_fields(coords, xy_v, photos, vpc, out_dir: Path) -> None:
                     (10, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
         cv2.putText(img, f"omega {p.omega_rad:+.5f} phi {p.phi_rad:+.5f} kappa {p.kappa_rad:+.4f} rad",
                     (10, 40), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
-        cv2.imwrite(str(out_dir / f"tilt_{k:03d}_{Path(p.image).stem}.png"), img)
+        save_png(out_dir / f"tilt_{k:03d}_{Path(p.image).stem}.png", img)

@@ -69,9 +69,10 @@ def _draw_debug(out_dir: Path, scan: Scan, camera: Camera, marks: list[FiducialM
         pad = lambda im: np.vstack([im, np.zeros((h - im.shape[0], im.shape[1], 3), np.uint8)])
         canvas = np.hstack([pad(canvas), pad(strip)])
     canvas = np.vstack([_verdict_banner(canvas.shape[1], *verdict), canvas])
-    path = out_dir / f"{Path(scan.name).stem}_fiducials.png"
-    cv2.imwrite(str(path), canvas)
-    return path
+    from pipeline.debug import save_png
+
+    # The project's PNG level (cv2.imwrite's default wrote the overview twice as large).
+    return save_png(out_dir / f"{Path(scan.name).stem}_fiducials.png", canvas)
 
 
 def _verdict_banner(width: int, status: str, reasons: list) -> np.ndarray:
