@@ -22,6 +22,7 @@ __all__ = [
     "encode_png",
     "draw_cross",
     "draw_marker",
+    "draw_markers",
     "draw_vector",
     "draw_ellipse",
     "draw_text",
@@ -112,6 +113,40 @@ def draw_marker(img: np.ndarray, pt, kind: str = "dot", size: float = 4, colour=
                       thickness, cv2.LINE_AA, _SHIFT)
     else:
         draw_cross(img, pt, size, colour, thickness)
+
+
+def draw_markers(img: np.ndarray, pts, kind="dot", size: float = 4, colours=COLOURS["tie"],
+                 thickness: int = 1) -> None:
+    """:func:`draw_marker` for every point of ``pts`` (``(N, 2)``, col, row), in order: the
+    same pixels, with the fixed-point coordinates computed on the whole array, not point
+    by point (thousands of tie points a picture). ``kind``: one kind or one a point;
+    ``colours``: one BGR colour or ``(N, 3)``. The kinds ``dot``, ``square`` and
+    ``cross`` are drawn here; any other goes through :func:`draw_marker`."""
+    pts = np.asarray(pts, dtype=float).reshape(-1, 2)
+    n = len(pts)
+    kinds = [kind] * n if isinstance(kind, str) else list(kind)
+    if np.ndim(colours) == 1:
+        cols = [tuple(int(v) for v in colours)] * n
+    else:
+        cols = [tuple(c) for c in np.asarray(colours).astype(int).tolist()]
+    ok = np.isfinite(pts).all(axis=1)
+    pts = np.where(ok[:, None], pts, 0.0)       # not drawn; kept out of the integer cast
+    # np.rint rounds half to even like round() in _fx; * 2**_SHIFT is exact in floats.
+    c, r = pts[:, 0], pts[:, 1]
+    fx = lambda v: np.rint(v * _ONE).astype(np.int64).tolist()
+    cc, rr, c0, c1, r0, r1 = fx(c), fx(r), fx(c - size), fx(c + size), fx(r - size), fx(r + size)
+    rad = _fx(size)
+    for i in np.flatnonzero(ok).tolist():
+        col, k = cols[i], kinds[i]
+        if k == "dot":
+            cv2.circle(img, (cc[i], rr[i]), rad, col, -1, cv2.LINE_AA, _SHIFT)
+        elif k == "square":
+            cv2.rectangle(img, (c0[i], r0[i]), (c1[i], r1[i]), col, thickness, cv2.LINE_AA, _SHIFT)
+        elif k == "cross":
+            cv2.line(img, (c0[i], rr[i]), (c1[i], rr[i]), col, thickness, cv2.LINE_AA, _SHIFT)
+            cv2.line(img, (cc[i], r0[i]), (cc[i], r1[i]), col, thickness, cv2.LINE_AA, _SHIFT)
+        else:
+            draw_marker(img, pts[i], k, size, col, thickness)
 
 
 def draw_vector(img: np.ndarray, pt, vec, scale: float, colour=COLOURS["vector"], thickness: int = 1) -> None:

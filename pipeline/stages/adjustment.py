@@ -255,8 +255,7 @@ def draw_debug(seq: Adjustment, net: Adjustment | None, debug_dir: Path,
     lines = [(f"{final.method}: {len(xy)} points, sigma0 {final.sigma0:.3f}, redundancy {final.redundancy}",
               dbg.COLOURS["text"])]
     P = px(xy)
-    for p in P:
-        dbg.draw_marker(img, p, "dot", 1.2, dbg.COLOURS["tie"])
+    dbg.draw_markers(img, P, "dot", 1.2, dbg.COLOURS["tie"])
     if net is not None:
         pos = {p: i for i, p in enumerate(seq.point_id)}
         both = [(i, pos[p]) for i, p in enumerate(net.point_id) if p in pos]

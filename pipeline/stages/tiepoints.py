@@ -1455,18 +1455,17 @@ def _write_debug(folder: Path, pm: PairMatches, ov_l, ov_r, lvl_l, lvl_r, ids_l,
     for name, bgr, lvl, px in (("left", bgr_l.copy(), lvl_l, pm.px_left),
                                ("right", debug.to_bgr(ov_r), lvl_r, pm.px_right)):
         img = bgr
-        for xy, col in zip(_to_overview(px, lvl), colours):
-            debug.draw_marker(img, xy, "dot", 2.5, tuple(int(v) for v in col))
+        debug.draw_markers(img, _to_overview(px, lvl), "dot", 2.5, colours)
         debug.draw_legend(img, [(f"{pm.left} / {pm.right}: {len(pm)} tie points, {name} scan", debug.COLOURS["text"]),
                                 (f"colour: matched sigma 0 (dark) .. {hi:.3f} px (yellow)", debug.COLOURS["text"])])
         debug.save_png(folder / f"{stem}-matches-{name}.png", img)
     # Grid coverage: reference cells of the left photo, accepted or not.
     img = bgr_l
     accepted = set(pm.point_id.tolist())
-    for pid, xy in zip(ids_l, _to_overview(ref_l, lvl_l)):
-        ok = str(pid) in accepted
-        debug.draw_marker(img, xy, "square" if ok else "cross", 3,
-                          debug.COLOURS["ok"] if ok else debug.COLOURS["bad"])
+    ok = np.array([str(pid) in accepted for pid in ids_l], dtype=bool)
+    xy = _to_overview(np.asarray(ref_l, dtype=float).reshape(-1, 2), lvl_l)
+    debug.draw_markers(img, xy, np.where(ok, "square", "cross"), 3,
+                       np.where(ok[:, None], debug.COLOURS["ok"], debug.COLOURS["bad"]))
     debug.draw_legend(img, [(f"{pm.left}: reference grid, green accepted, red rejected", debug.COLOURS["text"]),
                             (f"3x3 cells: {list(pm.cell_counts)}", debug.COLOURS["text"]),
                             (f"von Gruber regions: {list(pm.gruber_counts)}", debug.COLOURS["text"])])
