@@ -230,3 +230,27 @@ def test_vectors_of_any_length_are_drawn():
     for length in (0.0, 0.3, 5.0, 30.0, 200.0):
         dbg.draw_vector(img, (30, 30), (length, 0.0), 1.0, (255, 255, 255), 1)
     assert img[30, 31:58].min() > 0
+
+
+def test_markers_of_an_array_are_the_markers_point_by_point():
+    """draw_markers (debug24) draws the pixels draw_marker draws, point by point in the
+    same order: the marks overlap, so a change of order would show; coordinates on the
+    half sixteenth of a pixel test the rounding, NaN rows are skipped."""
+    from pipeline import debug as dbg
+
+    rng = np.random.default_rng(7)
+    pts = rng.uniform(-4.0, 124.0, (600, 2))
+    pts[::37] = np.nan
+    pts[1] = (10.5 / 16 + 40, 7.5 / 16 + 40)
+    pts[2] = (-2.5, np.inf)
+    kinds = rng.choice(["dot", "square", "cross", "circle", "triangle"], len(pts))
+    colours = rng.integers(0, 256, (len(pts), 3)).astype(np.uint8)
+    for kind, col in (("dot", colours), ("square", (40, 40, 220)), ("cross", colours), (kinds, colours)):
+        one = np.zeros((120, 120, 3), np.uint8)
+        for i, p in enumerate(pts):
+            c = tuple(int(v) for v in (col[i] if np.ndim(col) == 2 else col))
+            dbg.draw_marker(one, p, kind if isinstance(kind, str) else kind[i], 2.5, c)
+        many = np.zeros_like(one)
+        dbg.draw_markers(many, pts, kind, 2.5, col)
+        assert one.any() and np.array_equal(one, many), kind if isinstance(kind, str) else "mixed"
+    dbg.draw_markers(many, np.zeros((0, 2)), "dot", 2.0, np.zeros((0, 3)))   # nothing to draw
