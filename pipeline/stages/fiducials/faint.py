@@ -342,13 +342,18 @@ def look_alike(scan: Scan, marks: list[FiducialMark], design: str, px_per_mm: fl
 
 
 def marks_by_design(scan: Scan, camera: Camera, area: frame.PictureArea, turn: np.ndarray,
-                    params: FaintParams = FAINT_PARAMS) -> tuple[list[FiducialMark], dict, str] | None:
+                    params: FaintParams = FAINT_PARAMS, at_least: int = 0) -> tuple[list[FiducialMark], dict, str] | None:
     """The marks of ``camera`` matched by one design of the table where ``area`` puts them.
 
     Returns the marks (certificate order; missing ones with the reason), the predicted
     positions ``{id: (col, row)}`` and the design's name, or None when no design gives
     :attr:`FaintParams.min_marks` marks, or when the area's border is not real
     (:func:`.frame.border_is_real`: scene edges, so no mark is where it puts them).
+
+    ``at_least``: the caller uses an answer only when it has this many marks found (18s: the
+    frame search's, more than point symmetry found and than the best area so far); a design
+    that cannot give that many is not tested further (:func:`_chosen_by_design`), and None is
+    returned where no design can. Every answer with that many marks is the one it was without.
     """
     if not frame.border_is_real(area):
         return None
@@ -359,7 +364,8 @@ def marks_by_design(scan: Scan, camera: Camera, area: frame.PictureArea, turn: n
     # Searched on the level (:class:`_Level`), centred at full resolution.
     lvl = _level_factor(0.5 * (sx + sy), params)
     found = _chosen_by_design(scan if lvl == 1 else _Level(scan, lvl), camera, frame.PictureArea(
-        _to_level(area.centre_px, lvl), (sx / lvl, sy / lvl), area.strength, area.support), mm, params, turn)
+        _to_level(area.centre_px, lvl), (sx / lvl, sy / lvl), area.strength, area.support), mm, params, turn,
+        at_least=at_least)
     if found is None:
         return None
     chosen, why, name = found
@@ -386,11 +392,18 @@ def marks_by_design(scan: Scan, camera: Camera, area: frame.PictureArea, turn: n
 
 
 def _chosen_by_design(scan: Scan | _Level, camera: Camera, area: frame.PictureArea, mm: np.ndarray,
-                      params: FaintParams, turn: np.ndarray = np.eye(2)) -> tuple[dict, dict, str] | None:
+                      params: FaintParams, turn: np.ndarray = np.eye(2), at_least: int = 0
+                      ) -> tuple[dict, dict, str] | None:
     """The search of :func:`marks_by_design` on ``scan`` (a level of the scan, ``area`` on it):
     ``(chosen, why, name)``, the candidate ``(col, row, score)`` chosen per mark id (``scan``'s
     pixels), the reasons of the marks left out, the design's name; None when no design gives
-    :attr:`FaintParams.min_marks` marks."""
+    :attr:`FaintParams.min_marks` marks (``at_least``, where more: see :func:`marks_by_design`).
+
+    18s: the copies test and the mean fit (:func:`_copies`, :func:`_mean_fit`) only remove marks
+    or refuse the design, so a design is not tested when its marks so far cannot win: fewer
+    than ``at_least``, or a key ``(marks, mean correlation)`` no better than the best design's
+    (after the tests the key is either the same, no mark removed, or has fewer marks). The
+    design kept is the same; the tests cost 15-20 % of this search where it finds nothing."""
     sx, sy = area.px_per_mm
     s = 0.5 * (sx + sy)
     predicted = {k: (area.centre_px[0] + sx * x, area.centre_px[1] - sy * y)
@@ -412,6 +425,9 @@ def _chosen_by_design(scan: Scan | _Level, camera: Camera, area: frame.PictureAr
         for k in camera.fiducial_ids:       # left out: looked for where the chosen ones put it
             if k not in chosen:
                 chosen = _left_out(scan, chosen, k, mm_of, area, s, tpl, params, polarity, memo)
+        if len(chosen) < at_least or (best is not None and
+                                      (len(chosen), float(np.mean([q[2] for q in chosen.values()]))) <= best[0]):
+            continue            # 18s: cannot win (see above)
         # 18p: copies of one design, per design: a design whose marks are scene spots (an upright
         # cross on 0fe0563c under noise, 0.34-0.46 against the true X's 0.31-0.35) no longer wins
         # on its mean correlation and then fails this test, hiding the design that passes it

@@ -57,7 +57,10 @@ def _detect_in_frame(scan: Scan, camera: Camera, areas: list | None = None,
         for turn_name, turn in frame._turns(camera):
             turn = turn if skew is None else skew @ turn      # 18k: a print askew
             marks, predicted = frame.marks_in_frame(scan, camera, area, turn)
-            marks, predicted, design = _designs_or(scan, camera, area, turn, marks, predicted)   # 18e hook
+            # 18s: marks of a design of their own count only from n_needed, and more than the best so far
+            useful = min(len(camera.fiducial_ids), max(n_needed, 0 if best is None else best[0] + 1))
+            marks, predicted, design = _designs_or(scan, camera, area, turn, marks, predicted,   # 18e hook
+                                                   at_least=useful)
             n_found = sum(m.status == "ok" for m in marks)
             if n_found >= n_needed and (best is None or n_found > best[0]):
                 best = (n_found, area, turn_name, marks, predicted, design)
@@ -98,9 +101,14 @@ def _detect_in_frame(scan: Scan, camera: Camera, areas: list | None = None,
                         f"border ({len(areas)} hypotheses) puts them")
 
 
-def _designs_or(scan: Scan, camera: Camera, area, turn, marks: list[FiducialMark], predicted: dict):
+def _designs_or(scan: Scan, camera: Camera, area, turn, marks: list[FiducialMark], predicted: dict,
+                at_least: int = 0):
     """The frame search's marks, or those of a design of their own where the point symmetry
     leaves marks unfound: ``(marks, predicted, design)``, the design None for the former.
+
+    ``at_least`` (18s): the caller uses faint crosses only where they are this many; fewer
+    are not looked for to the end (:func:`.faint.marks_by_design`), and the frame search's
+    marks are returned instead, as they are where the crosses are not more.
 
     The pinholes of the oriented tab design (:mod:`.pinhole`, a ``pinhole.TabDesign``)
     where they are at least as many, for a camera whose design is not given or is a dot;
@@ -115,7 +123,7 @@ def _designs_or(scan: Scan, camera: Camera, area, turn, marks: list[FiducialMark
         if tabs is not None and n_ok(tabs[0]) >= n_ok(marks):
             return tabs[0], tabs[1], pinhole.W_TAB
     if camera.mark_shape in (None, "cross"):
-        crosses = faint.marks_by_design(scan, camera, area, turn)
+        crosses = faint.marks_by_design(scan, camera, area, turn, at_least=max(at_least, n_ok(marks) + 1))
         if crosses is not None and n_ok(crosses[0]) > n_ok(marks):
             return crosses
     return marks, predicted, None
