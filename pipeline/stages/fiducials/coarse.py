@@ -132,6 +132,42 @@ def _overview_level(scan: Scan, mark_px_min: float) -> int:
     return level
 
 
+class _Buffers:
+    """Memory handed out again once given back (18s): the correlations of one :func:`_prefetch`,
+    scale after scale, need arrays of about the overview's size each, and each new one of tens
+    of megabytes is new memory to the process (page faults: on a 2,000 px overview about half
+    of a :class:`_Correlation`'s set-up). :meth:`take` returns a C-contiguous array of the
+    shape asked for, the start of a free block of that type at least as large (the smallest
+    such), or a new one (5 % larger: the next scale's template, a few pixels larger, makes
+    the integral images a little larger; a free block too small for anything asked is let go,
+    so that no more blocks are held than are in use at once). The numbers are the same: every
+    array is written whole before it is read."""
+
+    def __init__(self):
+        self._free: dict = {}       # dtype -> free 1-D blocks
+        self._lent: dict = {}       # id(array handed out) -> (its block, the array)
+
+    def take(self, shape, dtype) -> np.ndarray:
+        dtype, n = np.dtype(dtype), int(np.prod(shape))
+        free = self._free.setdefault(dtype.str, [])
+        fits = [i for i, b in enumerate(free) if b.size >= n]
+        if fits:
+            block = free.pop(min(fits, key=lambda i: free[i].size))
+        else:
+            if free:
+                free.remove(max(free, key=lambda b: b.size))
+            block = np.empty(int(n * 1.05) + 64, dtype)
+        out = block[:n].reshape(shape)
+        self._lent[id(out)] = (block, out)
+        return out
+
+    def give(self, *arrays) -> None:
+        for a in arrays:
+            lent = self._lent.pop(id(a), None)
+            if lent is not None:             # (an array OpenCV made anew is not kept)
+                self._free[lent[0].dtype.str].append(lent[0])
+
+
 class _Correlation:
     """``cv2.matchTemplate(image, tpl, TM_CCOEFF_NORMED)`` (as :func:`pipeline.stages.marks.match_template`
     calls it: the image's border repeated, either polarity) for many templates of one shape on
@@ -151,45 +187,61 @@ class _Correlation:
     _FLAT = 10 * float(np.finfo(np.float32).eps)    # OpenCV's "avoid rounding errors" limit
     _TRUST = 1e3    # float32 terms up to this many times the denominator: error below 1e-3
 
-    def __init__(self, image: np.ndarray, shape: tuple[int, int]):
+    def __init__(self, image: np.ndarray, shape: tuple[int, int], buffers: _Buffers | None = None):
         h, w = shape
+        self.buffers = buffers = _Buffers() if buffers is None else buffers
         img = _fill_nan(np.asarray(image, np.float32))      # as match_template
         self.shape = (h, w)
-        self.padded = cv2.copyMakeBorder(img, h // 2, h - 1 - h // 2, w // 2, w - 1 - w // 2, cv2.BORDER_REPLICATE)
-        S, SQ = cv2.integral2(self.padded, sdepth=cv2.CV_64F, sqdepth=cv2.CV_64F)
         H, W = img.shape
+        self.padded = cv2.copyMakeBorder(img, h // 2, h - 1 - h // 2, w // 2, w - 1 - w // 2, cv2.BORDER_REPLICATE,
+                                         dst=buffers.take((H + h - 1, W + w - 1), np.float32))
+        S, SQ = cv2.integral2(self.padded, sum=buffers.take((H + h, W + w), np.float64),
+                              sqsum=buffers.take((H + h, W + w), np.float64), sdepth=cv2.CV_64F, sqdepth=cv2.CV_64F)
         # OpenCV's order of operations: t = p0 - p1 - p2 + p3; diff2 = max(sum2 - t * t / area, 0)
         # (in place, the same operations: fewer arrays of the overview's size made)
-        t = S[:H, :W] - S[:H, w:w + W]
+        t = np.subtract(S[:H, :W], S[:H, w:w + W], out=buffers.take((H, W), np.float64))
         t -= S[h:h + H, :W]
         t += S[h:h + H, w:w + W]
+        buffers.give(S)
         del S                                          # (memory: one integral image less at a time)
-        q = SQ[:H, :W] - SQ[:H, w:w + W]
+        q = np.subtract(SQ[:H, :W], SQ[:H, w:w + W], out=buffers.take((H, W), np.float64))
         q -= SQ[h:h + H, :W]
         q += SQ[h:h + H, w:w + W]
+        buffers.give(SQ)
         del SQ
         self.inv_area = 1.0 / (h * w)
-        diff2 = t * t
+        diff2 = np.multiply(t, t, out=buffers.take((H, W), np.float64))
         diff2 *= self.inv_area
         np.subtract(q, diff2, out=diff2)
         np.maximum(diff2, 0, out=diff2)
         q *= self._FLAT
-        flat = diff2 <= np.minimum(q, 0.5, out=q)
+        flat = np.less_equal(diff2, np.minimum(q, 0.5, out=q), out=buffers.take((H, W), np.bool_))
+        buffers.give(q)
         del q
         root = np.sqrt(diff2, out=diff2)
         root[flat] = 0.0                               # a flat window: no match (OpenCV: 0)
         self.t, self.root = t, root
-        self.t32 = t.astype(np.float32)
+        self.t32 = buffers.take((H, W), np.float32)
+        np.copyto(self.t32, t, casting="same_kind")            # (t.astype(np.float32))
         with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
-            self.inv_root32 = 1.0 / root.astype(np.float32)     # (the float32 approximation's only)
+            self.inv_root32 = buffers.take((H, W), np.float32)
+            np.copyto(self.inv_root32, root, casting="same_kind")
+            np.divide(np.float32(1.0), self.inv_root32, out=self.inv_root32)   # (the float32 approximation's only)
             self.inv_root32[flat] = 0.0
             # the window mean's term of the numerator against the denominator (times |template mean|)
-            self.mean_term = np.abs(self.t32)
+            self.mean_term = np.abs(self.t32, out=buffers.take((H, W), np.float32))
             self.mean_term *= self.inv_root32
+        buffers.give(flat)
         finite = np.isfinite(self.mean_term)
         self.mean_term_finite = bool(finite.all())
         self.mean_term_max = float(self.mean_term.max() if self.mean_term_finite else
                                    (self.mean_term[finite].max() if finite.any() else 0.0))
+
+    def release(self) -> None:
+        """Give the arrays of the overview's size back to the buffers (the correlation is not
+        asked again)."""
+        self.buffers.give(self.padded, self.t, self.root, self.t32, self.inv_root32, self.mean_term)
+        self.padded = self.t = self.root = self.t32 = self.inv_root32 = self.mean_term = None
 
     def peaks(self, tpl_hp: np.ndarray) -> Candidates:
         """:func:`_candidates`' answer: the local maxima of ``|ncc|`` at least
@@ -211,16 +263,22 @@ class _Correlation:
         if norm < np.finfo(float).eps:                 # OpenCV: every place scores 1
             return _peaks(np.ones(self.t.shape, np.float32), tpl.shape[0])
         norm = math.sqrt(norm) / math.sqrt(self.inv_area)
-        cc = cv2.matchTemplate(self.padded, tpl, cv2.TM_CCORR)     # OpenCV's numerator, as is
+        buffers, shape = self.buffers, self.t.shape
+        # OpenCV's numerator, as is
+        cc = cv2.matchTemplate(self.padded, tpl, cv2.TM_CCORR, result=buffers.take(shape, np.float32))
         with np.errstate(invalid="ignore", over="ignore"):    # inf * 0 where a window is all but flat
-            a = self.t32 * np.float32(m)
+            a = np.multiply(self.t32, np.float32(m), out=buffers.take(shape, np.float32))
             np.subtract(cc, a, out=a)
             np.abs(a, out=a)
             a *= self.inv_root32
-            exact = ~(a < np.float32((PARAMS.min_coarse_score - 0.005) * norm))
+            exact = np.less(a, np.float32((PARAMS.min_coarse_score - 0.005) * norm),
+                            out=buffers.take(shape, np.bool_))
+            np.logical_not(exact, out=exact)
             if not self.mean_term_finite or abs(m) * self.mean_term_max > 0.5 * self._TRUST * norm:
-                exact |= ~(self.mean_term * np.float32(abs(m)) <= np.float32(0.5 * self._TRUST * norm))
+                np.multiply(self.mean_term, np.float32(abs(m)), out=a)
+                exact |= ~(a <= np.float32(0.5 * self._TRUST * norm))
         idx = np.flatnonzero(exact)
+        buffers.give(a, exact)
         n = cc.ravel()[idx].astype(np.float64) - self.t.ravel()[idx] * m
         T = self.root.ravel()[idx] * norm
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -238,6 +296,7 @@ class _Correlation:
             h = size // 2
             near = (np.abs(rows[:, None] - rows[None, :]) <= h) & (np.abs(cols[:, None] - cols[None, :]) <= h)
             peak = ~(near & (v[None, :] > v[:, None])).any(axis=1) & (v >= PARAMS.min_coarse_score)
+        buffers.give(cc)
         r, c, s = rows[peak], cols[peak], v[peak]
         order = np.argsort(-s)[:4 * PARAMS.max_candidates]
         return Candidates.of(c[order], r[order], s[order])
@@ -261,14 +320,14 @@ def _candidates(ov_hp: np.ndarray, tpl_hp: np.ndarray) -> Candidates:
 
 
 def _window_candidates(windows, tpl: np.ndarray, hp_px: float, answers: dict | None = None,
-                       correlations: dict | None = None) -> Candidates:
+                       correlations: dict | None = None, buffers: _Buffers | None = None) -> Candidates:
     """:func:`_candidates` in each window ``((col0, row0), high-passed image, region)``, in
     overview pixels; a window's candidates only inside its region (its margin holds the
     filters' reach, where a window's border would make peaks of its own).
 
     ``answers`` (a dict kept with the windows): the answers already made, by template;
     ``correlations`` (a dict kept while the templates of one shape are asked, :func:`_prefetch`):
-    each window's :class:`_Correlation` of that shape."""
+    each window's :class:`_Correlation` of that shape; ``buffers``: the arrays they reuse."""
     tpl_hp = highpass(tpl, hp_px)     # once, not per window
     key = (tpl_hp.shape, tpl_hp.tobytes())
     if answers is not None and key in answers:
@@ -279,7 +338,7 @@ def _window_candidates(windows, tpl: np.ndarray, hp_px: float, answers: dict | N
             continue
         corr = correlations.get((k, tpl_hp.shape)) if correlations is not None else None
         if corr is None:
-            corr = _Correlation(img, tpl_hp.shape)
+            corr = _Correlation(img, tpl_hp.shape, buffers)
             if correlations is not None:
                 correlations[(k, tpl_hp.shape)] = corr
         c = corr.peaks(tpl_hp)
@@ -373,6 +432,7 @@ def _prefetch(ov: np.ndarray, camera: Camera, designs, mark_mm: float, s_lo: flo
         return
     template = [d for d in designs if d.candidates == "template" and d.mark != "template"]
     setups = [(d, _search_setup(ov, camera, d, mark_mm, s_lo, s_hi, level, at_ov, cache)) for d in template]
+    buffers = _Buffers()     # 18s: the arrays of one scale's correlations reused by the next scale's
     for i in range(len(_scales(s_lo, s_hi))):
         groups: dict = {}    # the designs of one high-pass scale share the windows
         for d, (scales, hp_px, _, windows, answers) in setups:
@@ -381,7 +441,9 @@ def _prefetch(ov: np.ndarray, camera: Camera, designs, mark_mm: float, s_lo: flo
             correlations: dict = {}
             for d, s, hp_px, windows, answers in members:
                 for tpl, _ in _coarse_templates(d, camera, mark_mm * s):
-                    _window_candidates(windows, tpl, hp_px, answers, correlations)
+                    _window_candidates(windows, tpl, hp_px, answers, correlations, buffers)
+            for corr in correlations.values():
+                corr.release()
             correlations.clear()
 
 
