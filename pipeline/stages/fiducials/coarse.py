@@ -155,7 +155,7 @@ class _Buffers:
             block = free.pop(min(fits, key=lambda i: free[i].size))
         else:
             if free:
-                free.remove(max(free, key=lambda b: b.size))
+                free.pop(max(range(len(free)), key=lambda i: free[i].size))
             block = np.empty(int(n * 1.05) + 64, dtype)
         out = block[:n].reshape(shape)
         self._lent[id(out)] = (block, out)
