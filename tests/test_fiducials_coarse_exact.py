@@ -60,6 +60,28 @@ def test_shared_correlation_gives_opencvs_candidates(seed, offset, gain, high_pa
     assert n > 0     # there were peaks to compare
 
 
+def test_correlations_reusing_one_buffers_give_opencvs_candidates():
+    """18s: correlations of templates growing, shrinking and growing again, each released
+    before the next and all taking their arrays from one :class:`coarse._Buffers` (blocks
+    reused, too small ones let go), give match_template's candidates bit for bit; the buffers
+    hold no more blocks of a type than one correlation uses at once."""
+    img = highpass(_scene(6, 50.0, 2.0), 2.0)
+    buffers = coarse._Buffers()
+    n = 0
+    for size in (17.0, 9.0, 12.5, 23.0, 11.0, 23.0):
+        for design in TEMPLATE_DESIGNS[:3]:
+            tpl = highpass(_render(design, size, None), 2.0)
+            corr = coarse._Correlation(img, tpl.shape, buffers)
+            got = corr.peaks(tpl)
+            corr.release()
+            want = coarse._candidates(img, tpl)
+            assert _same(want, got), (design.name, size)
+            n += len(want)
+    assert n > 0
+    assert not buffers._lent
+    assert len(buffers._free[np.dtype(np.float64).str]) <= 5 and len(buffers._free[np.dtype(np.float32).str]) <= 6
+
+
 def test_shared_correlation_of_a_flat_template_and_image():
     """A template with no spread finds nothing (as match_template); a flat image neither."""
     img = _scene(5, 0.0, 1.0)
