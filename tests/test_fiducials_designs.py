@@ -163,3 +163,26 @@ def test_faint_crosses_of_a_real_frame_upscaled_found_on_the_level(tmp_path):
     errs = [math.hypot(got[k].col_px - ((c + 0.5) * f - 0.5), got[k].row_px - ((r + 0.5) * f - 0.5)) / f
             for k, (c, r) in lab["marks"].items()]
     assert max(errs) <= 0.3, errs
+
+
+def test_faint_search_bounded_by_at_least_gives_the_same_answers(render):
+    """18s: the faint search told how many marks its caller needs (``at_least``) gives, on every
+    picture-area hypothesis, the answer it gives unbounded wherever that has so many marks, and
+    none with so many where it has not; more marks than the camera's: none."""
+    truth, camera, scan = _case(render, seeded(FAINT_CROSSES)[0])
+    n_ok = lambda r: 0 if r is None else sum(m.status == "ok" for m in r[0])
+    areas = frame.picture_areas(scan, camera)
+    whole = 0
+    for a in areas:
+        free = faint.marks_by_design(scan, camera, a, np.eye(2))
+        for k in (3, 4):
+            bound = faint.marks_by_design(scan, camera, a, np.eye(2), at_least=k)
+            if n_ok(free) >= k:
+                assert bound is not None and bound[2] == free[2] and bound[1] == free[1]
+                assert [(m.id, m.status, m.col_px, m.row_px) for m in bound[0]] == \
+                    [(m.id, m.status, m.col_px, m.row_px) for m in free[0]]
+            else:
+                assert n_ok(bound) < k
+        whole += n_ok(free) == len(camera.fiducial_ids)
+        assert faint.marks_by_design(scan, camera, a, np.eye(2), at_least=len(camera.fiducial_ids) + 1) is None
+    assert whole >= 1       # the marks were there to be found
