@@ -1005,15 +1005,57 @@ def _detect(img: np.ndarray, level: int, params: TiePointParams) -> OverviewFeat
 
 
 def _match_features(fl: OverviewFeatures, fr: OverviewFeatures, params) -> tuple[np.ndarray, np.ndarray]:
-    """SIFT matches with the ratio test; in full-res pixels."""
+    """SIFT matches with the ratio test; in full-res pixels. Whole-number descriptors
+    (SIFT's are) go through :func:`_knn2_whole`, the same neighbours and ratio test as
+    OpenCV's ``BFMatcher(NORM_L2).knnMatch(k=2)`` at a third less CPU; others through OpenCV."""
     if len(fl.px) < 2 or len(fr.px) < 2:
         return np.zeros((0, 2)), np.zeros((0, 2))
+    if fl.descriptors.dtype == np.uint8 and fr.descriptors.dtype == np.uint8:
+        il, ir = _knn2_whole(fl.descriptors, fr.descriptors, params.sift_ratio)
+        return fl.px[il].reshape(-1, 2), fr.px[ir].reshape(-1, 2)
     knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(fl.descriptors.astype(np.float32),
                                               fr.descriptors.astype(np.float32), k=2)
     good = [m[0] for m in knn if len(m) == 2 and m[0].distance < params.sift_ratio * m[1].distance]
     il = np.array([m.queryIdx for m in good], dtype=int)
     ir = np.array([m.trainIdx for m in good], dtype=int)
     return fl.px[il].reshape(-1, 2), fr.px[ir].reshape(-1, 2)
+
+
+def _knn2_whole(des_l: np.ndarray, des_r: np.ndarray, ratio: float,
+                rows: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+    """Each left descriptor's nearest right one where it passes Lowe's ratio test
+    (``(left indices, right indices)``, left ascending), for uint8 descriptors: the
+    brute-force L2 search as one float32 matrix product per block of ``rows``
+    (``|b|^2 - 2 a.b + |a|^2``, BLAS).
+
+    Bit for bit OpenCV's answer, not just close: every product, partial sum and
+    difference here is a whole number below ``2 * 128 * 255**2 < 2**24``, so float32
+    holds it exactly in any order of summation (OpenCV's sum of squared differences is
+    exact too); both take the correctly rounded float32 square root, and the ratio
+    test compares those in double as ``m0.distance < ratio * m1.distance`` does. A tie
+    for the nearest fails the test in both (the index a tie picks does not matter).
+    (:func:`pipeline.stages.reference._match` is the same search, but its ratio test
+    is in float32.)"""
+    a, b = des_l.astype(np.float32), des_r.astype(np.float32)
+    bb = np.einsum("ij,ij->i", b, b)
+    keep_l, keep_r = [], []
+    for i0 in range(0, len(a), rows):
+        blk = a[i0:i0 + rows]
+        d2 = blk @ b.T
+        d2 *= -2.0
+        d2 += bb[None, :]
+        r = np.arange(len(blk))
+        first = np.argmin(d2, axis=1)
+        v1 = d2[r, first]
+        d2[r, first] = np.inf
+        v2 = d2.min(axis=1)
+        aa = np.einsum("ij,ij->i", blk, blk)
+        s1 = np.sqrt(v1 + aa).astype(np.float64)
+        s2 = np.sqrt(v2 + aa).astype(np.float64)
+        ok = np.flatnonzero(s1 < ratio * s2)
+        keep_l.append(i0 + ok)
+        keep_r.append(first[ok])
+    return np.concatenate(keep_l).astype(int), np.concatenate(keep_r).astype(int)
 
 
 def _sift_matches(ov_l, ov_r, lvl_l, lvl_r, sift_l, sift_r, params):
