@@ -63,7 +63,7 @@ import time
 import traceback
 import types
 from collections import deque
-from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor, wait
+from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -981,6 +981,7 @@ class _Node:
     done: bool = False
     value: Any = None
     waiting: tuple | None = None                # the nodes it waits for
+    pending: int = 0                            # of those, how many are not done yet
     waiters: list = field(default_factory=list)
     failures: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
@@ -1006,6 +1007,7 @@ class _Graph:
         self.nodes: dict = {}
         self.ready: deque = deque()
         self.futures: dict = {}
+        self.finished = self._finished_queue()  # the futures done, as they finish (:meth:`run`)
         self.keys: dict = {}                    # stage -> {item: key}
         self.progress: dict = {}
         self.order = itertools.count()
@@ -1034,7 +1036,9 @@ class _Graph:
                     node, value = self.ready.popleft()
                     self._step(node, value)
                 if self.futures:
-                    done, _ = wait(list(self.futures), return_when=FIRST_COMPLETED)
+                    done = [self.finished.get()]
+                    while not self.finished.empty():
+                        done.append(self.finished.get())
                     for fut in sorted(done, key=lambda f: self.futures[f][0]):
                         self._finished(fut)
         for p in self.progress.values():
@@ -1061,15 +1065,16 @@ class _Graph:
             except StopIteration as stop:
                 node.done, node.value = True, stop.value
                 for waiter in node.waiters:
-                    self._wake(waiter)
+                    self._wake(waiter, 1)
                 node.waiters = []
                 return
         if isinstance(request, _Wait):
-            node.waiting = request.names
+            node.waiting, node.pending = request.names, 0
             for name in request.names:
                 if not self.nodes[name].done:
                     self.nodes[name].waiters.append(node)
-            self._wake(node)
+                    node.pending += 1
+            self._wake(node, 0)
         elif isinstance(request, _Run):
             self._submit(node, request)
         elif isinstance(request, _Adopt):
@@ -1080,11 +1085,27 @@ class _Graph:
         else:
             raise TypeError(f"a node of the graph asked for {request!r}")
 
-    def _wake(self, node: _Node) -> None:
+    def _wake(self, node: _Node, finished: int) -> None:
+        """``finished`` more of the nodes ``node`` waits for are done: it is ready when
+        none is left (a count, not a look at every name: the side-pair choice of a block
+        of N scans per strip waits for its N**2 overlap tries, and looking at all of them
+        at each try's end made that quadratic in the tries)."""
         names = node.waiting
-        if names is not None and all(self.nodes[n].done for n in names):
+        node.pending -= finished
+        if names is not None and node.pending == 0:
             node.waiting = None
             self.ready.append((node, [self.nodes[n].value for n in names]))
+
+    @staticmethod
+    def _finished_queue():
+        """A queue that every submitted future puts itself into when it is done
+        (:meth:`_submit_unit`). :meth:`run` takes the done futures from it instead of
+        ``concurrent.futures.wait`` on every future in flight, which costs time in
+        proportion to them at each unit's end (19 ms with 10,000 in flight): quadratic
+        in the overlap tries of a large block, whose tries are all in flight at once."""
+        import queue
+
+        return queue.SimpleQueue()
 
     def _progress(self, stage: str) -> Progress:
         if stage not in self.progress:
@@ -1149,6 +1170,7 @@ class _Graph:
         fn, args = spec.unit(run.item)
         fut = self._pool.submit(_guarded, fn, *args, *run.extra)
         self.futures[fut] = (next(self.order), node, run, key, opts.debug and spec.debug)
+        fut.add_done_callback(self.finished.put)     # at once where it is done already (this process)
 
     def _finished(self, fut) -> None:
         _, node, run, key, need_debug = self.futures.pop(fut)
