@@ -383,6 +383,39 @@ def test_non_overlapping_scans_raise_naming_both(tmp_path):
         match_pair(open_scan(tmp_path / "s1" / "w.png"), open_scan(tmp_path / "s2" / "w.png"), None, None, None)
 
 
+def test_coarse_ratio_matching_is_opencvs_bit_for_bit():
+    """The coarse step's ratio-test matching of whole-number descriptors (``_knn2_whole``,
+    matrix products) gives OpenCV's ``BFMatcher(NORM_L2).knnMatch(k=2)`` answer exactly:
+    on SIFT features of two rendered scans (ratios either side of the default) and on
+    random descriptors of 4 levels with copied rows, where ties for the nearest and
+    ratios exactly at the threshold are common (a float rounding of the distances or of
+    the ratio would change some answers there)."""
+    from conftest import render_block_cached
+    from pipeline.stages.tiepoints import _knn2_whole, overview_features
+
+    def opencv(a, b, ratio):
+        knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(a.astype(np.float32), b.astype(np.float32), k=2)
+        good = [m[0] for m in knn if len(m) == 2 and m[0].distance < ratio * m[1].distance]
+        return [m.queryIdx for m in good], [m.trainIdx for m in good]
+
+    case = render_block_cached("block-2x3-800", n_strips=2, n_photos=3, n_control=10, n_check=6,
+                               scan_size_px=800)
+    fl, fr = (overview_features(open_scan(case / "block" / n)).descriptors for n in ("s1/001.tif", "s2/003.tif"))
+    sets = [(fl, fr, r) for r in (0.6, TiePointParams().sift_ratio, 0.95)]
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        a, b = rng.integers(0, 4, (300, 128)).astype(np.uint8), rng.integers(0, 4, (200, 128)).astype(np.uint8)
+        b[:40], b[40:50] = a[:40], a[:10]          # exact neighbours, and ties for the nearest
+        sets += [(a, b, r) for r in (0.5, 0.8, 1.0)]
+    n_matched = 0
+    for a, b, ratio in sets:
+        il, ir = _knn2_whole(a, b, ratio, rows=128)          # blocks of rows as well
+        want = opencv(a, b, ratio)
+        assert il.tolist() == want[0] and ir.tolist() == want[1]
+        n_matched += len(il)
+    assert n_matched > 1000
+
+
 def test_features_once_per_scan_give_the_same_answers():
     """A scan's SIFT features computed once (``overview_features``, as the batch does for
     all the pairs and overlap tries of a scan), and a pair's coarse step done once

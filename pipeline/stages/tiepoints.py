@@ -1007,7 +1007,7 @@ def _detect(img: np.ndarray, level: int, params: TiePointParams) -> OverviewFeat
 def _match_features(fl: OverviewFeatures, fr: OverviewFeatures, params) -> tuple[np.ndarray, np.ndarray]:
     """SIFT matches with the ratio test; in full-res pixels. Whole-number descriptors
     (SIFT's are) go through :func:`_knn2_whole`, the same neighbours and ratio test as
-    OpenCV's ``BFMatcher(NORM_L2).knnMatch(k=2)`` at a third less CPU; others through OpenCV."""
+    OpenCV's ``BFMatcher(NORM_L2).knnMatch(k=2)`` at half its CPU; others through OpenCV."""
     if len(fl.px) < 2 or len(fr.px) < 2:
         return np.zeros((0, 2)), np.zeros((0, 2))
     if fl.descriptors.dtype == np.uint8 and fr.descriptors.dtype == np.uint8:
@@ -1026,7 +1026,8 @@ def _knn2_whole(des_l: np.ndarray, des_r: np.ndarray, ratio: float,
     """Each left descriptor's nearest right one where it passes Lowe's ratio test
     (``(left indices, right indices)``, left ascending), for uint8 descriptors: the
     brute-force L2 search as one float32 matrix product per block of ``rows``
-    (``|b|^2 - 2 a.b + |a|^2``, BLAS).
+    (``|b|^2 - 2 a.b + |a|^2``; OpenCV's ``gemm``: numpy's OpenBLAS with its default
+    threads took 2.5 x the CPU of one thread, waiting in a spin on a loaded machine).
 
     Bit for bit OpenCV's answer, not just close: every product, partial sum and
     difference here is a whole number below ``2 * 128 * 255**2 < 2**24``, so float32
@@ -1041,9 +1042,8 @@ def _knn2_whole(des_l: np.ndarray, des_r: np.ndarray, ratio: float,
     keep_l, keep_r = [], []
     for i0 in range(0, len(a), rows):
         blk = a[i0:i0 + rows]
-        d2 = blk @ b.T
-        d2 *= -2.0
-        d2 += bb[None, :]
+        d2 = cv2.gemm(blk, b, -2.0, None, 0.0, flags=cv2.GEMM_2_T)   # not numpy's BLAS: its second
+        d2 += bb[None, :]                                             # thread spun 2 x the CPU here
         r = np.arange(len(blk))
         first = np.argmin(d2, axis=1)
         v1 = d2[r, first]
