@@ -9,6 +9,8 @@ stages' times, and whether points.csv is byte-identical in every configuration.
 
     python scripts/bench_block.py                 # 3 x 6, 1400 px, 1 vs 2 workers
     python scripts/bench_block.py --dask --keep /tmp/blk
+    python scripts/bench_block.py --tries BLOCK   # CPU of the block's overlap tries alone
+    python scripts/bench_block.py --graph 8000    # the driver's cost of a node waiting for 8,000
 
 Times on a shared machine are inflated by the other load; compare the ratios of the
 runs made one after the other here.
@@ -39,8 +41,16 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--dask", action="store_true", help="also a Dask LocalCluster of --workers workers")
     ap.add_argument("--keep", type=Path, help="render into (and reuse) this folder")
+    ap.add_argument("--tries", type=Path, metavar="BLOCK",
+                    help="only time the overlap tries of this rendered block (every pair of scans of different strips)")
+    ap.add_argument("--graph", type=int, metavar="K",
+                    help="only time the graph's driver: one node waiting for K nodes that finish one by one")
     ap.add_argument("--one", nargs=4, metavar=("BLOCK", "OUT", "MODE", "N"), help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.tries:
+        return time_tries(args.tries)
+    if args.graph:
+        return time_graph(args.graph)
     if args.one:
         from bench_batch import run_one
 
@@ -83,6 +93,79 @@ def main() -> int:
     finally:
         if args.keep is None:
             shutil.rmtree(work, ignore_errors=True)
+
+
+def time_tries(block: Path) -> int:
+    """CPU per overlap try of ``block`` (``coarse_overlap`` on each scan's ``format``
+    features, as ``batch._overlap_unit`` does; the features and interior orientations
+    are made first, untimed), and a digest of the answers to compare trees by."""
+    import hashlib
+
+    from pipeline.camera import camera_from_dict
+    from pipeline.scan import open_scan
+    from pipeline.stages import tiepoints as tp
+    from pipeline.stages.fiducials import interior_orientation
+
+    cam = camera_from_dict(json.loads((block / "camera.json").read_text()))
+    strips = sorted(p.name for p in block.iterdir() if p.is_dir())
+    names = [(s, f.name) for s in strips for f in sorted((block / s).glob("*.tif"))]
+    scans = {n: open_scan(block / n[0] / n[1]) for n in names}
+    feats = {n: tp.overview_features(scans[n], interior_orientation(scans[n], cam), cam, kind="format")
+             for n in names}
+    tries = [(a, b) for a in names for b in names if a[0] < b[0]]
+    answers, t0 = [], time.process_time()
+    for a, b in tries:
+        try:
+            r = tp.coarse_overlap(scans[a], scans[b], features=(feats[a], feats[b]))
+            answers.append((r["fraction"], r["n_matches"]))
+        except tp.MatchError:
+            answers.append(None)
+    cpu_s = time.process_time() - t0
+    print(f"{len(tries)} overlap tries, {cpu_s / len(tries) * 1e3:.1f} ms CPU each; answers "
+          f"{hashlib.sha1(repr(answers).encode()).hexdigest()[:12]}")
+    return 0
+
+
+def time_graph(k: int) -> int:
+    """CPU of the graph's driver alone (``batch._Graph``, no units): one node waiting for
+    ``k`` nodes that finish one by one, in order (a block's side-pair choice waiting for
+    its overlap tries)."""
+    from pipeline import batch
+
+    class State:                  # the two lists of RunState that _Graph touches here
+        failures: list = []
+        warnings: list = []
+
+    g = batch._Graph(State(), None)
+
+    def gate():
+        return None
+        yield
+
+    def leaf(i):
+        yield batch._Wait((("gate", i),))
+
+    def side():
+        got = yield batch._Wait(tuple(("try", i) for i in range(k)))
+        return len(got)
+
+    for i in range(k):
+        g.nodes[("gate", i)] = batch._Node(("gate", i), gate(), (0,))
+        g.spawn(("try", i), leaf(i))
+    g.spawn(("side",), side())
+
+    def drain():
+        while g.ready:
+            g._step(*g.ready.popleft())
+
+    t0 = time.process_time()
+    drain()
+    for i in range(k):
+        g.ready.append((g.nodes[("gate", i)], None))
+        drain()
+    assert g.nodes[("side",)].value == k
+    print(f"a node waiting for {k} nodes: {time.process_time() - t0:.2f} s CPU in the driver")
+    return 0
 
 
 if __name__ == "__main__":
