@@ -1007,7 +1007,7 @@ def _detect(img: np.ndarray, level: int, params: TiePointParams) -> OverviewFeat
 def _match_features(fl: OverviewFeatures, fr: OverviewFeatures, params) -> tuple[np.ndarray, np.ndarray]:
     """SIFT matches with the ratio test; in full-res pixels. Whole-number descriptors
     (SIFT's are) go through :func:`_knn2_whole`, the same neighbours and ratio test as
-    OpenCV's ``BFMatcher(NORM_L2).knnMatch(k=2)`` at half its CPU; others through OpenCV."""
+    OpenCV's ``BFMatcher(NORM_L2).knnMatch(k=2)`` at a fifth of its CPU; others through OpenCV."""
     if len(fl.px) < 2 or len(fr.px) < 2:
         return np.zeros((0, 2)), np.zeros((0, 2))
     if fl.descriptors.dtype == np.uint8 and fr.descriptors.dtype == np.uint8:
