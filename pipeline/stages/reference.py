@@ -46,6 +46,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from pipeline.matching import nearest_two_l2
 from pipeline.types import ControlPoint, GeoRaster, Observations
 
 __all__ = ["ReferenceError", "AutoControl", "ScanImage", "structure", "find_control", "locate",
@@ -212,25 +213,13 @@ def _features(img: np.ndarray, valid: np.ndarray | None, n: int):
 def _match(des_a, des_b, ratio: float = 0.8, rows: int = 1024):
     """Nearest neighbours of ``des_a`` in ``des_b`` that pass Lowe's ratio test:
     ``(i, j)`` pairs. The brute-force L2 search as one matrix product per block of
-    rows (``|b|^2 - 2 a.b``: BLAS), about 5x quicker than OpenCV's BFMatcher.knnMatch
-    here, with the same neighbours."""
+    rows (:func:`pipeline.matching.nearest_two_l2`), about 5x quicker than OpenCV's
+    BFMatcher.knnMatch here, with the same neighbours."""
     if len(des_a) < 2 or len(des_b) < 2:
         return np.zeros((0, 2), int)
-    a, b = np.asarray(des_a, np.float32), np.asarray(des_b, np.float32)
-    bb = np.einsum("ij,ij->i", b, b)
-    out = []
-    for i0 in range(0, len(a), rows):
-        blk = a[i0:i0 + rows]
-        d2 = bb[None, :] - 2.0 * (blk @ b.T)
-        r = np.arange(len(blk))
-        first = np.argmin(d2, axis=1)
-        v1 = d2[r, first]
-        d2[r, first] = np.inf
-        v2 = d2.min(axis=1)
-        aa = np.einsum("ij,ij->i", blk, blk)
-        ok = np.flatnonzero(np.sqrt(np.maximum(v1 + aa, 0.0)) < ratio * np.sqrt(np.maximum(v2 + aa, 0.0)))
-        out.append(np.column_stack([i0 + ok, first[ok]]))
-    return np.vstack(out).astype(int)
+    first, dist1, dist2 = nearest_two_l2(des_a, des_b, rows)
+    ok = np.flatnonzero(dist1 < ratio * dist2)            # float32, as it always was here
+    return np.column_stack([ok, first[ok]]).astype(int)
 
 
 def _similarity_fit(src: np.ndarray, dst: np.ndarray):

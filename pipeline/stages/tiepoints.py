@@ -73,6 +73,7 @@ from scipy.spatial import cKDTree
 
 from pipeline.camera import Camera
 from pipeline.geometry import apply_homogeneous as _apply_h, homography_jacobian as _jacobian_h
+from pipeline.matching import nearest_two_l2
 from pipeline.scan import Scan, to_uint8
 from pipeline.types import InteriorOrientation, Observations, PairTiePointStats, TiePoints
 
@@ -1025,37 +1026,16 @@ def _knn2_whole(des_l: np.ndarray, des_r: np.ndarray, ratio: float,
                 rows: int = 1024) -> tuple[np.ndarray, np.ndarray]:
     """Each left descriptor's nearest right one where it passes Lowe's ratio test
     (``(left indices, right indices)``, left ascending), for uint8 descriptors: the
-    brute-force L2 search as one float32 matrix product per block of ``rows``
-    (``|b|^2 - 2 a.b + |a|^2``; OpenCV's ``gemm``: numpy's OpenBLAS with its default
-    threads took 2.5 x the CPU of one thread, waiting in a spin on a loaded machine).
+    brute-force L2 search of :func:`pipeline.matching.nearest_two_l2`.
 
-    Bit for bit OpenCV's answer, not just close: every product, partial sum and
-    difference here is a whole number below ``2 * 128 * 255**2 < 2**24``, so float32
-    holds it exactly in any order of summation (OpenCV's sum of squared differences is
-    exact too); both take the correctly rounded float32 square root, and the ratio
-    test compares those in double as ``m0.distance < ratio * m1.distance`` does. A tie
-    for the nearest fails the test in both (the index a tie picks does not matter).
-    (:func:`pipeline.stages.reference._match` is the same search, but its ratio test
-    is in float32.)"""
-    a, b = des_l.astype(np.float32), des_r.astype(np.float32)
-    bb = np.einsum("ij,ij->i", b, b)
-    keep_l, keep_r = [], []
-    for i0 in range(0, len(a), rows):
-        blk = a[i0:i0 + rows]
-        d2 = cv2.gemm(blk, b, -2.0, None, 0.0, flags=cv2.GEMM_2_T)   # not numpy's BLAS: its second
-        d2 += bb[None, :]                                             # thread spun 2 x the CPU here
-        r = np.arange(len(blk))
-        first = np.argmin(d2, axis=1)
-        v1 = d2[r, first]
-        d2[r, first] = np.inf
-        v2 = d2.min(axis=1)
-        aa = np.einsum("ij,ij->i", blk, blk)
-        s1 = np.sqrt(v1 + aa).astype(np.float64)
-        s2 = np.sqrt(v2 + aa).astype(np.float64)
-        ok = np.flatnonzero(s1 < ratio * s2)
-        keep_l.append(i0 + ok)
-        keep_r.append(first[ok])
-    return np.concatenate(keep_l).astype(int), np.concatenate(keep_r).astype(int)
+    Bit for bit OpenCV's answer, not just close: the search's distances are OpenCV's
+    exactly for whole-number descriptors, and the ratio test compares them in double
+    as ``m0.distance < ratio * m1.distance`` does. A tie for the nearest fails the test
+    in both. (:func:`pipeline.stages.reference._match` applies its own ratio test, in
+    float32, to the same search.)"""
+    first, dist1, dist2 = nearest_two_l2(des_l, des_r, rows)
+    ok = np.flatnonzero(dist1.astype(np.float64) < ratio * dist2.astype(np.float64))
+    return ok, first[ok]
 
 
 def _sift_matches(ov_l, ov_r, lvl_l, lvl_r, sift_l, sift_r, params):
